@@ -1,0 +1,248 @@
+"""Run configuration: typed, frozen sections loaded strictly from TOML.
+
+Every key has a type and, where it matters, a range; an unknown key, a wrong type or an
+out-of-range value raises :class:`ConfigError` naming the file, the dotted key and what was
+expected.  ``--set key=value`` overrides use the same path and the same checks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from platoon.mpc import MPCParams
+
+__all__ = ["ConfigError", "Config", "load_config", "parse_override", "DEFAULT_CONFIG"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
+
+
+class ConfigError(ValueError):
+    """A configuration problem, phrased as one line for the user."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Robot geometry. r: wheel radius [m]; l: wheel track [m]."""
+
+    r: float = 0.0205
+    l: float = 0.053
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Controller settings (Table I); see :class:`platoon.mpc.MPCParams` for units."""
+
+    Ts: float = 0.11
+    horizon: int = 2
+    modes: int = 8
+    d_safe: float = 0.15
+    eps: float = 0.006
+    Q: tuple[float, float, float] = (1.0, 1.0, 0.1)
+    R: tuple[float, float] = (5e-5, 5e-5)
+    omega_min: float = -2 * math.pi
+    omega_max: float = 2 * math.pi
+    backend: str = "enumeration"
+    #: leader prediction: "hold" (last observed position) or "constant_velocity"
+    prediction: str = "hold"
+    #: roll the own observed pose forward over the camera latency by the commands sent
+    delay_compensation: bool = True
+
+
+@dataclass(frozen=True)
+class LeaderConfig:
+    """The leader: scripted profile name and initial pose [m, m, rad]."""
+
+    profile: str = "paper"
+    x: float = 0.45
+    y: float = 0.30
+    theta: float = 0.4
+
+
+@dataclass(frozen=True)
+class PlatoonConfig:
+    """followers: K; gap: initial spacing between consecutive robots [m]."""
+
+    followers: int = 1
+    gap: float = 0.2
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """duration: sim time [s]; seed: random seed for every noise source."""
+
+    duration: float = 18.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole run configuration."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    leader: LeaderConfig = field(default_factory=LeaderConfig)
+    platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def mpc_params(self) -> MPCParams:
+        """The controller's parameters (validated by MPCParams)."""
+        m = self.mpc
+        return MPCParams(
+            r=self.robot.r, l=self.robot.l, Ts=m.Ts, modes=m.modes, horizon=m.horizon,
+            d_safe=m.d_safe, eps=m.eps, Q=m.Q, R=m.R, omega_min=m.omega_min,
+            omega_max=m.omega_max,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (tuples as lists), e.g. for recording metadata."""
+        return _plain(dataclasses.asdict(self))
+
+    def replace(self, dotted: str, value: Any, source: str = "--set") -> "Config":
+        """A copy with ``section.key`` set to ``value`` (checked like a file value)."""
+        return _apply(self, {dotted: value}, source)
+
+
+# Ranges checked at load time, beyond the types: (predicate, what was expected).
+_RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
+    "robot.r": (lambda v: v > 0, "a positive number"),
+    "robot.l": (lambda v: v > 0, "a positive number"),
+    "mpc.Ts": (lambda v: v > 0, "a positive number"),
+    "mpc.horizon": (lambda v: 1 <= v <= 8, "an integer from 1 to 8"),
+    "mpc.modes": (lambda v: v >= 3, "an integer >= 3"),
+    "mpc.d_safe": (lambda v: v > 0, "a positive number"),
+    "mpc.eps": (lambda v: v >= 0, "a non-negative number"),
+    "mpc.Q": (lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
+              "3 non-negative numbers, the first two positive"),
+    "mpc.R": (lambda v: all(x >= 0 for x in v), "2 non-negative numbers"),
+    "mpc.backend": (lambda v: v in ("enumeration", "cplex", "brute"),
+                    'one of "enumeration", "cplex", "brute"'),
+    "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"),
+                       'one of "hold", "constant_velocity"'),
+    "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
+    "platoon.gap": (lambda v: v > 0, "a positive number"),
+    "sim.duration": (lambda v: v > 0, "a positive number"),
+    "sim.seed": (lambda v: v >= 0, "a non-negative integer"),
+}
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _describe(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        return f"a list of {len(args)} numbers"
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
+        tp, str(tp)
+    )
+
+
+def _coerce(tp, value, key: str, source: str):
+    """Check ``value`` against type ``tp``; returns it converted (ints accepted as floats)."""
+    bad = ConfigError(f"{source}: {key}: expected {_describe(tp)}, got {value!r}")
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise bad
+        return tuple(_coerce(a, v, key, source) for a, v in zip(args, value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise bad
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    raise bad  # pragma: no cover - no other field types
+
+
+def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    updates: dict[str, dict[str, Any]] = {}
+    for dotted, value in flat.items():
+        parts = dotted.split(".")
+        if len(parts) != 2 or parts[0] not in sections:
+            raise ConfigError(
+                f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}"
+            )
+        sec_name, key = parts
+        sec_type = type(getattr(cfg, sec_name))
+        hints = typing.get_type_hints(sec_type)
+        if key not in hints:
+            raise ConfigError(
+                f"{source}: unknown key {dotted!r}; {sec_name} has {', '.join(hints)}"
+            )
+        v = _coerce(hints[key], value, dotted, source)
+        check = _RANGES.get(dotted)
+        if check is not None and not check[0](v):
+            raise ConfigError(f"{source}: {dotted}: expected {check[1]}, got {value!r}")
+        updates.setdefault(sec_name, {})[key] = v
+    for sec_name, vals in updates.items():
+        cfg = dataclasses.replace(cfg, **{sec_name: dataclasses.replace(getattr(cfg, sec_name), **vals)})
+    try:
+        cfg.mpc_params()
+    except ValueError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return cfg
+
+
+def _flatten(data: dict[str, Any], source: str) -> dict[str, Any]:
+    flat = {}
+    for sec, body in data.items():
+        if not isinstance(body, dict):
+            raise ConfigError(f"{source}: {sec}: expected a [section] table, got {body!r}")
+        for key, value in body.items():
+            flat[f"{sec}.{key}"] = value
+    return flat
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Split ``key=value``; the value is read as a TOML value, else taken as a plain string."""
+    if "=" not in text:
+        raise ConfigError(f"--set: expected key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a TOML config (default ``configs/paper.toml``) and apply ``key=value`` overrides."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    cfg = _apply(Config(), _flatten(data, str(path)), str(path))
+    for item in overrides or []:
+        key, value = parse_override(item)
+        cfg = _apply(cfg, {key: value}, f"--set {item}")
+    return cfg

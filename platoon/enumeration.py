@@ -1,0 +1,448 @@
+"""Exact hybrid MPC by mode-sequence enumeration: one small dense QP per sequence on ProxSuite.
+
+For a fixed sequence of (extended) modes the PWA prediction is linear in the wheel speeds, so
+each sequence is a convex QP; the minimum over all sequences is the MIQP's optimum.  Speed comes
+from doing as little as possible, exactly:
+
+1. *Reachability*: the heading is a 1-D integrator whose increment is boxed independently per
+   step, so the set of headings a sequence can reach under its own region constraints is an
+   interval computed exactly; only sequences with a non-empty interval at every step are kept.
+2. *Batched bounds*: all kept sequences' box-constrained least-squares minima are found at
+   once by a batched active-set iteration (:func:`box_qp`), exact where its KKT check passes.
+   Each is a lower bound on its QP, and where it meets every other constraint it *is* the QP's
+   optimum, with no QP solved.
+3. *Certificates*: a step whose safety half-plane cannot be reached by any wheel speeds in the
+   box marks the sequence infeasible without a QP.
+4. *Best-first*: the remaining sequences are solved in order of their bound (the previous
+   step's shifted sequence first), each stopping the search once its bound cannot beat the
+   incumbent; each relative sequence keeps its own warm-started ProxSuite workspace.
+5. *Infeasible sequences*: a QP that has not converged after a few iterations is settled by a
+   phase-1 QP (least worst-case violation), which ProxSuite solves fast either way.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+
+from platoon.model import mode_angle, paper_index
+from platoon.tracking import TrackingData
+
+__all__ = ["SequenceResult", "EnumerationSolver", "relative_sequences"]
+
+_QP = proxsuite.proxqp.dense.QP
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_INF = 1e20
+_WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+# Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
+# this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
+# of letting ProxSuite grind to max_iter on an infeasible one.
+_QUICK_ITER = 10
+# Phase-1 verdict: the least worst-case violation [m, rad] a sequence needs to be feasible.
+_PHASE1_TOL = 1e-7
+
+
+def relative_sequences(horizon: int, jump: int) -> np.ndarray:
+    """All mode offsets ``(j1 - j0, ..., j_{N-1} - j0)`` with steps in ``[-jump, jump]``.
+
+    Returns an int array (S, N) whose first column is 0.
+    """
+    steps = range(-jump, jump + 1)
+    rows = [np.concatenate([[0], np.cumsum(d)]) for d in itertools.product(steps, repeat=horizon - 1)]
+    return np.array(rows, dtype=int).reshape(-1, horizon)
+
+
+def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_iter: int = 6,
+           Ginv: np.ndarray | None = None):
+    """Batched exact minimisation of ``cc - 2 b'x + x'Gx`` over the box ``lo <= x <= hi``.
+
+    The unconstrained minimisers come first (one batched product with ``Ginv``, or a solve);
+    those outside the box go through a primal active-set iteration, all at once: free
+    variables that leave the box are fixed at the bound they cross, fixed ones whose gradient
+    points inwards are freed.  A result counts only where it satisfies the box QP's KKT
+    conditions, which makes it exact; elsewhere the unconstrained minimum is kept as a bound.
+
+    Returns
+    -------
+    x : array (S, n)
+        Box-QP minimisers where ``ok``, else the unconstrained minimisers.
+    bound : array (S,)
+        A lower bound on each sequence's QP (its box-QP optimum where ``ok``).
+    ok : array (S,) of bool
+        Whether the box-QP optimum was found and verified.
+    """
+    if Ginv is not None:
+        x = (Ginv @ b[..., None])[..., 0]
+    else:
+        x = np.linalg.solve(G, b[..., None])[..., 0]
+    bound = cc - np.einsum("si,si->s", b, x)
+    tol_x = 1e-12 * max(1.0, abs(lo), abs(hi))
+    ok = np.all((x >= lo - tol_x) & (x <= hi + tol_x), axis=1)
+    todo = np.flatnonzero(~ok)
+    if todo.size == 0:
+        return x, bound, ok
+    Gt, bt, xt = G[todo], b[todo], x[todo]
+    eye = np.eye(bt.shape[1])
+    tol_g = 1e-10 * np.abs(bt).max(axis=1, keepdims=True) + 1e-300
+    fix_lo, fix_hi = xt < lo, xt > hi
+    done = np.zeros(len(todo), dtype=bool)
+    for _ in range(max_iter):
+        free = ~(fix_lo | fix_hi)
+        xfix = lo * fix_lo + hi * fix_hi
+        K = Gt * (free[:, :, None] & free[:, None, :]) + (~free)[:, :, None] * eye
+        rhs = np.where(free, bt - (Gt @ xfix[..., None])[..., 0], xfix)
+        xt = np.linalg.solve(K, rhs[..., None])[..., 0]
+        grad = (Gt @ xt[..., None])[..., 0] - bt
+        out_lo = free & (xt < lo - tol_x)
+        out_hi = free & (xt > hi + tol_x)
+        wrong = (fix_lo & (grad < -tol_g)) | (fix_hi & (grad > tol_g))
+        # A verified row has nothing to change, so its active set and iterate stay put.
+        done = ~np.any(out_lo | out_hi | wrong, axis=1)
+        if done.all():
+            break
+        fix_lo = (fix_lo & ~wrong) | out_lo
+        fix_hi = (fix_hi & ~wrong) | out_hi
+    if done.any():
+        rows = todo[done]
+        xd = np.clip(xt[done], lo, hi)
+        x[rows] = xd
+        ok[rows] = True
+        bound[rows] = cc - 2.0 * (bt[done] * xd).sum(1) + np.einsum("si,sij,sj->s", xd, Gt[done], xd)
+    return x, bound, ok
+
+
+@dataclass(frozen=True)
+class _Family:
+    """Everything about a set of mode sequences that depends only on j0 mod L."""
+
+    offsets: np.ndarray
+    cos_a: np.ndarray
+    sin_a: np.ndarray
+    M: np.ndarray
+    Mt: np.ndarray
+    G: np.ndarray
+    Ginv: np.ndarray
+
+
+@dataclass
+class SequenceResult:
+    """Outcome of one enumeration solve (internal: ``HybridMPC`` turns it into a Solution)."""
+
+    feasible: bool
+    cost: float
+    omega: np.ndarray | None
+    sequence: tuple[int, ...] | None
+    sequences: int = 0
+    qps: int = 0
+    unconstrained_hits: int = 0
+    certified_infeasible: int = 0
+    pruned: int = 0
+    qp_iterations: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class EnumerationSolver:
+    """Mode-sequence enumeration on ProxSuite (see module docstring).
+
+    Parameters
+    ----------
+    params : MPCParams
+    exhaustive : bool
+        Brute force: every sequence of paper modes (L^(N-1)), each solved as a QP from a cold
+        start, no pruning or shortcut of any kind.  For testing only.
+    """
+
+    def __init__(self, params, *, exhaustive: bool = False) -> None:
+        self.params = params
+        self.exhaustive = exhaustive
+        N = params.horizon
+        self._n = 2 * N
+        self._n_in = 2 * N - 1
+        if exhaustive:
+            half = params.modes // 2
+            steps = range(-half, params.modes - half)
+            self._offsets = np.array(
+                [np.concatenate([[0], np.cumsum(d)]) for d in itertools.product(steps, repeat=N - 1)],
+                dtype=int,
+            ).reshape(-1, N)
+        else:
+            self._offsets = relative_sequences(N, params.max_mode_jump)
+        self._h = 0.5 * params.r * params.Ts
+        self._k_th = params.r / params.l * params.Ts
+        self._lower = np.tril(np.ones((N, N)))
+        # Sequence-independent rows of M: heading and input-change rows.
+        sq = np.sqrt(np.asarray(params.Q, dtype=float))
+        sr = np.sqrt(np.asarray(params.R, dtype=float))
+        self._sq = sq
+        tmpl = np.zeros((5 * N, 2 * N))
+        for k in range(N):
+            for i in range(k + 1):
+                tmpl[5 * k + 2, 2 * i] = -sq[2] * self._k_th
+                tmpl[5 * k + 2, 2 * i + 1] = sq[2] * self._k_th
+            tmpl[5 * k + 3, 2 * k] = sr[0]
+            tmpl[5 * k + 4, 2 * k + 1] = sr[1]
+            if k > 0:
+                tmpl[5 * k + 3, 2 * k - 2] = -sr[0]
+                tmpl[5 * k + 4, 2 * k - 1] = -sr[1]
+        self._template = tmpl
+        # Heading rows theta(k) - theta(0) for k = 1..N-1, unit-normalised.
+        th_rows = np.zeros((N - 1, 2 * N))
+        for k in range(1, N):
+            th_rows[k - 1, 0 : 2 * k : 2] = -self._k_th
+            th_rows[k - 1, 1 : 2 * k : 2] = self._k_th
+        self._th_norm = np.linalg.norm(th_rows, axis=1)
+        self._th_rows = th_rows / self._th_norm[:, None] if N > 1 else th_rows
+        self._lo = np.full(self._n, params.omega_min, dtype=float)
+        self._hi = np.full(self._n, params.omega_max, dtype=float)
+        self._dth_min = self._k_th * (params.omega_min - params.omega_max)
+        self._dth_max = self._k_th * (params.omega_max - params.omega_min)
+        self._no_lower = np.full(N, -_INF)
+        self._workspaces: dict[tuple[int, ...], _QP] = {}
+        self._families: dict[int, _Family] = {}
+
+    # ------------------------------------------------------------------ sequences
+    def _family(self, j0: int) -> _Family:
+        """Sequence data that depends only on j0 mod L: angles, M, M'M and its inverse."""
+        key = j0 % self.params.modes
+        fam = self._families.get(key)
+        if fam is None:
+            N = self.params.horizon
+            ang = mode_angle(key + self._offsets, self.params.modes)
+            cos_a, sin_a = np.cos(ang), np.sin(ang)
+            T = self._lower[None]
+            X = (self._sq[0] * self._h) * T * cos_a[:, None, :]
+            Y = (self._sq[1] * self._h) * T * sin_a[:, None, :]
+            M = np.empty((len(ang), 5 * N, 2 * N))
+            M[:] = self._template
+            M[:, 0::5, 0::2] = X
+            M[:, 0::5, 1::2] = X
+            M[:, 1::5, 0::2] = Y
+            M[:, 1::5, 1::2] = Y
+            Mt = np.ascontiguousarray(M.transpose(0, 2, 1))
+            G = Mt @ M
+            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G))
+            self._families[key] = fam
+        return fam
+
+    def _reachable(self, offs: np.ndarray, phi: float) -> np.ndarray:
+        """Which sequences have headings that the wheel box can keep in their regions.
+
+        ``phi`` is theta(t) minus the centre of its mode.  The heading is a 1-D integrator with
+        an independently boxed increment per step, so the reachable set under the region
+        constraints is an interval, propagated exactly.
+        """
+        if self.exhaustive or offs.shape[1] == 1:
+            return np.ones(len(offs), dtype=bool)
+        width = 2 * math.pi / self.params.modes
+        half = 0.5 * width
+        lo = np.full(len(offs), phi)
+        hi = lo.copy()
+        keep = np.ones(len(offs), dtype=bool)
+        for k in range(1, offs.shape[1]):
+            prev = offs[:, k - 1] * width
+            lo = np.maximum(lo, prev - half) + self._dth_min
+            hi = np.minimum(hi, prev + half) + self._dth_max
+            centre = offs[:, k] * width
+            lo = np.maximum(lo, centre - half)
+            hi = np.minimum(hi, centre + half)
+            keep &= lo <= hi
+        return keep
+
+    def candidate_sequences(self, data: TrackingData) -> np.ndarray:
+        """Extended mode sequences (S, N) that can be feasible for the box and regions."""
+        phi = float(data.q0[2]) - mode_angle(data.j0, self.params.modes)
+        return (data.j0 + self._offsets)[self._reachable(self._offsets, phi)]
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> SequenceResult:
+        """Optimum over all mode sequences for one step.
+
+        Parameters
+        ----------
+        data : TrackingData
+        previous : tuple of int, optional
+            The previous step's optimal extended sequence; its shift is tried first.
+        """
+        p = self.params
+        N = p.horizon
+        L = p.modes
+        fam = self._family(data.j0)
+        phi = float(data.q0[2]) - mode_angle(data.j0, L)
+        keep = self._reachable(fam.offsets, phi)
+        if keep.all():
+            offs, cos_a, sin_a, M, Mt, G, Ginv = (
+                fam.offsets, fam.cos_a, fam.sin_a, fam.M, fam.Mt, fam.G, fam.Ginv)
+        else:
+            sel = np.flatnonzero(keep)
+            offs, cos_a, sin_a = fam.offsets[sel], fam.cos_a[sel], fam.sin_a[sel]
+            M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
+        S = len(offs)
+        res = SequenceResult(False, math.inf, None, None, sequences=S)
+        if S == 0:
+            return res
+        c = data.c
+        b = Mt @ c
+        e = data.e
+        # Safety rows (Eq. 13): e_k . sum_{i<=k} h (wL_i + wR_i) d_i, unit-normalised.
+        P = (self._h * self._lower)[None] * (
+            cos_a[:, None, :] * e[None, :, 0, None] + sin_a[:, None, :] * e[None, :, 1, None])
+        norms = np.sqrt(2.0 * (P * P).sum(axis=2))
+        norms[norms == 0] = 1.0
+        P /= norms[:, :, None]
+        Cn = np.repeat(P, 2, axis=2)
+        rhs_n = data.safety_rhs[None, :] / norms
+        width = 2 * math.pi / L
+        th_lo = ((offs[:, 1:] - 0.5) * width - phi) / self._th_norm
+        th_hi = ((offs[:, 1:] + 0.5) * width - phi) / self._th_norm
+        tol = p.feas_tol
+        cc = float(c @ c)
+
+        if self.exhaustive:
+            lb = np.full(S, -math.inf)
+            order = range(S)
+            exact = np.zeros(S, dtype=bool)
+        else:
+            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv)
+            # A box-QP optimum that meets every other constraint is that sequence's optimum.
+            exact = boxed & np.all(np.einsum("ski,si->sk", Cn, w) <= rhs_n + tol, axis=1)
+            if N > 1:
+                th = w @ self._th_rows.T
+                exact &= np.all((th >= th_lo - tol) & (th <= th_hi + tol), axis=1)
+            # Box-only certificate of infeasibility for the safety rows.
+            reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
+            cert = np.any(reach > rhs_n + tol, axis=1) & ~exact
+            res.unconstrained_hits = int(np.count_nonzero(exact))
+            res.certified_infeasible = int(np.count_nonzero(cert))
+            rest = np.flatnonzero(~(exact | cert))
+            order = rest[np.argsort(lb[rest], kind="stable")].tolist()
+            if previous is not None and len(order) > 1:
+                shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
+                hit = np.flatnonzero(np.all(offs == shifted, axis=1))
+                if hit.size and int(hit[0]) in order:
+                    order.remove(int(hit[0]))
+                    order.insert(0, int(hit[0]))
+
+        best_cost, best_s, best_w = math.inf, -1, None
+        if res.unconstrained_hits:
+            idx = np.flatnonzero(exact)
+            best_s = int(idx[np.argmin(lb[idx])])
+            best_cost, best_w = float(lb[best_s]), w[best_s]
+        for s in order:
+            if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
+                res.pruned += 1
+                continue
+            if N > 1:
+                C = np.vstack([self._th_rows, Cn[s]])
+                lo = np.concatenate([th_lo[s], self._no_lower])
+                hi = np.concatenate([th_hi[s], rhs_n[s]])
+            else:
+                C, lo, hi = Cn[s], self._no_lower, rhs_n[s]
+            x, cost, iters = self._qp(offs[s], G[s], b[s], cc, C, lo, hi)
+            res.qps += 1
+            res.qp_iterations += iters
+            if x is not None and cost < best_cost:
+                best_cost, best_s, best_w = cost, s, x
+        if best_s < 0:
+            return res
+        r = M[best_s] @ best_w - c
+        res.feasible = True
+        res.cost = float(r @ r)
+        res.omega = best_w.reshape(N, 2)
+        res.sequence = tuple(int(j) for j in data.j0 + offs[best_s])
+        return res
+
+    # ------------------------------------------------------------------ one QP
+    def _new_qp(self, max_iter: int) -> _QP:
+        qp = _QP(self._n, 0, self._n_in, True)
+        st = qp.settings
+        st.eps_abs = self.params.qp_eps_abs
+        st.eps_rel = 0.0
+        st.max_iter = max_iter
+        st.verbose = False
+        return qp
+
+    def _qp(self, seq, G, b, cc, C, lo, hi):
+        """Solve one sequence's QP; returns (w or None, cost, iterations).
+
+        The cost is scaled so the Hessian's largest diagonal entry is 2 (B's entries are near
+        1e-3, so the raw Hessian is near 1e-6 and tolerances would be meaningless); the rows of
+        C are already unit vectors, so the residuals are in metres and radians.
+        """
+        scale = 1.0 / max(float(G.diagonal().max()), 1e-300)
+        H = (2.0 * scale) * G
+        g = (-2.0 * scale) * b
+        key = tuple(seq.tolist())
+        qp = None if self.exhaustive else self._workspaces.get(key)
+        if qp is not None:
+            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=True)
+            qp.settings.initial_guess = _WARM
+        else:
+            qp = self._new_qp(_QUICK_ITER)
+            qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
+            if not self.exhaustive:
+                self._workspaces[key] = qp
+        qp.solve()
+        info = qp.results.info
+        iters = int(info.iter)
+        if info.status != _SOLVED:
+            # A ProxSuite workspace that stopped at max_iter does not recover on a re-solve:
+            # drop it, and settle the question on fresh ones.
+            self._workspaces.pop(key, None)
+            if not self._phase1_feasible(C, lo, hi):
+                return None, math.inf, iters
+            qp = self._new_qp(self.params.qp_max_iter)
+            qp.settings.eps_primal_inf = 1e-30  # feasibility is settled
+            qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
+            qp.solve()
+            info = qp.results.info
+            iters += int(info.iter)
+            if info.status != _SOLVED:
+                return None, math.inf, iters
+        x = np.clip(qp.results.x, self._lo, self._hi)
+        cost = cc - 2.0 * float(b @ x) + float(x @ G @ x)
+        return x, cost, iters
+
+    def _phase1_feasible(self, C, lo, hi) -> bool:
+        """Whether ``lo <= C w <= hi`` has a solution in the wheel box.
+
+        Solves min t + 1e-6/2 |(w, t)|^2 s.t. C w - t <= hi, C w + t >= lo, t >= 0: always
+        feasible and well conditioned, so ProxSuite converges fast; the linear term makes t
+        exactly 0 when the constraints can be met (the small uniform regularisation cannot pay
+        for a violation).  The verdict is read off the returned point's true violation.
+        """
+        n = self._n
+        fin_hi = hi < _INF / 2
+        fin_lo = lo > -_INF / 2
+        A = np.vstack([
+            np.hstack([C[fin_hi], -np.ones((int(fin_hi.sum()), 1))]),
+            np.hstack([-C[fin_lo], -np.ones((int(fin_lo.sum()), 1))]),
+        ])
+        ub = np.concatenate([hi[fin_hi], -lo[fin_lo]])
+        H = np.eye(n + 1) * 1e-6
+        gvec = np.zeros(n + 1)
+        gvec[n] = 1.0
+        qp = _QP(n + 1, 0, len(A), True)
+        qp.settings.eps_abs = 1e-10
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = 200
+        # Phase 1 is feasible by construction: switch ProxSuite's infeasibility test off, as
+        # it misfires on these rows (SPEC.md: a feasible QP reported PRIMAL_INFEASIBLE).
+        qp.settings.eps_primal_inf = 1e-30
+        qp.settings.eps_dual_inf = 1e-30
+        qp.settings.verbose = False
+        qp.init(H, gvec, None, None, A, np.full(len(A), -_INF), ub,
+                np.append(self._lo, 0.0), np.append(self._hi, _INF))
+        qp.solve()
+        w = np.clip(qp.results.x[:n], self._lo, self._hi)
+        cw = C @ w
+        viol = max(float(np.max(cw - hi)), float(np.max(lo - cw)), 0.0)
+        return viol <= _PHASE1_TOL
+
+
+def sequence_paper_modes(seq: tuple[int, ...], modes: int) -> tuple[int, ...]:
+    """Paper indices 1..L of an extended mode sequence."""
+    return tuple(int(paper_index(j, modes)) for j in seq)

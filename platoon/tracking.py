@@ -1,0 +1,104 @@
+"""The tracking problem of one MPC step: reference, safety points and the cost as least squares.
+
+Pure functions of (parameters, state, leader prediction); SPEC.md, "Reference and safety point".
+The decision variable everywhere is the stacked wheel-speed sequence
+``w = (omega_L(0), omega_R(0), ..., omega_L(N-1), omega_R(N-1))`` [rad/s]; ``u(k)`` follows as
+``omega(k) - omega(k-1)``.  The cost of Eq. 8, constants included, is ``|M w - c|^2`` where only
+the position rows of M depend on the mode sequence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from platoon.model import mode_of
+
+__all__ = ["TrackingData", "tracking_data"]
+
+
+@dataclass(frozen=True)
+class TrackingData:
+    """Everything about one step that does not depend on the mode sequence.
+
+    Attributes
+    ----------
+    q0 : array (5,)
+        (x, y, theta, omega_L(t-1), omega_R(t-1)).
+    j0 : int
+        Extended mode holding theta(t).
+    ref : array (N, 3)
+        q_e(k+1|t) = (p_e(k), theta_e(k)).
+    e : array (N, 2)
+        Unit vectors from the follower to the predicted leader.
+    pc : array (N, 2)
+        Safety points p_c(k).
+    lead : array (N, 2)
+        Predicted leader positions.
+    safety_rhs : array (N,)
+        ``e_k . (p_c(k) - p(t))``: Eq. 13 reads ``e_k . (p(k+1) - p(t)) <= safety_rhs[k]``.
+    c : array (5N,)
+        Right-hand side of the least-squares cost (weights applied).
+    """
+
+    q0: np.ndarray
+    j0: int
+    ref: np.ndarray
+    e: np.ndarray
+    pc: np.ndarray
+    lead: np.ndarray
+    safety_rhs: np.ndarray
+    c: np.ndarray
+
+
+def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData:
+    """Build the sequence-independent data of one step.
+
+    Parameters
+    ----------
+    params : MPCParams
+    state : array (5,)
+        (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]) in any frame.
+    leader : array (N, 2)
+        Predicted leader positions [m] for t+1..t+N in the same frame.
+    """
+    q0 = np.asarray(state, dtype=float).reshape(5)
+    lead = np.asarray(leader, dtype=float)
+    N = params.horizon
+    if lead.shape != (N, 2):
+        raise ValueError(f"leader must have shape ({N}, 2), got {lead.shape}")
+    if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(lead))):
+        raise ValueError("state and leader must be finite")
+    p0 = q0[:2]
+    th0 = q0[2]
+    diff = lead - p0
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    e = np.empty((N, 2))
+    near = dist < 1e-9
+    e[~near] = diff[~near] / dist[~near, None]
+    e[near] = (math.cos(th0), math.sin(th0))
+    pe = lead - (params.d_safe + params.eps) * e
+    pc = lead - params.d_safe * e
+    th_e = np.arctan2(e[:, 1], e[:, 0])
+    # Unwrap to within pi of the *current* heading (SPEC.md, facts found the hard way).
+    th_e = th0 + (th_e - th0 + math.pi) % (2 * math.pi) - math.pi
+    ref = np.column_stack([pe, th_e])
+    safety_rhs = np.einsum("ij,ij->i", e, pc - p0)
+    sq = np.sqrt(np.asarray(params.Q, dtype=float))
+    sr = np.sqrt(np.asarray(params.R, dtype=float))
+    c = np.zeros(5 * N)
+    for k in range(N):
+        c[5 * k : 5 * k + 3] = sq * (ref[k] - q0[:3])
+    c[3:5] = sr * q0[3:5]  # u(0) = omega(0) - omega(t-1)
+    return TrackingData(
+        q0=q0,
+        j0=mode_of(float(th0), params.modes),
+        ref=ref,
+        e=e,
+        pc=pc,
+        lead=lead,
+        safety_rhs=safety_rhs,
+        c=c,
+    )
