@@ -37,6 +37,8 @@ __all__ = ["SequenceResult", "EnumerationSolver", "relative_sequences"]
 _QP = proxsuite.proxqp.dense.QP
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _INF = 1e20
+_EYES: dict[int, np.ndarray] = {}
+_BOX_ITER = 6
 _WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 # Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
 # this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
@@ -86,14 +88,15 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
     if todo.size == 0:
         return x, bound, ok
     Gt, bt, xt = G[todo], b[todo], x[todo]
-    eye = np.eye(bt.shape[1])
-    tol_g = 1e-10 * np.abs(bt).max(axis=1, keepdims=True) + 1e-300
+    eye = _EYES.setdefault(bt.shape[1], np.eye(bt.shape[1]))
+    tol_g = 1e-10 * float(np.abs(bt).max()) + 1e-300
     fix_lo, fix_hi = xt < lo, xt > hi
     done = np.zeros(len(todo), dtype=bool)
     for _ in range(max_iter):
         free = ~(fix_lo | fix_hi)
         xfix = lo * fix_lo + hi * fix_hi
-        K = Gt * (free[:, :, None] & free[:, None, :]) + (~free)[:, :, None] * eye
+        # Fixed rows become identity rows (x_i = bound); their columns move to the right side.
+        K = np.where(free[:, :, None] & free[:, None, :], Gt, eye)
         rhs = np.where(free, bt - (Gt @ xfix[..., None])[..., 0], xfix)
         xt = np.linalg.solve(K, rhs[..., None])[..., 0]
         grad = (Gt @ xt[..., None])[..., 0] - bt
@@ -101,7 +104,7 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
         out_hi = free & (xt > hi + tol_x)
         wrong = (fix_lo & (grad < -tol_g)) | (fix_hi & (grad > tol_g))
         # A verified row has nothing to change, so its active set and iterate stay put.
-        done = ~np.any(out_lo | out_hi | wrong, axis=1)
+        done = ~(out_lo | out_hi | wrong).any(axis=1)
         if done.all():
             break
         fix_lo = (fix_lo & ~wrong) | out_lo
@@ -306,19 +309,22 @@ class EnumerationSolver:
             order = range(S)
             exact = np.zeros(S, dtype=bool)
         else:
-            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv)
+            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
             exact = boxed & np.all(np.einsum("ski,si->sk", Cn, w) <= rhs_n + tol, axis=1)
             if N > 1:
                 th = w @ self._th_rows.T
                 exact &= np.all((th >= th_lo - tol) & (th <= th_hi + tol), axis=1)
-            # Box-only certificate of infeasibility for the safety rows.
-            reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
-            cert = np.any(reach > rhs_n + tol, axis=1) & ~exact
             res.unconstrained_hits = int(np.count_nonzero(exact))
-            res.certified_infeasible = int(np.count_nonzero(cert))
-            rest = np.flatnonzero(~(exact | cert))
-            order = rest[np.argsort(lb[rest], kind="stable")].tolist()
+            if res.unconstrained_hits == S:
+                order = []
+            else:
+                # Box-only certificate of infeasibility for the safety rows.
+                reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
+                cert = np.any(reach > rhs_n + tol, axis=1) & ~exact
+                res.certified_infeasible = int(np.count_nonzero(cert))
+                rest = np.flatnonzero(~(exact | cert))
+                order = rest[np.argsort(lb[rest], kind="stable")].tolist()
             if previous is not None and len(order) > 1:
                 shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
                 hit = np.flatnonzero(np.all(offs == shifted, axis=1))

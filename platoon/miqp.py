@@ -66,9 +66,12 @@ class MIQPModel:
         solve_time = time.perf_counter() - t0
         sol = self.cpx.solution
         status = sol.get_status()
+        # 115, "integer optimal with unscaled infeasibilities": optimal, with a residual above
+        # CPLEX's tolerance only before its own scaling; still its answer.
         ok = status in (
             sol.status.MIP_optimal,
             sol.status.optimal_tolerance,
+            sol.status.MIP_optimal_infeasible,
         )
         res = SequenceResult(False, math.inf, None, None, sequences=0)
         res.extra = {

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from platoon.enumeration import EnumerationSolver, SequenceResult
-from platoon.model import max_mode_jump, mode_of, paper_index, pwa_input_matrix
+from platoon.model import max_mode_jump, mode_angle, mode_of, paper_index, pwa_input_matrix
 from platoon.tracking import TrackingData, tracking_data
 
 __all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
@@ -186,13 +186,22 @@ def predict(
     Without ``sequence`` each step's mode is the one holding its heading; with it (an optimal
     sequence, whose headings may sit on a region's closed edge) those modes are used.
     """
-    states = [np.asarray(q0[:3], dtype=float)]
-    seq = []
-    for k, w in enumerate(omega):
-        j = mode_of(float(states[-1][2]), params.modes) if sequence is None else sequence[k]
-        seq.append(j)
-        states.append(states[-1] + pwa_input_matrix(j, params.modes, params.Ts, params.r, params.l) @ w)
-    return np.array(states), tuple(seq)
+    omega = np.asarray(omega, dtype=float)
+    if sequence is None:
+        th = float(q0[2])
+        seq = []
+        for wl, wr in omega.tolist():
+            seq.append(mode_of(th, params.modes))
+            th += params.r / params.l * params.Ts * (wr - wl)
+        sequence = tuple(seq)
+    ang = mode_angle(np.asarray(sequence), params.modes)
+    h = 0.5 * params.r * params.Ts
+    v = h * (omega[:, 0] + omega[:, 1])
+    steps = np.column_stack(
+        [v * np.cos(ang), v * np.sin(ang), params.r / params.l * params.Ts * (omega[:, 1] - omega[:, 0])]
+    )
+    states = np.vstack([q0[:3], q0[:3] + np.cumsum(steps, axis=0)])
+    return states, tuple(int(j) for j in sequence)
 
 
 def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
@@ -281,7 +290,9 @@ class HybridMPC:
             status = "infeasible"
             self._previous = None
         states, seq = predict(p, data.q0, omega, raw.sequence if raw.feasible else None)
-        du = np.diff(np.vstack([data.q0[3:5], omega]), axis=0)
+        du = omega.copy()
+        du[0] -= data.q0[3:5]
+        du[1:] -= omega[:-1]
         stats = {
             "unconstrained_hits": raw.unconstrained_hits,
             "certified_infeasible": raw.certified_infeasible,
@@ -294,7 +305,7 @@ class HybridMPC:
             cost=raw.cost if raw.feasible else math.inf,
             du=du,
             omega=omega,
-            modes=tuple(int(paper_index(j, p.modes)) for j in seq),
+            modes=tuple((j - 1) % p.modes + 1 for j in seq),
             sequence=seq,
             states=states,
             reference=data.ref,

@@ -69,36 +69,36 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
     N = params.horizon
     if lead.shape != (N, 2):
         raise ValueError(f"leader must have shape ({N}, 2), got {lead.shape}")
-    if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(lead))):
+    if not (math.isfinite(q0.sum()) and math.isfinite(lead.sum())):
         raise ValueError("state and leader must be finite")
-    p0 = q0[:2]
-    th0 = q0[2]
-    diff = lead - p0
-    dist = np.hypot(diff[:, 0], diff[:, 1])
-    e = np.empty((N, 2))
-    near = dist < 1e-9
-    e[~near] = diff[~near] / dist[~near, None]
-    e[near] = (math.cos(th0), math.sin(th0))
-    pe = lead - (params.d_safe + params.eps) * e
-    pc = lead - params.d_safe * e
-    th_e = np.arctan2(e[:, 1], e[:, 0])
-    # Unwrap to within pi of the *current* heading (SPEC.md, facts found the hard way).
-    th_e = th0 + (th_e - th0 + math.pi) % (2 * math.pi) - math.pi
-    ref = np.column_stack([pe, th_e])
-    safety_rhs = np.einsum("ij,ij->i", e, pc - p0)
-    sq = np.sqrt(np.asarray(params.Q, dtype=float))
-    sr = np.sqrt(np.asarray(params.R, dtype=float))
-    c = np.zeros(5 * N)
-    for k in range(N):
-        c[5 * k : 5 * k + 3] = sq * (ref[k] - q0[:3])
-    c[3:5] = sr * q0[3:5]  # u(0) = omega(0) - omega(t-1)
+    # Per-step scalar arithmetic: N is small, and numpy's per-call overhead would dominate.
+    x0, y0, th0, wl, wr = q0.tolist()
+    back_e, back_c = params.d_safe + params.eps, params.d_safe
+    sqx, sqy, sqt = (math.sqrt(v) for v in params.Q)
+    srl, srr = (math.sqrt(v) for v in params.R)
+    e_rows, pc_rows, ref_rows, rhs, c = [], [], [], [], [0.0] * (5 * N)
+    for k, (lx, ly) in enumerate(lead.tolist()):
+        dx, dy = lx - x0, ly - y0
+        dist = math.hypot(dx, dy)
+        ex, ey = (dx / dist, dy / dist) if dist >= 1e-9 else (math.cos(th0), math.sin(th0))
+        the = math.atan2(ey, ex)
+        # Unwrap to within pi of the *current* heading (SPEC.md, facts found the hard way).
+        the = th0 + (the - th0 + math.pi) % (2 * math.pi) - math.pi
+        pex, pey = lx - back_e * ex, ly - back_e * ey
+        pcx, pcy = lx - back_c * ex, ly - back_c * ey
+        e_rows.append((ex, ey))
+        pc_rows.append((pcx, pcy))
+        ref_rows.append((pex, pey, the))
+        rhs.append(ex * (pcx - x0) + ey * (pcy - y0))
+        c[5 * k : 5 * k + 3] = (sqx * (pex - x0), sqy * (pey - y0), sqt * (the - th0))
+    c[3], c[4] = srl * wl, srr * wr  # u(0) = omega(0) - omega(t-1)
     return TrackingData(
         q0=q0,
-        j0=mode_of(float(th0), params.modes),
-        ref=ref,
-        e=e,
-        pc=pc,
+        j0=mode_of(th0, params.modes),
+        ref=np.array(ref_rows),
+        e=np.array(e_rows),
+        pc=np.array(pc_rows),
         lead=lead,
-        safety_rhs=safety_rhs,
-        c=c,
+        safety_rhs=np.array(rhs),
+        c=np.array(c),
     )

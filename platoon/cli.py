@@ -1,0 +1,120 @@
+"""The ``platoon`` command line (typer).
+
+Exit codes, for every command: 0 done, 1 a failure in the run, 2 bad usage, bad config or an
+unreadable file (one clear line, never a traceback), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from platoon.config import ConfigError, load_config
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.")
+console = Console()
+err = Console(stderr=True)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+@app.command()
+def demo(
+    config: Optional[Path] = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
+    followers: Optional[int] = typer.Option(None, "--followers", "-k", help="Number of followers."),
+    duration: Optional[float] = typer.Option(None, help="Sim time [s]."),
+    set_: List[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+) -> None:
+    """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
+    from platoon.sim import simulate
+
+    try:
+        cfg = load_config(config, set_)
+    except ConfigError as exc:
+        _fail(str(exc))
+    res = simulate(cfg, followers, duration)
+    p = cfg.mpc_params()
+    gaps = res.gaps()
+    table = Table(title=f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s")
+    for col in ("robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega|", "infeasible",
+                "solve median [ms]", "solve p99 [ms]"):
+        table.add_column(col, justify="right")
+    for k, name in enumerate(res.names[1:]):
+        sm = res.solve_ms[:, k]
+        table.add_row(
+            name, f"{gaps[:, k].min():.4f}", f"{gaps[-1, k]:.4f}", f"{p.d_safe + p.eps:.4f}",
+            f"{np.abs(res.omega[:, k + 1]).max():.3f}", str(int((~res.feasible[:, k]).sum())),
+            f"{np.median(sm):.3f}", f"{np.percentile(sm, 99):.3f}",
+        )
+    console.print(table)
+    ok = gaps.min() >= p.d_safe - 1e-9
+    console.print(("[green]never closer than d_safe[/]" if ok else "[red]came closer than d_safe[/]"))
+    if not ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def bench(
+    horizons: str = typer.Option("1,2,3,4", help="Comma-separated horizons N."),
+    cases: int = typer.Option(300, min=1, help="Random cases per horizon."),
+    seed: int = typer.Option(0, min=0, help="Seed of the case generator."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the rows as JSON."),
+) -> None:
+    """Enumeration (ProxSuite) against the paper's MIQP (CPLEX), same cases, same run."""
+    try:
+        hs = [int(h) for h in horizons.split(",") if h.strip()]
+    except ValueError:
+        _fail(f"--horizons: expected comma-separated integers, got {horizons!r}")
+    if not hs or any(h < 1 or h > 8 for h in hs):
+        _fail(f"--horizons: each horizon must be from 1 to 8, got {horizons!r}")
+    try:
+        from platoon.bench import bench_horizon
+        import platoon.miqp  # noqa: F401
+    except ImportError as exc:
+        _fail(str(exc))
+    rows = []
+    with Progress(console=console, transient=True) as prog:
+        for h in hs:
+            task = prog.add_task(f"N = {h}", total=cases)
+            rows.append(bench_horizon(h, cases, seed, progress=lambda: prog.advance(task)))
+    table = Table(title=f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
+                  f"{platform.python_implementation()} {platform.python_version()})")
+    for col in ("N", "enum med ms", "enum p99 ms", "CPLEX med ms", "CPLEX p99 ms",
+                "ratio", "QPs/step", "seqs/step", "infeas.", "max dJ", "mismatch"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(str(r.horizon), f"{r.enum_median_ms:.3f}", f"{r.enum_p99_ms:.3f}",
+                      f"{r.cplex_median_ms:.3f}", f"{r.cplex_p99_ms:.3f}", f"{r.ratio:.1f}x",
+                      f"{r.qps_per_step:.2f}", f"{r.sequences_per_step:.1f}", str(r.infeasible),
+                      f"{r.max_cost_diff:.1e}", str(r.feasibility_mismatches))
+    Console(width=max(console.width, 120)).print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps([dict(vars(r), ratio=r.ratio) for r in rows], indent=2))
+    if any(r.feasibility_mismatches or r.max_cost_diff > 1e-6 for r in rows):
+        err.print("[red]the enumeration disagreed with CPLEX[/]")
+        raise typer.Exit(1)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

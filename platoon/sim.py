@@ -1,0 +1,101 @@
+"""Single-process closed loop: scripted leader, chained hybrid-MPC followers, Eq. 4 as plant.
+
+No camera, no bus: each follower sees the true poses at the control instants.  It is the
+reference the multi-process platoon is checked against, and what ``platoon demo`` runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from platoon.config import Config
+from platoon.controller import FollowerController
+from platoon.leader import profile
+from platoon.model import exact_step
+
+__all__ = ["SimResult", "initial_poses", "robot_names", "simulate"]
+
+
+def robot_names(followers: int) -> list[str]:
+    """``["leader", "f1", ..., "fK"]``."""
+    return ["leader"] + [f"f{k}" for k in range(1, followers + 1)]
+
+
+def initial_poses(cfg: Config, followers: int) -> np.ndarray:
+    """Start poses (K+1, 3): the leader's from the config, each follower ``gap`` behind."""
+    x, y, th = cfg.leader.x, cfg.leader.y, cfg.leader.theta
+    g = cfg.platoon.gap
+    return np.array(
+        [[x - k * g * math.cos(th), y - k * g * math.sin(th), th] for k in range(followers + 1)]
+    )
+
+
+@dataclass
+class SimResult:
+    """Trajectories of a closed-loop run.
+
+    Attributes
+    ----------
+    t : array (T,)
+        Control instants [s].
+    poses : array (T+1, K+1, 3)
+        True poses at each instant and after the last step.
+    omega : array (T, K+1, 2)
+        Wheel commands applied over each step.
+    reference : array (T, K, 3)
+        Each follower's q_e(1|t) at each step (world frame).
+    feasible : array (T, K) of bool
+    solve_ms : array (T, K)
+    """
+
+    names: list[str]
+    t: np.ndarray
+    poses: np.ndarray
+    omega: np.ndarray
+    reference: np.ndarray
+    feasible: np.ndarray
+    solve_ms: np.ndarray
+
+    def gaps(self) -> np.ndarray:
+        """Distance from each follower to its predecessor, (T+1, K) [m]."""
+        d = self.poses[:, 1:, :2] - self.poses[:, :-1, :2]
+        return np.hypot(d[..., 0], d[..., 1])
+
+
+def simulate(cfg: Config, followers: int | None = None, duration: float | None = None) -> SimResult:
+    """Run the closed loop for ``duration`` [s] (default from the config)."""
+    K = cfg.platoon.followers if followers is None else followers
+    T_end = cfg.sim.duration if duration is None else duration
+    params = cfg.mpc_params()
+    Ts, r, l = params.Ts, params.r, params.l
+    prof = profile(cfg.leader.profile)
+    ctrls = [
+        FollowerController(params, prediction=cfg.mpc.prediction, backend=cfg.mpc.backend)
+        for _ in range(K)
+    ]
+    steps = int(round(T_end / Ts))
+    poses = np.empty((steps + 1, K + 1, 3))
+    poses[0] = initial_poses(cfg, K)
+    omega = np.zeros((steps, K + 1, 2))
+    ref = np.zeros((steps, K, 3))
+    feas = np.zeros((steps, K), dtype=bool)
+    solve_ms = np.zeros((steps, K))
+    for n in range(steps):
+        t = n * Ts
+        omega[n, 0] = prof.wheels(t, r, l)
+        for k, ctrl in enumerate(ctrls):
+            st = ctrl.step(poses[n, k + 1], poses[n, k], now=t)
+            omega[n, k + 1] = st.omega
+            th = st.own_pose[2]
+            c, s = math.cos(th), math.sin(th)
+            rl = st.solution.reference[0]
+            ref[n, k] = (st.own_pose[0] + c * rl[0] - s * rl[1],
+                         st.own_pose[1] + s * rl[0] + c * rl[1], th + rl[2])
+            feas[n, k] = st.solution.feasible
+            solve_ms[n, k] = st.solution.solve_time * 1e3
+        for j in range(K + 1):
+            poses[n + 1, j] = exact_step(poses[n, j], omega[n, j], Ts, r, l)
+    return SimResult(robot_names(K), np.arange(steps) * Ts, poses, omega, ref, feas, solve_ms)
