@@ -408,9 +408,42 @@ class EnumerationSolver:
             iters += int(info.iter)
             if info.status != _SOLVED:
                 return None, math.inf, iters
-        x = np.clip(qp.results.x, self._lo, self._hi)
+        x = self._polish(np.clip(qp.results.x, self._lo, self._hi), qp.results.z, G, b, C, lo, hi)
         cost = cc - 2.0 * float(b @ x) + float(x @ G @ x)
         return x, cost, iters
+
+    def _polish(self, x, z, G, b, C, lo, hi):
+        """Refine a ProxSuite solution on its active set by one KKT solve.
+
+        The Hessian is flat along some directions (entries near 1e-6 next to 1e-4), so a
+        tolerance on the residuals leaves wheel speeds off by up to 1e-4 rad/s and the cost by
+        1e-6.  The active constraints, read off the duals and the slacks, are enforced as
+        equalities and the KKT system solved directly; the result is kept only if it is
+        feasible and no worse.
+        """
+        n = self._n
+        A_all = np.vstack([C, np.eye(n)])
+        lo_all = np.concatenate([lo, self._lo])
+        hi_all = np.concatenate([hi, self._hi])
+        ax = A_all @ x
+        at_lo = ((ax - lo_all) < 1e-7) | (z < -1e-9)
+        at_hi = ((hi_all - ax) < 1e-7) | (z > 1e-9)
+        act = at_lo | at_hi
+        A = A_all[act]
+        target = np.where(at_hi, hi_all, lo_all)[act]
+        m = len(A)
+        K = np.zeros((n + m, n + m))
+        K[:n, :n] = G
+        K[:n, n:] = A.T
+        K[n:, :n] = A
+        sol = np.linalg.lstsq(K, np.concatenate([b, target]), rcond=None)[0]
+        cand = np.clip(sol[:n], self._lo, self._hi)
+        ac = A_all @ cand
+        tol = self.params.feas_tol
+        if np.all(ac <= hi_all + tol) and np.all(ac >= lo_all - tol):
+            if cand @ G @ cand - 2 * b @ cand <= x @ G @ x - 2 * b @ x:
+                return cand
+        return x
 
     def _phase1_feasible(self, C, lo, hi) -> bool:
         """Whether ``lo <= C w <= hi`` has a solution in the wheel box.

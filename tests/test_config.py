@@ -1,0 +1,48 @@
+import pytest
+
+from platoon.config import DEFAULT_CONFIG, ConfigError, load_config, parse_override
+
+
+def test_default_config_is_table1():
+    cfg = load_config()
+    p = cfg.mpc_params()
+    assert DEFAULT_CONFIG.name == "paper.toml"
+    assert (p.horizon, p.R, p.d_safe, p.eps, p.modes) == (2, (5e-5, 5e-5), 0.15, 0.006, 8)
+    assert cfg.leader.profile == "paper"
+
+
+def test_overrides_by_dotted_name():
+    cfg = load_config(overrides=["mpc.horizon=3", "mpc.R=[0, 0]", "leader.profile=curve"])
+    assert cfg.mpc.horizon == 3 and cfg.mpc.R == (0.0, 0.0) and cfg.leader.profile == "curve"
+    assert parse_override("sim.seed = 4") == ("sim.seed", 4)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[mpc]\nhorizn = 2\n", r"unknown key 'mpc.horizn'"),
+        ("[mpcc]\nhorizon = 2\n", r"unknown key 'mpcc.horizon'"),
+        ("[mpc]\nhorizon = 'two'\n", r"mpc.horizon: expected an integer"),
+        ("[mpc]\nhorizon = 0\n", r"mpc.horizon: expected an integer from 1 to 8"),
+        ("[mpc]\nQ = [1, 1]\n", r"mpc.Q: expected a list of 3 numbers"),
+        ("[mpc]\nomega_min = 7.0\n", r"omega_min must be below omega_max"),
+        ("[mpc]\nprediction = 'psychic'\n", r"mpc.prediction: expected one of"),
+        ("mpc = 3\n", r"mpc: expected a \[section\] table"),
+        ("[mpc\n", r"not valid TOML"),
+    ],
+)
+def test_bad_config_files_name_file_and_key(tmp_path, text, match):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_bad_overrides_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="expected key=value"):
+        load_config(overrides=["mpc.horizon"])
+    with pytest.raises(ConfigError, match=r"--set mpc.horizon=x: mpc.horizon: expected an integer"):
+        load_config(overrides=["mpc.horizon=x"])
+    with pytest.raises(ConfigError, match="cannot read config"):
+        load_config(tmp_path / "missing.toml")

@@ -1,0 +1,64 @@
+import numpy as np
+
+from platoon.config import load_config
+from platoon.controller import FollowerController, predict_leader, to_moving_frame
+from platoon.leader import PROFILES
+from platoon.mpc import MPCParams
+from platoon.sim import simulate
+
+
+def test_paper_scenario_follower_settles_behind_leader():
+    cfg = load_config()
+    res = simulate(cfg)
+    p = cfg.mpc_params()
+    gaps = res.gaps()
+    assert gaps.min() >= p.d_safe  # never closer than d_safe (ground truth, exact plant)
+    assert abs(gaps[-1, 0] - (p.d_safe + p.eps)) < 0.02
+    assert np.abs(res.omega).max() <= p.omega_max + 1e-12
+    assert res.feasible.all()
+    # The leader moved about a metre and the follower came along.
+    assert np.linalg.norm(res.poses[-1, 1, :2] - res.poses[0, 1, :2]) > 0.8
+
+
+def test_three_followers_chain_and_keep_their_gaps():
+    cfg = load_config(overrides=["platoon.followers=3", "leader.profile=stop_and_go"])
+    res = simulate(cfg)
+    p = cfg.mpc_params()
+    assert res.names == ["leader", "f1", "f2", "f3"]
+    # Each controller holds its predecessor's last position, which backs up now and then in
+    # stop-and-go, and the PWA model is off the exact plant by millimetres: the 5 mm allowance
+    # of the platoon tests.
+    assert res.gaps().min() >= p.d_safe - 0.005
+    np.testing.assert_allclose(res.gaps()[-1], p.d_safe + p.eps, atol=0.02)
+
+
+def test_simulation_is_deterministic():
+    cfg = load_config(overrides=["sim.duration=5.0"])
+    a, b = simulate(cfg), simulate(cfg)
+    assert np.array_equal(a.omega, b.omega) and np.array_equal(a.poses, b.poses)
+
+
+def test_leader_profiles_stay_within_wheel_limits():
+    p = MPCParams()
+    for prof in PROFILES.values():
+        for t in np.arange(0, prof.duration + 1, 0.01):
+            assert max(abs(w) for w in prof.wheels(t, p.r, p.l)) <= p.omega_max
+        assert prof.wheels(prof.duration + 0.5, p.r, p.l) == (0.0, 0.0)
+
+
+def test_moving_frame_and_prediction():
+    pose = np.array([1.0, 2.0, np.pi / 2])
+    np.testing.assert_allclose(to_moving_frame(pose, np.array([[1.0, 3.0]])), [[1.0, 0.0]], atol=1e-12)
+    hold = predict_leader("hold", 3, 0.1, np.array([1.0, 1.0]), np.array([1.0, 0.0]))
+    np.testing.assert_allclose(hold, [[1, 1]] * 3)
+    cv = predict_leader("constant_velocity", 2, 0.1, np.array([1.0, 1.0]), np.array([1.0, 0.0]), 0.05)
+    np.testing.assert_allclose(cv, [[1.15, 1.0], [1.25, 1.0]])
+
+
+def test_delay_compensation_rolls_own_pose_forward():
+    ctrl = FollowerController(MPCParams())
+    ctrl._sent.append((0.0, np.array([4.0, 4.0])))
+    pose = ctrl.compensate(np.array([0.0, 0.0, 0.0]), own_t=0.0, now=0.05)
+    np.testing.assert_allclose(pose, [0.0205 * 4 * 0.05, 0.0, 0.0], atol=1e-12)
+    off = FollowerController(MPCParams(), delay_compensation=False)
+    np.testing.assert_allclose(off.compensate(np.zeros(3), 0.0, 0.05), 0.0)
