@@ -206,6 +206,7 @@ class EnumerationSolver:
         self._no_lower = np.full(N, -_INF)
         self._workspaces: dict[tuple[int, ...], _QP] = {}
         self._families: dict[int, _Family] = {}
+        self._phi_lo, self._phi_hi = self._start_intervals(self._offsets)
 
     # ------------------------------------------------------------------ sequences
     def _family(self, j0: int) -> _Family:
@@ -235,25 +236,26 @@ class EnumerationSolver:
         """Which sequences have headings that the wheel box can keep in their regions.
 
         ``phi`` is theta(t) minus the centre of its mode.  The heading is a 1-D integrator with
-        an independently boxed increment per step, so the reachable set under the region
-        constraints is an interval, propagated exactly.
+        an independently boxed increment per step, so the headings from which a sequence can be
+        followed form an interval, computed once by propagating backwards from its last region
+        (``self._phi_lo``, ``self._phi_hi``); only the comparison is left per step.
         """
+        return (phi >= self._phi_lo) & (phi <= self._phi_hi)
+
+    def _start_intervals(self, offs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.exhaustive or offs.shape[1] == 1:
-            return np.ones(len(offs), dtype=bool)
+            return np.full(len(offs), -np.inf), np.full(len(offs), np.inf)
         width = 2 * math.pi / self.params.modes
         half = 0.5 * width
-        lo = np.full(len(offs), phi)
-        hi = lo.copy()
-        keep = np.ones(len(offs), dtype=bool)
-        for k in range(1, offs.shape[1]):
-            prev = offs[:, k - 1] * width
-            lo = np.maximum(lo, prev - half) + self._dth_min
-            hi = np.minimum(hi, prev + half) + self._dth_max
+        lo = offs[:, -1] * width - half
+        hi = offs[:, -1] * width + half
+        for k in range(offs.shape[1] - 2, -1, -1):
             centre = offs[:, k] * width
-            lo = np.maximum(lo, centre - half)
-            hi = np.minimum(hi, centre + half)
-            keep &= lo <= hi
-        return keep
+            empty = lo > hi
+            lo = np.maximum(centre - half, lo - self._dth_max)
+            hi = np.minimum(centre + half, hi - self._dth_min)
+            lo[empty] = np.inf  # an empty interval stays empty
+        return lo, hi
 
     def candidate_sequences(self, data: TrackingData) -> np.ndarray:
         """Extended mode sequences (S, N) that can be feasible for the box and regions."""

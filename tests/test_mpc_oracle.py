@@ -143,3 +143,28 @@ def test_solution_statistics_are_reported():
     assert sol.command.shape == (2,)
     cp = HybridMPC(p, backend="cplex").solve(np.array([0, 0, 0, 3.0, 4.0]), np.array([[0.3, 0.1]] * 3))
     assert cp.stats["build_time"] > 0 and cp.solve_time > 0
+
+
+@pytest.mark.parametrize("p", [MPCParams(horizon=4), MPCParams(horizon=5, modes=12),
+                               MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi)])
+def test_reachability_pruning_matches_forward_interval_propagation(p):
+    """The precomputed start intervals keep exactly the sequences a forward pass keeps."""
+    from platoon.enumeration import EnumerationSolver
+
+    solver = EnumerationSolver(p)
+    offs = solver._offsets
+    width = 2 * math.pi / p.modes
+    half = width / 2
+    kept = 0
+    for phi in np.linspace(-half, half, 301):
+        lo, hi = np.full(len(offs), phi), np.full(len(offs), phi)
+        keep = np.ones(len(offs), dtype=bool)
+        for k in range(1, offs.shape[1]):
+            lo = np.maximum(lo, offs[:, k - 1] * width - half) + solver._dth_min
+            hi = np.minimum(hi, offs[:, k - 1] * width + half) + solver._dth_max
+            lo = np.maximum(lo, offs[:, k] * width - half)
+            hi = np.minimum(hi, offs[:, k] * width + half)
+            keep &= lo <= hi
+        assert np.array_equal(keep, solver._reachable(offs, phi))
+        kept += keep.sum()
+    assert 0 < kept < len(offs) * 301
