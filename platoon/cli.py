@@ -113,6 +113,85 @@ def bench(
         raise typer.Exit(1)
 
 
+@app.command()
+def run(
+    config: Optional[Path] = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
+    followers: Optional[int] = typer.Option(None, "--followers", "-k", help="Number of followers K."),
+    horizon: Optional[int] = typer.Option(None, "--horizon", "-N", help="MPC horizon N."),
+    clock: Optional[str] = typer.Option(None, "--clock", help="lockstep or realtime."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Sim time [s]."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of every noise source."),
+    record: Optional[Path] = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
+    set_: List[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    listen: Optional[str] = typer.Option(None, "--listen", help="Router endpoint (default a free loopback port)."),
+) -> None:
+    """Run the platoon as separate processes over Zenoh and record it to MCAP."""
+    from platoon.analysis import summary
+    from platoon.launcher import launch
+    from platoon.recording import read_recording
+
+    overrides = list(set_)
+    for key, value in (("platoon.followers", followers), ("mpc.horizon", horizon),
+                       ("sim.duration", duration), ("sim.seed", seed)):
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    if clock is not None:
+        overrides.append(f'run.clock="{clock}"')
+    try:
+        cfg = load_config(config, overrides)
+    except ConfigError as exc:
+        _fail(str(exc))
+    if listen is not None and not listen.startswith("tcp/"):
+        _fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+    with Progress(console=console, transient=True) as prog:
+        task = prog.add_task("sim time", total=cfg.sim.duration)
+        res = launch(cfg, config, overrides, record=record, listen=listen,
+                     on_tick=lambda t: prog.update(task, completed=t))
+    if res.done is None:
+        bad = {n: c for n, c in res.returncodes.items() if c}
+        err.print(f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "
+                  f"logs in {res.recording.parent / (res.recording.stem + '.logs')}")
+        raise typer.Exit(1)
+    rec = read_recording(res.recording)
+    metrics = summary(rec)["followers"]
+    table = Table(title=f"run {res.run}: {cfg.platoon.followers} followers, N={cfg.mpc.horizon}, "
+                        f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall")
+    for col in ("robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega|", "infeasible",
+                "solve med [ms]", "solve p99 [ms]"):
+        table.add_column(col, justify="right")
+    for name, m in metrics.items():
+        table.add_row(name, f"{m['rms_tracking_error_m']:.4f}", f"{m['min_gap_m']:.4f}",
+                      f"{m['final_gap_m']:.4f}", f"{m['max_abs_omega']:.3f}", str(m["infeasible_steps"]),
+                      f"{m['solve_ms_median']:.3f}", f"{m['solve_ms_p99']:.3f}")
+    console.print(table)
+    extra = ""
+    if cfg.run.clock == "realtime":
+        extra = f", deadline misses: {res.done.get('deadline_misses', 0)}"
+    console.print(f"recording: {res.recording} (collisions: {res.done.get('collisions', 0)}{extra})")
+    if not res.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def node(
+    kind: str = typer.Argument(..., help="world, camera, controller, leader or recorder."),
+    run_id: str = typer.Option(..., "--run", help="Run id: keys live under platoon/<run>/."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML config."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="Follower name for a controller."),
+    connect: str = typer.Option(..., "--connect", help="Router endpoint, e.g. tcp/127.0.0.1:7447."),
+    set_: List[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Recorder output path."),
+) -> None:
+    """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
+    from agents.__main__ import KINDS, run_node
+
+    if kind not in KINDS:
+        _fail(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    code = run_node(kind, run_id, str(config) if config else None, robot, connect, list(set_),
+                    str(record) if record else None)
+    raise typer.Exit(code)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

@@ -81,6 +81,52 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class WorldConfig:
+    """The pymunk world.
+
+    substeps: physics steps per control period; robot_radius [m] for collisions; lag: time
+    constant of a first-order wheel-speed lag [s] (0: none); radius_error: relative error of
+    the true wheel radius against the controller's r; slip: fraction of wheel speed lost.
+    """
+
+    substeps: int = 4
+    robot_radius: float = 0.035
+    lag: float = 0.0
+    radius_error: float = 0.0
+    slip: float = 0.0
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The overhead camera: frame rate [Hz], resolution [px] over the field [m], noise
+    (sigma, [m] and [rad]), latency [s] from capture to delivery, and frame-drop probability."""
+
+    fps: float = 30.0
+    width_px: int = 640
+    height_px: int = 480
+    field_w: float = 1.6
+    field_h: float = 1.2
+    noise_pos: float = 0.001
+    noise_theta: float = 0.01
+    latency: float = 0.05
+    drop: float = 0.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a multi-process run is paced.
+
+    clock: "lockstep" (the world waits for every command) or "realtime" (wall-clock pacing);
+    deadline: in realtime, the part of Ts a command may take before it counts as missed;
+    startup_timeout: wall seconds to wait for every node to come up.
+    """
+
+    clock: str = "lockstep"
+    deadline: float = 0.5
+    startup_timeout: float = 30.0
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole run configuration."""
 
@@ -89,6 +135,9 @@ class Config:
     leader: LeaderConfig = field(default_factory=LeaderConfig)
     platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    run: RunConfig = field(default_factory=RunConfig)
 
     def mpc_params(self) -> MPCParams:
         """The controller's parameters (validated by MPCParams)."""
@@ -128,6 +177,23 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),
     "sim.seed": (lambda v: v >= 0, "a non-negative integer"),
+    "world.substeps": (lambda v: 1 <= v <= 100, "an integer from 1 to 100"),
+    "world.robot_radius": (lambda v: v > 0, "a positive number"),
+    "world.lag": (lambda v: v >= 0, "a non-negative number"),
+    "world.radius_error": (lambda v: -0.5 < v < 0.5, "a number between -0.5 and 0.5"),
+    "world.slip": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "camera.fps": (lambda v: 0 < v <= 1000, "a number in (0, 1000]"),
+    "camera.width_px": (lambda v: v > 0, "a positive integer"),
+    "camera.height_px": (lambda v: v > 0, "a positive integer"),
+    "camera.field_w": (lambda v: v > 0, "a positive number"),
+    "camera.field_h": (lambda v: v > 0, "a positive number"),
+    "camera.noise_pos": (lambda v: v >= 0, "a non-negative number"),
+    "camera.noise_theta": (lambda v: v >= 0, "a non-negative number"),
+    "camera.latency": (lambda v: 0 <= v <= 1.0, "a number from 0 to 1"),
+    "camera.drop": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "run.clock": (lambda v: v in ("lockstep", "realtime"), 'one of "lockstep", "realtime"'),
+    "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "run.startup_timeout": (lambda v: v > 0, "a positive number"),
 }
 
 

@@ -1,0 +1,79 @@
+"""Camera node: ground truth in, observed poses out, each delivered ``latency`` after capture.
+
+Per clock tick it waits until it holds every robot's ground truth up to the tick's time, makes
+the frames captured since the last tick, publishes those due by now, then ``camera/ready`` with
+the capture time of the newest frame of each robot it has delivered.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+
+from agents.common import NodeContext
+from platoon.camera import CameraModel, interpolate
+from platoon.messages import decode, encode
+from platoon.world import platoon_layout
+
+
+def main(ctx: NodeContext) -> int:
+    cfg = ctx.cfg
+    names = ctx.names
+    _, field = platoon_layout(cfg, cfg.platoon.followers)
+    cam = CameraModel(names, fps=cfg.camera.fps, field=field,
+                      resolution=(cfg.camera.width_px, cfg.camera.height_px),
+                      noise_pos=cfg.camera.noise_pos, noise_theta=cfg.camera.noise_theta,
+                      latency=cfg.camera.latency, drop=cfg.camera.drop, seed=cfg.sim.seed)
+    keys = ctx.keys
+    node = ctx.node("camera")
+    history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
+    pending: list[tuple[float, int, str, bytes]] = []  # (delivery t, order, robot, payload)
+    delivered: dict[str, float] = {}
+    order = 0
+    try:
+        poses = node.subscribe(keys.world_pose("*"))
+        clock = node.subscribe(keys.clock)
+        pose_keys = {n: keys.camera_pose(n) for n in names}
+        for k in pose_keys.values():
+            node.publisher(k)
+
+        def take(sample) -> None:
+            msg = decode(sample.payload.to_bytes())
+            hist = history.get(msg.get("robot"))
+            if hist is not None:
+                hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
+                if len(hist) > 256:
+                    del hist[:128]
+
+        while True:
+            tick = decode(clock.recv().payload.to_bytes())
+            if tick.get("final"):
+                return 0
+            t = tick["t"]
+            # Ground truth up to t for every robot (poses precede the clock on the same link,
+            # but they sit in another channel: wait until they are all in).
+            while True:
+                while (s := poses.try_recv()) is not None:
+                    take(s)
+                if all(h and h[-1][0] >= t - 1e-9 for h in history.values()):
+                    break
+                take(poses.recv())
+            for k in cam.frames_until(t):
+                tf = cam.frame_time(k)
+                for n in names:
+                    hist = history[n]
+                    i = next(i for i in range(len(hist) - 1, -1, -1) if hist[i][0] <= tf + 1e-9)
+                    t0, p0 = hist[i]
+                    t1, p1 = hist[min(i + 1, len(hist) - 1)]
+                    obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))
+                    if obs is not None:
+                        heapq.heappush(pending, (tf + cam.latency, order, n, encode(obs)))
+                        order += 1
+            while pending and pending[0][0] <= t + 1e-9:
+                due, _, n, payload = heapq.heappop(pending)
+                node.put(pose_keys[n], payload)
+                delivered[n] = round(due - cam.latency, 9)
+            node.put(keys.camera_ready, encode({"t": t, "tick": tick["tick"], "frames": delivered}))
+    finally:
+        node.close()

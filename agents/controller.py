@@ -1,0 +1,84 @@
+"""Controller node for one follower: camera frames in, a wheel command out every tick.
+
+At each ``camera/ready`` it takes its own and its predecessor's newest delivered frames, rolls
+its own pose forward over the camera latency by the commands it sent, solves the hybrid MPC in
+the moving frame and publishes the command and diagnostics.  Before its first frames arrive it
+commands a standstill.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from agents.common import NodeContext
+from platoon.controller import FollowerController
+from platoon.messages import decode, encode
+
+
+def predecessor(robot: str) -> str:
+    """``f1`` follows ``leader``, ``fk`` follows ``f(k-1)``."""
+    k = int(robot[1:])
+    return "leader" if k == 1 else f"f{k - 1}"
+
+
+def main(ctx: NodeContext) -> int:
+    cfg = ctx.cfg
+    me = ctx.robot
+    if me is None or not me.startswith("f") or not me[1:].isdigit():
+        raise ValueError(f"controller needs --robot f1, f2, ...; got {me!r}")
+    pred = predecessor(me)
+    ctrl = FollowerController(cfg.mpc_params(), prediction=cfg.mpc.prediction,
+                              delay_compensation=cfg.mpc.delay_compensation, backend=cfg.mpc.backend)
+    keys = ctx.keys
+    node = ctx.node(f"controller-{me}")
+    latest: dict[str, dict] = {}
+    try:
+        own_sub = node.subscribe(keys.camera_pose(me))
+        pred_sub = node.subscribe(keys.camera_pose(pred))
+        ready = node.subscribe(keys.camera_ready)
+        cmd_key, diag_key = keys.cmd(me), keys.diagnostics(me)
+        node.publisher(cmd_key)
+        node.publisher(diag_key)
+        subs = {me: own_sub, pred: pred_sub}
+        while True:
+            msg = decode(ready.recv().payload.to_bytes())
+            if msg.get("final"):
+                return 0
+            t, tick = msg["t"], msg["tick"]
+            for robot, sub in subs.items():
+                want = msg["frames"].get(robot)
+                while True:
+                    while (s := sub.try_recv()) is not None:
+                        latest[robot] = decode(s.payload.to_bytes())
+                    if want is None or (robot in latest and latest[robot]["t"] >= want - 1e-9):
+                        break
+                    latest[robot] = decode(sub.recv().payload.to_bytes())
+            t0 = time.perf_counter()
+            diag = {"t": t, "tick": tick}
+            if me in latest and pred in latest:
+                own, lead = latest[me], latest[pred]
+                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]),
+                                 np.array([lead["x"], lead["y"]]), now=t, own_t=own["t"], lead_t=lead["t"])
+                omega = step.omega
+                sol = step.solution
+                th = step.own_pose[2]
+                c, s = math.cos(th), math.sin(th)
+                rl = sol.reference[0]
+                ref = [step.own_pose[0] + c * rl[0] - s * rl[1], step.own_pose[1] + s * rl[0] + c * rl[1],
+                       th + rl[2]]
+                diag.update(feasible=bool(sol.feasible), cost=sol.cost if sol.feasible else None,
+                            modes=list(sol.modes), qps=int(sol.qps), reference=ref,
+                            own_t=own["t"], lead_t=lead["t"], pose=step.own_pose.tolist())
+            else:
+                omega = np.zeros(2)
+                ctrl.omega_prev = omega
+                diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
+            node.put(cmd_key, encode({"t": t, "tick": tick, "omega_l": float(omega[0]),
+                                      "omega_r": float(omega[1])}))
+            diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
+            node.put(diag_key, encode(diag))
+    finally:
+        node.close()

@@ -1,0 +1,57 @@
+"""Recorder node: every message of the run's key space into ``recordings/<run>.mcap``."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from agents.common import NodeContext
+from platoon.messages import decode
+from platoon.recording import Recorder
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk"):
+        try:
+            out[pkg] = importlib_metadata.version(pkg)
+        except importlib_metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def main(ctx: NodeContext, path: Path) -> int:
+    keys = ctx.keys
+    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
+            "versions": versions()}
+    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene)
+    node = ctx.node("recorder")
+    try:
+        sub = node.subscribe(keys.all, size=1 << 20)
+        done_at = None
+        while True:
+            # Block until the world is done; then poll, to notice the bus going quiet.
+            sample = sub.recv() if done_at is None else sub.try_recv()
+            if sample is None:
+                # After the world says done, stop once the bus has been quiet for a moment.
+                if done_at is not None and time.monotonic() - done_at > 0.3:
+                    return 0
+                time.sleep(0.001)
+                continue
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            try:
+                msg = decode(payload)
+            except ValueError:
+                msg = None
+            rec.write(key, payload, msg)
+            if key == keys.done:
+                done_at = time.monotonic()
+            elif done_at is not None:
+                done_at = time.monotonic()
+    finally:
+        rec.finish()
+        node.close()

@@ -1,0 +1,77 @@
+"""Metrics of a recorded run, computed from its ground truth, commands and diagnostics."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from platoon.recording import Recording
+
+__all__ = ["follower_metrics", "summary"]
+
+
+def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    return {m["tick"]: m for m in msgs if "tick" in m}
+
+
+def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
+    return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
+
+
+def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> dict[str, dict[str, float]]:
+    """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
+
+    ``rms_tracking_error_m`` is the RMS over control ticks of the ground-truth distance from the
+    follower to the reference point p_e built from its predecessor's ground truth at that tick.
+    """
+    names = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["cmd"]},
+                   key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0))
+    truth = {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+    out: dict[str, dict[str, float]] = {}
+    for n in names:
+        if n == "leader":
+            continue
+        k = int(n[1:])
+        pred = "leader" if k == 1 else f"f{k - 1}"
+        cmds = _by_tick(rec.topic(f"cmd/{n}"))
+        diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
+        gaps, errs = [], []
+        for t, pose in truth[n].items():
+            lead = truth[pred].get(t)
+            if lead is not None:
+                gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
+        for tick in sorted(cmds):
+            t = round(tick * Ts, 6)
+            pose, lead = truth[n].get(t), truth[pred].get(t)
+            if pose is None or lead is None:
+                continue
+            d = lead[:2] - pose[:2]
+            dist = float(np.hypot(*d))
+            e = d / dist if dist > 1e-9 else np.array([math.cos(pose[2]), math.sin(pose[2])])
+            pe = lead[:2] - (d_safe + eps) * e
+            errs.append(float(np.hypot(*(pose[:2] - pe))))
+        om = np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())]) if cmds else np.zeros((0, 2))
+        solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
+        out[n] = {
+            "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
+            "min_gap_m": min(gaps) if gaps else float("nan"),
+            "final_gap_m": gaps[-1] if gaps else float("nan"),
+            "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
+            "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
+            "infeasible_steps": int(sum(1 for d in diags.values() if not d.get("feasible", False))),
+            "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
+            "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
+            "collisions": int(sum(1 for e in rec.topic("world/events")
+                                  if e.get("kind") == "collision" and n in e.get("robots", []))),
+        }
+    return out
+
+
+def summary(rec: Recording) -> dict[str, Any]:
+    """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
+    cfg = rec.config
+    mpc = cfg.get("mpc", {})
+    return {"followers": follower_metrics(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006),
+                                          mpc.get("Ts", 0.11))}

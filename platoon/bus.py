@@ -1,0 +1,97 @@
+"""Zenoh plumbing: configs that stay on loopback, a router, and a node's session.
+
+Rules (zenoh-python): subscribers use FIFO channels, never callbacks that call Zenoh or block;
+sessions are closed explicitly.  Multicast and gossip scouting are always off, so a session only
+talks to the endpoints it is given.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from typing import Iterable
+
+import zenoh
+
+__all__ = ["free_port", "make_config", "open_router", "open_client", "Node"]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
+    """A Zenoh config with scouting off and only the given endpoints."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return c
+
+
+def open_router(endpoint: str) -> zenoh.Session:
+    """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``)."""
+    return zenoh.open(make_config("router", listen=[endpoint]))
+
+
+def open_client(endpoint: str) -> zenoh.Session:
+    """A client session connected to the router at ``endpoint``."""
+    return zenoh.open(make_config("client", connect=[endpoint]))
+
+
+class Node:
+    """A session with publishers and FIFO subscribers declared once, closed together.
+
+    Parameters
+    ----------
+    endpoint : str
+        The router to connect to.
+    name : str
+        Node name, for its liveliness token under ``alive/<name>``.
+    keys : platoon.messages.Keys
+    """
+
+    def __init__(self, endpoint: str, name: str, keys) -> None:
+        self.session = open_client(endpoint)
+        self.keys = keys
+        self.name = name
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: list[zenoh.Subscriber] = []
+        self.token = self.session.liveliness().declare_token(keys.alive(name))
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[key] = pub
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.publisher(key).put(payload)
+
+    def subscribe(self, key: str, size: int = 1 << 16) -> zenoh.Subscriber:
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(size))
+        self._subs.append(sub)
+        return sub
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+        except Exception:  # noqa: BLE001 - already gone with the session
+            pass
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()

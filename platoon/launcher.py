@@ -1,0 +1,156 @@
+"""Start a run: a Zenoh router on loopback, one process per node, then wait and reap.
+
+Every child is started in its own session (process group) and ended by its PID when the run is
+over or fails; nothing of a run outlives ``launch``.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from platoon.bus import free_port, open_router
+from platoon.config import DEFAULT_CONFIG, Config
+from platoon.messages import Keys, decode
+
+__all__ = ["LaunchResult", "launch", "new_run_id"]
+
+
+def new_run_id() -> str:
+    """A run id that sorts by time and never repeats."""
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+@dataclass
+class LaunchResult:
+    run: str
+    recording: Path
+    returncodes: dict[str, int] = field(default_factory=dict)
+    wall_time: float = 0.0
+    done: dict | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.done is not None and all(c == 0 for c in self.returncodes.values())
+
+
+def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
+    log = open(log_dir / f"{name}.log", "wb")
+    try:
+        return subprocess.Popen([sys.executable, "-m", "agents", *args], stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True)
+    finally:
+        log.close()
+
+
+def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:
+    deadline = time.monotonic() + grace
+    for p in procs.values():
+        left = deadline - time.monotonic()
+        try:
+            p.wait(timeout=max(left, 0.01))
+        except subprocess.TimeoutExpired:
+            pass
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs.values():
+        try:
+            p.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def launch(
+    cfg: Config,
+    config_path: Path | None,
+    overrides: list[str],
+    *,
+    record: Path | None = None,
+    listen: str | None = None,
+    on_tick: Callable[[float], None] | None = None,
+) -> LaunchResult:
+    """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
+
+    Parameters
+    ----------
+    listen : str, optional
+        Router endpoint; default a free port on ``tcp/127.0.0.1``.
+    on_tick : callable, optional
+        Called with the sim time of each clock tick (progress).
+    """
+    run = new_run_id()
+    keys = Keys(run)
+    recording = record if record is not None else Path("recordings") / f"{run}.mcap"
+    endpoint = listen
+    router = None
+    for attempt in range(5):
+        ep = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        try:
+            router = open_router(ep)
+            endpoint = ep
+            break
+        except Exception:  # noqa: BLE001 - the port was taken meanwhile: try another
+            if listen is not None or attempt == 4:
+                raise
+    assert router is not None and endpoint is not None
+    log_dir = recording.parent / f"{recording.stem}.logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    common = ["--run", run, "--config", str(config_path or DEFAULT_CONFIG), "--connect", endpoint]
+    for o in overrides:
+        common += ["--set", o]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    procs: dict[str, subprocess.Popen] = {}
+    result = LaunchResult(run, recording)
+    t0 = time.monotonic()
+    clock = router.declare_subscriber(keys.clock, _fifo())
+    done = router.declare_subscriber(keys.done, _fifo())
+    try:
+        procs["recorder"] = _spawn("recorder", ["recorder", *common, "--record", str(recording)], env, log_dir)
+        procs["camera"] = _spawn("camera", ["camera", *common], env, log_dir)
+        procs["leader"] = _spawn("leader", ["leader", *common], env, log_dir)
+        for k in range(1, cfg.platoon.followers + 1):
+            procs[f"f{k}"] = _spawn(f"controller-f{k}", ["controller", *common, "--robot", f"f{k}"],
+                                    env, log_dir)
+        procs["world"] = _spawn("world", ["world", *common], env, log_dir)
+        while result.done is None:
+            sample = done.try_recv()
+            if sample is not None:
+                result.done = decode(sample.payload.to_bytes())
+                break
+            while (s := clock.try_recv()) is not None:
+                if on_tick is not None:
+                    on_tick(decode(s.payload.to_bytes())["t"])
+            failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
+            if failed or procs["world"].poll() is not None:
+                time.sleep(0.2)  # a done message may still be in flight
+                sample = done.try_recv()
+                if sample is not None:
+                    result.done = decode(sample.payload.to_bytes())
+                break
+            time.sleep(0.005)
+    finally:
+        _end(procs, grace=10.0)
+        result.returncodes = {n: p.returncode for n, p in procs.items()}
+        for sub in (clock, done):
+            sub.undeclare()
+        router.close()
+        result.wall_time = time.monotonic() - t0
+    return result
+
+
+def _fifo():
+    import zenoh
+
+    return zenoh.handlers.FifoChannel(1 << 16)

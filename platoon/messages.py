@@ -1,0 +1,166 @@
+"""Every key and message of a run, in one place.
+
+Keys live under ``platoon/<run>/``:
+
+================================================  ============  ==================================
+key                                               schema        published by
+================================================  ============  ==================================
+``world/<robot>/pose``                            ``pose``      world: ground truth, every substep
+``world/events``                                  ``event``     world: collisions, watchdog brakes
+``world/done``                                    ``done``      world: the run is over
+``camera/<robot>/pose``                           ``pose``      camera: observed pose, ``t`` = capture
+``camera/ready``                                  ``ready``     camera: all frames due by ``t`` sent
+``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
+``mpc/<robot>/diagnostics``                       ``diagnostics`` controller
+``clock``                                         ``clock``     world: tick ``n`` begins at ``t``
+``alive/<node>``                                  (liveliness)  every node, a Zenoh liveliness token
+``foxglove/tf``                                   ``foxglove.FrameTransform``  recorder (derived)
+``foxglove/scene``                                ``foxglove.SceneUpdate``     recorder (derived)
+================================================  ============  ==================================
+
+Payloads are compact JSON with sorted keys, so equal messages are equal bytes.  Sim time ``t`` is
+in seconds; no wall time appears in world, camera or command payloads.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key"]
+
+
+class Keys:
+    """Key builders for one run."""
+
+    def __init__(self, run: str) -> None:
+        if not run or any(c in run for c in "/*$?# "):
+            raise ValueError(f"run id must be a non-empty key chunk, got {run!r}")
+        self.run = run
+        self.root = f"platoon/{run}"
+
+    def world_pose(self, robot: str) -> str:
+        return f"{self.root}/world/{robot}/pose"
+
+    def camera_pose(self, robot: str) -> str:
+        return f"{self.root}/camera/{robot}/pose"
+
+    def cmd(self, robot: str) -> str:
+        return f"{self.root}/cmd/{robot}"
+
+    def diagnostics(self, robot: str) -> str:
+        return f"{self.root}/mpc/{robot}/diagnostics"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/clock"
+
+    @property
+    def camera_ready(self) -> str:
+        return f"{self.root}/camera/ready"
+
+    @property
+    def events(self) -> str:
+        return f"{self.root}/world/events"
+
+    @property
+    def done(self) -> str:
+        return f"{self.root}/world/done"
+
+    def alive(self, node: str) -> str:
+        return f"{self.root}/alive/{node}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+    @property
+    def tf(self) -> str:
+        return f"{self.root}/foxglove/tf"
+
+    @property
+    def scene(self) -> str:
+        return f"{self.root}/foxglove/scene"
+
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "pose": {
+        "title": "platoon.Pose",
+        "type": "object",
+        "required": ["t", "x", "y", "theta"],
+        "properties": {"t": _NUM, "x": _NUM, "y": _NUM, "theta": _NUM, "robot": {"type": "string"}},
+    },
+    "command": {
+        "title": "platoon.Command",
+        "type": "object",
+        "required": ["t", "tick", "omega_l", "omega_r"],
+        "properties": {"t": _NUM, "tick": _INT, "omega_l": _NUM, "omega_r": _NUM},
+    },
+    "diagnostics": {
+        "title": "platoon.Diagnostics",
+        "type": "object",
+        "required": ["t", "tick", "feasible", "cost", "modes", "solve_ms"],
+        "properties": {
+            "t": _NUM, "tick": _INT, "feasible": {"type": "boolean"},
+            "cost": {"type": ["number", "null"]}, "modes": {"type": "array", "items": _INT},
+            "solve_ms": _NUM, "qps": _INT, "reference": {"type": "array"},
+            "own_t": _NUM, "lead_t": _NUM, "pose": {"type": "array"},
+        },
+    },
+    "clock": {
+        "title": "platoon.Clock",
+        "type": "object",
+        "required": ["t", "tick"],
+        "properties": {"t": _NUM, "tick": _INT},
+    },
+    "ready": {
+        "title": "platoon.CameraReady",
+        "type": "object",
+        "required": ["t", "tick", "frames"],
+        "properties": {"t": _NUM, "tick": _INT, "frames": {"type": "object"}},
+    },
+    "event": {
+        "title": "platoon.Event",
+        "type": "object",
+        "required": ["t", "kind"],
+        "properties": {"t": _NUM, "kind": {"type": "string"}, "robots": {"type": "array"}},
+    },
+    "done": {
+        "title": "platoon.Done",
+        "type": "object",
+        "required": ["t", "tick"],
+        "properties": {"t": _NUM, "tick": _INT, "reason": {"type": "string"}},
+    },
+}
+
+
+def encode(msg: dict[str, Any]) -> bytes:
+    """Compact, key-sorted JSON: equal messages are equal bytes."""
+    return json.dumps(msg, separators=(",", ":"), sort_keys=True, allow_nan=False).encode()
+
+
+def decode(payload: bytes) -> dict[str, Any]:
+    """JSON object from bytes; ValueError if it is not one."""
+    msg = json.loads(payload)
+    if not isinstance(msg, dict):
+        raise ValueError("payload is not a JSON object")
+    return msg
+
+
+def schema_for_key(key: str) -> str | None:
+    """Name of the schema for a key of a run, from its shape; None for unknown keys."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != "platoon":
+        return None
+    rest = parts[2:]
+    if rest[-1] == "pose" and rest[0] in ("world", "camera"):
+        return "pose"
+    if rest[0] == "cmd":
+        return "command"
+    if rest[0] == "mpc" and rest[-1] == "diagnostics":
+        return "diagnostics"
+    return {("clock",): "clock", ("camera", "ready"): "ready", ("world", "events"): "event",
+            ("world", "done"): "done"}.get(tuple(rest))

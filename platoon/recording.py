@@ -1,0 +1,189 @@
+"""MCAP recordings: one channel per key (topic = key), JSON payloads written as received.
+
+``log_time`` is sim time (from the payload's ``t``); ``publish_time`` is the wall time at which
+the recorder received the message.  The run's config and versions go in as metadata.  Derived
+Foxglove channels (``foxglove.FrameTransform`` per robot pose, one ``foxglove.SceneUpdate``
+drawing every robot as a box locked to its frame) make a recording open in Foxglove's 3D panel.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from platoon.messages import SCHEMAS, schema_for_key
+
+__all__ = ["Recorder", "Recording", "read_recording", "FOXGLOVE_SCHEMAS"]
+
+_OBJ = {"type": "object"}
+FOXGLOVE_SCHEMAS = {
+    "foxglove.FrameTransform": {
+        "title": "foxglove.FrameTransform", "type": "object",
+        "properties": {"timestamp": _OBJ, "parent_frame_id": {"type": "string"},
+                       "child_frame_id": {"type": "string"}, "translation": _OBJ, "rotation": _OBJ},
+    },
+    "foxglove.SceneUpdate": {
+        "title": "foxglove.SceneUpdate", "type": "object",
+        "properties": {"deletions": {"type": "array"}, "entities": {"type": "array"}},
+    },
+}
+_GENERIC = {"title": "platoon.Json", "type": "object"}
+_COLORS = [(0.9, 0.3, 0.2), (0.2, 0.5, 0.9), (0.2, 0.7, 0.3), (0.9, 0.7, 0.1), (0.6, 0.3, 0.8)]
+
+
+def _stamp(t: float) -> dict[str, int]:
+    ns = int(round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+class Recorder:
+    """Writes messages of a run to an MCAP file as they come.
+
+    Parameters
+    ----------
+    path : path-like
+    metadata : dict of str -> dict of str -> str
+        Metadata records (name -> string map), e.g. ``{"config": {...}, "versions": {...}}``.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
+                 tf_topic: str | None = None, scene_topic: str | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        # Small chunks: a hard kill loses at most the chunk being written.
+        self._w = Writer(self._file, chunk_size=32 * 1024, compression=CompressionType.NONE)
+        self._w.start(profile="", library="platoon")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq = 0
+        self._t = 0.0
+        self._tf_topic, self._scene_topic = tf_topic, scene_topic
+        self._scene_robots: set[str] = set()
+        for name, data in (metadata or {}).items():
+            self._w.add_metadata(name, data)
+        self.count = 0
+
+    def _schema(self, name: str, body: dict) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._w.register_schema(name=name, encoding="jsonschema",
+                                          data=json.dumps(body).encode())
+            self._schemas[name] = sid
+        return sid
+
+    def _channel(self, topic: str, schema: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            if schema in SCHEMAS:
+                sid = self._schema(SCHEMAS[schema]["title"], SCHEMAS[schema])
+            elif schema in FOXGLOVE_SCHEMAS:
+                sid = self._schema(schema, FOXGLOVE_SCHEMAS[schema])
+            else:
+                sid = self._schema(_GENERIC["title"], _GENERIC)
+            cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+        return cid
+
+    def write(self, key: str, payload: bytes, msg: dict[str, Any] | None = None,
+              wall_ns: int | None = None) -> None:
+        """Record one message of ``key`` exactly as received; ``msg`` is its decoded form."""
+        wall_ns = time.time_ns() if wall_ns is None else wall_ns
+        if msg is not None and isinstance(msg.get("t"), (int, float)) and math.isfinite(msg["t"]):
+            self._t = float(msg["t"])
+        log_ns = int(round(self._t * 1e9))
+        cid = self._channel(key, schema_for_key(key) or "")
+        self._w.add_message(cid, log_ns, payload, wall_ns, self._seq)
+        self._seq += 1
+        self.count += 1
+        if msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key:
+            self._foxglove(msg, log_ns, wall_ns)
+
+    def _foxglove(self, msg: dict[str, Any], log_ns: int, wall_ns: int) -> None:
+        robot = str(msg.get("robot", "robot"))
+        th = float(msg["theta"])
+        tf = {"timestamp": _stamp(msg["t"]), "parent_frame_id": "world", "child_frame_id": robot,
+              "translation": {"x": msg["x"], "y": msg["y"], "z": 0.0},
+              "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(th / 2), "w": math.cos(th / 2)}}
+        cid = self._channel(self._tf_topic, "foxglove.FrameTransform")
+        self._w.add_message(cid, log_ns, json.dumps(tf).encode(), wall_ns, self._seq)
+        self._seq += 1
+        if self._scene_topic and robot not in self._scene_robots:
+            self._scene_robots.add(robot)
+            r, g, b = _COLORS[len(self._scene_robots) % len(_COLORS)]
+            entity = {
+                "timestamp": _stamp(msg["t"]), "frame_id": robot, "id": robot,
+                "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": True, "metadata": [],
+                "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [],
+                "texts": [{"pose": {"position": {"x": 0, "y": 0, "z": 0.06},
+                                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+                           "billboard": True, "font_size": 12, "scale_invariant": True,
+                           "color": {"r": 1, "g": 1, "b": 1, "a": 1}, "text": robot}],
+                "models": [],
+                "cubes": [{"pose": {"position": {"x": 0, "y": 0, "z": 0.02},
+                                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+                           "size": {"x": 0.07, "y": 0.053, "z": 0.04},
+                           "color": {"r": r, "g": g, "b": b, "a": 1}}],
+            }
+            cid = self._channel(self._scene_topic, "foxglove.SceneUpdate")
+            self._w.add_message(cid, log_ns, json.dumps({"deletions": [], "entities": [entity]}).encode(),
+                                wall_ns, self._seq)
+            self._seq += 1
+
+    def finish(self) -> None:
+        """Write the summary and footer and close the file."""
+        self._w.finish()
+        self._file.close()
+
+
+@dataclass
+class Recording:
+    """A recording read back: messages by topic, metadata, and whether it was cut short."""
+
+    path: Path
+    messages: dict[str, list[tuple[int, dict[str, Any], bytes]]] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    truncated: bool = False
+
+    def topic(self, suffix: str) -> list[dict[str, Any]]:
+        """Decoded messages of the topic ``platoon/<run>/<suffix>``."""
+        for topic, msgs in self.messages.items():
+            if topic.split("/", 2)[-1] == suffix:
+                return [m for _, m, _ in msgs]
+        return []
+
+    @property
+    def run(self) -> str:
+        for topic in self.messages:
+            return topic.split("/")[1]
+        return ""
+
+    @property
+    def config(self) -> dict[str, Any]:
+        raw = self.metadata.get("config", {}).get("toml_json")
+        return json.loads(raw) if raw else {}
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read every message and metadata record of an MCAP file."""
+    path = Path(path)
+    rec = Recording(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            data = bytes(message.data)
+            try:
+                msg = json.loads(data)
+            except ValueError:
+                continue
+            rec.messages.setdefault(channel.topic, []).append((message.log_time, msg, data))
+        for md in reader.iter_metadata():
+            rec.metadata[md.name] = dict(md.metadata)
+    return rec
