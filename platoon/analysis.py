@@ -60,7 +60,9 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> di
             "final_gap_m": gaps[-1] if gaps else float("nan"),
             "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
             "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
-            "infeasible_steps": int(sum(1 for d in diags.values() if not d.get("feasible", False))),
+            "infeasible_steps": int(sum(1 for d in diags.values()
+                                        if not d.get("feasible", False) and "status" not in d)),
+            "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
             "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
             "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
             "collisions": int(sum(1 for e in rec.topic("world/events")

@@ -1,0 +1,115 @@
+"""The real platoon: a Zenoh router on loopback, one OS process per node, a real MCAP file."""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from platoon.analysis import summary
+from platoon.config import load_config
+from platoon.launcher import launch
+from platoon.leader import profile
+from platoon.recording import read_recording
+
+
+def run_platoon(tmp_path, overrides, name="run"):
+    cfg = load_config(None, overrides)
+    res = launch(cfg, None, overrides, record=tmp_path / f"{name}.mcap")
+    assert res.ok, f"run failed: {res.returncodes}, logs in {tmp_path}"
+    return cfg, res, read_recording(res.recording)
+
+
+def check_platoon(cfg, rec):
+    p = cfg.mpc_params()
+    prof = profile(cfg.leader.profile)
+    m = summary(rec)["followers"]
+    assert sorted(m) == [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]
+    for name, fm in m.items():
+        assert fm["min_gap_m"] >= p.d_safe - 0.005, name
+        assert fm["max_abs_omega"] <= 2 * math.pi + 1e-9, name
+        assert fm["collisions"] == 0
+    # After the leader stops, every follower settles at d_safe + eps +- 2 cm (ground truth).
+    names = ["leader"] + list(m)
+    last = {n: rec.topic(f"world/{n}/pose")[-1] for n in names}
+    assert last["leader"]["t"] > prof.duration + 2.0
+    for a, b in zip(names, names[1:]):
+        gap = math.hypot(last[b]["x"] - last[a]["x"], last[b]["y"] - last[a]["y"])
+        assert abs(gap - (p.d_safe + p.eps)) <= 0.02, (b, gap)
+    # Every follower is behind its predecessor: it looks at it, not away.
+    for a, b in zip(names, names[1:]):
+        d = (last[a]["x"] - last[b]["x"], last[a]["y"] - last[b]["y"])
+        assert d[0] * math.cos(last[b]["theta"]) + d[1] * math.sin(last[b]["theta"]) > 0
+
+
+def test_one_follower_paper_scenario(tmp_path):
+    cfg, res, rec = run_platoon(tmp_path, [])
+    check_platoon(cfg, rec)
+    # Channels of the contract, with the contract's fields.
+    run = res.run
+    topics = set(rec.messages)
+    for key in (f"platoon/{run}/world/leader/pose", f"platoon/{run}/camera/f1/pose",
+                f"platoon/{run}/cmd/f1", f"platoon/{run}/cmd/leader", f"platoon/{run}/mpc/f1/diagnostics",
+                f"platoon/{run}/foxglove/tf", f"platoon/{run}/foxglove/scene"):
+        assert key in topics, key
+    cmd = rec.topic("cmd/f1")[10]
+    assert {"t", "tick", "omega_l", "omega_r"} <= set(cmd)
+    diag = rec.topic("mpc/f1/diagnostics")[10]
+    assert {"t", "tick", "feasible", "cost", "modes", "solve_ms"} <= set(diag)
+    cam = rec.topic("camera/f1/pose")[5]
+    assert {"t", "x", "y", "theta"} <= set(cam)
+    # Camera frames are 30 fps captures, quantised and noisy around the truth.
+    ts = [m["t"] for m in rec.topic("camera/f1/pose")]
+    assert np.allclose(np.diff(ts), 1 / 30, atol=1e-6)
+    assert rec.metadata["versions"]["python"] and rec.config["mpc"]["horizon"] == 2
+    # log_time is sim time.
+    log_times = [lt for lt, _, _ in rec.messages[f"platoon/{run}/cmd/f1"]]
+    assert log_times[1] == pytest.approx(0.11e9, abs=1)
+
+
+def test_three_followers_chain(tmp_path):
+    cfg, res, rec = run_platoon(tmp_path, ["platoon.followers=3"])
+    check_platoon(cfg, rec)
+    # The controllers used delayed frames: own frames at least one latency old.
+    d = rec.topic("mpc/f3/diagnostics")[50]
+    assert d["t"] - d["own_t"] >= cfg.camera.latency - 1e-9
+
+
+def test_lockstep_runs_are_reproducible(tmp_path):
+    over = ["platoon.followers=2", "sim.duration=6.0", "sim.seed=7"]
+    _, a, ra = run_platoon(tmp_path, over, "a")
+    _, b, rb = run_platoon(tmp_path, over, "b")
+    assert a.run != b.run
+    for robot in ("leader", "f1", "f2"):
+        pa = [data for _, _, data in ra.messages[f"platoon/{a.run}/cmd/{robot}"]]
+        pb = [data for _, _, data in rb.messages[f"platoon/{b.run}/cmd/{robot}"]]
+        assert len(pa) == len(pb) == 55 and pa == pb, robot
+    # A different seed changes the camera noise, and so the commands.
+    _, c, rc = run_platoon(tmp_path, ["platoon.followers=2", "sim.duration=6.0", "sim.seed=8"], "c")
+    pc = [data for _, _, data in rc.messages[f"platoon/{c.run}/cmd/f1"]]
+    assert pc != [data for _, _, data in ra.messages[f"platoon/{a.run}/cmd/f1"]]
+
+
+def test_mcap_library_reads_recording_summary(tmp_path):
+    from mcap.reader import make_reader
+
+    _, res, _ = run_platoon(tmp_path, ["sim.duration=2.0"])
+    with open(res.recording, "rb") as f:
+        reader = make_reader(f)
+        summ = reader.get_summary()
+        assert summ is not None and summ.statistics.message_count > 100
+        schemas = {s.name for s in summ.schemas.values()}
+    assert {"platoon.Pose", "platoon.Command", "foxglove.FrameTransform", "foxglove.SceneUpdate"} <= schemas
+
+
+def test_realtime_clock_counts_deadline_misses(tmp_path):
+    cfg, res, rec = run_platoon(tmp_path, ['run.clock="realtime"', "sim.duration=2.0"])
+    assert res.done["deadline_misses"] == 0
+    assert res.wall_time >= 2.0
+
+
+def test_run_cli_bad_config_exits_2():
+    out = subprocess.run([sys.executable, "-m", "platoon.cli", "run", "--set", "camera.fps=-1"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "camera.fps" in out.stderr and "Traceback" not in out.stderr
