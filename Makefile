@@ -19,7 +19,7 @@ $(STAMP_TEST): pyproject.toml | $(PY)
 	touch $@ $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/platoon demo
+	$(VENV)/bin/platoon run
 
 test: $(STAMP_TEST)
 	$(PY) -m pytest -q

@@ -38,21 +38,29 @@ def expected_nodes(followers: int) -> list[str]:
 
 
 def wait_alive(node: Node, names: list[str], timeout: float) -> list[str]:
-    """Poll liveliness until every name is up; returns those still missing at the timeout."""
-    deadline = time.monotonic() + timeout
+    """Wait until every named node holds its liveliness token; returns those still missing.
+
+    A liveliness subscriber with history sees the tokens already declared and each new one as
+    it comes, so this returns as soon as the last node is up.
+    """
+    import zenoh
+
     prefix = node.keys.alive("")
-    missing = list(names)
-    while True:
-        seen = set()
-        for reply in node.session.liveliness().get(node.keys.alive("*"), timeout=1.0):
-            try:
-                seen.add(str(reply.ok.key_expr)[len(prefix):])
-            except Exception:  # noqa: BLE001 - an error reply names nobody
-                pass
-        missing = [n for n in names if n not in seen]
-        if not missing or time.monotonic() > deadline:
-            return missing
-        time.sleep(0.02)
+    sub = node.session.liveliness().declare_subscriber(
+        node.keys.alive("*"), zenoh.handlers.FifoChannel(1024), history=True)
+    deadline = time.monotonic() + timeout
+    missing = set(names)
+    try:
+        while missing and time.monotonic() < deadline:
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.002)
+                continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                missing.discard(str(sample.key_expr)[len(prefix):])
+    finally:
+        sub.undeclare()
+    return sorted(missing)
 
 
 def drain(sub, handle) -> int:

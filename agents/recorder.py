@@ -37,7 +37,7 @@ def main(ctx: NodeContext, path: Path) -> int:
             sample = sub.recv() if done_at is None else sub.try_recv()
             if sample is None:
                 # After the world says done, stop once the bus has been quiet for a moment.
-                if done_at is not None and time.monotonic() - done_at > 0.3:
+                if done_at is not None and time.monotonic() - done_at > 0.15:
                     return 0
                 time.sleep(0.001)
                 continue

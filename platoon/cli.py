@@ -124,6 +124,8 @@ def run(
     record: Optional[Path] = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
     set_: List[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
     listen: Optional[str] = typer.Option(None, "--listen", help="Router endpoint (default a free loopback port)."),
+    external: List[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
+    run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.analysis import summary
@@ -146,7 +148,8 @@ def run(
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("sim time", total=cfg.sim.duration)
         res = launch(cfg, config, overrides, record=record, listen=listen,
-                     on_tick=lambda t: prog.update(task, completed=t))
+                     on_tick=lambda t: prog.update(task, completed=t), external=tuple(external),
+                     run_id=run_id)
     if res.done is None:
         bad = {n: c for n, c in res.returncodes.items() if c}
         err.print(f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "

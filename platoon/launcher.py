@@ -78,6 +78,8 @@ def launch(
     record: Path | None = None,
     listen: str | None = None,
     on_tick: Callable[[float], None] | None = None,
+    external: tuple[str, ...] = (),
+    run_id: str | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -87,8 +89,13 @@ def launch(
         Router endpoint; default a free port on ``tcp/127.0.0.1``.
     on_tick : callable, optional
         Called with the sim time of each clock tick (progress).
+    external : tuple of str
+        Nodes not to start here (``camera``, ``leader``, ``controller-f2``, ...): someone starts
+        them by hand with ``platoon node``; the world waits for them (``run.startup_timeout``).
+    run_id : str, optional
+        Run id to use (default: a new one), so that hand-started nodes can know it in advance.
     """
-    run = new_run_id()
+    run = run_id or new_run_id()
     keys = Keys(run)
     recording = record if record is not None else Path("recordings") / f"{run}.mcap"
     endpoint = listen
@@ -117,12 +124,13 @@ def launch(
     clock = router.declare_subscriber(keys.clock, _fifo())
     done = router.declare_subscriber(keys.done, _fifo())
     try:
-        procs["recorder"] = _spawn("recorder", ["recorder", *common, "--record", str(recording)], env, log_dir)
-        procs["camera"] = _spawn("camera", ["camera", *common], env, log_dir)
-        procs["leader"] = _spawn("leader", ["leader", *common], env, log_dir)
-        for k in range(1, cfg.platoon.followers + 1):
-            procs[f"f{k}"] = _spawn(f"controller-f{k}", ["controller", *common, "--robot", f"f{k}"],
-                                    env, log_dir)
+        plan = [("recorder", ["recorder", *common, "--record", str(recording)]),
+                ("camera", ["camera", *common]), ("leader", ["leader", *common])]
+        plan += [(f"controller-f{k}", ["controller", *common, "--robot", f"f{k}"])
+                 for k in range(1, cfg.platoon.followers + 1)]
+        for name, args in plan:
+            if name not in external:
+                procs[name] = _spawn(name, args, env, log_dir)
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         while result.done is None:
             sample = done.try_recv()

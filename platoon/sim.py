@@ -15,22 +15,14 @@ from platoon.config import Config
 from platoon.controller import FollowerController
 from platoon.leader import profile
 from platoon.model import exact_step
+from platoon.world import platoon_layout
 
-__all__ = ["SimResult", "initial_poses", "robot_names", "simulate"]
+__all__ = ["SimResult", "robot_names", "simulate"]
 
 
 def robot_names(followers: int) -> list[str]:
     """``["leader", "f1", ..., "fK"]``."""
     return ["leader"] + [f"f{k}" for k in range(1, followers + 1)]
-
-
-def initial_poses(cfg: Config, followers: int) -> np.ndarray:
-    """Start poses (K+1, 3): the leader's from the config, each follower ``gap`` behind."""
-    x, y, th = cfg.leader.x, cfg.leader.y, cfg.leader.theta
-    g = cfg.platoon.gap
-    return np.array(
-        [[x - k * g * math.cos(th), y - k * g * math.sin(th), th] for k in range(followers + 1)]
-    )
 
 
 @dataclass
@@ -78,7 +70,7 @@ def simulate(cfg: Config, followers: int | None = None, duration: float | None =
     ]
     steps = int(round(T_end / Ts))
     poses = np.empty((steps + 1, K + 1, 3))
-    poses[0] = initial_poses(cfg, K)
+    poses[0] = platoon_layout(cfg, K)[0]
     omega = np.zeros((steps, K + 1, 2))
     ref = np.zeros((steps, K, 3))
     feas = np.zeros((steps, K), dtype=bool)

@@ -113,3 +113,32 @@ def test_run_cli_bad_config_exits_2():
     out = subprocess.run([sys.executable, "-m", "platoon.cli", "run", "--set", "camera.fps=-1"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "camera.fps" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_node_started_by_hand_joins_a_run(tmp_path):
+    """`platoon run --listen --external` waits for a `platoon node` started separately."""
+    import threading
+
+    from platoon.bus import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    over = ["sim.duration=2.0"]
+    cfg = load_config(None, over)
+    out = {}
+    t = threading.Thread(target=lambda: out.update(res=launch(
+        cfg, None, over, record=tmp_path / "ext.mcap", listen=endpoint, external=("controller-f1",),
+        run_id="handmade")))
+    t.start()
+    node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "handmade",
+                             "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"])
+    try:
+        t.join(timeout=60)
+        assert node.wait(timeout=30) == 0
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+    res = out["res"]
+    assert res.ok and res.run == "handmade"
+    rec = read_recording(res.recording)
+    assert len(rec.topic("cmd/f1")) == 18

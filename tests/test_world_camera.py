@@ -1,0 +1,65 @@
+import math
+
+import numpy as np
+
+from platoon.camera import CameraModel, interpolate
+from platoon.config import load_config
+from platoon.model import exact_step
+from platoon.world import World, platoon_layout
+
+R, L = 0.0205, 0.053
+
+
+def test_world_follows_eq4_exactly_without_disturbances():
+    w = World(["a"], [[0.1, 0.2, 0.3]], r=R, l=L)
+    pose = np.array([0.1, 0.2, 0.3])
+    for _ in range(10):
+        w.advance(np.array([[3.0, 5.0]]), 0.0275)
+        pose = exact_step(pose, [3.0, 5.0], 0.0275, R, L)
+    np.testing.assert_allclose(w.poses[0], pose, atol=1e-12)
+
+
+def test_disturbances_lag_radius_and_slip():
+    lagged = World(["a"], [[0, 0, 0]], r=R, l=L, lag=0.1)
+    lagged.advance(np.array([[4.0, 4.0]]), 0.1)
+    assert lagged.wheels[0, 0] == np.float64(4.0 * (1 - math.exp(-1.0)))
+    big = World(["a"], [[0, 0, 0]], r=R, l=L, radius_error=0.1, slip=0.5)
+    big.advance(np.array([[4.0, 4.0]]), 1.0)
+    assert big.poses[0, 0] == np.float64(R * 1.1 * 0.5 * 4.0)
+
+
+def test_collisions_are_reported_once_when_robots_touch():
+    w = World(["a", "b"], [[0, 0, 0], [0.2, 0, math.pi]], r=R, l=L, robot_radius=0.035)
+    events = []
+    for _ in range(40):
+        events += w.advance(np.array([[5.0, 5.0], [5.0, 5.0]]), 0.05)
+    assert events == [("a", "b")]
+
+
+def test_layout_grows_field_and_keeps_chain_inside():
+    cfg = load_config(overrides=["platoon.followers=10"])
+    poses, (fw, fh) = platoon_layout(cfg, 10)
+    assert poses[:, :2].min() >= 0.1 - 1e-12
+    assert fw > cfg.camera.field_w and fh > cfg.camera.field_h
+    gaps = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    np.testing.assert_allclose(gaps, cfg.platoon.gap)
+
+
+def test_camera_quantises_adds_noise_and_drops_reproducibly():
+    kw = dict(fps=30, field=(1.6, 1.2), resolution=(640, 480), noise_pos=0.0, noise_theta=0.0,
+              latency=0.05, drop=0.0, seed=1)
+    cam = CameraModel(["a"], **kw)
+    obs = cam.observe("a", 0.0, np.array([0.3011, 0.4, 0.2]))
+    assert obs["x"] == (math.floor(0.3011 / 0.0025) + 0.5) * 0.0025 and obs["theta"] == 0.2
+    assert cam.frames_until(0.1) == [0, 1, 2, 3]
+    noisy = [CameraModel(["a"], **{**kw, "noise_pos": 0.001, "drop": 0.3}) for _ in range(2)]
+    seqs = [[c.observe("a", k / 30, np.zeros(3)) for k in range(300)] for c in noisy]
+    assert seqs[0] == seqs[1]
+    kept = [o for o in seqs[0] if o is not None]
+    assert 150 < len(kept) < 260
+    assert 0.0005 < np.std([o["x"] for o in kept]) < 0.002
+
+
+def test_interpolation_takes_the_short_way_round():
+    p = interpolate(0.5, 0.0, np.array([0, 0, math.pi - 0.1]), 1.0, np.array([1, 0, -math.pi + 0.1]))
+    assert p[2] == np.float64(math.pi)
