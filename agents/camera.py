@@ -37,6 +37,7 @@ def main(ctx: NodeContext) -> int:
         pose_keys = {n: keys.camera_pose(n) for n in names}
         for k in pose_keys.values():
             node.publisher(k)
+        node.ready()
 
         def take(sample) -> None:
             msg = decode(sample.payload.to_bytes())

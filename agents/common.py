@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 from platoon.bus import Node
 from platoon.config import Config
-from platoon.messages import Keys
-from platoon.sim import robot_names
+from platoon.messages import Keys, robot_names
 
 
 @dataclass

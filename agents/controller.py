@@ -42,6 +42,7 @@ def main(ctx: NodeContext) -> int:
         cmd_key, diag_key = keys.cmd(me), keys.diagnostics(me)
         node.publisher(cmd_key)
         node.publisher(diag_key)
+        node.ready()
         subs = {me: own_sub, pred: pred_sub}
         while True:
             msg = decode(ready.recv().payload.to_bytes())

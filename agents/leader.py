@@ -17,6 +17,7 @@ def main(ctx: NodeContext) -> int:
         done = node.subscribe(keys.done)
         cmd_key = keys.cmd("leader")
         node.publisher(cmd_key)
+        node.ready()
         while True:
             sample = clock.recv()
             if done.try_recv() is not None:

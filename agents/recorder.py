@@ -31,6 +31,7 @@ def main(ctx: NodeContext, path: Path) -> int:
     node = ctx.node("recorder")
     try:
         sub = node.subscribe(keys.all, size=1 << 20)
+        node.ready()
         done_at = None
         while True:
             # Block until the world is done; then poll, to notice the bus going quiet.

@@ -39,6 +39,7 @@ def main(ctx: NodeContext) -> int:
         pose_keys = [keys.world_pose(n) for n in names]
         for k in pose_keys:
             node.publisher(k)
+        node.ready()
         missing = wait_alive(node, expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
         if missing:
             node.put(keys.done, encode({"t": 0.0, "tick": 0, "reason": f"nodes missing: {missing}"}))

@@ -62,7 +62,16 @@ class Node:
         self.name = name
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._subs: list[zenoh.Subscriber] = []
-        self.token = self.session.liveliness().declare_token(keys.alive(name))
+        self.token = None
+
+    def ready(self) -> None:
+        """Declare the liveliness token: call it once every subscriber is declared.
+
+        The world starts the clock when it sees every token; the router has the node's
+        subscriptions by then (they went first on the same session), so no message is lost.
+        """
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self._pubs.get(key)
@@ -81,7 +90,8 @@ class Node:
 
     def close(self) -> None:
         try:
-            self.token.undeclare()
+            if self.token is not None:
+                self.token.undeclare()
         except Exception:  # noqa: BLE001 - already gone with the session
             pass
         for sub in self._subs:

@@ -27,7 +27,12 @@ from __future__ import annotations
 import json
 from typing import Any
 
-__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key"]
+__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key", "robot_names"]
+
+
+def robot_names(followers: int) -> list[str]:
+    """``["leader", "f1", ..., "fK"]``."""
+    return ["leader"] + [f"f{k}" for k in range(1, followers + 1)]
 
 
 class Keys:

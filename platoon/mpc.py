@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.enumeration import EnumerationSolver, SequenceResult
 from platoon.model import max_mode_jump, mode_angle, mode_of, paper_index, pwa_input_matrix
 from platoon.tracking import TrackingData, tracking_data
 
@@ -255,12 +254,15 @@ class HybridMPC:
 
             self._solver = MIQPSolver(params)
         else:
+            # Imported here so that nodes that only need MPCParams do not load ProxSuite.
+            from platoon.enumeration import EnumerationSolver
+
             self._solver = EnumerationSolver(params, exhaustive=(backend == "brute"))
 
     def reset(self) -> None:
         """Forget the warm-start history."""
         self._previous = None
-        if isinstance(self._solver, EnumerationSolver):
+        if hasattr(self._solver, "_workspaces"):
             self._solver._workspaces.clear()
 
     def solve(self, state, leader) -> Solution:
@@ -276,7 +278,7 @@ class HybridMPC:
         t0 = time.perf_counter()
         p = self.params
         data = tracking_data(p, state, leader)
-        raw: SequenceResult = self._solver.solve(data, self._previous)
+        raw = self._solver.solve(data, self._previous)
         elapsed = time.perf_counter() - t0
         if raw.extra.get("solve_time") is not None:
             elapsed = raw.extra["solve_time"]

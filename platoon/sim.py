@@ -14,15 +14,11 @@ import numpy as np
 from platoon.config import Config
 from platoon.controller import FollowerController
 from platoon.leader import profile
+from platoon.messages import robot_names
 from platoon.model import exact_step
 from platoon.world import platoon_layout
 
 __all__ = ["SimResult", "robot_names", "simulate"]
-
-
-def robot_names(followers: int) -> list[str]:
-    """``["leader", "f1", ..., "fK"]``."""
-    return ["leader"] + [f"f{k}" for k in range(1, followers + 1)]
 
 
 @dataclass
