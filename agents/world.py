@@ -17,6 +17,15 @@ from platoon.messages import decode, encode
 from platoon.world import World, platoon_layout
 
 
+def _recv_until(sub, deadline: float):
+    """The next sample, or None once the wall-clock ``deadline`` has passed."""
+    while True:
+        sample = sub.try_recv()
+        if sample is not None or time.monotonic() > deadline:
+            return sample
+        time.sleep(5e-5)
+
+
 def main(ctx: NodeContext) -> int:
     cfg = ctx.cfg
     names = ctx.names
@@ -70,7 +79,12 @@ def main(ctx: NodeContext) -> int:
                         misses += len(names) - len(have)
                         break
                 else:
-                    sample = cmds.recv()
+                    sample = _recv_until(cmds, time.monotonic() + cfg.run.cmd_timeout)
+                    if sample is None:
+                        late = sorted(set(names) - have)
+                        node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
+                                                    "failed": late}))
+                        return 1
                 msg = decode(sample.payload.to_bytes())
                 robot = str(sample.key_expr).rsplit("/", 1)[-1]
                 if msg.get("tick") != tick or robot not in index:

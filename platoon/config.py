@@ -124,6 +124,8 @@ class RunConfig:
     clock: str = "lockstep"
     deadline: float = 0.5
     startup_timeout: float = 30.0
+    #: lockstep: wall seconds the world waits for a tick's commands before the run fails
+    cmd_timeout: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -194,6 +196,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.clock": (lambda v: v in ("lockstep", "realtime"), 'one of "lockstep", "realtime"'),
     "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),
+    "run.cmd_timeout": (lambda v: v > 0, "a positive number"),
 }
 
 
