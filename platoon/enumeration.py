@@ -59,7 +59,7 @@ def relative_sequences(horizon: int, jump: int) -> np.ndarray:
 
 
 def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_iter: int = 6,
-           Ginv: np.ndarray | None = None):
+           Ginv: np.ndarray | None = None, Kinv: np.ndarray | None = None):
     """Batched exact minimisation of ``cc - 2 b'x + x'Gx`` over the box ``lo <= x <= hi``.
 
     The unconstrained minimisers come first (one batched product with ``Ginv``, or a solve);
@@ -67,6 +67,10 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
     variables that leave the box are fixed at the bound they cross, fixed ones whose gradient
     points inwards are freed.  A result counts only where it satisfies the box QP's KKT
     conditions, which makes it exact; elsewhere the unconstrained minimum is kept as a bound.
+
+    ``Kinv`` (S, 2^n, n, n), if given, holds for each sequence and each set of free variables
+    (bit i set: variable i free) the inverse of the reduced system, which saves a batched
+    factorisation per iteration.
 
     Returns
     -------
@@ -88,7 +92,9 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
     if todo.size == 0:
         return x, bound, ok
     Gt, bt, xt = G[todo], b[todo], x[todo]
-    eye = _EYES.setdefault(bt.shape[1], np.eye(bt.shape[1]))
+    n = bt.shape[1]
+    eye = _EYES.setdefault(n, np.eye(n))
+    bits = 1 << np.arange(n)
     tol_g = 1e-10 * float(np.abs(bt).max()) + 1e-300
     fix_lo, fix_hi = xt < lo, xt > hi
     done = np.zeros(len(todo), dtype=bool)
@@ -96,9 +102,12 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
         free = ~(fix_lo | fix_hi)
         xfix = lo * fix_lo + hi * fix_hi
         # Fixed rows become identity rows (x_i = bound); their columns move to the right side.
-        K = np.where(free[:, :, None] & free[:, None, :], Gt, eye)
         rhs = np.where(free, bt - (Gt @ xfix[..., None])[..., 0], xfix)
-        xt = np.linalg.solve(K, rhs[..., None])[..., 0]
+        if Kinv is not None:
+            xt = (Kinv[todo, free @ bits] @ rhs[..., None])[..., 0]
+        else:
+            K = np.where(free[:, :, None] & free[:, None, :], Gt, eye)
+            xt = np.linalg.solve(K, rhs[..., None])[..., 0]
         grad = (Gt @ xt[..., None])[..., 0] - bt
         out_lo = free & (xt < lo - tol_x)
         out_hi = free & (xt > hi + tol_x)
@@ -114,8 +123,23 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
         xd = np.clip(xt[done], lo, hi)
         x[rows] = xd
         ok[rows] = True
-        bound[rows] = cc - 2.0 * (bt[done] * xd).sum(1) + np.einsum("si,sij,sj->s", xd, Gt[done], xd)
+        q = (Gt[done] @ xd[..., None])[..., 0]
+        bound[rows] = cc + (xd * (q - 2.0 * bt[done])).sum(1)
     return x, bound, ok
+
+
+def _reduced_inverses(G: np.ndarray, max_n: int = 6) -> np.ndarray | None:
+    """For every free set (bit mask), the inverse of G with fixed rows and columns replaced by
+    the identity: the active-set step of :func:`box_qp` becomes one product.  Only for
+    ``n <= max_n`` (2^n masks per sequence)."""
+    S, n, _ = G.shape
+    if n > max_n:
+        return None
+    masks = np.arange(1 << n)
+    free = (masks[:, None] >> np.arange(n)) & 1 == 1  # (2^n, n)
+    both = free[:, :, None] & free[:, None, :]
+    K = np.where(both[None], G[:, None], np.eye(n))  # (S, 2^n, n, n)
+    return np.linalg.inv(K)
 
 
 @dataclass(frozen=True)
@@ -129,6 +153,7 @@ class _Family:
     Mt: np.ndarray
     G: np.ndarray
     Ginv: np.ndarray
+    Kinv: np.ndarray | None  # (S, 2^n, n, n) reduced-system inverses, for small n
 
 
 @dataclass
@@ -228,7 +253,7 @@ class EnumerationSolver:
             M[:, 1::5, 1::2] = Y
             Mt = np.ascontiguousarray(M.transpose(0, 2, 1))
             G = Mt @ M
-            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G))
+            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G), _reduced_inverses(G))
             self._families[key] = fam
         return fam
 
@@ -279,12 +304,13 @@ class EnumerationSolver:
         phi = float(data.q0[2]) - mode_angle(data.j0, L)
         keep = self._reachable(fam.offsets, phi)
         if keep.all():
-            offs, cos_a, sin_a, M, Mt, G, Ginv = (
-                fam.offsets, fam.cos_a, fam.sin_a, fam.M, fam.Mt, fam.G, fam.Ginv)
+            offs, cos_a, sin_a, M, Mt, G, Ginv, Kinv = (
+                fam.offsets, fam.cos_a, fam.sin_a, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv)
         else:
             sel = np.flatnonzero(keep)
             offs, cos_a, sin_a = fam.offsets[sel], fam.cos_a[sel], fam.sin_a[sel]
             M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
+            Kinv = fam.Kinv[sel] if fam.Kinv is not None else None
         S = len(offs)
         res = SequenceResult(False, math.inf, None, None, sequences=S)
         if S == 0:
@@ -311,7 +337,8 @@ class EnumerationSolver:
             order = range(S)
             exact = np.zeros(S, dtype=bool)
         else:
-            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, max_iter=_BOX_ITER)
+            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
+                                  max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
             exact = boxed & np.all(np.einsum("ski,si->sk", Cn, w) <= rhs_n + tol, axis=1)
             if N > 1:

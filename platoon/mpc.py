@@ -199,7 +199,10 @@ def predict(
     steps = np.column_stack(
         [v * np.cos(ang), v * np.sin(ang), params.r / params.l * params.Ts * (omega[:, 1] - omega[:, 0])]
     )
-    states = np.vstack([q0[:3], q0[:3] + np.cumsum(steps, axis=0)])
+    states = np.empty((len(omega) + 1, 3))
+    states[0] = q0[:3]
+    np.cumsum(steps, axis=0, out=states[1:])
+    states[1:] += q0[:3]
     return states, tuple(int(j) for j in sequence)
 
 
