@@ -154,6 +154,8 @@ class _Family:
     G: np.ndarray
     Ginv: np.ndarray
     Kinv: np.ndarray | None  # (S, 2^n, n, n) reduced-system inverses, for small n
+    th_lo: np.ndarray  # (S, N-1) region bounds of the heading rows, relative to theta_j0
+    th_hi: np.ndarray
 
 
 @dataclass
@@ -228,7 +230,6 @@ class EnumerationSolver:
         self._hi = np.full(self._n, params.omega_max, dtype=float)
         self._dth_min = self._k_th * (params.omega_min - params.omega_max)
         self._dth_max = self._k_th * (params.omega_max - params.omega_min)
-        self._no_lower = np.full(N, -_INF)
         self._workspaces: dict[tuple[int, ...], _QP] = {}
         self._families: dict[int, _Family] = {}
         self._phi_lo, self._phi_hi = self._start_intervals(self._offsets)
@@ -253,7 +254,11 @@ class EnumerationSolver:
             M[:, 1::5, 1::2] = Y
             Mt = np.ascontiguousarray(M.transpose(0, 2, 1))
             G = Mt @ M
-            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G), _reduced_inverses(G))
+            width = 2 * math.pi / self.params.modes
+            th_lo = (self._offsets[:, 1:] - 0.5) * width / self._th_norm
+            th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
+            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G),
+                          _reduced_inverses(G), th_lo, th_hi)
             self._families[key] = fam
         return fam
 
@@ -303,7 +308,8 @@ class EnumerationSolver:
         fam = self._family(data.j0)
         phi = float(data.q0[2]) - mode_angle(data.j0, L)
         keep = self._reachable(fam.offsets, phi)
-        if keep.all():
+        keep_all = bool(keep.all())
+        if keep_all:
             offs, cos_a, sin_a, M, Mt, G, Ginv, Kinv = (
                 fam.offsets, fam.cos_a, fam.sin_a, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv)
         else:
@@ -324,11 +330,21 @@ class EnumerationSolver:
         norms = np.sqrt(2.0 * (P * P).sum(axis=2))
         norms[norms == 0] = 1.0
         P /= norms[:, :, None]
-        Cn = np.repeat(P, 2, axis=2)
         rhs_n = data.safety_rhs[None, :] / norms
-        width = 2 * math.pi / L
-        th_lo = ((offs[:, 1:] - 0.5) * width - phi) / self._th_norm
-        th_hi = ((offs[:, 1:] + 0.5) * width - phi) / self._th_norm
+        # All rows of each sequence's QP: heading rows (theta(k) in its region, k >= 1) then the
+        # safety rows, with their bounds.
+        nth = N - 1
+        C = np.empty((S, nth + N, 2 * N))
+        C[:, :nth] = self._th_rows
+        C[:, nth:, 0::2] = P
+        C[:, nth:, 1::2] = P
+        lo = np.empty((S, nth + N))
+        hi = np.empty((S, nth + N))
+        shift = phi / self._th_norm
+        lo[:, :nth] = (fam.th_lo if keep_all else fam.th_lo[sel]) - shift
+        hi[:, :nth] = (fam.th_hi if keep_all else fam.th_hi[sel]) - shift
+        lo[:, nth:] = -_INF
+        hi[:, nth:] = rhs_n
         tol = p.feas_tol
         cc = float(c @ c)
 
@@ -340,10 +356,8 @@ class EnumerationSolver:
             w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
                                   max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
-            exact = boxed & np.all(np.einsum("ski,si->sk", Cn, w) <= rhs_n + tol, axis=1)
-            if N > 1:
-                th = w @ self._th_rows.T
-                exact &= np.all((th >= th_lo - tol) & (th <= th_hi + tol), axis=1)
+            v = (C @ w[..., None])[..., 0]
+            exact = boxed & np.all((v >= lo - tol) & (v <= hi + tol), axis=1)
             res.unconstrained_hits = int(np.count_nonzero(exact))
             if res.unconstrained_hits == S:
                 order = []
@@ -370,13 +384,7 @@ class EnumerationSolver:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
                 continue
-            if N > 1:
-                C = np.vstack([self._th_rows, Cn[s]])
-                lo = np.concatenate([th_lo[s], self._no_lower])
-                hi = np.concatenate([th_hi[s], rhs_n[s]])
-            else:
-                C, lo, hi = Cn[s], self._no_lower, rhs_n[s]
-            x, cost, iters = self._qp(offs[s], G[s], b[s], cc, C, lo, hi)
+            x, cost, iters = self._qp(offs[s], G[s], b[s], cc, C[s], lo[s], hi[s])
             res.qps += 1
             res.qp_iterations += iters
             if x is not None and cost < best_cost:
