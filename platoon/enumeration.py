@@ -348,38 +348,39 @@ class EnumerationSolver:
         tol = p.feas_tol
         cc = float(c @ c)
 
+        best_cost, best_s, best_w = math.inf, -1, None
         if self.exhaustive:
             lb = np.full(S, -math.inf)
             order = range(S)
-            exact = np.zeros(S, dtype=bool)
         else:
             w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
                                   max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
             v = (C @ w[..., None])[..., 0]
             exact = boxed & np.all((v >= lo - tol) & (v <= hi + tol), axis=1)
-            res.unconstrained_hits = int(np.count_nonzero(exact))
-            if res.unconstrained_hits == S:
-                order = []
-            else:
+            hits = np.flatnonzero(exact)
+            res.unconstrained_hits = len(hits)
+            if len(hits):
+                best_s = int(hits[np.argmin(lb[hits])])
+                best_cost, best_w = float(lb[best_s]), w[best_s]
+            # Only sequences whose bound can still beat the incumbent need any more work.
+            bar = best_cost - 1e-12 * max(1.0, abs(best_cost)) if len(hits) else math.inf
+            open_ = ~exact & (lb < bar)
+            res.pruned = S - len(hits) - int(np.count_nonzero(open_))
+            order = []
+            if open_.any():
                 # Box-only certificate of infeasibility for the safety rows.
                 reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
-                cert = np.any(reach > rhs_n + tol, axis=1) & ~exact
+                cert = open_ & np.any(reach > rhs_n + tol, axis=1)
                 res.certified_infeasible = int(np.count_nonzero(cert))
-                rest = np.flatnonzero(~(exact | cert))
+                rest = np.flatnonzero(open_ & ~cert)
                 order = rest[np.argsort(lb[rest], kind="stable")].tolist()
-            if previous is not None and len(order) > 1:
-                shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
-                hit = np.flatnonzero(np.all(offs == shifted, axis=1))
-                if hit.size and int(hit[0]) in order:
-                    order.remove(int(hit[0]))
-                    order.insert(0, int(hit[0]))
-
-        best_cost, best_s, best_w = math.inf, -1, None
-        if res.unconstrained_hits:
-            idx = np.flatnonzero(exact)
-            best_s = int(idx[np.argmin(lb[idx])])
-            best_cost, best_w = float(lb[best_s]), w[best_s]
+                if previous is not None and len(order) > 1:
+                    shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
+                    hit = np.flatnonzero(np.all(offs == shifted, axis=1))
+                    if hit.size and int(hit[0]) in order:
+                        order.remove(int(hit[0]))
+                        order.insert(0, int(hit[0]))
         for s in order:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.model import max_mode_jump, mode_angle, mode_of, paper_index, pwa_input_matrix
+from platoon.model import max_mode_jump, mode_of, pwa_input_matrix
 from platoon.tracking import TrackingData, tracking_data
 
 __all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
@@ -185,25 +185,20 @@ def predict(
     Without ``sequence`` each step's mode is the one holding its heading; with it (an optimal
     sequence, whose headings may sit on a region's closed edge) those modes are used.
     """
-    omega = np.asarray(omega, dtype=float)
-    if sequence is None:
-        th = float(q0[2])
-        seq = []
-        for wl, wr in omega.tolist():
-            seq.append(mode_of(th, params.modes))
-            th += params.r / params.l * params.Ts * (wr - wl)
-        sequence = tuple(seq)
-    ang = mode_angle(np.asarray(sequence), params.modes)
+    # Scalar arithmetic: N is small and numpy's per-call overhead would dominate.
+    x, y, th = (float(v) for v in q0[:3])
     h = 0.5 * params.r * params.Ts
-    v = h * (omega[:, 0] + omega[:, 1])
-    steps = np.column_stack(
-        [v * np.cos(ang), v * np.sin(ang), params.r / params.l * params.Ts * (omega[:, 1] - omega[:, 0])]
-    )
-    states = np.empty((len(omega) + 1, 3))
-    states[0] = q0[:3]
-    np.cumsum(steps, axis=0, out=states[1:])
-    states[1:] += q0[:3]
-    return states, tuple(int(j) for j in sequence)
+    k_th = params.r / params.l * params.Ts
+    L = params.modes
+    rows, seq = [(x, y, th)], []
+    for k, (wl, wr) in enumerate(np.asarray(omega, dtype=float).tolist()):
+        j = mode_of(th, L) if sequence is None else int(sequence[k])
+        seq.append(j)
+        a = (2.0 * math.pi * j - L * math.pi) / L
+        v = h * (wl + wr)
+        x, y, th = x + v * math.cos(a), y + v * math.sin(a), th + k_th * (wr - wl)
+        rows.append((x, y, th))
+    return np.array(rows), tuple(seq)
 
 
 def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
