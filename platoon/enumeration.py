@@ -85,9 +85,9 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
         x = (Ginv @ b[..., None])[..., 0]
     else:
         x = np.linalg.solve(G, b[..., None])[..., 0]
-    bound = cc - np.einsum("si,si->s", b, x)
+    bound = cc - (b * x).sum(axis=1)
     tol_x = 1e-12 * max(1.0, abs(lo), abs(hi))
-    ok = np.all((x >= lo - tol_x) & (x <= hi + tol_x), axis=1)
+    ok = (np.abs(x - 0.5 * (lo + hi)) <= 0.5 * (hi - lo) + tol_x).all(axis=1)
     todo = np.flatnonzero(~ok)
     if todo.size == 0:
         return x, bound, ok
@@ -120,11 +120,71 @@ def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_it
         fix_hi = (fix_hi & ~wrong) | out_hi
     if done.any():
         rows = todo[done]
-        xd = np.clip(xt[done], lo, hi)
+        xd = np.minimum(np.maximum(xt[done], lo), hi)
         x[rows] = xd
         ok[rows] = True
         q = (Gt[done] @ xd[..., None])[..., 0]
         bound[rows] = cc + (xd * (q - 2.0 * bt[done])).sum(1)
+    return x, bound, ok
+
+
+@dataclass(frozen=True)
+class _BoxPatterns:
+    """Every active-set pattern of the box QP, as affine maps of b (small n only).
+
+    For each pattern (each variable free, at its lower or at its upper bound) the pattern's
+    stationary point and gradient are affine in b: ``x = A b + c``, ``grad = D b + e``.  The
+    box QP is strictly convex, so exactly the pattern(s) meeting the KKT conditions give its
+    minimiser: one batched product instead of an iteration.
+    """
+
+    A: np.ndarray  # (S, P, n, n)
+    c: np.ndarray  # (S, P, n)
+    D: np.ndarray
+    e: np.ndarray
+    free: np.ndarray  # (P, n)
+    at_lo: np.ndarray
+
+    def take(self, sel: np.ndarray) -> "_BoxPatterns":
+        """The patterns of the sequences ``sel`` only."""
+        return _BoxPatterns(self.A[sel], self.c[sel], self.D[sel], self.e[sel], self.free, self.at_lo)
+
+
+def _box_patterns(G: np.ndarray, lo: float, hi: float, max_n: int = 4) -> _BoxPatterns | None:
+    S, n, _ = G.shape
+    if n > max_n:
+        return None
+    codes = np.array(list(itertools.product((0, 1, 2), repeat=n)))  # 0 free, 1 lo, 2 hi
+    free, at_lo, at_hi = codes == 0, codes == 1, codes == 2
+    xfix = lo * at_lo + hi * at_hi  # (P, n)
+    both = free[:, :, None] & free[:, None, :]
+    K = np.where(both[None], G[:, None], np.eye(n))  # (S, P, n, n)
+    Kinv = np.linalg.inv(K)
+    # x = Kinv @ where(free, b - G xfix, xfix): the b-part keeps free rows only.
+    A = Kinv * free[None, :, None, :]
+    rhs_fix = np.where(free[None], -np.einsum("sij,pj->spi", G, xfix), xfix[None])
+    c = (Kinv @ rhs_fix[..., None])[..., 0]
+    D = G[:, None] @ A - np.eye(n)
+    e = (G[:, None] @ c[..., None])[..., 0]
+    return _BoxPatterns(A, c, D, e, free, at_lo)
+
+
+def box_qp_patterns(bp: _BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, lo: float,
+                    hi: float):
+    """The box QP of :func:`box_qp` solved by checking every active-set pattern at once."""
+    X = (bp.A @ b[:, None, :, None])[..., 0] + bp.c  # (S, P, n)
+    grad = (bp.D @ b[:, None, :, None])[..., 0] + bp.e
+    tol_x = 1e-12 * max(1.0, abs(lo), abs(hi))
+    tol_g = 1e-10 * float(np.abs(b).max()) + 1e-300
+    inside = np.abs(X - 0.5 * (lo + hi)) <= 0.5 * (hi - lo) + tol_x
+    cond = np.where(bp.free, inside, np.where(bp.at_lo, grad >= -tol_g, grad <= tol_g))
+    valid = cond.all(axis=2)
+    pick = valid.argmax(axis=1)
+    rows = np.arange(len(b))
+    ok = valid[rows, pick]
+    x = np.minimum(np.maximum(X[rows, pick], lo), hi)
+    q = (G @ x[..., None])[..., 0]
+    bound = cc + (x * (q - 2.0 * b)).sum(axis=1)
     return x, bound, ok
 
 
@@ -156,6 +216,7 @@ class _Family:
     Kinv: np.ndarray | None  # (S, 2^n, n, n) reduced-system inverses, for small n
     th_lo: np.ndarray  # (S, N-1) region bounds of the heading rows, relative to theta_j0
     th_hi: np.ndarray
+    patterns: _BoxPatterns | None  # every box active set, for small n
 
 
 @dataclass
@@ -258,7 +319,8 @@ class EnumerationSolver:
             th_lo = (self._offsets[:, 1:] - 0.5) * width / self._th_norm
             th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
             fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G),
-                          _reduced_inverses(G), th_lo, th_hi)
+                          _reduced_inverses(G), th_lo, th_hi,
+                          _box_patterns(G, self.params.omega_min, self.params.omega_max))
             self._families[key] = fam
         return fam
 
@@ -353,8 +415,12 @@ class EnumerationSolver:
             lb = np.full(S, -math.inf)
             order = range(S)
         else:
-            w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
-                                  max_iter=_BOX_ITER)
+            if fam.patterns is not None:
+                bp = fam.patterns if keep_all else fam.patterns.take(sel)
+                w, lb, boxed = box_qp_patterns(bp, G, b, cc, p.omega_min, p.omega_max)
+            else:
+                w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
+                                      max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
             v = (C @ w[..., None])[..., 0]
             exact = boxed & np.all((v >= lo - tol) & (v <= hi + tol), axis=1)
