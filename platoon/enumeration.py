@@ -135,19 +135,18 @@ class _BoxPatterns:
     For each pattern (each variable free, at its lower or at its upper bound) the pattern's
     stationary point and gradient are affine in b: ``x = A b + c``, ``grad = D b + e``.  The
     box QP is strictly convex, so exactly the pattern(s) meeting the KKT conditions give its
-    minimiser: one batched product instead of an iteration.
+    minimiser: one batched product instead of an iteration.  ``AD`` stacks A over D with the
+    gradient rows signed (+ at a lower bound, - at an upper one), so every KKT sign test reads
+    ``signed gradient >= 0``.
     """
 
-    A: np.ndarray  # (S, P, n, n)
-    c: np.ndarray  # (S, P, n)
-    D: np.ndarray
-    e: np.ndarray
+    AD: np.ndarray  # (S, P, 2n, n)
+    ce: np.ndarray  # (S, P, 2n)
     free: np.ndarray  # (P, n)
-    at_lo: np.ndarray
 
     def take(self, sel: np.ndarray) -> "_BoxPatterns":
         """The patterns of the sequences ``sel`` only."""
-        return _BoxPatterns(self.A[sel], self.c[sel], self.D[sel], self.e[sel], self.free, self.at_lo)
+        return _BoxPatterns(self.AD[sel], self.ce[sel], self.free)
 
 
 def _box_patterns(G: np.ndarray, lo: float, hi: float, max_n: int = 4) -> _BoxPatterns | None:
@@ -164,21 +163,22 @@ def _box_patterns(G: np.ndarray, lo: float, hi: float, max_n: int = 4) -> _BoxPa
     A = Kinv * free[None, :, None, :]
     rhs_fix = np.where(free[None], -np.einsum("sij,pj->spi", G, xfix), xfix[None])
     c = (Kinv @ rhs_fix[..., None])[..., 0]
-    D = G[:, None] @ A - np.eye(n)
-    e = (G[:, None] @ c[..., None])[..., 0]
-    return _BoxPatterns(A, c, D, e, free, at_lo)
+    sign = (at_lo.astype(float) - at_hi)[None, :, :, None]  # (1, P, n, 1)
+    D = sign * (G[:, None] @ A - np.eye(n))
+    e = sign[..., 0] * (G[:, None] @ c[..., None])[..., 0]
+    return _BoxPatterns(np.concatenate([A, D], axis=2), np.concatenate([c, e], axis=2), free)
 
 
 def box_qp_patterns(bp: _BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, lo: float,
                     hi: float):
     """The box QP of :func:`box_qp` solved by checking every active-set pattern at once."""
-    X = (bp.A @ b[:, None, :, None])[..., 0] + bp.c  # (S, P, n)
-    grad = (bp.D @ b[:, None, :, None])[..., 0] + bp.e
+    n = b.shape[1]
+    XG = (bp.AD @ b[:, None, :, None])[..., 0] + bp.ce  # (S, P, 2n): x, then signed gradient
+    X = XG[..., :n]
     tol_x = 1e-12 * max(1.0, abs(lo), abs(hi))
     tol_g = 1e-10 * float(np.abs(b).max()) + 1e-300
     inside = np.abs(X - 0.5 * (lo + hi)) <= 0.5 * (hi - lo) + tol_x
-    cond = np.where(bp.free, inside, np.where(bp.at_lo, grad >= -tol_g, grad <= tol_g))
-    valid = cond.all(axis=2)
+    valid = np.where(bp.free, inside, XG[..., n:] >= -tol_g).all(axis=2)
     pick = valid.argmax(axis=1)
     rows = np.arange(len(b))
     ok = valid[rows, pick]
