@@ -217,6 +217,7 @@ class _Family:
     th_lo: np.ndarray  # (S, N-1) region bounds of the heading rows, relative to theta_j0
     th_hi: np.ndarray
     patterns: _BoxPatterns | None  # every box active set, for small n
+    dirs: np.ndarray  # (S, N, N, 2): h T[k, i] (cos, sin) of mode i, for the safety rows
 
 
 @dataclass
@@ -320,7 +321,8 @@ class EnumerationSolver:
             th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
             fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G),
                           _reduced_inverses(G), th_lo, th_hi,
-                          _box_patterns(G, self.params.omega_min, self.params.omega_max))
+                          _box_patterns(G, self.params.omega_min, self.params.omega_max),
+                          self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :])
             self._families[key] = fam
         return fam
 
@@ -372,11 +374,10 @@ class EnumerationSolver:
         keep = self._reachable(fam.offsets, phi)
         keep_all = bool(keep.all())
         if keep_all:
-            offs, cos_a, sin_a, M, Mt, G, Ginv, Kinv = (
-                fam.offsets, fam.cos_a, fam.sin_a, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv)
+            offs, M, Mt, G, Ginv, Kinv = fam.offsets, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv
         else:
             sel = np.flatnonzero(keep)
-            offs, cos_a, sin_a = fam.offsets[sel], fam.cos_a[sel], fam.sin_a[sel]
+            offs = fam.offsets[sel]
             M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
             Kinv = fam.Kinv[sel] if fam.Kinv is not None else None
         S = len(offs)
@@ -387,10 +388,8 @@ class EnumerationSolver:
         b = Mt @ c
         e = data.e
         # Safety rows (Eq. 13): e_k . sum_{i<=k} h (wL_i + wR_i) d_i, unit-normalised.
-        P = (self._h * self._lower)[None] * (
-            cos_a[:, None, :] * e[None, :, 0, None] + sin_a[:, None, :] * e[None, :, 1, None])
-        norms = np.sqrt(2.0 * (P * P).sum(axis=2))
-        norms[norms == 0] = 1.0
+        P = ((fam.dirs if keep_all else fam.dirs[sel]) @ e[:, :, None])[..., 0]
+        norms = np.maximum(np.sqrt(2.0 * (P * P).sum(axis=2)), 1e-300)
         P /= norms[:, :, None]
         rhs_n = data.safety_rhs[None, :] / norms
         # All rows of each sequence's QP: heading rows (theta(k) in its region, k >= 1) then the
