@@ -461,7 +461,7 @@ class EnumerationSolver:
         res.feasible = True
         res.cost = float(r @ r)
         res.omega = best_w.reshape(N, 2)
-        res.sequence = tuple(int(j) for j in data.j0 + offs[best_s])
+        res.sequence = tuple((data.j0 + offs[best_s]).tolist())
         return res
 
     # ------------------------------------------------------------------ one QP

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.model import max_mode_jump, mode_of, pwa_input_matrix
+from platoon.model import max_mode_jump, mode_of
 from platoon.tracking import TrackingData, tracking_data
 
 __all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
@@ -209,10 +209,10 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
     the speed that violates it least: brake to a standstill when that is safe, otherwise back
     away just enough, or as hard as the limits allow.
     """
-    j0 = data.j0
-    B = pwa_input_matrix(j0, params.modes, params.Ts, params.r, params.l)
+    ang = (2.0 * math.pi * data.j0 - params.modes * math.pi) / params.modes
     # violation(s) = e0 . (B_xy [s, s]) - rhs0 = a * s - rhs0, with s the common wheel speed.
-    a = float(data.e[0] @ (B[:2, 0] + B[:2, 1]))
+    ex, ey = data.e[0].tolist()
+    a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
     rhs = float(data.safety_rhs[0])
     lo, hi = params.omega_min, params.omega_max
     if rhs >= 0 and lo <= 0 <= hi:
@@ -282,11 +282,11 @@ class HybridMPC:
             elapsed = raw.extra["solve_time"]
         N = p.horizon
         if raw.feasible:
-            omega = np.asarray(raw.omega, dtype=float).reshape(N, 2)
+            omega = raw.omega
             status = "optimal"
             self._previous = raw.sequence
         else:
-            omega = np.tile(fallback_command(p, data), (N, 1))
+            omega = np.repeat(fallback_command(p, data)[None], N, axis=0)
             status = "infeasible"
             self._previous = None
         states, seq = predict(p, data.q0, omega, raw.sequence if raw.feasible else None)
@@ -299,7 +299,8 @@ class HybridMPC:
             "pruned": raw.pruned,
             "qp_iterations": raw.qp_iterations,
         }
-        stats.update({k: v for k, v in raw.extra.items() if k != "solve_time"})
+        if raw.extra:
+            stats.update({k: v for k, v in raw.extra.items() if k != "solve_time"})
         return Solution(
             feasible=raw.feasible,
             cost=raw.cost if raw.feasible else math.inf,
