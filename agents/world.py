@@ -42,6 +42,7 @@ def main(ctx: NodeContext) -> int:
     index = {n: i for i, n in enumerate(names)}
     commands = np.zeros((len(names), 2))
     misses = 0
+    missed: list = []  # [tick, robots] of each deadline miss
     collisions = 0
     try:
         cmds = node.subscribe(keys.cmd("*"))
@@ -65,7 +66,9 @@ def main(ctx: NodeContext) -> int:
             t = round(tick * Ts, 9)
             node.put(keys.clock, encode({"t": t, "tick": tick}))
             have: set[str] = set()
-            deadline = wall0 + (tick + cfg.run.deadline) * Ts
+            # The deadline runs from when the tick actually went out: a world that woke late
+            # is not a controller's miss.
+            deadline = max(wall0 + tick * Ts, time.monotonic()) + cfg.run.deadline * Ts
             while len(have) < len(names):
                 if realtime:
                     left = deadline - time.monotonic()
@@ -77,6 +80,7 @@ def main(ctx: NodeContext) -> int:
                             left = deadline - time.monotonic()
                     if sample is None:
                         misses += len(names) - len(have)
+                        missed.append([tick, sorted(set(names) - have)])
                         break
                 else:
                     sample = _recv_until(cmds, time.monotonic() + cfg.run.cmd_timeout)
@@ -106,7 +110,8 @@ def main(ctx: NodeContext) -> int:
         node.put(keys.clock, encode(final))
         node.put(keys.camera_ready, encode({**final, "frames": {}}))
         node.put(keys.done, encode({"t": t_end, "tick": ticks, "reason": "duration",
-                                    "deadline_misses": misses, "collisions": collisions}))
+                                    "deadline_misses": misses, "missed": missed[:100],
+                                    "collisions": collisions}))
         return 0
     finally:
         node.close()

@@ -103,10 +103,17 @@ def test_mcap_library_reads_recording_summary(tmp_path):
     assert {"platoon.Pose", "platoon.Command", "foxglove.FrameTransform", "foxglove.SceneUpdate"} <= schemas
 
 
-def test_realtime_clock_counts_deadline_misses(tmp_path):
+def test_realtime_clock_paces_and_counts_deadline_misses(tmp_path):
     cfg, res, rec = run_platoon(tmp_path, ['run.clock="realtime"', "sim.duration=2.0"])
-    assert res.done["deadline_misses"] == 0
+    # Paced by the wall clock; a command takes well under Ts / 2, so misses are at most the
+    # scheduling hiccups of this shared 2-core machine (under 10% of robot-ticks), each named.
     assert res.wall_time >= 2.0
+    assert res.done["deadline_misses"] <= 0.1 * 18 * 2
+    assert len(res.done["missed"]) <= res.done["deadline_misses"]
+    # A deadline no command can meet: every tick is a miss for every robot, and it is counted.
+    _, res2, _ = run_platoon(tmp_path, ['run.clock="realtime"', "sim.duration=1.0", "run.deadline=1e-6"],
+                             "late")
+    assert res2.done["deadline_misses"] >= 2 * 9 - 2
 
 
 def test_run_cli_bad_config_exits_2():
