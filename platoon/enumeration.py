@@ -392,20 +392,9 @@ class EnumerationSolver:
         norms = np.maximum(np.sqrt(2.0 * (P * P).sum(axis=2)), 1e-300)
         P /= norms[:, :, None]
         rhs_n = data.safety_rhs[None, :] / norms
-        # All rows of each sequence's QP: heading rows (theta(k) in its region, k >= 1) then the
-        # safety rows, with their bounds.
-        nth = N - 1
-        C = np.empty((S, nth + N, 2 * N))
-        C[:, :nth] = self._th_rows
-        C[:, nth:, 0::2] = P
-        C[:, nth:, 1::2] = P
-        lo = np.empty((S, nth + N))
-        hi = np.empty((S, nth + N))
         shift = phi / self._th_norm
-        lo[:, :nth] = (fam.th_lo if keep_all else fam.th_lo[sel]) - shift
-        hi[:, :nth] = (fam.th_hi if keep_all else fam.th_hi[sel]) - shift
-        lo[:, nth:] = -_INF
-        hi[:, nth:] = rhs_n
+        th_lo = (fam.th_lo if keep_all else fam.th_lo[sel]) - shift
+        th_hi = (fam.th_hi if keep_all else fam.th_hi[sel]) - shift
         tol = p.feas_tol
         cc = float(c @ c)
 
@@ -421,8 +410,10 @@ class EnumerationSolver:
                 w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
                                       max_iter=_BOX_ITER)
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
-            v = (C @ w[..., None])[..., 0]
-            exact = boxed & np.all((v >= lo - tol) & (v <= hi + tol), axis=1)
+            exact = boxed & ((P @ (w[:, 0::2] + w[:, 1::2])[..., None])[..., 0] <= rhs_n + tol).all(axis=1)
+            if N > 1:
+                th = w @ self._th_rows.T
+                exact &= ((th >= th_lo - tol) & (th <= th_hi + tol)).all(axis=1)
             hits = np.flatnonzero(exact)
             res.unconstrained_hits = len(hits)
             if len(hits):
@@ -450,7 +441,11 @@ class EnumerationSolver:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
                 continue
-            x, cost, iters = self._qp(offs[s], G[s], b[s], cc, C[s], lo[s], hi[s])
+            # This sequence's rows: heading (theta(k) in its region, k >= 1), then safety.
+            C = np.vstack([self._th_rows, np.repeat(P[s], 2, axis=1)])
+            lo = np.concatenate([th_lo[s], np.full(N, -_INF)])
+            hi = np.concatenate([th_hi[s], rhs_n[s]])
+            x, cost, iters = self._qp(offs[s], G[s], b[s], cc, C, lo, hi)
             res.qps += 1
             res.qp_iterations += iters
             if x is not None and cost < best_cost:
