@@ -38,6 +38,7 @@ _QP = proxsuite.proxqp.dense.QP
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _INF = 1e20
 _EYES: dict[int, np.ndarray] = {}
+_RANGES: dict[int, np.ndarray] = {}
 _BOX_ITER = 6
 _WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 # Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
@@ -180,7 +181,9 @@ def box_qp_patterns(bp: _BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, l
     inside = np.abs(X - 0.5 * (lo + hi)) <= 0.5 * (hi - lo) + tol_x
     valid = np.where(bp.free, inside, XG[..., n:] >= -tol_g).all(axis=2)
     pick = valid.argmax(axis=1)
-    rows = np.arange(len(b))
+    rows = _RANGES.get(len(b))
+    if rows is None:
+        rows = _RANGES.setdefault(len(b), np.arange(len(b)))
     ok = valid[rows, pick]
     x = np.minimum(np.maximum(X[rows, pick], lo), hi)
     q = (G @ x[..., None])[..., 0]

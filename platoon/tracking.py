@@ -76,7 +76,7 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
     back_e, back_c = params.d_safe + params.eps, params.d_safe
     sqx, sqy, sqt = (math.sqrt(v) for v in params.Q)
     srl, srr = (math.sqrt(v) for v in params.R)
-    e_rows, pc_rows, ref_rows, rhs, c = [], [], [], [], [0.0] * (5 * N)
+    rows, c = [], [0.0] * (5 * N)
     for k, (lx, ly) in enumerate(lead.tolist()):
         dx, dy = lx - x0, ly - y0
         dist = math.hypot(dx, dy)
@@ -86,19 +86,17 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
         the = th0 + (the - th0 + math.pi) % (2 * math.pi) - math.pi
         pex, pey = lx - back_e * ex, ly - back_e * ey
         pcx, pcy = lx - back_c * ex, ly - back_c * ey
-        e_rows.append((ex, ey))
-        pc_rows.append((pcx, pcy))
-        ref_rows.append((pex, pey, the))
-        rhs.append(ex * (pcx - x0) + ey * (pcy - y0))
+        rows.append((pex, pey, the, ex, ey, pcx, pcy, ex * (pcx - x0) + ey * (pcy - y0)))
         c[5 * k : 5 * k + 3] = (sqx * (pex - x0), sqy * (pey - y0), sqt * (the - th0))
     c[3], c[4] = srl * wl, srr * wr  # u(0) = omega(0) - omega(t-1)
+    table = np.array(rows)  # one array, sliced into views
     return TrackingData(
         q0=q0,
         j0=mode_of(th0, params.modes),
-        ref=np.array(ref_rows),
-        e=np.array(e_rows),
-        pc=np.array(pc_rows),
+        ref=table[:, 0:3],
+        e=table[:, 3:5],
+        pc=table[:, 5:7],
         lead=lead,
-        safety_rhs=np.array(rhs),
+        safety_rhs=table[:, 7],
         c=np.array(c),
     )
