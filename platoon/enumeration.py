@@ -141,7 +141,7 @@ class _BoxPatterns:
     ``signed gradient >= 0``.
     """
 
-    AD: np.ndarray  # (S, P, 2n, n)
+    AD: np.ndarray  # (S, P * 2n, n): one matrix per sequence, so the product is one gemv each
     ce: np.ndarray  # (S, P, 2n)
     free: np.ndarray  # (P, n)
 
@@ -167,14 +167,15 @@ def _box_patterns(G: np.ndarray, lo: float, hi: float, max_n: int = 4) -> _BoxPa
     sign = (at_lo.astype(float) - at_hi)[None, :, :, None]  # (1, P, n, 1)
     D = sign * (G[:, None] @ A - np.eye(n))
     e = sign[..., 0] * (G[:, None] @ c[..., None])[..., 0]
-    return _BoxPatterns(np.concatenate([A, D], axis=2), np.concatenate([c, e], axis=2), free)
+    AD = np.concatenate([A, D], axis=2).reshape(S, -1, n)
+    return _BoxPatterns(np.ascontiguousarray(AD), np.concatenate([c, e], axis=2), free)
 
 
 def box_qp_patterns(bp: _BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, lo: float,
                     hi: float):
     """The box QP of :func:`box_qp` solved by checking every active-set pattern at once."""
     n = b.shape[1]
-    XG = (bp.AD @ b[:, None, :, None])[..., 0] + bp.ce  # (S, P, 2n): x, then signed gradient
+    XG = (bp.AD @ b[..., None]).reshape(bp.ce.shape) + bp.ce  # (S, P, 2n): x, signed gradient
     X = XG[..., :n]
     tol_x = 1e-12 * max(1.0, abs(lo), abs(hi))
     tol_g = 1e-10 * float(np.abs(b).max()) + 1e-300
