@@ -148,46 +148,32 @@ def build_model(params, data: TrackingData) -> MIQPModel:
 
     for k, st in enumerate(steps):
         prev = None if k == 0 else q_idx[k - 1]
+        def add_terms(terms: dict[int, float], idx, coefs, sign: float) -> None:
+            for i, coef in zip(idx, coefs):
+                if coef != 0.0:
+                    terms[i] = terms.get(i, 0.0) + sign * coef
+
+        def state_terms(terms: dict[int, float], coefs) -> float:
+            """Move ``-coefs . q(k)`` to the left side; returns the constant it makes at k = 0."""
+            if prev is None:
+                return float(coefs @ q0)
+            add_terms(terms, prev, coefs, -1.0)
+            return 0.0
+
         # q(k+1) - B1 u - B3 z - A q(k) = 0   (B2 = 0: delta enters through z only)
         for a in range(5):
             terms: dict[int, float] = {q_idx[k][a]: 1.0}
-            const = 0.0
-            for b in range(5):
-                coef = st.A[a, b]
-                if coef == 0.0:
-                    continue
-                if prev is None:
-                    const += coef * q0[b]
-                else:
-                    terms[prev[b]] = terms.get(prev[b], 0.0) - coef
-            for b in range(2):
-                if st.B1[a, b] != 0.0:
-                    terms[u_idx[k][b]] = terms.get(u_idx[k][b], 0.0) - st.B1[a, b]
-            for b, zi in enumerate(z_idx[k]):
-                if st.B3[a, b] != 0.0:
-                    terms[zi] = terms.get(zi, 0.0) - st.B3[a, b]
+            const = state_terms(terms, st.A[a])
+            add_terms(terms, u_idx[k], st.B1[a], -1.0)
+            add_terms(terms, z_idx[k], st.B3[a], -1.0)
             lin(terms, "E", const)
         # E2 delta + E3 z - E1 u - E4 q(k) <= E5
         for row in range(len(st.E5)):
             terms = {}
-            const = st.E5[row]
-            for b, di in enumerate(d_idx[k]):
-                if st.E2[row, b] != 0.0:
-                    terms[di] = st.E2[row, b]
-            for b, zi in enumerate(z_idx[k]):
-                if st.E3[row, b] != 0.0:
-                    terms[zi] = terms.get(zi, 0.0) + st.E3[row, b]
-            for b in range(2):
-                if st.E1[row, b] != 0.0:
-                    terms[u_idx[k][b]] = terms.get(u_idx[k][b], 0.0) - st.E1[row, b]
-            for b in range(5):
-                coef = st.E4[row, b]
-                if coef == 0.0:
-                    continue
-                if prev is None:
-                    const += coef * q0[b]
-                else:
-                    terms[prev[b]] = terms.get(prev[b], 0.0) - coef
+            add_terms(terms, d_idx[k], st.E2[row], 1.0)
+            add_terms(terms, z_idx[k], st.E3[row], 1.0)
+            add_terms(terms, u_idx[k], st.E1[row], -1.0)
+            const = st.E5[row] + state_terms(terms, st.E4[row])
             lin(terms, "L", const)
         # Eq. 13, normalised by d_safe: e_k . p(k+1) <= e_k . p_c(k)
         e = data.e[k]

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "RobotGeometry",
     "unicycle_rates",
     "exact_step",
     "euler_step",
@@ -32,28 +31,6 @@ __all__ = [
     "MLDStep",
     "mld_step",
 ]
-
-
-@dataclass(frozen=True)
-class RobotGeometry:
-    """Wheel geometry of a differential-drive robot.
-
-    Parameters
-    ----------
-    r : float
-        Wheel radius [m].
-    l : float
-        Distance between the wheels [m].
-    """
-
-    r: float = 0.0205
-    l: float = 0.053
-
-    def __post_init__(self) -> None:
-        for name in ("r", "l"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
 def unicycle_rates(r: float, l: float, omega_l: float, omega_r: float) -> tuple[float, float]:
