@@ -20,7 +20,8 @@ def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
     return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
 
 
-def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> dict[str, dict[str, float]]:
+def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
+                     decel_start: float | None = None) -> dict[str, dict[str, float]]:
     """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
 
     ``rms_tracking_error_m`` is the RMS over control ticks of the ground-truth distance from the
@@ -53,6 +54,17 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> di
             pe = lead[:2] - (d_safe + eps) * e
             errs.append(float(np.hypot(*(pose[:2] - pe))))
         om = np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())]) if cmds else np.zeros((0, 2))
+        t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
+        gap_t = np.array([t for t in truth[n] if truth[pred].get(t) is not None])
+        omega_over, gap_over = 0.0, 0.0
+        if decel_start is not None and len(om):
+            after = t_cmd >= decel_start
+            settle = om[t_cmd >= t_cmd[-1] - 1.0].mean(axis=0)  # the last second
+            if after.any():
+                omega_over = float(max(0.0, (settle - om[after].min(axis=0)).max()))
+            g_after = np.array(gaps)[gap_t >= decel_start] if len(gaps) else np.zeros(0)
+            if len(g_after):
+                gap_over = float(max(0.0, d_safe + eps - g_after.min()))
         solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
         out[n] = {
             "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
@@ -63,6 +75,8 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> di
             "infeasible_steps": int(sum(1 for d in diags.values()
                                         if not d.get("feasible", False) and "status" not in d)),
             "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
+            "omega_overshoot": omega_over,
+            "gap_overshoot_m": gap_over,
             "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
             "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
             "collisions": int(sum(1 for e in rec.topic("world/events")
@@ -73,7 +87,12 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float) -> di
 
 def summary(rec: Recording) -> dict[str, Any]:
     """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
+    from platoon.leader import PROFILES
+
     cfg = rec.config
     mpc = cfg.get("mpc", {})
+    prof = PROFILES.get(cfg.get("leader", {}).get("profile", ""))
+    decel = prof.decel_start if prof is not None else None
     return {"followers": follower_metrics(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006),
-                                          mpc.get("Ts", 0.11))}
+                                          mpc.get("Ts", 0.11), decel),
+            "run": rec.run, "truncated": rec.truncated, "decel_start": decel}

@@ -15,12 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from platoon.messages import SCHEMAS, schema_for_key
 
-__all__ = ["Recorder", "Recording", "read_recording", "FOXGLOVE_SCHEMAS"]
+__all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "FOXGLOVE_SCHEMAS"]
 
 _OBJ = {"type": "object"}
 FOXGLOVE_SCHEMAS = {
@@ -171,19 +170,49 @@ class Recording:
         return json.loads(raw) if raw else {}
 
 
+class RecordingError(ValueError):
+    """A file that is not a readable MCAP recording (missing, empty, not MCAP)."""
+
+
 def read_recording(path: str | Path) -> Recording:
-    """Read every message and metadata record of an MCAP file."""
+    """Read every message and metadata record of an MCAP file, in file order.
+
+    Records are streamed, so a file cut short (a killed recorder: no summary, no footer, maybe
+    half a record) is read as far as it goes and marked ``truncated``.  A missing file or one
+    that is not MCAP raises :class:`RecordingError`.
+    """
+    from mcap.records import Channel, DataEnd, Footer, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
     path = Path(path)
     rec = Recording(path)
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
-            data = bytes(message.data)
-            try:
-                msg = json.loads(data)
-            except ValueError:
-                continue
-            rec.messages.setdefault(channel.topic, []).append((message.log_time, msg, data))
-        for md in reader.iter_metadata():
-            rec.metadata[md.name] = dict(md.metadata)
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    channels: dict[int, str] = {}
+    ended = False
+    with f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise RecordingError(f"{path}: not an MCAP file")
+        f.seek(0)
+        try:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message):
+                    data = bytes(record.data)
+                    try:
+                        msg = json.loads(data)
+                    except ValueError:
+                        continue
+                    topic = channels.get(record.channel_id, "")
+                    rec.messages.setdefault(topic, []).append((record.log_time, msg, data))
+                elif isinstance(record, Metadata):
+                    rec.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, (DataEnd, Footer)):
+                    ended = True
+        except Exception:  # noqa: BLE001 - a cut-off record ends the readable part
+            ended = False
+    rec.truncated = not ended
     return rec
