@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench paper clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -26,6 +26,13 @@ test: $(STAMP_TEST)
 
 bench: $(STAMP_TEST)
 	$(VENV)/bin/platoon bench
+
+# The paper's three simulated settings: run, record, report (reports/<fig>/).
+paper: $(STAMP)
+	for fig in fig6_7 fig8_9 fig10_11; do \
+		$(VENV)/bin/platoon run configs/paper_$$fig.toml --record recordings/paper_$$fig.mcap && \
+		$(VENV)/bin/platoon report recordings/paper_$$fig.mcap --out reports/$$fig || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) build *.egg-info

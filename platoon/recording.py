@@ -58,7 +58,7 @@ class Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         # Small chunks: a hard kill loses at most the chunk being written.
-        self._w = Writer(self._file, chunk_size=32 * 1024, compression=CompressionType.NONE)
+        self._w = Writer(self._file, chunk_size=32 * 1024, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="platoon")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -1,0 +1,169 @@
+"""Recordings as the regression and analysis tool: replay, report, info, the paper's claims."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from platoon.config import load_config
+from platoon.launcher import launch
+from platoon.recording import read_recording
+from platoon.replay import replay
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
+
+
+def cli(*args, timeout=180):
+    return subprocess.run([sys.executable, "-m", "platoon.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fresh") / "run.mcap"
+    over = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=11"]
+    res = launch(load_config(None, over), None, over, record=out)
+    assert res.ok
+    return out
+
+
+def test_golden_recordings_exist_and_replay_exactly():
+    assert len(GOLDEN) >= 2 and sum(p.stat().st_size for p in GOLDEN) < 600_000
+    for path in GOLDEN:
+        out = cli("replay", str(path))
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "all commands match" in out.stdout
+
+
+def test_fresh_lockstep_recording_replays_exactly(fresh):
+    res = replay(read_recording(fresh))
+    assert res.matched and res.compared == {"f1": 45, "f2": 45}
+    assert max(res.max_error.values()) == 0.0
+
+
+def rewrite(src: Path, dst: Path, change):
+    """Copy an MCAP file through the mcap library, passing each message through ``change``."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        schemas, channels = {}, {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id])
+            w.add_message(channels[channel.id], msg.log_time, change(channel.topic, msg.data),
+                          msg.publish_time, msg.sequence)
+        for md in reader.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+
+
+def test_one_altered_camera_frame_is_found(fresh, tmp_path):
+    rec = read_recording(fresh)
+    used = [d for d in rec.topic("mpc/f2/diagnostics") if "own_t" in d][20]
+    target = round(used["own_t"], 9)
+    done = []
+
+    def change(topic, data):
+        if topic.endswith("/camera/f2/pose"):
+            m = json.loads(data)
+            if round(m["t"], 9) == target and not done:
+                m["x"] += 0.002
+                done.append(m["t"])
+                return json.dumps(m).encode()
+        return data
+
+    bad = tmp_path / "altered.mcap"
+    rewrite(fresh, bad, change)
+    assert done
+    out = cli("replay", str(bad))
+    assert out.returncode == 1
+    assert f"first mismatch: f2 at t = {used['t']:.2f} s (tick {used['tick']})" in out.stdout
+    # f1 did not see that frame: its commands still match.
+    res = replay(read_recording(bad))
+    assert {m.robot for m in res.mismatches} == {"f2"} and res.first.tick == used["tick"]
+
+
+def test_what_if_replay_reports_differences(fresh):
+    out = cli("replay", str(fresh), "--horizon", "1")
+    assert out.returncode == 1 and "first mismatch" in out.stdout
+    out = cli("replay", str(fresh), "--set", "mpc.R=[0, 0]", "--tolerance", "100")
+    assert out.returncode == 0
+
+
+def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
+    out = cli("report", str(fresh), "--out", str(tmp_path / "rep"))
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())["followers"]
+    pngs = sorted(p.name for p in (tmp_path / "rep").glob("*.png"))
+    assert pngs == ["f1_input.png", "f1_state.png", "f2_input.png", "f2_state.png", "gap.png",
+                    "plane.png", "solve_time.png"]
+    # Independently: the mcap library, raw JSON, by hand.
+    poses, cmds = {}, {}
+    with open(fresh, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages():
+            parts = ch.topic.split("/")
+            m = json.loads(msg.data)
+            if parts[2] == "world" and parts[-1] == "pose":
+                poses.setdefault(parts[3], {})[m["t"]] = (m["x"], m["y"])
+            elif parts[2] == "cmd":
+                cmds.setdefault(parts[3], []).append((m["omega_l"], m["omega_r"]))
+    for me, pred in (("f1", "leader"), ("f2", "f1")):
+        gap = min(math.dist(p, poses[pred][t]) for t, p in poses[me].items())
+        assert abs(metrics[me]["min_gap_m"] - gap) <= 1e-6
+        peak = max(max(abs(a), abs(b)) for a, b in cmds[me])
+        assert abs(metrics[me]["max_abs_omega"] - peak) <= 1e-6
+    for key in ("rms_tracking_error_m", "min_gap_m", "max_abs_omega", "max_abs_domega", "omega_overshoot",
+                "gap_overshoot_m", "infeasible_steps", "solve_ms_median", "solve_ms_p99", "collisions"):
+        assert key in metrics["f1"]
+
+
+def test_info_lists_channels_and_config(fresh):
+    out = cli("info", str(fresh))
+    assert out.returncode == 0
+    assert "/cmd/f1" in out.stdout and "duration" in out.stdout and "versions" in out.stdout
+
+
+def test_unreadable_and_truncated_files(fresh, tmp_path):
+    out = cli("info", str(tmp_path / "missing.mcap"))
+    assert out.returncode == 2 and "cannot read" in out.stderr and "Traceback" not in out.stderr
+    junk = tmp_path / "junk.mcap"
+    junk.write_text("not an mcap file")
+    for cmd in ("info", "replay", "report"):
+        extra = ["--out", str(tmp_path / "r")] if cmd == "report" else []
+        out = cli(cmd, str(junk), *extra)
+        assert out.returncode == 2 and "not an MCAP file" in out.stderr and "Traceback" not in out.stderr
+    data = fresh.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    out = cli("info", str(cut))
+    assert out.returncode == 0 and "truncated" in out.stderr
+    rec = read_recording(cut)
+    assert rec.truncated and 0 < len(rec.topic("cmd/f1")) < 45
+    out = cli("replay", str(cut))
+    assert out.returncode == 0 and "truncated" in out.stderr
+
+
+def test_paper_claims_hold(tmp_path):
+    """R > 0 tames abrupt wheel acceleration (Figs. 7 vs 9); N = 2 cuts the overshoot at the
+    leader's deceleration that N = 1 shows (Figs. 9 vs 11)."""
+    m = {}
+    for name in ("fig6_7", "fig8_9", "fig10_11"):
+        cfg_path = ROOT / "configs" / f"paper_{name}.toml"
+        res = launch(load_config(cfg_path), cfg_path, [], record=tmp_path / f"{name}.mcap")
+        assert res.ok
+        from platoon.analysis import summary
+
+        m[name] = summary(read_recording(res.recording))["followers"]["f1"]
+        assert m[name]["min_gap_m"] >= 0.15 - 1e-3
+    assert m["fig8_9"]["max_abs_domega"] < 0.5 * m["fig6_7"]["max_abs_domega"]
+    assert m["fig10_11"]["omega_overshoot"] < 0.6 * m["fig8_9"]["omega_overshoot"]
