@@ -167,3 +167,41 @@ def test_paper_claims_hold(tmp_path):
         assert m[name]["min_gap_m"] >= 0.15 - 1e-3
     assert m["fig8_9"]["max_abs_domega"] < 0.5 * m["fig6_7"]["max_abs_domega"]
     assert m["fig10_11"]["omega_overshoot"] < 0.6 * m["fig8_9"]["omega_overshoot"]
+
+
+def test_publish_plays_a_recording_onto_zenoh():
+    import time
+
+    import zenoh
+
+    from platoon.bus import free_port, open_client
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    golden = GOLDEN[0]
+    player = subprocess.Popen([sys.executable, "-m", "platoon.cli", "replay", str(golden), "--publish",
+                               "--rate", "4", "--listen", endpoint], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    got = []
+    try:
+        session = None
+        for _ in range(100):  # the router comes up within a moment
+            try:
+                session = open_client(endpoint)
+                break
+            except Exception:  # noqa: BLE001
+                time.sleep(0.05)
+        assert session is not None
+        sub = session.declare_subscriber("platoon/**", zenoh.handlers.FifoChannel(1 << 16))
+        out, errs = player.communicate(timeout=60)
+        while (s := sub.try_recv()) is not None:
+            got.append(str(s.key_expr))
+        sub.undeclare()
+        session.close()
+    finally:
+        if player.poll() is None:
+            player.kill()
+            player.wait()
+    assert player.returncode == 0, errs
+    n = int(out.split("published ")[1].split()[0])
+    assert n > 1000 and len(got) > 0.5 * n
+    assert any(k.endswith("/cmd/f1") for k in got)
