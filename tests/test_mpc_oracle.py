@@ -12,7 +12,7 @@ from platoon.tracking import tracking_data
 from conftest import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
-BRUTE = {1: 300, 2: 300, 3: 120, 4: 40}
+BRUTE = {1: 300, 2: 300, 3: 200, 4: 200}
 
 
 def close(a: float, b: float) -> bool:
