@@ -60,14 +60,3 @@ def wait_alive(node: Node, names: list[str], timeout: float) -> list[str]:
     finally:
         sub.undeclare()
     return sorted(missing)
-
-
-def drain(sub, handle) -> int:
-    """Hand every queued sample of ``sub`` to ``handle``; returns how many."""
-    n = 0
-    while True:
-        sample = sub.try_recv()
-        if sample is None:
-            return n
-        handle(sample)
-        n += 1

@@ -30,23 +30,26 @@ class ConfigError(ValueError):
 class RobotConfig:
     """Robot geometry. r: wheel radius [m]; l: wheel track [m]."""
 
-    r: float = 0.0205
-    l: float = 0.053
+    r: float = MPCParams.r
+    l: float = MPCParams.l
 
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Controller settings (Table I); see :class:`platoon.mpc.MPCParams` for units."""
+    """Controller settings (Table I); see :class:`platoon.mpc.MPCParams` for units.
 
-    Ts: float = 0.11
-    horizon: int = 2
-    modes: int = 8
-    d_safe: float = 0.15
-    eps: float = 0.006
-    Q: tuple[float, float, float] = (1.0, 1.0, 0.1)
-    R: tuple[float, float] = (5e-5, 5e-5)
-    omega_min: float = -2 * math.pi
-    omega_max: float = 2 * math.pi
+    The defaults are MPCParams's own, so Table I is written down once.
+    """
+
+    Ts: float = MPCParams.Ts
+    horizon: int = MPCParams.horizon
+    modes: int = MPCParams.modes
+    d_safe: float = MPCParams.d_safe
+    eps: float = MPCParams.eps
+    Q: tuple[float, float, float] = MPCParams.Q
+    R: tuple[float, float] = MPCParams.R
+    omega_min: float = MPCParams.omega_min
+    omega_max: float = MPCParams.omega_max
     backend: str = "enumeration"
     #: leader prediction: "hold" (last observed position) or "constant_velocity"
     prediction: str = "hold"

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import proxsuite
 
-from platoon.model import mode_angle, paper_index
+from platoon.model import mode_angle
 from platoon.tracking import TrackingData
 
 __all__ = ["SequenceResult", "EnumerationSolver", "relative_sequences"]
@@ -582,8 +582,3 @@ class EnumerationSolver:
         cw = C @ w
         viol = max(float(np.max(cw - hi)), float(np.max(lo - cw)), 0.0)
         return viol <= _PHASE1_TOL
-
-
-def sequence_paper_modes(seq: tuple[int, ...], modes: int) -> tuple[int, ...]:
-    """Paper indices 1..L of an extended mode sequence."""
-    return tuple(int(paper_index(j, modes)) for j in seq)
