@@ -11,9 +11,9 @@ import heapq
 
 import numpy as np
 
-from agents.common import NodeContext
+from agents.common import NodeContext, in_sequence
 from platoon.camera import CameraModel, interpolate
-from platoon.messages import decode, encode
+from platoon.messages import encode, parse
 from platoon.world import platoon_layout
 
 
@@ -31,6 +31,7 @@ def main(ctx: NodeContext) -> int:
     pending: list[tuple[float, int, str, bytes]] = []  # (delivery t, order, robot, payload)
     delivered: dict[str, float] = {}
     order = 0
+    dropped = 0
     try:
         poses = node.subscribe(keys.world_pose("*"))
         clock = node.subscribe(keys.clock)
@@ -40,15 +41,23 @@ def main(ctx: NodeContext) -> int:
         node.ready()
 
         def take(sample) -> None:
-            msg = decode(sample.payload.to_bytes())
-            hist = history.get(msg.get("robot"))
-            if hist is not None:
+            nonlocal dropped
+            msg = parse(sample.payload.to_bytes(), "pose")
+            hist = history.get(msg.get("robot")) if msg is not None else None
+            if hist is None:
+                dropped += 1
+            elif not hist or msg["t"] > hist[-1][0]:
                 hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
                 if len(hist) > 256:
                     del hist[:128]
 
+        expected = 0
         while True:
-            tick = decode(clock.recv().payload.to_bytes())
+            tick = parse(clock.recv().payload.to_bytes(), "clock")
+            if not in_sequence(tick, expected, cfg.mpc.Ts):
+                dropped += 1
+                continue
+            expected += 1
             if tick.get("final"):
                 return 0
             t = tick["t"]
@@ -75,6 +84,7 @@ def main(ctx: NodeContext) -> int:
                 due, _, n, payload = heapq.heappop(pending)
                 node.put(pose_keys[n], payload)
                 delivered[n] = round(due - cam.latency, 9)
-            node.put(keys.camera_ready, encode({"t": t, "tick": tick["tick"], "frames": delivered}))
+            node.put(keys.camera_ready, encode({"t": t, "tick": tick["tick"], "frames": delivered,
+                                                  "dropped": dropped}))
     finally:
         node.close()

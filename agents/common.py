@@ -36,6 +36,16 @@ def expected_nodes(followers: int) -> list[str]:
     return ["recorder", "camera", "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]
 
 
+def in_sequence(msg: dict | None, expected: int, Ts: float) -> bool:
+    """Whether a clock-like message is the next tick: number ``expected`` at ``expected * Ts``.
+
+    Ticks come one by one from the world; anything else on those keys (a replay, a stranger, a
+    stale message) is dropped rather than allowed to move a node's clock.
+    """
+    return (msg is not None and msg["tick"] == expected
+            and abs(msg["t"] - round(expected * Ts, 9)) < 1e-9)
+
+
 def wait_alive(node: Node, names: list[str], timeout: float) -> list[str]:
     """Wait until every named node holds its liveliness token; returns those still missing.
 

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from agents.common import NodeContext
+from agents.common import NodeContext, in_sequence
 from platoon.controller import FollowerController
-from platoon.messages import decode, encode
+from platoon.messages import encode, parse
 
 
 def predecessor(robot: str) -> str:
@@ -35,6 +35,7 @@ def main(ctx: NodeContext) -> int:
     keys = ctx.keys
     node = ctx.node(f"controller-{me}")
     latest: dict[str, dict] = {}
+    dropped = 0
     try:
         own_sub = node.subscribe(keys.camera_pose(me))
         pred_sub = node.subscribe(keys.camera_pose(pred))
@@ -44,21 +45,35 @@ def main(ctx: NodeContext) -> int:
         node.publisher(diag_key)
         node.ready()
         subs = {me: own_sub, pred: pred_sub}
+        expected = 0
         while True:
-            msg = decode(ready.recv().payload.to_bytes())
+            msg = parse(ready.recv().payload.to_bytes(), "ready")
+            if (not in_sequence(msg, expected, cfg.mpc.Ts)
+                    or not all(isinstance(v, (int, float)) for v in msg["frames"].values())):
+                dropped += 1
+                continue
+            expected += 1
             if msg.get("final"):
                 return 0
             t, tick = msg["t"], msg["tick"]
             for robot, sub in subs.items():
                 want = msg["frames"].get(robot)
+                def take(sample, robot=robot) -> None:
+                    nonlocal dropped
+                    frame = parse(sample.payload.to_bytes(), "pose")
+                    if frame is None:
+                        dropped += 1
+                    elif robot not in latest or frame["t"] > latest[robot]["t"]:
+                        latest[robot] = frame
+
                 while True:
                     while (s := sub.try_recv()) is not None:
-                        latest[robot] = decode(s.payload.to_bytes())
+                        take(s)
                     if want is None or (robot in latest and latest[robot]["t"] >= want - 1e-9):
                         break
-                    latest[robot] = decode(sub.recv().payload.to_bytes())
+                    take(sub.recv())
             t0 = time.perf_counter()
-            diag = {"t": t, "tick": tick}
+            diag = {"t": t, "tick": tick, "dropped": dropped}
             if me in latest and pred in latest:
                 own, lead = latest[me], latest[pred]
                 step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]),

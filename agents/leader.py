@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from agents.common import NodeContext
+from agents.common import NodeContext, in_sequence
 from platoon.leader import profile
-from platoon.messages import decode, encode
+from platoon.messages import encode, parse
 
 
 def main(ctx: NodeContext) -> int:
@@ -18,11 +18,16 @@ def main(ctx: NodeContext) -> int:
         cmd_key = keys.cmd("leader")
         node.publisher(cmd_key)
         node.ready()
+        expected = 0
         while True:
             sample = clock.recv()
-            if done.try_recv() is not None:
-                return 0
-            msg = decode(sample.payload.to_bytes())
+            while (d := done.try_recv()) is not None:
+                if parse(d.payload.to_bytes(), "done") is not None:
+                    return 0
+            msg = parse(sample.payload.to_bytes(), "clock")
+            if not in_sequence(msg, expected, cfg.mpc.Ts):
+                continue  # not the next tick: dropped
+            expected += 1
             if msg.get("final"):
                 return 0
             wl, wr = prof.wheels(msg["t"], cfg.robot.r, cfg.robot.l)

@@ -9,7 +9,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from agents.common import NodeContext
-from platoon.messages import decode
+from platoon.messages import MAX_PAYLOAD, decode, parse
 from platoon.recording import Recorder
 
 
@@ -44,12 +44,14 @@ def main(ctx: NodeContext, path: Path) -> int:
                 continue
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
+            if len(payload) > MAX_PAYLOAD:
+                continue  # oversized: not recorded
             try:
                 msg = decode(payload)
             except ValueError:
                 msg = None
             rec.write(key, payload, msg)
-            if key == keys.done:
+            if key == keys.done and parse(payload, "done") is not None:
                 done_at = time.monotonic()
             elif done_at is not None:
                 done_at = time.monotonic()

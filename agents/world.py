@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from agents.common import NodeContext, expected_nodes, wait_alive
-from platoon.messages import decode, encode
+from platoon.messages import encode, parse
 from platoon.world import World, platoon_layout
 
 
@@ -44,6 +44,7 @@ def main(ctx: NodeContext) -> int:
     misses = 0
     missed: list = []  # [tick, robots] of each deadline miss
     collisions = 0
+    dropped = 0
     try:
         cmds = node.subscribe(keys.cmd("*"))
         pose_keys = [keys.world_pose(n) for n in names]
@@ -89,9 +90,12 @@ def main(ctx: NodeContext) -> int:
                         node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
                                                     "failed": late}))
                         return 1
-                msg = decode(sample.payload.to_bytes())
+                msg = parse(sample.payload.to_bytes(), "command")
                 robot = str(sample.key_expr).rsplit("/", 1)[-1]
-                if msg.get("tick") != tick or robot not in index:
+                if msg is None or robot not in index:
+                    dropped += 1
+                    continue
+                if msg["tick"] != tick or not all(abs(msg[k]) < 1e6 for k in ("omega_l", "omega_r")):
                     continue  # a late command of an earlier tick
                 commands[index[robot]] = (msg["omega_l"], msg["omega_r"])
                 have.add(robot)
@@ -111,7 +115,7 @@ def main(ctx: NodeContext) -> int:
         node.put(keys.camera_ready, encode({**final, "frames": {}}))
         node.put(keys.done, encode({"t": t_end, "tick": ticks, "reason": "duration",
                                     "deadline_misses": misses, "missed": missed[:100],
-                                    "collisions": collisions}))
+                                    "collisions": collisions, "dropped": dropped}))
         return 0
     finally:
         node.close()

@@ -18,7 +18,7 @@ from typing import Callable
 
 from platoon.bus import free_port, open_router
 from platoon.config import DEFAULT_CONFIG, Config
-from platoon.messages import Keys, decode
+from platoon.messages import Keys, parse
 
 __all__ = ["LaunchResult", "launch", "new_run_id"]
 
@@ -135,17 +135,19 @@ def launch(
         while result.done is None:
             sample = done.try_recv()
             if sample is not None:
-                result.done = decode(sample.payload.to_bytes())
-                break
+                result.done = parse(sample.payload.to_bytes(), "done")
+                if result.done is not None:
+                    break
             while (s := clock.try_recv()) is not None:
-                if on_tick is not None:
-                    on_tick(decode(s.payload.to_bytes())["t"])
+                msg = parse(s.payload.to_bytes(), "clock")
+                if on_tick is not None and msg is not None:
+                    on_tick(msg["t"])
             failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
             if failed or procs["world"].poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
                 sample = done.try_recv()
                 if sample is not None:
-                    result.done = decode(sample.payload.to_bytes())
+                    result.done = parse(sample.payload.to_bytes(), "done")
                 break
             time.sleep(0.005)
     finally:

@@ -25,9 +25,14 @@ in seconds; no wall time appears in world, camera or command payloads.
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
-__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key", "robot_names"]
+__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key", "robot_names", "parse",
+           "MAX_PAYLOAD"]
+
+#: Payloads above this size are dropped unread [bytes].
+MAX_PAYLOAD = 64 * 1024
 
 
 def robot_names(followers: int) -> list[str]:
@@ -136,7 +141,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "done": {
         "title": "platoon.Done",
         "type": "object",
-        "required": ["t", "tick"],
+        "required": ["t", "tick", "reason"],
         "properties": {"t": _NUM, "tick": _INT, "reason": {"type": "string"}},
     },
 }
@@ -169,3 +174,40 @@ def schema_for_key(key: str) -> str | None:
         return "diagnostics"
     return {("clock",): "clock", ("camera", "ready"): "ready", ("world", "events"): "event",
             ("world", "done"): "done"}.get(tuple(rest))
+
+
+_TYPES = {
+    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "boolean": lambda v: isinstance(v, bool),
+    "string": lambda v: isinstance(v, str),
+    "array": lambda v: isinstance(v, list),
+    "object": lambda v: isinstance(v, dict),
+    "null": lambda v: v is None,
+}
+
+
+def _conforms(msg: dict[str, Any], schema: dict[str, Any]) -> bool:
+    if any(k not in msg for k in schema.get("required", ())):
+        return False
+    for key, prop in schema.get("properties", {}).items():
+        if key in msg and "type" in prop:
+            kinds = prop["type"] if isinstance(prop["type"], list) else [prop["type"]]
+            if not any(_TYPES[k](msg[key]) for k in kinds):
+                return False
+    return True
+
+
+def parse(payload: bytes, schema: str) -> dict[str, Any] | None:
+    """The message, or None if it is oversized, not JSON, or not of ``schema``'s shape.
+
+    Nodes drop (and count) what this rejects and keep running: a stranger on the bus, a
+    truncated write or a NaN must never take a node down.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        return None
+    try:
+        msg = decode(payload)
+    except ValueError:
+        return None
+    return msg if _conforms(msg, SCHEMAS[schema]) else None

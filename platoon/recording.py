@@ -17,7 +17,7 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from platoon.messages import SCHEMAS, schema_for_key
+from platoon.messages import SCHEMAS, _conforms, schema_for_key
 
 __all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "FOXGLOVE_SCHEMAS"]
 
@@ -102,7 +102,8 @@ class Recorder:
         self._w.add_message(cid, log_ns, payload, wall_ns, self._seq)
         self._seq += 1
         self.count += 1
-        if msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key:
+        if (msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key
+                and _conforms(msg, SCHEMAS["pose"])):
             self._foxglove(msg, log_ns, wall_ns)
 
     def _foxglove(self, msg: dict[str, Any], log_ns: int, wall_ns: int) -> None:

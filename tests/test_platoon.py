@@ -149,3 +149,50 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
     assert res.ok and res.run == "handmade"
     rec = read_recording(res.recording)
     assert len(rec.topic("cmd/f1")) == 18
+
+
+def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
+    """Malformed, oversized and wrong-schema payloads on the run's keys: every node keeps going."""
+    import threading
+    import time
+
+    from platoon.bus import free_port, open_client
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    over = ["sim.duration=3.0"]
+    cfg = load_config(None, over)
+    out = {}
+    t = threading.Thread(target=lambda: out.update(res=launch(
+        cfg, None, over, record=tmp_path / "junk.mcap", listen=endpoint, run_id="junk")))
+    t.start()
+    stranger = None
+    try:
+        for _ in range(100):
+            try:
+                stranger = open_client(endpoint)
+                break
+            except Exception:  # noqa: BLE001
+                time.sleep(0.05)
+        junk = [b"not json", b"[1, 2]", b'{"t": "soon"}', b'{"t": 1, "tick": 1, "omega_l": NaN, "omega_r": 0}',
+                b"x" * 70_000, b'{"t": 0.5, "tick": 3, "frames": {"f1": "?"}}']
+        keys = ["world/f1/pose", "world/leader/pose", "camera/f1/pose", "camera/leader/pose", "camera/ready",
+                "cmd/f1", "cmd/leader", "clock", "world/done"]
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and t.is_alive():
+            for k in keys:
+                for j in junk:
+                    stranger.put(f"platoon/junk/{k}", j)
+            time.sleep(0.05)
+    finally:
+        if stranger is not None:
+            stranger.close()
+        t.join(timeout=60)
+    res = out["res"]
+    assert res.ok, res.returncodes
+    assert res.done["reason"] == "duration" and res.done["dropped"] > 0
+    rec = read_recording(res.recording)
+    diags = [d for d in rec.topic("mpc/f1/diagnostics") if "dropped" in d]
+    assert diags[-1]["dropped"] > 0
+    ready = [m for m in rec.topic("camera/ready") if "dropped" in m]
+    assert ready[-1]["dropped"] > 0
+    assert len(rec.topic("cmd/f1")) >= 27
