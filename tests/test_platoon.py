@@ -196,3 +196,31 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
     ready = [m for m in rec.topic("camera/ready") if "dropped" in m]
     assert ready[-1]["dropped"] > 0
     assert len(rec.topic("cmd/f1")) >= 27
+
+
+def test_two_runs_at_once_stay_apart(tmp_path):
+    """Each run has its own router on its own loopback port and its own key space."""
+    import threading
+
+    over = ["sim.duration=3.0", "platoon.followers=1"]
+    cfg = load_config(None, over)
+    results = {}
+
+    def go(name):
+        results[name] = launch(cfg, None, over, record=tmp_path / f"{name}.mcap")
+
+    threads = [threading.Thread(target=go, args=(n,)) for n in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    a, b = results["a"], results["b"]
+    assert a.ok and b.ok and a.run != b.run
+    for res in (a, b):
+        rec = read_recording(res.recording)
+        assert {t.split("/")[1] for t in rec.messages} == {res.run}
+        assert len(rec.topic("cmd/f1")) == 27
+    # Both lockstep runs, one seed: the same commands, each in its own recording.
+    ca = [d for _, _, d in read_recording(a.recording).messages[f"platoon/{a.run}/cmd/f1"]]
+    cb = [d for _, _, d in read_recording(b.recording).messages[f"platoon/{b.run}/cmd/f1"]]
+    assert ca == cb
