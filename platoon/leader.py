@@ -104,6 +104,16 @@ PROFILES: dict[str, Profile] = {
         ),
         decel_start=3.0,
     ),
+    # Full speed, then a stop without warning: the wheels go to zero within one step.
+    "emergency_stop": Profile(
+        "emergency_stop",
+        (
+            Segment(1.0, 0.09),
+            Segment(5.0, 0.09, 0.1),
+            Segment(1e-3, 0.0),
+        ),
+        decel_start=6.0,
+    ),
 }
 
 
