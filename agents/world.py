@@ -17,11 +17,11 @@ from platoon.messages import encode, parse
 from platoon.world import World, platoon_layout
 
 
-def _recv_until(sub, deadline: float):
-    """The next sample, or None once the wall-clock ``deadline`` has passed."""
+def _recv_until(sub, deadline: float, abort=lambda: False):
+    """The next sample, or None once the wall-clock ``deadline`` has passed or ``abort()``."""
     while True:
         sample = sub.try_recv()
-        if sample is not None or time.monotonic() > deadline:
+        if sample is not None or time.monotonic() > deadline or abort():
             return sample
         time.sleep(5e-5)
 
@@ -47,6 +47,10 @@ def main(ctx: NodeContext) -> int:
     dropped = 0
     try:
         cmds = node.subscribe(keys.cmd("*"))
+        stops = node.subscribe(keys.stop)
+        last_tick = {n: 0 for n in names}  # newest tick each robot commanded
+        braked: set[str] = set()
+        stop_reason = None
         pose_keys = [keys.world_pose(n) for n in names]
         for k in pose_keys:
             node.publisher(k)
@@ -63,8 +67,31 @@ def main(ctx: NodeContext) -> int:
 
         publish_poses(0.0)
         wall0 = time.monotonic()
+        def stop_requested() -> bool:
+            nonlocal stop_reason
+            while (s := stops.try_recv()) is not None:
+                req = parse(s.payload.to_bytes(), "stop")
+                if req is not None:
+                    stop_reason = req["reason"]
+            return stop_reason is not None
+
+        def stopped(t: float, tick: int) -> int:
+            """Brake every robot, tell every node the run is over; exit code 1."""
+            world.wheels[:] = 0.0
+            publish_poses(t)
+            node.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
+            final = {"t": t, "tick": tick, "final": True}
+            node.put(keys.clock, encode(final))
+            node.put(keys.camera_ready, encode({**final, "frames": {}}))
+            node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"stopped: {stop_reason}",
+                                        "deadline_misses": misses, "missed": missed[:100],
+                                        "collisions": collisions, "dropped": dropped}))
+            return 1
+
         for tick in range(ticks):
             t = round(tick * Ts, 9)
+            if stop_requested():
+                return stopped(t, tick)
             node.put(keys.clock, encode({"t": t, "tick": tick}))
             have: set[str] = set()
             # The deadline runs from when the tick actually went out: a world that woke late
@@ -84,7 +111,9 @@ def main(ctx: NodeContext) -> int:
                         missed.append([tick, sorted(set(names) - have)])
                         break
                 else:
-                    sample = _recv_until(cmds, time.monotonic() + cfg.run.cmd_timeout)
+                    sample = _recv_until(cmds, time.monotonic() + cfg.run.cmd_timeout, stop_requested)
+                    if sample is None and stop_reason is not None:
+                        break  # handled at the next tick's start
                     if sample is None:
                         late = sorted(set(names) - have)
                         node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
@@ -99,6 +128,20 @@ def main(ctx: NodeContext) -> int:
                     continue  # a late command of an earlier tick
                 commands[index[robot]] = (msg["omega_l"], msg["omega_r"])
                 have.add(robot)
+                last_tick[robot] = tick
+            if realtime:
+                # Command watchdog: a robot whose newest command is too old is braked.
+                for n in names:
+                    stale = tick - last_tick[n] >= cfg.run.watchdog_periods
+                    if stale:
+                        commands[index[n]] = 0.0
+                        if n not in braked:
+                            braked.add(n)
+                            node.put(keys.events, encode({"t": t, "kind": "watchdog_brake", "robots": [n]}))
+                    else:
+                        braked.discard(n)
+            if stop_reason is not None:
+                continue  # the loop's head brakes everything and ends the run
             for s in range(w.substeps):
                 for a, b in world.advance(commands, dt):
                     collisions += 1
@@ -110,6 +153,8 @@ def main(ctx: NodeContext) -> int:
                 if pause > 0:
                     time.sleep(pause)
         t_end = round(ticks * Ts, 9)
+        if stop_requested():
+            return stopped(t_end, ticks)
         final = {"t": t_end, "tick": ticks, "final": True}
         node.put(keys.clock, encode(final))
         node.put(keys.camera_ready, encode({**final, "frames": {}}))

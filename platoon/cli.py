@@ -171,6 +171,9 @@ def run(
     if cfg.run.clock == "realtime":
         extra = f", deadline misses: {res.done.get('deadline_misses', 0)}"
     console.print(f"recording: {res.recording} (collisions: {res.done.get('collisions', 0)}{extra})")
+    if res.failed:
+        err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); "
+                  f"logs in {res.recording.parent / (res.recording.stem + '.logs')}")
     if not res.ok:
         raise typer.Exit(1)
 

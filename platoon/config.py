@@ -129,6 +129,11 @@ class RunConfig:
     startup_timeout: float = 30.0
     #: lockstep: wall seconds the world waits for a tick's commands before the run fails
     cmd_timeout: float = 1.0
+    #: realtime: a robot whose newest command is this many control periods old is braked
+    watchdog_periods: int = 3
+    #: what the launcher does when a node dies: "stop" (brake all, end the run, exit 1),
+    #: "brake" (the world's watchdog brakes that robot, the run goes on)
+    on_failure: str = "stop"
 
 
 @dataclass(frozen=True)
@@ -200,6 +205,8 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),
     "run.cmd_timeout": (lambda v: v > 0, "a positive number"),
+    "run.watchdog_periods": (lambda v: v >= 1, "an integer >= 1"),
+    "run.on_failure": (lambda v: v in ("stop", "brake"), 'one of "stop", "brake"'),
 }
 
 

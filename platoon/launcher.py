@@ -18,7 +18,7 @@ from typing import Callable
 
 from platoon.bus import free_port, open_router
 from platoon.config import DEFAULT_CONFIG, Config
-from platoon.messages import Keys, parse
+from platoon.messages import Keys, encode, parse
 
 __all__ = ["LaunchResult", "launch", "new_run_id"]
 
@@ -35,10 +35,12 @@ class LaunchResult:
     returncodes: dict[str, int] = field(default_factory=dict)
     wall_time: float = 0.0
     done: dict | None = None
+    failed: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return self.done is not None and all(c == 0 for c in self.returncodes.values())
+        return (self.done is not None and self.done.get("reason") == "duration" and not self.failed
+                and all(c == 0 for c in self.returncodes.values()))
 
 
 def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
@@ -80,6 +82,7 @@ def launch(
     on_tick: Callable[[float], None] | None = None,
     external: tuple[str, ...] = (),
     run_id: str | None = None,
+    on_spawn: Callable[[dict[str, subprocess.Popen]], None] | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -132,6 +135,8 @@ def launch(
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
+        if on_spawn is not None:
+            on_spawn(dict(procs))
         while result.done is None:
             sample = done.try_recv()
             if sample is not None:
@@ -143,6 +148,17 @@ def launch(
                 if on_tick is not None and msg is not None:
                     on_tick(msg["t"])
             failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
+            if failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
+                # The world's watchdog brakes the robot that lost its controller; go on.
+                for n in failed:
+                    if n not in result.failed:
+                        result.failed.append(n)
+                failed = []
+            elif failed and procs["world"].poll() is None:
+                # Stop: the world brakes every robot and ends the run; the recording is finished.
+                result.failed = failed
+                router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
+                procs["world"].wait(timeout=10)
             if failed or procs["world"].poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
                 sample = done.try_recv()

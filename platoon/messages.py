@@ -8,6 +8,7 @@ key                                               schema        published by
 ``world/<robot>/pose``                            ``pose``      world: ground truth, every substep
 ``world/events``                                  ``event``     world: collisions, watchdog brakes
 ``world/done``                                    ``done``      world: the run is over
+``control/stop``                                  ``stop``      launcher: brake all and end the run
 ``camera/<robot>/pose``                           ``pose``      camera: observed pose, ``t`` = capture
 ``camera/ready``                                  ``ready``     camera: all frames due by ``t`` sent
 ``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
@@ -77,6 +78,10 @@ class Keys:
     def done(self) -> str:
         return f"{self.root}/world/done"
 
+    @property
+    def stop(self) -> str:
+        return f"{self.root}/control/stop"
+
     def alive(self, node: str) -> str:
         return f"{self.root}/alive/{node}"
 
@@ -138,6 +143,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["t", "kind"],
         "properties": {"t": _NUM, "kind": {"type": "string"}, "robots": {"type": "array"}},
     },
+    "stop": {
+        "title": "platoon.Stop",
+        "type": "object",
+        "required": ["reason"],
+        "properties": {"reason": {"type": "string"}},
+    },
     "done": {
         "title": "platoon.Done",
         "type": "object",
@@ -173,7 +184,7 @@ def schema_for_key(key: str) -> str | None:
     if rest[0] == "mpc" and rest[-1] == "diagnostics":
         return "diagnostics"
     return {("clock",): "clock", ("camera", "ready"): "ready", ("world", "events"): "event",
-            ("world", "done"): "done"}.get(tuple(rest))
+            ("world", "done"): "done", ("control", "stop"): "stop"}.get(tuple(rest))
 
 
 _TYPES = {

@@ -224,3 +224,65 @@ def test_two_runs_at_once_stay_apart(tmp_path):
     ca = [d for _, _, d in read_recording(a.recording).messages[f"platoon/{a.run}/cmd/f1"]]
     cb = [d for _, _, d in read_recording(b.recording).messages[f"platoon/{b.run}/cmd/f1"]]
     assert ca == cb
+
+
+def _kill_later(name, after):
+    import os
+    import signal
+    import threading
+    import time
+
+    def cb(procs):
+        def kill():
+            time.sleep(after)
+            os.kill(procs[name].pid, signal.SIGKILL)
+
+        threading.Thread(target=kill, daemon=True).start()
+
+    return cb
+
+
+def test_watchdog_brakes_a_robot_whose_controller_was_killed(tmp_path):
+    over = ['run.clock="realtime"', 'run.on_failure="brake"', "platoon.followers=2", "sim.duration=5.0"]
+    cfg = load_config(None, over)
+    res = launch(cfg, None, over, record=tmp_path / "wd.mcap", on_spawn=_kill_later("controller-f1", 2.5))
+    assert res.failed == ["controller-f1"] and res.done["reason"] == "duration"
+    rec = read_recording(res.recording)
+    brakes = [e for e in rec.topic("world/events") if e["kind"] == "watchdog_brake"]
+    assert [e["robots"] for e in brakes] == [["f1"]]
+    last_cmd = rec.topic("cmd/f1")[-1]["t"]
+    # Braked within the watchdog timeout of its last command, and still ever after.
+    assert brakes[0]["t"] - last_cmd <= cfg.run.watchdog_periods * cfg.mpc.Ts + 1e-9
+    f1 = [p for p in rec.topic("world/f1/pose") if p["t"] >= brakes[0]["t"] + cfg.mpc.Ts]
+    assert max(math.dist((a["x"], a["y"]), (f1[-1]["x"], f1[-1]["y"])) for a in f1) < 1e-9
+    # The robot behind keeps its gap; nobody collides.
+    m = summary(rec)["followers"]
+    assert m["f2"]["min_gap_m"] >= cfg.mpc.d_safe - 0.005 and m["f2"]["collisions"] == 0
+
+
+def test_a_dead_node_stops_the_run_by_default(tmp_path):
+    import os
+
+    over = ["platoon.followers=2", "sim.duration=60.0", "run.cmd_timeout=30.0"]
+    cfg = load_config(None, over)
+    seen = {}
+
+    def cb(procs):
+        seen.update(procs)
+        _kill_later("controller-f2", 2.0)(procs)
+
+    res = launch(cfg, None, over, record=tmp_path / "stop.mcap", on_spawn=cb)
+    assert not res.ok and res.failed == ["controller-f2"]
+    assert res.done["reason"].startswith("stopped: node controller-f2 died")
+    assert res.wall_time < 15
+    rec = read_recording(res.recording)
+    assert not rec.truncated
+    assert any(e["kind"] == "stop" for e in rec.topic("world/events"))
+    for p in seen.values():  # every process of the run is gone
+        assert p.poll() is not None
+        try:
+            os.kill(p.pid, 0)
+            alive = True
+        except ProcessLookupError:
+            alive = False
+        assert not alive
