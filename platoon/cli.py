@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import platform
+import signal
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -24,6 +25,10 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.")
 console = Console()
 err = Console(stderr=True)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -145,11 +150,15 @@ def run(
         _fail(str(exc))
     if listen is not None and not listen.startswith("tcp/"):
         _fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM shuts down like Ctrl-C
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("sim time", total=cfg.sim.duration)
         res = launch(cfg, config, overrides, record=record, listen=listen,
                      on_tick=lambda t: prog.update(task, completed=t), external=tuple(external),
                      run_id=run_id)
+    if res.interrupted:
+        err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")
+        raise typer.Exit(130)
     if res.done is None:
         bad = {n: c for n, c in res.returncodes.items() if c}
         err.print(f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "

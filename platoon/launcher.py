@@ -36,6 +36,7 @@ class LaunchResult:
     wall_time: float = 0.0
     done: dict | None = None
     failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
 
     @property
     def ok(self) -> bool:
@@ -124,6 +125,7 @@ def launch(
     procs: dict[str, subprocess.Popen] = {}
     result = LaunchResult(run, recording)
     t0 = time.monotonic()
+    grace = 10.0
     clock = router.declare_subscriber(keys.clock, _fifo())
     done = router.declare_subscriber(keys.done, _fifo())
     try:
@@ -137,43 +139,59 @@ def launch(
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))
-        while result.done is None:
-            sample = done.try_recv()
-            if sample is not None:
-                result.done = parse(sample.payload.to_bytes(), "done")
-                if result.done is not None:
-                    break
-            while (s := clock.try_recv()) is not None:
-                msg = parse(s.payload.to_bytes(), "clock")
-                if on_tick is not None and msg is not None:
-                    on_tick(msg["t"])
-            failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
-            if failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
-                # The world's watchdog brakes the robot that lost its controller; go on.
-                for n in failed:
-                    if n not in result.failed:
-                        result.failed.append(n)
-                failed = []
-            elif failed and procs["world"].poll() is None:
-                # Stop: the world brakes every robot and ends the run; the recording is finished.
-                result.failed = failed
-                router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
-                procs["world"].wait(timeout=10)
-            if failed or procs["world"].poll() is not None:
-                time.sleep(0.2)  # a done message may still be in flight
-                sample = done.try_recv()
-                if sample is not None:
-                    result.done = parse(sample.payload.to_bytes(), "done")
-                break
-            time.sleep(0.005)
+        try:
+            _supervise(cfg, procs, router, keys, clock, done, result, on_tick)
+        except KeyboardInterrupt:
+            # Ctrl-C or SIGTERM: the world brakes every robot and ends the run, the recorder
+            # finishes the file, the rest exit; the caller exits 130.
+            result.interrupted = True
+            router.put(keys.stop, encode({"reason": "interrupted"}))
+            try:
+                procs["world"].wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
+            grace = 2.0
     finally:
-        _end(procs, grace=10.0)
+        _end(procs, grace=grace)
         result.returncodes = {n: p.returncode for n, p in procs.items()}
         for sub in (clock, done):
             sub.undeclare()
         router.close()
         result.wall_time = time.monotonic() - t0
     return result
+
+
+def _supervise(cfg, procs, router, keys, clock, done, result, on_tick) -> None:
+    """Watch the run until the world says done or a node dies (acting on run.on_failure)."""
+    while result.done is None:
+        sample = done.try_recv()
+        if sample is not None:
+            result.done = parse(sample.payload.to_bytes(), "done")
+            if result.done is not None:
+                break
+        while (s := clock.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "clock")
+            if on_tick is not None and msg is not None:
+                on_tick(msg["t"])
+        failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
+        if failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
+            # The world's watchdog brakes the robot that lost its controller; go on.
+            for n in failed:
+                if n not in result.failed:
+                    result.failed.append(n)
+            failed = []
+        elif failed and procs["world"].poll() is None:
+            # Stop: the world brakes every robot and ends the run; the recording is finished.
+            result.failed = failed
+            router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
+            procs["world"].wait(timeout=10)
+        if failed or procs["world"].poll() is not None:
+            time.sleep(0.2)  # a done message may still be in flight
+            sample = done.try_recv()
+            if sample is not None:
+                result.done = parse(sample.payload.to_bytes(), "done")
+            break
+        time.sleep(0.005)
 
 
 def _fifo():

@@ -100,6 +100,9 @@ class Recorder:
         log_ns = int(round(self._t * 1e9))
         cid = self._channel(key, schema_for_key(key) or "")
         self._w.add_message(cid, log_ns, payload, wall_ns, self._seq)
+        # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
+        # being filled (32 KB: well under a second of a run).
+        self._file.flush()
         self._seq += 1
         self.count += 1
         if (msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key

@@ -286,3 +286,81 @@ def test_a_dead_node_stops_the_run_by_default(tmp_path):
         except ProcessLookupError:
             alive = False
         assert not alive
+
+
+def _run_processes(run: str) -> list[int]:
+    """PIDs of processes whose command line names the run."""
+    import os
+
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                cmd = open(f"/proc/{d}/cmdline", "rb").read().decode(errors="replace")
+            except OSError:
+                continue
+            if run in cmd:
+                pids.append(int(d))
+    return pids
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
+    import signal
+    import time
+
+    rec_path = tmp_path / "sig.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "platoon.cli", "run", "--clock", "realtime", "--duration", "60",
+                          "--run-id", f"sig{sig}", "--record", str(rec_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)
+        t0 = time.monotonic()
+        p.send_signal(getattr(signal, sig))
+        out, errs = p.communicate(timeout=10)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, errs
+    assert took < 5.0
+    assert "interrupted" in errs and "Traceback" not in errs
+    time.sleep(0.2)
+    assert _run_processes(f"sig{sig}") == []
+    rec = read_recording(rec_path)
+    assert not rec.truncated  # summary and footer written
+    assert any(e["kind"] == "stop" for e in rec.topic("world/events"))
+    assert rec.topic("cmd/f1")
+
+
+def test_recording_survives_a_hard_kill(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    over = ['run.clock="realtime"', "sim.duration=60.0"]
+    cfg = load_config(None, over)
+    seen, ticks = {}, []
+
+    def kill(procs):
+        def go():
+            time.sleep(4.0)
+            for p in procs.values():
+                os.kill(p.pid, signal.SIGKILL)
+
+        threading.Thread(target=go, daemon=True).start()
+
+    res = launch(cfg, None, over, record=tmp_path / "killed.mcap", on_spawn=kill, on_tick=ticks.append)
+    assert not res.ok
+    rec = read_recording(res.recording)
+    assert rec.truncated
+    last = max(lt for msgs in rec.messages.values() for lt, _, _ in msgs) / 1e9
+    assert ticks[-1] > 1.5 and last >= ticks[-1] - 1.0, (last, ticks[-1])
+    out = subprocess.run([sys.executable, "-m", "platoon.cli", "info", str(res.recording)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "truncated" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "platoon.cli", "replay", str(res.recording)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "truncated" in out.stderr, out.stdout
