@@ -8,6 +8,7 @@ the capture time of the newest frame of each robot it has delivered.
 from __future__ import annotations
 
 import heapq
+import json
 
 import numpy as np
 
@@ -24,12 +25,15 @@ def main(ctx: NodeContext) -> int:
     cam = CameraModel(names, fps=cfg.camera.fps, field=field,
                       resolution=(cfg.camera.width_px, cfg.camera.height_px),
                       noise_pos=cfg.camera.noise_pos, noise_theta=cfg.camera.noise_theta,
-                      latency=cfg.camera.latency, drop=cfg.camera.drop, seed=cfg.sim.seed)
+                      latency=cfg.camera.latency, drop=cfg.camera.drop, seed=cfg.sim.seed,
+                      burst=cfg.camera.burst, burst_len=cfg.camera.burst_len, spike=cfg.camera.spike,
+                      spike_latency=cfg.camera.spike_latency, bad=cfg.camera.bad)
     keys = ctx.keys
     node = ctx.node("camera")
     history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
     pending: list[tuple[float, int, str, bytes]] = []  # (delivery t, order, robot, payload)
     delivered: dict[str, float] = {}
+    sent: dict[str, int] = {}  # frames published per robot, so a reader knows when it has all
     order = 0
     dropped = 0
     try:
@@ -78,13 +82,17 @@ def main(ctx: NodeContext) -> int:
                     t1, p1 = hist[min(i + 1, len(hist) - 1)]
                     obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))
                     if obs is not None:
-                        heapq.heappush(pending, (tf + cam.latency, order, n, encode(obs)))
+                        delay = obs.pop("delay")
+                        # A broken camera sends broken numbers: NaN goes out as JSON's NaN token.
+                        payload = json.dumps(obs, separators=(",", ":"), sort_keys=True).encode()
+                        heapq.heappush(pending, (tf + delay, order, n, tf, payload))
                         order += 1
             while pending and pending[0][0] <= t + 1e-9:
-                due, _, n, payload = heapq.heappop(pending)
+                _, _, n, captured, payload = heapq.heappop(pending)
                 node.put(pose_keys[n], payload)
-                delivered[n] = round(due - cam.latency, 9)
+                delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
+                sent[n] = sent.get(n, 0) + 1
             node.put(keys.camera_ready, encode({"t": t, "tick": tick["tick"], "frames": delivered,
-                                                  "dropped": dropped}))
+                                                  "sent": sent, "dropped": dropped}))
     finally:
         node.close()

@@ -16,6 +16,7 @@ import numpy as np
 from agents.common import NodeContext, in_sequence
 from platoon.controller import FollowerController
 from platoon.messages import encode, parse
+from platoon.world import platoon_layout
 
 
 def predecessor(robot: str) -> str:
@@ -35,7 +36,10 @@ def main(ctx: NodeContext) -> int:
     keys = ctx.keys
     node = ctx.node(f"controller-{me}")
     latest: dict[str, dict] = {}
-    dropped = 0
+    received = {me: 0, pred: 0}
+    dropped = rejected = stale = 0
+    _, (field_w, field_h) = platoon_layout(cfg, cfg.platoon.followers)
+    max_age = cfg.mpc.max_age
     try:
         own_sub = node.subscribe(keys.camera_pose(me))
         pred_sub = node.subscribe(keys.camera_pose(pred))
@@ -56,25 +60,40 @@ def main(ctx: NodeContext) -> int:
             if msg.get("final"):
                 return 0
             t, tick = msg["t"], msg["tick"]
+            sent = msg.get("sent", {})
             for robot, sub in subs.items():
-                want = msg["frames"].get(robot)
+                want = sent.get(robot, 0)
+                want = want if isinstance(want, int) and not isinstance(want, bool) else 0
+
                 def take(sample, robot=robot) -> None:
-                    nonlocal dropped
+                    nonlocal dropped, rejected
+                    received[robot] += 1
                     frame = parse(sample.payload.to_bytes(), "pose")
                     if frame is None:
-                        dropped += 1
+                        dropped += 1  # malformed or NaN: the last good estimate stays
+                    elif not (-0.5 <= frame["x"] <= field_w + 0.5 and -0.5 <= frame["y"] <= field_h + 0.5):
+                        rejected += 1  # outside the field
                     elif robot not in latest or frame["t"] > latest[robot]["t"]:
                         latest[robot] = frame
 
+                # Every frame the camera says it sent is in before the step (good or not).
                 while True:
                     while (s := sub.try_recv()) is not None:
                         take(s)
-                    if want is None or (robot in latest and latest[robot]["t"] >= want - 1e-9):
+                    if received[robot] >= want:
                         break
                     take(sub.recv())
             t0 = time.perf_counter()
-            diag = {"t": t, "tick": tick, "dropped": dropped}
-            if me in latest and pred in latest:
+            diag = {"t": t, "tick": tick, "dropped": dropped, "rejected": rejected}
+            seen = me in latest and pred in latest
+            if seen and max(t - latest[me]["t"], t - latest[pred]["t"]) > max_age:
+                # The view of itself or its predecessor is too old: brake.
+                stale += 1
+                omega = np.zeros(2)
+                ctrl.omega_prev = omega
+                diag.update(feasible=False, cost=None, modes=[], qps=0, status="stale",
+                            own_t=latest[me]["t"], lead_t=latest[pred]["t"])
+            elif seen:
                 own, lead = latest[me], latest[pred]
                 step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]),
                                  np.array([lead["x"], lead["y"]]), now=t, own_t=own["t"], lead_t=lead["t"])
@@ -95,6 +114,7 @@ def main(ctx: NodeContext) -> int:
             node.put(cmd_key, encode({"t": t, "tick": tick, "omega_l": float(omega[0]),
                                       "omega_r": float(omega[1])}))
             diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
+            diag["stale_steps"] = stale
             node.put(diag_key, encode(diag))
     finally:
         node.close()

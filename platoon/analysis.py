@@ -74,6 +74,7 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
             "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
             "infeasible_steps": int(sum(1 for d in diags.values()
                                         if not d.get("feasible", False) and "status" not in d)),
+            "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
             "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
             "omega_overshoot": omega_over,
             "gap_overshoot_m": gap_over,

@@ -38,7 +38,9 @@ class CameraModel:
     """
 
     def __init__(self, names, *, fps: float, field, resolution, noise_pos: float,
-                 noise_theta: float, latency: float, drop: float, seed: int) -> None:
+                 noise_theta: float, latency: float, drop: float, seed: int, burst: float = 0.0,
+                 burst_len: int = 10, spike: float = 0.0, spike_latency: float = 0.2,
+                 bad: float = 0.0) -> None:
         self.names = list(names)
         self.period = 1.0 / fps
         self.px = (field[0] / resolution[0], field[1] / resolution[1])
@@ -46,6 +48,11 @@ class CameraModel:
         self.noise_theta = noise_theta
         self.latency = latency
         self.drop = drop
+        self.burst, self.burst_len = burst, burst_len
+        self.spike, self.spike_latency = spike, spike_latency
+        self.bad = bad
+        self.field = field
+        self._burst_left = {n: 0 for n in names}
         self._rng = {n: np.random.default_rng([seed, i]) for i, n in enumerate(self.names)}
         self.next_frame = 0
 
@@ -65,18 +72,28 @@ class CameraModel:
         """The observed pose of robot ``name`` at capture ``t``, or None if the frame is lost.
 
         The generator draws the same numbers whether or not the frame is kept, so a drop does
-        not shift the noise of later frames.
+        not shift the noise of later frames.  A kept frame carries ``delay``: its latency,
+        spikes included.  A broken frame has a NaN or an out-of-field position.
         """
         rng = self._rng[name]
         n = rng.standard_normal(3)
-        lost = rng.random() < self.drop
-        if lost:
+        u_drop, u_burst, u_spike, u_bad, u_kind = rng.random(5)
+        if self._burst_left[name] > 0:
+            self._burst_left[name] -= 1
             return None
+        if u_burst < self.burst:
+            self._burst_left[name] = self.burst_len - 1
+            return None
+        if u_drop < self.drop:
+            return None
+        delay = self.latency + (self.spike_latency if u_spike < self.spike else 0.0)
         x = (math.floor(pose[0] / self.px[0]) + 0.5) * self.px[0] + self.noise_pos * n[0]
         y = (math.floor(pose[1] / self.px[1]) + 0.5) * self.px[1] + self.noise_pos * n[1]
         th = pose[2] + self.noise_theta * n[2]
         th = math.atan2(math.sin(th), math.cos(th))
-        return {"t": round(t, 9), "x": x, "y": y, "theta": th, "robot": name}
+        if u_bad < self.bad:
+            x = float("nan") if u_kind < 0.5 else self.field[0] + 1.0
+        return {"t": round(t, 9), "x": x, "y": y, "theta": th, "robot": name, "delay": delay}
 
 
 def interpolate(t: float, t0: float, p0: np.ndarray, t1: float, p1: np.ndarray) -> np.ndarray:

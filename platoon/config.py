@@ -55,6 +55,8 @@ class MPCConfig:
     prediction: str = "hold"
     #: roll the own observed pose forward over the camera latency by the commands sent
     delay_compensation: bool = True
+    #: brake when the newest good frame of itself or its predecessor is older than this [s]
+    max_age: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,14 @@ class CameraConfig:
     noise_theta: float = 0.01
     latency: float = 0.05
     drop: float = 0.0
+    #: faults: probability that a burst of ``burst_len`` lost frames starts at a frame
+    burst: float = 0.0
+    burst_len: int = 10
+    #: probability of a latency spike, and its extra delay [s]
+    spike: float = 0.0
+    spike_latency: float = 0.2
+    #: probability of a broken pose (NaN or outside the field)
+    bad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -201,6 +211,12 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "camera.noise_theta": (lambda v: v >= 0, "a non-negative number"),
     "camera.latency": (lambda v: 0 <= v <= 1.0, "a number from 0 to 1"),
     "camera.drop": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "camera.burst": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "camera.burst_len": (lambda v: v >= 1, "an integer >= 1"),
+    "camera.spike": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "camera.spike_latency": (lambda v: 0 <= v <= 2, "a number from 0 to 2"),
+    "camera.bad": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "mpc.max_age": (lambda v: v > 0, "a positive number"),
     "run.clock": (lambda v: v in ("lockstep", "realtime"), 'one of "lockstep", "realtime"'),
     "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),

@@ -84,7 +84,7 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         res.max_error[me] = 0.0
         for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
             tick, t = d["tick"], d["t"]
-            if d.get("status") == "no_observation":
+            if d.get("status") in ("no_observation", "stale"):
                 omega = np.zeros(2)
                 ctrl.omega_prev = omega
             else:

@@ -364,3 +364,22 @@ def test_recording_survives_a_hard_kill(tmp_path):
     out = subprocess.run([sys.executable, "-m", "platoon.cli", "replay", str(res.recording)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "truncated" in out.stderr, out.stdout
+
+
+def test_camera_faults_are_survived_and_counted(tmp_path):
+    """Drops, bursts, latency spikes, NaN and out-of-field poses: last good estimates are used,
+    a view older than mpc.max_age brakes, and the diagnostics count it all."""
+    over = ["platoon.followers=2", "sim.duration=10.0", "camera.drop=0.2", "camera.burst=0.02",
+            "camera.burst_len=20", "camera.spike=0.05", "camera.bad=0.05"]
+    cfg, res, rec = run_platoon(tmp_path, over, "faults")
+    m = summary(rec)["followers"]
+    for name in ("f1", "f2"):
+        d = rec.topic(f"mpc/{name}/diagnostics")[-1]
+        assert d["dropped"] > 0 and d["rejected"] > 0 and d["stale_steps"] > 0
+        assert m[name]["min_gap_m"] >= cfg.mpc.d_safe - 0.005 and m[name]["collisions"] == 0
+    # Stale steps command a standstill.
+    stale_ticks = {d["tick"] for d in rec.topic("mpc/f1/diagnostics") if d.get("status") == "stale"}
+    assert all(c["omega_l"] == c["omega_r"] == 0.0 for c in rec.topic("cmd/f1") if c["tick"] in stale_ticks)
+    # Spiked frames arrive late: some commands used an own frame older than the base latency.
+    ages = [d["t"] - d["own_t"] for d in rec.topic("mpc/f1/diagnostics") if "own_t" in d and "status" not in d]
+    assert max(ages) > cfg.camera.latency + 0.1

@@ -63,3 +63,26 @@ def test_camera_quantises_adds_noise_and_drops_reproducibly():
 def test_interpolation_takes_the_short_way_round():
     p = interpolate(0.5, 0.0, np.array([0, 0, math.pi - 0.1]), 1.0, np.array([1, 0, -math.pi + 0.1]))
     assert p[2] == np.float64(math.pi)
+
+
+def test_camera_faults_bursts_spikes_and_broken_poses():
+    kw = dict(fps=30, field=(1.6, 1.2), resolution=(640, 480), noise_pos=0.0, noise_theta=0.0,
+              latency=0.05, drop=0.0, seed=3, burst=0.05, burst_len=10, spike=0.1, spike_latency=0.2,
+              bad=0.1)
+    cam = CameraModel(["a"], **kw)
+    obs = [cam.observe("a", k / 30, np.array([0.5, 0.5, 0.0])) for k in range(3000)]
+    lost = [o is None for o in obs]
+    runs, n = [], 0
+    for flag in lost + [False]:
+        if flag:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    assert max(runs) >= 10  # bursts of lost frames
+    kept = [o for o in obs if o is not None]
+    delays = {round(o["delay"], 9) for o in kept}
+    assert delays == {0.05, 0.25}
+    broken = [o for o in kept if not (0 <= o["x"] <= 1.6)]
+    assert any(math.isnan(o["x"]) for o in broken) and any(o["x"] > 1.6 for o in broken)
+    assert 0.05 < len(broken) / len(kept) < 0.15
