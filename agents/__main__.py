@@ -21,11 +21,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", required=True, help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.key=value")
     ap.add_argument("--record", default=None, help="recorder: output path (default recordings/<run>.mcap)")
+    ap.add_argument("--join", action="store_true", help="join a run under way (a restarted node)")
     return ap
 
 
 def run_node(kind: str, run: str, config: str | None, robot: str | None, connect: str,
-             overrides: list[str], record: str | None = None) -> int:
+             overrides: list[str], record: str | None = None, join: bool = False) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
     from platoon.config import ConfigError, load_config
@@ -37,7 +38,7 @@ def run_node(kind: str, run: str, config: str | None, robot: str | None, connect
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    ctx = NodeContext(cfg, run, connect, robot)
+    ctx = NodeContext(cfg, run, connect, robot, joining=join)
     try:
         if kind == "recorder":
             from agents import recorder
@@ -54,7 +55,7 @@ def run_node(kind: str, run: str, config: str | None, robot: str | None, connect
 
 def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
-    return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record)
+    return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join)
 
 
 if __name__ == "__main__":

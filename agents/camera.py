@@ -42,6 +42,7 @@ def main(ctx: NodeContext) -> int:
         pose_keys = {n: keys.camera_pose(n) for n in names}
         for k in pose_keys.values():
             node.publisher(k)
+        put_ready = node.latest(keys.camera_ready)
         node.ready()
 
         def take(sample) -> None:
@@ -92,7 +93,7 @@ def main(ctx: NodeContext) -> int:
                 node.put(pose_keys[n], payload)
                 delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
                 sent[n] = sent.get(n, 0) + 1
-            node.put(keys.camera_ready, encode({"t": t, "tick": tick["tick"], "frames": delivered,
-                                                  "sent": sent, "dropped": dropped}))
+            put_ready(encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent,
+                              "dropped": dropped}))
     finally:
         node.close()

@@ -18,6 +18,8 @@ class NodeContext:
     run: str
     endpoint: str
     robot: str | None = None
+    #: the node joins a run under way (restarted): it syncs to the next tick it sees
+    joining: bool = False
 
     @property
     def keys(self) -> Keys:
@@ -36,14 +38,17 @@ def expected_nodes(followers: int) -> list[str]:
     return ["recorder", "camera", "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]
 
 
-def in_sequence(msg: dict | None, expected: int, Ts: float) -> bool:
+def in_sequence(msg: dict | None, expected: int | None, Ts: float) -> bool:
     """Whether a clock-like message is the next tick: number ``expected`` at ``expected * Ts``.
 
     Ticks come one by one from the world; anything else on those keys (a replay, a stranger, a
-    stale message) is dropped rather than allowed to move a node's clock.
+    stale message) is dropped rather than allowed to move a node's clock.  A node that joins a
+    run under way (``expected`` None: restarted) takes the first well-formed tick.
     """
-    return (msg is not None and msg["tick"] == expected
-            and abs(msg["t"] - round(expected * Ts, 9)) < 1e-9)
+    if msg is None:
+        return False
+    tick = msg["tick"] if expected is None else expected
+    return msg["tick"] == tick and abs(msg["t"] - round(tick * Ts, 9)) < 1e-9
 
 
 def wait_alive(node: Node, names: list[str], timeout: float) -> list[str]:

@@ -49,14 +49,22 @@ def main(ctx: NodeContext) -> int:
         node.publisher(diag_key)
         node.ready()
         subs = {me: own_sub, pred: pred_sub}
-        expected = 0
+        expected = 0 if not ctx.joining else None
+        # Joining a run under way: the tick the world waits on was announced before we came.
+        missed = node.fetch(keys.camera_ready) if ctx.joining else None
         while True:
-            msg = parse(ready.recv().payload.to_bytes(), "ready")
+            payload, missed = (missed, None) if missed is not None else (ready.recv().payload.to_bytes(), None)
+            msg = parse(payload, "ready")
             if (not in_sequence(msg, expected, cfg.mpc.Ts)
                     or not all(isinstance(v, (int, float)) for v in msg["frames"].values())):
                 dropped += 1
                 continue
-            expected += 1
+            if expected is None:
+                # Joining a run under way: frames sent before now went by unseen.
+                for robot in received:
+                    n = msg.get("sent", {}).get(robot, 0)
+                    received[robot] = n if isinstance(n, int) and not isinstance(n, bool) else 0
+            expected = msg["tick"] + 1
             if msg.get("final"):
                 return 0
             t, tick = msg["t"], msg["tick"]

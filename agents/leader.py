@@ -18,16 +18,17 @@ def main(ctx: NodeContext) -> int:
         cmd_key = keys.cmd("leader")
         node.publisher(cmd_key)
         node.ready()
-        expected = 0
+        expected = 0 if not ctx.joining else None
+        missed = node.fetch(keys.clock) if ctx.joining else None  # the tick announced before we came
         while True:
-            sample = clock.recv()
+            payload, missed = (missed, None) if missed is not None else (clock.recv().payload.to_bytes(), None)
             while (d := done.try_recv()) is not None:
                 if parse(d.payload.to_bytes(), "done") is not None:
                     return 0
-            msg = parse(sample.payload.to_bytes(), "clock")
+            msg = parse(payload, "clock")
             if not in_sequence(msg, expected, cfg.mpc.Ts):
                 continue  # not the next tick: dropped
-            expected += 1
+            expected = msg["tick"] + 1
             if msg.get("final"):
                 return 0
             wl, wr = prof.wheels(msg["t"], cfg.robot.r, cfg.robot.l)

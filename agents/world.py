@@ -54,6 +54,7 @@ def main(ctx: NodeContext) -> int:
         pose_keys = [keys.world_pose(n) for n in names]
         for k in pose_keys:
             node.publisher(k)
+        put_clock = node.latest(keys.clock)
         node.ready()
         missing = wait_alive(node, expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
         if missing:
@@ -92,7 +93,7 @@ def main(ctx: NodeContext) -> int:
             t = round(tick * Ts, 9)
             if stop_requested():
                 return stopped(t, tick)
-            node.put(keys.clock, encode({"t": t, "tick": tick}))
+            put_clock(encode({"t": t, "tick": tick}))
             have: set[str] = set()
             # The deadline runs from when the tick actually went out: a world that woke late
             # is not a controller's miss.
@@ -111,7 +112,9 @@ def main(ctx: NodeContext) -> int:
                         missed.append([tick, sorted(set(names) - have)])
                         break
                 else:
-                    sample = _recv_until(cmds, time.monotonic() + cfg.run.cmd_timeout, stop_requested)
+                    # A node being restarted gets the start-up allowance, not the tick's.
+                    wait = cfg.run.startup_timeout if cfg.run.on_failure == "restart" else cfg.run.cmd_timeout
+                    sample = _recv_until(cmds, time.monotonic() + wait, stop_requested)
                     if sample is None and stop_reason is not None:
                         break  # handled at the next tick's start
                     if sample is None:

@@ -83,6 +83,35 @@ class Node:
     def put(self, key: str, payload: bytes) -> None:
         self.publisher(key).put(payload)
 
+    def latest(self, key: str):
+        """Answer queries on ``key`` with the newest payload put there by this node.
+
+        A node that joins a run under way (a restarted one) asks for the tick it missed.  The
+        callback only replies with bytes already in hand: no blocking, no other Zenoh call.
+        """
+        box: dict[str, bytes] = {}
+
+        def answer(query) -> None:
+            if "payload" in box:
+                query.reply(key, box["payload"])
+
+        self._subs.append(self.session.declare_queryable(key, answer))
+
+        def put(payload: bytes) -> None:
+            box["payload"] = payload
+            self.put(key, payload)
+
+        return put
+
+    def fetch(self, key: str, timeout: float = 2.0) -> bytes | None:
+        """The newest payload that a node serves on ``key`` (see :meth:`latest`), if any."""
+        for reply in self.session.get(key, timeout=timeout):
+            try:
+                return reply.ok.payload.to_bytes()
+            except Exception:  # noqa: BLE001 - an error reply
+                continue
+        return None
+
     def subscribe(self, key: str, size: int = 1 << 16) -> zenoh.Subscriber:
         sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(size))
         self._subs.append(sub)

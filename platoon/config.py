@@ -142,7 +142,8 @@ class RunConfig:
     #: realtime: a robot whose newest command is this many control periods old is braked
     watchdog_periods: int = 3
     #: what the launcher does when a node dies: "stop" (brake all, end the run, exit 1),
-    #: "brake" (the world's watchdog brakes that robot, the run goes on)
+    #: "brake" (the world's watchdog brakes that robot, the run goes on), "restart" (start a
+    #: controller or the leader again; it rejoins at the next tick)
     on_failure: str = "stop"
 
 
@@ -222,7 +223,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),
     "run.cmd_timeout": (lambda v: v > 0, "a positive number"),
     "run.watchdog_periods": (lambda v: v >= 1, "an integer >= 1"),
-    "run.on_failure": (lambda v: v in ("stop", "brake"), 'one of "stop", "brake"'),
+    "run.on_failure": (lambda v: v in ("stop", "brake", "restart"), 'one of "stop", "brake", "restart"'),
 }
 
 

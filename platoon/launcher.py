@@ -37,6 +37,7 @@ class LaunchResult:
     done: dict | None = None
     failed: list[str] = field(default_factory=list)
     interrupted: bool = False
+    restarted: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -136,11 +137,14 @@ def launch(
         for name, args in plan:
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
+        respawn = {name: args for name, args in plan if name.startswith(("controller-", "leader"))}
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))
         try:
-            _supervise(cfg, procs, router, keys, clock, done, result, on_tick)
+            _supervise(cfg, procs, router, keys, clock, done, result, on_tick,
+                       lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir)
+                       if name in respawn else None, external)
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM: the world brakes every robot and ends the run, the recorder
             # finishes the file, the rest exit; the caller exits 130.
@@ -161,9 +165,31 @@ def launch(
     return result
 
 
-def _supervise(cfg, procs, router, keys, clock, done, result, on_tick) -> None:
-    """Watch the run until the world says done or a node dies (acting on run.on_failure)."""
+def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, external) -> None:
+    """Watch the run until the world says done or a node dies (acting on run.on_failure).
+
+    Local nodes are watched by their process (an exit is seen within milliseconds), nodes
+    started elsewhere by their liveliness token (its loss is seen as soon as Zenoh drops it).
+    """
+    import zenoh
+
+    prefix = keys.alive("")
+    alive = router.liveliness().declare_subscriber(keys.alive("*"), _fifo(), history=True)
+    gone: set[str] = set()
+    try:
+        _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive,
+               prefix, gone, zenoh.SampleKind.DELETE)
+    finally:
+        alive.undeclare()
+
+
+def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix,
+           gone, DELETE) -> None:
     while result.done is None:
+        while (s := alive.try_recv()) is not None:
+            name = str(s.key_expr)[len(prefix):]
+            if s.kind == DELETE and name in external:
+                gone.add(name)
         sample = done.try_recv()
         if sample is not None:
             result.done = parse(sample.payload.to_bytes(), "done")
@@ -173,8 +199,14 @@ def _supervise(cfg, procs, router, keys, clock, done, result, on_tick) -> None:
             msg = parse(s.payload.to_bytes(), "clock")
             if on_tick is not None and msg is not None:
                 on_tick(msg["t"])
-        failed = [n for n, p in procs.items() if p.poll() not in (None, 0)]
-        if failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
+        failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
+        if (failed and cfg.run.on_failure == "restart" and procs["world"].poll() is None
+                and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)):
+            for n in failed:
+                result.restarted.append(n)
+                procs[n] = restart(n)
+            failed = []
+        elif failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
             # The world's watchdog brakes the robot that lost its controller; go on.
             for n in failed:
                 if n not in result.failed:

@@ -383,3 +383,48 @@ def test_camera_faults_are_survived_and_counted(tmp_path):
     # Spiked frames arrive late: some commands used an own frame older than the base latency.
     ages = [d["t"] - d["own_t"] for d in rec.topic("mpc/f1/diagnostics") if "own_t" in d and "status" not in d]
     assert max(ages) > cfg.camera.latency + 0.1
+
+
+def test_a_restarted_controller_rejoins_and_the_run_completes(tmp_path):
+    over = ['run.on_failure="restart"', "platoon.followers=2", "sim.duration=40.0"]
+    cfg = load_config(None, over)
+    res = launch(cfg, None, over, record=tmp_path / "restart.mcap", on_spawn=_kill_later("controller-f2", 1.5))
+    assert res.restarted == ["controller-f2"], res.returncodes
+    assert res.ok and res.done["reason"] == "duration"
+    rec = read_recording(res.recording)
+    ticks = [c["tick"] for c in rec.topic("cmd/f2")]
+    assert ticks == list(range(len(ticks))) and len(ticks) == round(40.0 / cfg.mpc.Ts)  # no tick lost
+    m = summary(rec)["followers"]
+    assert m["f2"]["min_gap_m"] >= cfg.mpc.d_safe - 0.005 and m["f2"]["collisions"] == 0
+
+
+def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
+    """An external node has no process here: its liveliness token going away is the failure."""
+    import threading
+    import time
+
+    from platoon.bus import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    over = ['run.clock="realtime"', "sim.duration=60.0"]
+    cfg = load_config(None, over)
+    out = {}
+    t = threading.Thread(target=lambda: out.update(res=launch(
+        cfg, None, over, record=tmp_path / "ext.mcap", listen=endpoint, external=("controller-f1",),
+        run_id="lively")))
+    t.start()
+    node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "lively",
+                             "--robot", "f1", "--connect", endpoint, *sum((["--set", o] for o in over), [])])
+    try:
+        time.sleep(4.0)
+        node.kill()
+        killed = time.monotonic()
+        t.join(timeout=30)
+        seen_after = time.monotonic() - killed
+    finally:
+        if node.poll() is None:
+            node.kill()
+        node.wait()
+    res = out["res"]
+    assert res.failed == ["controller-f1"] and "controller-f1" in res.done["reason"], (res.done, res.returncodes)
+    assert seen_after < 5.0
