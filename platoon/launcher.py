@@ -147,14 +147,23 @@ def launch(
                        if name in respawn else None, external)
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM: the world brakes every robot and ends the run, the recorder
-            # finishes the file, the rest exit; the caller exits 130.
+            # finishes the file, the rest exit; the caller exits 130.  A second signal must not
+            # cut this short.
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    signal.signal(sig, signal.SIG_IGN)
+                except ValueError:  # not the main thread: nothing to protect
+                    pass
             result.interrupted = True
             router.put(keys.stop, encode({"reason": "interrupted"}))
             try:
                 procs["world"].wait(timeout=2.0)
             except subprocess.TimeoutExpired:
                 pass
-            grace = 2.0
+            grace = 1.5
+    except BaseException:
+        grace = 1.0  # anything else: end the nodes quickly
+        raise
     finally:
         _end(procs, grace=grace)
         result.returncodes = {n: p.returncode for n, p in procs.items()}
@@ -180,7 +189,10 @@ def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, 
         _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive,
                prefix, gone, zenoh.SampleKind.DELETE)
     finally:
-        alive.undeclare()
+        try:
+            alive.undeclare()
+        except Exception:  # noqa: BLE001 - the session tears it down anyway
+            pass
 
 
 def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix,

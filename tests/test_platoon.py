@@ -306,6 +306,7 @@ def _run_processes(run: str) -> list[int]:
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
+    import os
     import signal
     import time
 
@@ -323,6 +324,10 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
         if p.poll() is None:
             p.kill()
             p.wait()
+        left = _run_processes(f"sig{sig}")
+        for pid in left:  # never leave a run's nodes behind, even when this test fails
+            os.kill(pid, signal.SIGKILL)
+    assert left == [], "nodes outlived the launcher"
     assert p.returncode == 130, errs
     assert took < 5.0
     assert "interrupted" in errs and "Traceback" not in errs
