@@ -134,33 +134,33 @@ def launch(
                 ("camera", ["camera", *common]), ("leader", ["leader", *common])]
         plan += [(f"controller-f{k}", ["controller", *common, "--robot", f"f{k}"])
                  for k in range(1, cfg.platoon.followers + 1)]
+        respawn = {name: args for name, args in plan if name.startswith(("controller-", "leader"))}
         for name, args in plan:
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
-        respawn = {name: args for name, args in plan if name.startswith(("controller-", "leader"))}
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))
-        try:
-            _supervise(cfg, procs, router, keys, clock, done, result, on_tick,
-                       lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir)
-                       if name in respawn else None, external)
-        except KeyboardInterrupt:
-            # Ctrl-C or SIGTERM: the world brakes every robot and ends the run, the recorder
-            # finishes the file, the rest exit; the caller exits 130.  A second signal must not
-            # cut this short.
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                try:
-                    signal.signal(sig, signal.SIG_IGN)
-                except ValueError:  # not the main thread: nothing to protect
-                    pass
-            result.interrupted = True
-            router.put(keys.stop, encode({"reason": "interrupted"}))
+        _supervise(cfg, procs, router, keys, clock, done, result, on_tick,
+                   lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir)
+                   if name in respawn else None, external)
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
+        # every robot and ends the run, the recorder finishes the file, the rest are ended;
+        # the caller exits 130.  A second signal must not cut this short.
+        for sig in (signal.SIGINT, signal.SIGTERM):
             try:
-                procs["world"].wait(timeout=2.0)
+                signal.signal(sig, signal.SIG_IGN)
+            except ValueError:  # not the main thread: nothing to protect
+                pass
+        result.interrupted = True
+        router.put(keys.stop, encode({"reason": "interrupted"}))
+        if "world" in procs:
+            try:
+                procs["world"].wait(timeout=1.5)
             except subprocess.TimeoutExpired:
                 pass
-            grace = 1.5
+        grace = 1.0
     except BaseException:
         grace = 1.0  # anything else: end the nodes quickly
         raise
