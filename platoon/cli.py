@@ -150,7 +150,10 @@ def run(
         _fail(str(exc))
     if listen is not None and not listen.startswith("tcp/"):
         _fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
-    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM shuts down like Ctrl-C
+    # Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
+    # (a shell's background job, or a parent that ignores SIGINT, passes that on).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _interrupt)
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("sim time", total=cfg.sim.duration)
         res = launch(cfg, config, overrides, record=record, listen=listen,
