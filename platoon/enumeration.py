@@ -211,8 +211,6 @@ class _Family:
     """Everything about a set of mode sequences that depends only on j0 mod L."""
 
     offsets: np.ndarray
-    cos_a: np.ndarray
-    sin_a: np.ndarray
     M: np.ndarray
     Mt: np.ndarray
     G: np.ndarray
@@ -323,7 +321,7 @@ class EnumerationSolver:
             width = 2 * math.pi / self.params.modes
             th_lo = (self._offsets[:, 1:] - 0.5) * width / self._th_norm
             th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
-            fam = _Family(self._offsets, cos_a, sin_a, M, Mt, G, np.linalg.inv(G),
+            fam = _Family(self._offsets, M, Mt, G, np.linalg.inv(G),
                           _reduced_inverses(G), th_lo, th_hi,
                           _box_patterns(G, self.params.omega_min, self.params.omega_max),
                           self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :])
@@ -354,11 +352,6 @@ class EnumerationSolver:
             hi = np.minimum(centre + half, hi - self._dth_min)
             lo[empty] = np.inf  # an empty interval stays empty
         return lo, hi
-
-    def candidate_sequences(self, data: TrackingData) -> np.ndarray:
-        """Extended mode sequences (S, N) that can be feasible for the box and regions."""
-        phi = float(data.q0[2]) - mode_angle(data.j0, self.params.modes)
-        return (data.j0 + self._offsets)[self._reachable(self._offsets, phi)]
 
     # ------------------------------------------------------------------ solve
     def solve(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> SequenceResult:

@@ -23,6 +23,20 @@ def random_case(rng: np.random.Generator, params: MPCParams, i: int):
     return np.array([x, y, th, *w]), leader
 
 
+def connect_when_up(endpoint: str, tries: int = 100):
+    """A client session on ``endpoint`` once a router listens there (it comes up within a moment)."""
+    import time
+
+    from platoon.bus import open_client
+
+    for _ in range(tries):
+        try:
+            return open_client(endpoint)
+        except Exception:  # noqa: BLE001 - not listening yet
+            time.sleep(0.05)
+    raise AssertionError(f"no router on {endpoint}")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

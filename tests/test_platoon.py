@@ -13,6 +13,8 @@ from platoon.launcher import launch
 from platoon.leader import profile
 from platoon.recording import read_recording
 
+from conftest import connect_when_up
+
 
 def run_platoon(tmp_path, overrides, name="run"):
     cfg = load_config(None, overrides)
@@ -156,7 +158,7 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
     import threading
     import time
 
-    from platoon.bus import free_port, open_client
+    from platoon.bus import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     over = ["sim.duration=3.0"]
@@ -167,12 +169,7 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
     t.start()
     stranger = None
     try:
-        for _ in range(100):
-            try:
-                stranger = open_client(endpoint)
-                break
-            except Exception:  # noqa: BLE001
-                time.sleep(0.05)
+        stranger = connect_when_up(endpoint)
         junk = [b"not json", b"[1, 2]", b'{"t": "soon"}', b'{"t": 1, "tick": 1, "omega_l": NaN, "omega_r": 0}',
                 b"x" * 70_000, b'{"t": 0.5, "tick": 3, "frames": {"f1": "?"}}']
         keys = ["world/f1/pose", "world/leader/pose", "camera/f1/pose", "camera/leader/pose", "camera/ready",

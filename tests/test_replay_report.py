@@ -174,7 +174,9 @@ def test_publish_plays_a_recording_onto_zenoh():
 
     import zenoh
 
-    from platoon.bus import free_port, open_client
+    from platoon.bus import free_port
+
+    from conftest import connect_when_up
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     golden = GOLDEN[0]
@@ -183,14 +185,7 @@ def test_publish_plays_a_recording_onto_zenoh():
                               stderr=subprocess.PIPE, text=True)
     got = []
     try:
-        session = None
-        for _ in range(100):  # the router comes up within a moment
-            try:
-                session = open_client(endpoint)
-                break
-            except Exception:  # noqa: BLE001
-                time.sleep(0.05)
-        assert session is not None
+        session = connect_when_up(endpoint)
         sub = session.declare_subscriber("platoon/**", zenoh.handlers.FifoChannel(1 << 16))
         out, errs = player.communicate(timeout=60)
         while (s := sub.try_recv()) is not None:
