@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from agents.common import NodeContext, in_sequence
-from platoon.controller import FollowerController
+from platoon.controller import from_config as controller_from_config
 from platoon.messages import encode, parse
 from platoon.world import platoon_layout
 
@@ -31,8 +31,7 @@ def main(ctx: NodeContext) -> int:
     if me is None or not me.startswith("f") or not me[1:].isdigit():
         raise ValueError(f"controller needs --robot f1, f2, ...; got {me!r}")
     pred = predecessor(me)
-    ctrl = FollowerController(cfg.mpc_params(), prediction=cfg.mpc.prediction,
-                              delay_compensation=cfg.mpc.delay_compensation, backend=cfg.mpc.backend)
+    ctrl = controller_from_config(cfg)
     keys = ctx.keys
     node = ctx.node(f"controller-{me}")
     latest: dict[str, dict] = {}

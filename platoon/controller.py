@@ -16,7 +16,7 @@ import numpy as np
 from platoon.model import exact_step
 from platoon.mpc import HybridMPC, MPCParams, Solution
 
-__all__ = ["to_moving_frame", "predict_leader", "FollowerController", "Step"]
+__all__ = ["to_moving_frame", "predict_leader", "FollowerController", "Step", "from_config"]
 
 
 def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -153,3 +153,10 @@ class FollowerController:
         self.omega_prev = omega.copy()
         self._sent.append((now, omega.copy()))
         return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world)
+
+
+def from_config(cfg) -> FollowerController:
+    """The follower controller a run's :class:`platoon.config.Config` describes."""
+    m = cfg.mpc
+    return FollowerController(cfg.mpc_params(), prediction=m.prediction,
+                              delay_compensation=m.delay_compensation, backend=m.backend)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from platoon.config import Config, _apply, _flatten, parse_override
-from platoon.controller import FollowerController
+from platoon.controller import from_config as controller_from_config
 from platoon.recording import Recording
 
 __all__ = ["Mismatch", "ReplayResult", "recorded_config", "replay"]
@@ -78,8 +78,7 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         pred = "leader" if k == 1 else f"f{k - 1}"
         own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
         cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
-        ctrl = FollowerController(cfg.mpc_params(), prediction=cfg.mpc.prediction,
-                                  delay_compensation=cfg.mpc.delay_compensation, backend=cfg.mpc.backend)
+        ctrl = controller_from_config(cfg)
         res.compared[me] = 0
         res.max_error[me] = 0.0
         for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):

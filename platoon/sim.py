@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from platoon.config import Config
-from platoon.controller import FollowerController
+from platoon.controller import from_config as controller_from_config
 from platoon.leader import profile
 from platoon.messages import robot_names
 from platoon.model import exact_step
@@ -60,10 +60,7 @@ def simulate(cfg: Config, followers: int | None = None, duration: float | None =
     params = cfg.mpc_params()
     Ts, r, l = params.Ts, params.r, params.l
     prof = profile(cfg.leader.profile)
-    ctrls = [
-        FollowerController(params, prediction=cfg.mpc.prediction, backend=cfg.mpc.backend)
-        for _ in range(K)
-    ]
+    ctrls = [controller_from_config(cfg) for _ in range(K)]
     steps = int(round(T_end / Ts))
     poses = np.empty((steps + 1, K + 1, 3))
     poses[0] = platoon_layout(cfg, K)[0]
