@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 import numpy as np
 
 from agents.common import NodeContext, in_sequence
-from platoon.controller import from_config as controller_from_config
+from platoon.controller import from_config as controller_from_config, smooth_frames
 from platoon.messages import encode, parse
 from platoon.world import platoon_layout
 
@@ -37,6 +38,7 @@ def main(ctx: NodeContext) -> int:
     latest: dict[str, dict] = {}
     received = {me: 0, pred: 0}
     dropped = rejected = stale = 0
+    pred_frames: deque[dict] = deque(maxlen=16)  # the predecessor's newest good frames
     _, (field_w, field_h) = platoon_layout(cfg, cfg.platoon.followers)
     max_age = cfg.mpc.max_age
     try:
@@ -82,6 +84,8 @@ def main(ctx: NodeContext) -> int:
                         rejected += 1  # outside the field
                     elif robot not in latest or frame["t"] > latest[robot]["t"]:
                         latest[robot] = frame
+                        if robot == pred:
+                            pred_frames.append(frame)
 
                 # Every frame the camera says it sent is in before the step (good or not).
                 while True:
@@ -96,14 +100,14 @@ def main(ctx: NodeContext) -> int:
             if seen and max(t - latest[me]["t"], t - latest[pred]["t"]) > max_age:
                 # The view of itself or its predecessor is too old: brake.
                 stale += 1
-                omega = np.zeros(2)
-                ctrl.omega_prev = omega
+                omega = ctrl.brake(t)
                 diag.update(feasible=False, cost=None, modes=[], qps=0, status="stale",
                             own_t=latest[me]["t"], lead_t=latest[pred]["t"])
             elif seen:
                 own, lead = latest[me], latest[pred]
-                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]),
-                                 np.array([lead["x"], lead["y"]]), now=t, own_t=own["t"], lead_t=lead["t"])
+                lead_xy, used = smooth_frames(pred_frames, cfg.mpc.lead_window)
+                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]), lead_xy,
+                                 now=t, own_t=own["t"], lead_t=lead["t"])
                 omega = step.omega
                 sol = step.solution
                 th = step.own_pose[2]
@@ -113,10 +117,10 @@ def main(ctx: NodeContext) -> int:
                        th + rl[2]]
                 diag.update(feasible=bool(sol.feasible), cost=sol.cost if sol.feasible else None,
                             modes=list(sol.modes), qps=int(sol.qps), reference=ref,
-                            own_t=own["t"], lead_t=lead["t"], pose=step.own_pose.tolist())
+                            own_t=own["t"], lead_t=lead["t"], pose=step.own_pose.tolist(),
+                            held_back=step.held_back, lead_frames=used)
             else:
-                omega = np.zeros(2)
-                ctrl.omega_prev = omega
+                omega = ctrl.brake(t)
                 diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
             node.put(cmd_key, encode({"t": t, "tick": tick, "omega_l": float(omega[0]),
                                       "omega_r": float(omega[1])}))

@@ -75,6 +75,7 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
             "infeasible_steps": int(sum(1 for d in diags.values()
                                         if not d.get("feasible", False) and "status" not in d)),
             "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
+            "held_back_steps": int(sum(1 for d in diags.values() if d.get("held_back"))),
             "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
             "omega_overshoot": omega_over,
             "gap_overshoot_m": gap_over,

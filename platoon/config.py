@@ -57,6 +57,12 @@ class MPCConfig:
     delay_compensation: bool = True
     #: brake when the newest good frame of itself or its predecessor is older than this [s]
     max_age: float = 0.5
+    #: the predecessor's position is the mean of its frames within this span of the newest [s]
+    lead_window: float = 0.1
+    #: own-pose observer gain in (0, 1]: the share of each new frame (1: frames as they are)
+    own_filter: float = 0.3
+    #: "safety": drive backwards only when Eq. 13 demands it; "always": the optimum as it is
+    back_off: str = "safety"
 
 
 @dataclass(frozen=True)
@@ -194,6 +200,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
                     'one of "enumeration", "cplex", "brute"'),
     "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"),
                        'one of "hold", "constant_velocity"'),
+    "mpc.back_off": (lambda v: v in ("safety", "always"), 'one of "safety", "always"'),
     "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),
@@ -218,6 +225,8 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "camera.spike_latency": (lambda v: 0 <= v <= 2, "a number from 0 to 2"),
     "camera.bad": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
     "mpc.max_age": (lambda v: v > 0, "a positive number"),
+    "mpc.own_filter": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "mpc.lead_window": (lambda v: 0 <= v <= 1, "a number from 0 to 1"),
     "run.clock": (lambda v: v in ("lockstep", "realtime"), 'one of "lockstep", "realtime"'),
     "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),

@@ -3,6 +3,16 @@
 It moves to the paper's moving frame (Eq. 3), predicts its predecessor, solves the hybrid MPC
 and maps the result back.  Delay compensation (SPEC.md): an observation of itself taken
 ``latency`` seconds ago is rolled forward by the commands it sent since then.
+
+Two additions to the paper's loop keep a braking chain apart (issue 5; README, "Faults"):
+
+* an own-pose observer: the rolled-forward frame is blended with the pose dead-reckoned from
+  the previous estimate by the command sent, so one frame's pixel and noise error moves the
+  estimate by only a fraction (``own_filter``);
+* backing off only for safety: when the optimum drives backwards while standing still would
+  meet Eq. 13, the follower stands (and still turns) instead.  Backing up to win back the ε
+  margin moves a robot towards its own follower, whose view of it is old, and the waves that
+  start that way grow down a chain.
 """
 
 from __future__ import annotations
@@ -16,7 +26,7 @@ import numpy as np
 from platoon.model import exact_step
 from platoon.mpc import HybridMPC, MPCParams, Solution
 
-__all__ = ["to_moving_frame", "predict_leader", "FollowerController", "Step", "from_config"]
+__all__ = ["to_moving_frame", "predict_leader", "smooth_frames", "FollowerController", "Step", "from_config"]
 
 
 def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -51,6 +61,24 @@ def predict_leader(
     return last + np.asarray(velocity, dtype=float) * (k * Ts + ahead)
 
 
+def smooth_frames(frames, window: float) -> tuple[np.ndarray, list[float]]:
+    """Mean position [m] of the frames captured within ``window`` [s] of the newest one.
+
+    ``frames`` are dicts with ``t``, ``x``, ``y`` in capture order.  Returns the mean and the
+    capture times it was taken over (the newest frame always counts).  Held as the
+    predecessor's position, the mean of the frames since the last step (3 at 30 fps) halves
+    the pixel and noise error of a single frame, at the price of lagging a moving
+    predecessor by about half the window.
+    """
+    frames = list(frames)
+    if not frames:
+        raise ValueError("smooth_frames needs at least one frame")
+    newest = frames[-1]["t"]
+    used = [f for f in frames if f is frames[-1] or newest - f["t"] < window - 1e-6]
+    xy = np.array([[f["x"], f["y"]] for f in used], dtype=float).mean(axis=0)
+    return xy, [f["t"] for f in used]
+
+
 @dataclass(frozen=True)
 class Step:
     """One control decision: the command, the solution, and the inputs it was made from."""
@@ -59,6 +87,7 @@ class Step:
     solution: Solution
     own_pose: np.ndarray
     leader_world: np.ndarray
+    held_back: bool = False
 
 
 class FollowerController:
@@ -73,6 +102,12 @@ class FollowerController:
         Roll the own observed pose forward over its age by the commands already sent.
     backend : str
         HybridMPC backend.
+    own_filter : float
+        Observer gain in (0, 1]: the share of each new frame in the own-pose estimate; 1 takes
+        every frame as it is (the paper's loop).
+    back_off : {"safety", "always"}
+        "safety": drive backwards only when Eq. 13 demands it (see the module docstring);
+        "always": apply the optimum as it is.
     """
 
     def __init__(
@@ -82,9 +117,17 @@ class FollowerController:
         prediction: str = "hold",
         delay_compensation: bool = True,
         backend: str = "enumeration",
+        own_filter: float = 1.0,
+        back_off: str = "always",
     ) -> None:
         if prediction not in ("hold", "constant_velocity"):
             raise ValueError(f"prediction must be 'hold' or 'constant_velocity', got {prediction!r}")
+        if not 0.0 < own_filter <= 1.0:
+            raise ValueError(f"own_filter must be in (0, 1], got {own_filter!r}")
+        if back_off not in ("safety", "always"):
+            raise ValueError(f"back_off must be 'safety' or 'always', got {back_off!r}")
+        self.own_filter = float(own_filter)
+        self.back_off = back_off
         self.params = params or MPCParams()
         self.prediction = prediction
         self.delay_compensation = delay_compensation
@@ -93,11 +136,14 @@ class FollowerController:
         # (start time, command) of commands sent, for delay compensation.
         self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
         self._lead_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
+        # (time, own pose estimate, capture time of the frame last blended in)
+        self._estimate: tuple[float, np.ndarray, float] | None = None
 
     def reset(self) -> None:
-        """Forget commands, leader history and warm starts."""
+        """Forget commands, leader history, the own-pose estimate and warm starts."""
         self.omega_prev = np.zeros(2)
         self._sent.clear()
+        self._estimate = None
         self._lead_hist.clear()
         self.mpc.reset()
 
@@ -115,6 +161,28 @@ class FollowerController:
                 pose = exact_step(pose, cmd, b - a, p.r, p.l)
                 t = b
         return pose
+
+    def brake(self, now: float) -> np.ndarray:
+        """Record a standstill command sent at ``now`` [s] without solving (stale view, no frames)."""
+        self.omega_prev = np.zeros(2)
+        self._sent.append((now, self.omega_prev.copy()))
+        return self.omega_prev.copy()
+
+    def estimate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
+        """Own pose at ``now``: the compensated frame blended with the dead-reckoned estimate."""
+        z = self.compensate(own, own_t, now)
+        est = self._estimate
+        if self.own_filter < 1.0 and est is not None and now >= est[0]:
+            t_est, pose_est, frame_t = est
+            p = self.params
+            prior = exact_step(pose_est, self.omega_prev, now - t_est, p.r, p.l) if now > t_est else pose_est
+            if own_t <= frame_t:
+                z = prior  # no new frame: dead reckoning alone
+            else:
+                dth = (z[2] - prior[2] + math.pi) % (2 * math.pi) - math.pi
+                z = prior + self.own_filter * np.array([z[0] - prior[0], z[1] - prior[1], dth])
+        self._estimate = (now, z.copy(), own_t)
+        return z
 
     def step(
         self,
@@ -137,7 +205,7 @@ class FollowerController:
         own_t = now if own_t is None else own_t
         lead_t = now if lead_t is None else lead_t
         p = self.params
-        pose = self.compensate(own, own_t, now)
+        pose = self.estimate(own, own_t, now)
         lead_xy = np.asarray(lead, dtype=float)[:2]
         if not self._lead_hist or lead_t > self._lead_hist[-1][0]:
             self._lead_hist.append((lead_t, lead_xy))
@@ -150,13 +218,20 @@ class FollowerController:
         state = np.array([0.0, 0.0, 0.0, self.omega_prev[0], self.omega_prev[1]])
         sol = self.mpc.solve(state, lead_local)
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
+        held_back = False
+        if self.back_off == "safety" and omega[0] + omega[1] < 0:
+            # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is d_safe away.
+            if math.hypot(*(lead_world[0] - pose[:2])) >= p.d_safe:
+                omega = omega - omega.mean()  # keep the turn, drop the backward part
+                held_back = True
         self.omega_prev = omega.copy()
         self._sent.append((now, omega.copy()))
-        return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world)
+        return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
 
 
 def from_config(cfg) -> FollowerController:
     """The follower controller a run's :class:`platoon.config.Config` describes."""
     m = cfg.mpc
     return FollowerController(cfg.mpc_params(), prediction=m.prediction,
-                              delay_compensation=m.delay_compensation, backend=m.backend)
+                              delay_compensation=m.delay_compensation, backend=m.backend,
+                              own_filter=m.own_filter, back_off=m.back_off)

@@ -123,6 +123,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "cost": {"type": ["number", "null"]}, "modes": {"type": "array", "items": _INT},
             "solve_ms": _NUM, "qps": _INT, "reference": {"type": "array"},
             "own_t": _NUM, "lead_t": _NUM, "pose": {"type": "array"},
+            "held_back": {"type": "boolean"}, "lead_frames": {"type": "array", "items": _NUM},
         },
     },
     "clock": {

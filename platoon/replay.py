@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from platoon.config import Config, _apply, _flatten, parse_override
-from platoon.controller import from_config as controller_from_config
+from platoon.controller import from_config as controller_from_config, smooth_frames
 from platoon.recording import Recording
 
 __all__ = ["Mismatch", "ReplayResult", "recorded_config", "replay"]
@@ -51,12 +51,20 @@ class ReplayResult:
         return min(self.mismatches, key=lambda m: (m.t, m.robot)) if self.mismatches else None
 
 
+#: Controller settings added after the first recordings, and the value that matches those.
+LEGACY_MPC = {"mpc.own_filter": 1.0, "mpc.lead_window": 0.0, "mpc.back_off": "always"}
+
+
 def recorded_config(rec: Recording, overrides: list[str] | None = None) -> Config:
     """The run's config from the recording's metadata, with ``key=value`` overrides."""
     data = rec.config
     if not data:
         raise ValueError(f"{rec.path}: no config metadata in the recording")
-    cfg = _apply(Config(), _flatten(data, f"{rec.path} (metadata)"), f"{rec.path} (metadata)")
+    flat = _flatten(data, f"{rec.path} (metadata)")
+    # Recordings made before a controller setting existed replay with the behaviour they had.
+    for key, value in LEGACY_MPC.items():
+        flat.setdefault(key, value)
+    cfg = _apply(Config(), flat, f"{rec.path} (metadata)")
     for item in overrides or []:
         key, value = parse_override(item)
         cfg = _apply(cfg, {key: value}, f"--set {item}")
@@ -84,15 +92,17 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
             tick, t = d["tick"], d["t"]
             if d.get("status") in ("no_observation", "stale"):
-                omega = np.zeros(2)
-                ctrl.omega_prev = omega
+                omega = ctrl.brake(t)
             else:
                 own = own_frames.get(round(d["own_t"], 9))
                 lead = pred_frames.get(round(d["lead_t"], 9))
-                if own is None or lead is None:
+                # The frames the controller averaged (recordings before lead_frames: the newest).
+                used = [pred_frames.get(round(tf, 9)) for tf in d.get("lead_frames", [d["lead_t"]])]
+                if own is None or lead is None or None in used:
                     res.missing_frames += 1
                     continue
-                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]), np.array([lead["x"], lead["y"]]),
+                lead_xy, _ = smooth_frames(used, math.inf)
+                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]), lead_xy,
                                  now=t, own_t=own["t"], lead_t=lead["t"])
                 omega = step.omega
             cmd = cmds.get(tick)

@@ -78,6 +78,29 @@ def test_three_followers_chain(tmp_path):
     assert d["t"] - d["own_t"] >= cfg.camera.latency - 1e-9
 
 
+def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
+    """Issue 5, part 6: the leader stops dead from full speed; default camera and controller."""
+    over = ["platoon.followers=5", 'leader.profile="emergency_stop"', "sim.duration=9.0"]
+    cfg, _, rec = run_platoon(tmp_path, over)
+    m = summary(rec)["followers"]
+    gaps = {n: fm["min_gap_m"] for n, fm in m.items()}
+    assert min(gaps.values()) >= cfg.mpc.d_safe - 0.005, gaps
+    assert all(fm["collisions"] == 0 for fm in m.values())
+    # Followers stood rather than back towards the robot behind them.
+    assert sum(fm["held_back_steps"] for fm in m.values()) > 0
+    # An infeasible step sends the safe fallback: straight wheel speeds (SPEC, README).
+    for n in m:
+        cmds = {c["tick"]: c for c in rec.topic(f"cmd/{n}")}
+        for d in rec.topic(f"mpc/{n}/diagnostics"):
+            if not d["feasible"] and "status" not in d:
+                assert cmds[d["tick"]]["omega_l"] == cmds[d["tick"]]["omega_r"], (n, d["tick"])
+    # The paper's loop (frames as they are, backing up to win eps back) closes in further.
+    paper = ["mpc.own_filter=1.0", "mpc.lead_window=0.0", 'mpc.back_off="always"']
+    _, _, rec_paper = run_platoon(tmp_path, over + paper, name="paper_loop")
+    worst_paper = min(fm["min_gap_m"] for fm in summary(rec_paper)["followers"].values())
+    assert worst_paper < min(gaps.values())
+
+
 def test_lockstep_runs_are_reproducible(tmp_path):
     over = ["platoon.followers=2", "sim.duration=6.0", "sim.seed=7"]
     _, a, ra = run_platoon(tmp_path, over, "a")

@@ -1,0 +1,106 @@
+"""The follower controller's own additions to the paper's loop: observer, frame mean, back-off."""
+
+import math
+
+import numpy as np
+import pytest
+
+from platoon.config import load_config
+from platoon.controller import FollowerController, from_config, smooth_frames
+from platoon.mpc import MPCParams
+
+
+def test_unknown_and_out_of_range_arguments_are_refused():
+    with pytest.raises(ValueError, match="own_filter"):
+        FollowerController(own_filter=0.0)
+    with pytest.raises(ValueError, match="own_filter"):
+        FollowerController(own_filter=1.5)
+    with pytest.raises(ValueError, match="back_off"):
+        FollowerController(back_off="never")
+    with pytest.raises(TypeError):
+        FollowerController(filter=0.3)
+
+
+def test_from_config_passes_every_controller_setting():
+    cfg = load_config(overrides=["mpc.own_filter=0.5", 'mpc.back_off="always"', 'mpc.prediction="constant_velocity"',
+                                 "mpc.delay_compensation=false", "mpc.horizon=1"])
+    ctrl = from_config(cfg)
+    assert (ctrl.own_filter, ctrl.back_off, ctrl.prediction, ctrl.delay_compensation) == (
+        0.5, "always", "constant_velocity", False)
+    assert ctrl.params.horizon == 1
+    default = from_config(load_config())
+    assert (default.own_filter, default.back_off) == (0.3, "safety")
+
+
+def test_smooth_frames_averages_the_frames_within_the_window():
+    frames = [{"t": k / 30, "x": float(k), "y": 2.0 * k} for k in range(6)]
+    xy, used = smooth_frames(frames, 0.1)
+    assert used == pytest.approx([3 / 30, 4 / 30, 5 / 30])
+    np.testing.assert_allclose(xy, [4.0, 8.0])
+    xy, used = smooth_frames(frames, 0.0)  # the newest frame alone
+    assert used == [5 / 30] and list(xy) == [5.0, 10.0]
+    with pytest.raises(ValueError):
+        smooth_frames([], 0.1)
+
+
+def test_observer_shrinks_the_error_of_noisy_frames_of_a_standing_robot():
+    rng = np.random.default_rng(1)
+    truth = np.array([0.3, 0.2, 0.1])
+    errors = {}
+    for gain in (1.0, 0.3):
+        ctrl = FollowerController(MPCParams(), own_filter=gain)
+        errs = []
+        for k in range(200):
+            ctrl.omega_prev = np.zeros(2)  # standing: dead reckoning keeps the estimate
+            frame = truth + rng.normal(0, [0.001, 0.001, 0.01])
+            est = ctrl.estimate(frame, own_t=k * 0.11, now=k * 0.11)
+            errs.append(math.dist(est[:2], truth[:2]))
+        errors[gain] = np.sqrt(np.mean(np.square(errs[20:])))
+    # A first-order blend with gain a keeps sqrt(a / (2 - a)) of the noise: 0.42 at a = 0.3.
+    assert errors[0.3] < 0.55 * errors[1.0]
+
+
+def test_observer_follows_a_moving_robot_by_its_commands():
+    p = MPCParams()
+    ctrl = FollowerController(p, own_filter=0.3)
+    w = np.array([4.0, 4.0])
+    x = 0.0
+    for k in range(20):
+        now = k * p.Ts
+        est = ctrl.estimate(np.array([x, 0.0, 0.0]), own_t=now, now=now)
+        assert est[0] == pytest.approx(x, abs=1e-12)  # exact frames of exact motion: no lag
+        ctrl.omega_prev = w
+        ctrl._sent.append((now, w))
+        x += p.r * 4.0 * p.Ts
+
+
+def lead_ahead(gap):
+    """A follower at the origin facing +x, its (standing) predecessor ``gap`` ahead."""
+    return np.array([0.0, 0.0, 0.0]), np.array([gap, 0.0])
+
+
+@pytest.mark.parametrize("gap, reverses_with_safety", [(0.152, False), (0.146, True)])
+def test_back_off_only_for_safety(gap, reverses_with_safety):
+    own, lead = lead_ahead(gap)
+    # Inside d_safe + eps, the optimum backs up to win the margin back.
+    free = FollowerController(MPCParams(), back_off="always").step(own, lead)
+    assert free.omega.sum() < 0 and not free.held_back
+    safe = FollowerController(MPCParams(), back_off="safety").step(own, lead)
+    if reverses_with_safety:  # inside d_safe: Eq. 13 makes it back up, and it does
+        assert safe.omega.sum() < 0 and not safe.held_back
+        np.testing.assert_allclose(safe.omega, free.omega)
+    else:  # outside d_safe: it stands, keeping only the turn
+        assert safe.held_back and safe.omega.sum() == pytest.approx(0.0, abs=1e-12)
+        assert safe.omega[1] - safe.omega[0] == pytest.approx(free.omega[1] - free.omega[0])
+
+
+def test_brake_is_remembered_for_delay_compensation():
+    p = MPCParams()
+    ctrl = FollowerController(p)
+    ctrl.step(*lead_ahead(0.3), now=0.0)
+    assert ctrl.omega_prev.sum() > 0
+    assert list(ctrl.brake(0.11)) == [0.0, 0.0]
+    # A frame from before the brake is rolled forward by the command until 0.11 only.
+    moved = ctrl.compensate(np.zeros(3), own_t=0.0, now=0.3)
+    before = ctrl.compensate(np.zeros(3), own_t=0.0, now=0.11)
+    np.testing.assert_allclose(moved, before)
