@@ -38,6 +38,8 @@ class LaunchResult:
     failed: list[str] = field(default_factory=list)
     interrupted: bool = False
     restarted: list[str] = field(default_factory=list)
+    #: when (time.monotonic()) the launcher saw each failed node go
+    seen_failing: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -212,6 +214,8 @@ def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, exte
             if on_tick is not None and msg is not None:
                 on_tick(msg["t"])
         failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
+        for n in failed:
+            result.seen_failing.setdefault(n, time.monotonic())
         if (failed and cfg.run.on_failure == "restart" and procs["world"].poll() is None
                 and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)):
             for n in failed:

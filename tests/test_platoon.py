@@ -84,6 +84,7 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     cfg, _, rec = run_platoon(tmp_path, over)
     m = summary(rec)["followers"]
     gaps = {n: fm["min_gap_m"] for n, fm in m.items()}
+    print("FIGURE emergency stop min gaps:", {n: round(g, 4) for n, g in gaps.items()})
     assert min(gaps.values()) >= cfg.mpc.d_safe - 0.005, gaps
     assert all(fm["collisions"] == 0 for fm in m.values())
     # Followers stood rather than back towards the robot behind them.
@@ -256,6 +257,7 @@ def _kill_later(name, after):
         def kill():
             time.sleep(after)
             os.kill(procs[name].pid, signal.SIGKILL)
+            cb.killed = time.monotonic()
 
         threading.Thread(target=kill, daemon=True).start()
 
@@ -273,11 +275,13 @@ def test_watchdog_brakes_a_robot_whose_controller_was_killed(tmp_path):
     last_cmd = rec.topic("cmd/f1")[-1]["t"]
     # Braked within the watchdog timeout of its last command, and still ever after.
     assert brakes[0]["t"] - last_cmd <= cfg.run.watchdog_periods * cfg.mpc.Ts + 1e-9
+    print(f"FIGURE watchdog: braked {brakes[0]['t'] - last_cmd:.3f} s after the last command")
     f1 = [p for p in rec.topic("world/f1/pose") if p["t"] >= brakes[0]["t"] + cfg.mpc.Ts]
     assert max(math.dist((a["x"], a["y"]), (f1[-1]["x"], f1[-1]["y"])) for a in f1) < 1e-9
     # The robot behind keeps its gap; nobody collides.
     m = summary(rec)["followers"]
     assert m["f2"]["min_gap_m"] >= cfg.mpc.d_safe - 0.005 and m["f2"]["collisions"] == 0
+    print(f"FIGURE watchdog: f2 min gap {m['f2']['min_gap_m']:.4f} m")
 
 
 def test_a_dead_node_stops_the_run_by_default(tmp_path):
@@ -287,12 +291,17 @@ def test_a_dead_node_stops_the_run_by_default(tmp_path):
     cfg = load_config(None, over)
     seen = {}
 
+    killer = _kill_later("controller-f2", 2.0)
+
     def cb(procs):
         seen.update(procs)
-        _kill_later("controller-f2", 2.0)(procs)
+        killer(procs)
 
     res = launch(cfg, None, over, record=tmp_path / "stop.mcap", on_spawn=cb)
     assert not res.ok and res.failed == ["controller-f2"]
+    detect = res.seen_failing["controller-f2"] - killer.killed
+    print(f"FIGURE dead node: seen {detect * 1e3:.0f} ms after SIGKILL, run over in {res.wall_time:.1f} s")
+    assert detect < 1.0
     assert res.done["reason"].startswith("stopped: node controller-f2 died")
     assert res.wall_time < 15
     rec = read_recording(res.recording)
@@ -349,6 +358,7 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
             os.kill(pid, signal.SIGKILL)
     assert left == [], "nodes outlived the launcher"
     assert p.returncode == 130, errs
+    print(f"FIGURE {sig}: exit 130 after {took:.2f} s")
     assert took < 5.0
     assert "interrupted" in errs and "Traceback" not in errs
     time.sleep(0.2)
@@ -383,6 +393,8 @@ def test_recording_survives_a_hard_kill(tmp_path):
     assert rec.truncated
     last = max(lt for msgs in rec.messages.values() for lt, _, _ in msgs) / 1e9
     assert ticks[-1] > 1.5 and last >= ticks[-1] - 1.0, (last, ticks[-1])
+    print(f"FIGURE SIGKILL: {res.recording.stat().st_size} bytes kept, last message at {last:.2f} s sim, "
+          f"last tick seen {ticks[-1]:.2f} s")
     out = subprocess.run([sys.executable, "-m", "platoon.cli", "info", str(res.recording)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "truncated" in out.stderr
@@ -452,4 +464,6 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
         node.wait()
     res = out["res"]
     assert res.failed == ["controller-f1"] and "controller-f1" in res.done["reason"], (res.done, res.returncodes)
+    assert res.seen_failing["controller-f1"] - killed < 1.0  # seen within 1 s
+    print(f"FIGURE liveliness: seen {(res.seen_failing['controller-f1'] - killed) * 1e3:.0f} ms after the kill")
     assert seen_after < 5.0
