@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from importlib import metadata as importlib_metadata
@@ -24,6 +25,12 @@ def versions() -> dict[str, str]:
 
 
 def main(ctx: NodeContext, path: Path) -> int:
+    # Off the critical path of a tick: let the world, camera and controllers have the cores
+    # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
+    try:
+        os.nice(10)
+    except OSError:
+        pass
     keys = ctx.keys
     meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
             "versions": versions()}

@@ -17,15 +17,6 @@ from platoon.messages import encode, parse
 from platoon.world import World, platoon_layout
 
 
-def _recv_until(sub, deadline: float, abort=lambda: False):
-    """The next sample, or None once the wall-clock ``deadline`` has passed or ``abort()``."""
-    while True:
-        sample = sub.try_recv()
-        if sample is not None or time.monotonic() > deadline or abort():
-            return sample
-        time.sleep(5e-5)
-
-
 def main(ctx: NodeContext) -> int:
     cfg = ctx.cfg
     names = ctx.names
@@ -46,8 +37,8 @@ def main(ctx: NodeContext) -> int:
     collisions = 0
     dropped = 0
     try:
-        cmds = node.subscribe(keys.cmd("*"))
-        stops = node.subscribe(keys.stop)
+        # Commands and stop requests in one queue: the world blocks on it, never spins.
+        inbox = node.inbox(keys.cmd("*"), keys.stop)
         last_tick = {n: 0 for n in names}  # newest tick each robot commanded
         braked: set[str] = set()
         stop_reason = None
@@ -68,13 +59,36 @@ def main(ctx: NodeContext) -> int:
 
         publish_poses(0.0)
         wall0 = time.monotonic()
-        def stop_requested() -> bool:
+        pending: list[tuple[str, bytes]] = []  # commands seen while looking for a stop
+
+        def take_stop(payload: bytes) -> None:
             nonlocal stop_reason
-            while (s := stops.try_recv()) is not None:
-                req = parse(s.payload.to_bytes(), "stop")
-                if req is not None:
-                    stop_reason = req["reason"]
+            req = parse(payload, "stop")
+            if req is not None:
+                stop_reason = req["reason"]
+
+        def stop_requested() -> bool:
+            while (item := inbox.try_get()) is not None:
+                if item[0] == keys.stop:
+                    take_stop(item[1])
+                else:
+                    pending.append(item)
             return stop_reason is not None
+
+        def next_command(timeout: float) -> tuple[str, bytes] | None:
+            """The next command within ``timeout`` [s]; None on timeout or a stop request."""
+            if pending:
+                return pending.pop(0)
+            deadline = time.monotonic() + timeout
+            while True:
+                item = inbox.get(deadline - time.monotonic())
+                if item is None:
+                    return None
+                if item[0] != keys.stop:
+                    return item
+                take_stop(item[1])
+                if stop_reason is not None:
+                    return None
 
         def stopped(t: float, tick: int) -> int:
             """Brake every robot, tell every node the run is over; exit code 1."""
@@ -94,44 +108,45 @@ def main(ctx: NodeContext) -> int:
             if stop_requested():
                 return stopped(t, tick)
             put_clock(encode({"t": t, "tick": tick}))
+            sent = time.monotonic()
+            arrivals: dict[str, float] = {}
             have: set[str] = set()
             # The deadline runs from when the tick actually went out: a world that woke late
             # is not a controller's miss.
             deadline = max(wall0 + tick * Ts, time.monotonic()) + cfg.run.deadline * Ts
             while len(have) < len(names):
                 if realtime:
-                    left = deadline - time.monotonic()
-                    sample = None
-                    while left > 0 and sample is None:
-                        sample = cmds.try_recv()
-                        if sample is None:
-                            time.sleep(min(left, 2e-4))
-                            left = deadline - time.monotonic()
-                    if sample is None:
+                    item = next_command(deadline - time.monotonic())
+                    if item is None and stop_reason is not None:
+                        break  # handled at the next tick's start
+                    if item is None:
                         misses += len(names) - len(have)
                         missed.append([tick, sorted(set(names) - have)])
                         break
                 else:
                     # A node being restarted gets the start-up allowance, not the tick's.
                     wait = cfg.run.startup_timeout if cfg.run.on_failure == "restart" else cfg.run.cmd_timeout
-                    sample = _recv_until(cmds, time.monotonic() + wait, stop_requested)
-                    if sample is None and stop_reason is not None:
+                    item = next_command(wait)
+                    if item is None and stop_reason is not None:
                         break  # handled at the next tick's start
-                    if sample is None:
+                    if item is None:
                         late = sorted(set(names) - have)
                         node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
                                                     "failed": late}))
                         return 1
-                msg = parse(sample.payload.to_bytes(), "command")
-                robot = str(sample.key_expr).rsplit("/", 1)[-1]
+                key, payload = item
+                msg = parse(payload, "command")
+                robot = key.rsplit("/", 1)[-1]
                 if msg is None or robot not in index:
                     dropped += 1
                     continue
                 if msg["tick"] != tick or not all(abs(msg[k]) < 1e6 for k in ("omega_l", "omega_r")):
                     continue  # a late command of an earlier tick
                 commands[index[robot]] = (msg["omega_l"], msg["omega_r"])
+                arrivals[robot] = time.monotonic()
                 have.add(robot)
                 last_tick[robot] = tick
+            node.put(keys.timing, encode({"t": t, "tick": tick, "sent": sent, "arrivals": arrivals}))
             if realtime:
                 # Command watchdog: a robot whose newest command is too old is braked.
                 for n in names:

@@ -1,19 +1,20 @@
 """Zenoh plumbing: configs that stay on loopback, a router, and a node's session.
 
-Rules (zenoh-python): subscribers use FIFO channels, never callbacks that call Zenoh or block;
-sessions are closed explicitly.  Multicast and gossip scouting are always off, so a session only
+Rules (zenoh-python): subscribers use FIFO channels, or callbacks that only hand the sample on
+(:class:`Inbox`), never callbacks that call Zenoh or block; sessions are closed explicitly.  Multicast and gossip scouting are always off, so a session only
 talks to the endpoints it is given.
 """
 
 from __future__ import annotations
 
 import json
+import queue
 import socket
 from typing import Iterable
 
 import zenoh
 
-__all__ = ["free_port", "make_config", "open_router", "open_client", "Node"]
+__all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "Node"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -42,6 +43,35 @@ def open_router(endpoint: str) -> zenoh.Session:
 def open_client(endpoint: str) -> zenoh.Session:
     """A client session connected to the router at ``endpoint``."""
     return zenoh.open(make_config("client", connect=[endpoint]))
+
+
+class Inbox:
+    """Samples of several subscriptions in one queue, to wait on all of them with a timeout.
+
+    A FIFO channel can only be polled or waited on without a timeout; a node that must wait
+    for "a command or a stop request, at most this long" would spin.  Here the subscriptions'
+    callbacks put ``(key, payload)`` on a queue and :meth:`get` blocks on it.
+    """
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+
+    def _push(self, sample) -> None:
+        self._q.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def get(self, timeout: float | None = None) -> tuple[str, bytes] | None:
+        """The next ``(key, payload)``, or None after ``timeout`` seconds (None: wait for ever)."""
+        try:
+            return self._q.get(timeout=None if timeout is None else max(timeout, 0.0))
+        except queue.Empty:
+            return None
+
+    def try_get(self) -> tuple[str, bytes] | None:
+        """The next ``(key, payload)`` if one is waiting, else None."""
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
 
 
 class Node:
@@ -116,6 +146,13 @@ class Node:
         sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(size))
         self._subs.append(sub)
         return sub
+
+    def inbox(self, *keys: str) -> Inbox:
+        """One :class:`Inbox` fed by a subscription to each of ``keys``."""
+        box = Inbox()
+        for key in keys:
+            self._subs.append(self.session.declare_subscriber(key, box._push))
+        return box
 
     def close(self) -> None:
         try:

@@ -131,6 +131,8 @@ def run(
     listen: Optional[str] = typer.Option(None, "--listen", help="Router endpoint (default a free loopback port)."),
     external: List[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
     run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
+    controllers_per_process: Optional[int] = typer.Option(
+        None, "--controllers-per-process", help="Followers' controllers per OS process (default 1)."),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.analysis import summary
@@ -139,7 +141,8 @@ def run(
 
     overrides = list(set_)
     for key, value in (("platoon.followers", followers), ("mpc.horizon", horizon),
-                       ("sim.duration", duration), ("sim.seed", seed)):
+                       ("sim.duration", duration), ("sim.seed", seed),
+                       ("run.controllers_per_process", controllers_per_process)):
         if value is not None:
             overrides.append(f"{key}={value}")
     if clock is not None:

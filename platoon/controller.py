@@ -33,8 +33,9 @@ def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """World points (n, 2) in the frame of ``pose`` = (x, y, theta) (Eq. 3)."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(th), math.sin(th)
-    d = np.asarray(points, dtype=float) - (x, y)
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    # Scalar arithmetic: a horizon has one or two points, where numpy's overhead dominates.
+    return np.array([(c * (px - x) + s * (py - y), -s * (px - x) + c * (py - y))
+                     for px, py in np.asarray(points, dtype=float).reshape(-1, 2).tolist()]).reshape(-1, 2)
 
 
 def predict_leader(
@@ -75,7 +76,8 @@ def smooth_frames(frames, window: float) -> tuple[np.ndarray, list[float]]:
         raise ValueError("smooth_frames needs at least one frame")
     newest = frames[-1]["t"]
     used = [f for f in frames if f is frames[-1] or newest - f["t"] < window - 1e-6]
-    xy = np.array([[f["x"], f["y"]] for f in used], dtype=float).mean(axis=0)
+    n = len(used)
+    xy = np.array([sum(f["x"] for f in used) / n, sum(f["y"] for f in used) / n])
     return xy, [f["t"] for f in used]
 
 
@@ -154,8 +156,14 @@ class FollowerController:
             return pose
         p = self.params
         t = own_t
-        for i, (start, cmd) in enumerate(self._sent):
-            end = self._sent[i + 1][0] if i + 1 < len(self._sent) else now
+        sent = list(self._sent)
+        # Commands are in time order: skip those that ended before the observation.
+        first = len(sent) - 1
+        while first > 0 and sent[first][0] > own_t:
+            first -= 1
+        for i in range(max(first, 0), len(sent)):
+            start, cmd = sent[i]
+            end = sent[i + 1][0] if i + 1 < len(sent) else now
             a, b = max(start, t), min(end, now)
             if b > a:
                 pose = exact_step(pose, cmd, b - a, p.r, p.l)

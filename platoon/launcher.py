@@ -134,12 +134,24 @@ def launch(
     try:
         plan = [("recorder", ["recorder", *common, "--record", str(recording)]),
                 ("camera", ["camera", *common]), ("leader", ["leader", *common])]
-        plan += [(f"controller-f{k}", ["controller", *common, "--robot", f"f{k}"])
-                 for k in range(1, cfg.platoon.followers + 1)]
-        respawn = {name: args for name, args in plan if name.startswith(("controller-", "leader"))}
+        respawn = {"leader": plan[-1][1]}
+        respawn.update({f"controller-f{k}": ["controller", *common, "--robot", f"f{k}"]
+                        for k in range(1, cfg.platoon.followers + 1)})
         for name, args in plan:
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
+        # Controllers, run.controllers_per_process to a process; every name of a group maps
+        # to the group's process, so a group that dies is reported (and restarted) by name.
+        local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
+        per = cfg.run.controllers_per_process
+        for i in range(0, len(local), per):
+            group = local[i:i + per]
+            names = [f"controller-f{k}" for k in group]
+            label = names[0] if len(group) == 1 else f"controllers-f{group[0]}-f{group[-1]}"
+            proc = _spawn(label, ["controller", *common, "--robot", ",".join(f"f{k}" for k in group)],
+                          env, log_dir)
+            for name in names:
+                procs[name] = proc
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))

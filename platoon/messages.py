@@ -14,13 +14,16 @@ key                                               schema        published by
 ``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
 ``mpc/<robot>/diagnostics``                       ``diagnostics`` controller
 ``clock``                                         ``clock``     world: tick ``n`` begins at ``t``
+``timing/world``                                  ``timing``    world: wall stamps of each tick
 ``alive/<node>``                                  (liveliness)  every node, a Zenoh liveliness token
 ``foxglove/tf``                                   ``foxglove.FrameTransform``  recorder (derived)
 ``foxglove/scene``                                ``foxglove.SceneUpdate``     recorder (derived)
 ================================================  ============  ==================================
 
 Payloads are compact JSON with sorted keys, so equal messages are equal bytes.  Sim time ``t`` is
-in seconds; no wall time appears in world, camera or command payloads.
+in seconds; no wall time appears in world, camera or command payloads.  Wall time lives in
+``timing/world`` and in diagnostics (``step_start``), both read from ``time.monotonic()``
+(CLOCK_MONOTONIC, one clock for every process of a machine), for latency measurements.
 """
 
 from __future__ import annotations
@@ -82,6 +85,10 @@ class Keys:
     def stop(self) -> str:
         return f"{self.root}/control/stop"
 
+    @property
+    def timing(self) -> str:
+        return f"{self.root}/timing/world"
+
     def alive(self, node: str) -> str:
         return f"{self.root}/alive/{node}"
 
@@ -124,6 +131,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "solve_ms": _NUM, "qps": _INT, "reference": {"type": "array"},
             "own_t": _NUM, "lead_t": _NUM, "pose": {"type": "array"},
             "held_back": {"type": "boolean"}, "lead_frames": {"type": "array", "items": _NUM},
+            "step_start": _NUM,
         },
     },
     "clock": {
@@ -149,6 +157,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "required": ["reason"],
         "properties": {"reason": {"type": "string"}},
+    },
+    "timing": {
+        "title": "platoon.Timing",
+        "type": "object",
+        "required": ["t", "tick", "sent", "arrivals"],
+        "properties": {"t": _NUM, "tick": _INT, "sent": _NUM, "arrivals": {"type": "object"}},
     },
     "done": {
         "title": "platoon.Done",
@@ -185,7 +199,8 @@ def schema_for_key(key: str) -> str | None:
     if rest[0] == "mpc" and rest[-1] == "diagnostics":
         return "diagnostics"
     return {("clock",): "clock", ("camera", "ready"): "ready", ("world", "events"): "event",
-            ("world", "done"): "done", ("control", "stop"): "stop"}.get(tuple(rest))
+            ("world", "done"): "done", ("control", "stop"): "stop",
+            ("timing", "world"): "timing"}.get(tuple(rest))
 
 
 _TYPES = {

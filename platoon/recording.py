@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
@@ -146,20 +147,52 @@ class Recorder:
         self._file.close()
 
 
+class _Messages(Mapping):
+    """Topic -> [(log_time, message, payload)], each topic's JSON decoded when first asked for.
+
+    A long run holds hundreds of thousands of messages; a report needs a few topics of them.
+    """
+
+    def __init__(self) -> None:
+        self._raw: dict[str, list[tuple[int, bytes]]] = {}
+        self._decoded: dict[str, list[tuple[int, dict[str, Any], bytes]]] = {}
+
+    def add(self, topic: str, log_time: int, data: bytes) -> None:
+        self._raw.setdefault(topic, []).append((log_time, data))
+
+    def __getitem__(self, topic: str) -> list[tuple[int, dict[str, Any], bytes]]:
+        out = self._decoded.get(topic)
+        if out is None:
+            out = []
+            for lt, data in self._raw[topic]:
+                try:
+                    out.append((lt, json.loads(data), data))
+                except ValueError:
+                    continue  # not JSON: not a message of ours
+            self._decoded[topic] = out
+        return out
+
+    def __iter__(self):
+        return iter(self._raw)
+
+    def __len__(self) -> int:
+        return len(self._raw)
+
+
 @dataclass
 class Recording:
     """A recording read back: messages by topic, metadata, and whether it was cut short."""
 
     path: Path
-    messages: dict[str, list[tuple[int, dict[str, Any], bytes]]] = field(default_factory=dict)
+    messages: Mapping[str, list[tuple[int, dict[str, Any], bytes]]] = field(default_factory=_Messages)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False
 
     def topic(self, suffix: str) -> list[dict[str, Any]]:
         """Decoded messages of the topic ``platoon/<run>/<suffix>``."""
-        for topic, msgs in self.messages.items():
+        for topic in self.messages:
             if topic.split("/", 2)[-1] == suffix:
-                return [m for _, m, _ in msgs]
+                return [m for _, m, _ in self.messages[topic]]
         return []
 
     @property
@@ -205,13 +238,7 @@ def read_recording(path: str | Path) -> Recording:
                 if isinstance(record, Channel):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message):
-                    data = bytes(record.data)
-                    try:
-                        msg = json.loads(data)
-                    except ValueError:
-                        continue
-                    topic = channels.get(record.channel_id, "")
-                    rec.messages.setdefault(topic, []).append((record.log_time, msg, data))
+                    rec.messages.add(channels.get(record.channel_id, ""), record.log_time, bytes(record.data))
                 elif isinstance(record, Metadata):
                     rec.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, (DataEnd, Footer)):
