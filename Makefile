@@ -24,8 +24,10 @@ demo: $(STAMP)
 test: $(STAMP_TEST)
 	$(PY) -m pytest -q
 
+# Solver benchmark (enumeration against CPLEX), then whole platoons of 1, 5, 10, 20 followers.
 bench: $(STAMP_TEST)
 	$(VENV)/bin/platoon bench
+	$(VENV)/bin/platoon bench-platoon --json recordings/bench/platoon.json
 
 # The paper's three simulated settings: run, record, report (reports/<fig>/).
 paper: $(STAMP)

@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence
+from agents.common import NodeContext, in_sequence, settle
 from platoon.camera import CameraModel, interpolate
 from platoon.messages import encode, parse
 from platoon.world import platoon_layout
@@ -43,6 +43,7 @@ def main(ctx: NodeContext) -> int:
         for k in pose_keys.values():
             node.publisher(k)
         put_ready = node.latest(keys.camera_ready)
+        settle()
         node.ready()
 
         def take(sample) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass
 
@@ -31,6 +32,17 @@ class NodeContext:
 
     def node(self, name: str) -> Node:
         return Node(self.endpoint, name, self.keys)
+
+
+def settle() -> None:
+    """Call once a node is set up: move what it has built out of the garbage collector's way.
+
+    A full collection walks every live object (numpy, Zenoh, ProxSuite and their modules: some
+    hundred thousand); frozen objects are skipped, so a collection in the loop costs
+    microseconds, not the milliseconds that show up as a late command.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def expected_nodes(followers: int) -> list[str]:

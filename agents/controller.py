@@ -13,12 +13,13 @@ on the same ``camera/ready``.  On two cores this saves a process wake-up per fol
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence
+from agents.common import NodeContext, in_sequence, settle
 from platoon.config import Config
 from platoon.controller import from_config as controller_from_config, smooth_frames
 from platoon.messages import Keys, encode, parse
@@ -42,6 +43,7 @@ class FollowerShell:
         cfg: Config = ctx.cfg
         self.cfg, self.me, self.pred = cfg, me, predecessor(me)
         self.ctrl = controller_from_config(cfg)
+        self.ctrl.warm_up()  # build the solver's caches now, not in the first ticks
         keys: Keys = ctx.keys
         self.node = ctx.node(f"controller-{me}")
         self.latest: dict[str, dict] = {}
@@ -137,12 +139,19 @@ def robots_of(spec: str | None) -> list[str]:
 
 def main(ctx: NodeContext) -> int:
     cfg = ctx.cfg
+    # The world and the camera are short steps that every controller waits on: a controller
+    # yields the core to them (nice +3; the recorder, off the critical path, runs at +10).
+    try:
+        os.nice(3)
+    except OSError:
+        pass
     shells: list[FollowerShell] = []
     try:
         for me in robots_of(ctx.robot):
             shells.append(FollowerShell(ctx, me))
         first = shells[0]
         ready = first.node.subscribe(ctx.keys.camera_ready)
+        settle()
         for shell in shells:
             shell.node.ready()
         expected = 0 if not ctx.joining else None

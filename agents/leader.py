@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from agents.common import NodeContext, in_sequence
+from agents.common import NodeContext, in_sequence, settle
 from platoon.leader import profile
 from platoon.messages import encode, parse
 
@@ -17,6 +17,7 @@ def main(ctx: NodeContext) -> int:
         done = node.subscribe(keys.done)
         cmd_key = keys.cmd("leader")
         node.publisher(cmd_key)
+        settle()
         node.ready()
         expected = 0 if not ctx.joining else None
         missed = node.fetch(keys.clock) if ctx.joining else None  # the tick announced before we came

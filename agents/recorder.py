@@ -9,7 +9,7 @@ import time
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext
+from agents.common import NodeContext, settle
 from platoon.messages import MAX_PAYLOAD, decode, parse
 from platoon.recording import Recorder
 
@@ -38,6 +38,7 @@ def main(ctx: NodeContext, path: Path) -> int:
     node = ctx.node("recorder")
     try:
         sub = node.subscribe(keys.all, size=1 << 20)
+        settle()
         node.ready()
         done_at = None
         while True:

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from agents.common import NodeContext, expected_nodes, wait_alive
+from agents.common import NodeContext, expected_nodes, settle, wait_alive
 from platoon.messages import encode, parse
 from platoon.world import World, platoon_layout
 
@@ -46,6 +46,7 @@ def main(ctx: NodeContext) -> int:
         for k in pose_keys:
             node.publisher(k)
         put_clock = node.latest(keys.clock)
+        settle()
         node.ready()
         missing = wait_alive(node, expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
         if missing:

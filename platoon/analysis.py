@@ -9,7 +9,7 @@ import numpy as np
 
 from platoon.recording import Recording
 
-__all__ = ["follower_metrics", "summary"]
+__all__ = ["follower_metrics", "string_stability", "summary"]
 
 
 def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
@@ -87,6 +87,35 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
     return out
 
 
+def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 2.0) -> dict[str, Any]:
+    """Spacing errors along the chain and how they grow from one follower to the next.
+
+    The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - (d_safe + eps) from the ground
+    truth (every substep), for t >= ``from_t`` [s] (after the start-up transient, where every
+    follower closes the same initial gap).  Peak is max |e_k|, RMS the root mean square; the
+    ratios ||e_k|| / ||e_(k-1)|| are given from f2 on.  A chain is string stable in this run
+    when every ratio stays at or below 1.
+    """
+    names = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["cmd"]},
+                   key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0))
+    truth = {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+    errors: dict[str, dict[str, float]] = {}
+    for a, b in zip(names, names[1:]):
+        e = np.array([np.hypot(*(pose[:2] - truth[a][t][:2])) - (d_safe + eps)
+                      for t, pose in truth[b].items() if t >= from_t - 1e-9 and t in truth[a]])
+        if len(e):
+            errors[b] = {"peak_m": float(np.abs(e).max()), "rms_m": float(np.sqrt(np.mean(e * e)))}
+    peak_ratio, rms_ratio = {}, {}
+    followers = list(errors)
+    for prev, cur in zip(followers, followers[1:]):
+        p0, r0 = errors[prev]["peak_m"], errors[prev]["rms_m"]
+        peak_ratio[cur] = errors[cur]["peak_m"] / p0 if p0 > 0 else float("nan")
+        rms_ratio[cur] = errors[cur]["rms_m"] / r0 if r0 > 0 else float("nan")
+    return {"from_t": from_t, "errors": errors, "peak_ratio": peak_ratio, "rms_ratio": rms_ratio,
+            "max_peak_ratio": max(peak_ratio.values(), default=float("nan")),
+            "max_rms_ratio": max(rms_ratio.values(), default=float("nan"))}
+
+
 def summary(rec: Recording) -> dict[str, Any]:
     """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
     from platoon.leader import PROFILES
@@ -97,4 +126,5 @@ def summary(rec: Recording) -> dict[str, Any]:
     decel = prof.decel_start if prof is not None else None
     return {"followers": follower_metrics(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006),
                                           mpc.get("Ts", 0.11), decel),
+            "string_stability": string_stability(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)),
             "run": rec.run, "truncated": rec.truncated, "decel_start": decel}

@@ -7,6 +7,7 @@ unreadable file (one clear line, never a traceback), 130 interrupted.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import signal
 import sys
@@ -115,6 +116,64 @@ def bench(
         json_out.write_text(json.dumps([dict(vars(r), ratio=r.ratio) for r in rows], indent=2))
     if any(r.feasibility_mismatches or r.max_cost_diff > 1e-6 for r in rows):
         err.print("[red]the enumeration disagreed with CPLEX[/]")
+        raise typer.Exit(1)
+
+
+@app.command("bench-platoon")
+def bench_platoon(
+    ks: str = typer.Option("1,5,10,20", "--ks", help="Comma-separated chain lengths K."),
+    duration: float = typer.Option(60.0, min=1.0, help="Sim time of each lockstep run [s]."),
+    realtime_duration: float = typer.Option(60.0, min=0.0, help="Sim time of each realtime run [s] (0: none)."),
+    groupings: str = typer.Option("1,auto", help="Controllers per process to compare: integers or 'auto' "
+                                              "(one controller process per core)."),
+    out_dir: Path = typer.Option(Path("recordings/bench"), "--out", help="Where the runs' MCAP files go."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures as JSON."),
+) -> None:
+    """Whole platoons of K followers: speed in lockstep, deadline misses and latency in realtime."""
+    from platoon.bench_platoon import auto_grouping, measure_run
+
+    try:
+        k_list = [int(k) for k in ks.split(",") if k.strip()]
+        if not k_list or any(k < 1 or k > 64 for k in k_list):
+            raise ValueError
+    except ValueError:
+        _fail(f"--ks: expected comma-separated integers from 1 to 64, got {ks!r}")
+    modes = [g.strip() for g in groupings.split(",") if g.strip()]
+    if not modes or any(g != "auto" and not (g.isdigit() and int(g) >= 1) for g in modes):
+        _fail(f"--groupings: expected integers >= 1 or 'auto', got {groupings!r}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = []
+    clocks = [("lockstep", duration)] + ([("realtime", realtime_duration)] if realtime_duration > 0 else [])
+    with Progress(console=console, transient=True) as prog:
+        for k in k_list:
+            per_list = sorted({auto_grouping(k) if g == "auto" else min(int(g), k) for g in modes})
+            for per in per_list:
+                for clock, dur in clocks:
+                    task = prog.add_task(f"K={k} {clock} {per}/process", total=dur)
+                    fig = measure_run(k, clock, dur, per, out_dir / f"k{k}_{clock}_{per}.mcap",
+                                      progress=lambda t, task=task: prog.update(task, completed=t))
+                    prog.remove_task(task)
+                    figures.append(fig)
+                    if not fig.ok:
+                        err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
+    table = Table(title=f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                  f"{platform.python_implementation()} {platform.python_version()})")
+    for col in ("K", "clock", "ctrl/proc", "first tick s", "running s", "total s", "sim-s/wall-s",
+                "misses", "latency med ms", "latency p99 ms", "round trip p99 ms", "CPU s (top nodes)",
+                "peak MiB", "min gap"):
+        table.add_column(col, justify="right")
+    for f in figures:
+        top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
+        cpu = ", ".join(f"{name} {c:.1f}" for name, (c, _) in top[:3])
+        peak = max((m for _, (_, m) in f.nodes.items() if m == m), default=float("nan"))
+        table.add_row(str(f.followers), f.clock, str(f.controllers_per_process), f"{f.first_tick_s:.2f}",
+                      f"{f.running_s:.2f}", f"{f.total_s:.2f}", f"{f.speed:.1f}", str(f.deadline_misses),
+                      f"{f.latency_ms_median:.2f}", f"{f.latency_ms_p99:.2f}", f"{f.round_trip_ms_p99:.1f}",
+                      cpu, f"{peak:.0f}", f"{f.min_gap_m:.4f}")
+    Console(width=max(console.width, 200)).print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
+    if not all(f.ok for f in figures):
         raise typer.Exit(1)
 
 
@@ -307,7 +366,11 @@ def report(
         _fail(f"{out}: cannot create: {exc.strerror or exc}")
     metrics = summary(rec)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
-    figs = write_figures(rec, out, metrics["decel_start"])
+    figs = write_figures(rec, out, metrics["decel_start"], metrics["string_stability"])
+    ss = metrics["string_stability"]
+    if ss["peak_ratio"]:
+        console.print(f"string stability (t >= {ss['from_t']:g} s): max peak ratio {ss['max_peak_ratio']:.2f}, "
+                      f"max RMS ratio {ss['max_rms_ratio']:.2f}")
     console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")
 
 

@@ -170,6 +170,20 @@ class FollowerController:
                 t = b
         return pose
 
+    def warm_up(self) -> None:
+        """Build every cache the first solves would build (mode families, QP workspaces).
+
+        Solves a few representative steps, then forgets them: the first real step is as
+        fast as any other.
+        """
+        p = self.params
+        for k in range(p.modes):
+            th = 2 * math.pi * k / p.modes
+            for dist in (0.3, 0.16, 0.14):
+                lead = np.array([[dist * math.cos(th), dist * math.sin(th)]] * p.horizon)
+                self.mpc.solve(np.zeros(5), lead)
+        self.mpc.reset()
+
     def brake(self, now: float) -> np.ndarray:
         """Record a standstill command sent at ``now`` [s] without solving (stale view, no frames)."""
         self.omega_prev = np.zeros(2)

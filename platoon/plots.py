@@ -20,7 +20,8 @@ def _series(msgs, *keys):
     return [np.array([m[k] for m in msgs]) for k in keys]
 
 
-def write_figures(rec: Recording, out: Path, decel_start: float | None) -> list[Path]:
+def write_figures(rec: Recording, out: Path, decel_start: float | None,
+                  stability: dict | None = None) -> list[Path]:
     """Write the report's PNG figures into ``out``; returns their paths."""
     cfg = rec.config
     mpc = cfg.get("mpc", {})
@@ -111,4 +112,27 @@ def write_figures(rec: Recording, out: Path, decel_start: float | None) -> list[
     ax.set_title("solve time per controller")
     ax.legend(fontsize=8)
     save(fig, "solve_time.png")
+
+    if stability and stability.get("errors"):
+        errs = stability["errors"]
+        ks = [int(n[1:]) for n in errs]
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.8))
+        ax1.plot(ks, [e["peak_m"] * 1e3 for e in errs.values()], "o-", label="peak |e_k|")
+        ax1.plot(ks, [e["rms_m"] * 1e3 for e in errs.values()], "s-", label="RMS e_k")
+        ax1.set_xlabel("follower k")
+        ax1.set_ylabel("spacing error [mm]")
+        ax1.set_title(f"spacing error (t >= {stability['from_t']:g} s)")
+        ax1.legend(fontsize=8)
+        if stability["peak_ratio"]:
+            kr = [int(n[1:]) for n in stability["peak_ratio"]]
+            ax2.plot(kr, list(stability["peak_ratio"].values()), "o-", label="peak ratio")
+            ax2.plot(kr, list(stability["rms_ratio"].values()), "s-", label="RMS ratio")
+            ax2.axhline(1.0, c="k", ls=":", lw=1)
+            ax2.legend(fontsize=8)
+        ax2.set_xlabel("follower k")
+        ax2.set_ylabel("||e_k|| / ||e_(k-1)||")
+        ax2.set_title("amplification along the chain")
+        for ax in (ax1, ax2):
+            ax.set_xticks(ks)
+        save(fig, "string_stability.png")
     return paths

@@ -104,3 +104,12 @@ def test_brake_is_remembered_for_delay_compensation():
     moved = ctrl.compensate(np.zeros(3), own_t=0.0, now=0.3)
     before = ctrl.compensate(np.zeros(3), own_t=0.0, now=0.11)
     np.testing.assert_allclose(moved, before)
+
+
+def test_controller_node_robot_lists():
+    from agents.controller import robots_of
+
+    assert robots_of("f1") == ["f1"] and robots_of("f1,f2, f3") == ["f1", "f2", "f3"]
+    for bad in (None, "", "leader", "f0", "f1,f1", "g2"):
+        with pytest.raises(ValueError):
+            robots_of(bad)

@@ -102,6 +102,30 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     assert worst_paper < min(gaps.values())
 
 
+def test_controllers_share_processes_and_decide_the_same(tmp_path):
+    """run.controllers_per_process: fewer processes, the same commands byte for byte."""
+    over = ["platoon.followers=4", "sim.duration=3.0", "sim.seed=2"]
+    spawned = {}
+    cfg = load_config(None, over + ["run.controllers_per_process=3"])
+    res = launch(cfg, None, over + ["run.controllers_per_process=3"], record=tmp_path / "grouped.mcap",
+                 on_spawn=spawned.update)
+    assert res.ok, res.returncodes
+    groups = {p.pid: p for n, p in spawned.items() if n.startswith("controller-")}
+    assert len(groups) == 2  # f1-f3 in one process, f4 alone
+    assert spawned["controller-f1"] is spawned["controller-f3"] is not spawned["controller-f4"]
+    rec = read_recording(res.recording)
+    _, solo, rec_solo = run_platoon(tmp_path, over, "solo")
+    for robot in ("f1", "f2", "f3", "f4"):
+        a = [d for _, _, d in rec.messages[f"platoon/{res.run}/cmd/{robot}"]]
+        b = [d for _, _, d in rec_solo.messages[f"platoon/{solo.run}/cmd/{robot}"]]
+        assert len(a) == 27 and a == b, robot
+    # Per-controller control latency is measured in both (timing/world + step_start).
+    from platoon.bench_platoon import latency_figures
+
+    lat, trips = latency_figures(rec)
+    assert len(lat) == 4 * 27 and (lat > 0).all() and len(trips) == 27
+
+
 def test_lockstep_runs_are_reproducible(tmp_path):
     over = ["platoon.followers=2", "sim.duration=6.0", "sim.seed=7"]
     _, a, ra = run_platoon(tmp_path, over, "a")

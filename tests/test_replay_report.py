@@ -200,3 +200,34 @@ def test_publish_plays_a_recording_onto_zenoh():
     n = int(out.split("published ")[1].split()[0])
     assert n > 1000 and len(got) > 0.5 * n
     assert any(k.endswith("/cmd/f1") for k in got)
+
+
+def test_string_stability_against_a_chain_with_known_errors(tmp_path):
+    """Synthetic ground truth: follower k's spacing error is a sine of amplitude k mm."""
+    import numpy as np
+
+    from platoon.analysis import string_stability
+    from platoon.messages import encode
+    from platoon.recording import Recorder
+
+    d_safe, eps, run = 0.15, 0.006, "synthetic"
+    rec = Recorder(tmp_path / "chain.mcap", {"config": {"toml_json": "{}", "run": run}})
+    xs = {"leader": 0.0}
+    for step in range(400):
+        t = round(step * 0.01, 6)
+        x = 1.0 + 0.05 * t
+        for k, name in enumerate(["leader", "f1", "f2", "f3"]):
+            if k:
+                x -= d_safe + eps + 1e-3 * k * np.sin(2 * np.pi * t)
+            rec.write(f"platoon/{run}/world/{name}/pose",
+                      encode({"t": t, "x": x, "y": 0.0, "theta": 0.0, "robot": name}))
+            if step % 11 == 0:
+                rec.write(f"platoon/{run}/cmd/{name}", encode({"t": t, "tick": step // 11,
+                                                               "omega_l": 0.0, "omega_r": 0.0}))
+    rec.finish()
+    ss = string_stability(read_recording(tmp_path / "chain.mcap"), d_safe, eps, from_t=0.0)
+    for k in (1, 2, 3):
+        e = ss["errors"][f"f{k}"]
+        assert abs(e["peak_m"] - 1e-3 * k) < 2e-5 and abs(e["rms_m"] - 1e-3 * k / np.sqrt(2)) < 2e-5
+    assert abs(ss["peak_ratio"]["f2"] - 2.0) < 0.02 and abs(ss["peak_ratio"]["f3"] - 1.5) < 0.02
+    assert abs(ss["rms_ratio"]["f3"] - 1.5) < 0.02 and abs(ss["max_peak_ratio"] - 2.0) < 0.02

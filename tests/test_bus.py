@@ -1,0 +1,34 @@
+"""The Zenoh plumbing on a real loopback router."""
+
+import time
+
+from platoon.bus import Node, free_port, open_router
+from platoon.messages import Keys
+
+from conftest import connect_when_up
+
+
+def test_inbox_waits_on_several_keys_with_a_timeout():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    keys = Keys("inbox")
+    node = Node(endpoint, "test", keys)
+    other = connect_when_up(endpoint)
+    try:
+        box = node.inbox(keys.cmd("*"), keys.stop)
+        t0 = time.monotonic()
+        assert box.get(0.2) is None  # nothing: returns after the timeout, not before
+        waited = time.monotonic() - t0
+        assert 0.19 <= waited < 1.0
+        assert box.try_get() is None
+        time.sleep(0.3)  # subscriptions reach the publisher's session
+        other.put(keys.cmd("f1"), b"one")
+        other.put(keys.stop, b"two")
+        other.put(keys.clock, b"not subscribed")
+        got = [box.get(2.0), box.get(2.0)]
+        assert got == [(keys.cmd("f1"), b"one"), (keys.stop, b"two")]
+        assert box.get(0.1) is None
+    finally:
+        other.close()
+        node.close()
+        router.close()
