@@ -152,7 +152,13 @@ class FollowerController:
     def compensate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
         """Own pose at ``now`` from an observation at ``own_t``, by the commands sent since."""
         pose = np.asarray(own, dtype=float)[:3].copy()
-        if not self.delay_compensation or now <= own_t:
+        if not self.delay_compensation:
+            return pose
+        return self._roll(pose, own_t, now)
+
+    def _roll(self, pose: np.ndarray, own_t: float, now: float) -> np.ndarray:
+        """``pose`` at ``own_t`` moved to ``now`` by the commands sent in between (Eq. 4)."""
+        if now <= own_t:
             return pose
         p = self.params
         t = own_t
@@ -171,10 +177,11 @@ class FollowerController:
         return pose
 
     def warm_up(self) -> None:
-        """Build every cache the first solves would build (mode families, QP workspaces).
+        """Solve a few representative steps, then forget them (:meth:`HybridMPC.reset`).
 
-        Solves a few representative steps, then forgets them: the first real step is as
-        fast as any other.
+        What the first solves would load or build lazily (modules, the solver's mode-family
+        cache) is in place before the first tick; warm starts are forgotten again, so the
+        decisions are those of a fresh controller and a run replays exactly.
         """
         p = self.params
         for k in range(p.modes):
@@ -196,8 +203,7 @@ class FollowerController:
         est = self._estimate
         if self.own_filter < 1.0 and est is not None and now >= est[0]:
             t_est, pose_est, frame_t = est
-            p = self.params
-            prior = exact_step(pose_est, self.omega_prev, now - t_est, p.r, p.l) if now > t_est else pose_est
+            prior = self._roll(pose_est.copy(), t_est, now)  # dead reckoning by the commands sent
             if own_t <= frame_t:
                 z = prior  # no new frame: dead reckoning alone
             else:
