@@ -106,7 +106,7 @@ def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
     metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())["followers"]
     pngs = sorted(p.name for p in (tmp_path / "rep").glob("*.png"))
     assert pngs == ["f1_input.png", "f1_state.png", "f2_input.png", "f2_state.png", "gap.png",
-                    "plane.png", "solve_time.png"]
+                    "plane.png", "solve_time.png", "string_stability.png"]
     # Independently: the mcap library, raw JSON, by hand.
     poses, cmds = {}, {}
     with open(fresh, "rb") as f:
