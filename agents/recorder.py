@@ -34,7 +34,9 @@ def main(ctx: NodeContext, path: Path) -> int:
     keys = ctx.keys
     meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
             "versions": versions()}
-    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene)
+    # Transforms for Foxglove at half the control period (18 Hz): smooth in a 3D panel, and a
+    # quarter of the records the recorder would write for every physics substep.
+    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=ctx.cfg.mpc.Ts / 2)
     node = ctx.node("recorder")
     try:
         sub = node.subscribe(keys.all, size=1 << 20)

@@ -51,10 +51,15 @@ class Recorder:
     path : path-like
     metadata : dict of str -> dict of str -> str
         Metadata records (name -> string map), e.g. ``{"config": {...}, "versions": {...}}``.
+    tf_topic, scene_topic : str, optional
+        Where to write Foxglove transforms and scene entities derived from world poses.
+    tf_period : float
+        Least sim time [s] between two derived transforms of one robot (0: every pose).
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 tf_topic: str | None = None, scene_topic: str | None = None) -> None:
+                 tf_topic: str | None = None, scene_topic: str | None = None,
+                 tf_period: float = 0.0) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
@@ -67,6 +72,8 @@ class Recorder:
         self._t = 0.0
         self._tf_topic, self._scene_topic = tf_topic, scene_topic
         self._scene_robots: set[str] = set()
+        self._tf_period = tf_period
+        self._tf_last: dict[str, float] = {}
         for name, data in (metadata or {}).items():
             self._w.add_metadata(name, data)
         self.count = 0
@@ -107,8 +114,15 @@ class Recorder:
         self._seq += 1
         self.count += 1
         if (msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key
-                and _conforms(msg, SCHEMAS["pose"])):
+                and self._tf_due(msg) and _conforms(msg, SCHEMAS["pose"])):
+            self._tf_last[str(msg.get("robot"))] = msg["t"]
             self._foxglove(msg, log_ns, wall_ns)
+
+    def _tf_due(self, msg: dict[str, Any]) -> bool:
+        last = self._tf_last.get(str(msg.get("robot")))
+        t = msg.get("t")
+        return (last is None or not isinstance(t, (int, float))
+                or t - last >= self._tf_period - 1e-9 or t < last)
 
     def _foxglove(self, msg: dict[str, Any], log_ns: int, wall_ns: int) -> None:
         robot = str(msg.get("robot", "robot"))

@@ -231,3 +231,20 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
         assert abs(e["peak_m"] - 1e-3 * k) < 2e-5 and abs(e["rms_m"] - 1e-3 * k / np.sqrt(2)) < 2e-5
     assert abs(ss["peak_ratio"]["f2"] - 2.0) < 0.02 and abs(ss["peak_ratio"]["f3"] - 1.5) < 0.02
     assert abs(ss["rms_ratio"]["f3"] - 1.5) < 0.02 and abs(ss["max_peak_ratio"] - 2.0) < 0.02
+
+
+def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path):
+    from platoon.messages import encode
+    from platoon.recording import Recorder
+
+    run = "tfrate"
+    rec = Recorder(tmp_path / "tf.mcap", {}, tf_topic=f"platoon/{run}/foxglove/tf", tf_period=0.055)
+    for i in range(9):  # physics substeps of 27.5 ms
+        for robot in ("leader", "f1"):
+            msg = {"t": round(i * 0.0275, 6), "x": 0.1 * i, "y": 0.0, "theta": 0.0, "robot": robot}
+            rec.write(f"platoon/{run}/world/{robot}/pose", encode(msg), msg)
+    rec.finish()
+    tfs = read_recording(tmp_path / "tf.mcap").topic("foxglove/tf")
+    assert [(m["child_frame_id"], m["timestamp"]["nsec"]) for m in tfs if m["child_frame_id"] == "f1"] == [
+        ("f1", 0), ("f1", 55_000_000), ("f1", 110_000_000), ("f1", 165_000_000), ("f1", 220_000_000)]
+    assert len(tfs) == 10 and len(read_recording(tmp_path / "tf.mcap").topic("world/f1/pose")) == 9
