@@ -25,16 +25,10 @@ import numpy as np
 
 from platoon.analysis import summary
 from platoon.config import load_config
-from platoon.launcher import launch
+from platoon.launcher import auto_grouping, launch
 from platoon.recording import read_recording
 
 __all__ = ["RunFigures", "measure_run", "auto_grouping", "latency_figures"]
-
-
-def auto_grouping(followers: int, cores: int | None = None) -> int:
-    """Controllers per process that give one controller process per core."""
-    cores = cores or os.cpu_count() or 1
-    return max(1, math.ceil(followers / cores))
 
 
 @dataclass

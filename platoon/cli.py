@@ -191,7 +191,8 @@ def run(
     external: List[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
     run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
     controllers_per_process: Optional[int] = typer.Option(
-        None, "--controllers-per-process", help="Followers' controllers per OS process (default 1)."),
+        None, "--controllers-per-process",
+        help="Followers' controllers per OS process (default 1; 0: one controller process per core)."),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.analysis import summary

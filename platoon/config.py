@@ -151,7 +151,8 @@ class RunConfig:
     #: "brake" (the world's watchdog brakes that robot, the run goes on), "restart" (start a
     #: controller or the leader again; it rejoins at the next tick)
     on_failure: str = "stop"
-    #: followers' controllers per OS process (each keeps its own Zenoh session and keys)
+    #: followers' controllers per OS process (each keeps its own Zenoh session and keys);
+    #: 0: as many as give one controller process per CPU core
     controllers_per_process: int = 1
 
 
@@ -235,7 +236,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.cmd_timeout": (lambda v: v > 0, "a positive number"),
     "run.watchdog_periods": (lambda v: v >= 1, "an integer >= 1"),
     "run.on_failure": (lambda v: v in ("stop", "brake", "restart"), 'one of "stop", "brake", "restart"'),
-    "run.controllers_per_process": (lambda v: 1 <= v <= 64, "an integer from 1 to 64"),
+    "run.controllers_per_process": (lambda v: 0 <= v <= 64, "an integer from 0 (one process per core) to 64"),
 }
 
 

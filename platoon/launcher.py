@@ -20,7 +20,13 @@ from platoon.bus import free_port, open_router
 from platoon.config import DEFAULT_CONFIG, Config
 from platoon.messages import Keys, encode, parse
 
-__all__ = ["LaunchResult", "launch", "new_run_id"]
+__all__ = ["LaunchResult", "launch", "new_run_id", "auto_grouping"]
+
+
+def auto_grouping(followers: int, cores: int | None = None) -> int:
+    """Controllers per process that give one controller process per CPU core."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, -(-followers // cores))
 
 
 def new_run_id() -> str:
@@ -143,7 +149,7 @@ def launch(
         # Controllers, run.controllers_per_process to a process; every name of a group maps
         # to the group's process, so a group that dies is reported (and restarted) by name.
         local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
-        per = cfg.run.controllers_per_process
+        per = cfg.run.controllers_per_process or auto_grouping(cfg.platoon.followers)
         for i in range(0, len(local), per):
             group = local[i:i + per]
             names = [f"controller-f{k}" for k in group]

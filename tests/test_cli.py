@@ -53,7 +53,7 @@ def test_bench_platoon_smoke(tmp_path):
     (("bench", "--horizons", "x"), "--horizons"),
     (("bench-platoon", "--ks", "0"), "--ks"),
     (("bench-platoon", "--groupings", "two"), "--groupings"),
-    (("run", "--controllers-per-process", "0"), "run.controllers_per_process"),
+    (("run", "--controllers-per-process", "-1"), "run.controllers_per_process"),
 ])
 def test_bad_usage_exits_2_with_one_line(args, match):
     out = run(*args)
