@@ -36,7 +36,11 @@ def main(ctx: NodeContext, path: Path) -> int:
             "versions": versions()}
     # Transforms for Foxglove at half the control period (18 Hz): smooth in a 3D panel, and a
     # quarter of the records the recorder would write for every physics substep.
-    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=ctx.cfg.mpc.Ts / 2)
+    # A run writes about 25 KB/s per robot: 10 KB of chunk per robot is under half a second of
+    # it, all a hard kill can take (the file is flushed as each chunk is finished).
+    robots = ctx.cfg.platoon.followers + 1
+    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=ctx.cfg.mpc.Ts / 2,
+                   chunk_size=min(256, 10 * robots) * 1024)
     node = ctx.node("recorder")
     try:
         sub = node.subscribe(keys.all, size=1 << 20)

@@ -55,16 +55,18 @@ class Recorder:
         Where to write Foxglove transforms and scene entities derived from world poses.
     tf_period : float
         Least sim time [s] between two derived transforms of one robot (0: every pose).
+    chunk_size : int
+        Bytes of messages per MCAP chunk; a hard kill loses at most the chunk being filled.
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
                  tf_topic: str | None = None, scene_topic: str | None = None,
-                 tf_period: float = 0.0) -> None:
+                 tf_period: float = 0.0, chunk_size: int = 32 * 1024) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         # Small chunks: a hard kill loses at most the chunk being written.
-        self._w = Writer(self._file, chunk_size=32 * 1024, compression=CompressionType.ZSTD)
+        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="platoon")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -109,7 +111,7 @@ class Recorder:
         cid = self._channel(key, schema_for_key(key) or "")
         self._w.add_message(cid, log_ns, payload, wall_ns, self._seq)
         # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
-        # being filled (32 KB: well under a second of a run).
+        # being filled.
         self._file.flush()
         self._seq += 1
         self.count += 1
