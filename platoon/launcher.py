@@ -222,11 +222,8 @@ def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, exte
             name = str(s.key_expr)[len(prefix):]
             if s.kind == DELETE and name in external:
                 gone.add(name)
-        sample = done.try_recv()
-        if sample is not None:
-            result.done = parse(sample.payload.to_bytes(), "done")
-            if result.done is not None:
-                break
+        if _take_done(done, result):
+            break
         while (s := clock.try_recv()) is not None:
             msg = parse(s.payload.to_bytes(), "clock")
             if on_tick is not None and msg is not None:
@@ -253,11 +250,16 @@ def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, exte
             procs["world"].wait(timeout=10)
         if failed or procs["world"].poll() is not None:
             time.sleep(0.2)  # a done message may still be in flight
-            sample = done.try_recv()
-            if sample is not None:
-                result.done = parse(sample.payload.to_bytes(), "done")
+            _take_done(done, result)
             break
         time.sleep(0.005)
+
+
+def _take_done(done, result: LaunchResult) -> bool:
+    """Take the world's done message if it has come; anything else on the key is skipped."""
+    while result.done is None and (sample := done.try_recv()) is not None:
+        result.done = parse(sample.payload.to_bytes(), "done")
+    return result.done is not None
 
 
 def _fifo():
