@@ -20,16 +20,19 @@ def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
     return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
 
 
+def _chain_truth(rec: Recording, names: list[str]) -> dict[str, dict[float, np.ndarray]]:
+    return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+
+
 def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
-                     decel_start: float | None = None) -> dict[str, dict[str, float]]:
+                     decel_start: float | None = None, *, truth=None) -> dict[str, dict[str, float]]:
     """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
 
     ``rms_tracking_error_m`` is the RMS over control ticks of the ground-truth distance from the
     follower to the reference point p_e built from its predecessor's ground truth at that tick.
     """
-    names = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["cmd"]},
-                   key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0))
-    truth = {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
     out: dict[str, dict[str, float]] = {}
     for n in names:
         if n == "leader":
@@ -87,7 +90,8 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
     return out
 
 
-def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 2.0) -> dict[str, Any]:
+def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *,
+                     truth=None) -> dict[str, Any]:
     """Spacing errors along the chain and how they grow from one follower to the next.
 
     The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - (d_safe + eps) from the ground
@@ -96,9 +100,8 @@ def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 
     ratios ||e_k|| / ||e_(k-1)|| are given from f2 on.  A chain is string stable in this run
     when every ratio stays at or below 1.
     """
-    names = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["cmd"]},
-                   key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0))
-    truth = {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
     errors: dict[str, dict[str, float]] = {}
     for a, b in zip(names, names[1:]):
         e = np.array([np.hypot(*(pose[:2] - truth[a][t][:2])) - (d_safe + eps)
@@ -124,7 +127,8 @@ def summary(rec: Recording) -> dict[str, Any]:
     mpc = cfg.get("mpc", {})
     prof = PROFILES.get(cfg.get("leader", {}).get("profile", ""))
     decel = prof.decel_start if prof is not None else None
-    return {"followers": follower_metrics(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006),
-                                          mpc.get("Ts", 0.11), decel),
-            "string_stability": string_stability(rec, mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)),
+    truth = _chain_truth(rec, rec.robots("cmd"))  # every world pose, decoded once for both
+    d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
+    return {"followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
+            "string_stability": string_stability(rec, d_safe, eps, truth=truth),
             "run": rec.run, "truncated": rec.truncated, "decel_start": decel}

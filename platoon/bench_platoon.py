@@ -61,7 +61,7 @@ class RunFigures:
 def latency_figures(rec) -> tuple[np.ndarray, np.ndarray]:
     """Control latencies and tick round trips [ms] of a recording (empty without timing)."""
     timing = {m["tick"]: m for m in rec.topic("timing/world")}
-    names = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["mpc"]})
+    names = rec.robots("mpc")
     lat = []
     for n in names:
         for d in rec.topic(f"mpc/{n}/diagnostics"):

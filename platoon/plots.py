@@ -26,8 +26,7 @@ def write_figures(rec: Recording, out: Path, decel_start: float | None,
     cfg = rec.config
     mpc = cfg.get("mpc", {})
     d_safe, w_min, w_max = mpc.get("d_safe", 0.15), mpc.get("omega_min", -2 * math.pi), mpc.get("omega_max", 2 * math.pi)
-    followers = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["mpc"]},
-                       key=lambda n: int(n[1:]))
+    followers = rec.robots("mpc")
     names = ["leader"] + followers
     paths: list[Path] = []
 

@@ -211,6 +211,12 @@ class Recording:
                 return [m for _, m, _ in self.messages[topic]]
         return []
 
+    def robots(self, kind: str) -> list[str]:
+        """Robots with a ``<kind>/<robot>`` topic (``"cmd"``, ``"mpc"``): leader, then f1, f2, ..."""
+        names = {parts[3] for parts in (t.split("/") for t in self.messages)
+                 if len(parts) > 3 and parts[2] == kind}
+        return sorted(names, key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0, n))
+
     @property
     def run(self) -> str:
         for topic in self.messages:

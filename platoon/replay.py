@@ -78,8 +78,7 @@ def _frames(rec: Recording, robot: str) -> dict[float, dict[str, Any]]:
 def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float = 0.0) -> ReplayResult:
     """Recompute every follower's commands from the recorded frames and compare."""
     cfg = recorded_config(rec, overrides)
-    followers = sorted({t.split("/")[3] for t in rec.messages if t.split("/")[2:3] == ["mpc"]},
-                       key=lambda n: int(n[1:]))
+    followers = rec.robots("mpc")
     res = ReplayResult()
     for me in followers:
         k = int(me[1:])
