@@ -24,6 +24,13 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: How long the recorder sleeps when its queue is empty [s].  Draining in batches instead of
+#: blocking on every message spares a thread wake-up per message (about 100 a tick at K = 10):
+#: recorder CPU 2.8 -> 2.2 s over a K = 10, 60 s lockstep run.  ``publish_time`` is the time a
+#: message was taken from the queue, so it may lag the arrival by up to this much.
+POLL = 0.01
+
+
 def main(ctx: NodeContext, path: Path) -> int:
     # Off the critical path of a tick: let the world, camera and controllers have the cores
     # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
@@ -48,13 +55,12 @@ def main(ctx: NodeContext, path: Path) -> int:
         node.ready()
         done_at = None
         while True:
-            # Block until the world is done; then poll, to notice the bus going quiet.
-            sample = sub.recv() if done_at is None else sub.try_recv()
+            sample = sub.try_recv()  # the queue holds seconds of a long chain: poll, in batches
             if sample is None:
                 # After the world says done, stop once the bus has been quiet for a moment.
                 if done_at is not None and time.monotonic() - done_at > 0.15:
                     return 0
-                time.sleep(0.001)
+                time.sleep(POLL)
                 continue
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()

@@ -203,8 +203,17 @@ def schema_for_key(key: str) -> str | None:
             ("timing", "world"): "timing"}.get(tuple(rest))
 
 
+def _is_number(v: Any) -> bool:
+    t = type(v)
+    if t is float:
+        return v - v == 0.0  # False for NaN and the infinities
+    if t is int:
+        return True
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 _TYPES = {
-    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+    "number": _is_number,
     "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
     "boolean": lambda v: isinstance(v, bool),
     "string": lambda v: isinstance(v, str),
@@ -212,16 +221,39 @@ _TYPES = {
     "object": lambda v: isinstance(v, dict),
     "null": lambda v: v is None,
 }
+_ABSENT = object()
+# Per schema (by identity): (schema, required keys, (key, type tests) per typed property).  Every
+# node checks every message it takes; walking the schema dicts each time was half the cost.
+_CHECKS: dict[int, tuple] = {}
+
+
+def _checks(schema: dict[str, Any]) -> tuple:
+    entry = _CHECKS.get(id(schema))
+    if entry is None or entry[0] is not schema:
+        props = []
+        for key, prop in schema.get("properties", {}).items():
+            if "type" in prop:
+                kinds = prop["type"] if isinstance(prop["type"], list) else [prop["type"]]
+                props.append((key, tuple(_TYPES[k] for k in kinds)))
+        entry = (schema, tuple(schema.get("required", ())), tuple(props))
+        _CHECKS[id(schema)] = entry
+    return entry
 
 
 def _conforms(msg: dict[str, Any], schema: dict[str, Any]) -> bool:
-    if any(k not in msg for k in schema.get("required", ())):
-        return False
-    for key, prop in schema.get("properties", {}).items():
-        if key in msg and "type" in prop:
-            kinds = prop["type"] if isinstance(prop["type"], list) else [prop["type"]]
-            if not any(_TYPES[k](msg[key]) for k in kinds):
-                return False
+    _, required, props = _checks(schema)
+    for key in required:
+        if key not in msg:
+            return False
+    for key, tests in props:
+        v = msg.get(key, _ABSENT)
+        if v is _ABSENT:
+            continue
+        for test in tests:
+            if test(v):
+                break
+        else:
+            return False
     return True
 
 

@@ -1,0 +1,109 @@
+"""Message schemas: what ``parse`` lets through and what it drops."""
+
+import json
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from platoon.messages import MAX_PAYLOAD, SCHEMAS, _conforms, encode, parse
+
+POSE = {"t": 1.5, "x": 0.25, "y": -0.5, "theta": 3.0, "robot": "f1"}
+
+
+def _reference(msg, schema) -> bool:
+    """The schema read literally, one JSON-schema keyword at a time (the oracle)."""
+    for key in schema.get("required", []):
+        if key not in msg:
+            return False
+    for key, prop in schema.get("properties", {}).items():
+        if key not in msg or "type" not in prop:
+            continue
+        kinds = prop["type"] if isinstance(prop["type"], list) else [prop["type"]]
+        v = msg[key]
+        ok = False
+        for kind in kinds:
+            if kind == "number":
+                ok |= isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            elif kind == "integer":
+                ok |= isinstance(v, int) and not isinstance(v, bool)
+            elif kind == "boolean":
+                ok |= isinstance(v, bool)
+            elif kind == "string":
+                ok |= isinstance(v, str)
+            elif kind == "array":
+                ok |= isinstance(v, list)
+            elif kind == "object":
+                ok |= isinstance(v, dict)
+            elif kind == "null":
+                ok |= v is None
+        if not ok:
+            return False
+    return True
+
+
+def test_a_good_pose_parses_to_itself():
+    assert parse(encode(POSE), "pose") == POSE
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), True, "1.0", None, [1.0]])
+def test_a_pose_with_a_bad_number_is_dropped(bad):
+    msg = dict(POSE, x=bad)
+    assert parse(json.dumps(msg).encode(), "pose") is None
+
+
+@pytest.mark.parametrize("key", ["t", "x", "y", "theta"])
+def test_a_pose_missing_a_required_field_is_dropped(key):
+    msg = {k: v for k, v in POSE.items() if k != key}
+    assert parse(encode(msg), "pose") is None
+
+
+@pytest.mark.parametrize("payload", [b"", b"not json", b"[1, 2]", b'"x"', b"{", b"\xff\xfe"])
+def test_what_is_not_a_json_object_is_dropped(payload):
+    assert parse(payload, "pose") is None
+
+
+def test_an_oversized_payload_is_dropped_before_decoding():
+    msg = dict(POSE, pad="x" * MAX_PAYLOAD)
+    assert parse(json.dumps(msg).encode(), "pose") is None
+
+
+def test_integers_are_numbers_and_extra_fields_are_kept():
+    msg = dict(POSE, t=2, extra={"a": 1})
+    assert parse(encode(msg), "pose") == msg
+
+
+def test_a_schema_built_at_run_time_is_checked_by_its_own_rules():
+    # The checks are cached per schema object: a new schema (even at a reused address) is read anew.
+    for kind, good, bad in [("string", "a", 1), ("integer", 3, 3.5), ("boolean", False, 0)]:
+        schema = {"required": ["v"], "properties": {"v": {"type": kind}}}
+        assert _conforms({"v": good}, schema) and not _conforms({"v": bad}, schema)
+        del schema
+
+
+values = st.one_of(st.none(), st.booleans(), st.integers(-10, 10),
+                   st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=3),
+                   st.lists(st.integers(), max_size=2), st.dictionaries(st.text(max_size=2), st.integers(), max_size=1))
+
+
+_GOOD = {"number": st.floats(-5, 5), "integer": st.integers(0, 9), "boolean": st.booleans(),
+         "string": st.text(max_size=3), "array": st.lists(st.integers(), max_size=2),
+         "object": st.just({}), "null": st.none()}
+_ABSENT = object()
+
+
+@settings(max_examples=400, deadline=None)
+@given(schema=st.sampled_from(sorted(SCHEMAS)), data=st.data())
+def test_parse_agrees_with_the_schema_read_literally(schema, data):
+    # Mostly good fields, so that one bad or missing field decides: that is where a check can err.
+    msg = {}
+    for key, prop in SCHEMAS[schema].get("properties", {}).items():
+        kinds = prop.get("type", "null")
+        kinds = kinds if isinstance(kinds, list) else [kinds]
+        good = st.one_of(*[_GOOD[k] for k in kinds])
+        v = data.draw(st.one_of(good, good, good, values, st.just(_ABSENT)))
+        if v is not _ABSENT:
+            msg[key] = v
+    assert _conforms(msg, SCHEMAS[schema]) == _reference(msg, SCHEMAS[schema])
+    assert (parse(json.dumps(msg).encode(), schema) is not None) == _reference(json.loads(json.dumps(msg)), SCHEMAS[schema])
