@@ -61,8 +61,9 @@ class MPCConfig:
     lead_window: float = 0.1
     #: own-pose observer gain in (0, 1]: the share of each new frame (1: frames as they are)
     own_filter: float = 0.3
-    #: "safety": drive backwards only when Eq. 13 demands it; "always": the optimum as it is
-    back_off: str = "safety"
+    #: "minimal": drive backwards only when Eq. 13 demands it, and only as fast as it demands;
+    #: "safety": only when Eq. 13 demands it, then as the optimum says; "always": the optimum
+    back_off: str = "minimal"
 
 
 @dataclass(frozen=True)
@@ -203,7 +204,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
                     'one of "enumeration", "cplex", "brute"'),
     "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"),
                        'one of "hold", "constant_velocity"'),
-    "mpc.back_off": (lambda v: v in ("safety", "always"), 'one of "safety", "always"'),
+    "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),
     "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),

@@ -17,6 +17,8 @@ def test_unknown_and_out_of_range_arguments_are_refused():
         FollowerController(own_filter=1.5)
     with pytest.raises(ValueError, match="back_off"):
         FollowerController(back_off="never")
+    for mode in ("minimal", "safety", "always"):
+        assert FollowerController(back_off=mode).back_off == mode
     with pytest.raises(TypeError):
         FollowerController(filter=0.3)
 
@@ -29,7 +31,7 @@ def test_from_config_passes_every_controller_setting():
         0.5, "always", "constant_velocity", False)
     assert ctrl.params.horizon == 1
     default = from_config(load_config())
-    assert (default.own_filter, default.back_off) == (0.3, "safety")
+    assert (default.own_filter, default.back_off) == (0.3, "minimal")
 
 
 def test_smooth_frames_averages_the_frames_within_the_window():
@@ -92,6 +94,49 @@ def test_back_off_only_for_safety(gap, reverses_with_safety):
     else:  # outside d_safe: it stands, keeping only the turn
         assert safe.held_back and safe.omega.sum() == pytest.approx(0.0, abs=1e-12)
         assert safe.omega[1] - safe.omega[0] == pytest.approx(free.omega[1] - free.omega[0])
+
+
+@pytest.mark.parametrize("gap", [0.149, 0.146])
+@pytest.mark.parametrize("heading", [0.0, 0.3, -0.35])
+@pytest.mark.parametrize("backing", [-2.0, -4.0])
+def test_minimal_back_off_backs_just_to_the_d_safe_boundary(gap, heading, backing):
+    # Already backing, the optimum keeps backing (its input-change penalty) past the boundary.
+    p = MPCParams()
+    own = np.array([0.0, 0.0, heading])
+    lead = gap * np.array([math.cos(heading + 0.1), math.sin(heading + 0.1)])  # a little off the axis
+    dist = math.hypot(*lead)
+    steps = {}
+    for mode in ("safety", "minimal"):
+        ctrl = FollowerController(p, back_off=mode)
+        ctrl.omega_prev = np.array([backing, backing])
+        steps[mode] = ctrl.step(own, lead)
+    safe, least = steps["safety"], steps["minimal"]
+    assert least.held_back and not safe.held_back and least.omega.sum() < 0
+    # Slower than the optimum, and with the optimum's turn.
+    assert safe.omega.sum() < least.omega.sum() - 0.1
+    assert least.omega[1] - least.omega[0] == pytest.approx(safe.omega[1] - safe.omega[0])
+    # Eq. 13 at k = 0, straight motion along the heading: on the boundary, not past it.
+    e = lead / dist
+    step = p.r * p.Ts * least.omega.mean() * np.array([math.cos(heading), math.sin(heading)])
+    assert float(e @ step) == pytest.approx(dist - p.d_safe, abs=1e-12)
+
+
+def test_minimal_back_off_leaves_an_optimum_that_backs_no_faster_than_needed():
+    # From a standstill the optimum backs exactly onto the boundary (Eq. 13 active): unchanged.
+    for gap in (0.149, 0.146, 0.14):
+        own, lead = lead_ahead(gap)
+        least = FollowerController(MPCParams(), back_off="minimal").step(own, lead)
+        safe = FollowerController(MPCParams(), back_off="safety").step(own, lead)
+        assert not least.held_back and least.omega.sum() < 0
+        np.testing.assert_array_equal(least.omega, safe.omega)
+
+
+def test_minimal_back_off_stands_where_standing_is_safe():
+    own, lead = lead_ahead(0.152)
+    least = FollowerController(MPCParams(), back_off="minimal").step(own, lead)
+    safe = FollowerController(MPCParams(), back_off="safety").step(own, lead)
+    assert least.held_back and least.omega.sum() == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_array_equal(least.omega, safe.omega)
 
 
 def test_brake_is_remembered_for_delay_compensation():
