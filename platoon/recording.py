@@ -1,7 +1,8 @@
 """MCAP recordings: one channel per key (topic = key), JSON payloads written as received.
 
 ``log_time`` is sim time (from the payload's ``t``); ``publish_time`` is the wall time at which
-the recorder received the message.  The run's config and versions go in as metadata.  Derived
+the recorder took the message from its queue (it drains the queue every 10 ms, so within about
+that of its arrival).  The run's config and versions go in as metadata.  Derived
 Foxglove channels (``foxglove.FrameTransform`` per robot pose, one ``foxglove.SceneUpdate``
 drawing every robot as a box locked to its frame) make a recording open in Foxglove's 3D panel.
 """
