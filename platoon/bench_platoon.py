@@ -9,12 +9,21 @@ and reads the figures back from the recording:
   its step (``step_start`` in diagnostics) to its command's arrival at the world
   (``timing/world``), through Zenoh — median and p99, plus the tick round trip (clock sent to
   the last command in).
+
+A realtime run also has a stall probe beside it: a process at real-time priority (SCHED_FIFO,
+where allowed) that sleeps 2 ms at a time and notes every oversleep.  Nothing in the run can
+delay it, so what it sees is the machine itself stopping (on a VM, the hypervisor); the
+figures say how many missed ticks fell in such a stall.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -28,7 +37,7 @@ from platoon.config import load_config
 from platoon.launcher import auto_grouping, launch
 from platoon.recording import read_recording
 
-__all__ = ["RunFigures", "measure_run", "auto_grouping", "latency_figures"]
+__all__ = ["RunFigures", "StallProbe", "measure_run", "missed_in_stalls", "auto_grouping", "latency_figures"]
 
 
 @dataclass
@@ -51,6 +60,14 @@ class RunFigures:
     round_trip_ms_p99: float = math.nan
     min_gap_m: float = math.nan
     collisions: int = 0
+    #: realtime: ticks with a missed command, and how many of them overlap a probe stall
+    missed_ticks: int = 0
+    missed_ticks_in_stalls: int = 0
+    #: realtime: the stall probe's oversleeps over 10 ms, its longest [ms], and whether it ran
+    #: at real-time priority (else at normal priority, and the run's own load can delay it)
+    probe_stalls: int = 0
+    probe_max_stall_ms: float = math.nan
+    probe_realtime: bool = False
     #: process label -> (CPU seconds, peak resident MiB)
     nodes: dict[str, tuple[float, float]] = field(default_factory=dict)
 
@@ -121,6 +138,66 @@ class _Sampler:
         self._thread.join()
 
 
+_PROBE = """
+import json, signal, sys, time
+stalls = []
+def stop(*_):
+    raise SystemExit
+signal.signal(signal.SIGTERM, stop)
+try:
+    while True:
+        t0 = time.monotonic()
+        time.sleep(0.002)
+        over = time.monotonic() - t0 - 0.002
+        if over > 0.005:
+            stalls.append((t0, over))
+finally:
+    sys.stdout.write(json.dumps(stalls))
+"""
+
+
+class StallProbe:
+    """A process that sleeps 2 ms at a time and records each oversleep over 5 ms.
+
+    ``stalls`` (after the ``with`` block): (monotonic start, oversleep [s]) pairs.  It asks for
+    SCHED_FIFO so that no process of the run can delay it (``realtime`` says if it got it).
+    """
+
+    def __init__(self) -> None:
+        self.stalls: list[tuple[float, float]] = []
+        self.realtime = False
+        self._proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "StallProbe":
+        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE], stdout=subprocess.PIPE, text=True)
+        try:
+            os.sched_setscheduler(self._proc.pid, os.SCHED_FIFO, os.sched_param(10))
+            self.realtime = True
+        except (OSError, AttributeError):  # not permitted here: a normal-priority probe
+            pass
+        return self
+
+    def __exit__(self, *exc) -> None:
+        proc = self._proc
+        if proc is None:
+            return
+        try:
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=5)
+            self.stalls = [(float(a), float(b)) for a, b in json.loads(out or "[]")]
+        except (subprocess.TimeoutExpired, ValueError):
+            proc.kill()
+            proc.wait()
+
+
+def missed_in_stalls(rec, stalls: list[tuple[float, float]], robots: int, window: float) -> tuple[int, int]:
+    """Ticks with a missed command, and those whose first ``window`` [s] overlaps a stall."""
+    missed = [tm["sent"] for tm in rec.topic("timing/world") if len(tm["arrivals"]) < robots]
+    hit = sum(1 for sent in missed
+              if any(start < sent + window and start + over + 0.002 > sent for start, over in stalls))
+    return len(missed), hit
+
+
 def measure_run(followers: int, clock: str, duration: float, controllers_per_process: int,
                 out: Path, seed: int = 0, extra: list[str] | None = None,
                 progress: Callable[[float], None] | None = None) -> RunFigures:
@@ -139,8 +216,13 @@ def measure_run(followers: int, clock: str, duration: float, controllers_per_pro
         if progress is not None:
             progress(t)
 
+    probe = StallProbe()
     with _Sampler() as sampler:
-        res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
+        if clock == "realtime":
+            with probe:
+                res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
+        else:
+            res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
     end = time.monotonic()
     cpu1 = os.times()
     fig.ok = res.ok
@@ -154,6 +236,12 @@ def measure_run(followers: int, clock: str, duration: float, controllers_per_pro
     rec = read_recording(res.recording)
     done = rec.topic("world/done")
     fig.deadline_misses = int(done[-1].get("deadline_misses", 0)) if done else 0
+    if clock == "realtime":
+        fig.probe_realtime = probe.realtime
+        fig.probe_stalls = sum(1 for _, over in probe.stalls if over > 0.010)
+        fig.probe_max_stall_ms = max((over * 1e3 for _, over in probe.stalls), default=0.0)
+        fig.missed_ticks, fig.missed_ticks_in_stalls = missed_in_stalls(
+            rec, probe.stalls, followers + 1, cfg.run.deadline * cfg.mpc.Ts)
     lat, trips = latency_figures(rec)
     if len(lat):
         fig.latency_ms_median, fig.latency_ms_p99 = float(np.median(lat)), float(np.percentile(lat, 99))

@@ -159,8 +159,8 @@ def bench_platoon(
     table = Table(title=f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                   f"{platform.python_implementation()} {platform.python_version()})")
     for col in ("K", "clock", "ctrl/proc", "first tick s", "running s", "total s", "sim-s/wall-s",
-                "misses", "latency med ms", "latency p99 ms", "round trip p99 ms", "CPU s (top nodes)",
-                "peak MiB", "min gap"):
+                "misses", "missed ticks in stalls", "longest stall ms", "latency med ms", "latency p99 ms",
+                "round trip p99 ms", "CPU s (top nodes)", "peak MiB", "min gap"):
         table.add_column(col, justify="right")
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
@@ -168,6 +168,8 @@ def bench_platoon(
         peak = max((m for _, (_, m) in f.nodes.items() if m == m), default=float("nan"))
         table.add_row(str(f.followers), f.clock, str(f.controllers_per_process), f"{f.first_tick_s:.2f}",
                       f"{f.running_s:.2f}", f"{f.total_s:.2f}", f"{f.speed:.1f}", str(f.deadline_misses),
+                      f"{f.missed_ticks_in_stalls}/{f.missed_ticks}" if f.clock == "realtime" else "",
+                      f"{f.probe_max_stall_ms:.0f}" if f.clock == "realtime" else "",
                       f"{f.latency_ms_median:.2f}", f"{f.latency_ms_p99:.2f}", f"{f.round_trip_ms_p99:.1f}",
                       cpu, f"{peak:.0f}", f"{f.min_gap_m:.4f}")
     Console(width=max(console.width, 200)).print(table)

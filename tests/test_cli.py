@@ -43,6 +43,11 @@ def test_bench_platoon_smoke(tmp_path):
         assert all(cpu > 0 for cpu, _ in f["nodes"].values())
     # Realtime runs are paced: 2 s of sim take about 2 s.
     assert all(f["running_s"] > 1.8 for f in figs if f["clock"] == "realtime")
+    # ... and watched by the stall probe.
+    for f in figs:
+        if f["clock"] == "realtime":
+            assert isinstance(f["probe_realtime"], bool) and f["probe_max_stall_ms"] >= 0 and f["probe_stalls"] >= 0
+            assert 0 <= f["missed_ticks_in_stalls"] <= f["missed_ticks"] <= f["deadline_misses"]
     # Two followers in one process: one controller process, named by both robots.
     assert "controller f1,f2" in figs[2]["nodes"]
 

@@ -1,0 +1,42 @@
+"""The platoon benchmark's own instruments: the stall probe and the misses it explains."""
+
+import os
+import signal
+import time
+
+from platoon.bench_platoon import StallProbe, missed_in_stalls
+
+
+def test_the_stall_probe_sees_the_machine_stop():
+    # Stopping the probe's process is what a paused VM looks like from inside it.
+    with StallProbe() as probe:
+        time.sleep(0.3)  # started and sleeping in 2 ms steps
+        os.kill(probe._proc.pid, signal.SIGSTOP)
+        time.sleep(0.08)
+        os.kill(probe._proc.pid, signal.SIGCONT)
+        time.sleep(0.1)
+    assert any(0.07 <= over < 0.5 for _, over in probe.stalls), probe.stalls
+    assert probe._proc.returncode is not None  # reaped
+
+
+class _Rec:
+    def __init__(self, timing):
+        self._timing = timing
+
+    def topic(self, name):
+        assert name == "timing/world"
+        return self._timing
+
+
+def test_missed_ticks_are_matched_to_the_stalls_they_fall_in():
+    everyone = {"leader": 0.0, "f1": 0.0}
+    timing = [{"sent": 10.0, "arrivals": everyone},           # on time
+              {"sent": 10.11, "arrivals": {"leader": 0.0}},   # missed, a stall inside its window
+              {"sent": 10.22, "arrivals": {}},                # missed, the stall ended before it
+              {"sent": 10.33, "arrivals": {"f1": 0.0}}]       # missed, a stall starts after its window
+    stalls = [(10.12, 0.05), (10.30, 0.09), (10.40, 0.02)]
+    # Windows of 0.055 s: tick 1 [10.11, 10.165] holds the first stall; tick 2 [10.22, 10.275]
+    # none (the first ended at 10.172, the second starts at 10.30); tick 3 [10.33, 10.385] the
+    # second (10.30 to 10.392).
+    assert missed_in_stalls(_Rec(timing), stalls, robots=2, window=0.055) == (3, 2)
+    assert missed_in_stalls(_Rec(timing), [], robots=2, window=0.055) == (3, 0)
