@@ -20,6 +20,7 @@ from collections import deque
 import numpy as np
 
 from agents.common import NodeContext, in_sequence, settle
+from platoon.camera import in_field
 from platoon.config import Config
 from platoon.controller import from_config as controller_from_config, smooth_frames
 from platoon.messages import Keys, encode, parse
@@ -50,7 +51,7 @@ class FollowerShell:
         self.received = {me: 0, self.pred: 0}
         self.dropped = self.rejected = self.stale = 0
         self.pred_frames: deque[dict] = deque(maxlen=16)  # the predecessor's newest good frames
-        _, (self.field_w, self.field_h) = platoon_layout(cfg, cfg.platoon.followers)
+        _, self.field = platoon_layout(cfg, cfg.platoon.followers)
         self.subs = {me: self.node.subscribe(keys.camera_pose(me)),
                      self.pred: self.node.subscribe(keys.camera_pose(self.pred))}
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)
@@ -67,7 +68,7 @@ class FollowerShell:
         frame = parse(sample.payload.to_bytes(), "pose")
         if frame is None:
             self.dropped += 1  # malformed or NaN: the last good estimate stays
-        elif not (-0.5 <= frame["x"] <= self.field_w + 0.5 and -0.5 <= frame["y"] <= self.field_h + 0.5):
+        elif not in_field(frame["x"], frame["y"], self.field):
             self.rejected += 1  # outside the field
         elif robot not in self.latest or frame["t"] > self.latest[robot]["t"]:
             self.latest[robot] = frame

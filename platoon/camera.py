@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-__all__ = ["CameraModel"]
+__all__ = ["CameraModel", "in_field"]
 
 
 class CameraModel:
@@ -103,3 +103,9 @@ def interpolate(t: float, t0: float, p0: np.ndarray, t1: float, p1: np.ndarray) 
     a = (t - t0) / (t1 - t0)
     dth = (p1[2] - p0[2] + math.pi) % (2 * math.pi) - math.pi
     return np.array([p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth])
+
+
+def in_field(x: float, y: float, field: tuple[float, float], margin: float = 0.5) -> bool:
+    """Whether a frame's position [m] can be a robot's: inside the field, give or take
+    ``margin``.  A controller drops (and counts) any other frame as broken."""
+    return -margin <= x <= field[0] + margin and -margin <= y <= field[1] + margin

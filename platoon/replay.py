@@ -3,6 +3,11 @@
 Each recorded command is recomputed from the frames its diagnostics say it used (own and
 predecessor capture times), so lockstep and realtime recordings replay alike.  With other
 settings (``overrides``) the same frames answer "what would that controller have done".
+
+A different ``mpc.lead_window`` needs other frames of the predecessor: the replay rebuilds, tick
+by tick, the frames the controller held (the first ``sent`` frames of the predecessor in the
+order they arrived, as ``camera/ready`` counts them, kept as the controller keeps them: good,
+inside the field, newer than the newest) and averages over the new window.
 """
 
 from __future__ import annotations
@@ -13,9 +18,12 @@ from typing import Any
 
 import numpy as np
 
+from platoon.camera import in_field
 from platoon.config import Config, _apply, _flatten, parse_override
 from platoon.controller import from_config as controller_from_config, smooth_frames
+from platoon.messages import SCHEMAS, _conforms
 from platoon.recording import Recording
+from platoon.world import platoon_layout
 
 __all__ = ["Mismatch", "ReplayResult", "recorded_config", "replay"]
 
@@ -75,9 +83,32 @@ def _frames(rec: Recording, robot: str) -> dict[float, dict[str, Any]]:
     return {round(m["t"], 9): m for m in rec.topic(f"camera/{robot}/pose")}
 
 
+def held_frames(rec: Recording, cfg: Config, robot: str) -> dict[int, list[dict[str, Any]]]:
+    """Per tick: the frames of ``robot`` a controller following it held (as in
+    ``agents.controller``: good, inside the field, each newer than the last; the newest 16)."""
+    _, field_size = platoon_layout(cfg, cfg.platoon.followers)
+    arrived = rec.topic(f"camera/{robot}/pose")  # in the order the recorder got them
+    held: list[dict[str, Any]] = []
+    out: dict[int, list[dict[str, Any]]] = {}
+    taken = 0
+    for ready in sorted(rec.topic("camera/ready"), key=lambda m: m.get("tick", -1)):
+        sent = ready.get("sent", {}).get(robot, 0) if isinstance(ready.get("sent"), dict) else 0
+        for frame in arrived[taken:sent]:
+            if (_conforms(frame, SCHEMAS["pose"]) and in_field(frame["x"], frame["y"], field_size)
+                    and (not held or frame["t"] > held[-1]["t"])):
+                held.append(frame)
+        taken = max(taken, sent)
+        del held[:-16]
+        if isinstance(ready.get("tick"), int):
+            out[ready["tick"]] = list(held)
+    return out
+
+
 def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float = 0.0) -> ReplayResult:
     """Recompute every follower's commands from the recorded frames and compare."""
     cfg = recorded_config(rec, overrides)
+    # Another averaging window takes other frames: rebuild what each controller held.
+    rewindow = cfg.mpc.lead_window != recorded_config(rec).mpc.lead_window
     followers = rec.robots("mpc")
     res = ReplayResult()
     for me in followers:
@@ -86,6 +117,7 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
         cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
         ctrl = controller_from_config(cfg)
+        held = held_frames(rec, cfg, pred) if rewindow else {}
         res.compared[me] = 0
         res.max_error[me] = 0.0
         for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
@@ -97,10 +129,12 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
                 lead = pred_frames.get(round(d["lead_t"], 9))
                 # The frames the controller averaged (recordings before lead_frames: the newest).
                 used = [pred_frames.get(round(tf, 9)) for tf in d.get("lead_frames", [d["lead_t"]])]
+                if rewindow:
+                    used = held.get(tick) or [None]
                 if own is None or lead is None or None in used:
                     res.missing_frames += 1
                     continue
-                lead_xy, _ = smooth_frames(used, math.inf)
+                lead_xy, _ = smooth_frames(used, cfg.mpc.lead_window if rewindow else math.inf)
                 step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]), lead_xy,
                                  now=t, own_t=own["t"], lead_t=lead["t"])
                 omega = step.omega

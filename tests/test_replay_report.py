@@ -13,7 +13,8 @@ from mcap.writer import Writer
 from platoon.config import load_config
 from platoon.launcher import launch
 from platoon.recording import read_recording
-from platoon.replay import replay
+from platoon.controller import smooth_frames
+from platoon.replay import held_frames, recorded_config, replay
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
@@ -98,6 +99,45 @@ def test_what_if_replay_reports_differences(fresh):
     assert out.returncode == 1 and "first mismatch" in out.stdout
     out = cli("replay", str(fresh), "--set", "mpc.R=[0, 0]", "--tolerance", "100")
     assert out.returncode == 0
+
+
+@pytest.fixture(scope="module")
+def faulty(tmp_path_factory):
+    """Frames dropped, late (out of order), broken: what the controller held is not every frame."""
+    out = tmp_path_factory.mktemp("faulty") / "run.mcap"
+    over = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=4", "camera.drop=0.2", "camera.spike=0.2",
+            "camera.spike_latency=0.2", "camera.bad=0.05", "camera.burst=0.02"]
+    res = launch(load_config(None, over), None, over, record=out)
+    assert res.ok
+    return out
+
+
+def test_rebuilt_frames_are_the_frames_the_controllers_averaged(fresh, faulty):
+    # Oracle: the frames each controller says it averaged (lead_frames in its diagnostics).
+    for path in [p for p in GOLDEN if "legacy" not in p.name] + [fresh, faulty]:
+        rec = read_recording(path)
+        cfg = recorded_config(rec)
+        ticks = 0
+        for me in rec.robots("mpc"):
+            pred = "leader" if me == "f1" else f"f{int(me[1:]) - 1}"
+            held = held_frames(rec, cfg, pred)
+            for d in rec.topic(f"mpc/{me}/diagnostics"):
+                if "lead_frames" in d:
+                    _, used = smooth_frames(held[d["tick"]], cfg.mpc.lead_window)
+                    assert used == d["lead_frames"] and held[d["tick"]][-1]["t"] == d["lead_t"], (path, me, d["tick"])
+                    ticks += 1
+        assert ticks > 20, path
+
+
+def test_what_if_lead_window_averages_other_frames(faulty):
+    rec = read_recording(faulty)
+    same = replay(rec, ["mpc.lead_window=0.1"])  # the recorded value: nothing to rebuild
+    assert same.matched
+    wider = replay(rec, ["mpc.lead_window=0.3"], tolerance=1e9)
+    assert wider.missing_frames == 0 and wider.compared == same.compared
+    assert wider.max_error["f1"] > 0 and wider.max_error["f2"] > 0  # other frames, other commands
+    out = cli("replay", str(faulty), "--set", "mpc.lead_window=0.3")
+    assert out.returncode == 1 and "first mismatch" in out.stdout
 
 
 def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
