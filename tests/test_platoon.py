@@ -27,7 +27,7 @@ def check_platoon(cfg, rec):
     p = cfg.mpc_params()
     prof = profile(cfg.leader.profile)
     m = summary(rec)["followers"]
-    assert sorted(m) == [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]
+    assert sorted(m, key=lambda n: int(n[1:])) == [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]
     for name, fm in m.items():
         assert fm["min_gap_m"] >= p.d_safe - 0.005, name
         assert fm["max_abs_omega"] <= 2 * math.pi + 1e-9, name
@@ -100,6 +100,19 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     _, _, rec_paper = run_platoon(tmp_path, over + paper, name="paper_loop")
     worst_paper = min(fm["min_gap_m"] for fm in summary(rec_paper)["followers"].values())
     assert worst_paper < min(gaps.values())
+
+
+def test_a_chain_of_ten_stays_out_of_d_safe_within_the_camera_error(tmp_path):
+    """Issue 6: K = 10, paper scenario.  Deep in the chain followers park at the d_safe boundary;
+    backing out at the optimum's speed (towards d_safe + eps) pushed the next one in, and so on."""
+    over = ["platoon.followers=10", "sim.duration=60.0", "run.controllers_per_process=0"]
+    cfg, _, rec = run_platoon(tmp_path, over)
+    check_platoon(cfg, rec)  # every gap >= d_safe - 5 mm (camera: 4.8 mm pixels at this field)
+    worst = min(fm["min_gap_m"] for fm in summary(rec)["followers"].values())
+    _, _, rec_fast = run_platoon(tmp_path, over + ['mpc.back_off="safety"'], name="safety")
+    worst_fast = min(fm["min_gap_m"] for fm in summary(rec_fast)["followers"].values())
+    print(f"FIGURE K=10 worst gap: minimal {worst:.4f} m, safety {worst_fast:.4f} m")
+    assert worst_fast < cfg.mpc.d_safe - 0.005 < worst
 
 
 def test_controllers_share_processes_and_decide_the_same(tmp_path):
