@@ -94,6 +94,8 @@ class Step:
     solution: Solution
     own_pose: np.ndarray
     leader_world: np.ndarray
+    #: the optimum drove backwards and the command does less: stands (and turns) where standing
+    #: is safe, or, with ``back_off="minimal"``, backs only as fast as Eq. 13 demands
     held_back: bool = False
 
 
