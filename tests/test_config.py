@@ -49,3 +49,24 @@ def test_bad_overrides_and_missing_file(tmp_path):
         load_config(overrides=["mpc.horizon=x"])
     with pytest.raises(ConfigError, match="cannot read config"):
         load_config(tmp_path / "missing.toml")
+
+
+def _flat(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, prefix + k + ".")
+        else:
+            yield prefix + k, v
+
+
+def test_every_shipped_config_loads():
+    for path in sorted(DEFAULT_CONFIG.parent.glob("*.toml")):
+        load_config(path)
+
+
+def test_the_long_chain_config_is_paper_toml_with_a_longer_chain_and_a_finer_camera():
+    base = dict(_flat(load_config().to_dict()))
+    long = dict(_flat(load_config(DEFAULT_CONFIG.parent / "long_chain.toml").to_dict()))
+    changed = {k: long[k] for k in base if base[k] != long[k]}
+    assert changed == {"platoon.followers": 20, "camera.width_px": 1920, "camera.height_px": 1080,
+                       "run.controllers_per_process": 0}
