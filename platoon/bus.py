@@ -50,7 +50,9 @@ class Inbox:
 
     A FIFO channel can only be polled or waited on without a timeout; a node that must wait
     for "a command or a stop request, at most this long" would spin.  Here the subscriptions'
-    callbacks put ``(key, payload)`` on a queue and :meth:`get` blocks on it.
+    callbacks put ``(key, payload)`` on a queue and :meth:`get` blocks on it.  Samples of one
+    key keep their order; zenoh-python runs each subscription's callback on a thread of its
+    own, so samples of different keys may come in another order than they were sent.
     """
 
     def __init__(self) -> None:

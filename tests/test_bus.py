@@ -26,7 +26,9 @@ def test_inbox_waits_on_several_keys_with_a_timeout():
         other.put(keys.stop, b"two")
         other.put(keys.clock, b"not subscribed")
         got = [box.get(2.0), box.get(2.0)]
-        assert got == [(keys.cmd("f1"), b"one"), (keys.stop, b"two")]
+        # Each subscription's callback runs on a thread of its own (zenoh-python), so the order
+        # between keys is not kept: the Inbox promises every sample, not their interleaving.
+        assert sorted(got) == [(keys.cmd("f1"), b"one"), (keys.stop, b"two")]
         assert box.get(0.1) is None
     finally:
         other.close()
