@@ -18,6 +18,7 @@ figures say how many missed ticks fell in such a stall.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -217,12 +218,8 @@ def measure_run(followers: int, clock: str, duration: float, controllers_per_pro
             progress(t)
 
     probe = StallProbe()
-    with _Sampler() as sampler:
-        if clock == "realtime":
-            with probe:
-                res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
-        else:
-            res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
+    with _Sampler() as sampler, (probe if clock == "realtime" else contextlib.nullcontext()):
+        res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
     end = time.monotonic()
     cpu1 = os.times()
     fig.ok = res.ok

@@ -223,13 +223,14 @@ _TYPES = {
 }
 _ABSENT = object()
 # Per schema (by identity): (schema, required keys, (key, type tests) per typed property).  Every
-# node checks every message it takes; walking the schema dicts each time was half the cost.
+# node checks every message it takes; walking the schema dicts each time was half the cost.  The
+# entry holds the schema, so its id cannot pass to another object while it is cached.
 _CHECKS: dict[int, tuple] = {}
 
 
 def _checks(schema: dict[str, Any]) -> tuple:
     entry = _CHECKS.get(id(schema))
-    if entry is None or entry[0] is not schema:
+    if entry is None:
         props = []
         for key, prop in schema.get("properties", {}).items():
             if "type" in prop:

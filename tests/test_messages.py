@@ -75,7 +75,7 @@ def test_integers_are_numbers_and_extra_fields_are_kept():
 
 
 def test_a_schema_built_at_run_time_is_checked_by_its_own_rules():
-    # The checks are cached per schema object: a new schema (even at a reused address) is read anew.
+    # The checks are cached per schema object: each new schema is read by its own rules.
     for kind, good, bad in [("string", "a", 1), ("integer", 3, 3.5), ("boolean", False, 0)]:
         schema = {"required": ["v"], "properties": {"v": {"type": kind}}}
         assert _conforms({"v": good}, schema) and not _conforms({"v": bad}, schema)

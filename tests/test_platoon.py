@@ -23,6 +23,24 @@ def run_platoon(tmp_path, overrides, name="run"):
     return cfg, res, read_recording(res.recording)
 
 
+def launch_in_background(tmp_path, overrides, run_id, **kwargs):
+    """Start a run on a free loopback endpoint in a thread, for a test to play the other end.
+
+    Returns (endpoint, thread, out): ``out["res"]`` holds the LaunchResult once the thread ends.
+    """
+    import threading
+
+    from platoon.bus import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config(None, overrides)
+    out = {}
+    t = threading.Thread(target=lambda: out.update(res=launch(
+        cfg, None, overrides, record=tmp_path / f"{run_id}.mcap", listen=endpoint, run_id=run_id, **kwargs)))
+    t.start()
+    return endpoint, t, out
+
+
 def check_platoon(cfg, rec):
     p = cfg.mpc_params()
     prof = profile(cfg.leader.profile)
@@ -187,18 +205,8 @@ def test_run_cli_bad_config_exits_2():
 
 def test_node_started_by_hand_joins_a_run(tmp_path):
     """`platoon run --listen --external` waits for a `platoon node` started separately."""
-    import threading
-
-    from platoon.bus import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    over = ["sim.duration=2.0"]
-    cfg = load_config(None, over)
-    out = {}
-    t = threading.Thread(target=lambda: out.update(res=launch(
-        cfg, None, over, record=tmp_path / "ext.mcap", listen=endpoint, external=("controller-f1",),
-        run_id="handmade")))
-    t.start()
+    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=2.0"], "handmade",
+                                            external=("controller-f1",))
     node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "handmade",
                              "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"])
     try:
@@ -216,18 +224,9 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
 
 def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
     """Malformed, oversized and wrong-schema payloads on the run's keys: every node keeps going."""
-    import threading
     import time
 
-    from platoon.bus import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    over = ["sim.duration=3.0"]
-    cfg = load_config(None, over)
-    out = {}
-    t = threading.Thread(target=lambda: out.update(res=launch(
-        cfg, None, over, record=tmp_path / "junk.mcap", listen=endpoint, run_id="junk")))
-    t.start()
+    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=3.0"], "junk")
     stranger = None
     try:
         stranger = connect_when_up(endpoint)
@@ -474,19 +473,10 @@ def test_a_restarted_controller_rejoins_and_the_run_completes(tmp_path):
 
 def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
     """An external node has no process here: its liveliness token going away is the failure."""
-    import threading
     import time
 
-    from platoon.bus import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     over = ['run.clock="realtime"', "sim.duration=60.0"]
-    cfg = load_config(None, over)
-    out = {}
-    t = threading.Thread(target=lambda: out.update(res=launch(
-        cfg, None, over, record=tmp_path / "ext.mcap", listen=endpoint, external=("controller-f1",),
-        run_id="lively")))
-    t.start()
+    endpoint, t, out = launch_in_background(tmp_path, over, "lively", external=("controller-f1",))
     node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "lively",
                              "--robot", "f1", "--connect", endpoint, *sum((["--set", o] for o in over), [])])
     try:
