@@ -1,0 +1,1 @@
+"""One module per node process (world, camera, controller, leader, recorder): thin shells on a bus."""

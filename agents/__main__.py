@@ -1,18 +1,24 @@
 """``python -m agents KIND --run ID --config FILE [--robot NAME] --connect ENDPOINT [--set k=v]``.
 
-The light entry point the launcher spawns (``platoon node`` takes the same arguments).
+The light entry point the launcher spawns (``platoon node`` takes the same arguments).  Exit
+codes: 0 done, 1 the node failed (a crash: its traceback is in the log), 2 bad usage or config
+(one line on stderr), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
 KINDS = ("world", "camera", "controller", "leader", "recorder")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+log = logging.getLogger("agents")
 
 
 def parser() -> argparse.ArgumentParser:
+    """The node's command line."""
     ap = argparse.ArgumentParser(prog="python -m agents", description="Start one platoon node.")
     ap.add_argument("kind", choices=KINDS)
     ap.add_argument("--run", required=True, help="run id (keys live under platoon/<run>/)")
@@ -22,39 +28,53 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.key=value")
     ap.add_argument("--record", default=None, help="recorder: output path (default recordings/<run>.mcap)")
     ap.add_argument("--join", action="store_true", help="join a run under way (a restarted node)")
+    ap.add_argument("--log-level", default="INFO", choices=LOG_LEVELS, help="logging threshold")
     return ap
+
+
+def setup_logging(level: str = "INFO") -> None:
+    """Log lines to stderr (the launcher sends a node's stderr to ``<run>.logs/<node>.log``)."""
+    logging.basicConfig(stream=sys.stderr, level=level,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
 
 
 def run_node(kind: str, run: str, config: str | None, robot: str | None, connect: str,
              overrides: list[str], record: str | None = None, join: bool = False) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
-    from platoon.config import ConfigError, load_config
-    from platoon.messages import Keys
+    from platoon.config import load_config
+    from platoon.errors import PlatoonError
+    from platoon.io.messages import Keys
 
     try:
         cfg = load_config(config, overrides)
         Keys(run)
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    ctx = NodeContext(cfg, run, connect, robot, joining=join)
-    try:
+        ctx = NodeContext(cfg, run, connect, robot, joining=join)
+        log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
             from agents import recorder
 
             return recorder.main(ctx, Path(record) if record else Path("recordings") / f"{run}.mcap")
         module = __import__(f"agents.{kind}", fromlist=["main"])
-        return module.main(ctx)
+        code: int = module.main(ctx)
+        log.info("%s node done (exit %d)", kind, code)
+        return code
     except KeyboardInterrupt:
+        log.info("%s node interrupted", kind)
         return 130
-    except ValueError as exc:
+    except PlatoonError as exc:
         print(f"error: {kind}: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
+    except Exception:
+        # A bug, not bad usage: the traceback goes to the node's log and the launcher sees exit 1.
+        log.exception("%s node crashed", kind)
+        return 1
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m agents``."""
     a = parser().parse_args(argv)
+    setup_logging(a.log_level)
     return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join)
 
 

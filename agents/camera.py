@@ -12,15 +12,18 @@ import json
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence, settle
-from platoon.camera import CameraModel, interpolate
-from platoon.messages import encode, parse
-from platoon.world import platoon_layout
+from agents.common import NodeContext, in_sequence
+from platoon.config import Config
+from platoon.control.chain import robot_names
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.transport import Bus, Sample
+from platoon.sim.camera import CameraModel, interpolate
+from platoon.sim.layout import platoon_layout
 
 
-def main(ctx: NodeContext) -> int:
-    cfg = ctx.cfg
-    names = ctx.names
+def run(cfg: Config, bus: Bus, keys: Keys) -> int:
+    """Make and deliver the frames of every tick until the run ends; returns 0."""
+    names = robot_names(cfg.platoon.followers)
     _, field = platoon_layout(cfg, cfg.platoon.followers)
     cam = CameraModel(names, fps=cfg.camera.fps, field=field,
                       resolution=(cfg.camera.width_px, cfg.camera.height_px),
@@ -28,73 +31,76 @@ def main(ctx: NodeContext) -> int:
                       latency=cfg.camera.latency, drop=cfg.camera.drop, seed=cfg.sim.seed,
                       burst=cfg.camera.burst, burst_len=cfg.camera.burst_len, spike=cfg.camera.spike,
                       spike_latency=cfg.camera.spike_latency, bad=cfg.camera.bad)
-    keys = ctx.keys
-    node = ctx.node("camera")
     history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
     pending: list[tuple[float, int, str, bytes]] = []  # (delivery t, order, robot, payload)
     delivered: dict[str, float] = {}
     sent: dict[str, int] = {}  # frames published per robot, so a reader knows when it has all
     order = 0
     dropped = 0
-    try:
-        poses = node.subscribe(keys.world_pose("*"))
-        clock = node.subscribe(keys.clock)
-        pose_keys = {n: keys.camera_pose(n) for n in names}
-        for k in pose_keys.values():
-            node.publisher(k)
-        put_ready = node.latest(keys.camera_ready)
-        settle()
-        node.ready()
+    poses = bus.subscribe(keys.world_pose("*"))
+    clock = bus.subscribe(keys.clock)
+    pose_keys = {n: keys.camera_pose(n) for n in names}
+    for k in pose_keys.values():
+        bus.declare_publisher(k)
+    put_ready = bus.serve_latest(keys.camera_ready)
+    bus.ready()
 
-        def take(sample) -> None:
-            nonlocal dropped
-            msg = parse(sample.payload.to_bytes(), "pose")
-            hist = history.get(msg.get("robot")) if msg is not None else None
-            if hist is None:
-                dropped += 1
-            elif not hist or msg["t"] > hist[-1][0]:
-                hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
-                if len(hist) > 256:
-                    del hist[:128]
+    def take(sample: Sample) -> None:
+        nonlocal dropped
+        msg = parse(sample[1], "pose")
+        hist = history.get(msg.get("robot")) if msg is not None else None
+        if hist is None:
+            dropped += 1
+        elif not hist or msg["t"] > hist[-1][0]:
+            hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
+            if len(hist) > 256:
+                del hist[:128]
 
-        expected = 0
+    expected = 0
+    while True:
+        tick = parse(clock.recv()[1], "clock")
+        if tick is None or not in_sequence(tick, expected, cfg.mpc.Ts):
+            dropped += 1
+            continue
+        expected += 1
+        if tick.get("final"):
+            return 0
+        t = tick["t"]
+        # Ground truth up to t for every robot (poses precede the clock on the same link,
+        # but they sit in another channel: wait until they are all in).
         while True:
-            tick = parse(clock.recv().payload.to_bytes(), "clock")
-            if not in_sequence(tick, expected, cfg.mpc.Ts):
-                dropped += 1
-                continue
-            expected += 1
-            if tick.get("final"):
-                return 0
-            t = tick["t"]
-            # Ground truth up to t for every robot (poses precede the clock on the same link,
-            # but they sit in another channel: wait until they are all in).
-            while True:
-                while (s := poses.try_recv()) is not None:
-                    take(s)
-                if all(h and h[-1][0] >= t - 1e-9 for h in history.values()):
-                    break
-                take(poses.recv())
-            for k in cam.frames_until(t):
-                tf = cam.frame_time(k)
-                for n in names:
-                    hist = history[n]
-                    i = next(i for i in range(len(hist) - 1, -1, -1) if hist[i][0] <= tf + 1e-9)
-                    t0, p0 = hist[i]
-                    t1, p1 = hist[min(i + 1, len(hist) - 1)]
-                    obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))
-                    if obs is not None:
-                        delay = obs.pop("delay")
-                        # A broken camera sends broken numbers: NaN goes out as JSON's NaN token.
-                        payload = json.dumps(obs, separators=(",", ":"), sort_keys=True).encode()
-                        heapq.heappush(pending, (tf + delay, order, n, tf, payload))
-                        order += 1
-            while pending and pending[0][0] <= t + 1e-9:
-                _, _, n, captured, payload = heapq.heappop(pending)
-                node.put(pose_keys[n], payload)
-                delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
-                sent[n] = sent.get(n, 0) + 1
-            put_ready(encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent,
-                              "dropped": dropped}))
+            while (s := poses.try_recv()) is not None:
+                take(s)
+            if all(h and h[-1][0] >= t - 1e-9 for h in history.values()):
+                break
+            take(poses.recv())
+        for k in cam.frames_until(t):
+            tf = cam.frame_time(k)
+            for n in names:
+                hist = history[n]
+                i = next(i for i in range(len(hist) - 1, -1, -1) if hist[i][0] <= tf + 1e-9)
+                t0, p0 = hist[i]
+                t1, p1 = hist[min(i + 1, len(hist) - 1)]
+                obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))
+                if obs is not None:
+                    delay = obs.pop("delay")
+                    # A broken camera sends broken numbers: NaN goes out as JSON's NaN token.
+                    payload = json.dumps(obs, separators=(",", ":"), sort_keys=True).encode()
+                    heapq.heappush(pending, (tf + delay, order, n, tf, payload))
+                    order += 1
+        while pending and pending[0][0] <= t + 1e-9:
+            _, _, n, captured, payload = heapq.heappop(pending)
+            bus.put(pose_keys[n], payload)
+            delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
+            sent[n] = sent.get(n, 0) + 1
+        put_ready(encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent,
+                          "dropped": dropped}))
+
+
+def main(ctx: NodeContext) -> int:
+    """The camera process: :func:`run` on Zenoh."""
+    bus = ctx.bus("camera")
+    try:
+        return run(ctx.cfg, bus, ctx.keys)
     finally:
-        node.close()
+        bus.close()

@@ -1,14 +1,17 @@
-"""What every node gets: its config, run id, keys and a bus session."""
+"""What every node gets: its config, run id, keys and a bus; and the checks every node makes."""
 
 from __future__ import annotations
 
-import gc
-import time
+import logging
+import os
 from dataclasses import dataclass
+from typing import Any
 
-from platoon.bus import Node
 from platoon.config import Config
-from platoon.messages import Keys, robot_names
+from platoon.control.chain import robot_names
+from platoon.io.messages import Keys
+
+log = logging.getLogger("agents")
 
 
 @dataclass
@@ -24,25 +27,27 @@ class NodeContext:
 
     @property
     def keys(self) -> Keys:
+        """Key builders of the run."""
         return Keys(self.run)
 
     @property
     def names(self) -> list[str]:
+        """Every robot of the run, leader first."""
         return robot_names(self.cfg.platoon.followers)
 
-    def node(self, name: str) -> Node:
-        return Node(self.endpoint, name, self.keys)
+    def bus(self, name: str):
+        """A Zenoh session for the node called ``name`` (its liveliness name)."""
+        from platoon.io.bus import ZenohBus
+
+        return ZenohBus(self.endpoint, name, self.keys)
 
 
-def settle() -> None:
-    """Call once a node is set up: move what it has built out of the garbage collector's way.
-
-    A full collection walks every live object (numpy, Zenoh, ProxSuite and their modules: some
-    hundred thousand); frozen objects are skipped, so a collection in the loop costs
-    microseconds, not the milliseconds that show up as a late command.
-    """
-    gc.collect()
-    gc.freeze()
+def nice(increment: int) -> None:
+    """Lower this process's priority by ``increment``, where the OS allows it."""
+    try:
+        os.nice(increment)
+    except OSError as exc:
+        log.debug("nice(%d) refused: %s", increment, exc)
 
 
 def expected_nodes(followers: int) -> list[str]:
@@ -50,7 +55,7 @@ def expected_nodes(followers: int) -> list[str]:
     return ["recorder", "camera", "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]
 
 
-def in_sequence(msg: dict | None, expected: int | None, Ts: float) -> bool:
+def in_sequence(msg: dict[str, Any] | None, expected: int | None, Ts: float) -> bool:
     """Whether a clock-like message is the next tick: number ``expected`` at ``expected * Ts``.
 
     Ticks come one by one from the world; anything else on those keys (a replay, a stranger, a
@@ -61,29 +66,3 @@ def in_sequence(msg: dict | None, expected: int | None, Ts: float) -> bool:
         return False
     tick = msg["tick"] if expected is None else expected
     return msg["tick"] == tick and abs(msg["t"] - round(tick * Ts, 9)) < 1e-9
-
-
-def wait_alive(node: Node, names: list[str], timeout: float) -> list[str]:
-    """Wait until every named node holds its liveliness token; returns those still missing.
-
-    A liveliness subscriber with history sees the tokens already declared and each new one as
-    it comes, so this returns as soon as the last node is up.
-    """
-    import zenoh
-
-    prefix = node.keys.alive("")
-    sub = node.session.liveliness().declare_subscriber(
-        node.keys.alive("*"), zenoh.handlers.FifoChannel(1024), history=True)
-    deadline = time.monotonic() + timeout
-    missing = set(names)
-    try:
-        while missing and time.monotonic() < deadline:
-            sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.002)
-                continue
-            if sample.kind == zenoh.SampleKind.PUT:
-                missing.discard(str(sample.key_expr)[len(prefix):])
-    finally:
-        sub.undeclare()
-    return sorted(missing)

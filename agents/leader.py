@@ -2,37 +2,42 @@
 
 from __future__ import annotations
 
-from agents.common import NodeContext, in_sequence, settle
-from platoon.leader import profile
-from platoon.messages import encode, parse
+from agents.common import NodeContext, in_sequence
+from platoon.config import Config
+from platoon.control.leader import profile
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.transport import Bus
+
+
+def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:
+    """Answer every clock tick with the leader's command until the run ends; returns 0."""
+    prof = profile(cfg.leader.profile)
+    clock = bus.subscribe(keys.clock)
+    done = bus.subscribe(keys.done)
+    cmd_key = keys.cmd("leader")
+    bus.declare_publisher(cmd_key)
+    bus.ready()
+    expected = 0 if not joining else None
+    missed = bus.fetch(keys.clock) if joining else None  # the tick announced before we came
+    while True:
+        payload, missed = (missed, None) if missed is not None else (clock.recv()[1], None)
+        while (d := done.try_recv()) is not None:
+            if parse(d[1], "done") is not None:
+                return 0
+        msg = parse(payload, "clock")
+        if msg is None or not in_sequence(msg, expected, cfg.mpc.Ts):
+            continue  # not the next tick: dropped
+        expected = msg["tick"] + 1
+        if msg.get("final"):
+            return 0
+        wl, wr = prof.wheels(msg["t"], cfg.robot.r, cfg.robot.l)
+        bus.put(cmd_key, encode({"t": msg["t"], "tick": msg["tick"], "omega_l": wl, "omega_r": wr}))
 
 
 def main(ctx: NodeContext) -> int:
-    cfg = ctx.cfg
-    prof = profile(cfg.leader.profile)
-    node = ctx.node("leader")
-    keys = ctx.keys
+    """The leader process: :func:`run` on Zenoh."""
+    bus = ctx.bus("leader")
     try:
-        clock = node.subscribe(keys.clock)
-        done = node.subscribe(keys.done)
-        cmd_key = keys.cmd("leader")
-        node.publisher(cmd_key)
-        settle()
-        node.ready()
-        expected = 0 if not ctx.joining else None
-        missed = node.fetch(keys.clock) if ctx.joining else None  # the tick announced before we came
-        while True:
-            payload, missed = (missed, None) if missed is not None else (clock.recv().payload.to_bytes(), None)
-            while (d := done.try_recv()) is not None:
-                if parse(d.payload.to_bytes(), "done") is not None:
-                    return 0
-            msg = parse(payload, "clock")
-            if not in_sequence(msg, expected, cfg.mpc.Ts):
-                continue  # not the next tick: dropped
-            expected = msg["tick"] + 1
-            if msg.get("final"):
-                return 0
-            wl, wr = prof.wheels(msg["t"], cfg.robot.r, cfg.robot.l)
-            node.put(cmd_key, encode({"t": msg["t"], "tick": msg["tick"], "omega_l": wl, "omega_r": wr}))
+        return run(ctx.cfg, bus, ctx.keys, joining=ctx.joining)
     finally:
-        node.close()
+        bus.close()

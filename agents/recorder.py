@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import json
-import os
 import platform
 import time
+from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext, settle
-from platoon.messages import MAX_PAYLOAD, decode, parse
-from platoon.recording import Recorder
+from agents.common import NodeContext, nice
+from platoon.config import Config
+from platoon.io.messages import MAX_PAYLOAD, Keys, decode, parse
+from platoon.io.recording import Recorder
+from platoon.io.transport import Bus
 
 
 def versions() -> dict[str, str]:
+    """Versions of Python and of the packages a recording depends on."""
     out = {"python": platform.python_version()}
     for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk"):
         try:
@@ -31,28 +34,22 @@ def versions() -> dict[str, str]:
 POLL = 0.01
 
 
-def main(ctx: NodeContext, path: Path) -> int:
-    # Off the critical path of a tick: let the world, camera and controllers have the cores
-    # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
-    try:
-        os.nice(10)
-    except OSError:
-        pass
-    keys = ctx.keys
-    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
-            "versions": versions()}
+def run(cfg: Config, bus: Bus, keys: Keys, path: Path, metadata: dict[str, dict[str, str]], *,
+        sleep: Callable[[float], None] = time.sleep) -> int:
+    """Record every message under the run's keys into ``path`` until the world says done.
+
+    ``sleep`` is how the recorder waits when its queue is empty (a test passes its own).
+    """
     # Transforms for Foxglove at half the control period (18 Hz): smooth in a 3D panel, and a
     # quarter of the records the recorder would write for every physics substep.
     # A run writes about 25 KB/s per robot: 10 KB of chunk per robot is under half a second of
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
-    robots = ctx.cfg.platoon.followers + 1
-    rec = Recorder(path, meta, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=ctx.cfg.mpc.Ts / 2,
+    robots = cfg.platoon.followers + 1
+    rec = Recorder(path, metadata, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=cfg.mpc.Ts / 2,
                    chunk_size=min(256, 10 * robots) * 1024)
-    node = ctx.node("recorder")
     try:
-        sub = node.subscribe(keys.all, size=1 << 20)
-        settle()
-        node.ready()
+        sub = bus.subscribe(keys.all, size=1 << 20)
+        bus.ready()
         done_at = None
         while True:
             sample = sub.try_recv()  # the queue holds seconds of a long chain: poll, in batches
@@ -60,10 +57,9 @@ def main(ctx: NodeContext, path: Path) -> int:
                 # After the world says done, stop once the bus has been quiet for a moment.
                 if done_at is not None and time.monotonic() - done_at > 0.15:
                     return 0
-                time.sleep(POLL)
+                sleep(POLL)
                 continue
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
+            key, payload = sample
             if len(payload) > MAX_PAYLOAD:
                 continue  # oversized: not recorded
             try:
@@ -77,4 +73,17 @@ def main(ctx: NodeContext, path: Path) -> int:
                 done_at = time.monotonic()
     finally:
         rec.finish()
-        node.close()
+
+
+def main(ctx: NodeContext, path: Path) -> int:
+    """The recorder process: :func:`run` on Zenoh, at low priority."""
+    # Off the critical path of a tick: let the world, camera and controllers have the cores
+    # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
+    nice(10)
+    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
+            "versions": versions()}
+    bus = ctx.bus("recorder")
+    try:
+        return run(ctx.cfg, bus, ctx.keys, path, meta)
+    finally:
+        bus.close()

@@ -1,5 +1,6 @@
-"""World node: the clock master.  Applies wheel commands, advances the pymunk world, publishes
-ground truth at every physics substep and collision events.
+"""World node: the clock master, applying wheel commands to the pymunk world.
+
+It publishes ground truth at every physics substep, and collision events.
 
 Lockstep: tick n starts when its clock message goes out and ends when every robot's command for
 tick n is in.  Realtime: ticks start every Ts of wall time; a command not in by ``deadline * Ts``
@@ -8,18 +9,25 @@ is a deadline miss (the robot keeps its previous command) and is counted.
 
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
 
-from agents.common import NodeContext, expected_nodes, settle, wait_alive
-from platoon.messages import encode, parse
-from platoon.world import World, platoon_layout
+from agents.common import NodeContext, expected_nodes
+from platoon.config import Config
+from platoon.control.chain import robot_names
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.transport import Bus, Sample
+from platoon.sim.layout import platoon_layout
+from platoon.sim.world import World
+
+log = logging.getLogger("agents.world")
 
 
-def main(ctx: NodeContext) -> int:
-    cfg = ctx.cfg
-    names = ctx.names
+def run(cfg: Config, bus: Bus, keys: Keys) -> int:
+    """Run the clock and the world to the end; returns 0, or 1 when the run failed or stopped."""
+    names = robot_names(cfg.platoon.followers)
     poses, _ = platoon_layout(cfg, cfg.platoon.followers)
     w = cfg.world
     world = World(names, poses, r=cfg.robot.r, l=cfg.robot.l, robot_radius=w.robot_radius,
@@ -28,158 +36,162 @@ def main(ctx: NodeContext) -> int:
     dt = Ts / w.substeps
     ticks = int(round(cfg.sim.duration / Ts))
     realtime = cfg.run.clock == "realtime"
-    keys = ctx.keys
-    node = ctx.node("world")
     index = {n: i for i, n in enumerate(names)}
     commands = np.zeros((len(names), 2))
     misses = 0
     missed: list = []  # [tick, robots] of each deadline miss
     collisions = 0
     dropped = 0
-    try:
-        # Commands and stop requests in one queue: the world blocks on it, never spins.
-        inbox = node.inbox(keys.cmd("*"), keys.stop)
-        last_tick = {n: 0 for n in names}  # newest tick each robot commanded
-        braked: set[str] = set()
-        stop_reason = None
-        pose_keys = [keys.world_pose(n) for n in names]
-        for k in pose_keys:
-            node.publisher(k)
-        put_clock = node.latest(keys.clock)
-        settle()
-        node.ready()
-        missing = wait_alive(node, expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
-        if missing:
-            node.put(keys.done, encode({"t": 0.0, "tick": 0, "reason": f"nodes missing: {missing}"}))
-            return 1
+    # Commands and stop requests in one queue: the world blocks on it, never spins.
+    inbox = bus.inbox(keys.cmd("*"), keys.stop)
+    last_tick = {n: 0 for n in names}  # newest tick each robot commanded
+    braked: set[str] = set()
+    stop_reason = None
+    pose_keys = [keys.world_pose(n) for n in names]
+    for k in pose_keys:
+        bus.declare_publisher(k)
+    put_clock = bus.serve_latest(keys.clock)
+    bus.ready()
+    missing = bus.wait_alive(expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
+    if missing:
+        log.error("nodes missing after %.1f s: %s", cfg.run.startup_timeout, missing)
+        bus.put(keys.done, encode({"t": 0.0, "tick": 0, "reason": f"nodes missing: {missing}"}))
+        return 1
 
-        def publish_poses(t: float) -> None:
-            for i, n in enumerate(names):
-                x, y, th = world.poses[i].tolist()
-                node.put(pose_keys[i], encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
+    def publish_poses(t: float) -> None:
+        for i, n in enumerate(names):
+            x, y, th = world.poses[i].tolist()
+            bus.put(pose_keys[i], encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
 
-        publish_poses(0.0)
-        wall0 = time.monotonic()
-        pending: list[tuple[str, bytes]] = []  # commands seen while looking for a stop
+    publish_poses(0.0)
+    wall0 = time.monotonic()
+    pending: list[Sample] = []  # commands seen while looking for a stop
 
-        def take_stop(payload: bytes) -> None:
-            nonlocal stop_reason
-            req = parse(payload, "stop")
-            if req is not None:
-                stop_reason = req["reason"]
+    def take_stop(payload: bytes) -> None:
+        nonlocal stop_reason
+        req = parse(payload, "stop")
+        if req is not None:
+            stop_reason = req["reason"]
 
-        def stop_requested() -> bool:
-            while (item := inbox.try_get()) is not None:
-                if item[0] == keys.stop:
-                    take_stop(item[1])
-                else:
-                    pending.append(item)
-            return stop_reason is not None
-
-        def next_command(timeout: float) -> tuple[str, bytes] | None:
-            """The next command within ``timeout`` [s]; None on timeout or a stop request."""
-            if pending:
-                return pending.pop(0)
-            deadline = time.monotonic() + timeout
-            while True:
-                item = inbox.get(deadline - time.monotonic())
-                if item is None:
-                    return None
-                if item[0] != keys.stop:
-                    return item
+    def stop_requested() -> bool:
+        while (item := inbox.try_get()) is not None:
+            if item[0] == keys.stop:
                 take_stop(item[1])
-                if stop_reason is not None:
-                    return None
+            else:
+                pending.append(item)
+        return stop_reason is not None
 
-        def stopped(t: float, tick: int) -> int:
-            """Brake every robot, tell every node the run is over; exit code 1."""
-            world.wheels[:] = 0.0
-            publish_poses(t)
-            node.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
-            final = {"t": t, "tick": tick, "final": True}
-            node.put(keys.clock, encode(final))
-            node.put(keys.camera_ready, encode({**final, "frames": {}}))
-            node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"stopped: {stop_reason}",
-                                        "deadline_misses": misses, "missed": missed[:100],
-                                        "collisions": collisions, "dropped": dropped}))
-            return 1
-
-        for tick in range(ticks):
-            t = round(tick * Ts, 9)
-            if stop_requested():
-                return stopped(t, tick)
-            put_clock(encode({"t": t, "tick": tick}))
-            sent = time.monotonic()
-            arrivals: dict[str, float] = {}
-            have: set[str] = set()
-            # The deadline runs from when the tick actually went out: a world that woke late
-            # is not a controller's miss.
-            deadline = max(wall0 + tick * Ts, time.monotonic()) + cfg.run.deadline * Ts
-            while len(have) < len(names):
-                if realtime:
-                    item = next_command(deadline - time.monotonic())
-                    if item is None and stop_reason is not None:
-                        break  # handled at the next tick's start
-                    if item is None:
-                        misses += len(names) - len(have)
-                        missed.append([tick, sorted(set(names) - have)])
-                        break
-                else:
-                    # A node being restarted gets the start-up allowance, not the tick's.
-                    wait = cfg.run.startup_timeout if cfg.run.on_failure == "restart" else cfg.run.cmd_timeout
-                    item = next_command(wait)
-                    if item is None and stop_reason is not None:
-                        break  # handled at the next tick's start
-                    if item is None:
-                        late = sorted(set(names) - have)
-                        node.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
-                                                    "failed": late}))
-                        return 1
-                key, payload = item
-                msg = parse(payload, "command")
-                robot = key.rsplit("/", 1)[-1]
-                if msg is None or robot not in index:
-                    dropped += 1
-                    continue
-                if msg["tick"] != tick or not all(abs(msg[k]) < 1e6 for k in ("omega_l", "omega_r")):
-                    continue  # a late command of an earlier tick
-                commands[index[robot]] = (msg["omega_l"], msg["omega_r"])
-                arrivals[robot] = time.monotonic()
-                have.add(robot)
-                last_tick[robot] = tick
-            node.put(keys.timing, encode({"t": t, "tick": tick, "sent": sent, "arrivals": arrivals}))
-            if realtime:
-                # Command watchdog: a robot whose newest command is too old is braked.
-                for n in names:
-                    stale = tick - last_tick[n] >= cfg.run.watchdog_periods
-                    if stale:
-                        commands[index[n]] = 0.0
-                        if n not in braked:
-                            braked.add(n)
-                            node.put(keys.events, encode({"t": t, "kind": "watchdog_brake", "robots": [n]}))
-                    else:
-                        braked.discard(n)
+    def next_command(timeout: float) -> Sample | None:
+        """The next command within ``timeout`` [s]; None on timeout or a stop request."""
+        if pending:
+            return pending.pop(0)
+        deadline = time.monotonic() + timeout
+        while True:
+            item = inbox.get(deadline - time.monotonic())
+            if item is None:
+                return None
+            if item[0] != keys.stop:
+                return item
+            take_stop(item[1])
             if stop_reason is not None:
-                continue  # the loop's head brakes everything and ends the run
-            for s in range(w.substeps):
-                for a, b in world.advance(commands, dt):
-                    collisions += 1
-                    node.put(keys.events, encode({"t": round(t + (s + 1) * dt, 9), "kind": "collision",
-                                                  "robots": [a, b]}))
-                publish_poses(round(t + (s + 1) * dt, 9))
-            if realtime:
-                pause = wall0 + (tick + 1) * Ts - time.monotonic()
-                if pause > 0:
-                    time.sleep(pause)
-        t_end = round(ticks * Ts, 9)
-        if stop_requested():
-            return stopped(t_end, ticks)
-        final = {"t": t_end, "tick": ticks, "final": True}
-        node.put(keys.clock, encode(final))
-        node.put(keys.camera_ready, encode({**final, "frames": {}}))
-        node.put(keys.done, encode({"t": t_end, "tick": ticks, "reason": "duration",
+                return None
+
+    def stopped(t: float, tick: int) -> int:
+        """Brake every robot, tell every node the run is over; exit code 1."""
+        world.wheels[:] = 0.0
+        publish_poses(t)
+        bus.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
+        final = {"t": t, "tick": tick, "final": True}
+        bus.put(keys.clock, encode(final))
+        bus.put(keys.camera_ready, encode({**final, "frames": {}}))
+        bus.put(keys.done, encode({"t": t, "tick": tick, "reason": f"stopped: {stop_reason}",
                                     "deadline_misses": misses, "missed": missed[:100],
                                     "collisions": collisions, "dropped": dropped}))
-        return 0
+        return 1
+
+    for tick in range(ticks):
+        t = round(tick * Ts, 9)
+        if stop_requested():
+            return stopped(t, tick)
+        put_clock(encode({"t": t, "tick": tick}))
+        sent = time.monotonic()
+        arrivals: dict[str, float] = {}
+        have: set[str] = set()
+        # The deadline runs from when the tick actually went out: a world that woke late
+        # is not a controller's miss.
+        deadline = max(wall0 + tick * Ts, time.monotonic()) + cfg.run.deadline * Ts
+        while len(have) < len(names):
+            if realtime:
+                item = next_command(deadline - time.monotonic())
+                if item is None and stop_reason is not None:
+                    break  # handled at the next tick's start
+                if item is None:
+                    misses += len(names) - len(have)
+                    missed.append([tick, sorted(set(names) - have)])
+                    break
+            else:
+                # A node being restarted gets the start-up allowance, not the tick's.
+                wait = cfg.run.startup_timeout if cfg.run.on_failure == "restart" else cfg.run.cmd_timeout
+                item = next_command(wait)
+                if item is None and stop_reason is not None:
+                    break  # handled at the next tick's start
+                if item is None:
+                    late = sorted(set(names) - have)
+                    bus.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
+                                                "failed": late}))
+                    return 1
+            key, payload = item
+            msg = parse(payload, "command")
+            robot = key.rsplit("/", 1)[-1]
+            if msg is None or robot not in index:
+                dropped += 1
+                continue
+            if msg["tick"] != tick or not all(abs(msg[k]) < 1e6 for k in ("omega_l", "omega_r")):
+                continue  # a late command of an earlier tick
+            commands[index[robot]] = (msg["omega_l"], msg["omega_r"])
+            arrivals[robot] = time.monotonic()
+            have.add(robot)
+            last_tick[robot] = tick
+        bus.put(keys.timing, encode({"t": t, "tick": tick, "sent": sent, "arrivals": arrivals}))
+        if realtime:
+            # Command watchdog: a robot whose newest command is too old is braked.
+            for n in names:
+                stale = tick - last_tick[n] >= cfg.run.watchdog_periods
+                if stale:
+                    commands[index[n]] = 0.0
+                    if n not in braked:
+                        braked.add(n)
+                        bus.put(keys.events, encode({"t": t, "kind": "watchdog_brake", "robots": [n]}))
+                else:
+                    braked.discard(n)
+        if stop_reason is not None:
+            continue  # the loop's head brakes everything and ends the run
+        for s in range(w.substeps):
+            for a, b in world.advance(commands, dt):
+                collisions += 1
+                bus.put(keys.events, encode({"t": round(t + (s + 1) * dt, 9), "kind": "collision",
+                                              "robots": [a, b]}))
+            publish_poses(round(t + (s + 1) * dt, 9))
+        if realtime:
+            pause = wall0 + (tick + 1) * Ts - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+    t_end = round(ticks * Ts, 9)
+    if stop_requested():
+        return stopped(t_end, ticks)
+    final = {"t": t_end, "tick": ticks, "final": True}
+    bus.put(keys.clock, encode(final))
+    bus.put(keys.camera_ready, encode({**final, "frames": {}}))
+    bus.put(keys.done, encode({"t": t_end, "tick": ticks, "reason": "duration",
+                                "deadline_misses": misses, "missed": missed[:100],
+                                "collisions": collisions, "dropped": dropped}))
+    return 0
+
+
+def main(ctx: NodeContext) -> int:
+    """The world process: :func:`run` on Zenoh."""
+    bus = ctx.bus("world")
+    try:
+        return run(ctx.cfg, bus, ctx.keys)
     finally:
-        node.close()
+        bus.close()

@@ -15,15 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from platoon.mpc import MPCParams
+from platoon.control.mpc import MPCParams
+from platoon.errors import ConfigError
 
-__all__ = ["ConfigError", "Config", "load_config", "parse_override", "DEFAULT_CONFIG"]
+__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "apply_overrides", "parse_override",
+           "DEFAULT_CONFIG"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
-
-
-class ConfigError(ValueError):
-    """A configuration problem, phrased as one line for the user."""
 
 
 @dataclass(frozen=True)
@@ -36,7 +34,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Controller settings (Table I); see :class:`platoon.mpc.MPCParams` for units.
+    """Controller settings (Table I); see :class:`platoon.control.mpc.MPCParams` for units.
 
     The defaults are MPCParams's own, so Table I is written down once.
     """
@@ -110,8 +108,11 @@ class WorldConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """The overhead camera: frame rate [Hz], resolution [px] over the field [m], noise
-    (sigma, [m] and [rad]), latency [s] from capture to delivery, and frame-drop probability."""
+    """The overhead camera.
+
+    Frame rate [Hz], resolution [px] over the field [m], noise (sigma, [m] and [rad]), latency
+    [s] from capture to delivery, frame-drop probability, and the faults below.
+    """
 
     fps: float = 30.0
     width_px: int = 640
@@ -183,7 +184,7 @@ class Config:
         """Plain nested dict (tuples as lists), e.g. for recording metadata."""
         return _plain(dataclasses.asdict(self))
 
-    def replace(self, dotted: str, value: Any, source: str = "--set") -> "Config":
+    def replace(self, dotted: str, value: Any, source: str = "--set") -> Config:
         """A copy with ``section.key`` set to ``value`` (checked like a file value)."""
         return _apply(self, {dotted: value}, source)
 
@@ -340,6 +341,26 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
+def config_from_dict(data: dict[str, Any], source: str = "<config>", *,
+                     defaults: dict[str, Any] | None = None) -> Config:
+    """A :class:`Config` from nested sections as TOML reads them (``{"mpc": {"horizon": 2}}``).
+
+    ``defaults`` (dotted keys) fill in keys the data lacks; ``source`` names the data in errors.
+    """
+    flat = _flatten(data, source)
+    for key, value in (defaults or {}).items():
+        flat.setdefault(key, value)
+    return _apply(Config(), flat, source)
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | None) -> Config:
+    """``cfg`` with each ``key=value`` of ``overrides`` applied in turn (as ``--set`` does)."""
+    for item in overrides or []:
+        key, value = parse_override(item)
+        cfg = _apply(cfg, {key: value}, f"--set {item}")
+    return cfg
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load a TOML config (default ``configs/paper.toml``) and apply ``key=value`` overrides."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
@@ -351,8 +372,4 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    cfg = _apply(Config(), _flatten(data, str(path)), str(path))
-    for item in overrides or []:
-        key, value = parse_override(item)
-        cfg = _apply(cfg, {key: value}, f"--set {item}")
-    return cfg
+    return apply_overrides(config_from_dict(data, str(path)), overrides)

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from platoon.mpc import MPCParams
+from platoon.control.mpc import MPCParams
 
 
 def random_case(rng: np.random.Generator, params: MPCParams, i: int):
@@ -27,7 +27,7 @@ def connect_when_up(endpoint: str, tries: int = 100):
     """A client session on ``endpoint`` once a router listens there (it comes up within a moment)."""
     import time
 
-    from platoon.bus import open_client
+    from platoon.io.bus import open_client
 
     for _ in range(tries):
         try:

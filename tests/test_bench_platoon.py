@@ -4,7 +4,7 @@ import os
 import signal
 import time
 
-from platoon.bench_platoon import StallProbe, missed_in_stalls
+from platoon.tools.bench_platoon import StallProbe, missed_in_stalls
 
 
 def test_the_stall_probe_sees_the_machine_stop():

@@ -2,8 +2,8 @@
 
 import time
 
-from platoon.bus import Node, free_port, open_router
-from platoon.messages import Keys
+from platoon.io.bus import Node, free_port, open_router
+from platoon.io.messages import Keys
 
 from conftest import connect_when_up
 

@@ -6,7 +6,7 @@ import pytest
 
 
 def run(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "platoon.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "platoon.tools.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 

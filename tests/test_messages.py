@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from platoon.messages import MAX_PAYLOAD, SCHEMAS, _conforms, encode, parse
+from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, conforms, encode, parse
 
 POSE = {"t": 1.5, "x": 0.25, "y": -0.5, "theta": 3.0, "robot": "f1"}
 
@@ -78,7 +78,7 @@ def test_a_schema_built_at_run_time_is_checked_by_its_own_rules():
     # The checks are cached per schema object: each new schema is read by its own rules.
     for kind, good, bad in [("string", "a", 1), ("integer", 3, 3.5), ("boolean", False, 0)]:
         schema = {"required": ["v"], "properties": {"v": {"type": kind}}}
-        assert _conforms({"v": good}, schema) and not _conforms({"v": bad}, schema)
+        assert conforms({"v": good}, schema) and not conforms({"v": bad}, schema)
         del schema
 
 
@@ -105,5 +105,5 @@ def test_parse_agrees_with_the_schema_read_literally(schema, data):
         v = data.draw(st.one_of(good, good, good, values, st.just(_ABSENT)))
         if v is not _ABSENT:
             msg[key] = v
-    assert _conforms(msg, SCHEMAS[schema]) == _reference(msg, SCHEMAS[schema])
+    assert conforms(msg, SCHEMAS[schema]) == _reference(msg, SCHEMAS[schema])
     assert (parse(json.dumps(msg).encode(), schema) is not None) == _reference(json.loads(json.dumps(msg)), SCHEMAS[schema])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from platoon.model import (
+from platoon.control.model import (
     augmented_matrices, euler_step, exact_step, max_mode_jump, mld_step, mode_angle, mode_of,
     mode_region, paper_index, pwa_input_matrix, pwa_step,
 )

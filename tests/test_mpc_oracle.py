@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from platoon.model import mode_region, pwa_input_matrix
-from platoon.mpc import HybridMPC, MPCParams
-from platoon.tracking import tracking_data
+from platoon.control.model import max_heading_step, mode_region, pwa_input_matrix
+from platoon.control.mpc import HybridMPC, MPCParams
+from platoon.control.tracking import tracking_data
 
 from conftest import random_case
 
@@ -149,10 +149,12 @@ def test_solution_statistics_are_reported():
                                MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi)])
 def test_reachability_pruning_matches_forward_interval_propagation(p):
     """The precomputed start intervals keep exactly the sequences a forward pass keeps."""
-    from platoon.enumeration import EnumerationSolver
+    from platoon.solvers.enumeration import EnumerationSolver, relative_sequences
 
     solver = EnumerationSolver(p)
-    offs = solver._offsets
+    offs = solver.sequences
+    assert np.array_equal(offs, relative_sequences(p.horizon, p.max_mode_jump))
+    dth = max_heading_step(p.Ts, p.r, p.l, p.omega_min, p.omega_max)
     width = 2 * math.pi / p.modes
     half = width / 2
     kept = 0
@@ -160,11 +162,11 @@ def test_reachability_pruning_matches_forward_interval_propagation(p):
         lo, hi = np.full(len(offs), phi), np.full(len(offs), phi)
         keep = np.ones(len(offs), dtype=bool)
         for k in range(1, offs.shape[1]):
-            lo = np.maximum(lo, offs[:, k - 1] * width - half) + solver._dth_min
-            hi = np.minimum(hi, offs[:, k - 1] * width + half) + solver._dth_max
+            lo = np.maximum(lo, offs[:, k - 1] * width - half) - dth
+            hi = np.minimum(hi, offs[:, k - 1] * width + half) + dth
             lo = np.maximum(lo, offs[:, k] * width - half)
             hi = np.minimum(hi, offs[:, k] * width + half)
             keep &= lo <= hi
-        assert np.array_equal(keep, solver._reachable(offs, phi))
+        assert np.array_equal(keep, solver.reachable(phi))
         kept += keep.sum()
     assert 0 < kept < len(offs) * 301

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from platoon.mpc import BACKENDS, HybridMPC, MPCParams
+from platoon.control.mpc import BACKENDS, HybridMPC, MPCParams
 
 
 def test_defaults_are_table1_with_final_choices():

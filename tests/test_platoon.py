@@ -7,11 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from platoon.analysis import summary
+from platoon.tools.analysis import summary
 from platoon.config import load_config
-from platoon.launcher import launch
-from platoon.leader import profile
-from platoon.recording import read_recording
+from platoon.tools.launcher import launch
+from platoon.control.leader import profile
+from platoon.io.recording import read_recording
 
 from conftest import connect_when_up
 
@@ -30,7 +30,7 @@ def launch_in_background(tmp_path, overrides, run_id, **kwargs):
     """
     import threading
 
-    from platoon.bus import free_port
+    from platoon.io.bus import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = load_config(None, overrides)
@@ -151,7 +151,7 @@ def test_controllers_share_processes_and_decide_the_same(tmp_path):
         b = [d for _, _, d in rec_solo.messages[f"platoon/{solo.run}/cmd/{robot}"]]
         assert len(a) == 27 and a == b, robot
     # Per-controller control latency is measured in both (timing/world + step_start).
-    from platoon.bench_platoon import latency_figures
+    from platoon.tools.bench_platoon import latency_figures
 
     lat, trips = latency_figures(rec)
     assert len(lat) == 4 * 27 and (lat > 0).all() and len(trips) == 27
@@ -198,7 +198,7 @@ def test_realtime_clock_paces_and_counts_deadline_misses(tmp_path):
 
 
 def test_run_cli_bad_config_exits_2():
-    out = subprocess.run([sys.executable, "-m", "platoon.cli", "run", "--set", "camera.fps=-1"],
+    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "run", "--set", "camera.fps=-1"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "camera.fps" in out.stderr and "Traceback" not in out.stderr
 
@@ -207,7 +207,7 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
     """`platoon run --listen --external` waits for a `platoon node` started separately."""
     endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=2.0"], "handmade",
                                             external=("controller-f1",))
-    node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "handmade",
+    node = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "handmade",
                              "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"])
     try:
         t.join(timeout=60)
@@ -376,7 +376,7 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
     import time
 
     rec_path = tmp_path / "sig.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "platoon.cli", "run", "--clock", "realtime", "--duration", "60",
+    p = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "run", "--clock", "realtime", "--duration", "60",
                           "--run-id", f"sig{sig}", "--record", str(rec_path)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -431,10 +431,10 @@ def test_recording_survives_a_hard_kill(tmp_path):
     assert ticks[-1] > 1.5 and last >= ticks[-1] - 1.0, (last, ticks[-1])
     print(f"FIGURE SIGKILL: {res.recording.stat().st_size} bytes kept, last message at {last:.2f} s sim, "
           f"last tick seen {ticks[-1]:.2f} s")
-    out = subprocess.run([sys.executable, "-m", "platoon.cli", "info", str(res.recording)], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "info", str(res.recording)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "truncated" in out.stderr
-    out = subprocess.run([sys.executable, "-m", "platoon.cli", "replay", str(res.recording)], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "replay", str(res.recording)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "truncated" in out.stderr, out.stdout
 
@@ -477,7 +477,7 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     endpoint, t, out = launch_in_background(tmp_path, over, "lively", external=("controller-f1",))
-    node = subprocess.Popen([sys.executable, "-m", "platoon.cli", "node", "controller", "--run", "lively",
+    node = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "lively",
                              "--robot", "f1", "--connect", endpoint, *sum((["--set", o] for o in over), [])])
     try:
         time.sleep(4.0)

@@ -11,17 +11,18 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from platoon.config import load_config
-from platoon.launcher import launch
-from platoon.recording import read_recording
-from platoon.controller import smooth_frames
-from platoon.replay import held_frames, recorded_config, replay
+from platoon.tools.launcher import launch
+from platoon.io.recording import read_recording
+from platoon.control.observation import smooth_frames
+from platoon.control.chain import predecessor
+from platoon.tools.replay import held_frames, recorded_config, replay
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 
 
 def cli(*args, timeout=180):
-    return subprocess.run([sys.executable, "-m", "platoon.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "platoon.tools.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -119,7 +120,7 @@ def test_rebuilt_frames_are_the_frames_the_controllers_averaged(fresh, faulty):
         cfg = recorded_config(rec)
         ticks = 0
         for me in rec.robots("mpc"):
-            pred = "leader" if me == "f1" else f"f{int(me[1:]) - 1}"
+            pred = predecessor(me)
             held = held_frames(rec, cfg, pred)
             for d in rec.topic(f"mpc/{me}/diagnostics"):
                 if "lead_frames" in d:
@@ -201,7 +202,7 @@ def test_paper_claims_hold(tmp_path):
         cfg_path = ROOT / "configs" / f"paper_{name}.toml"
         res = launch(load_config(cfg_path), cfg_path, [], record=tmp_path / f"{name}.mcap")
         assert res.ok
-        from platoon.analysis import summary
+        from platoon.tools.analysis import summary
 
         m[name] = summary(read_recording(res.recording))["followers"]["f1"]
         assert m[name]["min_gap_m"] >= 0.15 - 1e-3
@@ -214,13 +215,13 @@ def test_publish_plays_a_recording_onto_zenoh():
 
     import zenoh
 
-    from platoon.bus import free_port
+    from platoon.io.bus import free_port
 
     from conftest import connect_when_up
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     golden = GOLDEN[0]
-    player = subprocess.Popen([sys.executable, "-m", "platoon.cli", "replay", str(golden), "--publish",
+    player = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "replay", str(golden), "--publish",
                                "--rate", "4", "--listen", endpoint], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     got = []
@@ -246,9 +247,9 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
     """Synthetic ground truth: follower k's spacing error is a sine of amplitude k mm."""
     import numpy as np
 
-    from platoon.analysis import string_stability
-    from platoon.messages import encode
-    from platoon.recording import Recorder
+    from platoon.tools.analysis import string_stability
+    from platoon.io.messages import encode
+    from platoon.io.recording import Recorder
 
     d_safe, eps, run = 0.15, 0.006, "synthetic"
     rec = Recorder(tmp_path / "chain.mcap", {"config": {"toml_json": "{}", "run": run}})
@@ -274,8 +275,8 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
 
 
 def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path):
-    from platoon.messages import encode
-    from platoon.recording import Recorder
+    from platoon.io.messages import encode
+    from platoon.io.recording import Recorder
 
     run = "tfrate"
     rec = Recorder(tmp_path / "tf.mcap", {}, tf_topic=f"platoon/{run}/foxglove/tf", tf_period=0.055)

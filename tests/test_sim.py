@@ -1,10 +1,10 @@
 import numpy as np
 
 from platoon.config import load_config
-from platoon.controller import FollowerController, predict_leader, to_moving_frame
-from platoon.leader import PROFILES
-from platoon.mpc import MPCParams
-from platoon.sim import simulate
+from platoon.control.controller import FollowerController, predict_leader, to_moving_frame
+from platoon.control.leader import PROFILES
+from platoon.control.mpc import MPCParams
+from platoon.sim.loop import simulate
 
 
 def test_paper_scenario_follower_settles_behind_leader():

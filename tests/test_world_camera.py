@@ -2,10 +2,11 @@ import math
 
 import numpy as np
 
-from platoon.camera import CameraModel, interpolate
+from platoon.sim.camera import CameraModel, interpolate
 from platoon.config import load_config
-from platoon.model import exact_step
-from platoon.world import World, platoon_layout
+from platoon.control.model import exact_step
+from platoon.sim.layout import platoon_layout
+from platoon.sim.world import World
 
 R, L = 0.0205, 0.053
 

@@ -6,17 +6,16 @@ reference the multi-process platoon is checked against, and what ``platoon demo`
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from platoon.config import Config
-from platoon.controller import from_config as controller_from_config
-from platoon.leader import profile
-from platoon.messages import robot_names
-from platoon.model import exact_step
-from platoon.world import platoon_layout
+from platoon.control.chain import robot_names
+from platoon.control.controller import from_config as controller_from_config
+from platoon.control.leader import profile
+from platoon.control.model import exact_step
+from platoon.sim.layout import platoon_layout
 
 __all__ = ["SimResult", "robot_names", "simulate"]
 
@@ -74,11 +73,7 @@ def simulate(cfg: Config, followers: int | None = None, duration: float | None =
         for k, ctrl in enumerate(ctrls):
             st = ctrl.step(poses[n, k + 1], poses[n, k], now=t)
             omega[n, k + 1] = st.omega
-            th = st.own_pose[2]
-            c, s = math.cos(th), math.sin(th)
-            rl = st.solution.reference[0]
-            ref[n, k] = (st.own_pose[0] + c * rl[0] - s * rl[1],
-                         st.own_pose[1] + s * rl[0] + c * rl[1], th + rl[2])
+            ref[n, k] = st.reference_world
             feas[n, k] = st.solution.feasible
             solve_ms[n, k] = st.solution.solve_time * 1e3
         for j in range(K + 1):

@@ -1,0 +1,280 @@
+"""A follower's controller: observations in, wheel command out (pure; no bus, no clock).
+
+It moves to the paper's moving frame (Eq. 3), predicts its predecessor, solves the hybrid MPC
+and maps the result back.  Delay compensation (SPEC.md): an observation of itself taken
+``latency`` seconds ago is rolled forward by the commands it sent since then.
+
+Two additions to the paper's loop keep a braking chain apart (issue 5; README, "Faults"):
+
+* an own-pose observer: the rolled-forward frame is blended with the pose dead-reckoned from
+  the previous estimate by the command sent, so one frame's pixel and noise error moves the
+  estimate by only a fraction (``own_filter``);
+* backing off only for safety: when the optimum drives backwards while standing still would
+  meet Eq. 13, the follower stands (and still turns) instead.  Backing up to win back the ε
+  margin moves a robot towards its own follower, whose view of it is old, and the waves that
+  start that way grow down a chain.
+* and then only as far as safety demands (``back_off="minimal"``, the default): when Eq. 13
+  does demand backing, the follower backs at the least speed that puts it back on the d_safe
+  boundary in one step, not at the optimum's speed, which aims for d_safe + ε and so pushes
+  the next follower, parked at its own d_safe boundary, ε further in.  Measured on the paper
+  scenario: worst gap of K = 10, d_safe - 8.6 mm -> - 3.3 mm; K = 20, - 15.8 -> - 8.7 mm.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from platoon.control.model import exact_step
+from platoon.control.mpc import HybridMPC, MPCParams, Solution
+
+__all__ = ["to_moving_frame", "to_world_frame", "predict_leader", "FollowerController", "Step", "from_config"]
+
+
+def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World points (n, 2) in the frame of ``pose`` = (x, y, theta) (Eq. 3)."""
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = math.cos(th), math.sin(th)
+    # Scalar arithmetic: a horizon has one or two points, where numpy's overhead dominates.
+    return np.array([(c * (px - x) + s * (py - y), -s * (px - x) + c * (py - y))
+                     for px, py in np.asarray(points, dtype=float).reshape(-1, 2).tolist()]).reshape(-1, 2)
+
+
+def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """A moving-frame pose ``local`` = (x, y, theta) of ``pose``'s frame, in world coordinates."""
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = math.cos(th), math.sin(th)
+    lx, ly, lth = (float(v) for v in local[:3])
+    return np.array([x + c * lx - s * ly, y + s * lx + c * ly, th + lth])
+
+
+def predict_leader(
+    mode: str, horizon: int, Ts: float, last: np.ndarray, velocity: np.ndarray | None, ahead: float = 0.0
+) -> np.ndarray:
+    """Predicted leader positions (N, 2) for t+1..t+N.
+
+    Parameters
+    ----------
+    mode : {"hold", "constant_velocity"}
+    last : array (2,)
+        Last observed leader position [m].
+    velocity : array (2,) or None
+        Estimated leader velocity [m/s] (constant-velocity mode; None acts as hold).
+    ahead : float
+        Age of ``last`` [s] at the current instant (its latency), added to the extrapolation.
+    """
+    last = np.asarray(last, dtype=float)
+    if mode == "hold" or velocity is None:
+        return np.tile(last, (horizon, 1))
+    if mode != "constant_velocity":
+        raise ValueError(f"unknown prediction {mode!r}; expected 'hold' or 'constant_velocity'")
+    k = np.arange(1, horizon + 1)[:, None]
+    return last + np.asarray(velocity, dtype=float) * (k * Ts + ahead)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One control decision: the command, the solution, and the inputs it was made from."""
+
+    omega: np.ndarray
+    solution: Solution
+    own_pose: np.ndarray
+    leader_world: np.ndarray
+    #: the optimum drove backwards and the command does less: stands (and turns) where standing
+    #: is safe, or, with ``back_off="minimal"``, backs only as fast as Eq. 13 demands
+    held_back: bool = False
+
+    @property
+    def reference_world(self) -> np.ndarray:
+        """The first reference q_e(1|t) = (x [m], y [m], theta [rad]) in the world frame."""
+        return to_world_frame(self.own_pose, self.solution.reference[0])
+
+
+class FollowerController:
+    """Hybrid-MPC follower: ``step(own, lead)`` returns the wheel command to apply now.
+
+    Parameters
+    ----------
+    params : MPCParams
+    prediction : {"hold", "constant_velocity"}
+        How the predecessor's future positions are predicted.
+    delay_compensation : bool
+        Roll the own observed pose forward over its age by the commands already sent.
+    backend : str
+        HybridMPC backend.
+    own_filter : float
+        Observer gain in (0, 1]: the share of each new frame in the own-pose estimate; 1 takes
+        every frame as it is (the paper's loop).
+    back_off : {"minimal", "safety", "always"}
+        "minimal": drive backwards only when Eq. 13 demands it, at the least speed that meets
+        it; "safety": only when Eq. 13 demands it, at the optimum's speed (see the module
+        docstring); "always": apply the optimum as it is.
+    """
+
+    def __init__(
+        self,
+        params: MPCParams | None = None,
+        *,
+        prediction: str = "hold",
+        delay_compensation: bool = True,
+        backend: str = "enumeration",
+        own_filter: float = 1.0,
+        back_off: str = "always",
+    ) -> None:
+        if prediction not in ("hold", "constant_velocity"):
+            raise ValueError(f"prediction must be 'hold' or 'constant_velocity', got {prediction!r}")
+        if not 0.0 < own_filter <= 1.0:
+            raise ValueError(f"own_filter must be in (0, 1], got {own_filter!r}")
+        if back_off not in ("safety", "minimal", "always"):
+            raise ValueError(f"back_off must be 'safety', 'minimal' or 'always', got {back_off!r}")
+        self.own_filter = float(own_filter)
+        self.back_off = back_off
+        self.params = params or MPCParams()
+        self.prediction = prediction
+        self.delay_compensation = delay_compensation
+        self.mpc = HybridMPC(self.params, backend=backend)
+        self.omega_prev = np.zeros(2)
+        # (start time, command) of commands sent, for delay compensation.
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
+        self._lead_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
+        # (time, own pose estimate, capture time of the frame last blended in)
+        self._estimate: tuple[float, np.ndarray, float] | None = None
+
+    def reset(self) -> None:
+        """Forget commands, leader history, the own-pose estimate and warm starts."""
+        self.omega_prev = np.zeros(2)
+        self._sent.clear()
+        self._estimate = None
+        self._lead_hist.clear()
+        self.mpc.reset()
+
+    def compensate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
+        """Own pose at ``now`` from an observation at ``own_t``, by the commands sent since."""
+        pose = np.asarray(own, dtype=float)[:3].copy()
+        if not self.delay_compensation:
+            return pose
+        return self._roll(pose, own_t, now)
+
+    def _roll(self, pose: np.ndarray, own_t: float, now: float) -> np.ndarray:
+        """``pose`` at ``own_t`` moved to ``now`` by the commands sent in between (Eq. 4)."""
+        if now <= own_t:
+            return pose
+        p = self.params
+        t = own_t
+        sent = list(self._sent)
+        # Commands are in time order: skip those that ended before the observation.
+        first = len(sent) - 1
+        while first > 0 and sent[first][0] > own_t:
+            first -= 1
+        for i in range(max(first, 0), len(sent)):
+            start, cmd = sent[i]
+            end = sent[i + 1][0] if i + 1 < len(sent) else now
+            a, b = max(start, t), min(end, now)
+            if b > a:
+                pose = exact_step(pose, cmd, b - a, p.r, p.l)
+                t = b
+        return pose
+
+    def warm_up(self) -> None:
+        """Solve a few representative steps, then forget them (:meth:`HybridMPC.reset`).
+
+        What the first solves would load or build lazily (modules, the solver's mode-family
+        cache) is in place before the first tick; warm starts are forgotten again, so the
+        decisions are those of a fresh controller and a run replays exactly.
+        """
+        p = self.params
+        for k in range(p.modes):
+            th = 2 * math.pi * k / p.modes
+            for dist in (0.3, 0.16, 0.14):
+                lead = np.array([[dist * math.cos(th), dist * math.sin(th)]] * p.horizon)
+                self.mpc.solve(np.zeros(5), lead)
+        self.mpc.reset()
+
+    def brake(self, now: float) -> np.ndarray:
+        """Record a standstill command sent at ``now`` [s] without solving (stale view, no frames)."""
+        self.omega_prev = np.zeros(2)
+        self._sent.append((now, self.omega_prev.copy()))
+        return self.omega_prev.copy()
+
+    def estimate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
+        """Own pose at ``now``: the compensated frame blended with the dead-reckoned estimate."""
+        z = self.compensate(own, own_t, now)
+        est = self._estimate
+        if self.own_filter < 1.0 and est is not None and now >= est[0]:
+            t_est, pose_est, frame_t = est
+            prior = self._roll(pose_est.copy(), t_est, now)  # dead reckoning by the commands sent
+            if own_t <= frame_t:
+                z = prior  # no new frame: dead reckoning alone
+            else:
+                dth = (z[2] - prior[2] + math.pi) % (2 * math.pi) - math.pi
+                z = prior + self.own_filter * np.array([z[0] - prior[0], z[1] - prior[1], dth])
+        self._estimate = (now, z.copy(), own_t)
+        return z
+
+    def step(
+        self,
+        own: np.ndarray,
+        lead: np.ndarray,
+        *,
+        now: float = 0.0,
+        own_t: float | None = None,
+        lead_t: float | None = None,
+    ) -> Step:
+        """Decide the command for the instant ``now`` [s].
+
+        Parameters
+        ----------
+        own : array (3,)
+            Observed own pose (x, y, theta), captured at ``own_t`` (default ``now``).
+        lead : array (2,) or (3,)
+            Observed predecessor position, captured at ``lead_t`` (default ``now``).
+        """
+        own_t = now if own_t is None else own_t
+        lead_t = now if lead_t is None else lead_t
+        p = self.params
+        pose = self.estimate(own, own_t, now)
+        lead_xy = np.asarray(lead, dtype=float)[:2]
+        if not self._lead_hist or lead_t > self._lead_hist[-1][0]:
+            self._lead_hist.append((lead_t, lead_xy))
+        vel = None
+        if len(self._lead_hist) == 2:
+            (t0, p0), (t1, p1) = self._lead_hist
+            vel = (p1 - p0) / (t1 - t0)
+        lead_world = predict_leader(self.prediction, p.horizon, p.Ts, lead_xy, vel, now - lead_t)
+        lead_local = to_moving_frame(pose, lead_world)
+        state = np.array([0.0, 0.0, 0.0, self.omega_prev[0], self.omega_prev[1]])
+        sol = self.mpc.solve(state, lead_local)
+        omega = np.clip(sol.command, p.omega_min, p.omega_max)
+        held_back = False
+        if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
+            # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is d_safe away.
+            dist = math.hypot(*(lead_world[0] - pose[:2]))
+            if dist >= p.d_safe:
+                omega = omega - omega.mean()  # keep the turn, drop the backward part
+                held_back = True
+            elif self.back_off == "minimal":
+                lx, ly = lead_local[0].tolist()
+                ex = lx / max(dist, 1e-9)
+                if ex > 1e-3:
+                    # The least backward speed that meets Eq. 13 at k = 0 (the robot moves along
+                    # its heading, the x axis of the moving frame): r Ts s ex = dist - d_safe.
+                    need = (dist - p.d_safe) / (p.r * p.Ts * ex)
+                    mean = float(omega.mean())
+                    if need > mean + 1e-9:  # the optimum backs faster than Eq. 13 demands
+                        turn = omega - mean
+                        omega = np.clip(turn + need, p.omega_min, p.omega_max)
+                        held_back = True
+        self.omega_prev = omega.copy()
+        self._sent.append((now, omega.copy()))
+        return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
+
+
+def from_config(cfg) -> FollowerController:
+    """The follower controller a run's :class:`platoon.config.Config` describes."""
+    m = cfg.mpc
+    return FollowerController(cfg.mpc_params(), prediction=m.prediction,
+                              delay_compensation=m.delay_compensation, backend=m.backend,
+                              own_filter=m.own_filter, back_off=m.back_off)

@@ -1,0 +1,318 @@
+"""The hybrid MPC of Akiba, Zanma and Ishida (2010): parameters, solution and controller.
+
+``HybridMPC(params).solve(state, leader)`` returns the optimum of Eqs. 8-13 over every mode
+sequence.  Backends (one adapter each): ``"enumeration"`` (default; exact, ProxSuite QPs, see
+:mod:`platoon.solvers.enumeration`), ``"cplex"`` (the MLD form as one MIQP, the paper's method, see
+:mod:`platoon.solvers.cplex`) and ``"brute"`` (every sequence, no pruning; for tests).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from platoon.control.model import max_mode_jump, mode_of
+from platoon.control.tracking import TrackingData, tracking_data
+
+__all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
+
+BACKENDS = ("enumeration", "cplex", "brute")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(float(v))
+
+
+@dataclass(frozen=True)
+class MPCParams:
+    """Parameters of the hybrid MPC; defaults are Table I with N = 2, R = 5e-5 I (SPEC.md).
+
+    Parameters
+    ----------
+    r : float
+        Wheel radius [m].
+    l : float
+        Distance between the wheels [m].
+    Ts : float
+        Sampling time [s].
+    modes : int
+        Number of PWA modes L (at least 3).
+    horizon : int
+        Prediction horizon N (at least 1).
+    d_safe : float
+        Safe distance [m] (> 0).
+    eps : float
+        Margin epsilon [m] (>= 0) added to d_safe for the reference point.
+    Q : tuple of 3 floats
+        State weights on (x, y, theta) [1/m^2, 1/m^2, 1/rad^2], non-negative.
+    R : tuple of 2 floats
+        Input-change weights on (u_L, u_R) [s^2/rad^2], non-negative.
+    omega_min, omega_max : float
+        Wheel-speed limits [rad/s], omega_min < omega_max.
+    qp_eps_abs : float
+        ProxSuite absolute tolerance, on the internally scaled QP.
+    qp_max_iter : int
+        ProxSuite iteration cap per QP (bounds the work on an infeasible sequence).
+    feas_tol : float
+        Tolerance [m, rad, rad/s] when checking a candidate against the constraints.
+    """
+
+    r: float = 0.0205
+    l: float = 0.053
+    Ts: float = 0.11
+    modes: int = 8
+    horizon: int = 2
+    d_safe: float = 0.15
+    eps: float = 0.006
+    Q: tuple[float, float, float] = (1.0, 1.0, 0.1)
+    R: tuple[float, float] = (5e-5, 5e-5)
+    omega_min: float = -2 * math.pi
+    omega_max: float = 2 * math.pi
+    qp_eps_abs: float = 1e-9
+    qp_max_iter: int = 1000
+    feas_tol: float = 1e-9
+
+    def __post_init__(self) -> None:
+        positive = ("r", "l", "Ts", "d_safe", "qp_eps_abs", "feas_tol")
+        for name in positive:
+            v = getattr(self, name)
+            if not _is_number(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not _is_number(self.eps) or self.eps < 0:
+            raise ValueError(f"eps must be a non-negative finite number, got {self.eps!r}")
+        for name, least in (("modes", 3), ("horizon", 1), ("qp_max_iter", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
+        for name in ("omega_min", "omega_max"):
+            if not _is_number(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)!r}")
+        if self.omega_min >= self.omega_max:
+            raise ValueError(
+                f"omega_min must be below omega_max, got {self.omega_min!r} >= {self.omega_max!r}"
+            )
+        for name, size in (("Q", 3), ("R", 2)):
+            v = getattr(self, name)
+            try:
+                vals = tuple(v)
+            except TypeError:
+                raise ValueError(f"{name} must be a sequence of {size} numbers, got {v!r}") from None
+            if len(vals) != size or not all(_is_number(x) for x in vals):
+                raise ValueError(f"{name} must be a sequence of {size} finite numbers, got {v!r}")
+            if any(x < 0 for x in vals):
+                raise ValueError(f"{name} weights must be non-negative, got {v!r}")
+            object.__setattr__(self, name, tuple(float(x) for x in vals))
+        if self.Q[0] <= 0 or self.Q[1] <= 0:
+            # With a zero position weight the QPs lose strict convexity and the optimum is a set.
+            raise ValueError(f"Q weights on x and y must be positive, got {self.Q!r}")
+
+    @property
+    def max_mode_jump(self) -> int:
+        """Largest mode-index change in one step (exact, from the wheel limits)."""
+        return max_mode_jump(self.modes, self.Ts, self.r, self.l, self.omega_min, self.omega_max)
+
+    @property
+    def max_sequences(self) -> int:
+        """Mode sequences per step before the interval test: (2m+1)^(N-1)."""
+        return (2 * self.max_mode_jump + 1) ** (self.horizon - 1)
+
+
+@dataclass
+class Solution:
+    """Result of one MPC step.
+
+    Attributes
+    ----------
+    feasible : bool
+        Whether any mode sequence satisfies every constraint.
+    cost : float
+        J of Eq. 8, constants included; ``inf`` when infeasible.
+    du : array (N, 2)
+        u(k|t) = omega(k|t) - omega(k-1|t) [rad/s].
+    omega : array (N, 2)
+        omega(k|t) [rad/s]; ``omega[0]`` is the command to apply.
+    modes : tuple of int
+        Paper mode index 1..L used at each step k = 0..N-1.
+    sequence : tuple of int
+        The same modes as extended (unwrapped) indices.
+    states : array (N+1, 3)
+        Predicted (x, y, theta) through the PWA model, from the current state.
+    reference : array (N, 3)
+        q_e(k+1|t).
+    backend : str
+    status : str
+        ``"optimal"``, or ``"infeasible"`` with the fallback applied.
+    sequences : int
+        Mode sequences considered (after reachability).
+    qps : int
+        QPs solved (ProxSuite), or MIP nodes for CPLEX.
+    solve_time : float
+        Wall time of the solve [s], data construction included (for CPLEX: its solve alone).
+    stats : dict
+        Further backend-specific counters.
+    """
+
+    feasible: bool
+    cost: float
+    du: np.ndarray
+    omega: np.ndarray
+    modes: tuple[int, ...]
+    sequence: tuple[int, ...]
+    states: np.ndarray
+    reference: np.ndarray
+    backend: str
+    status: str
+    sequences: int = 0
+    qps: int = 0
+    solve_time: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def command(self) -> np.ndarray:
+        """The wheel speeds to apply now, omega(0|t) [rad/s]."""
+        return self.omega[0]
+
+
+def predict(
+    params: MPCParams, q0: np.ndarray, omega: np.ndarray, sequence: tuple[int, ...] | None = None
+) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Roll the PWA model forward; returns the states (N+1, 3) and the extended modes used.
+
+    Without ``sequence`` each step's mode is the one holding its heading; with it (an optimal
+    sequence, whose headings may sit on a region's closed edge) those modes are used.
+    """
+    # Scalar arithmetic: N is small and numpy's per-call overhead would dominate.
+    x, y, th = (float(v) for v in q0[:3])
+    h = 0.5 * params.r * params.Ts
+    k_th = params.r / params.l * params.Ts
+    L = params.modes
+    rows, seq = [(x, y, th)], []
+    for k, (wl, wr) in enumerate(np.asarray(omega, dtype=float).tolist()):
+        j = mode_of(th, L) if sequence is None else int(sequence[k])
+        seq.append(j)
+        a = (2.0 * math.pi * j - L * math.pi) / L
+        v = h * (wl + wr)
+        x, y, th = x + v * math.cos(a), y + v * math.sin(a), th + k_th * (wr - wl)
+        rows.append((x, y, th))
+    return np.array(rows), tuple(seq)
+
+
+def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
+    """The safe command when no sequence is feasible.
+
+    Straight-line wheel speeds (omega_L = omega_R, so the heading and mode stay put) that make
+    the first step satisfy Eq. 13 with the smallest speed, or, if no speed in the limits does,
+    the speed that violates it least: brake to a standstill when that is safe, otherwise back
+    away just enough, or as hard as the limits allow.
+    """
+    ang = (2.0 * math.pi * data.j0 - params.modes * math.pi) / params.modes
+    # violation(s) = e0 . (B_xy [s, s]) - rhs0 = a * s - rhs0, with s the common wheel speed.
+    ex, ey = data.e[0].tolist()
+    a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
+    rhs = float(data.safety_rhs[0])
+    lo, hi = params.omega_min, params.omega_max
+    if rhs >= 0 and lo <= 0 <= hi:
+        s = 0.0
+    elif abs(a) < 1e-15:
+        s = min(max(0.0, lo), hi)
+    else:
+        s = rhs / a  # violation zero
+        if not lo <= s <= hi:
+            s = lo if a > 0 else hi
+    return np.array([s, s])
+
+
+class HybridMPC:
+    """Hybrid MPC controller: a plain object with ``solve``.
+
+    Parameters
+    ----------
+    params : MPCParams, optional
+        Defaults to Table I.
+    backend : {"enumeration", "cplex", "brute"}
+        Solver; see the module docstring.
+    """
+
+    def __init__(self, params: MPCParams | None = None, *, backend: str = "enumeration") -> None:
+        if params is None:
+            params = MPCParams()
+        if not isinstance(params, MPCParams):
+            raise TypeError(f"params must be MPCParams, got {type(params).__name__}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.params = params
+        self.backend = backend
+        self._previous: tuple[int, ...] | None = None
+        if backend == "cplex":
+            from platoon.solvers.cplex import MIQPSolver  # optional dependency
+
+            self._solver = MIQPSolver(params)
+        else:
+            # Imported here so that nodes that only need MPCParams do not load ProxSuite.
+            from platoon.solvers.enumeration import EnumerationSolver
+
+            self._solver = EnumerationSolver(params, exhaustive=(backend == "brute"))
+
+    def reset(self) -> None:
+        """Forget the warm-start history."""
+        self._previous = None
+        self._solver.reset()
+
+    def solve(self, state, leader) -> Solution:
+        """Solve one step.
+
+        Parameters
+        ----------
+        state : array_like (5,)
+            (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]), any frame.
+        leader : array_like (N, 2)
+            Predicted leader positions [m] for t+1..t+N in the same frame.
+        """
+        t0 = time.perf_counter()
+        p = self.params
+        data = tracking_data(p, state, leader)
+        raw = self._solver.solve(data, self._previous)
+        elapsed = time.perf_counter() - t0
+        if raw.extra.get("solve_time") is not None:
+            elapsed = raw.extra["solve_time"]
+        N = p.horizon
+        if raw.feasible:
+            omega = raw.omega
+            status = "optimal"
+            self._previous = raw.sequence
+        else:
+            omega = np.repeat(fallback_command(p, data)[None], N, axis=0)
+            status = "infeasible"
+            self._previous = None
+        states, seq = predict(p, data.q0, omega, raw.sequence if raw.feasible else None)
+        du = omega.copy()
+        du[0] -= data.q0[3:5]
+        du[1:] -= omega[:-1]
+        stats = {
+            "unconstrained_hits": raw.unconstrained_hits,
+            "certified_infeasible": raw.certified_infeasible,
+            "pruned": raw.pruned,
+            "qp_iterations": raw.qp_iterations,
+        }
+        if raw.extra:
+            stats.update({k: v for k, v in raw.extra.items() if k != "solve_time"})
+        return Solution(
+            feasible=raw.feasible,
+            cost=raw.cost if raw.feasible else math.inf,
+            du=du,
+            omega=omega,
+            modes=tuple((j - 1) % p.modes + 1 for j in seq),
+            sequence=seq,
+            states=states,
+            reference=data.ref,
+            backend=self.backend,
+            status=status,
+            sequences=raw.sequences,
+            qps=raw.qps,
+            solve_time=elapsed,
+            stats=stats,
+        )

@@ -1,0 +1,49 @@
+"""The exceptions platoon raises on purpose, and the exit code each one means.
+
+Every error a user can cause is one of these, phrased as one line; the CLI and the node entry
+point print it and exit with :attr:`PlatoonError.exit_code`.  Anything else that escapes is a
+bug: a crash (exit 1, with its traceback in the log), never "bad usage".
+
+========================  =========  ==========================================================
+class                     exit code  meaning
+========================  =========  ==========================================================
+:class:`ConfigError`      2          a config file, key or value is wrong
+:class:`RecordingError`   2          a file is not a readable MCAP recording
+:class:`UsageError`       2          a command's arguments are wrong (an unknown robot, run id)
+:class:`NodeError`        1          a node or a run failed while running
+========================  =========  ==========================================================
+"""
+
+from __future__ import annotations
+
+__all__ = ["PlatoonError", "ConfigError", "RecordingError", "UsageError", "NodeError"]
+
+
+class PlatoonError(Exception):
+    """Base of platoon's own errors; ``exit_code`` is what the command line exits with."""
+
+    exit_code = 1
+
+
+class ConfigError(PlatoonError, ValueError):
+    """A configuration problem, phrased as one line for the user."""
+
+    exit_code = 2
+
+
+class RecordingError(PlatoonError, ValueError):
+    """A file that is not a readable MCAP recording (missing, empty, not MCAP)."""
+
+    exit_code = 2
+
+
+class UsageError(PlatoonError, ValueError):
+    """Bad arguments to a command or a node (an unknown ``--robot``, a bad run id)."""
+
+    exit_code = 2
+
+
+class NodeError(PlatoonError):
+    """A node, or the run it belongs to, failed while running."""
+
+    exit_code = 1

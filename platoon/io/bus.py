@@ -1,0 +1,206 @@
+"""Zenoh plumbing: configs that stay on loopback, a router, and a node's session as a Bus.
+
+Rules (zenoh-python): subscribers use FIFO channels, or callbacks that only hand the sample on
+(:class:`~platoon.io.transport.Inbox`), never callbacks that call Zenoh or block; sessions are
+closed explicitly.  Multicast and gossip scouting are always off, so a session only talks to
+the endpoints it is given.  :class:`ZenohBus` implements :class:`platoon.io.transport.Bus`.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import logging
+import socket
+import time
+from collections.abc import Callable, Iterable
+
+import zenoh
+
+from platoon.errors import UsageError
+from platoon.io.messages import Keys
+from platoon.io.transport import Inbox, Sample
+
+__all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "ZenohBus", "Node"]
+
+log = logging.getLogger(__name__)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
+    """A Zenoh config with scouting off and only the given endpoints."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return c
+
+
+def open_router(endpoint: str) -> zenoh.Session:
+    """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``)."""
+    return zenoh.open(make_config("router", listen=[endpoint]))
+
+
+def open_client(endpoint: str) -> zenoh.Session:
+    """A client session connected to the router at ``endpoint``."""
+    return zenoh.open(make_config("client", connect=[endpoint]))
+
+
+class _Subscription:
+    """A FIFO subscriber whose samples come out as ``(key, payload)``."""
+
+    def __init__(self, sub: zenoh.Subscriber) -> None:
+        self._sub = sub
+
+    def recv(self) -> Sample:
+        s = self._sub.recv()
+        return str(s.key_expr), s.payload.to_bytes()
+
+    def try_recv(self) -> Sample | None:
+        s = self._sub.try_recv()
+        return None if s is None else (str(s.key_expr), s.payload.to_bytes())
+
+
+class ZenohBus:
+    """A node's Zenoh session: publishers and subscribers declared once, closed together.
+
+    Parameters
+    ----------
+    endpoint : str
+        The router to connect to.
+    name : str
+        Node name, for its liveliness token under ``alive/<name>``.
+    keys : platoon.io.messages.Keys
+    """
+
+    def __init__(self, endpoint: str, name: str, keys: Keys) -> None:
+        try:
+            self.session = open_client(endpoint)
+        except zenoh.ZError as exc:
+            log.debug("connect to %s: %s", endpoint, exc)
+            raise UsageError(f"cannot connect to the router at {endpoint}") from None
+        self.keys = keys
+        self.name = name
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._decls: list[zenoh.Subscriber | zenoh.Queryable] = []
+        self.token: zenoh.LivelinessToken | None = None
+
+    def ready(self) -> None:
+        """Declare the liveliness token: call it once every subscriber is declared.
+
+        The world starts the clock when it sees every token; the router has the node's
+        subscriptions by then (they went first on the same session), so no message is lost.
+        What the node has built is first moved out of the garbage collector's way: a full
+        collection walks every live object (numpy, Zenoh, ProxSuite: some hundred thousand),
+        frozen ones are skipped, so a collection in the loop costs microseconds, not the
+        milliseconds that show up as a late command.
+        """
+        if self.token is None:
+            gc.collect()
+            gc.freeze()
+            self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+
+    def declare_publisher(self, key: str) -> None:
+        """Declare a publisher on ``key`` now (see :meth:`put`)."""
+        self._publisher(key)
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[key] = pub
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (blocking, never dropping, under congestion)."""
+        self._publisher(key).put(payload)
+
+    def serve_latest(self, key: str) -> Callable[[bytes], None]:
+        """Answer queries on ``key`` with the newest payload put there by this node.
+
+        A node that joins a run under way (a restarted one) asks for the tick it missed.  The
+        callback only replies with bytes already in hand: no blocking, no other Zenoh call.
+        """
+        box: dict[str, bytes] = {}
+
+        def answer(query: zenoh.Query) -> None:
+            if "payload" in box:
+                query.reply(key, box["payload"])
+
+        self._decls.append(self.session.declare_queryable(key, answer))
+
+        def put(payload: bytes) -> None:
+            box["payload"] = payload
+            self.put(key, payload)
+
+        return put
+
+    def fetch(self, key: str, timeout: float = 2.0) -> bytes | None:
+        """The newest payload that a node serves on ``key`` (see :meth:`serve_latest`), if any."""
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            log.debug("error reply on %s: %s", key, reply.err)
+        return None
+
+    def subscribe(self, key: str, size: int = 1 << 16) -> _Subscription:
+        """A FIFO subscription to ``key`` holding up to ``size`` samples."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(size))
+        self._decls.append(sub)
+        return _Subscription(sub)
+
+    def inbox(self, *keys: str) -> Inbox:
+        """One :class:`Inbox` fed by a subscription to each of ``keys``."""
+        box = Inbox()
+
+        def push(sample: zenoh.Sample) -> None:
+            box.push(str(sample.key_expr), sample.payload.to_bytes())
+
+        for key in keys:
+            self._decls.append(self.session.declare_subscriber(key, push))
+        return box
+
+    def wait_alive(self, names: list[str], timeout: float) -> list[str]:
+        """Wait until every named node holds its liveliness token; returns those still missing.
+
+        A liveliness subscriber with history sees the tokens already declared and each new one
+        as it comes, so this returns as soon as the last node is up.
+        """
+        prefix = self.keys.alive("")
+        sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive("*"), zenoh.handlers.FifoChannel(1024), history=True)
+        deadline = time.monotonic() + timeout
+        missing = set(names)
+        try:
+            while missing and time.monotonic() < deadline:
+                sample = sub.try_recv()
+                if sample is None:
+                    time.sleep(0.002)
+                    continue
+                if sample.kind == zenoh.SampleKind.PUT:
+                    missing.discard(str(sample.key_expr)[len(prefix):])
+        finally:
+            sub.undeclare()
+        return sorted(missing)
+
+    def close(self) -> None:
+        """Undeclare the token, subscriptions and publishers, then close the session."""
+        things: list = ([self.token] if self.token is not None else []) + self._decls
+        for thing in things + list(self._pubs.values()):
+            try:
+                thing.undeclare()
+            except zenoh.ZError as exc:  # already gone with a session that broke
+                log.debug("undeclare on closing: %s", exc)
+        self.session.close()
+
+
+#: The name this class had before the Bus interface (kept for existing code).
+Node = ZenohBus

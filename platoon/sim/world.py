@@ -1,0 +1,87 @@
+"""The world: every robot in a pymunk space, driven by wheel commands (pure; no bus, no clock).
+
+Poses advance by the exact solution of Eq. 4 over each physics substep (no lateral slip), with
+optional disturbances: first-order wheel-speed lag, a wheel-radius error and slip.  pymunk holds
+a circle per robot and reports overlaps, published by the world node as collision events.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymunk
+
+from platoon.control.model import exact_step
+
+__all__ = ["World"]
+
+
+class World:
+    """Robots' true state.
+
+    Parameters
+    ----------
+    names : list of str
+    poses : array (n, 3)
+        Start poses.
+    r, l : float
+        Nominal wheel radius and track [m].
+    robot_radius : float
+        Collision radius [m].
+    lag : float
+        Wheel-speed lag time constant [s] (0: wheels follow commands at once).
+    radius_error : float
+        True wheel radius is ``r * (1 + radius_error)``.
+    slip : float
+        Fraction of wheel speed lost to slip.
+    """
+
+    def __init__(self, names, poses, *, r: float, l: float, robot_radius: float = 0.035,
+                 lag: float = 0.0, radius_error: float = 0.0, slip: float = 0.0) -> None:
+        self.names = list(names)
+        self.poses = np.array(poses, dtype=float)
+        self.wheels = np.zeros((len(self.names), 2))
+        self.r_true = r * (1.0 + radius_error) * (1.0 - slip)
+        self.l = l
+        self.lag = lag
+        self.space = pymunk.Space()
+        self.bodies, self.shapes = [], []
+        for i, pose in enumerate(self.poses):
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            body.position = (float(pose[0]), float(pose[1]))
+            body.angle = float(pose[2])
+            shape = pymunk.Circle(body, robot_radius)
+            shape.sensor = True
+            shape.robot = i
+            self.space.add(body, shape)
+            self.bodies.append(body)
+            self.shapes.append(shape)
+        self._touching: set[tuple[int, int]] = set()
+
+    def advance(self, commands: np.ndarray, dt: float) -> list[tuple[str, str]]:
+        """Move every robot over ``dt`` [s] under ``commands`` (n, 2) [rad/s].
+
+        Returns the pairs of robots that started touching during this step.
+        """
+        if self.lag > 0:
+            a = 1.0 - math.exp(-dt / self.lag)
+            self.wheels += a * (np.asarray(commands) - self.wheels)
+        else:
+            self.wheels = np.array(commands, dtype=float)
+        for i in range(len(self.names)):
+            self.poses[i] = exact_step(self.poses[i], self.wheels[i], dt, self.r_true, self.l)
+            body = self.bodies[i]
+            body.position = (float(self.poses[i, 0]), float(self.poses[i, 1]))
+            body.angle = float(self.poses[i, 2])
+        for body in self.bodies:
+            self.space.reindex_shapes_for_body(body)
+        touching = set()
+        for shape in self.shapes:
+            for hit in self.space.shape_query(shape):
+                j = hit.shape.robot
+                if j != shape.robot:
+                    touching.add((min(j, shape.robot), max(j, shape.robot)))
+        new = sorted(touching - self._touching)
+        self._touching = touching
+        return [(self.names[i], self.names[j]) for i, j in new]

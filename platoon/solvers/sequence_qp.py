@@ -1,0 +1,176 @@
+"""One mode sequence's QP on ProxSuite: warm-started workspaces, a KKT polish and a phase 1.
+
+For a fixed mode sequence the tracking problem is a small dense convex QP in the stacked wheel
+speeds ``w`` (2N variables): ``min cc - 2 b'w + w'Gw`` s.t. ``lo <= C w <= hi`` (heading cells,
+safety half-planes) and the wheel box.  :class:`SequenceQP` solves it the way the enumeration
+needs: each relative sequence keeps its own ProxSuite workspace (``init`` once, ``update`` and a
+warm start afterwards); a QP that has not converged after a few iterations is settled by a
+phase-1 QP instead of running to ``max_iter``; the answer is polished on its active set.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import proxsuite
+
+__all__ = ["SequenceQP", "INF"]
+
+_QP = proxsuite.proxqp.dense.QP
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+#: What stands for "no bound" in a constraint row.
+INF = 1e20
+_INF = INF
+# Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
+# this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
+# of letting ProxSuite grind to max_iter on an infeasible one.
+_QUICK_ITER = 10
+# Phase-1 verdict: the least worst-case violation [m, rad] a sequence needs to be feasible.
+_PHASE1_TOL = 1e-7
+
+
+class SequenceQP:
+    """ProxSuite QPs of the mode sequences of one horizon.
+
+    Parameters
+    ----------
+    params : MPCParams
+        Wheel limits, tolerances and the horizon (2N variables, 2N - 1 constraint rows).
+    exhaustive : bool
+        Solve every QP from a cold start and keep no workspace (the brute-force backend).
+    """
+
+    def __init__(self, params, *, exhaustive: bool = False) -> None:
+        self.params = params
+        self.exhaustive = exhaustive
+        N = params.horizon
+        self._n = 2 * N
+        self._n_in = 2 * N - 1
+        self._lo = np.full(self._n, params.omega_min, dtype=float)
+        self._hi = np.full(self._n, params.omega_max, dtype=float)
+        self._workspaces: dict[tuple[int, ...], _QP] = {}
+
+    def reset(self) -> None:
+        """Drop every warm-started workspace."""
+        self._workspaces.clear()
+
+    def _new_qp(self, max_iter: int) -> _QP:
+        qp = _QP(self._n, 0, self._n_in, True)
+        st = qp.settings
+        st.eps_abs = self.params.qp_eps_abs
+        st.eps_rel = 0.0
+        st.max_iter = max_iter
+        st.verbose = False
+        return qp
+
+    def solve(self, seq, G, b, cc, C, lo, hi):
+        """Solve one sequence's QP; returns (w or None, cost, iterations).
+
+        The cost is scaled so the Hessian's largest diagonal entry is 2 (B's entries are near
+        1e-3, so the raw Hessian is near 1e-6 and tolerances would be meaningless); the rows of
+        C are already unit vectors, so the residuals are in metres and radians.
+        """
+        scale = 1.0 / max(float(G.diagonal().max()), 1e-300)
+        H = (2.0 * scale) * G
+        g = (-2.0 * scale) * b
+        key = tuple(seq.tolist())
+        qp = None if self.exhaustive else self._workspaces.get(key)
+        if qp is not None:
+            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=True)
+            qp.settings.initial_guess = _WARM
+        else:
+            qp = self._new_qp(_QUICK_ITER)
+            qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
+            if not self.exhaustive:
+                self._workspaces[key] = qp
+        qp.solve()
+        info = qp.results.info
+        iters = int(info.iter)
+        if info.status != _SOLVED:
+            # A ProxSuite workspace that stopped at max_iter does not recover on a re-solve:
+            # drop it, and settle the question on fresh ones.
+            self._workspaces.pop(key, None)
+            if not self._phase1_feasible(C, lo, hi):
+                return None, math.inf, iters
+            qp = self._new_qp(self.params.qp_max_iter)
+            qp.settings.eps_primal_inf = 1e-30  # feasibility is settled
+            qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
+            qp.solve()
+            info = qp.results.info
+            iters += int(info.iter)
+            if info.status != _SOLVED:
+                return None, math.inf, iters
+        x = self._polish(np.clip(qp.results.x, self._lo, self._hi), qp.results.z, G, b, C, lo, hi)
+        cost = cc - 2.0 * float(b @ x) + float(x @ G @ x)
+        return x, cost, iters
+
+    def _polish(self, x, z, G, b, C, lo, hi):
+        """Refine a ProxSuite solution on its active set by one KKT solve.
+
+        The Hessian is flat along some directions (entries near 1e-6 next to 1e-4), so a
+        tolerance on the residuals leaves wheel speeds off by up to 1e-4 rad/s and the cost by
+        1e-6.  The active constraints, read off the duals and the slacks, are enforced as
+        equalities and the KKT system solved directly; the result is kept only if it is
+        feasible and no worse.
+        """
+        n = self._n
+        A_all = np.vstack([C, np.eye(n)])
+        lo_all = np.concatenate([lo, self._lo])
+        hi_all = np.concatenate([hi, self._hi])
+        ax = A_all @ x
+        at_lo = ((ax - lo_all) < 1e-7) | (z < -1e-9)
+        at_hi = ((hi_all - ax) < 1e-7) | (z > 1e-9)
+        act = at_lo | at_hi
+        A = A_all[act]
+        target = np.where(at_hi, hi_all, lo_all)[act]
+        m = len(A)
+        K = np.zeros((n + m, n + m))
+        K[:n, :n] = G
+        K[:n, n:] = A.T
+        K[n:, :n] = A
+        sol = np.linalg.lstsq(K, np.concatenate([b, target]), rcond=None)[0]
+        cand = np.clip(sol[:n], self._lo, self._hi)
+        ac = A_all @ cand
+        tol = self.params.feas_tol
+        if np.all(ac <= hi_all + tol) and np.all(ac >= lo_all - tol):
+            if cand @ G @ cand - 2 * b @ cand <= x @ G @ x - 2 * b @ x:
+                return cand
+        return x
+
+    def _phase1_feasible(self, C, lo, hi) -> bool:
+        """Whether ``lo <= C w <= hi`` has a solution in the wheel box.
+
+        Solves min t + 1e-6/2 |(w, t)|^2 s.t. C w - t <= hi, C w + t >= lo, t >= 0: always
+        feasible and well conditioned, so ProxSuite converges fast; the linear term makes t
+        exactly 0 when the constraints can be met (the small uniform regularisation cannot pay
+        for a violation).  The verdict is read off the returned point's true violation.
+        """
+        n = self._n
+        fin_hi = hi < _INF / 2
+        fin_lo = lo > -_INF / 2
+        A = np.vstack([
+            np.hstack([C[fin_hi], -np.ones((int(fin_hi.sum()), 1))]),
+            np.hstack([-C[fin_lo], -np.ones((int(fin_lo.sum()), 1))]),
+        ])
+        ub = np.concatenate([hi[fin_hi], -lo[fin_lo]])
+        H = np.eye(n + 1) * 1e-6
+        gvec = np.zeros(n + 1)
+        gvec[n] = 1.0
+        qp = _QP(n + 1, 0, len(A), True)
+        qp.settings.eps_abs = 1e-10
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = 200
+        # Phase 1 is feasible by construction: switch ProxSuite's infeasibility test off, as
+        # it misfires on these rows (SPEC.md: a feasible QP reported PRIMAL_INFEASIBLE).
+        qp.settings.eps_primal_inf = 1e-30
+        qp.settings.eps_dual_inf = 1e-30
+        qp.settings.verbose = False
+        qp.init(H, gvec, None, None, A, np.full(len(A), -_INF), ub,
+                np.append(self._lo, 0.0), np.append(self._hi, _INF))
+        qp.solve()
+        w = np.clip(qp.results.x[:n], self._lo, self._hi)
+        cw = C @ w
+        viol = max(float(np.max(cw - hi)), float(np.max(lo - cw)), 0.0)
+        return viol <= _PHASE1_TOL

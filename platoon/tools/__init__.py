@@ -1,0 +1,1 @@
+"""Tools: the launcher, replay, analysis, figures, benchmarks and the ``platoon`` command line."""

@@ -1,0 +1,286 @@
+"""Start a run: a Zenoh router on loopback, one process per node, then wait and reap.
+
+Every child is started in its own session (process group) and ended by its PID when the run is
+over or fails; nothing of a run outlives ``launch``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from platoon.config import DEFAULT_CONFIG, Config
+from platoon.io.bus import free_port, open_router
+from platoon.io.messages import Keys, encode, parse
+
+__all__ = ["LaunchResult", "launch", "new_run_id", "auto_grouping"]
+
+log = logging.getLogger(__name__)
+
+
+def auto_grouping(followers: int, cores: int | None = None) -> int:
+    """Controllers per process that give one controller process per CPU core."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, -(-followers // cores))
+
+
+def new_run_id() -> str:
+    """A run id that sorts by time and never repeats."""
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+@dataclass
+class LaunchResult:
+    """How a run went: its id and recording, each node's exit code, the world's done message."""
+
+    run: str
+    recording: Path
+    returncodes: dict[str, int] = field(default_factory=dict)
+    wall_time: float = 0.0
+    done: dict | None = None
+    failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    restarted: list[str] = field(default_factory=list)
+    #: when (time.monotonic()) the launcher saw each failed node go
+    seen_failing: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Whether the run went its whole duration with no node failing."""
+        return (self.done is not None and self.done.get("reason") == "duration" and not self.failed
+                and all(c == 0 for c in self.returncodes.values()))
+
+
+def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
+    out = open(log_dir / f"{name}.log", "wb")
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "agents", *args], stdout=out,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True)
+    finally:
+        out.close()
+    log.debug("started %s (pid %d)", name, proc.pid)
+    return proc
+
+
+def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:
+    deadline = time.monotonic() + grace
+    for p in procs.values():
+        left = deadline - time.monotonic()
+        try:
+            p.wait(timeout=max(left, 0.01))
+        except subprocess.TimeoutExpired:
+            pass
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs.values():
+        try:
+            p.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            log.warning("pid %d ignored SIGTERM: killed", p.pid)
+            p.kill()
+            p.wait()
+
+
+def _open_router(listen: str | None) -> tuple[zenoh.Session, str]:
+    """A router on ``listen``, or on a free loopback port (another one if it was taken meanwhile)."""
+    if listen is not None:
+        return open_router(listen), listen
+    attempts = 5
+    for attempt in range(1, attempts + 1):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        try:
+            return open_router(endpoint), endpoint
+        except zenoh.ZError:
+            if attempt == attempts:
+                raise
+            log.debug("port of %s taken meanwhile (attempt %d)", endpoint, attempt)
+    raise AssertionError("unreachable")  # pragma: no cover - the loop returns or raises
+
+
+def launch(
+    cfg: Config,
+    config_path: Path | None,
+    overrides: list[str],
+    *,
+    record: Path | None = None,
+    listen: str | None = None,
+    on_tick: Callable[[float], None] | None = None,
+    external: tuple[str, ...] = (),
+    run_id: str | None = None,
+    on_spawn: Callable[[dict[str, subprocess.Popen]], None] | None = None,
+    log_level: str = "INFO",
+) -> LaunchResult:
+    """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
+
+    Parameters
+    ----------
+    listen : str, optional
+        Router endpoint; default a free port on ``tcp/127.0.0.1``.
+    on_tick : callable, optional
+        Called with the sim time of each clock tick (progress).
+    external : tuple of str
+        Nodes not to start here (``camera``, ``leader``, ``controller-f2``, ...): someone starts
+        them by hand with ``platoon node``; the world waits for them (``run.startup_timeout``).
+    run_id : str, optional
+        Run id to use (default: a new one), so that hand-started nodes can know it in advance.
+    on_spawn : callable, optional
+        Called once with the node processes (name -> Popen), when all are started.
+    log_level : str
+        Logging threshold of every node (their logs go to ``<recording stem>.logs/``).
+    """
+    run = run_id or new_run_id()
+    keys = Keys(run)
+    recording = record if record is not None else Path("recordings") / f"{run}.mcap"
+    router, endpoint = _open_router(listen)
+    log.info("run %s: router on %s", run, endpoint)
+    log_dir = recording.parent / f"{recording.stem}.logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    common = ["--run", run, "--config", str(config_path or DEFAULT_CONFIG), "--connect", endpoint,
+              "--log-level", log_level]
+    for o in overrides:
+        common += ["--set", o]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    procs: dict[str, subprocess.Popen] = {}
+    result = LaunchResult(run, recording)
+    t0 = time.monotonic()
+    grace = 10.0
+    clock = router.declare_subscriber(keys.clock, _fifo())
+    done = router.declare_subscriber(keys.done, _fifo())
+    try:
+        plan = [("recorder", ["recorder", *common, "--record", str(recording)]),
+                ("camera", ["camera", *common]), ("leader", ["leader", *common])]
+        respawn = {"leader": plan[-1][1]}
+        respawn.update({f"controller-f{k}": ["controller", *common, "--robot", f"f{k}"]
+                        for k in range(1, cfg.platoon.followers + 1)})
+        for name, args in plan:
+            if name not in external:
+                procs[name] = _spawn(name, args, env, log_dir)
+        # Controllers, run.controllers_per_process to a process; every name of a group maps
+        # to the group's process, so a group that dies is reported (and restarted) by name.
+        local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
+        per = cfg.run.controllers_per_process or auto_grouping(cfg.platoon.followers)
+        for i in range(0, len(local), per):
+            group = local[i:i + per]
+            names = [f"controller-f{k}" for k in group]
+            label = names[0] if len(group) == 1 else f"controllers-f{group[0]}-f{group[-1]}"
+            proc = _spawn(label, ["controller", *common, "--robot", ",".join(f"f{k}" for k in group)],
+                          env, log_dir)
+            for name in names:
+                procs[name] = proc
+        procs["world"] = _spawn("world", ["world", *common], env, log_dir)
+        if on_spawn is not None:
+            on_spawn(dict(procs))
+        _supervise(cfg, procs, router, keys, clock, done, result, on_tick,
+                   lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir)
+                   if name in respawn else None, external)
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
+        # every robot and ends the run, the recorder finishes the file, the rest are ended;
+        # the caller exits 130.  A second signal must not cut this short.
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                signal.signal(sig, signal.SIG_IGN)
+            except ValueError:  # not the main thread: nothing to protect
+                pass
+        result.interrupted = True
+        router.put(keys.stop, encode({"reason": "interrupted"}))
+        if "world" in procs:
+            try:
+                procs["world"].wait(timeout=1.5)
+            except subprocess.TimeoutExpired:
+                pass
+        grace = 1.0
+    except BaseException:
+        grace = 1.0  # anything else: end the nodes quickly
+        raise
+    finally:
+        _end(procs, grace=grace)
+        result.returncodes = {n: p.returncode for n, p in procs.items()}
+        for sub in (clock, done):
+            sub.undeclare()
+        router.close()
+        result.wall_time = time.monotonic() - t0
+    return result
+
+
+def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, external) -> None:
+    """Watch the run until the world says done or a node dies (acting on run.on_failure).
+
+    Local nodes are watched by their process (an exit is seen within milliseconds), nodes
+    started elsewhere by their liveliness token (its loss is seen as soon as Zenoh drops it).
+    """
+    prefix = keys.alive("")
+    alive = router.liveliness().declare_subscriber(keys.alive("*"), _fifo(), history=True)
+    gone: set[str] = set()
+    try:
+        _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive,
+               prefix, gone, zenoh.SampleKind.DELETE)
+    finally:
+        alive.undeclare()
+
+
+def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix,
+           gone, DELETE) -> None:
+    while result.done is None:
+        while (s := alive.try_recv()) is not None:
+            name = str(s.key_expr)[len(prefix):]
+            if s.kind == DELETE and name in external:
+                gone.add(name)
+        if _take_done(done, result):
+            break
+        while (s := clock.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "clock")
+            if on_tick is not None and msg is not None:
+                on_tick(msg["t"])
+        failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
+        for n in failed:
+            if n not in result.seen_failing:
+                log.warning("node %s failed (on_failure = %s)", n, cfg.run.on_failure)
+                result.seen_failing[n] = time.monotonic()
+        if (failed and cfg.run.on_failure == "restart" and procs["world"].poll() is None
+                and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)):
+            for n in failed:
+                result.restarted.append(n)
+                procs[n] = restart(n)
+            failed = []
+        elif failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
+            # The world's watchdog brakes the robot that lost its controller; go on.
+            for n in failed:
+                if n not in result.failed:
+                    result.failed.append(n)
+            failed = []
+        elif failed and procs["world"].poll() is None:
+            # Stop: the world brakes every robot and ends the run; the recording is finished.
+            result.failed = failed
+            router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
+            procs["world"].wait(timeout=10)
+        if failed or procs["world"].poll() is not None:
+            time.sleep(0.2)  # a done message may still be in flight
+            _take_done(done, result)
+            break
+        time.sleep(0.005)
+
+
+def _take_done(done, result: LaunchResult) -> bool:
+    """Take the world's done message if it has come; anything else on the key is skipped."""
+    while result.done is None and (sample := done.try_recv()) is not None:
+        result.done = parse(sample.payload.to_bytes(), "done")
+    return result.done is not None
+
+
+def _fifo() -> zenoh.handlers.FifoChannel:
+    return zenoh.handlers.FifoChannel(1 << 16)
