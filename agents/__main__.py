@@ -34,12 +34,21 @@ def parser() -> argparse.ArgumentParser:
 
 def setup_logging(level: str = "INFO") -> None:
     """Log lines to stderr (the launcher sends a node's stderr to ``<run>.logs/<node>.log``)."""
-    logging.basicConfig(stream=sys.stderr, level=level,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    logging.basicConfig(
+        stream=sys.stderr, level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
+    )
 
 
-def run_node(kind: str, run: str, config: str | None, robot: str | None, connect: str,
-             overrides: list[str], record: str | None = None, join: bool = False) -> int:
+def run_node(
+    kind: str,
+    run: str,
+    config: str | None,
+    robot: str | None,
+    connect: str,
+    overrides: list[str],
+    record: str | None = None,
+    join: bool = False,
+) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
     from platoon.config import load_config

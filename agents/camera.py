@@ -25,14 +25,25 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     """Make and deliver the frames of every tick until the run ends; returns 0."""
     names = robot_names(cfg.platoon.followers)
     _, field = platoon_layout(cfg, cfg.platoon.followers)
-    cam = CameraModel(names, fps=cfg.camera.fps, field=field,
-                      resolution=(cfg.camera.width_px, cfg.camera.height_px),
-                      noise_pos=cfg.camera.noise_pos, noise_theta=cfg.camera.noise_theta,
-                      latency=cfg.camera.latency, drop=cfg.camera.drop, seed=cfg.sim.seed,
-                      burst=cfg.camera.burst, burst_len=cfg.camera.burst_len, spike=cfg.camera.spike,
-                      spike_latency=cfg.camera.spike_latency, bad=cfg.camera.bad)
+    cam = CameraModel(
+        names,
+        fps=cfg.camera.fps,
+        field=field,
+        resolution=(cfg.camera.width_px, cfg.camera.height_px),
+        noise_pos=cfg.camera.noise_pos,
+        noise_theta=cfg.camera.noise_theta,
+        latency=cfg.camera.latency,
+        drop=cfg.camera.drop,
+        seed=cfg.sim.seed,
+        burst=cfg.camera.burst,
+        burst_len=cfg.camera.burst_len,
+        spike=cfg.camera.spike,
+        spike_latency=cfg.camera.spike_latency,
+        bad=cfg.camera.bad,
+    )
     history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
-    pending: list[tuple[float, int, str, bytes]] = []  # (delivery t, order, robot, payload)
+    # (delivery t, order, robot, capture t, payload)
+    pending: list[tuple[float, int, str, float, bytes]] = []
     delivered: dict[str, float] = {}
     sent: dict[str, int] = {}  # frames published per robot, so a reader knows when it has all
     order = 0
@@ -40,16 +51,16 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     poses = bus.subscribe(keys.world_pose("*"))
     clock = bus.subscribe(keys.clock)
     pose_keys = {n: keys.camera_pose(n) for n in names}
-    for k in pose_keys.values():
-        bus.declare_publisher(k)
+    for key in pose_keys.values():
+        bus.declare_publisher(key)
     put_ready = bus.serve_latest(keys.camera_ready)
     bus.ready()
 
     def take(sample: Sample) -> None:
         nonlocal dropped
         msg = parse(sample[1], "pose")
-        hist = history.get(msg.get("robot")) if msg is not None else None
-        if hist is None:
+        hist = history.get(str(msg.get("robot"))) if msg is not None else None
+        if msg is None or hist is None:
             dropped += 1
         elif not hist or msg["t"] > hist[-1][0]:
             hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
@@ -93,8 +104,9 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             bus.put(pose_keys[n], payload)
             delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
             sent[n] = sent.get(n, 0) + 1
-        put_ready(encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent,
-                          "dropped": dropped}))
+        put_ready(
+            encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent, "dropped": dropped})
+        )
 
 
 def main(ctx: NodeContext) -> int:

@@ -57,8 +57,10 @@ class FollowerShell:
         _, field = platoon_layout(cfg, cfg.platoon.followers)
         # Own frames: only the newest is used; the predecessor's newest 16 are averaged.
         self.frames = {me: FrameBuffer(field, size=1), self.pred: FrameBuffer(field)}
-        self.subs = {me: bus.subscribe(keys.camera_pose(me)),
-                     self.pred: bus.subscribe(keys.camera_pose(self.pred))}
+        self.subs = {
+            me: bus.subscribe(keys.camera_pose(me)),
+            self.pred: bus.subscribe(keys.camera_pose(self.pred)),
+        }
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)
         bus.declare_publisher(self.cmd_key)
         bus.declare_publisher(self.diag_key)
@@ -88,30 +90,47 @@ class FollowerShell:
                 self._take(robot, sub.recv())
         t0 = time.perf_counter()
         own_buf, pred_buf = self.frames[self.me], self.frames[self.pred]
-        diag = {"t": t, "tick": tick, "dropped": self.dropped + own_buf.dropped + pred_buf.dropped,
-                "rejected": own_buf.rejected + pred_buf.rejected, "step_start": step_start}
+        diag = {
+            "t": t,
+            "tick": tick,
+            "dropped": self.dropped + own_buf.dropped + pred_buf.dropped,
+            "rejected": own_buf.rejected + pred_buf.rejected,
+            "step_start": step_start,
+        }
         own, lead = own_buf.latest, pred_buf.latest
         if own is not None and lead is not None and max(t - own["t"], t - lead["t"]) > self.cfg.mpc.max_age:
             # The view of itself or its predecessor is too old: brake.
             self.stale += 1
             omega = self.ctrl.brake(t)
-            diag.update(feasible=False, cost=None, modes=[], qps=0, status="stale",
-                        own_t=own["t"], lead_t=lead["t"])
+            diag.update(
+                feasible=False, cost=None, modes=[], qps=0, status="stale", own_t=own["t"], lead_t=lead["t"]
+            )
         elif own is not None and lead is not None:
             lead_xy, used = smooth_frames(pred_buf.frames, self.cfg.mpc.lead_window)
-            step = self.ctrl.step(np.array([own["x"], own["y"], own["theta"]]), lead_xy,
-                                  now=t, own_t=own["t"], lead_t=lead["t"])
+            step = self.ctrl.step(
+                np.array([own["x"], own["y"], own["theta"]]), lead_xy, now=t, own_t=own["t"], lead_t=lead["t"]
+            )
             omega = step.omega
             sol = step.solution
-            diag.update(feasible=bool(sol.feasible), cost=sol.cost if sol.feasible else None,
-                        modes=list(sol.modes), qps=int(sol.qps), reference=step.reference_world.tolist(),
-                        own_t=own["t"], lead_t=lead["t"], pose=step.own_pose.tolist(),
-                        held_back=step.held_back, lead_frames=used)
+            diag.update(
+                feasible=bool(sol.feasible),
+                cost=sol.cost if sol.feasible else None,
+                modes=list(sol.modes),
+                qps=int(sol.qps),
+                reference=step.reference_world.tolist(),
+                own_t=own["t"],
+                lead_t=lead["t"],
+                pose=step.own_pose.tolist(),
+                held_back=step.held_back,
+                lead_frames=used,
+            )
         else:
             omega = self.ctrl.brake(t)
             diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
-        self.bus.put(self.cmd_key, encode({"t": t, "tick": tick, "omega_l": float(omega[0]),
-                                            "omega_r": float(omega[1])}))
+        self.bus.put(
+            self.cmd_key,
+            encode({"t": t, "tick": tick, "omega_l": float(omega[0]), "omega_r": float(omega[1])}),
+        )
         diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
         diag["stale_steps"] = self.stale
         self.bus.put(self.diag_key, encode(diag))
@@ -148,8 +167,11 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
     while True:
         payload, missed = (missed, None) if missed is not None else (ready.recv()[1], None)
         msg = parse(payload, "ready")
-        if (msg is None or not in_sequence(msg, expected, cfg.mpc.Ts)
-                or not all(isinstance(v, (int, float)) for v in msg["frames"].values())):
+        if (
+            msg is None
+            or not in_sequence(msg, expected, cfg.mpc.Ts)
+            or not all(isinstance(v, (int, float)) for v in msg["frames"].values())
+        ):
             for shell in shells:
                 shell.dropped += 1
             continue

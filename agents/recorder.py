@@ -34,8 +34,15 @@ def versions() -> dict[str, str]:
 POLL = 0.01
 
 
-def run(cfg: Config, bus: Bus, keys: Keys, path: Path, metadata: dict[str, dict[str, str]], *,
-        sleep: Callable[[float], None] = time.sleep) -> int:
+def run(
+    cfg: Config,
+    bus: Bus,
+    keys: Keys,
+    path: Path,
+    metadata: dict[str, dict[str, str]],
+    *,
+    sleep: Callable[[float], None] = time.sleep,
+) -> int:
     """Record every message under the run's keys into ``path`` until the world says done.
 
     ``sleep`` is how the recorder waits when its queue is empty (a test passes its own).
@@ -45,8 +52,14 @@ def run(cfg: Config, bus: Bus, keys: Keys, path: Path, metadata: dict[str, dict[
     # A run writes about 25 KB/s per robot: 10 KB of chunk per robot is under half a second of
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
-    rec = Recorder(path, metadata, tf_topic=keys.tf, scene_topic=keys.scene, tf_period=cfg.mpc.Ts / 2,
-                   chunk_size=min(256, 10 * robots) * 1024)
+    rec = Recorder(
+        path,
+        metadata,
+        tf_topic=keys.tf,
+        scene_topic=keys.scene,
+        tf_period=cfg.mpc.Ts / 2,
+        chunk_size=min(256, 10 * robots) * 1024,
+    )
     try:
         sub = bus.subscribe(keys.all, size=1 << 20)
         bus.ready()
@@ -80,8 +93,7 @@ def main(ctx: NodeContext, path: Path) -> int:
     # Off the critical path of a tick: let the world, camera and controllers have the cores
     # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
     nice(10)
-    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
-            "versions": versions()}
+    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run}, "versions": versions()}
     bus = ctx.bus("recorder")
     try:
         return run(ctx.cfg, bus, ctx.keys, path, meta)

@@ -30,8 +30,16 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     names = robot_names(cfg.platoon.followers)
     poses, _ = platoon_layout(cfg, cfg.platoon.followers)
     w = cfg.world
-    world = World(names, poses, r=cfg.robot.r, l=cfg.robot.l, robot_radius=w.robot_radius,
-                  lag=w.lag, radius_error=w.radius_error, slip=w.slip)
+    world = World(
+        names,
+        poses,
+        r=cfg.robot.r,
+        l=cfg.robot.l,
+        robot_radius=w.robot_radius,
+        lag=w.lag,
+        radius_error=w.radius_error,
+        slip=w.slip,
+    )
     Ts = cfg.mpc.Ts
     dt = Ts / w.substeps
     ticks = int(round(cfg.sim.duration / Ts))
@@ -104,9 +112,20 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
         final = {"t": t, "tick": tick, "final": True}
         bus.put(keys.clock, encode(final))
         bus.put(keys.camera_ready, encode({**final, "frames": {}}))
-        bus.put(keys.done, encode({"t": t, "tick": tick, "reason": f"stopped: {stop_reason}",
-                                    "deadline_misses": misses, "missed": missed[:100],
-                                    "collisions": collisions, "dropped": dropped}))
+        bus.put(
+            keys.done,
+            encode(
+                {
+                    "t": t,
+                    "tick": tick,
+                    "reason": f"stopped: {stop_reason}",
+                    "deadline_misses": misses,
+                    "missed": missed[:100],
+                    "collisions": collisions,
+                    "dropped": dropped,
+                }
+            ),
+        )
         return 1
 
     for tick in range(ticks):
@@ -137,8 +156,10 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
                     break  # handled at the next tick's start
                 if item is None:
                     late = sorted(set(names) - have)
-                    bus.put(keys.done, encode({"t": t, "tick": tick, "reason": f"no command from {late}",
-                                                "failed": late}))
+                    bus.put(
+                        keys.done,
+                        encode({"t": t, "tick": tick, "reason": f"no command from {late}", "failed": late}),
+                    )
                     return 1
             key, payload = item
             msg = parse(payload, "command")
@@ -169,8 +190,10 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
         for s in range(w.substeps):
             for a, b in world.advance(commands, dt):
                 collisions += 1
-                bus.put(keys.events, encode({"t": round(t + (s + 1) * dt, 9), "kind": "collision",
-                                              "robots": [a, b]}))
+                bus.put(
+                    keys.events,
+                    encode({"t": round(t + (s + 1) * dt, 9), "kind": "collision", "robots": [a, b]}),
+                )
             publish_poses(round(t + (s + 1) * dt, 9))
         if realtime:
             pause = wall0 + (tick + 1) * Ts - time.monotonic()
@@ -182,9 +205,20 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     final = {"t": t_end, "tick": ticks, "final": True}
     bus.put(keys.clock, encode(final))
     bus.put(keys.camera_ready, encode({**final, "frames": {}}))
-    bus.put(keys.done, encode({"t": t_end, "tick": ticks, "reason": "duration",
-                                "deadline_misses": misses, "missed": missed[:100],
-                                "collisions": collisions, "dropped": dropped}))
+    bus.put(
+        keys.done,
+        encode(
+            {
+                "t": t_end,
+                "tick": ticks,
+                "reason": "duration",
+                "deadline_misses": misses,
+                "missed": missed[:100],
+                "collisions": collisions,
+                "dropped": dropped,
+            }
+        ),
+    )
     return 0
 
 

@@ -18,8 +18,15 @@ from typing import Any
 from platoon.control.mpc import MPCParams
 from platoon.errors import ConfigError
 
-__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "apply_overrides", "parse_override",
-           "DEFAULT_CONFIG"]
+__all__ = [
+    "ConfigError",
+    "Config",
+    "load_config",
+    "config_from_dict",
+    "apply_overrides",
+    "parse_override",
+    "DEFAULT_CONFIG",
+]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
 
@@ -175,8 +182,16 @@ class Config:
         """The controller's parameters (validated by MPCParams)."""
         m = self.mpc
         return MPCParams(
-            r=self.robot.r, l=self.robot.l, Ts=m.Ts, modes=m.modes, horizon=m.horizon,
-            d_safe=m.d_safe, eps=m.eps, Q=m.Q, R=m.R, omega_min=m.omega_min,
+            r=self.robot.r,
+            l=self.robot.l,
+            Ts=m.Ts,
+            modes=m.modes,
+            horizon=m.horizon,
+            d_safe=m.d_safe,
+            eps=m.eps,
+            Q=m.Q,
+            R=m.R,
+            omega_min=m.omega_min,
             omega_max=m.omega_max,
         )
 
@@ -198,13 +213,16 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "mpc.modes": (lambda v: v >= 3, "an integer >= 3"),
     "mpc.d_safe": (lambda v: v > 0, "a positive number"),
     "mpc.eps": (lambda v: v >= 0, "a non-negative number"),
-    "mpc.Q": (lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
-              "3 non-negative numbers, the first two positive"),
+    "mpc.Q": (
+        lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
+        "3 non-negative numbers, the first two positive",
+    ),
     "mpc.R": (lambda v: all(x >= 0 for x in v), "2 non-negative numbers"),
-    "mpc.backend": (lambda v: v in ("enumeration", "cplex", "brute"),
-                    'one of "enumeration", "cplex", "brute"'),
-    "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"),
-                       'one of "hold", "constant_velocity"'),
+    "mpc.backend": (
+        lambda v: v in ("enumeration", "cplex", "brute"),
+        'one of "enumeration", "cplex", "brute"',
+    ),
+    "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"), 'one of "hold", "constant_velocity"'),
     "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),
     "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
@@ -255,9 +273,7 @@ def _describe(tp) -> str:
     if origin is tuple:
         args = typing.get_args(tp)
         return f"a list of {len(args)} numbers"
-    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
-        tp, str(tp)
-    )
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
 
 
 def _coerce(tp, value, key: str, source: str):
@@ -294,16 +310,12 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
     for dotted, value in flat.items():
         parts = dotted.split(".")
         if len(parts) != 2 or parts[0] not in sections:
-            raise ConfigError(
-                f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}"
-            )
+            raise ConfigError(f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}")
         sec_name, key = parts
         sec_type = type(getattr(cfg, sec_name))
         hints = typing.get_type_hints(sec_type)
         if key not in hints:
-            raise ConfigError(
-                f"{source}: unknown key {dotted!r}; {sec_name} has {', '.join(hints)}"
-            )
+            raise ConfigError(f"{source}: unknown key {dotted!r}; {sec_name} has {', '.join(hints)}")
         v = _coerce(hints[key], value, dotted, source)
         check = _RANGES.get(dotted)
         if check is not None and not check[0](v):
@@ -341,8 +353,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def config_from_dict(data: dict[str, Any], source: str = "<config>", *,
-                     defaults: dict[str, Any] | None = None) -> Config:
+def config_from_dict(
+    data: dict[str, Any], source: str = "<config>", *, defaults: dict[str, Any] | None = None
+) -> Config:
     """A :class:`Config` from nested sections as TOML reads them (``{"mpc": {"horizon": 2}}``).
 
     ``defaults`` (dotted keys) fill in keys the data lacks; ``source`` names the data in errors.

@@ -9,5 +9,4 @@ from platoon.control.controller import (
 )
 from platoon.control.observation import smooth_frames
 
-__all__ = ["FollowerController", "Step", "from_config", "predict_leader", "smooth_frames",
-           "to_moving_frame"]
+__all__ = ["FollowerController", "Step", "from_config", "predict_leader", "smooth_frames", "to_moving_frame"]

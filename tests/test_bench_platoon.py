@@ -30,10 +30,12 @@ class _Rec:
 
 def test_missed_ticks_are_matched_to_the_stalls_they_fall_in():
     everyone = {"leader": 0.0, "f1": 0.0}
-    timing = [{"sent": 10.0, "arrivals": everyone},           # on time
-              {"sent": 10.11, "arrivals": {"leader": 0.0}},   # missed, a stall inside its window
-              {"sent": 10.22, "arrivals": {}},                # missed, the stall ended before it
-              {"sent": 10.33, "arrivals": {"f1": 0.0}}]       # missed, a stall starts after its window
+    timing = [
+        {"sent": 10.0, "arrivals": everyone},  # on time
+        {"sent": 10.11, "arrivals": {"leader": 0.0}},  # missed, a stall inside its window
+        {"sent": 10.22, "arrivals": {}},  # missed, the stall ended before it
+        {"sent": 10.33, "arrivals": {"f1": 0.0}},
+    ]  # missed, a stall starts after its window
     stalls = [(10.12, 0.05), (10.30, 0.09), (10.40, 0.02)]
     # Windows of 0.055 s: tick 1 [10.11, 10.165] holds the first stall; tick 2 [10.22, 10.275]
     # none (the first ended at 10.172, the second starts at 10.30); tick 3 [10.33, 10.385] the

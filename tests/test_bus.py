@@ -2,10 +2,10 @@
 
 import time
 
+from conftest import connect_when_up
+
 from platoon.io.bus import Node, free_port, open_router
 from platoon.io.messages import Keys
-
-from conftest import connect_when_up
 
 
 def test_inbox_waits_on_several_keys_with_a_timeout():

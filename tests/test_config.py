@@ -68,5 +68,9 @@ def test_the_long_chain_config_is_paper_toml_with_a_longer_chain_and_a_finer_cam
     base = dict(_flat(load_config().to_dict()))
     long = dict(_flat(load_config(DEFAULT_CONFIG.parent / "long_chain.toml").to_dict()))
     changed = {k: long[k] for k in base if base[k] != long[k]}
-    assert changed == {"platoon.followers": 20, "camera.width_px": 1920, "camera.height_px": 1080,
-                       "run.controllers_per_process": 0}
+    assert changed == {
+        "platoon.followers": 20,
+        "camera.width_px": 1920,
+        "camera.height_px": 1080,
+        "run.controllers_per_process": 0,
+    }

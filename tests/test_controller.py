@@ -7,8 +7,8 @@ import pytest
 
 from platoon.config import load_config
 from platoon.control.controller import FollowerController, from_config
-from platoon.control.observation import smooth_frames
 from platoon.control.mpc import MPCParams
+from platoon.control.observation import smooth_frames
 
 
 def test_unknown_and_out_of_range_arguments_are_refused():
@@ -25,11 +25,22 @@ def test_unknown_and_out_of_range_arguments_are_refused():
 
 
 def test_from_config_passes_every_controller_setting():
-    cfg = load_config(overrides=["mpc.own_filter=0.5", 'mpc.back_off="always"', 'mpc.prediction="constant_velocity"',
-                                 "mpc.delay_compensation=false", "mpc.horizon=1"])
+    cfg = load_config(
+        overrides=[
+            "mpc.own_filter=0.5",
+            'mpc.back_off="always"',
+            'mpc.prediction="constant_velocity"',
+            "mpc.delay_compensation=false",
+            "mpc.horizon=1",
+        ]
+    )
     ctrl = from_config(cfg)
     assert (ctrl.own_filter, ctrl.back_off, ctrl.prediction, ctrl.delay_compensation) == (
-        0.5, "always", "constant_velocity", False)
+        0.5,
+        "always",
+        "constant_velocity",
+        False,
+    )
     assert ctrl.params.horizon == 1
     default = from_config(load_config())
     assert (default.own_filter, default.back_off) == (0.3, "minimal")

@@ -82,14 +82,26 @@ def test_a_schema_built_at_run_time_is_checked_by_its_own_rules():
         del schema
 
 
-values = st.one_of(st.none(), st.booleans(), st.integers(-10, 10),
-                   st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=3),
-                   st.lists(st.integers(), max_size=2), st.dictionaries(st.text(max_size=2), st.integers(), max_size=1))
+values = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-10, 10),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=3),
+    st.lists(st.integers(), max_size=2),
+    st.dictionaries(st.text(max_size=2), st.integers(), max_size=1),
+)
 
 
-_GOOD = {"number": st.floats(-5, 5), "integer": st.integers(0, 9), "boolean": st.booleans(),
-         "string": st.text(max_size=3), "array": st.lists(st.integers(), max_size=2),
-         "object": st.just({}), "null": st.none()}
+_GOOD = {
+    "number": st.floats(-5, 5),
+    "integer": st.integers(0, 9),
+    "boolean": st.booleans(),
+    "string": st.text(max_size=3),
+    "array": st.lists(st.integers(), max_size=2),
+    "object": st.just({}),
+    "null": st.none(),
+}
 _ABSENT = object()
 
 
@@ -106,4 +118,6 @@ def test_parse_agrees_with_the_schema_read_literally(schema, data):
         if v is not _ABSENT:
             msg[key] = v
     assert conforms(msg, SCHEMAS[schema]) == _reference(msg, SCHEMAS[schema])
-    assert (parse(json.dumps(msg).encode(), schema) is not None) == _reference(json.loads(json.dumps(msg)), SCHEMAS[schema])
+    assert (parse(json.dumps(msg).encode(), schema) is not None) == _reference(
+        json.loads(json.dumps(msg)), SCHEMAS[schema]
+    )

@@ -2,11 +2,21 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from platoon.control.model import (
-    augmented_matrices, euler_step, exact_step, max_mode_jump, mld_step, mode_angle, mode_of,
-    mode_region, paper_index, pwa_input_matrix, pwa_step,
+    augmented_matrices,
+    euler_step,
+    exact_step,
+    max_mode_jump,
+    mld_step,
+    mode_angle,
+    mode_of,
+    mode_region,
+    paper_index,
+    pwa_input_matrix,
+    pwa_step,
 )
 
 R, L_W, TS, L = 0.0205, 0.053, 0.11, 8
@@ -45,8 +55,9 @@ def test_pwa_step_is_euler_step_at_linearisation_point(i):
     for _ in range(20):
         pose = np.array([*rng.uniform(-1, 1, 2), th])
         w = rng.uniform(-2 * math.pi, 2 * math.pi, 2)
-        np.testing.assert_allclose(pwa_step(pose, w, L, TS, R, L_W), euler_step(pose, w, TS, R, L_W),
-                                   atol=1e-15)
+        np.testing.assert_allclose(
+            pwa_step(pose, w, L, TS, R, L_W), euler_step(pose, w, TS, R, L_W), atol=1e-15
+        )
 
 
 def test_pwa_error_against_exact_step_within_spec_bound():
@@ -60,8 +71,9 @@ def test_pwa_error_against_exact_step_within_spec_bound():
         for th in np.linspace(lo, hi, 201, endpoint=False):
             for w in (w_max, -w_max, 3.0):
                 pose = np.array([0.2, -0.1, th])
-                err = np.linalg.norm(pwa_step(pose, [w, w], L, TS, R, L_W)[:2]
-                                     - exact_step(pose, [w, w], TS, R, L_W)[:2])
+                err = np.linalg.norm(
+                    pwa_step(pose, [w, w], L, TS, R, L_W)[:2] - exact_step(pose, [w, w], TS, R, L_W)[:2]
+                )
                 expect = R * abs(w) * TS * 2 * math.sin(abs(th - mode_angle(i, L)) / 2)
                 assert err == pytest.approx(expect, abs=1e-12)
                 worst = max(worst, err)
@@ -78,7 +90,7 @@ def test_pwa_error_with_turning_stays_within_bound_plus_euler_error():
         w = rng.uniform(-w_max, w_max, 2)
         pose = np.array([0.0, 0.0, th])
         v, yaw = 0.5 * R * (w[0] + w[1]), R / L_W * (w[1] - w[0])
-        euler_err = abs(v) * abs(yaw) * TS ** 2 / 2
+        euler_err = abs(v) * abs(yaw) * TS**2 / 2
         err = np.linalg.norm(pwa_step(pose, w, L, TS, R, L_W)[:2] - exact_step(pose, w, TS, R, L_W)[:2])
         assert err <= bound + euler_err + 1e-12
 
@@ -116,8 +128,13 @@ def _mld_feasible(step, q, u, delta, z, tol=1e-12):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(-math.pi, math.pi), st.floats(-6.28, 6.28), st.floats(-6.28, 6.28),
-       st.floats(-3, 3), st.floats(-3, 3))
+@given(
+    st.floats(-math.pi, math.pi),
+    st.floats(-6.28, 6.28),
+    st.floats(-6.28, 6.28),
+    st.floats(-3, 3),
+    st.floats(-3, 3),
+)
 def test_mld_step_reproduces_pwa_and_excludes_other_modes(theta, wl, wr, ul, ur):
     w_prev = np.array([wl, wr])
     u = np.array([ul, ur])

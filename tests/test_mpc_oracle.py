@@ -4,12 +4,11 @@ import math
 
 import numpy as np
 import pytest
+from conftest import random_case
 
 from platoon.control.model import max_heading_step, mode_region, pwa_input_matrix
 from platoon.control.mpc import HybridMPC, MPCParams
 from platoon.control.tracking import tracking_data
-
-from conftest import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
 BRUTE = {1: 300, 2: 300, 3: 200, 4: 200}
@@ -81,8 +80,11 @@ def test_enumeration_agrees_with_brute_force(N):
 def test_other_parameters_agree_with_cplex():
     """R = 0 (Figs. 6-7), a finer PWA model and faster wheels (a mode jump of 2 per step)."""
     rng = np.random.default_rng(9)
-    for p in (MPCParams(horizon=2, R=(0.0, 0.0)), MPCParams(horizon=3, modes=12),
-              MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi)):
+    for p in (
+        MPCParams(horizon=2, R=(0.0, 0.0)),
+        MPCParams(horizon=3, modes=12),
+        MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi),
+    ):
         enum, cplex = HybridMPC(p), HybridMPC(p, backend="cplex")
         for i in range(60):
             state, leader = random_case(rng, p, i)
@@ -145,8 +147,14 @@ def test_solution_statistics_are_reported():
     assert cp.stats["build_time"] > 0 and cp.solve_time > 0
 
 
-@pytest.mark.parametrize("p", [MPCParams(horizon=4), MPCParams(horizon=5, modes=12),
-                               MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi)])
+@pytest.mark.parametrize(
+    "p",
+    [
+        MPCParams(horizon=4),
+        MPCParams(horizon=5, modes=12),
+        MPCParams(horizon=3, omega_min=-4 * math.pi, omega_max=4 * math.pi),
+    ],
+)
 def test_reachability_pruning_matches_forward_interval_propagation(p):
     """The precomputed start intervals keep exactly the sequences a forward pass keeps."""
     from platoon.solvers.enumeration import EnumerationSolver, relative_sequences

@@ -6,14 +6,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import connect_when_up
 
-from platoon.tools.analysis import summary
 from platoon.config import load_config
-from platoon.tools.launcher import launch
 from platoon.control.leader import profile
 from platoon.io.recording import read_recording
-
-from conftest import connect_when_up
+from platoon.tools.analysis import summary
+from platoon.tools.launcher import launch
 
 
 def run_platoon(tmp_path, overrides, name="run"):
@@ -35,8 +34,19 @@ def launch_in_background(tmp_path, overrides, run_id, **kwargs):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = load_config(None, overrides)
     out = {}
-    t = threading.Thread(target=lambda: out.update(res=launch(
-        cfg, None, overrides, record=tmp_path / f"{run_id}.mcap", listen=endpoint, run_id=run_id, **kwargs)))
+    t = threading.Thread(
+        target=lambda: out.update(
+            res=launch(
+                cfg,
+                None,
+                overrides,
+                record=tmp_path / f"{run_id}.mcap",
+                listen=endpoint,
+                run_id=run_id,
+                **kwargs,
+            )
+        )
+    )
     t.start()
     return endpoint, t, out
 
@@ -69,9 +79,15 @@ def test_one_follower_paper_scenario(tmp_path):
     # Channels of the contract, with the contract's fields.
     run = res.run
     topics = set(rec.messages)
-    for key in (f"platoon/{run}/world/leader/pose", f"platoon/{run}/camera/f1/pose",
-                f"platoon/{run}/cmd/f1", f"platoon/{run}/cmd/leader", f"platoon/{run}/mpc/f1/diagnostics",
-                f"platoon/{run}/foxglove/tf", f"platoon/{run}/foxglove/scene"):
+    for key in (
+        f"platoon/{run}/world/leader/pose",
+        f"platoon/{run}/camera/f1/pose",
+        f"platoon/{run}/cmd/f1",
+        f"platoon/{run}/cmd/leader",
+        f"platoon/{run}/mpc/f1/diagnostics",
+        f"platoon/{run}/foxglove/tf",
+        f"platoon/{run}/foxglove/scene",
+    ):
         assert key in topics, key
     cmd = rec.topic("cmd/f1")[10]
     assert {"t", "tick", "omega_l", "omega_r"} <= set(cmd)
@@ -138,8 +154,13 @@ def test_controllers_share_processes_and_decide_the_same(tmp_path):
     over = ["platoon.followers=4", "sim.duration=3.0", "sim.seed=2"]
     spawned = {}
     cfg = load_config(None, over + ["run.controllers_per_process=3"])
-    res = launch(cfg, None, over + ["run.controllers_per_process=3"], record=tmp_path / "grouped.mcap",
-                 on_spawn=spawned.update)
+    res = launch(
+        cfg,
+        None,
+        over + ["run.controllers_per_process=3"],
+        record=tmp_path / "grouped.mcap",
+        on_spawn=spawned.update,
+    )
     assert res.ok, res.returncodes
     groups = {p.pid: p for n, p in spawned.items() if n.startswith("controller-")}
     assert len(groups) == 2  # f1-f3 in one process, f4 alone
@@ -192,23 +213,44 @@ def test_realtime_clock_paces_and_counts_deadline_misses(tmp_path):
     assert res.done["deadline_misses"] <= 0.1 * 18 * 2
     assert len(res.done["missed"]) <= res.done["deadline_misses"]
     # A deadline no command can meet: every tick is a miss for every robot, and it is counted.
-    _, res2, _ = run_platoon(tmp_path, ['run.clock="realtime"', "sim.duration=1.0", "run.deadline=1e-6"],
-                             "late")
+    _, res2, _ = run_platoon(
+        tmp_path, ['run.clock="realtime"', "sim.duration=1.0", "run.deadline=1e-6"], "late"
+    )
     assert res2.done["deadline_misses"] >= 2 * 9 - 2
 
 
 def test_run_cli_bad_config_exits_2():
-    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "run", "--set", "camera.fps=-1"],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.tools.cli", "run", "--set", "camera.fps=-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and "camera.fps" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_node_started_by_hand_joins_a_run(tmp_path):
     """`platoon run --listen --external` waits for a `platoon node` started separately."""
-    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=2.0"], "handmade",
-                                            external=("controller-f1",))
-    node = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "handmade",
-                             "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"])
+    endpoint, t, out = launch_in_background(
+        tmp_path, ["sim.duration=2.0"], "handmade", external=("controller-f1",)
+    )
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools.cli",
+            "node",
+            "controller",
+            "--run",
+            "handmade",
+            "--robot",
+            "f1",
+            "--connect",
+            endpoint,
+            "--set",
+            "sim.duration=2.0",
+        ]
+    )
     try:
         t.join(timeout=60)
         assert node.wait(timeout=30) == 0
@@ -230,10 +272,25 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
     stranger = None
     try:
         stranger = connect_when_up(endpoint)
-        junk = [b"not json", b"[1, 2]", b'{"t": "soon"}', b'{"t": 1, "tick": 1, "omega_l": NaN, "omega_r": 0}',
-                b"x" * 70_000, b'{"t": 0.5, "tick": 3, "frames": {"f1": "?"}}']
-        keys = ["world/f1/pose", "world/leader/pose", "camera/f1/pose", "camera/leader/pose", "camera/ready",
-                "cmd/f1", "cmd/leader", "clock", "world/done"]
+        junk = [
+            b"not json",
+            b"[1, 2]",
+            b'{"t": "soon"}',
+            b'{"t": 1, "tick": 1, "omega_l": NaN, "omega_r": 0}',
+            b"x" * 70_000,
+            b'{"t": 0.5, "tick": 3, "frames": {"f1": "?"}}',
+        ]
+        keys = [
+            "world/f1/pose",
+            "world/leader/pose",
+            "camera/f1/pose",
+            "camera/leader/pose",
+            "camera/ready",
+            "cmd/f1",
+            "cmd/leader",
+            "clock",
+            "world/done",
+        ]
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline and t.is_alive():
             for k in keys:
@@ -376,9 +433,25 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
     import time
 
     rec_path = tmp_path / "sig.mcap"
-    p = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "run", "--clock", "realtime", "--duration", "60",
-                          "--run-id", f"sig{sig}", "--record", str(rec_path)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools.cli",
+            "run",
+            "--clock",
+            "realtime",
+            "--duration",
+            "60",
+            "--run-id",
+            f"sig{sig}",
+            "--record",
+            str(rec_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         time.sleep(4.0)
         t0 = time.monotonic()
@@ -413,7 +486,7 @@ def test_recording_survives_a_hard_kill(tmp_path):
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     cfg = load_config(None, over)
-    seen, ticks = {}, []
+    ticks: list[float] = []
 
     def kill(procs):
         def go():
@@ -429,21 +502,38 @@ def test_recording_survives_a_hard_kill(tmp_path):
     assert rec.truncated
     last = max(lt for msgs in rec.messages.values() for lt, _, _ in msgs) / 1e9
     assert ticks[-1] > 1.5 and last >= ticks[-1] - 1.0, (last, ticks[-1])
-    print(f"FIGURE SIGKILL: {res.recording.stat().st_size} bytes kept, last message at {last:.2f} s sim, "
-          f"last tick seen {ticks[-1]:.2f} s")
-    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "info", str(res.recording)], capture_output=True,
-                         text=True, timeout=60)
+    print(
+        f"FIGURE SIGKILL: {res.recording.stat().st_size} bytes kept, last message at {last:.2f} s sim, "
+        f"last tick seen {ticks[-1]:.2f} s"
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.tools.cli", "info", str(res.recording)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0 and "truncated" in out.stderr
-    out = subprocess.run([sys.executable, "-m", "platoon.tools.cli", "replay", str(res.recording)], capture_output=True,
-                         text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.tools.cli", "replay", str(res.recording)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0 and "truncated" in out.stderr, out.stdout
 
 
 def test_camera_faults_are_survived_and_counted(tmp_path):
     """Drops, bursts, latency spikes, NaN and out-of-field poses: last good estimates are used,
     a view older than mpc.max_age brakes, and the diagnostics count it all."""
-    over = ["platoon.followers=2", "sim.duration=10.0", "camera.drop=0.2", "camera.burst=0.02",
-            "camera.burst_len=20", "camera.spike=0.05", "camera.bad=0.05"]
+    over = [
+        "platoon.followers=2",
+        "sim.duration=10.0",
+        "camera.drop=0.2",
+        "camera.burst=0.02",
+        "camera.burst_len=20",
+        "camera.spike=0.05",
+        "camera.bad=0.05",
+    ]
     cfg, res, rec = run_platoon(tmp_path, over, "faults")
     m = summary(rec)["followers"]
     for name in ("f1", "f2"):
@@ -454,14 +544,18 @@ def test_camera_faults_are_survived_and_counted(tmp_path):
     stale_ticks = {d["tick"] for d in rec.topic("mpc/f1/diagnostics") if d.get("status") == "stale"}
     assert all(c["omega_l"] == c["omega_r"] == 0.0 for c in rec.topic("cmd/f1") if c["tick"] in stale_ticks)
     # Spiked frames arrive late: some commands used an own frame older than the base latency.
-    ages = [d["t"] - d["own_t"] for d in rec.topic("mpc/f1/diagnostics") if "own_t" in d and "status" not in d]
+    ages = [
+        d["t"] - d["own_t"] for d in rec.topic("mpc/f1/diagnostics") if "own_t" in d and "status" not in d
+    ]
     assert max(ages) > cfg.camera.latency + 0.1
 
 
 def test_a_restarted_controller_rejoins_and_the_run_completes(tmp_path):
     over = ['run.on_failure="restart"', "platoon.followers=2", "sim.duration=40.0"]
     cfg = load_config(None, over)
-    res = launch(cfg, None, over, record=tmp_path / "restart.mcap", on_spawn=_kill_later("controller-f2", 1.5))
+    res = launch(
+        cfg, None, over, record=tmp_path / "restart.mcap", on_spawn=_kill_later("controller-f2", 1.5)
+    )
     assert res.restarted == ["controller-f2"], res.returncodes
     assert res.ok and res.done["reason"] == "duration"
     rec = read_recording(res.recording)
@@ -477,8 +571,22 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     endpoint, t, out = launch_in_background(tmp_path, over, "lively", external=("controller-f1",))
-    node = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "lively",
-                             "--robot", "f1", "--connect", endpoint, *sum((["--set", o] for o in over), [])])
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools.cli",
+            "node",
+            "controller",
+            "--run",
+            "lively",
+            "--robot",
+            "f1",
+            "--connect",
+            endpoint,
+            *sum((["--set", o] for o in over), []),
+        ]
+    )
     try:
         time.sleep(4.0)
         node.kill()
@@ -490,7 +598,12 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
             node.kill()
         node.wait()
     res = out["res"]
-    assert res.failed == ["controller-f1"] and "controller-f1" in res.done["reason"], (res.done, res.returncodes)
+    assert res.failed == ["controller-f1"] and "controller-f1" in res.done["reason"], (
+        res.done,
+        res.returncodes,
+    )
     assert res.seen_failing["controller-f1"] - killed < 1.0  # seen within 1 s
-    print(f"FIGURE liveliness: seen {(res.seen_failing['controller-f1'] - killed) * 1e3:.0f} ms after the kill")
+    print(
+        f"FIGURE liveliness: seen {(res.seen_failing['controller-f1'] - killed) * 1e3:.0f} ms after the kill"
+    )
     assert seen_after < 5.0

@@ -11,10 +11,10 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from platoon.config import load_config
-from platoon.tools.launcher import launch
-from platoon.io.recording import read_recording
-from platoon.control.observation import smooth_frames
 from platoon.control.chain import predecessor
+from platoon.control.observation import smooth_frames
+from platoon.io.recording import read_recording
+from platoon.tools.launcher import launch
 from platoon.tools.replay import held_frames, recorded_config, replay
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,8 +22,13 @@ GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 
 
 def cli(*args, timeout=180):
-    return subprocess.run([sys.executable, "-m", "platoon.tools.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "platoon.tools.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -60,10 +65,16 @@ def rewrite(src: Path, dst: Path, change):
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
-                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                          schemas[schema.id])
-            w.add_message(channels[channel.id], msg.log_time, change(channel.topic, msg.data),
-                          msg.publish_time, msg.sequence)
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id]
+                )
+            w.add_message(
+                channels[channel.id],
+                msg.log_time,
+                change(channel.topic, msg.data),
+                msg.publish_time,
+                msg.sequence,
+            )
         for md in reader.iter_metadata():
             w.add_metadata(md.name, md.metadata)
         w.finish()
@@ -106,8 +117,16 @@ def test_what_if_replay_reports_differences(fresh):
 def faulty(tmp_path_factory):
     """Frames dropped, late (out of order), broken: what the controller held is not every frame."""
     out = tmp_path_factory.mktemp("faulty") / "run.mcap"
-    over = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=4", "camera.drop=0.2", "camera.spike=0.2",
-            "camera.spike_latency=0.2", "camera.bad=0.05", "camera.burst=0.02"]
+    over = [
+        "platoon.followers=2",
+        "sim.duration=5.0",
+        "sim.seed=4",
+        "camera.drop=0.2",
+        "camera.spike=0.2",
+        "camera.spike_latency=0.2",
+        "camera.bad=0.05",
+        "camera.burst=0.02",
+    ]
     res = launch(load_config(None, over), None, over, record=out)
     assert res.ok
     return out
@@ -125,7 +144,11 @@ def test_rebuilt_frames_are_the_frames_the_controllers_averaged(fresh, faulty):
             for d in rec.topic(f"mpc/{me}/diagnostics"):
                 if "lead_frames" in d:
                     _, used = smooth_frames(held[d["tick"]], cfg.mpc.lead_window)
-                    assert used == d["lead_frames"] and held[d["tick"]][-1]["t"] == d["lead_t"], (path, me, d["tick"])
+                    assert used == d["lead_frames"] and held[d["tick"]][-1]["t"] == d["lead_t"], (
+                        path,
+                        me,
+                        d["tick"],
+                    )
                     ticks += 1
         assert ticks > 20, path
 
@@ -146,8 +169,16 @@ def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
     assert out.returncode == 0, out.stderr
     metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())["followers"]
     pngs = sorted(p.name for p in (tmp_path / "rep").glob("*.png"))
-    assert pngs == ["f1_input.png", "f1_state.png", "f2_input.png", "f2_state.png", "gap.png",
-                    "plane.png", "solve_time.png", "string_stability.png"]
+    assert pngs == [
+        "f1_input.png",
+        "f1_state.png",
+        "f2_input.png",
+        "f2_state.png",
+        "gap.png",
+        "plane.png",
+        "solve_time.png",
+        "string_stability.png",
+    ]
     # Independently: the mcap library, raw JSON, by hand.
     poses, cmds = {}, {}
     with open(fresh, "rb") as f:
@@ -163,8 +194,18 @@ def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
         assert abs(metrics[me]["min_gap_m"] - gap) <= 1e-6
         peak = max(max(abs(a), abs(b)) for a, b in cmds[me])
         assert abs(metrics[me]["max_abs_omega"] - peak) <= 1e-6
-    for key in ("rms_tracking_error_m", "min_gap_m", "max_abs_omega", "max_abs_domega", "omega_overshoot",
-                "gap_overshoot_m", "infeasible_steps", "solve_ms_median", "solve_ms_p99", "collisions"):
+    for key in (
+        "rms_tracking_error_m",
+        "min_gap_m",
+        "max_abs_omega",
+        "max_abs_domega",
+        "omega_overshoot",
+        "gap_overshoot_m",
+        "infeasible_steps",
+        "solve_ms_median",
+        "solve_ms_p99",
+        "collisions",
+    ):
         assert key in metrics["f1"]
 
 
@@ -211,19 +252,32 @@ def test_paper_claims_hold(tmp_path):
 
 
 def test_publish_plays_a_recording_onto_zenoh():
-    import time
 
     import zenoh
+    from conftest import connect_when_up
 
     from platoon.io.bus import free_port
 
-    from conftest import connect_when_up
-
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     golden = GOLDEN[0]
-    player = subprocess.Popen([sys.executable, "-m", "platoon.tools.cli", "replay", str(golden), "--publish",
-                               "--rate", "4", "--listen", endpoint], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
+    player = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools.cli",
+            "replay",
+            str(golden),
+            "--publish",
+            "--rate",
+            "4",
+            "--listen",
+            endpoint,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     got = []
     try:
         session = connect_when_up(endpoint)
@@ -247,24 +301,27 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
     """Synthetic ground truth: follower k's spacing error is a sine of amplitude k mm."""
     import numpy as np
 
-    from platoon.tools.analysis import string_stability
     from platoon.io.messages import encode
     from platoon.io.recording import Recorder
+    from platoon.tools.analysis import string_stability
 
     d_safe, eps, run = 0.15, 0.006, "synthetic"
     rec = Recorder(tmp_path / "chain.mcap", {"config": {"toml_json": "{}", "run": run}})
-    xs = {"leader": 0.0}
     for step in range(400):
         t = round(step * 0.01, 6)
         x = 1.0 + 0.05 * t
         for k, name in enumerate(["leader", "f1", "f2", "f3"]):
             if k:
                 x -= d_safe + eps + 1e-3 * k * np.sin(2 * np.pi * t)
-            rec.write(f"platoon/{run}/world/{name}/pose",
-                      encode({"t": t, "x": x, "y": 0.0, "theta": 0.0, "robot": name}))
+            rec.write(
+                f"platoon/{run}/world/{name}/pose",
+                encode({"t": t, "x": x, "y": 0.0, "theta": 0.0, "robot": name}),
+            )
             if step % 11 == 0:
-                rec.write(f"platoon/{run}/cmd/{name}", encode({"t": t, "tick": step // 11,
-                                                               "omega_l": 0.0, "omega_r": 0.0}))
+                rec.write(
+                    f"platoon/{run}/cmd/{name}",
+                    encode({"t": t, "tick": step // 11, "omega_l": 0.0, "omega_r": 0.0}),
+                )
     rec.finish()
     ss = string_stability(read_recording(tmp_path / "chain.mcap"), d_safe, eps, from_t=0.0)
     for k in (1, 2, 3):
@@ -287,5 +344,10 @@ def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path):
     rec.finish()
     tfs = read_recording(tmp_path / "tf.mcap").topic("foxglove/tf")
     assert [(m["child_frame_id"], m["timestamp"]["nsec"]) for m in tfs if m["child_frame_id"] == "f1"] == [
-        ("f1", 0), ("f1", 55_000_000), ("f1", 110_000_000), ("f1", 165_000_000), ("f1", 220_000_000)]
+        ("f1", 0),
+        ("f1", 55_000_000),
+        ("f1", 110_000_000),
+        ("f1", 165_000_000),
+        ("f1", 220_000_000),
+    ]
     assert len(tfs) == 10 and len(read_recording(tmp_path / "tf.mcap").topic("world/f1/pose")) == 9

@@ -2,9 +2,9 @@ import math
 
 import numpy as np
 
-from platoon.sim.camera import CameraModel, interpolate
 from platoon.config import load_config
 from platoon.control.model import exact_step
+from platoon.sim.camera import CameraModel, interpolate
 from platoon.sim.layout import platoon_layout
 from platoon.sim.world import World
 
@@ -47,8 +47,16 @@ def test_layout_grows_field_and_keeps_chain_inside():
 
 
 def test_camera_quantises_adds_noise_and_drops_reproducibly():
-    kw = dict(fps=30, field=(1.6, 1.2), resolution=(640, 480), noise_pos=0.0, noise_theta=0.0,
-              latency=0.05, drop=0.0, seed=1)
+    kw = dict(
+        fps=30,
+        field=(1.6, 1.2),
+        resolution=(640, 480),
+        noise_pos=0.0,
+        noise_theta=0.0,
+        latency=0.05,
+        drop=0.0,
+        seed=1,
+    )
     cam = CameraModel(["a"], **kw)
     obs = cam.observe("a", 0.0, np.array([0.3011, 0.4, 0.2]))
     assert obs["x"] == (math.floor(0.3011 / 0.0025) + 0.5) * 0.0025 and obs["theta"] == 0.2
@@ -67,9 +75,21 @@ def test_interpolation_takes_the_short_way_round():
 
 
 def test_camera_faults_bursts_spikes_and_broken_poses():
-    kw = dict(fps=30, field=(1.6, 1.2), resolution=(640, 480), noise_pos=0.0, noise_theta=0.0,
-              latency=0.05, drop=0.0, seed=3, burst=0.05, burst_len=10, spike=0.1, spike_latency=0.2,
-              bad=0.1)
+    kw = dict(
+        fps=30,
+        field=(1.6, 1.2),
+        resolution=(640, 480),
+        noise_pos=0.0,
+        noise_theta=0.0,
+        latency=0.05,
+        drop=0.0,
+        seed=3,
+        burst=0.05,
+        burst_len=10,
+        spike=0.1,
+        spike_latency=0.2,
+        bad=0.1,
+    )
     cam = CameraModel(["a"], **kw)
     obs = [cam.observe("a", k / 30, np.array([0.5, 0.5, 0.0])) for k in range(3000)]
     lost = [o is None for o in obs]

@@ -39,8 +39,12 @@ def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(th), math.sin(th)
     # Scalar arithmetic: a horizon has one or two points, where numpy's overhead dominates.
-    return np.array([(c * (px - x) + s * (py - y), -s * (px - x) + c * (py - y))
-                     for px, py in np.asarray(points, dtype=float).reshape(-1, 2).tolist()]).reshape(-1, 2)
+    return np.array(
+        [
+            (c * (px - x) + s * (py - y), -s * (px - x) + c * (py - y))
+            for px, py in np.asarray(points, dtype=float).reshape(-1, 2).tolist()
+        ]
+    ).reshape(-1, 2)
 
 
 def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -275,6 +279,11 @@ class FollowerController:
 def from_config(cfg) -> FollowerController:
     """The follower controller a run's :class:`platoon.config.Config` describes."""
     m = cfg.mpc
-    return FollowerController(cfg.mpc_params(), prediction=m.prediction,
-                              delay_compensation=m.delay_compensation, backend=m.backend,
-                              own_filter=m.own_filter, back_off=m.back_off)
+    return FollowerController(
+        cfg.mpc_params(),
+        prediction=m.prediction,
+        delay_compensation=m.delay_compensation,
+        backend=m.backend,
+        own_filter=m.own_filter,
+        back_off=m.back_off,
+    )

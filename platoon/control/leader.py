@@ -125,4 +125,3 @@ def profile(name: str) -> Profile:
         return PROFILES[name]
     except KeyError:
         raise ConfigError(f"unknown leader profile {name!r}; known: {', '.join(sorted(PROFILES))}") from None
-

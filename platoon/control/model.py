@@ -37,9 +37,7 @@ def unicycle_rates(r: float, l: float, omega_l: float, omega_r: float) -> tuple[
     return 0.5 * r * (omega_l + omega_r), r / l * (omega_r - omega_l)
 
 
-def exact_step(
-    pose: np.ndarray, omega: np.ndarray, dt: float, r: float, l: float
-) -> np.ndarray:
+def exact_step(pose: np.ndarray, omega: np.ndarray, dt: float, r: float, l: float) -> np.ndarray:
     """Integrate Eq. 4 exactly over ``dt`` [s] with wheel speeds ``omega`` held constant.
 
     Parameters
@@ -79,7 +77,7 @@ def mode_angle(j: int | np.ndarray, modes: int) -> float | np.ndarray:
 
 def mode_region(j: int, modes: int) -> tuple[float, float]:
     """Heading interval [lo, hi) [rad] of (extended) mode ``j``."""
-    c = mode_angle(j, modes)
+    c = float(mode_angle(j, modes))
     half = math.pi / modes
     return c - half, c + half
 
@@ -107,17 +105,13 @@ def pwa_input_matrix(j: int, modes: int, Ts: float, r: float, l: float) -> np.nd
     )
 
 
-def pwa_step(
-    pose: np.ndarray, omega: np.ndarray, modes: int, Ts: float, r: float, l: float
-) -> np.ndarray:
+def pwa_step(pose: np.ndarray, omega: np.ndarray, modes: int, Ts: float, r: float, l: float) -> np.ndarray:
     """One step of the PWA model (Eq. 5) in the mode that holds the current heading."""
     B = pwa_input_matrix(mode_of(float(pose[2]), modes), modes, Ts, r, l)
     return np.asarray(pose, dtype=float) + B @ np.asarray(omega, dtype=float)
 
 
-def augmented_matrices(
-    j: int, modes: int, Ts: float, r: float, l: float
-) -> tuple[np.ndarray, np.ndarray]:
+def augmented_matrices(j: int, modes: int, Ts: float, r: float, l: float) -> tuple[np.ndarray, np.ndarray]:
     """A_i, B'_i of Eq. 6 on q = (x, y, theta, omega_L(t-1), omega_R(t-1)), u = delta omega."""
     B = pwa_input_matrix(j, modes, Ts, r, l)
     A = np.eye(5)
@@ -131,9 +125,7 @@ def max_heading_step(Ts: float, r: float, l: float, omega_min: float, omega_max:
     return Ts * r / l * (omega_max - omega_min)
 
 
-def max_mode_jump(
-    modes: int, Ts: float, r: float, l: float, omega_min: float, omega_max: float
-) -> int:
+def max_mode_jump(modes: int, Ts: float, r: float, l: float, omega_min: float, omega_max: float) -> int:
     """Largest mode-index change m in one step: ceil(dtheta_max * L / (2 pi)) (SPEC.md)."""
     return max(1, math.ceil(max_heading_step(Ts, r, l, omega_min, omega_max) * modes / (2 * math.pi)))
 

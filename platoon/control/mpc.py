@@ -12,11 +12,15 @@ import math
 import numbers
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from platoon.control.model import max_mode_jump, mode_of
 from platoon.control.tracking import TrackingData, tracking_data
+
+if TYPE_CHECKING:
+    from platoon.solvers.result import Backend
 
 __all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
 
@@ -247,6 +251,7 @@ class HybridMPC:
         self.params = params
         self.backend = backend
         self._previous: tuple[int, ...] | None = None
+        self._solver: Backend
         if backend == "cplex":
             from platoon.solvers.cplex import MIQPSolver  # optional dependency
 
@@ -280,7 +285,7 @@ class HybridMPC:
         if raw.extra.get("solve_time") is not None:
             elapsed = raw.extra["solve_time"]
         N = p.horizon
-        if raw.feasible:
+        if raw.feasible and raw.omega is not None:
             omega = raw.omega
             status = "optimal"
             self._previous = raw.sequence
@@ -288,7 +293,7 @@ class HybridMPC:
             omega = np.repeat(fallback_command(p, data)[None], N, axis=0)
             status = "infeasible"
             self._previous = None
-        states, seq = predict(p, data.q0, omega, raw.sequence if raw.feasible else None)
+        states, seq = predict(p, data.q0, omega, self._previous)
         du = omega.copy()
         du[0] -= data.q0[3:5]
         du[1:] -= omega[:-1]

@@ -176,7 +176,8 @@ class ZenohBus:
         """
         prefix = self.keys.alive("")
         sub = self.session.liveliness().declare_subscriber(
-            self.keys.alive("*"), zenoh.handlers.FifoChannel(1024), history=True)
+            self.keys.alive("*"), zenoh.handlers.FifoChannel(1024), history=True
+        )
         deadline = time.monotonic() + timeout
         missing = set(names)
         try:
@@ -186,7 +187,7 @@ class ZenohBus:
                     time.sleep(0.002)
                     continue
                 if sample.kind == zenoh.SampleKind.PUT:
-                    missing.discard(str(sample.key_expr)[len(prefix):])
+                    missing.discard(str(sample.key_expr)[len(prefix) :])
         finally:
             sub.undeclare()
         return sorted(missing)

@@ -35,8 +35,17 @@ from typing import Any
 from platoon.control.chain import robot_names
 from platoon.errors import UsageError
 
-__all__ = ["Keys", "SCHEMAS", "encode", "decode", "schema_for_key", "robot_names", "parse", "conforms",
-           "MAX_PAYLOAD"]
+__all__ = [
+    "Keys",
+    "SCHEMAS",
+    "encode",
+    "decode",
+    "schema_for_key",
+    "robot_names",
+    "parse",
+    "conforms",
+    "MAX_PAYLOAD",
+]
 
 #: Payloads above this size are dropped unread [bytes].
 MAX_PAYLOAD = 64 * 1024
@@ -138,11 +147,19 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "required": ["t", "tick", "feasible", "cost", "modes", "solve_ms"],
         "properties": {
-            "t": _NUM, "tick": _INT, "feasible": {"type": "boolean"},
-            "cost": {"type": ["number", "null"]}, "modes": {"type": "array", "items": _INT},
-            "solve_ms": _NUM, "qps": _INT, "reference": {"type": "array"},
-            "own_t": _NUM, "lead_t": _NUM, "pose": {"type": "array"},
-            "held_back": {"type": "boolean"}, "lead_frames": {"type": "array", "items": _NUM},
+            "t": _NUM,
+            "tick": _INT,
+            "feasible": {"type": "boolean"},
+            "cost": {"type": ["number", "null"]},
+            "modes": {"type": "array", "items": _INT},
+            "solve_ms": _NUM,
+            "qps": _INT,
+            "reference": {"type": "array"},
+            "own_t": _NUM,
+            "lead_t": _NUM,
+            "pose": {"type": "array"},
+            "held_back": {"type": "boolean"},
+            "lead_frames": {"type": "array", "items": _NUM},
             "step_start": _NUM,
         },
     },
@@ -210,9 +227,14 @@ def schema_for_key(key: str) -> str | None:
         return "command"
     if rest[0] == "mpc" and rest[-1] == "diagnostics":
         return "diagnostics"
-    return {("clock",): "clock", ("camera", "ready"): "ready", ("world", "events"): "event",
-            ("world", "done"): "done", ("control", "stop"): "stop",
-            ("timing", "world"): "timing"}.get(tuple(rest))
+    return {
+        ("clock",): "clock",
+        ("camera", "ready"): "ready",
+        ("world", "events"): "event",
+        ("world", "done"): "done",
+        ("control", "stop"): "stop",
+        ("timing", "world"): "timing",
+    }.get(tuple(rest))
 
 
 def _is_number(v: Any) -> bool:

@@ -5,14 +5,22 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+import zenoh
+
 from platoon.io.bus import free_port, open_router
 from platoon.io.recording import Recording
 
 __all__ = ["play"]
 
 
-def play(rec: Recording, *, rate: float = 1.0, listen: str | None = None,
-         announce: Callable[[str], None] | None = None, settle: float = 0.5) -> int:
+def play(
+    rec: Recording,
+    *,
+    rate: float = 1.0,
+    listen: str | None = None,
+    announce: Callable[[str], None] | None = None,
+    settle: float = 0.5,
+) -> int:
     """Publish every recorded message on its key, spaced by sim time / ``rate`` (0: no pause).
 
     Opens a router on ``listen`` (default a free loopback port) that other nodes connect to;
@@ -24,7 +32,7 @@ def play(rec: Recording, *, rate: float = 1.0, listen: str | None = None,
         announce(endpoint)
     msgs = sorted((lt, topic, data) for topic, items in rec.messages.items() for lt, _, data in items)
     try:
-        pubs = {}
+        pubs: dict[str, zenoh.Publisher] = {}
         time.sleep(settle)
         t0_wall = time.monotonic()
         t0_log = msgs[0][0] if msgs else 0

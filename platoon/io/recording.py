@@ -27,12 +27,19 @@ __all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "FOXGLOV
 _OBJ = {"type": "object"}
 FOXGLOVE_SCHEMAS = {
     "foxglove.FrameTransform": {
-        "title": "foxglove.FrameTransform", "type": "object",
-        "properties": {"timestamp": _OBJ, "parent_frame_id": {"type": "string"},
-                       "child_frame_id": {"type": "string"}, "translation": _OBJ, "rotation": _OBJ},
+        "title": "foxglove.FrameTransform",
+        "type": "object",
+        "properties": {
+            "timestamp": _OBJ,
+            "parent_frame_id": {"type": "string"},
+            "child_frame_id": {"type": "string"},
+            "translation": _OBJ,
+            "rotation": _OBJ,
+        },
     },
     "foxglove.SceneUpdate": {
-        "title": "foxglove.SceneUpdate", "type": "object",
+        "title": "foxglove.SceneUpdate",
+        "type": "object",
         "properties": {"deletions": {"type": "array"}, "entities": {"type": "array"}},
     },
 }
@@ -61,9 +68,15 @@ class Recorder:
         Bytes of messages per MCAP chunk; a hard kill loses at most the chunk being filled.
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, dict[str, str]] | None = None,
-                 tf_topic: str | None = None, scene_topic: str | None = None,
-                 tf_period: float = 0.0, chunk_size: int = 32 * 1024) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, dict[str, str]] | None = None,
+        tf_topic: str | None = None,
+        scene_topic: str | None = None,
+        tf_period: float = 0.0,
+        chunk_size: int = 32 * 1024,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
@@ -85,8 +98,7 @@ class Recorder:
     def _schema(self, name: str, body: dict) -> int:
         sid = self._schemas.get(name)
         if sid is None:
-            sid = self._w.register_schema(name=name, encoding="jsonschema",
-                                          data=json.dumps(body).encode())
+            sid = self._w.register_schema(name=name, encoding="jsonschema", data=json.dumps(body).encode())
             self._schemas[name] = sid
         return sid
 
@@ -103,8 +115,9 @@ class Recorder:
             self._channels[topic] = cid
         return cid
 
-    def write(self, key: str, payload: bytes, msg: dict[str, Any] | None = None,
-              wall_ns: int | None = None) -> None:
+    def write(
+        self, key: str, payload: bytes, msg: dict[str, Any] | None = None, wall_ns: int | None = None
+    ) -> None:
         """Record one message of ``key`` exactly as received; ``msg`` is its decoded form."""
         wall_ns = time.time_ns() if wall_ns is None else wall_ns
         if msg is not None and isinstance(msg.get("t"), (int, float)) and math.isfinite(msg["t"]):
@@ -117,46 +130,81 @@ class Recorder:
         self._file.flush()
         self._seq += 1
         self.count += 1
-        if (msg is not None and self._tf_topic and key.endswith("/pose") and "/world/" in key
-                and self._tf_due(msg) and conforms(msg, SCHEMAS["pose"])):
+        if (
+            msg is not None
+            and self._tf_topic
+            and key.endswith("/pose")
+            and "/world/" in key
+            and self._tf_due(msg)
+            and conforms(msg, SCHEMAS["pose"])
+        ):
             self._tf_last[str(msg.get("robot"))] = msg["t"]
-            self._foxglove(msg, log_ns, wall_ns)
+            self._foxglove(self._tf_topic, msg, log_ns, wall_ns)
 
     def _tf_due(self, msg: dict[str, Any]) -> bool:
         last = self._tf_last.get(str(msg.get("robot")))
         t = msg.get("t")
-        return (last is None or not isinstance(t, (int, float))
-                or t - last >= self._tf_period - 1e-9 or t < last)
+        return (
+            last is None or not isinstance(t, (int, float)) or t - last >= self._tf_period - 1e-9 or t < last
+        )
 
-    def _foxglove(self, msg: dict[str, Any], log_ns: int, wall_ns: int) -> None:
+    def _foxglove(self, tf_topic: str, msg: dict[str, Any], log_ns: int, wall_ns: int) -> None:
         robot = str(msg.get("robot", "robot"))
         th = float(msg["theta"])
-        tf = {"timestamp": _stamp(msg["t"]), "parent_frame_id": "world", "child_frame_id": robot,
-              "translation": {"x": msg["x"], "y": msg["y"], "z": 0.0},
-              "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(th / 2), "w": math.cos(th / 2)}}
-        cid = self._channel(self._tf_topic, "foxglove.FrameTransform")
+        tf = {
+            "timestamp": _stamp(msg["t"]),
+            "parent_frame_id": "world",
+            "child_frame_id": robot,
+            "translation": {"x": msg["x"], "y": msg["y"], "z": 0.0},
+            "rotation": {"x": 0.0, "y": 0.0, "z": math.sin(th / 2), "w": math.cos(th / 2)},
+        }
+        cid = self._channel(tf_topic, "foxglove.FrameTransform")
         self._w.add_message(cid, log_ns, json.dumps(tf).encode(), wall_ns, self._seq)
         self._seq += 1
         if self._scene_topic and robot not in self._scene_robots:
             self._scene_robots.add(robot)
             r, g, b = _COLORS[len(self._scene_robots) % len(_COLORS)]
             entity = {
-                "timestamp": _stamp(msg["t"]), "frame_id": robot, "id": robot,
-                "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": True, "metadata": [],
-                "arrows": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [],
-                "texts": [{"pose": {"position": {"x": 0, "y": 0, "z": 0.06},
-                                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                           "billboard": True, "font_size": 12, "scale_invariant": True,
-                           "color": {"r": 1, "g": 1, "b": 1, "a": 1}, "text": robot}],
+                "timestamp": _stamp(msg["t"]),
+                "frame_id": robot,
+                "id": robot,
+                "lifetime": {"sec": 0, "nsec": 0},
+                "frame_locked": True,
+                "metadata": [],
+                "arrows": [],
+                "spheres": [],
+                "cylinders": [],
+                "lines": [],
+                "triangles": [],
+                "texts": [
+                    {
+                        "pose": {
+                            "position": {"x": 0, "y": 0, "z": 0.06},
+                            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                        },
+                        "billboard": True,
+                        "font_size": 12,
+                        "scale_invariant": True,
+                        "color": {"r": 1, "g": 1, "b": 1, "a": 1},
+                        "text": robot,
+                    }
+                ],
                 "models": [],
-                "cubes": [{"pose": {"position": {"x": 0, "y": 0, "z": 0.02},
-                                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                           "size": {"x": 0.07, "y": 0.053, "z": 0.04},
-                           "color": {"r": r, "g": g, "b": b, "a": 1}}],
+                "cubes": [
+                    {
+                        "pose": {
+                            "position": {"x": 0, "y": 0, "z": 0.02},
+                            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                        },
+                        "size": {"x": 0.07, "y": 0.053, "z": 0.04},
+                        "color": {"r": r, "g": g, "b": b, "a": 1},
+                    }
+                ],
             }
             cid = self._channel(self._scene_topic, "foxglove.SceneUpdate")
-            self._w.add_message(cid, log_ns, json.dumps({"deletions": [], "entities": [entity]}).encode(),
-                                wall_ns, self._seq)
+            self._w.add_message(
+                cid, log_ns, json.dumps({"deletions": [], "entities": [entity]}).encode(), wall_ns, self._seq
+            )
             self._seq += 1
 
     def finish(self) -> None:
@@ -202,7 +250,7 @@ class Recording:
     """A recording read back: messages by topic, metadata, and whether it was cut short."""
 
     path: Path
-    messages: Mapping[str, list[tuple[int, dict[str, Any], bytes]]] = field(default_factory=_Messages)
+    messages: _Messages = field(default_factory=_Messages)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False
 
@@ -215,8 +263,9 @@ class Recording:
 
     def robots(self, kind: str) -> list[str]:
         """Robots with a ``<kind>/<robot>`` topic (``"cmd"``, ``"mpc"``): leader, then f1, f2, ..."""
-        names = {parts[3] for parts in (t.split("/") for t in self.messages)
-                 if len(parts) > 3 and parts[2] == kind}
+        names = {
+            parts[3] for parts in (t.split("/") for t in self.messages) if len(parts) > 3 and parts[2] == kind
+        }
         return sorted(names, key=lambda n: (n != "leader", int(n[1:]) if n[1:].isdigit() else 0, n))
 
     @property

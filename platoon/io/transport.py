@@ -249,6 +249,7 @@ class MemoryBus:
 
     def serve_latest(self, key: str) -> Callable[[bytes], None]:
         """See :meth:`Bus.serve_latest`."""
+
         def put(payload: bytes) -> None:
             self.router._served[key] = payload
             self.put(key, payload)

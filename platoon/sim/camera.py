@@ -37,10 +37,24 @@ class CameraModel:
     seed : int
     """
 
-    def __init__(self, names, *, fps: float, field, resolution, noise_pos: float,
-                 noise_theta: float, latency: float, drop: float, seed: int, burst: float = 0.0,
-                 burst_len: int = 10, spike: float = 0.0, spike_latency: float = 0.2,
-                 bad: float = 0.0) -> None:
+    def __init__(
+        self,
+        names,
+        *,
+        fps: float,
+        field,
+        resolution,
+        noise_pos: float,
+        noise_theta: float,
+        latency: float,
+        drop: float,
+        seed: int,
+        burst: float = 0.0,
+        burst_len: int = 10,
+        spike: float = 0.0,
+        spike_latency: float = 0.2,
+        bad: float = 0.0,
+    ) -> None:
         self.names = list(names)
         self.period = 1.0 / fps
         self.px = (field[0] / resolution[0], field[1] / resolution[1])

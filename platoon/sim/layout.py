@@ -20,8 +20,7 @@ def platoon_layout(cfg: Config, followers: int) -> tuple[np.ndarray, tuple[float
     """
     x, y, th = cfg.leader.x, cfg.leader.y, cfg.leader.theta
     g = cfg.platoon.gap
-    poses = np.array([[x - k * g * math.cos(th), y - k * g * math.sin(th), th]
-                      for k in range(followers + 1)])
+    poses = np.array([[x - k * g * math.cos(th), y - k * g * math.sin(th), th] for k in range(followers + 1)])
     margin = 0.1
     shift = np.maximum(margin - poses[:, :2].min(axis=0), 0.0)
     poses[:, :2] += shift

@@ -37,8 +37,18 @@ class World:
         Fraction of wheel speed lost to slip.
     """
 
-    def __init__(self, names, poses, *, r: float, l: float, robot_radius: float = 0.035,
-                 lag: float = 0.0, radius_error: float = 0.0, slip: float = 0.0) -> None:
+    def __init__(
+        self,
+        names,
+        poses,
+        *,
+        r: float,
+        l: float,
+        robot_radius: float = 0.035,
+        lag: float = 0.0,
+        radius_error: float = 0.0,
+        slip: float = 0.0,
+    ) -> None:
         self.names = list(names)
         self.poses = np.array(poses, dtype=float)
         self.wheels = np.zeros((len(self.names), 2))

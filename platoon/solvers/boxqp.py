@@ -18,8 +18,16 @@ _EYES: dict[int, np.ndarray] = {}
 _RANGES: dict[int, np.ndarray] = {}
 
 
-def box_qp(G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float, max_iter: int = 6,
-           Ginv: np.ndarray | None = None, Kinv: np.ndarray | None = None):
+def box_qp(
+    G: np.ndarray,
+    b: np.ndarray,
+    cc: float,
+    lo: float,
+    hi: float,
+    max_iter: int = 6,
+    Ginv: np.ndarray | None = None,
+    Kinv: np.ndarray | None = None,
+):
     """Batched exact minimisation of ``cc - 2 b'x + x'Gx`` over the box ``lo <= x <= hi``.
 
     The unconstrained minimisers come first (one batched product with ``Ginv``, or a solve);
@@ -131,8 +139,7 @@ def box_patterns(G: np.ndarray, lo: float, hi: float, max_n: int = 4) -> BoxPatt
     return BoxPatterns(np.ascontiguousarray(AD), np.concatenate([c, e], axis=2), free)
 
 
-def box_qp_patterns(bp: BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, lo: float,
-                    hi: float):
+def box_qp_patterns(bp: BoxPatterns, G: np.ndarray, b: np.ndarray, cc: float, lo: float, hi: float):
     """The box QP of :func:`box_qp` solved by checking every active-set pattern at once."""
     n = b.shape[1]
     XG = (bp.AD @ b[..., None]).reshape(bp.ce.shape) + bp.ce  # (S, P, 2n): x, signed gradient

@@ -23,9 +23,7 @@ import numpy as np
 try:
     import cplex
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
-    raise ImportError(
-        "the CPLEX backend needs the optional extra: pip install 'platoon[cplex]'"
-    ) from exc
+    raise ImportError("the CPLEX backend needs the optional extra: pip install 'platoon[cplex]'") from exc
 
 from platoon.control.model import MLDStep
 from platoon.control.tracking import TrackingData
@@ -117,8 +115,14 @@ def build_model(params, data: TrackingData) -> MIQPModel:
     inf = cplex.infinity
     for k in range(N):
         u_idx.append(add(2, -inf, inf, "C"))
-        q_idx.append(add(5, [-inf, -inf, -inf, params.omega_min, params.omega_min],
-                         [inf, inf, inf, params.omega_max, params.omega_max], "C"))
+        q_idx.append(
+            add(
+                5,
+                [-inf, -inf, -inf, params.omega_min, params.omega_min],
+                [inf, inf, inf, params.omega_max, params.omega_max],
+                "C",
+            )
+        )
         nd = len(steps[k].candidates)
         d_idx.append(add(nd, 0.0, 1.0, "B"))
         z_idx.append(add(2 * nd, -inf, inf, "C"))
@@ -135,6 +139,7 @@ def build_model(params, data: TrackingData) -> MIQPModel:
 
     for k, st in enumerate(steps):
         prev = None if k == 0 else q_idx[k - 1]
+
         def add_terms(terms: dict[int, float], idx, coefs, sign: float) -> None:
             for i, coef in zip(idx, coefs):
                 if coef != 0.0:

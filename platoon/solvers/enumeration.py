@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,7 +132,7 @@ class EnumerationSolver:
         fam = self._families.get(key)
         if fam is None:
             N = self.params.horizon
-            ang = mode_angle(key + self._offsets, self.params.modes)
+            ang = np.asarray(mode_angle(key + self._offsets, self.params.modes))
             cos_a, sin_a = np.cos(ang), np.sin(ang)
             T = self._lower[None]
             X = (self._sq[0] * self._h) * T * cos_a[:, None, :]
@@ -147,10 +148,18 @@ class EnumerationSolver:
             width = 2 * math.pi / self.params.modes
             th_lo = (self._offsets[:, 1:] - 0.5) * width / self._th_norm
             th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
-            fam = _Family(self._offsets, M, Mt, G, np.linalg.inv(G),
-                          reduced_inverses(G), th_lo, th_hi,
-                          box_patterns(G, self.params.omega_min, self.params.omega_max),
-                          self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :])
+            fam = _Family(
+                self._offsets,
+                M,
+                Mt,
+                G,
+                np.linalg.inv(G),
+                reduced_inverses(G),
+                th_lo,
+                th_hi,
+                box_patterns(G, self.params.omega_min, self.params.omega_max),
+                self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :],
+            )
             self._families[key] = fam
         return fam
 
@@ -203,7 +212,7 @@ class EnumerationSolver:
         N = p.horizon
         L = p.modes
         fam = self._family(data.j0)
-        phi = float(data.q0[2]) - mode_angle(data.j0, L)
+        phi = float(data.q0[2]) - float(mode_angle(data.j0, L))
         keep = self.reachable(phi)
         keep_all = bool(keep.all())
         if keep_all:
@@ -234,14 +243,15 @@ class EnumerationSolver:
         best_cost, best_s, best_w = math.inf, -1, None
         if self.exhaustive:
             lb = np.full(S, -math.inf)
-            order = range(S)
+            order: Sequence[int] = range(S)
         else:
             if fam.patterns is not None:
                 bp = fam.patterns if keep_all else fam.patterns.take(sel)
                 w, lb, boxed = box_qp_patterns(bp, G, b, cc, p.omega_min, p.omega_max)
             else:
-                w, lb, boxed = box_qp(G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv,
-                                      max_iter=_BOX_ITER)
+                w, lb, boxed = box_qp(
+                    G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv, max_iter=_BOX_ITER
+                )
             # A box-QP optimum that meets every other constraint is that sequence's optimum.
             exact = boxed & ((P @ (w[:, 0::2] + w[:, 1::2])[..., None])[..., 0] <= rhs_n + tol).all(axis=1)
             if N > 1:
@@ -256,20 +266,21 @@ class EnumerationSolver:
             bar = best_cost - 1e-12 * max(1.0, abs(best_cost)) if len(hits) else math.inf
             open_ = ~exact & (lb < bar)
             res.pruned = S - len(hits) - int(np.count_nonzero(open_))
-            order = []
+            todo: list[int] = []
             if open_.any():
                 # Box-only certificate of infeasibility for the safety rows.
                 reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
                 cert = open_ & np.any(reach > rhs_n + tol, axis=1)
                 res.certified_infeasible = int(np.count_nonzero(cert))
                 rest = np.flatnonzero(open_ & ~cert)
-                order = rest[np.argsort(lb[rest], kind="stable")].tolist()
-                if previous is not None and len(order) > 1:
+                todo = rest[np.argsort(lb[rest], kind="stable")].tolist()
+                if previous is not None and len(todo) > 1:
                     shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
                     hit = np.flatnonzero(np.all(offs == shifted, axis=1))
-                    if hit.size and int(hit[0]) in order:
-                        order.remove(int(hit[0]))
-                        order.insert(0, int(hit[0]))
+                    if hit.size and int(hit[0]) in todo:
+                        todo.remove(int(hit[0]))
+                        todo.insert(0, int(hit[0]))
+            order = todo
         for s in order:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
@@ -283,7 +294,7 @@ class EnumerationSolver:
             res.qp_iterations += iters
             if x is not None and cost < best_cost:
                 best_cost, best_s, best_w = cost, s, x
-        if best_s < 0:
+        if best_s < 0 or best_w is None:
             return res
         r = M[best_s] @ best_w - c
         res.feasible = True

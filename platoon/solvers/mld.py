@@ -21,7 +21,15 @@ def build_mld_horizon(params, data: TrackingData) -> list[MLDStep]:
     for k in range(params.horizon):
         cands = tuple(range(data.j0 - k * m, data.j0 + k * m + 1))
         steps.append(
-            mld_step(cands, (th0 - k * dmax, th0 + k * dmax), params.modes, params.Ts,
-                     params.r, params.l, params.omega_min, params.omega_max)
+            mld_step(
+                cands,
+                (th0 - k * dmax, th0 + k * dmax),
+                params.modes,
+                params.Ts,
+                params.r,
+                params.l,
+                params.omega_min,
+                params.omega_max,
+            )
         )
     return steps

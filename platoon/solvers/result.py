@@ -37,9 +37,7 @@ class SequenceResult:
 class Backend(Protocol):
     """A solver behind :class:`platoon.control.mpc.HybridMPC`: one step's data in, a result out."""
 
-    def solve(
-        self, data: TrackingData, previous: tuple[int, ...] | None = None
-    ) -> SequenceResult:
+    def solve(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> SequenceResult:
         """The optimum over every mode sequence; ``previous`` is the last step's sequence."""
         ...
 

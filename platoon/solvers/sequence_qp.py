@@ -11,6 +11,7 @@ phase-1 QP instead of running to ``max_iter``; the answer is polished on its act
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import proxsuite
@@ -50,13 +51,13 @@ class SequenceQP:
         self._n_in = 2 * N - 1
         self._lo = np.full(self._n, params.omega_min, dtype=float)
         self._hi = np.full(self._n, params.omega_max, dtype=float)
-        self._workspaces: dict[tuple[int, ...], _QP] = {}
+        self._workspaces: dict[tuple[int, ...], Any] = {}
 
     def reset(self) -> None:
         """Drop every warm-started workspace."""
         self._workspaces.clear()
 
-    def _new_qp(self, max_iter: int) -> _QP:
+    def _new_qp(self, max_iter: int) -> Any:
         qp = _QP(self._n, 0, self._n_in, True)
         st = qp.settings
         st.eps_abs = self.params.qp_eps_abs
@@ -150,10 +151,12 @@ class SequenceQP:
         n = self._n
         fin_hi = hi < _INF / 2
         fin_lo = lo > -_INF / 2
-        A = np.vstack([
-            np.hstack([C[fin_hi], -np.ones((int(fin_hi.sum()), 1))]),
-            np.hstack([-C[fin_lo], -np.ones((int(fin_lo.sum()), 1))]),
-        ])
+        A = np.vstack(
+            [
+                np.hstack([C[fin_hi], -np.ones((int(fin_hi.sum()), 1))]),
+                np.hstack([-C[fin_lo], -np.ones((int(fin_lo.sum()), 1))]),
+            ]
+        )
         ub = np.concatenate([hi[fin_hi], -lo[fin_lo]])
         H = np.eye(n + 1) * 1e-6
         gvec = np.zeros(n + 1)
@@ -167,8 +170,17 @@ class SequenceQP:
         qp.settings.eps_primal_inf = 1e-30
         qp.settings.eps_dual_inf = 1e-30
         qp.settings.verbose = False
-        qp.init(H, gvec, None, None, A, np.full(len(A), -_INF), ub,
-                np.append(self._lo, 0.0), np.append(self._hi, _INF))
+        qp.init(
+            H,
+            gvec,
+            None,
+            None,
+            A,
+            np.full(len(A), -_INF),
+            ub,
+            np.append(self._lo, 0.0),
+            np.append(self._hi, _INF),
+        )
         qp.solve()
         w = np.clip(qp.results.x[:n], self._lo, self._hi)
         cw = C @ w

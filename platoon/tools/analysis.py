@@ -25,8 +25,9 @@ def _chain_truth(rec: Recording, names: list[str]) -> dict[str, dict[float, np.n
     return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
 
 
-def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
-                     decel_start: float | None = None, *, truth=None) -> dict[str, dict[str, float]]:
+def follower_metrics(
+    rec: Recording, d_safe: float, eps: float, Ts: float, decel_start: float | None = None, *, truth=None
+) -> dict[str, dict[str, float]]:
     """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
 
     ``rms_tracking_error_m`` is the RMS over control ticks of the ground-truth distance from the
@@ -56,7 +57,11 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
             e = d / dist if dist > 1e-9 else np.array([math.cos(pose[2]), math.sin(pose[2])])
             pe = lead[:2] - (d_safe + eps) * e
             errs.append(float(np.hypot(*(pose[:2] - pe))))
-        om = np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())]) if cmds else np.zeros((0, 2))
+        om = (
+            np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())])
+            if cmds
+            else np.zeros((0, 2))
+        )
         t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
         gap_t = np.array([t for t in truth[n] if truth[pred].get(t) is not None])
         omega_over, gap_over = 0.0, 0.0
@@ -75,8 +80,9 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
             "final_gap_m": gaps[-1] if gaps else float("nan"),
             "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
             "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
-            "infeasible_steps": int(sum(1 for d in diags.values()
-                                        if not d.get("feasible", False) and "status" not in d)),
+            "infeasible_steps": int(
+                sum(1 for d in diags.values() if not d.get("feasible", False) and "status" not in d)
+            ),
             "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
             "held_back_steps": int(sum(1 for d in diags.values() if d.get("held_back"))),
             "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
@@ -84,14 +90,20 @@ def follower_metrics(rec: Recording, d_safe: float, eps: float, Ts: float,
             "gap_overshoot_m": gap_over,
             "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
             "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
-            "collisions": int(sum(1 for e in rec.topic("world/events")
-                                  if e.get("kind") == "collision" and n in e.get("robots", []))),
+            "collisions": int(
+                sum(
+                    1
+                    for e in rec.topic("world/events")
+                    if e.get("kind") == "collision" and n in e.get("robots", [])
+                )
+            ),
         }
     return out
 
 
-def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *,
-                     truth=None) -> dict[str, Any]:
+def string_stability(
+    rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *, truth=None
+) -> dict[str, Any]:
     """Spacing errors along the chain and how they grow from one follower to the next.
 
     The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - (d_safe + eps) from the ground
@@ -104,8 +116,13 @@ def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 
     truth = truth if truth is not None else _chain_truth(rec, names)
     errors: dict[str, dict[str, float]] = {}
     for a, b in zip(names, names[1:]):
-        e = np.array([np.hypot(*(pose[:2] - truth[a][t][:2])) - (d_safe + eps)
-                      for t, pose in truth[b].items() if t >= from_t - 1e-9 and t in truth[a]])
+        e = np.array(
+            [
+                np.hypot(*(pose[:2] - truth[a][t][:2])) - (d_safe + eps)
+                for t, pose in truth[b].items()
+                if t >= from_t - 1e-9 and t in truth[a]
+            ]
+        )
         if len(e):
             errors[b] = {"peak_m": float(np.abs(e).max()), "rms_m": float(np.sqrt(np.mean(e * e)))}
     peak_ratio, rms_ratio = {}, {}
@@ -114,9 +131,14 @@ def string_stability(rec: Recording, d_safe: float, eps: float, from_t: float = 
         p0, r0 = errors[prev]["peak_m"], errors[prev]["rms_m"]
         peak_ratio[cur] = errors[cur]["peak_m"] / p0 if p0 > 0 else float("nan")
         rms_ratio[cur] = errors[cur]["rms_m"] / r0 if r0 > 0 else float("nan")
-    return {"from_t": from_t, "errors": errors, "peak_ratio": peak_ratio, "rms_ratio": rms_ratio,
-            "max_peak_ratio": max(peak_ratio.values(), default=float("nan")),
-            "max_rms_ratio": max(rms_ratio.values(), default=float("nan"))}
+    return {
+        "from_t": from_t,
+        "errors": errors,
+        "peak_ratio": peak_ratio,
+        "rms_ratio": rms_ratio,
+        "max_peak_ratio": max(peak_ratio.values(), default=float("nan")),
+        "max_rms_ratio": max(rms_ratio.values(), default=float("nan")),
+    }
 
 
 def summary(rec: Recording) -> dict[str, Any]:
@@ -129,6 +151,10 @@ def summary(rec: Recording) -> dict[str, Any]:
     decel = prof.decel_start if prof is not None else None
     truth = _chain_truth(rec, rec.robots("cmd"))  # every world pose, decoded once for both
     d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
-    return {"followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
-            "string_stability": string_stability(rec, d_safe, eps, truth=truth),
-            "run": rec.run, "truncated": rec.truncated, "decel_start": decel}
+    return {
+        "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
+        "string_stability": string_stability(rec, d_safe, eps, truth=truth),
+        "run": rec.run,
+        "truncated": rec.truncated,
+        "decel_start": decel,
+    }

@@ -65,9 +65,7 @@ class BenchRow:
         return self.cplex_median_ms / self.enum_median_ms
 
 
-def bench_horizon(
-    horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25
-) -> BenchRow:
+def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25) -> BenchRow:
     """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case)."""
     from platoon.solvers.cplex import build_model  # optional dependency
 

@@ -195,17 +195,33 @@ class StallProbe:
 def missed_in_stalls(rec, stalls: list[tuple[float, float]], robots: int, window: float) -> tuple[int, int]:
     """Ticks with a missed command, and those whose first ``window`` [s] overlaps a stall."""
     missed = [tm["sent"] for tm in rec.topic("timing/world") if len(tm["arrivals"]) < robots]
-    hit = sum(1 for sent in missed
-              if any(start < sent + window and start + over + 0.002 > sent for start, over in stalls))
+    hit = sum(
+        1
+        for sent in missed
+        if any(start < sent + window and start + over + 0.002 > sent for start, over in stalls)
+    )
     return len(missed), hit
 
 
-def measure_run(followers: int, clock: str, duration: float, controllers_per_process: int,
-                out: Path, seed: int = 0, extra: list[str] | None = None,
-                progress: Callable[[float], None] | None = None) -> RunFigures:
+def measure_run(
+    followers: int,
+    clock: str,
+    duration: float,
+    controllers_per_process: int,
+    out: Path,
+    seed: int = 0,
+    extra: list[str] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunFigures:
     """Launch one run and measure it; ``out`` is the MCAP path (its logs go beside it)."""
-    over = [f"platoon.followers={followers}", f"sim.duration={duration}", f'run.clock="{clock}"',
-            f"run.controllers_per_process={controllers_per_process}", f"sim.seed={seed}", *(extra or [])]
+    over = [
+        f"platoon.followers={followers}",
+        f"sim.duration={duration}",
+        f'run.clock="{clock}"',
+        f"run.controllers_per_process={controllers_per_process}",
+        f"sim.seed={seed}",
+        *(extra or []),
+    ]
     cfg = load_config(None, over)
     fig = RunFigures(followers, clock, controllers_per_process, duration)
     first: list[float] = []
@@ -219,7 +235,7 @@ def measure_run(followers: int, clock: str, duration: float, controllers_per_pro
             progress(t)
 
     probe = StallProbe()
-    with _Sampler() as sampler, (probe if clock == "realtime" else contextlib.nullcontext()):
+    with _Sampler() as sampler, probe if clock == "realtime" else contextlib.nullcontext():
         res = launch(cfg, None, over, record=out, on_tick=on_tick, on_spawn=sampler.watch)
     end = time.monotonic()
     cpu1 = os.times()
@@ -239,7 +255,8 @@ def measure_run(followers: int, clock: str, duration: float, controllers_per_pro
         fig.probe_stalls = sum(1 for _, over in probe.stalls if over > 0.010)
         fig.probe_max_stall_ms = max((over * 1e3 for _, over in probe.stalls), default=0.0)
         fig.missed_ticks, fig.missed_ticks_in_stalls = missed_in_stalls(
-            rec, probe.stalls, followers + 1, cfg.run.deadline * cfg.mpc.Ts)
+            rec, probe.stalls, followers + 1, cfg.run.deadline * cfg.mpc.Ts
+        )
     lat, trips = latency_figures(rec)
     if len(lat):
         fig.latency_ms_median, fig.latency_ms_p99 = float(np.median(lat)), float(np.percentile(lat, 99))

@@ -6,23 +6,28 @@ unreadable file (one clear line, never a traceback), 130 interrupted.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
 import signal
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import typer
 from rich.console import Console
-from rich.progress import Progress
+from rich.progress import Progress, TaskID
 from rich.table import Table
 
 from platoon.config import ConfigError, load_config
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.",
+)
 console = Console()
 err = Console(stderr=True)
 
@@ -31,7 +36,11 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _completed(prog: Progress, task: TaskID, t: float) -> None:
+    prog.update(task, completed=t)
+
+
+def _fail(message: str, code: int = 2) -> NoReturn:
     err.print(f"[bold red]error:[/] {message}", highlight=False)
     raise typer.Exit(code)
 
@@ -54,23 +63,37 @@ def demo(
     p = cfg.mpc_params()
     gaps = res.gaps()
     table = Table(title=f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s")
-    for col in ("robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega|", "infeasible",
-                "solve median [ms]", "solve p99 [ms]"):
+    for col in (
+        "robot",
+        "min gap [m]",
+        "final gap [m]",
+        "target [m]",
+        "max |omega|",
+        "infeasible",
+        "solve median [ms]",
+        "solve p99 [ms]",
+    ):
         table.add_column(col, justify="right")
     for k, name in enumerate(res.names[1:]):
         sm = res.solve_ms[:, k]
         table.add_row(
-            name, f"{gaps[:, k].min():.4f}", f"{gaps[-1, k]:.4f}", f"{p.d_safe + p.eps:.4f}",
-            f"{np.abs(res.omega[:, k + 1]).max():.3f}", str(int((~res.feasible[:, k]).sum())),
-            f"{np.median(sm):.3f}", f"{np.percentile(sm, 99):.3f}",
+            name,
+            f"{gaps[:, k].min():.4f}",
+            f"{gaps[-1, k]:.4f}",
+            f"{p.d_safe + p.eps:.4f}",
+            f"{np.abs(res.omega[:, k + 1]).max():.3f}",
+            str(int((~res.feasible[:, k]).sum())),
+            f"{np.median(sm):.3f}",
+            f"{np.percentile(sm, 99):.3f}",
         )
     console.print(table)
     closest = float(gaps.min())
     if closest >= p.d_safe:
         console.print("[green]never closer than d_safe[/]")
     elif closest >= p.d_safe - 0.005:
-        console.print(f"[yellow]closest {closest:.4f} m: within 5 mm of d_safe (PWA model error, "
-                      "held predecessor)[/]")
+        console.print(
+            f"[yellow]closest {closest:.4f} m: within 5 mm of d_safe (PWA model error, held predecessor)[/]"
+        )
     else:
         console.print(f"[red]came {p.d_safe - closest:.4f} m closer than d_safe[/]")
         raise typer.Exit(1)
@@ -100,16 +123,38 @@ def bench(
         for h in hs:
             task = prog.add_task(f"N = {h}", total=cases)
             rows.append(bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task)))
-    table = Table(title=f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
-                  f"{platform.python_implementation()} {platform.python_version()})")
-    for col in ("N", "enum med ms", "enum p99 ms", "CPLEX med ms", "CPLEX p99 ms",
-                "ratio", "QPs/step", "seqs/step", "infeas.", "max dJ", "mismatch"):
+    table = Table(
+        title=f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
+        f"{platform.python_implementation()} {platform.python_version()})"
+    )
+    for col in (
+        "N",
+        "enum med ms",
+        "enum p99 ms",
+        "CPLEX med ms",
+        "CPLEX p99 ms",
+        "ratio",
+        "QPs/step",
+        "seqs/step",
+        "infeas.",
+        "max dJ",
+        "mismatch",
+    ):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(str(r.horizon), f"{r.enum_median_ms:.3f}", f"{r.enum_p99_ms:.3f}",
-                      f"{r.cplex_median_ms:.3f}", f"{r.cplex_p99_ms:.3f}", f"{r.ratio:.1f}x",
-                      f"{r.qps_per_step:.2f}", f"{r.sequences_per_step:.1f}", str(r.infeasible),
-                      f"{r.max_cost_diff:.1e}", str(r.feasibility_mismatches))
+        table.add_row(
+            str(r.horizon),
+            f"{r.enum_median_ms:.3f}",
+            f"{r.enum_p99_ms:.3f}",
+            f"{r.cplex_median_ms:.3f}",
+            f"{r.cplex_p99_ms:.3f}",
+            f"{r.ratio:.1f}x",
+            f"{r.qps_per_step:.2f}",
+            f"{r.sequences_per_step:.1f}",
+            str(r.infeasible),
+            f"{r.max_cost_diff:.1e}",
+            str(r.feasibility_mismatches),
+        )
     Console(width=max(console.width, 120)).print(table)
     if json_out is not None:
         json_out.write_text(json.dumps([dict(vars(r), ratio=r.ratio) for r in rows], indent=2))
@@ -122,9 +167,13 @@ def bench(
 def bench_platoon(
     ks: str = typer.Option("1,5,10,20", "--ks", help="Comma-separated chain lengths K."),
     duration: float = typer.Option(60.0, min=1.0, help="Sim time of each lockstep run [s]."),
-    realtime_duration: float = typer.Option(60.0, min=0.0, help="Sim time of each realtime run [s] (0: none)."),
-    groupings: str = typer.Option("1,auto", help="Controllers per process to compare: integers or 'auto' "
-                                              "(one controller process per core)."),
+    realtime_duration: float = typer.Option(
+        60.0, min=0.0, help="Sim time of each realtime run [s] (0: none)."
+    ),
+    groupings: str = typer.Option(
+        "1,auto",
+        help="Controllers per process to compare: integers or 'auto' (one controller process per core).",
+    ),
     out_dir: Path = typer.Option(Path("recordings/bench"), "--out", help="Where the runs' MCAP files go."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON."),
 ) -> None:
@@ -149,28 +198,63 @@ def bench_platoon(
             for per in per_list:
                 for clock, dur in clocks:
                     task = prog.add_task(f"K={k} {clock} {per}/process", total=dur)
-                    fig = measure_run(k, clock, dur, per, out_dir / f"k{k}_{clock}_{per}.mcap",
-                                      progress=lambda t, task=task: prog.update(task, completed=t))
+                    fig = measure_run(
+                        k,
+                        clock,
+                        dur,
+                        per,
+                        out_dir / f"k{k}_{clock}_{per}.mcap",
+                        progress=functools.partial(_completed, prog, task),
+                    )
                     prog.remove_task(task)
                     figures.append(fig)
                     if not fig.ok:
                         err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
-    table = Table(title=f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                  f"{platform.python_implementation()} {platform.python_version()})")
-    for col in ("K", "clock", "ctrl/proc", "first tick s", "running s", "total s", "sim-s/wall-s",
-                "misses", "missed ticks in stalls", "longest stall ms", "latency med ms", "latency p99 ms",
-                "round trip p99 ms", "CPU s (top nodes)", "peak MiB", "min gap"):
+    table = Table(
+        title=f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{platform.python_implementation()} {platform.python_version()})"
+    )
+    for col in (
+        "K",
+        "clock",
+        "ctrl/proc",
+        "first tick s",
+        "running s",
+        "total s",
+        "sim-s/wall-s",
+        "misses",
+        "missed ticks in stalls",
+        "longest stall ms",
+        "latency med ms",
+        "latency p99 ms",
+        "round trip p99 ms",
+        "CPU s (top nodes)",
+        "peak MiB",
+        "min gap",
+    ):
         table.add_column(col, justify="right")
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
         cpu = ", ".join(f"{name} {c:.1f}" for name, (c, _) in top[:3])
         peak = max((m for _, (_, m) in f.nodes.items() if m == m), default=float("nan"))
-        table.add_row(str(f.followers), f.clock, str(f.controllers_per_process), f"{f.first_tick_s:.2f}",
-                      f"{f.running_s:.2f}", f"{f.total_s:.2f}", f"{f.speed:.1f}", str(f.deadline_misses),
-                      f"{f.missed_ticks_in_stalls}/{f.missed_ticks}" if f.clock == "realtime" else "",
-                      f"{f.probe_max_stall_ms:.0f}" if f.clock == "realtime" else "",
-                      f"{f.latency_ms_median:.2f}", f"{f.latency_ms_p99:.2f}", f"{f.round_trip_ms_p99:.1f}",
-                      cpu, f"{peak:.0f}", f"{f.min_gap_m:.4f}")
+        table.add_row(
+            str(f.followers),
+            f.clock,
+            str(f.controllers_per_process),
+            f"{f.first_tick_s:.2f}",
+            f"{f.running_s:.2f}",
+            f"{f.total_s:.2f}",
+            f"{f.speed:.1f}",
+            str(f.deadline_misses),
+            f"{f.missed_ticks_in_stalls}/{f.missed_ticks}" if f.clock == "realtime" else "",
+            f"{f.probe_max_stall_ms:.0f}" if f.clock == "realtime" else "",
+            f"{f.latency_ms_median:.2f}",
+            f"{f.latency_ms_p99:.2f}",
+            f"{f.round_trip_ms_p99:.1f}",
+            cpu,
+            f"{peak:.0f}",
+            f"{f.min_gap_m:.4f}",
+        )
     Console(width=max(console.width, 200)).print(table)
     if json_out is not None:
         json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
@@ -188,12 +272,16 @@ def run(
     seed: int | None = typer.Option(None, "--seed", help="Seed of every noise source."),
     record: Path | None = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
-    listen: str | None = typer.Option(None, "--listen", help="Router endpoint (default a free loopback port)."),
+    listen: str | None = typer.Option(
+        None, "--listen", help="Router endpoint (default a free loopback port)."
+    ),
     external: list[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
     run_id: str | None = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
     controllers_per_process: int | None = typer.Option(
-        None, "--controllers-per-process",
-        help="Followers' controllers per OS process (default 1; 0: one controller process per core)."),
+        None,
+        "--controllers-per-process",
+        help="Followers' controllers per OS process (default 1; 0: one controller process per core).",
+    ),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.io.recording import read_recording
@@ -201,9 +289,13 @@ def run(
     from platoon.tools.launcher import launch
 
     overrides = list(set_)
-    for key, value in (("platoon.followers", followers), ("mpc.horizon", horizon),
-                       ("sim.duration", duration), ("sim.seed", seed),
-                       ("run.controllers_per_process", controllers_per_process)):
+    for key, value in (
+        ("platoon.followers", followers),
+        ("mpc.horizon", horizon),
+        ("sim.duration", duration),
+        ("sim.seed", seed),
+        ("run.controllers_per_process", controllers_per_process),
+    ):
         if value is not None:
             overrides.append(f"{key}={value}")
     if clock is not None:
@@ -220,36 +312,64 @@ def run(
     signal.signal(signal.SIGTERM, _interrupt)
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("sim time", total=cfg.sim.duration)
-        res = launch(cfg, config, overrides, record=record, listen=listen,
-                     on_tick=lambda t: prog.update(task, completed=t), external=tuple(external),
-                     run_id=run_id)
+        res = launch(
+            cfg,
+            config,
+            overrides,
+            record=record,
+            listen=listen,
+            on_tick=lambda t: prog.update(task, completed=t),
+            external=tuple(external),
+            run_id=run_id,
+        )
     if res.interrupted:
         err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")
         raise typer.Exit(130)
     if res.done is None:
         bad = {n: c for n, c in res.returncodes.items() if c}
-        err.print(f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "
-                  f"logs in {res.recording.parent / (res.recording.stem + '.logs')}")
+        err.print(
+            f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "
+            f"logs in {res.recording.parent / (res.recording.stem + '.logs')}"
+        )
         raise typer.Exit(1)
     rec = read_recording(res.recording)
     metrics = summary(rec)["followers"]
-    table = Table(title=f"run {res.run}: {cfg.platoon.followers} followers, N={cfg.mpc.horizon}, "
-                        f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall")
-    for col in ("robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega|", "infeasible",
-                "solve med [ms]", "solve p99 [ms]"):
+    table = Table(
+        title=f"run {res.run}: {cfg.platoon.followers} followers, N={cfg.mpc.horizon}, "
+        f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
+    )
+    for col in (
+        "robot",
+        "RMS err [m]",
+        "min gap [m]",
+        "final gap [m]",
+        "max |omega|",
+        "infeasible",
+        "solve med [ms]",
+        "solve p99 [ms]",
+    ):
         table.add_column(col, justify="right")
     for name, m in metrics.items():
-        table.add_row(name, f"{m['rms_tracking_error_m']:.4f}", f"{m['min_gap_m']:.4f}",
-                      f"{m['final_gap_m']:.4f}", f"{m['max_abs_omega']:.3f}", str(m["infeasible_steps"]),
-                      f"{m['solve_ms_median']:.3f}", f"{m['solve_ms_p99']:.3f}")
+        table.add_row(
+            name,
+            f"{m['rms_tracking_error_m']:.4f}",
+            f"{m['min_gap_m']:.4f}",
+            f"{m['final_gap_m']:.4f}",
+            f"{m['max_abs_omega']:.3f}",
+            str(m["infeasible_steps"]),
+            f"{m['solve_ms_median']:.3f}",
+            f"{m['solve_ms_p99']:.3f}",
+        )
     console.print(table)
     extra = ""
     if cfg.run.clock == "realtime":
         extra = f", deadline misses: {res.done.get('deadline_misses', 0)}"
     console.print(f"recording: {res.recording} (collisions: {res.done.get('collisions', 0)}{extra})")
     if res.failed:
-        err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); "
-                  f"logs in {res.recording.parent / (res.recording.stem + '.logs')}")
+        err.print(
+            f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); "
+            f"logs in {res.recording.parent / (res.recording.stem + '.logs')}"
+        )
     if not res.ok:
         raise typer.Exit(1)
 
@@ -269,8 +389,15 @@ def node(
 
     if kind not in KINDS:
         _fail(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    code = run_node(kind, run_id, str(config) if config else None, robot, connect, list(set_),
-                    str(record) if record else None)
+    code = run_node(
+        kind,
+        run_id,
+        str(config) if config else None,
+        robot,
+        connect,
+        list(set_),
+        str(record) if record else None,
+    )
     raise typer.Exit(code)
 
 
@@ -283,8 +410,9 @@ def _recording(path: Path):
     except RecordingError as exc:
         _fail(str(exc))
     if rec.truncated:
-        err.print(f"[yellow]warning:[/] {path} is truncated (no footer); reading what is there",
-                  highlight=False)
+        err.print(
+            f"[yellow]warning:[/] {path} is truncated (no footer); reading what is there", highlight=False
+        )
     if not rec.messages:
         _fail(f"{path}: no messages in the recording")
     return rec
@@ -327,9 +455,11 @@ def replay(
         err.print(f"[yellow]warning:[/] {res.missing_frames} ticks used frames not in the recording")
     first = res.first
     if first is not None:
-        console.print(f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
-                      f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
-                      f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s")
+        console.print(
+            f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
+            f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
+            f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s"
+        )
     if not res.matched:
         raise typer.Exit(1)
     console.print("[green]all commands match[/]")
@@ -346,8 +476,10 @@ def info(recording: Path = typer.Argument(..., help="An MCAP recording of a run.
     for topic in sorted(rec.messages):
         table.add_row(topic, str(len(rec.messages[topic])))
     console.print(table)
-    console.print(f"duration: {(max(times) - min(times)) / 1e9:.3f} s sim, "
-                  f"{sum(len(v) for v in rec.messages.values())} messages")
+    console.print(
+        f"duration: {(max(times) - min(times)) / 1e9:.3f} s sim, "
+        f"{sum(len(v) for v in rec.messages.values())} messages"
+    )
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     console.print(f"config: {json.dumps(rec.config)}")
 
@@ -371,8 +503,10 @@ def report(
     figs = write_figures(rec, out, metrics["decel_start"], metrics["string_stability"])
     ss = metrics["string_stability"]
     if ss["peak_ratio"]:
-        console.print(f"string stability (t >= {ss['from_t']:g} s): max peak ratio {ss['max_peak_ratio']:.2f}, "
-                      f"max RMS ratio {ss['max_rms_ratio']:.2f}")
+        console.print(
+            f"string stability (t >= {ss['from_t']:g} s): max peak ratio {ss['max_peak_ratio']:.2f}, "
+            f"max RMS ratio {ss['max_rms_ratio']:.2f}"
+        )
     console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")
 
 

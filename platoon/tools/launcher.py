@@ -57,16 +57,25 @@ class LaunchResult:
     @property
     def ok(self) -> bool:
         """Whether the run went its whole duration with no node failing."""
-        return (self.done is not None and self.done.get("reason") == "duration" and not self.failed
-                and all(c == 0 for c in self.returncodes.values()))
+        return (
+            self.done is not None
+            and self.done.get("reason") == "duration"
+            and not self.failed
+            and all(c == 0 for c in self.returncodes.values())
+        )
 
 
 def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
     out = open(log_dir / f"{name}.log", "wb")
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "agents", *args], stdout=out,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "agents", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
     finally:
         out.close()
     log.debug("started %s (pid %d)", name, proc.pid)
@@ -147,8 +156,16 @@ def launch(
     log.info("run %s: router on %s", run, endpoint)
     log_dir = recording.parent / f"{recording.stem}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    common = ["--run", run, "--config", str(config_path or DEFAULT_CONFIG), "--connect", endpoint,
-              "--log-level", log_level]
+    common = [
+        "--run",
+        run,
+        "--config",
+        str(config_path or DEFAULT_CONFIG),
+        "--connect",
+        endpoint,
+        "--log-level",
+        log_level,
+    ]
     for o in overrides:
         common += ["--set", o]
     env = dict(os.environ)
@@ -161,11 +178,18 @@ def launch(
     clock = router.declare_subscriber(keys.clock, _fifo())
     done = router.declare_subscriber(keys.done, _fifo())
     try:
-        plan = [("recorder", ["recorder", *common, "--record", str(recording)]),
-                ("camera", ["camera", *common]), ("leader", ["leader", *common])]
+        plan = [
+            ("recorder", ["recorder", *common, "--record", str(recording)]),
+            ("camera", ["camera", *common]),
+            ("leader", ["leader", *common]),
+        ]
         respawn = {"leader": plan[-1][1]}
-        respawn.update({f"controller-f{k}": ["controller", *common, "--robot", f"f{k}"]
-                        for k in range(1, cfg.platoon.followers + 1)})
+        respawn.update(
+            {
+                f"controller-f{k}": ["controller", *common, "--robot", f"f{k}"]
+                for k in range(1, cfg.platoon.followers + 1)
+            }
+        )
         for name, args in plan:
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
@@ -174,19 +198,29 @@ def launch(
         local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
         per = cfg.run.controllers_per_process or auto_grouping(cfg.platoon.followers)
         for i in range(0, len(local), per):
-            group = local[i:i + per]
+            group = local[i : i + per]
             names = [f"controller-f{k}" for k in group]
             label = names[0] if len(group) == 1 else f"controllers-f{group[0]}-f{group[-1]}"
-            proc = _spawn(label, ["controller", *common, "--robot", ",".join(f"f{k}" for k in group)],
-                          env, log_dir)
+            proc = _spawn(
+                label, ["controller", *common, "--robot", ",".join(f"f{k}" for k in group)], env, log_dir
+            )
             for name in names:
                 procs[name] = proc
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))
-        _supervise(cfg, procs, router, keys, clock, done, result, on_tick,
-                   lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir)
-                   if name in respawn else None, external)
+        _supervise(
+            cfg,
+            procs,
+            router,
+            keys,
+            clock,
+            done,
+            result,
+            on_tick,
+            lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir) if name in respawn else None,
+            external,
+        )
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
         # every robot and ends the run, the recorder finishes the file, the rest are ended;
@@ -227,17 +261,32 @@ def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, 
     alive = router.liveliness().declare_subscriber(keys.alive("*"), _fifo(), history=True)
     gone: set[str] = set()
     try:
-        _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive,
-               prefix, gone, zenoh.SampleKind.DELETE)
+        _watch(
+            cfg,
+            procs,
+            router,
+            keys,
+            clock,
+            done,
+            result,
+            on_tick,
+            restart,
+            external,
+            alive,
+            prefix,
+            gone,
+            zenoh.SampleKind.DELETE,
+        )
     finally:
         alive.undeclare()
 
 
-def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix,
-           gone, DELETE) -> None:
+def _watch(
+    cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix, gone, DELETE
+) -> None:
     while result.done is None:
         while (s := alive.try_recv()) is not None:
-            name = str(s.key_expr)[len(prefix):]
+            name = str(s.key_expr)[len(prefix) :]
             if s.kind == DELETE and name in external:
                 gone.add(name)
         if _take_done(done, result):
@@ -251,8 +300,12 @@ def _watch(cfg, procs, router, keys, clock, done, result, on_tick, restart, exte
             if n not in result.seen_failing:
                 log.warning("node %s failed (on_failure = %s)", n, cfg.run.on_failure)
                 result.seen_failing[n] = time.monotonic()
-        if (failed and cfg.run.on_failure == "restart" and procs["world"].poll() is None
-                and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)):
+        if (
+            failed
+            and cfg.run.on_failure == "restart"
+            and procs["world"].poll() is None
+            and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)
+        ):
             for n in failed:
                 result.restarted.append(n)
                 procs[n] = restart(n)

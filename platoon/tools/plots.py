@@ -20,12 +20,17 @@ def _series(msgs, *keys):
     return [np.array([m[k] for m in msgs]) for k in keys]
 
 
-def write_figures(rec: Recording, out: Path, decel_start: float | None,
-                  stability: dict | None = None) -> list[Path]:
+def write_figures(
+    rec: Recording, out: Path, decel_start: float | None, stability: dict | None = None
+) -> list[Path]:
     """Write the report's PNG figures into ``out``; returns their paths."""
     cfg = rec.config
     mpc = cfg.get("mpc", {})
-    d_safe, w_min, w_max = mpc.get("d_safe", 0.15), mpc.get("omega_min", -2 * math.pi), mpc.get("omega_max", 2 * math.pi)
+    d_safe, w_min, w_max = (
+        mpc.get("d_safe", 0.15),
+        mpc.get("omega_min", -2 * math.pi),
+        mpc.get("omega_max", 2 * math.pi),
+    )
     followers = rec.robots("mpc")
     names = ["leader"] + followers
     paths: list[Path] = []

@@ -127,15 +127,20 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
                 own = own_frames.get(round(d["own_t"], 9))
                 lead = pred_frames.get(round(d["lead_t"], 9))
                 # The frames the controller averaged (recordings before lead_frames: the newest).
-                used = [pred_frames.get(round(tf, 9)) for tf in d.get("lead_frames", [d["lead_t"]])]
-                if rewindow:
-                    used = held.get(tick) or [None]
-                if own is None or lead is None or None in used:
+                times = d.get("lead_frames", [d["lead_t"]])
+                used = held.get(tick, []) if rewindow else [pred_frames.get(round(tf, 9)) for tf in times]
+                frames = [f for f in used if f is not None]
+                if own is None or lead is None or not used or len(frames) < len(used):
                     res.missing_frames += 1
                     continue
-                lead_xy, _ = smooth_frames(used, cfg.mpc.lead_window if rewindow else math.inf)
-                step = ctrl.step(np.array([own["x"], own["y"], own["theta"]]), lead_xy,
-                                 now=t, own_t=own["t"], lead_t=lead["t"])
+                lead_xy, _ = smooth_frames(frames, cfg.mpc.lead_window if rewindow else math.inf)
+                step = ctrl.step(
+                    np.array([own["x"], own["y"], own["theta"]]),
+                    lead_xy,
+                    now=t,
+                    own_t=own["t"],
+                    lead_t=lead["t"],
+                )
                 omega = step.omega
             cmd = cmds.get(tick)
             if cmd is None:

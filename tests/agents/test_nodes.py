@@ -71,11 +71,15 @@ def run_leader(cfg, script):
 def test_leader_answers_each_tick_in_sequence_and_drops_the_rest():
     cfg = load_config()
     Ts = cfg.mpc.Ts
-    script = [[(KEYS.clock, clock(0, Ts))], [(KEYS.clock, b"not json")],
-              [(KEYS.clock, clock(5, Ts))],  # out of sequence: dropped
-              [(KEYS.clock, encode({"t": 0.5, "tick": 1}))],  # wrong time for tick 1: dropped
-              [(KEYS.clock, clock(1, Ts))], [(KEYS.clock, clock(2, Ts))],
-              [(KEYS.clock, clock(3, Ts, final=True))]]
+    script = [
+        [(KEYS.clock, clock(0, Ts))],
+        [(KEYS.clock, b"not json")],
+        [(KEYS.clock, clock(5, Ts))],  # out of sequence: dropped
+        [(KEYS.clock, encode({"t": 0.5, "tick": 1}))],  # wrong time for tick 1: dropped
+        [(KEYS.clock, clock(1, Ts))],
+        [(KEYS.clock, clock(2, Ts))],
+        [(KEYS.clock, clock(3, Ts, final=True))],
+    ]
     code, router = run_leader(cfg, script)
     assert code == 0
     cmds = decoded(router, KEYS.cmd("leader"))
@@ -91,8 +95,9 @@ def test_leader_answers_each_tick_in_sequence_and_drops_the_rest():
 def test_leader_stops_on_done_and_waits_for_ticks():
     cfg = load_config()
     done = encode({"t": 0.11, "tick": 1, "reason": "duration"})
-    code, router = run_leader(cfg, [[(KEYS.clock, clock(0, cfg.mpc.Ts))], [(KEYS.done, done),
-                                                                            (KEYS.clock, clock(1, cfg.mpc.Ts))]])
+    code, router = run_leader(
+        cfg, [[(KEYS.clock, clock(0, cfg.mpc.Ts))], [(KEYS.done, done), (KEYS.clock, clock(1, cfg.mpc.Ts))]]
+    )
     assert code == 0 and len(router.published(KEYS.cmd("leader"))) == 1
     with pytest.raises(Drained):  # nothing comes: a leader waits for the clock, it never invents one
         run_leader(cfg, [])
@@ -116,8 +121,9 @@ class Commander:
             self.junk -= 1
             router.put(KEYS.cmd("f1"), b"{broken")
         for name, (wl, wr) in self.wheels.items():
-            router.put(KEYS.cmd(name), encode({"t": tick["t"], "tick": tick["tick"],
-                                               "omega_l": wl, "omega_r": wr}))
+            router.put(
+                KEYS.cmd(name), encode({"t": tick["t"], "tick": tick["tick"], "omega_l": wl, "omega_r": wr})
+            )
         return True
 
 
@@ -183,11 +189,17 @@ def truth_script(cfg, ticks: int, speed: float, junk: bool = False):
     start, _ = platoon_layout(cfg, cfg.platoon.followers)
 
     def pose(i, t):
-        return encode({"t": round(t, 9), "x": start[i, 0] + speed * t, "y": start[i, 1],
-                       "theta": 0.0, "robot": names[i]})
+        return encode(
+            {
+                "t": round(t, 9),
+                "x": start[i, 0] + speed * t,
+                "y": start[i, 1],
+                "theta": 0.0,
+                "robot": names[i],
+            }
+        )
 
     for tick in range(ticks + 1):
-        t_end = tick * Ts
         times = [0.0] if tick == 0 else [(tick - 1) * Ts + (s + 1) * Ts / sub for s in range(sub)]
         batch = [(KEYS.world_pose(n), pose(i, t)) for t in times for i, n in enumerate(names)]
         if junk and tick == 2:
@@ -216,8 +228,11 @@ def test_camera_delivers_frames_after_their_latency_on_the_pixel_grid():
         frames = decoded(router, KEYS.camera_pose(name))
         assert last["sent"][name] == len(frames) and last["frames"][name] == frames[-1]["t"]
         # Captured at k / fps, delivered once latency has passed (by the last tick's time).
-        due = [k / cfg.camera.fps for k in range(1000)
-               if k / cfg.camera.fps + cfg.camera.latency <= (ticks - 1) * cfg.mpc.Ts + 1e-9]
+        due = [
+            k / cfg.camera.fps
+            for k in range(1000)
+            if k / cfg.camera.fps + cfg.camera.latency <= (ticks - 1) * cfg.mpc.Ts + 1e-9
+        ]
         assert [f["t"] for f in frames] == pytest.approx(due)
         for f in frames:
             assert abs(f["x"] - (start[i, 0] + speed * f["t"])) <= px[0] / 2 + 1e-9
@@ -240,16 +255,19 @@ def camera_script(cfg, ticks: int, lead_x: float, bad: dict[int, bytes]):
         batch = []
         if tick >= 1:  # no frame before tick 1: the controller must brake, not guess
             tc = t - 0.05
-            batch += [(KEYS.camera_pose("f1"), frame("f1", tc, 0.3, 0.3)),
-                      (KEYS.camera_pose("leader"), frame("leader", tc, lead_x, 0.3))]
+            batch += [
+                (KEYS.camera_pose("f1"), frame("f1", tc, 0.3, 0.3)),
+                (KEYS.camera_pose("leader"), frame("leader", tc, lead_x, 0.3)),
+            ]
             sent["f1"] += 1
             sent["leader"] += 1
         if tick in bad:
             batch.append((KEYS.camera_pose("leader"), bad[tick]))
             sent["leader"] += 1
         final = {"final": True} if tick == ticks else {}
-        batch.append((KEYS.camera_ready, encode({"t": t, "tick": tick, "frames": {}, "sent": dict(sent),
-                                                 **final})))
+        batch.append(
+            (KEYS.camera_ready, encode({"t": t, "tick": tick, "frames": {}, "sent": dict(sent), **final}))
+        )
         yield batch
 
 
@@ -278,13 +296,15 @@ def test_controller_answers_every_ready_with_the_controllers_command():
         t = round(tick * cfg.mpc.Ts, 9)
         lead_frames.append({"t": round(t - 0.05, 9), "x": lead_x, "y": 0.3})
         lead_xy, used = smooth_frames(lead_frames, cfg.mpc.lead_window)
-        step = ctrl.step(np.array([0.3, 0.3, 0.0]), lead_xy, now=t, own_t=round(t - 0.05, 9),
-                         lead_t=round(t - 0.05, 9))
+        step = ctrl.step(
+            np.array([0.3, 0.3, 0.0]), lead_xy, now=t, own_t=round(t - 0.05, 9), lead_t=round(t - 0.05, 9)
+        )
         assert (cmds[tick]["omega_l"], cmds[tick]["omega_r"]) == tuple(step.omega.tolist())
         assert diags[tick]["feasible"] and diags[tick]["lead_frames"] == used
     assert cmds[-1]["omega_l"] + cmds[-1]["omega_r"] > 0  # the leader is ahead: drive towards it
     assert run_controller(cfg, ticks, lead_x, bad).log == router.log or _same_but_timing(
-        run_controller(cfg, ticks, lead_x, bad), router)
+        run_controller(cfg, ticks, lead_x, bad), router
+    )
 
 
 def _same_but_timing(a: MemoryRouter, b: MemoryRouter) -> bool:
@@ -292,19 +312,24 @@ def _same_but_timing(a: MemoryRouter, b: MemoryRouter) -> bool:
     strip = ("solve_ms", "step_start")
 
     def view(r):
-        return [(k, p if "/mpc/" not in k else {x: v for x, v in decode(p).items() if x not in strip})
-                for k, p in r.log]
+        return [
+            (k, p if "/mpc/" not in k else {x: v for x, v in decode(p).items() if x not in strip})
+            for k, p in r.log
+        ]
 
     return view(a) == view(b)
 
 
 def test_controller_drops_readies_out_of_sequence():
     cfg = load_config()
-    script = iter([[(KEYS.camera_ready, encode({"t": 0.22, "tick": 2, "frames": {}, "sent": {}}))],
-                   [(KEYS.camera_ready, b"nope")],
-                   [(KEYS.camera_ready, encode({"t": 0.0, "tick": 0, "frames": {}, "sent": {}}))],
-                   [(KEYS.camera_ready, encode({"t": 0.11, "tick": 1, "frames": {}, "sent": {},
-                                                "final": True}))]])
+    script = iter(
+        [
+            [(KEYS.camera_ready, encode({"t": 0.22, "tick": 2, "frames": {}, "sent": {}}))],
+            [(KEYS.camera_ready, b"nope")],
+            [(KEYS.camera_ready, encode({"t": 0.0, "tick": 0, "frames": {}, "sent": {}}))],
+            [(KEYS.camera_ready, encode({"t": 0.11, "tick": 1, "frames": {}, "sent": {}, "final": True}))],
+        ]
+    )
     router = MemoryRouter(on_idle=feeder(script))
     assert controller.run(cfg, {"f1": router.bus("controller-f1")}, KEYS) == 0
     (diag,) = decoded(router, KEYS.diagnostics("f1"))
@@ -317,9 +342,17 @@ def test_recorder_writes_what_it_receives_and_skips_oversized(tmp_path):
     pose = encode({"t": 0.0, "x": 0.4, "y": 0.3, "theta": 0.1, "robot": "leader"})
     cmd = encode({"t": 0.0, "tick": 0, "omega_l": 1.0, "omega_r": 1.5})
     done = encode({"t": 0.11, "tick": 1, "reason": "duration"})
-    script = iter([[(KEYS.world_pose("leader"), pose), (KEYS.cmd("f1"), cmd),
-                    (KEYS.cmd("f2"), b"x" * (64 * 1024 + 1)), (KEYS.events, b"not json")],
-                   [(KEYS.done, done)]])
+    script = iter(
+        [
+            [
+                (KEYS.world_pose("leader"), pose),
+                (KEYS.cmd("f1"), cmd),
+                (KEYS.cmd("f2"), b"x" * (64 * 1024 + 1)),
+                (KEYS.events, b"not json"),
+            ],
+            [(KEYS.done, done)],
+        ]
+    )
     router = MemoryRouter(on_idle=feeder(script))
     path = tmp_path / "rec.mcap"
     meta = {"config": {"toml_json": json.dumps(cfg.to_dict()), "run": "contract"}}
