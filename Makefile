@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test bench paper clean
+.PHONY: demo test test-fast lint bench paper clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -23,6 +23,15 @@ demo: $(STAMP)
 
 test: $(STAMP_TEST)
 	$(PY) -m pytest -q
+
+# The tests that start no process and brute-force no solver: under a minute.
+test-fast: $(STAMP_TEST)
+	$(PY) -m pytest -q -m "not slow"
+
+lint: $(STAMP_TEST)
+	$(VENV)/bin/ruff check platoon agents tests
+	$(VENV)/bin/ruff format --check platoon agents tests
+	$(VENV)/bin/mypy platoon agents
 
 # Solver benchmark (enumeration against CPLEX), then whole platoons of 1, 5, 10, 20 followers.
 bench: $(STAMP_TEST)

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
 from pathlib import Path
 
 KINDS = ("world", "camera", "controller", "leader", "recorder")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+#: Environment variable in which the launcher passes its PID to the nodes it starts.
+LAUNCHER_PID = "PLATOON_LAUNCHER_PID"
 log = logging.getLogger("agents")
 
 
@@ -37,6 +41,23 @@ def setup_logging(level: str = "INFO") -> None:
     logging.basicConfig(
         stream=sys.stderr, level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
     )
+
+
+def die_with_launcher() -> None:
+    """End this node when the launcher that started it dies (Linux).
+
+    The launcher ends its nodes itself; this covers a launcher killed hard (SIGKILL), whose
+    router goes with it: its nodes would otherwise wait on a dead bus for ever.
+    """
+    launcher = os.environ.get(LAUNCHER_PID)
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() != int(launcher):  # it died before we asked
+        sys.exit(1)
 
 
 def run_node(
@@ -83,6 +104,7 @@ def run_node(
 def main(argv: list[str] | None = None) -> int:
     """``python -m agents``."""
     a = parser().parse_args(argv)
+    die_with_launcher()
     setup_logging(a.log_level)
     return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join)
 

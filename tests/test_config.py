@@ -1,3 +1,5 @@
+import tomllib
+
 import pytest
 
 from platoon.config import DEFAULT_CONFIG, ConfigError, load_config, parse_override
@@ -59,9 +61,16 @@ def _flat(d, prefix=""):
             yield prefix + k, v
 
 
-def test_every_shipped_config_loads():
-    for path in sorted(DEFAULT_CONFIG.parent.glob("*.toml")):
-        load_config(path)
+def test_every_shipped_config_loads_with_the_values_it_gives():
+    paths = sorted(DEFAULT_CONFIG.parent.glob("*.toml"))
+    names = {p.stem for p in paths}
+    assert {"paper", "long_chain", "paper_fig6_7", "paper_fig8_9", "paper_fig10_11"} <= names
+    for path in paths:
+        loaded = dict(_flat(load_config(path).to_dict()))
+        given = dict(_flat(tomllib.loads(path.read_text())))
+        assert given, path
+        for key, value in given.items():
+            assert loaded[key] == value, (path.name, key)
 
 
 def test_the_long_chain_config_is_paper_toml_with_a_longer_chain_and_a_finer_camera():

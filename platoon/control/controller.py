@@ -1,10 +1,12 @@
 """A follower's controller: observations in, wheel command out (pure; no bus, no clock).
 
 It moves to the paper's moving frame (Eq. 3), predicts its predecessor, solves the hybrid MPC
-and maps the result back.  Delay compensation (SPEC.md): an observation of itself taken
+and maps the result back.  Delay compensation (docs/design.md): an observation of itself taken
 ``latency`` seconds ago is rolled forward by the commands it sent since then.
 
-Two additions to the paper's loop keep a braking chain apart (issue 5; README, "Faults"):
+Three additions to the paper's loop keep a braking chain apart (README, "Faults and shutdown";
+each is off in a ``FollowerController()`` built with no arguments, which is the paper's loop, and
+on in every shipped run config but the ``paper_fig*`` ones):
 
 * an own-pose observer: the rolled-forward frame is blended with the pose dead-reckoned from
   the previous estimate by the command sent, so one frame's pixel and noise error moves the
@@ -13,7 +15,7 @@ Two additions to the paper's loop keep a braking chain apart (issue 5; README, "
   meet Eq. 13, the follower stands (and still turns) instead.  Backing up to win back the ε
   margin moves a robot towards its own follower, whose view of it is old, and the waves that
   start that way grow down a chain.
-* and then only as far as safety demands (``back_off="minimal"``, the default): when Eq. 13
+* and then only as far as safety demands (``back_off="minimal"``): when Eq. 13
   does demand backing, the follower backs at the least speed that puts it back on the d_safe
   boundary in one step, not at the optimum's speed, which aims for d_safe + ε and so pushes
   the next follower, parked at its own d_safe boundary, ε further in.  Measured on the paper
@@ -110,12 +112,13 @@ class FollowerController:
     backend : str
         HybridMPC backend.
     own_filter : float
-        Observer gain in (0, 1]: the share of each new frame in the own-pose estimate; 1 takes
-        every frame as it is (the paper's loop).
+        Observer gain in (0, 1]: the share of each new frame in the own-pose estimate; 1 (the
+        default here) takes every frame as it is (the paper's loop).
     back_off : {"minimal", "safety", "always"}
         "minimal": drive backwards only when Eq. 13 demands it, at the least speed that meets
         it; "safety": only when Eq. 13 demands it, at the optimum's speed (see the module
-        docstring); "always": apply the optimum as it is.
+        docstring); "always" (the default here; runs take ``mpc.back_off``, "minimal" unless a
+        config says otherwise): apply the optimum as it is.
     """
 
     def __init__(
@@ -197,10 +200,18 @@ class FollowerController:
                 self.mpc.solve(np.zeros(5), lead)
         self.mpc.reset()
 
+    def record_command(self, now: float, omega: np.ndarray) -> None:
+        """Note that ``omega`` [rad/s] is applied from ``now`` [s] on.
+
+        :meth:`step` and :meth:`brake` do this themselves; call it for a command decided
+        elsewhere, so that delay compensation rolls the own pose forward by it.
+        """
+        self.omega_prev = np.array(omega, dtype=float)
+        self._sent.append((now, self.omega_prev.copy()))
+
     def brake(self, now: float) -> np.ndarray:
         """Record a standstill command sent at ``now`` [s] without solving (stale view, no frames)."""
-        self.omega_prev = np.zeros(2)
-        self._sent.append((now, self.omega_prev.copy()))
+        self.record_command(now, np.zeros(2))
         return self.omega_prev.copy()
 
     def estimate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:

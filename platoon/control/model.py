@@ -126,7 +126,7 @@ def max_heading_step(Ts: float, r: float, l: float, omega_min: float, omega_max:
 
 
 def max_mode_jump(modes: int, Ts: float, r: float, l: float, omega_min: float, omega_max: float) -> int:
-    """Largest mode-index change m in one step: ceil(dtheta_max * L / (2 pi)) (SPEC.md)."""
+    """Largest mode-index change m in one step: ceil(dtheta_max * L / (2 pi)) (docs/design.md)."""
     return max(1, math.ceil(max_heading_step(Ts, r, l, omega_min, omega_max) * modes / (2 * math.pi)))
 
 

@@ -33,7 +33,7 @@ def _is_number(v) -> bool:
 
 @dataclass(frozen=True)
 class MPCParams:
-    """Parameters of the hybrid MPC; defaults are Table I with N = 2, R = 5e-5 I (SPEC.md).
+    """Parameters of the hybrid MPC; defaults are Table I with N = 2, R = 5e-5 I (docs/design.md).
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """The tracking problem of one MPC step: reference, safety points and the cost as least squares.
 
-Pure functions of (parameters, state, leader prediction); SPEC.md, "Reference and safety point".
+Pure functions of (parameters, state, leader prediction); docs/design.md, "Reference and safety point".
 The decision variable everywhere is the stacked wheel-speed sequence
 ``w = (omega_L(0), omega_R(0), ..., omega_L(N-1), omega_R(N-1))`` [rad/s]; ``u(k)`` follows as
 ``omega(k) - omega(k-1)``.  The cost of Eq. 8, constants included, is ``|M w - c|^2`` where only
@@ -82,7 +82,7 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
         dist = math.hypot(dx, dy)
         ex, ey = (dx / dist, dy / dist) if dist >= 1e-9 else (math.cos(th0), math.sin(th0))
         the = math.atan2(ey, ex)
-        # Unwrap to within pi of the *current* heading (SPEC.md, facts found the hard way).
+        # Unwrap to within pi of the *current* heading (docs/design.md, "Reference and safety point").
         the = th0 + (the - th0 + math.pi) % (2 * math.pi) - math.pi
         pex, pey = lx - back_e * ex, ly - back_e * ey
         pcx, pcy = lx - back_c * ex, ly - back_c * ey

@@ -2,13 +2,13 @@
 
 CPLEX Community Edition (PyPI ``cplex``) is an optional dependency: importing this module
 without it raises ImportError with the install hint.  One setting serves as oracle and as
-benchmark baseline (SPEC.md): relative MIP gap 1e-9, absolute gap 1e-12, integrality tolerance
+benchmark baseline (docs/design.md): relative MIP gap 1e-9, absolute gap 1e-12, integrality tolerance
 0, one thread (the enumeration is single-threaded too; CPLEX's own threads would only contend
 for this 2-core machine).
 
 Variables, per step k = 0..N-1: u(k) (2, free), q(k+1) (5; its wheel part is omega(k), boxed:
 Eq. 12), delta(k) (binary, one per candidate mode) and z(k) (2 per candidate).  Candidates at
-step k are the extended modes reachable from the measured one in k steps (SPEC.md), so the
+step k are the extended modes reachable from the measured one in k steps (docs/design.md), so the
 regions are the unwrapped ones of the PWA model, exactly as in the enumeration.
 """
 

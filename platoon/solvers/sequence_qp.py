@@ -166,7 +166,7 @@ class SequenceQP:
         qp.settings.eps_rel = 0.0
         qp.settings.max_iter = 200
         # Phase 1 is feasible by construction: switch ProxSuite's infeasibility test off, as
-        # it misfires on these rows (SPEC.md: a feasible QP reported PRIMAL_INFEASIBLE).
+        # it misfires on these rows (docs/design.md: a feasible QP reported PRIMAL_INFEASIBLE).
         qp.settings.eps_primal_inf = 1e-30
         qp.settings.eps_dual_inf = 1e-30
         qp.settings.verbose = False

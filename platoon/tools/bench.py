@@ -10,7 +10,6 @@ beforehand; the enumeration's is the whole ``HybridMPC.solve`` call.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -18,29 +17,9 @@ import numpy as np
 
 from platoon.control.mpc import HybridMPC, MPCParams
 from platoon.control.tracking import tracking_data
+from platoon.solvers.cases import random_cases
 
 __all__ = ["random_cases", "BenchRow", "bench_horizon"]
-
-
-def random_cases(params: MPCParams, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``count`` seeded (state, leader) pairs for horizon ``params.horizon``."""
-    rng = np.random.default_rng(seed)
-    N = params.horizon
-    cases = []
-    for i in range(count):
-        if i % 2 == 0:
-            x = y = th = 0.0
-        else:
-            x, y = rng.uniform(-1.0, 1.0, 2)
-            th = rng.uniform(-math.pi, math.pi)
-        w_prev = rng.uniform(params.omega_min, params.omega_max, 2)
-        ang = rng.uniform(-math.pi, math.pi)
-        dist = rng.uniform(0.02, 0.4)
-        lead = np.array([x, y]) + dist * np.array([math.cos(ang), math.sin(ang)])
-        vel = rng.uniform(-0.12, 0.12, 2) if rng.random() < 0.5 else np.zeros(2)
-        leader = lead + vel * params.Ts * np.arange(1, N + 1)[:, None]
-        cases.append((np.array([x, y, th, *w_prev]), leader))
-    return cases
 
 
 @dataclass

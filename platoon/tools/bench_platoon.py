@@ -170,6 +170,11 @@ class StallProbe:
         self.realtime = False
         self._proc: subprocess.Popen | None = None
 
+    @property
+    def pid(self) -> int | None:
+        """The probe process's PID while it runs."""
+        return self._proc.pid if self._proc is not None else None
+
     def __enter__(self) -> StallProbe:
         self._proc = subprocess.Popen([sys.executable, "-c", _PROBE], stdout=subprocess.PIPE, text=True)
         try:

@@ -282,6 +282,9 @@ def run(
         "--controllers-per-process",
         help="Followers' controllers per OS process (default 1; 0: one controller process per core).",
     ),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="Log at DEBUG level (logs in recordings/<run>.logs/)."
+    ),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.io.recording import read_recording
@@ -321,6 +324,7 @@ def run(
             on_tick=lambda t: prog.update(task, completed=t),
             external=tuple(external),
             run_id=run_id,
+            log_level="DEBUG" if verbose else "INFO",
         )
     if res.interrupted:
         err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")
@@ -385,10 +389,11 @@ def node(
     record: Path | None = typer.Option(None, "--record", help="Recorder output path."),
 ) -> None:
     """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
-    from agents.__main__ import KINDS, run_node
+    from agents.__main__ import KINDS, run_node, setup_logging
 
     if kind not in KINDS:
         _fail(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    setup_logging()
     code = run_node(
         kind,
         run_id,

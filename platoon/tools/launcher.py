@@ -152,10 +152,15 @@ def launch(
     run = run_id or new_run_id()
     keys = Keys(run)
     recording = record if record is not None else Path("recordings") / f"{run}.mcap"
-    router, endpoint = _open_router(listen)
-    log.info("run %s: router on %s", run, endpoint)
     log_dir = recording.parent / f"{recording.stem}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    handler = _log_to(log_dir / "launcher.log", log_level)
+    try:
+        router, endpoint = _open_router(listen)
+    except BaseException:
+        _stop_logging(handler)
+        raise
+    log.info("run %s: router on %s", run, endpoint)
     common = [
         "--run",
         run,
@@ -171,6 +176,7 @@ def launch(
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    env["PLATOON_LAUNCHER_PID"] = str(os.getpid())  # a node ends when this process dies
     procs: dict[str, subprocess.Popen] = {}
     result = LaunchResult(run, recording)
     t0 = time.monotonic()
@@ -248,7 +254,24 @@ def launch(
             sub.undeclare()
         router.close()
         result.wall_time = time.monotonic() - t0
+        log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
+        _stop_logging(handler)
     return result
+
+
+def _log_to(path: Path, level: str) -> logging.Handler:
+    """Send the launcher's log to ``path`` (the run's log folder) for the run's duration."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
+    handler.setLevel(level)
+    log.addHandler(handler)
+    log.setLevel(level)
+    return handler
+
+
+def _stop_logging(handler: logging.Handler) -> None:
+    log.removeHandler(handler)
+    handler.close()
 
 
 def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, external) -> None:

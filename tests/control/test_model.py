@@ -64,7 +64,7 @@ def test_pwa_error_against_exact_step_within_spec_bound():
     """Straight driving: error = r|w|Ts * 2 sin(|theta - theta_i|/2) <= r w_max Ts 2 sin(pi/2L)."""
     w_max = 2 * math.pi
     bound = R * w_max * TS * 2 * math.sin(math.pi / (2 * L))
-    assert bound == pytest.approx(5.5e-3, abs=1e-4)  # SPEC.md's figure
+    assert bound == pytest.approx(5.5e-3, abs=1e-4)  # the figure in docs/design.md
     worst = 0.0
     for i in range(1, L + 1):
         lo, hi = mode_region(i, L)

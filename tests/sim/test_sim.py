@@ -57,7 +57,7 @@ def test_moving_frame_and_prediction():
 
 def test_delay_compensation_rolls_own_pose_forward():
     ctrl = FollowerController(MPCParams())
-    ctrl._sent.append((0.0, np.array([4.0, 4.0])))
+    ctrl.record_command(0.0, np.array([4.0, 4.0]))
     pose = ctrl.compensate(np.array([0.0, 0.0, 0.0]), own_t=0.0, now=0.05)
     np.testing.assert_allclose(pose, [0.0205 * 4 * 0.05, 0.0, 0.0], atol=1e-12)
     off = FollowerController(MPCParams(), delay_compensation=False)

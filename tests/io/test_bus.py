@@ -2,13 +2,11 @@
 
 import time
 
-from conftest import connect_when_up
-
 from platoon.io.bus import Node, free_port, open_router
 from platoon.io.messages import Keys
 
 
-def test_inbox_waits_on_several_keys_with_a_timeout():
+def test_inbox_waits_on_several_keys_with_a_timeout(connect_when_up):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(endpoint)
     keys = Keys("inbox")

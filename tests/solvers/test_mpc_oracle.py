@@ -4,14 +4,17 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_case
 
 from platoon.control.model import max_heading_step, mode_region, pwa_input_matrix
 from platoon.control.mpc import HybridMPC, MPCParams
 from platoon.control.tracking import tracking_data
+from platoon.solvers.cases import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
 BRUTE = {1: 300, 2: 300, 3: 200, 4: 200}
+
+#: World-frame headings of the random cases [rad]: beyond one turn, to test the unwrapped modes.
+HEADING = 3 * math.pi
 
 
 def close(a: float, b: float) -> bool:
@@ -40,6 +43,7 @@ def check_constraints(p: MPCParams, state, leader, sol, tol=1e-7):
     assert close(sol.cost, J)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("N", sorted(CASES))
 def test_enumeration_agrees_with_cplex_miqp(N):
     p = MPCParams(horizon=N)
@@ -47,7 +51,7 @@ def test_enumeration_agrees_with_cplex_miqp(N):
     enum, cplex = HybridMPC(p), HybridMPC(p, backend="cplex")
     n_infeasible = 0
     for i in range(CASES[N]):
-        state, leader = random_case(rng, p, i)
+        state, leader = random_case(rng, p, i, heading=HEADING)
         a, b = enum.solve(state, leader), cplex.solve(state, leader)
         assert a.feasible == b.feasible, f"case {i}: enumeration {a.feasible}, CPLEX {b.feasible}"
         if a.feasible:
@@ -60,6 +64,7 @@ def test_enumeration_agrees_with_cplex_miqp(N):
     assert 0 < n_infeasible < CASES[N] // 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("N", sorted(BRUTE))
 def test_enumeration_agrees_with_brute_force(N):
     p = MPCParams(horizon=N)
@@ -67,7 +72,7 @@ def test_enumeration_agrees_with_brute_force(N):
     enum, brute = HybridMPC(p), HybridMPC(p, backend="brute")
     pruned = 0
     for i in range(BRUTE[N]):
-        state, leader = random_case(rng, p, i)
+        state, leader = random_case(rng, p, i, heading=HEADING)
         a, b = enum.solve(state, leader), brute.solve(state, leader)
         assert a.feasible == b.feasible, f"case {i}"
         if a.feasible:
@@ -77,6 +82,7 @@ def test_enumeration_agrees_with_brute_force(N):
     assert pruned > 0
 
 
+@pytest.mark.slow
 def test_other_parameters_agree_with_cplex():
     """R = 0 (Figs. 6-7), a finer PWA model and faster wheels (a mode jump of 2 per step)."""
     rng = np.random.default_rng(9)
@@ -87,7 +93,7 @@ def test_other_parameters_agree_with_cplex():
     ):
         enum, cplex = HybridMPC(p), HybridMPC(p, backend="cplex")
         for i in range(60):
-            state, leader = random_case(rng, p, i)
+            state, leader = random_case(rng, p, i, heading=HEADING)
             a, b = enum.solve(state, leader), cplex.solve(state, leader)
             assert a.feasible == b.feasible
             if a.feasible:
@@ -102,7 +108,7 @@ def test_warm_started_sequence_of_steps_matches_cold_solves():
     warm = HybridMPC(p)
     rng = np.random.default_rng(5)
     for i in range(80):
-        state, leader = random_case(rng, p, 2 * i)
+        state, leader = random_case(rng, p, 2 * i, heading=HEADING)
         a = warm.solve(state, leader)
         b = HybridMPC(p).solve(state, leader)
         assert a.feasible == b.feasible

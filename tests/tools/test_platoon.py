@@ -6,13 +6,20 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import connect_when_up
 
 from platoon.config import load_config
 from platoon.control.leader import profile
 from platoon.io.recording import read_recording
 from platoon.tools.analysis import summary
 from platoon.tools.launcher import launch
+
+#: Every test here starts real processes.
+pytestmark = pytest.mark.slow
+
+
+def ticks_of(cfg) -> int:
+    """Control ticks of a run of ``cfg``: what every robot commands once."""
+    return round(cfg.sim.duration / cfg.mpc.Ts)
 
 
 def run_platoon(tmp_path, overrides, name="run"):
@@ -123,7 +130,7 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     assert all(fm["collisions"] == 0 for fm in m.values())
     # Followers stood rather than back towards the robot behind them.
     assert sum(fm["held_back_steps"] for fm in m.values()) > 0
-    # An infeasible step sends the safe fallback: straight wheel speeds (SPEC, README).
+    # An infeasible step sends the safe fallback: straight wheel speeds (docs/design.md).
     for n in m:
         cmds = {c["tick"]: c for c in rec.topic(f"cmd/{n}")}
         for d in rec.topic(f"mpc/{n}/diagnostics"):
@@ -170,12 +177,13 @@ def test_controllers_share_processes_and_decide_the_same(tmp_path):
     for robot in ("f1", "f2", "f3", "f4"):
         a = [d for _, _, d in rec.messages[f"platoon/{res.run}/cmd/{robot}"]]
         b = [d for _, _, d in rec_solo.messages[f"platoon/{solo.run}/cmd/{robot}"]]
-        assert len(a) == 27 and a == b, robot
+        assert len(a) == ticks_of(cfg) and a == b, robot
     # Per-controller control latency is measured in both (timing/world + step_start).
     from platoon.tools.bench_platoon import latency_figures
 
     lat, trips = latency_figures(rec)
-    assert len(lat) == 4 * 27 and (lat > 0).all() and len(trips) == 27
+    n = ticks_of(cfg)
+    assert len(lat) == cfg.platoon.followers * n and (lat > 0).all() and len(trips) == n
 
 
 def test_lockstep_runs_are_reproducible(tmp_path):
@@ -186,7 +194,7 @@ def test_lockstep_runs_are_reproducible(tmp_path):
     for robot in ("leader", "f1", "f2"):
         pa = [data for _, _, data in ra.messages[f"platoon/{a.run}/cmd/{robot}"]]
         pb = [data for _, _, data in rb.messages[f"platoon/{b.run}/cmd/{robot}"]]
-        assert len(pa) == len(pb) == 55 and pa == pb, robot
+        assert len(pa) == len(pb) == ticks_of(load_config(None, over)) and pa == pb, robot
     # A different seed changes the camera noise, and so the commands.
     _, c, rc = run_platoon(tmp_path, ["platoon.followers=2", "sim.duration=6.0", "sim.seed=8"], "c")
     pc = [data for _, _, data in rc.messages[f"platoon/{c.run}/cmd/f1"]]
@@ -261,10 +269,10 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
     res = out["res"]
     assert res.ok and res.run == "handmade"
     rec = read_recording(res.recording)
-    assert len(rec.topic("cmd/f1")) == 18
+    assert len(rec.topic("cmd/f1")) == ticks_of(load_config(None, ["sim.duration=2.0"]))
 
 
-def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path):
+def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path, connect_when_up):
     """Malformed, oversized and wrong-schema payloads on the run's keys: every node keeps going."""
     import time
 
@@ -333,7 +341,7 @@ def test_two_runs_at_once_stay_apart(tmp_path):
     for res in (a, b):
         rec = read_recording(res.recording)
         assert {t.split("/")[1] for t in rec.messages} == {res.run}
-        assert len(rec.topic("cmd/f1")) == 27
+        assert len(rec.topic("cmd/f1")) == ticks_of(cfg)
     # Both lockstep runs, one seed: the same commands, each in its own recording.
     ca = [d for _, _, d in read_recording(a.recording).messages[f"platoon/{a.run}/cmd/f1"]]
     cb = [d for _, _, d in read_recording(b.recording).messages[f"platoon/{b.run}/cmd/f1"]]
@@ -607,3 +615,69 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
         f"FIGURE liveliness: seen {(res.seen_failing['controller-f1'] - killed) * 1e3:.0f} ms after the kill"
     )
     assert seen_after < 5.0
+
+
+def _processes_of_run(run_id: str) -> list[int]:
+    """PIDs whose command line names ``run_id`` (read from /proc)."""
+    import os
+
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    if run_id.encode() in f.read():
+                        pids.append(int(entry))
+            except OSError:
+                continue
+    return pids
+
+
+def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
+    """SIGKILL takes the launcher and its router: every node must go too, none left waiting."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run_id = f"orphans-{os.getpid()}"
+    cli = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.cli",
+            "run",
+            "--run-id",
+            run_id,
+            "--clock",
+            "realtime",
+            "--duration",
+            "60",
+            "--record",
+            str(tmp_path / "killed.mcap"),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        # Running: the clock has ticked (the world logs nothing per tick; the recording grows).
+        recording = tmp_path / "killed.mcap"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not recording.exists() or recording.stat().st_size < 20_000):
+            time.sleep(0.2)
+        nodes = [p for p in _processes_of_run(run_id) if p != cli.pid]
+        assert len(nodes) == 5, "the run did not start its nodes"
+        cli.kill()
+        cli.wait()
+        deadline = time.monotonic() + 5
+        while _processes_of_run(run_id) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _processes_of_run(run_id) == []
+    finally:
+        for pid in _processes_of_run(run_id):
+            os.kill(pid, signal.SIGKILL)
+        if cli.poll() is None:
+            cli.kill()
+            cli.wait()

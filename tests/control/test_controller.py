@@ -83,8 +83,7 @@ def test_observer_follows_a_moving_robot_by_its_commands():
         now = k * p.Ts
         est = ctrl.estimate(np.array([x, 0.0, 0.0]), own_t=now, now=now)
         assert est[0] == pytest.approx(x, abs=1e-12)  # exact frames of exact motion: no lag
-        ctrl.omega_prev = w
-        ctrl._sent.append((now, w))
+        ctrl.record_command(now, w)
         x += p.r * 4.0 * p.Ts
 
 

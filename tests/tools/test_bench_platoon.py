@@ -4,16 +4,19 @@ import os
 import signal
 import time
 
+import pytest
+
 from platoon.tools.bench_platoon import StallProbe, missed_in_stalls
 
 
+@pytest.mark.slow
 def test_the_stall_probe_sees_the_machine_stop():
     # Stopping the probe's process is what a paused VM looks like from inside it.
     with StallProbe() as probe:
         time.sleep(0.3)  # started and sleeping in 2 ms steps
-        os.kill(probe._proc.pid, signal.SIGSTOP)
+        os.kill(probe.pid, signal.SIGSTOP)
         time.sleep(0.08)
-        os.kill(probe._proc.pid, signal.SIGCONT)
+        os.kill(probe.pid, signal.SIGCONT)
         time.sleep(0.1)
     assert any(0.07 <= over < 0.5 for _, over in probe.stalls), probe.stalls
     assert probe._proc.returncode is not None  # reaped

@@ -17,7 +17,7 @@ from platoon.io.recording import read_recording
 from platoon.tools.launcher import launch
 from platoon.tools.replay import held_frames, recorded_config, replay
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 
 
@@ -31,15 +31,20 @@ def cli(*args, timeout=180):
     )
 
 
+FRESH = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=11"]
+
+
 @pytest.fixture(scope="module")
 def fresh(tmp_path_factory):
+    """A lockstep run of two followers, recorded once for the tests of this module."""
     out = tmp_path_factory.mktemp("fresh") / "run.mcap"
-    over = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=11"]
+    over = FRESH
     res = launch(load_config(None, over), None, over, record=out)
     assert res.ok
     return out
 
 
+@pytest.mark.slow
 def test_golden_recordings_exist_and_replay_exactly():
     assert len(GOLDEN) >= 2 and sum(p.stat().st_size for p in GOLDEN) < 600_000
     for path in GOLDEN:
@@ -48,9 +53,12 @@ def test_golden_recordings_exist_and_replay_exactly():
         assert "all commands match" in out.stdout
 
 
+@pytest.mark.slow
 def test_fresh_lockstep_recording_replays_exactly(fresh):
     res = replay(read_recording(fresh))
-    assert res.matched and res.compared == {"f1": 45, "f2": 45}
+    cfg = load_config(None, FRESH)
+    ticks = round(cfg.sim.duration / cfg.mpc.Ts)
+    assert res.matched and res.compared == {f"f{k}": ticks for k in range(1, cfg.platoon.followers + 1)}
     assert max(res.max_error.values()) == 0.0
 
 
@@ -80,6 +88,7 @@ def rewrite(src: Path, dst: Path, change):
         w.finish()
 
 
+@pytest.mark.slow
 def test_one_altered_camera_frame_is_found(fresh, tmp_path):
     rec = read_recording(fresh)
     used = [d for d in rec.topic("mpc/f2/diagnostics") if "own_t" in d][20]
@@ -106,6 +115,7 @@ def test_one_altered_camera_frame_is_found(fresh, tmp_path):
     assert {m.robot for m in res.mismatches} == {"f2"} and res.first.tick == used["tick"]
 
 
+@pytest.mark.slow
 def test_what_if_replay_reports_differences(fresh):
     out = cli("replay", str(fresh), "--horizon", "1")
     assert out.returncode == 1 and "first mismatch" in out.stdout
@@ -132,6 +142,7 @@ def faulty(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_rebuilt_frames_are_the_frames_the_controllers_averaged(fresh, faulty):
     # Oracle: the frames each controller says it averaged (lead_frames in its diagnostics).
     for path in [p for p in GOLDEN if "legacy" not in p.name] + [fresh, faulty]:
@@ -153,6 +164,7 @@ def test_rebuilt_frames_are_the_frames_the_controllers_averaged(fresh, faulty):
         assert ticks > 20, path
 
 
+@pytest.mark.slow
 def test_what_if_lead_window_averages_other_frames(faulty):
     rec = read_recording(faulty)
     same = replay(rec, ["mpc.lead_window=0.1"])  # the recorded value: nothing to rebuild
@@ -164,6 +176,7 @@ def test_what_if_lead_window_averages_other_frames(faulty):
     assert out.returncode == 1 and "first mismatch" in out.stdout
 
 
+@pytest.mark.slow
 def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
     out = cli("report", str(fresh), "--out", str(tmp_path / "rep"))
     assert out.returncode == 0, out.stderr
@@ -209,12 +222,14 @@ def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
         assert key in metrics["f1"]
 
 
+@pytest.mark.slow
 def test_info_lists_channels_and_config(fresh):
     out = cli("info", str(fresh))
     assert out.returncode == 0
     assert "/cmd/f1" in out.stdout and "duration" in out.stdout and "versions" in out.stdout
 
 
+@pytest.mark.slow
 def test_unreadable_and_truncated_files(fresh, tmp_path):
     out = cli("info", str(tmp_path / "missing.mcap"))
     assert out.returncode == 2 and "cannot read" in out.stderr and "Traceback" not in out.stderr
@@ -235,6 +250,7 @@ def test_unreadable_and_truncated_files(fresh, tmp_path):
     assert out.returncode == 0 and "truncated" in out.stderr
 
 
+@pytest.mark.slow
 def test_paper_claims_hold(tmp_path):
     """R > 0 tames abrupt wheel acceleration (Figs. 7 vs 9); N = 2 cuts the overshoot at the
     leader's deceleration that N = 1 shows (Figs. 9 vs 11)."""
@@ -251,10 +267,10 @@ def test_paper_claims_hold(tmp_path):
     assert m["fig10_11"]["omega_overshoot"] < 0.6 * m["fig8_9"]["omega_overshoot"]
 
 
-def test_publish_plays_a_recording_onto_zenoh():
+@pytest.mark.slow
+def test_publish_plays_a_recording_onto_zenoh(connect_when_up):
 
     import zenoh
-    from conftest import connect_when_up
 
     from platoon.io.bus import free_port
 

@@ -1,8 +1,12 @@
 import json
+import math
 import subprocess
 import sys
 
 import pytest
+
+#: Every test here starts real processes.
+pytestmark = pytest.mark.slow
 
 
 def run(*args, timeout=120):
@@ -66,8 +70,8 @@ def test_bench_platoon_smoke(tmp_path):
         if f["clock"] == "realtime":
             assert (
                 isinstance(f["probe_realtime"], bool)
-                and f["probe_max_stall_ms"] >= 0
-                and f["probe_stalls"] >= 0
+                and math.isfinite(f["probe_max_stall_ms"])  # the probe ran and reported
+                and 0 <= f["missed_ticks_in_stalls"] <= f["missed_ticks"]
             )
             assert 0 <= f["missed_ticks_in_stalls"] <= f["missed_ticks"] <= f["deadline_misses"]
     # Two followers in one process: one controller process, named by both robots.

@@ -1,0 +1,54 @@
+"""The node entry point maps errors to exit codes: usage 2 (one line), a bug 1 (traceback logged)."""
+
+import logging
+import subprocess
+import sys
+
+import pytest
+
+from agents import __main__ as entry
+from agents import leader
+
+
+def node(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agents", *args], capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["controller", "--run", "r", "--robot", "x1"], "controller needs --robot"),
+        (["controller", "--run", "r", "--robot", "f1,f1"], "names a follower twice"),
+        (["leader", "--run", "a/b"], "run id must be"),
+        (["leader", "--run", "r", "--set", "mpc.horizon=0"], "mpc.horizon"),
+        (["camera", "--run", "r", "--connect", "tcp/127.0.0.1:1"], "cannot connect"),
+    ],
+)
+def test_usage_errors_exit_2_with_one_line(args, says):
+    if "--connect" not in args:
+        args = [*args, "--connect", "tcp/127.0.0.1:1"]
+    out = node(*args)
+    assert out.returncode == 2, out.stderr
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and says in errors[0], out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_a_bug_in_a_node_is_a_crash_with_its_traceback_in_the_log(monkeypatch, caplog):
+    def broken(ctx):
+        raise ZeroDivisionError("a bug, not bad usage")
+
+    monkeypatch.setattr(leader, "main", broken)
+    with caplog.at_level(logging.ERROR, logger="agents"):
+        code = entry.run_node("leader", "r", None, None, "tcp/127.0.0.1:1", [])
+    assert code == 1
+    (record,) = [r for r in caplog.records if r.name == "agents"]
+    assert "crashed" in record.getMessage() and record.exc_info[0] is ZeroDivisionError
+
+
+def test_a_value_error_from_a_bug_is_not_bad_usage(monkeypatch):
+    def broken(ctx):
+        raise ValueError("an internal check failed")
+
+    monkeypatch.setattr(leader, "main", broken)
+    assert entry.run_node("leader", "r", None, None, "tcp/127.0.0.1:1", []) == 1
