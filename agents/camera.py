@@ -18,29 +18,12 @@ from platoon.control.chain import robot_names
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
 from platoon.sim.camera import CameraModel, interpolate
-from platoon.sim.layout import platoon_layout
 
 
 def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     """Make and deliver the frames of every tick until the run ends; returns 0."""
     names = robot_names(cfg.platoon.followers)
-    _, field = platoon_layout(cfg, cfg.platoon.followers)
-    cam = CameraModel(
-        names,
-        fps=cfg.camera.fps,
-        field=field,
-        resolution=(cfg.camera.width_px, cfg.camera.height_px),
-        noise_pos=cfg.camera.noise_pos,
-        noise_theta=cfg.camera.noise_theta,
-        latency=cfg.camera.latency,
-        drop=cfg.camera.drop,
-        seed=cfg.sim.seed,
-        burst=cfg.camera.burst,
-        burst_len=cfg.camera.burst_len,
-        spike=cfg.camera.spike,
-        spike_latency=cfg.camera.spike_latency,
-        bad=cfg.camera.bad,
-    )
+    cam = CameraModel.from_config(cfg)
     history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
     # (delivery t, order, robot, capture t, payload)
     pending: list[tuple[float, int, str, float, bytes]] = []
@@ -111,8 +94,5 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
 
 def main(ctx: NodeContext) -> int:
     """The camera process: :func:`run` on Zenoh."""
-    bus = ctx.bus("camera")
-    try:
+    with ctx.bus("camera") as bus:
         return run(ctx.cfg, bus, ctx.keys)
-    finally:
-        bus.close()

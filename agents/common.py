@@ -5,11 +5,14 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
 from platoon.control.chain import robot_names
 from platoon.io.messages import Keys
+
+if TYPE_CHECKING:
+    from platoon.io.bus import ZenohBus
 
 log = logging.getLogger("agents")
 
@@ -35,8 +38,8 @@ class NodeContext:
         """Every robot of the run, leader first."""
         return robot_names(self.cfg.platoon.followers)
 
-    def bus(self, name: str):
-        """A Zenoh session for the node called ``name`` (its liveliness name)."""
+    def bus(self, name: str) -> ZenohBus:
+        """A Zenoh session for the node called ``name`` (its liveliness name); a context manager."""
         from platoon.io.bus import ZenohBus
 
         return ZenohBus(self.endpoint, name, self.keys)

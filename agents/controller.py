@@ -12,6 +12,7 @@ on the same ``camera/ready``.  On two cores this saves a process wake-up per fol
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Any
 
@@ -191,11 +192,6 @@ def main(ctx: NodeContext) -> int:
     # yields the core to them (nice +3; the recorder, off the critical path, runs at +10).
     nice(3)
     robots = robots_of(ctx.robot)
-    buses: dict[str, Bus] = {}
-    try:
-        for me in robots:
-            buses[me] = ctx.bus(f"controller-{me}")
+    with contextlib.ExitStack() as stack:
+        buses: dict[str, Bus] = {me: stack.enter_context(ctx.bus(f"controller-{me}")) for me in robots}
         return run(ctx.cfg, buses, ctx.keys, joining=ctx.joining)
-    finally:
-        for bus in buses.values():
-            bus.close()

@@ -36,8 +36,5 @@ def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:
 
 def main(ctx: NodeContext) -> int:
     """The leader process: :func:`run` on Zenoh."""
-    bus = ctx.bus("leader")
-    try:
+    with ctx.bus("leader") as bus:
         return run(ctx.cfg, bus, ctx.keys, joining=ctx.joining)
-    finally:
-        bus.close()

@@ -94,8 +94,5 @@ def main(ctx: NodeContext, path: Path) -> int:
     # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
     nice(10)
     meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run}, "versions": versions()}
-    bus = ctx.bus("recorder")
-    try:
+    with ctx.bus("recorder") as bus:
         return run(ctx.cfg, bus, ctx.keys, path, meta)
-    finally:
-        bus.close()

@@ -19,7 +19,6 @@ from platoon.config import Config
 from platoon.control.chain import robot_names
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
-from platoon.sim.layout import platoon_layout
 from platoon.sim.world import World
 
 log = logging.getLogger("agents.world")
@@ -28,18 +27,8 @@ log = logging.getLogger("agents.world")
 def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     """Run the clock and the world to the end; returns 0, or 1 when the run failed or stopped."""
     names = robot_names(cfg.platoon.followers)
-    poses, _ = platoon_layout(cfg, cfg.platoon.followers)
     w = cfg.world
-    world = World(
-        names,
-        poses,
-        r=cfg.robot.r,
-        l=cfg.robot.l,
-        robot_radius=w.robot_radius,
-        lag=w.lag,
-        radius_error=w.radius_error,
-        slip=w.slip,
-    )
+    world = World.from_config(cfg)
     Ts = cfg.mpc.Ts
     dt = Ts / w.substeps
     ticks = int(round(cfg.sim.duration / Ts))
@@ -104,28 +93,28 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             if stop_reason is not None:
                 return None
 
-    def stopped(t: float, tick: int) -> int:
-        """Brake every robot, tell every node the run is over; exit code 1."""
-        world.wheels[:] = 0.0
-        publish_poses(t)
-        bus.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
+    def finish(t: float, tick: int, reason: str) -> None:
+        """Tell every node the run is over: a final tick, then the done message."""
         final = {"t": t, "tick": tick, "final": True}
         bus.put(keys.clock, encode(final))
         bus.put(keys.camera_ready, encode({**final, "frames": {}}))
-        bus.put(
-            keys.done,
-            encode(
-                {
-                    "t": t,
-                    "tick": tick,
-                    "reason": f"stopped: {stop_reason}",
-                    "deadline_misses": misses,
-                    "missed": missed[:100],
-                    "collisions": collisions,
-                    "dropped": dropped,
-                }
-            ),
-        )
+        done = {
+            "t": t,
+            "tick": tick,
+            "reason": reason,
+            "deadline_misses": misses,
+            "missed": missed[:100],
+            "collisions": collisions,
+            "dropped": dropped,
+        }
+        bus.put(keys.done, encode(done))
+
+    def stopped(t: float, tick: int) -> int:
+        """Brake every robot and end the run on a stop request; exit code 1."""
+        world.wheels[:] = 0.0
+        publish_poses(t)
+        bus.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
+        finish(t, tick, f"stopped: {stop_reason}")
         return 1
 
     for tick in range(ticks):
@@ -202,30 +191,11 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     t_end = round(ticks * Ts, 9)
     if stop_requested():
         return stopped(t_end, ticks)
-    final = {"t": t_end, "tick": ticks, "final": True}
-    bus.put(keys.clock, encode(final))
-    bus.put(keys.camera_ready, encode({**final, "frames": {}}))
-    bus.put(
-        keys.done,
-        encode(
-            {
-                "t": t_end,
-                "tick": ticks,
-                "reason": "duration",
-                "deadline_misses": misses,
-                "missed": missed[:100],
-                "collisions": collisions,
-                "dropped": dropped,
-            }
-        ),
-    )
+    finish(t_end, ticks, "duration")
     return 0
 
 
 def main(ctx: NodeContext) -> int:
     """The world process: :func:`run` on Zenoh."""
-    bus = ctx.bus("world")
-    try:
+    with ctx.bus("world") as bus:
         return run(ctx.cfg, bus, ctx.keys)
-    finally:
-        bus.close()

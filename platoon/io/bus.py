@@ -192,6 +192,12 @@ class ZenohBus:
             sub.undeclare()
         return sorted(missing)
 
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         """Undeclare the token, subscriptions and publishers, then close the session."""
         things: list = ([self.token] if self.token is not None else []) + self._decls

@@ -13,6 +13,10 @@ import math
 
 import numpy as np
 
+from platoon.config import Config
+from platoon.control.chain import robot_names
+from platoon.sim.layout import platoon_layout
+
 __all__ = ["CameraModel", "interpolate"]
 
 
@@ -69,6 +73,24 @@ class CameraModel:
         self._burst_left = {n: 0 for n in names}
         self._rng = {n: np.random.default_rng([seed, i]) for i, n in enumerate(self.names)}
         self.next_frame = 0
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> CameraModel:
+        """The camera a run's config describes, over every robot and the field they start in."""
+        c = cfg.camera
+        _, field = platoon_layout(cfg, cfg.platoon.followers)
+        faults = {k: getattr(c, k) for k in ("drop", "burst", "burst_len", "spike", "spike_latency", "bad")}
+        return cls(
+            robot_names(cfg.platoon.followers),
+            fps=c.fps,
+            field=field,
+            resolution=(c.width_px, c.height_px),
+            noise_pos=c.noise_pos,
+            noise_theta=c.noise_theta,
+            latency=c.latency,
+            seed=cfg.sim.seed,
+            **faults,
+        )
 
     def frame_time(self, k: int) -> float:
         """Capture instant of frame ``k`` [s]."""

@@ -12,7 +12,10 @@ import math
 import numpy as np
 import pymunk
 
+from platoon.config import Config
+from platoon.control.chain import robot_names
 from platoon.control.model import exact_step
+from platoon.sim.layout import platoon_layout
 
 __all__ = ["World"]
 
@@ -68,6 +71,22 @@ class World:
             self.bodies.append(body)
             self.shapes.append(shape)
         self._touching: set[tuple[int, int]] = set()
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> World:
+        """The world a run's config describes: every robot at its start pose."""
+        w = cfg.world
+        poses, _ = platoon_layout(cfg, cfg.platoon.followers)
+        return cls(
+            robot_names(cfg.platoon.followers),
+            poses,
+            r=cfg.robot.r,
+            l=cfg.robot.l,
+            robot_radius=w.robot_radius,
+            lag=w.lag,
+            radius_error=w.radius_error,
+            slip=w.slip,
+        )
 
     def advance(self, commands: np.ndarray, dt: float) -> list[tuple[str, str]]:
         """Move every robot over ``dt`` [s] under ``commands`` (n, 2) [rad/s].

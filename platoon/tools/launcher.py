@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import zenoh
@@ -106,16 +107,14 @@ def _open_router(listen: str | None) -> tuple[zenoh.Session, str]:
     """A router on ``listen``, or on a free loopback port (another one if it was taken meanwhile)."""
     if listen is not None:
         return open_router(listen), listen
-    attempts = 5
-    for attempt in range(1, attempts + 1):
+    for attempt in range(1, 5):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         try:
             return open_router(endpoint), endpoint
         except zenoh.ZError:
-            if attempt == attempts:
-                raise
             log.debug("port of %s taken meanwhile (attempt %d)", endpoint, attempt)
-    raise AssertionError("unreachable")  # pragma: no cover - the loop returns or raises
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return open_router(endpoint), endpoint  # the fifth attempt: its error is the caller's
 
 
 def launch(
@@ -215,18 +214,8 @@ def launch(
         procs["world"] = _spawn("world", ["world", *common], env, log_dir)
         if on_spawn is not None:
             on_spawn(dict(procs))
-        _supervise(
-            cfg,
-            procs,
-            router,
-            keys,
-            clock,
-            done,
-            result,
-            on_tick,
-            lambda name: _spawn(name, [*respawn[name], "--join"], env, log_dir) if name in respawn else None,
-            external,
-        )
+        restart = partial(_respawn, respawn, env, log_dir)
+        _Supervisor(cfg, procs, router, keys, clock, done, result, on_tick, restart, external).watch()
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
         # every robot and ends the run, the recorder finishes the file, the rest are ended;
@@ -274,81 +263,86 @@ def _stop_logging(handler: logging.Handler) -> None:
     handler.close()
 
 
-def _supervise(cfg, procs, router, keys, clock, done, result, on_tick, restart, external) -> None:
-    """Watch the run until the world says done or a node dies (acting on run.on_failure).
+def _respawn(
+    respawn: dict[str, list[str]], env: dict[str, str], log_dir: Path, name: str
+) -> subprocess.Popen:
+    """Start node ``name`` (a controller or the leader) again, joining the run under way."""
+    return _spawn(name, [*respawn[name], "--join"], env, log_dir)
+
+
+@dataclass
+class _Supervisor:
+    """Watches a run until the world says done or a node dies, acting on ``run.on_failure``.
 
     Local nodes are watched by their process (an exit is seen within milliseconds), nodes
     started elsewhere by their liveliness token (its loss is seen as soon as Zenoh drops it).
     """
-    prefix = keys.alive("")
-    alive = router.liveliness().declare_subscriber(keys.alive("*"), _fifo(), history=True)
-    gone: set[str] = set()
-    try:
-        _watch(
-            cfg,
-            procs,
-            router,
-            keys,
-            clock,
-            done,
-            result,
-            on_tick,
-            restart,
-            external,
-            alive,
-            prefix,
-            gone,
-            zenoh.SampleKind.DELETE,
-        )
-    finally:
-        alive.undeclare()
 
+    cfg: Config
+    procs: dict[str, subprocess.Popen]
+    router: zenoh.Session
+    keys: Keys
+    clock: zenoh.Subscriber
+    done: zenoh.Subscriber
+    result: LaunchResult
+    on_tick: Callable[[float], None] | None
+    restart: Callable[[str], subprocess.Popen]
+    external: tuple[str, ...]
 
-def _watch(
-    cfg, procs, router, keys, clock, done, result, on_tick, restart, external, alive, prefix, gone, DELETE
-) -> None:
-    while result.done is None:
-        while (s := alive.try_recv()) is not None:
-            name = str(s.key_expr)[len(prefix) :]
-            if s.kind == DELETE and name in external:
-                gone.add(name)
-        if _take_done(done, result):
-            break
-        while (s := clock.try_recv()) is not None:
-            msg = parse(s.payload.to_bytes(), "clock")
-            if on_tick is not None and msg is not None:
-                on_tick(msg["t"])
-        failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
-        for n in failed:
-            if n not in result.seen_failing:
-                log.warning("node %s failed (on_failure = %s)", n, cfg.run.on_failure)
-                result.seen_failing[n] = time.monotonic()
-        if (
-            failed
-            and cfg.run.on_failure == "restart"
-            and procs["world"].poll() is None
-            and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)
-        ):
+    def watch(self) -> None:
+        """Supervise until the run is over."""
+        alive = self.router.liveliness().declare_subscriber(self.keys.alive("*"), _fifo(), history=True)
+        try:
+            self._loop(alive, self.keys.alive(""), set())
+        finally:
+            alive.undeclare()
+
+    def _loop(self, alive: zenoh.Subscriber, prefix: str, gone: set[str]) -> None:
+        cfg, procs, router, keys, result = self.cfg, self.procs, self.router, self.keys, self.result
+        clock, done, on_tick, external = self.clock, self.done, self.on_tick, self.external
+        DELETE = zenoh.SampleKind.DELETE
+        while result.done is None:
+            while (s := alive.try_recv()) is not None:
+                name = str(s.key_expr)[len(prefix) :]
+                if s.kind == DELETE and name in external:
+                    gone.add(name)
+            if _take_done(done, result):
+                break
+            while (s := clock.try_recv()) is not None:
+                msg = parse(s.payload.to_bytes(), "clock")
+                if on_tick is not None and msg is not None:
+                    on_tick(msg["t"])
+            failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
             for n in failed:
-                result.restarted.append(n)
-                procs[n] = restart(n)
-            failed = []
-        elif failed and cfg.run.on_failure == "brake" and "world" not in failed and "recorder" not in failed:
-            # The world's watchdog brakes the robot that lost its controller; go on.
-            for n in failed:
-                if n not in result.failed:
-                    result.failed.append(n)
-            failed = []
-        elif failed and procs["world"].poll() is None:
-            # Stop: the world brakes every robot and ends the run; the recording is finished.
-            result.failed = failed
-            router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
-            procs["world"].wait(timeout=10)
-        if failed or procs["world"].poll() is not None:
-            time.sleep(0.2)  # a done message may still be in flight
-            _take_done(done, result)
-            break
-        time.sleep(0.005)
+                if n not in result.seen_failing:
+                    log.warning("node %s failed (on_failure = %s)", n, cfg.run.on_failure)
+                    result.seen_failing[n] = time.monotonic()
+            if (
+                failed
+                and cfg.run.on_failure == "restart"
+                and procs["world"].poll() is None
+                and all(n.startswith(("controller-", "leader")) and n not in external for n in failed)
+            ):
+                for n in failed:
+                    result.restarted.append(n)
+                    procs[n] = self.restart(n)
+                failed = []
+            elif failed and cfg.run.on_failure == "brake" and not {"world", "recorder"} & set(failed):
+                # The world's watchdog brakes the robot that lost its controller; go on.
+                for n in failed:
+                    if n not in result.failed:
+                        result.failed.append(n)
+                failed = []
+            elif failed and procs["world"].poll() is None:
+                # Stop: the world brakes every robot and ends the run; the recording is finished.
+                result.failed = failed
+                router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
+                procs["world"].wait(timeout=10)
+            if failed or procs["world"].poll() is not None:
+                time.sleep(0.2)  # a done message may still be in flight
+                _take_done(done, result)
+                break
+            time.sleep(0.005)
 
 
 def _take_done(done, result: LaunchResult) -> bool:
