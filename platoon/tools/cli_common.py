@@ -1,0 +1,54 @@
+"""What every ``platoon`` command shares: the typer app, the consoles and the one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
+
+import typer
+from rich.console import Console
+from rich.progress import Progress, TaskID
+
+if TYPE_CHECKING:
+    from platoon.io.recording import Recording
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.",
+)
+console = Console()
+err = Console(stderr=True)
+
+
+def interrupt(signum: int, frame: object) -> None:
+    """A signal handler that turns SIGTERM into the KeyboardInterrupt a run shuts down on."""
+    raise KeyboardInterrupt
+
+
+def completed(prog: Progress, task: TaskID, t: float) -> None:
+    """Progress callback: ``task`` has reached ``t``."""
+    prog.update(task, completed=t)
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print ``error: message`` on stderr and exit with ``code`` (2: bad usage)."""
+    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def read_or_fail(path: Path) -> Recording:
+    """Read a recording for a command: exit 2 with one line if unreadable, warn if cut short."""
+    from platoon.io.recording import RecordingError, read_recording
+
+    try:
+        rec = read_recording(path)
+    except RecordingError as exc:
+        fail(str(exc))
+    if rec.truncated:
+        err.print(
+            f"[yellow]warning:[/] {path} is truncated (no footer); reading what is there", highlight=False
+        )
+    if not rec.messages:
+        fail(f"{path}: no messages in the recording")
+    return rec
