@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -302,9 +303,8 @@ def test_controller_answers_every_ready_with_the_controllers_command():
         assert (cmds[tick]["omega_l"], cmds[tick]["omega_r"]) == tuple(step.omega.tolist())
         assert diags[tick]["feasible"] and diags[tick]["lead_frames"] == used
     assert cmds[-1]["omega_l"] + cmds[-1]["omega_r"] > 0  # the leader is ahead: drive towards it
-    assert run_controller(cfg, ticks, lead_x, bad).log == router.log or _same_but_timing(
-        run_controller(cfg, ticks, lead_x, bad), router
-    )
+    # Deterministic: the same bytes again, but for the diagnostics' wall-clock fields.
+    assert _same_but_timing(run_controller(cfg, ticks, lead_x, bad), router)
 
 
 def _same_but_timing(a: MemoryRouter, b: MemoryRouter) -> bool:
@@ -337,36 +337,37 @@ def test_controller_drops_readies_out_of_sequence():
 
 
 # ---------------------------------------------------------------- recorder
-def test_recorder_writes_what_it_receives_and_skips_oversized(tmp_path):
+def record(path, script_batches):
+    """Run the recorder on ``script_batches`` into ``path``; returns what it read back and slept."""
     cfg = load_config()
-    pose = encode({"t": 0.0, "x": 0.4, "y": 0.3, "theta": 0.1, "robot": "leader"})
-    cmd = encode({"t": 0.0, "tick": 0, "omega_l": 1.0, "omega_r": 1.5})
-    done = encode({"t": 0.11, "tick": 1, "reason": "duration"})
-    script = iter(
-        [
-            [
-                (KEYS.world_pose("leader"), pose),
-                (KEYS.cmd("f1"), cmd),
-                (KEYS.cmd("f2"), b"x" * (64 * 1024 + 1)),
-                (KEYS.events, b"not json"),
-            ],
-            [(KEYS.done, done)],
-        ]
-    )
-    router = MemoryRouter(on_idle=feeder(script))
-    path = tmp_path / "rec.mcap"
+    router = MemoryRouter(on_idle=feeder(iter(script_batches)))
     meta = {"config": {"toml_json": json.dumps(cfg.to_dict()), "run": "contract"}}
     slept = []
 
     def sleep(s: float) -> None:
         slept.append(s)
         if not router.idle():
-            import time
-
-            time.sleep(s)
+            time.sleep(s)  # nothing more: the recorder waits out its quiet period for real
 
     assert recorder.run(cfg, router.bus("recorder"), KEYS, path, meta, sleep=sleep) == 0
-    rec = read_recording(path)
+    return read_recording(path), slept
+
+
+def recorder_script():
+    pose = encode({"t": 0.0, "x": 0.4, "y": 0.3, "theta": 0.1, "robot": "leader"})
+    cmd = encode({"t": 0.0, "tick": 0, "omega_l": 1.0, "omega_r": 1.5})
+    done = encode({"t": 0.11, "tick": 1, "reason": "duration"})
+    return [
+        [(KEYS.world_pose("leader"), pose), (KEYS.cmd("f1"), cmd),
+         (KEYS.cmd("f2"), b"x" * (64 * 1024 + 1)), (KEYS.events, b"not json")],
+        [(KEYS.done, done)],
+    ]  # fmt: skip
+
+
+def test_recorder_writes_what_it_receives_and_skips_oversized(tmp_path):
+    script = recorder_script()
+    rec, slept = record(tmp_path / "rec.mcap", script)
+    (pose,), (cmd,) = [p for _, p in script[0][:1]], [p for _, p in script[0][1:2]]
     assert not rec.truncated and rec.metadata["config"]["run"] == "contract"
     assert [p for _, _, p in rec.messages[KEYS.cmd("f1")]] == [cmd]
     assert [p for _, _, p in rec.messages[KEYS.world_pose("leader")]] == [pose]
@@ -375,3 +376,6 @@ def test_recorder_writes_what_it_receives_and_skips_oversized(tmp_path):
     assert [m["child_frame_id"] for m in rec.topic("foxglove/tf")] == ["leader"]
     assert parse(rec.messages[KEYS.done][0][2], "done") is not None
     assert slept and all(s == recorder.POLL for s in slept)
+    # Deterministic: the same messages at the same (sim) log times again.
+    again, _ = record(tmp_path / "again.mcap", recorder_script())
+    assert dict(again.messages.items()) == dict(rec.messages.items())
