@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
-from platoon.control.chain import robot_names
+from platoon.control.chain import node_names, robot_names
 from platoon.io.messages import Keys
 
 if TYPE_CHECKING:
@@ -55,7 +55,7 @@ def nice(increment: int) -> None:
 
 def expected_nodes(followers: int) -> list[str]:
     """Liveliness names of the nodes the world waits for before the first tick."""
-    return ["recorder", "camera", "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]
+    return node_names(followers)
 
 
 def in_sequence(msg: dict[str, Any] | None, expected: int | None, Ts: float) -> bool:

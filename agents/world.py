@@ -49,19 +49,12 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
         bus.declare_publisher(k)
     put_clock = bus.serve_latest(keys.clock)
     bus.ready()
-    missing = bus.wait_alive(expected_nodes(cfg.platoon.followers), cfg.run.startup_timeout)
-    if missing:
-        log.error("nodes missing after %.1f s: %s", cfg.run.startup_timeout, missing)
-        bus.put(keys.done, encode({"t": 0.0, "tick": 0, "reason": f"nodes missing: {missing}"}))
-        return 1
 
     def publish_poses(t: float) -> None:
         for i, n in enumerate(names):
             x, y, th = world.poses[i].tolist()
             bus.put(pose_keys[i], encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
 
-    publish_poses(0.0)
-    wall0 = time.monotonic()
     pending: list[Sample] = []  # commands seen while looking for a stop
 
     def take_stop(payload: bytes) -> None:
@@ -93,7 +86,7 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             if stop_reason is not None:
                 return None
 
-    def finish(t: float, tick: int, reason: str) -> None:
+    def finish(t: float, tick: int, reason: str, **extra: object) -> None:
         """Tell every node the run is over: a final tick, then the done message."""
         final = {"t": t, "tick": tick, "final": True}
         bus.put(keys.clock, encode(final))
@@ -106,6 +99,7 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             "missed": missed[:100],
             "collisions": collisions,
             "dropped": dropped,
+            **extra,
         }
         bus.put(keys.done, encode(done))
 
@@ -116,6 +110,18 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
         bus.put(keys.events, encode({"t": t, "kind": "stop", "robots": names, "reason": stop_reason}))
         finish(t, tick, f"stopped: {stop_reason}")
         return 1
+
+    expected = expected_nodes(cfg.platoon.followers)
+    missing = bus.wait_alive(expected, cfg.run.startup_timeout, until=stop_requested)
+    if stop_reason is not None:  # a node died while the others were coming up
+        return stopped(0.0, 0)
+    if missing:
+        # The nodes that did come are told the run is over at once, so they end now.
+        log.error("nodes missing after %.1f s: %s", cfg.run.startup_timeout, missing)
+        finish(0.0, 0, f"nodes missing: {missing}", missing=missing)
+        return 1
+    publish_poses(0.0)
+    wall0 = time.monotonic()
 
     for tick in range(ticks):
         t = round(tick * Ts, 9)

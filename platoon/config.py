@@ -17,6 +17,7 @@ from typing import Any
 
 from platoon.control.mpc import MPCParams
 from platoon.errors import ConfigError
+from platoon.shipped import CONFIG_DIR, resolve_config
 
 __all__ = [
     "ConfigError",
@@ -28,7 +29,8 @@ __all__ = [
     "DEFAULT_CONFIG",
 ]
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
+#: The shipped ``paper.toml`` (Table I with N = 2, R = 5e-5 I), used when no config is named.
+DEFAULT_CONFIG = CONFIG_DIR / "paper.toml"
 
 
 @dataclass(frozen=True)
@@ -375,8 +377,12 @@ def apply_overrides(cfg: Config, overrides: list[str] | None) -> Config:
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Load a TOML config (default ``configs/paper.toml``) and apply ``key=value`` overrides."""
-    path = Path(path) if path is not None else DEFAULT_CONFIG
+    """Load a TOML config and apply ``key=value`` overrides.
+
+    ``path`` is a file, or the name of a shipped config (``paper``, ``long_chain``, ...); None
+    is the shipped ``paper.toml``.  A sweep spec (a ``[sweep]`` table) is not a run config.
+    """
+    path = resolve_config(path)
     try:
         text = path.read_text()
     except OSError as exc:
@@ -385,4 +391,6 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    if "sweep" in data:
+        raise ConfigError(f"{path}: a sweep spec, not a run config")
     return apply_overrides(config_from_dict(data, str(path)), overrides)

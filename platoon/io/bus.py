@@ -168,11 +168,14 @@ class ZenohBus:
             self._decls.append(self.session.declare_subscriber(key, push))
         return box
 
-    def wait_alive(self, names: list[str], timeout: float) -> list[str]:
+    def wait_alive(
+        self, names: list[str], timeout: float, until: Callable[[], bool] | None = None
+    ) -> list[str]:
         """Wait until every named node holds its liveliness token; returns those still missing.
 
         A liveliness subscriber with history sees the tokens already declared and each new one
-        as it comes, so this returns as soon as the last node is up.
+        as it comes, so this returns as soon as the last node is up, or as soon as ``until()``
+        is true (a stop request: the run is over before it began).
         """
         prefix = self.keys.alive("")
         sub = self.session.liveliness().declare_subscriber(
@@ -184,6 +187,8 @@ class ZenohBus:
             while missing and time.monotonic() < deadline:
                 sample = sub.try_recv()
                 if sample is None:
+                    if until is not None and until():
+                        break
                     time.sleep(0.002)
                     continue
                 if sample.kind == zenoh.SampleKind.PUT:

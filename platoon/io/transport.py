@@ -107,8 +107,13 @@ class Bus(Protocol):
         """Set-up is done (every subscription declared): declare the liveliness token."""
         ...
 
-    def wait_alive(self, names: list[str], timeout: float) -> list[str]:
-        """Wait until every named node is ready; returns those still missing after ``timeout``."""
+    def wait_alive(
+        self, names: list[str], timeout: float, until: Callable[[], bool] | None = None
+    ) -> list[str]:
+        """Wait until every named node is ready; returns those still missing after ``timeout``.
+
+        The wait also ends as soon as ``until()`` is true.
+        """
         ...
 
     def close(self) -> None:
@@ -264,7 +269,9 @@ class MemoryBus:
         """See :meth:`Bus.ready`."""
         self.router.alive.add(self.name)
 
-    def wait_alive(self, names: list[str], timeout: float) -> list[str]:
+    def wait_alive(
+        self, names: list[str], timeout: float, until: Callable[[], bool] | None = None
+    ) -> list[str]:
         """See :meth:`Bus.wait_alive`."""
         return sorted(set(names) - self.router.alive)
 

@@ -6,17 +6,22 @@ unreadable file (one clear line, never a traceback), 130 interrupted.
 
 from __future__ import annotations
 
+import shlex
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import typer
 from rich.progress import Progress
 from rich.table import Table
 
-from platoon.config import ConfigError, load_config
+from platoon.config import Config, ConfigError, load_config
 from platoon.tools.cli_common import app, console, err, fail, interrupt
+
+if TYPE_CHECKING:
+    from platoon.tools.launcher import LaunchResult
 
 __all__ = ["app", "main"]
 
@@ -100,9 +105,8 @@ def run(
     ),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
-    from platoon.io.recording import read_recording
-    from platoon.tools.analysis import summary
-    from platoon.tools.launcher import launch
+    from platoon.control.chain import node_names
+    from platoon.tools.launcher import launch, new_run_id
 
     overrides = list(set_)
     for key, value in (
@@ -122,49 +126,97 @@ def run(
         fail(str(exc))
     if listen is not None and not listen.startswith("tcp/"):
         fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+    known = node_names(cfg.platoon.followers)
+    for name in external:
+        if name not in known:
+            fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
+    run_id = run_id or new_run_id()
+
+    def announce(endpoint: str) -> None:
+        if not external:
+            return
+        if listen is None:
+            err.print(
+                f"[yellow]warning:[/] the router listens on loopback only ({endpoint}): a node on "
+                "another host cannot reach it (give --listen)",
+                highlight=False,
+                soft_wrap=True,
+            )
+        console.print("start the external nodes with:", highlight=False)
+        for name in external:
+            command = join_command(name, run_id, config, overrides, endpoint)
+            console.print("  " + command, highlight=False, soft_wrap=True, markup=False)
+
     # Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
     # (a shell's background job, or a parent that ignores SIGINT, passes that on).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, interrupt)
     with Progress(console=console, transient=True) as prog:
-        task = prog.add_task("sim time", total=cfg.sim.duration)
+        task = prog.add_task("starting", total=cfg.sim.duration)
+
+        def waiting(missing: list[str]) -> None:
+            prog.update(task, description=f"waiting for {', '.join(missing)}" if missing else "starting")
+
         res = launch(
             cfg,
             config,
             overrides,
             record=record,
             listen=listen,
-            on_tick=lambda t: prog.update(task, completed=t),
+            on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
             external=tuple(external),
             run_id=run_id,
             log_level="DEBUG" if verbose else "INFO",
+            on_router=announce,
+            on_waiting=waiting,
         )
+    logs = res.recording.parent / (res.recording.stem + ".logs")
     if res.interrupted:
         err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")
         raise typer.Exit(130)
+    if res.missing:
+        fail(
+            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
+            f"(router at {res.endpoint}); logs in {logs}",
+            code=1,
+        )
     if res.done is None:
         bad = {n: c for n, c in res.returncodes.items() if c}
-        err.print(
-            f"[red]run {res.run} failed[/]: nodes exited {bad or res.returncodes}; "
-            f"logs in {res.recording.parent / (res.recording.stem + '.logs')}"
-        )
+        fail(f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}", code=1)
+    if res.ticks == 0:
+        fail(f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}", code=1)
+    print_run_table(cfg, res)
+    if res.failed:
+        err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); logs in {logs}")
+    if not res.ok:
         raise typer.Exit(1)
-    rec = read_recording(res.recording)
-    metrics = summary(rec)["followers"]
+
+
+def join_command(node: str, run_id: str, config: Path | None, overrides: list[str], endpoint: str) -> str:
+    """The command that starts ``node`` of this run on another host."""
+    from platoon.shipped import CONFIG_DIR, resolve_config
+
+    kind, _, robot = node.partition("-")
+    path = resolve_config(config).resolve()
+    # A shipped config goes by its name (the other host has the same package); others by path.
+    label = path.stem if path.parent == CONFIG_DIR.resolve() else str(config)
+    words = ["platoon", "node", kind, "--run", run_id] + (["--robot", robot] if robot else [])
+    words += ["--config", label] + [w for o in overrides for w in ("--set", o)] + ["--connect", endpoint]
+    return shlex.join(words)
+
+
+def print_run_table(cfg: Config, res: LaunchResult) -> None:
+    """The per-follower figures of a finished run, then where its recording is."""
+    from platoon.io.recording import read_recording
+    from platoon.tools.analysis import summary
+
+    metrics = summary(read_recording(res.recording))["followers"]
     table = Table(
         title=f"run {res.run}: {cfg.platoon.followers} followers, N={cfg.mpc.horizon}, "
         f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
     )
-    for col in (
-        "robot",
-        "RMS err [m]",
-        "min gap [m]",
-        "final gap [m]",
-        "max |omega|",
-        "infeasible",
-        "solve med [ms]",
-        "solve p99 [ms]",
-    ):
+    for col in ("robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega|", "infeasible",
+                "solve med [ms]", "solve p99 [ms]"):  # fmt: skip
         table.add_column(col, justify="right")
     for name, m in metrics.items():
         table.add_row(
@@ -178,17 +230,22 @@ def run(
             f"{m['solve_ms_p99']:.3f}",
         )
     console.print(table)
-    extra = ""
-    if cfg.run.clock == "realtime":
-        extra = f", deadline misses: {res.done.get('deadline_misses', 0)}"
-    console.print(f"recording: {res.recording} (collisions: {res.done.get('collisions', 0)}{extra})")
-    if res.failed:
-        err.print(
-            f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); "
-            f"logs in {res.recording.parent / (res.recording.stem + '.logs')}"
-        )
-    if not res.ok:
-        raise typer.Exit(1)
+    done = res.done or {}
+    extra = f", deadline misses: {done.get('deadline_misses', 0)}" if cfg.run.clock == "realtime" else ""
+    console.print(f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})")
+
+
+@app.command()
+def configs() -> None:
+    """The configs that ship with platoon: give a name to `platoon run` instead of a path."""
+    from platoon.shipped import CONFIG_DIR, describe, shipped_configs
+
+    table = Table(title=f"shipped configs ({CONFIG_DIR})")
+    table.add_column("name")
+    table.add_column("what")
+    for name, path in shipped_configs().items():
+        table.add_row(name, describe(path))
+    console.print(table)
 
 
 @app.command()

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import zenoh
 
-from platoon.config import DEFAULT_CONFIG, Config
+from platoon.config import Config
+from platoon.control.chain import node_names
 from platoon.io.bus import free_port, open_router
 from platoon.io.messages import Keys, encode, parse
+from platoon.shipped import resolve_config
 
 __all__ = ["LaunchResult", "launch", "new_run_id", "auto_grouping"]
 
@@ -54,6 +56,15 @@ class LaunchResult:
     restarted: list[str] = field(default_factory=list)
     #: when (time.monotonic()) the launcher saw each failed node go
     seen_failing: dict[str, float] = field(default_factory=dict)
+    #: the router's endpoint, where nodes connect
+    endpoint: str = ""
+    #: clock ticks that ran (0: the run never started)
+    ticks: int = 0
+
+    @property
+    def missing(self) -> list[str]:
+        """Nodes that had not joined when the world gave up waiting (``run.startup_timeout``)."""
+        return list(self.done.get("missing", [])) if self.done is not None else []
 
     @property
     def ok(self) -> bool:
@@ -129,6 +140,8 @@ def launch(
     run_id: str | None = None,
     on_spawn: Callable[[dict[str, subprocess.Popen]], None] | None = None,
     log_level: str = "INFO",
+    on_router: Callable[[str], None] | None = None,
+    on_waiting: Callable[[list[str]], None] | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -147,6 +160,10 @@ def launch(
         Called once with the node processes (name -> Popen), when all are started.
     log_level : str
         Logging threshold of every node (their logs go to ``<recording stem>.logs/``).
+    on_router : callable, optional
+        Called with the router's endpoint as soon as it listens (before any node starts).
+    on_waiting : callable, optional
+        Called, until the first tick, with the nodes not up yet whenever that list changes.
     """
     run = run_id or new_run_id()
     keys = Keys(run)
@@ -160,11 +177,13 @@ def launch(
         _stop_logging(handler)
         raise
     log.info("run %s: router on %s", run, endpoint)
+    if on_router is not None:
+        on_router(endpoint)
     common = [
         "--run",
         run,
         "--config",
-        str(config_path or DEFAULT_CONFIG),
+        str(resolve_config(config_path).resolve()),
         "--connect",
         endpoint,
         "--log-level",
@@ -177,7 +196,7 @@ def launch(
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     env["PLATOON_LAUNCHER_PID"] = str(os.getpid())  # a node ends when this process dies
     procs: dict[str, subprocess.Popen] = {}
-    result = LaunchResult(run, recording)
+    result = LaunchResult(run, recording, endpoint=endpoint)
     t0 = time.monotonic()
     grace = 10.0
     clock = router.declare_subscriber(keys.clock, _fifo())
@@ -215,7 +234,9 @@ def launch(
         if on_spawn is not None:
             on_spawn(dict(procs))
         restart = partial(_respawn, respawn, env, log_dir)
-        _Supervisor(cfg, procs, router, keys, clock, done, result, on_tick, restart, external).watch()
+        _Supervisor(
+            cfg, procs, router, keys, clock, done, result, on_tick, restart, external, on_waiting
+        ).watch()
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
         # every robot and ends the run, the recorder finishes the file, the rest are ended;
@@ -288,6 +309,7 @@ class _Supervisor:
     on_tick: Callable[[float], None] | None
     restart: Callable[[str], subprocess.Popen]
     external: tuple[str, ...]
+    on_waiting: Callable[[list[str]], None] | None = None
 
     def watch(self) -> None:
         """Supervise until the run is over."""
@@ -301,17 +323,30 @@ class _Supervisor:
         cfg, procs, router, keys, result = self.cfg, self.procs, self.router, self.keys, self.result
         clock, done, on_tick, external = self.clock, self.done, self.on_tick, self.external
         DELETE = zenoh.SampleKind.DELETE
+        up: set[str] = set()
+        waiting_for: list[str] | None = None
         while result.done is None:
             while (s := alive.try_recv()) is not None:
                 name = str(s.key_expr)[len(prefix) :]
-                if s.kind == DELETE and name in external:
-                    gone.add(name)
+                if s.kind == DELETE:
+                    up.discard(name)
+                    if name in external:
+                        gone.add(name)
+                else:
+                    up.add(name)
             if _take_done(done, result):
                 break
             while (s := clock.try_recv()) is not None:
                 msg = parse(s.payload.to_bytes(), "clock")
-                if on_tick is not None and msg is not None:
-                    on_tick(msg["t"])
+                if msg is not None:
+                    result.ticks += 0 if msg.get("final") else 1
+                    if on_tick is not None:
+                        on_tick(msg["t"])
+            if self.on_waiting is not None and result.ticks == 0:
+                missing = [n for n in node_names(cfg.platoon.followers) if n not in up]
+                if missing != waiting_for:
+                    waiting_for = missing
+                    self.on_waiting(missing)
             failed = [n for n, p in procs.items() if p.poll() not in (None, 0)] + sorted(gone)
             for n in failed:
                 if n not in result.seen_failing:
@@ -337,7 +372,10 @@ class _Supervisor:
                 # Stop: the world brakes every robot and ends the run; the recording is finished.
                 result.failed = failed
                 router.put(keys.stop, encode({"reason": f"node {', '.join(failed)} died"}))
-                procs["world"].wait(timeout=10)
+                try:
+                    procs["world"].wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    log.warning("the world did not end within 10 s of the stop request: ending it")
             if failed or procs["world"].poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
                 _take_done(done, result)

@@ -179,7 +179,10 @@ def test_world_waits_for_every_node_before_the_first_tick():
     cfg = load_config(None, ["sim.duration=1.1", "run.startup_timeout=0.1"])
     assert world.run(cfg, router.bus("world"), KEYS) == 1
     (done,) = decoded(router, KEYS.done)
-    assert "recorder" in done["reason"] and not router.published(KEYS.clock)
+    assert "recorder" in done["reason"] and done["missing"] == ["recorder"]
+    # No tick ran: the only clock is the final one, which ends every node that did come.
+    assert decoded(router, KEYS.clock) == [{"t": 0.0, "tick": 0, "final": True}]
+    assert not router.published(KEYS.world_pose("*"))
 
 
 # ---------------------------------------------------------------- camera

@@ -2,6 +2,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -93,3 +94,47 @@ def test_bad_usage_exits_2_with_one_line(args, match):
     out = run(*args)
     assert out.returncode == 2
     assert match in out.stderr and "Traceback" not in out.stderr
+
+
+def test_an_external_node_that_never_joins_is_named_within_the_timeout(tmp_path):
+    t0 = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.cli", "run", "--run-id", "nobody", "--external", "controller-f1",
+         "--duration", "10", "--set", "run.startup_timeout=5", "--record", str(tmp_path / "x.mcap")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    took = time.monotonic() - t0
+    assert out.returncode == 1, out.stdout + out.stderr
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "controller-f1 did not join within 5 s" in errors[0], out.stderr
+    assert "tcp/127.0.0.1:" in errors[0] and "Traceback" not in out.stderr
+    assert "loopback only" in out.stderr  # no --listen: nobody elsewhere could have joined
+    # The command to start it elsewhere, complete, and no table of a run that did not run.
+    join = [line.strip() for line in out.stdout.splitlines() if line.strip().startswith("platoon node")]
+    assert join and "--robot f1" in join[0] and "--run nobody" in join[0] and "--config paper" in join[0]
+    assert "run.startup_timeout=5" in join[0] and "RMS err" not in out.stdout
+    assert took <= 10.0, took
+    print(f"missing node reported {took:.1f} s after launch")
+
+
+def test_unknown_external_node_is_bad_usage():
+    out = run("run", "--external", "controller-f9", "--duration", "1")
+    assert out.returncode == 2 and "not a node of this run" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_configs_lists_the_shipped_configs_and_run_takes_a_name(tmp_path):
+    out = run("configs")
+    assert out.returncode == 0
+    for name in ("paper", "long_chain", "paper_fig6_7", "paper_fig8_9", "paper_fig10_11"):
+        assert name in out.stdout
+    out = run("run", "paper_fig8_9", "--duration", "1", "--record", str(tmp_path / "fig.mcap"))
+    assert out.returncode == 0, out.stderr
+    from platoon.io.recording import read_recording
+
+    assert read_recording(tmp_path / "fig.mcap").config["mpc"]["horizon"] == 1
+    bad = run("run", "no_such_config", "--duration", "1")
+    assert (
+        bad.returncode == 2
+        and "no shipped config of that name" in bad.stderr
+        and "cannot read config" in bad.stderr
+    )

@@ -1,0 +1,86 @@
+"""The wheel, installed outside the checkout, runs: configs ship as package data."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """A fresh venv with the project's wheel installed (not editable); returns its bin folder.
+
+    The wheel's dependencies are this environment's (a path entry to its site-packages) rather
+    than a second download; the platoon that runs is the wheel's, which the test checks.
+    """
+    base = tmp_path_factory.mktemp("wheel")
+    wheels = base / "dist"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+        check=True,
+        timeout=300,
+        capture_output=True,
+    )
+    (wheel,) = wheels.glob("platoon-*.whl")
+    venv = base / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    purelib = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    # This environment's packages on the new one's path, with their own .pth hooks (proxsuite's
+    # cmeel prefix) but not the editable install of the checkout.
+    ours = Path(sysconfig.get_paths()["purelib"])
+    hooks = [
+        line
+        for pth in sorted(ours.glob("*.pth"))
+        if not pth.name.startswith("__editable__")
+        for line in pth.read_text().splitlines()
+        if line.strip()
+    ]
+    Path(purelib, "deps-of-the-test-env.pth").write_text("\n".join([str(ours), *hooks]) + "\n")
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheel)], check=True, timeout=300)
+    return venv / "bin"
+
+
+def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
+    where = subprocess.run(
+        [str(installed / "python"), "-c", "import platoon; print(platoon.__file__)"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert str(installed.parent) in where, where  # the wheel's platoon, not the checkout's
+    out = subprocess.run(
+        [str(installed / "platoon"), "run", "--duration", "3"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
+    help_ = subprocess.run(
+        [str(installed / "platoon"), "node", "--help"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert help_.returncode == 0 and "--connect" in help_.stdout
+    configs = subprocess.run(
+        [str(installed / "platoon"), "configs"], cwd=tmp_path, capture_output=True, text=True, timeout=60
+    )
+    assert configs.returncode == 0 and "long_chain" in configs.stdout and "site-packages" in configs.stdout
