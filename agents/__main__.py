@@ -14,7 +14,7 @@ import signal
 import sys
 from pathlib import Path
 
-KINDS = ("world", "camera", "controller", "leader", "recorder")
+KINDS = ("world", "camera", "controller", "leader", "recorder", "viewer")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: Environment variable in which the launcher passes its PID to the nodes it starts.
 LAUNCHER_PID = "PLATOON_LAUNCHER_PID"
@@ -31,6 +31,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", required=True, help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.key=value")
     ap.add_argument("--record", default=None, help="recorder: output path (default recordings/<run>.mcap)")
+    ap.add_argument("--foxglove", default="127.0.0.1:8765", help="viewer: HOST:PORT of its WebSocket server")
     ap.add_argument("--join", action="store_true", help="join a run under way (a restarted node)")
     ap.add_argument("--log-level", default="INFO", choices=LOG_LEVELS, help="logging threshold")
     return ap
@@ -69,11 +70,12 @@ def run_node(
     overrides: list[str],
     record: str | None = None,
     join: bool = False,
+    foxglove: str = "127.0.0.1:8765",
 ) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
     from platoon.config import load_config
-    from platoon.errors import PlatoonError
+    from platoon.errors import PlatoonError, UsageError
     from platoon.io.messages import Keys
 
     try:
@@ -85,6 +87,14 @@ def run_node(
             from agents import recorder
 
             return recorder.main(ctx, Path(record) if record else Path("recordings") / f"{run}.mcap")
+        if kind == "viewer":
+            from agents import viewer
+
+            try:
+                viewer.parse_address(foxglove)
+            except ValueError as exc:
+                raise UsageError(f"--foxglove: {exc}") from None
+            return viewer.main(ctx, foxglove)
         module = __import__(f"agents.{kind}", fromlist=["main"])
         code: int = module.main(ctx)
         log.info("%s node done (exit %d)", kind, code)
@@ -106,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     die_with_launcher()
     setup_logging(a.log_level)
-    return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join)
+    return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join, a.foxglove)
 
 
 if __name__ == "__main__":

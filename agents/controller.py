@@ -119,6 +119,7 @@ class FollowerShell:
                 modes=list(sol.modes),
                 qps=int(sol.qps),
                 reference=step.reference_world.tolist(),
+                predicted=step.predicted_world().tolist(),
                 own_t=own["t"],
                 lead_t=lead["t"],
                 pose=step.own_pose.tolist(),

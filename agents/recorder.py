@@ -13,13 +13,14 @@ from agents.common import NodeContext, nice
 from platoon.config import Config
 from platoon.io.messages import MAX_PAYLOAD, Keys, decode, parse
 from platoon.io.recording import Recorder
+from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
 
 
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages a recording depends on."""
     out = {"python": platform.python_version()}
-    for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk"):
+    for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk", "foxglove-sdk"):
         try:
             out[pkg] = importlib_metadata.version(pkg)
         except importlib_metadata.PackageNotFoundError:
@@ -47,18 +48,13 @@ def run(
 
     ``sleep`` is how the recorder waits when its queue is empty (a test passes its own).
     """
-    # Transforms for Foxglove at half the control period (18 Hz): smooth in a 3D panel, and a
+    # Foxglove's channels at half the control period (18 Hz): smooth in a 3D panel, and a
     # quarter of the records the recorder would write for every physics substep.
     # A run writes about 25 KB/s per robot: 10 KB of chunk per robot is under half a second of
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
     rec = Recorder(
-        path,
-        metadata,
-        tf_topic=keys.tf,
-        scene_topic=keys.scene,
-        tf_period=cfg.mpc.Ts / 2,
-        chunk_size=min(256, 10 * robots) * 1024,
+        path, metadata, scene=SceneBuilder.for_config(cfg.to_dict()), chunk_size=min(256, 10 * robots) * 1024
     )
     try:
         sub = bus.subscribe(keys.all, size=1 << 20)

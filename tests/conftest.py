@@ -34,3 +34,71 @@ def connect_when_up():
     for session in sessions:
         if not session.is_closed():
             session.close()
+
+
+@pytest.fixture
+def decode_proto():
+    """``decode(schema_name, descriptor_set_bytes, payload)``: the protobuf message it holds.
+
+    Decodes with the descriptor the channel carries (a FileDescriptorSet), not with any class
+    of ours, so it checks what a reader of the recording or the live view gets.
+    """
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pools: dict[bytes, descriptor_pool.DescriptorPool] = {}
+
+    def decode(name: str, descriptor: bytes, payload: bytes):
+        pool = pools.get(descriptor)
+        if pool is None:
+            pool = pools[descriptor] = descriptor_pool.DescriptorPool()
+            files = descriptor_pb2.FileDescriptorSet.FromString(descriptor)
+            for f in files.file:
+                pool.Add(f)
+        cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+        return cls.FromString(payload)
+
+    return decode
+
+
+@pytest.fixture
+def watch_foxglove():
+    """``watch(url, seconds)``: what a Foxglove client sees, subscribed to every channel.
+
+    A plain WebSocket client speaking the Foxglove protocol (subprotocol ``foxglove.sdk.v1``):
+    returns ``{"channels": {topic: advertised channel}, "messages": {topic: [(log_ns, payload)]},
+    "times": [server time ns]}``, until ``seconds`` pass or the server goes.
+    """
+    import json
+    import struct
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    def watch(url: str, seconds: float) -> dict:
+        channels, messages, times, topics = {}, {}, [], {}
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    frame = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                except ConnectionClosed:
+                    break
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg.get("op") == "advertise":
+                        subs = []
+                        for ch in msg["channels"]:
+                            channels[ch["topic"]] = ch
+                            topics[ch["id"]] = ch["topic"]
+                            subs.append({"id": ch["id"], "channelId": ch["id"]})
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                elif frame[0] == 1:  # message data: subscription id, log time, payload
+                    sub_id, log_ns = struct.unpack_from("<IQ", frame, 1)
+                    messages.setdefault(topics[sub_id], []).append((log_ns, bytes(frame[13:])))
+                elif frame[0] == 2:  # server time
+                    times.append(struct.unpack_from("<Q", frame, 1)[0])
+        return {"channels": channels, "messages": messages, "times": times}
+
+    return watch

@@ -83,3 +83,18 @@ def test_the_long_chain_config_is_paper_toml_with_a_longer_chain_and_a_finer_cam
         "camera.height_px": 1080,
         "run.controllers_per_process": 0,
     }
+
+
+def test_shipped_configs_go_by_name_and_a_sweep_spec_is_not_a_run_config(tmp_path, monkeypatch):
+    from platoon.shipped import resolve_config, shipped_configs
+
+    assert resolve_config(None) == DEFAULT_CONFIG and resolve_config("paper") == DEFAULT_CONFIG
+    assert resolve_config("long_chain.toml") == shipped_configs()["long_chain"]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper").write_text("[mpc]\nhorizon = 1\n")  # a file of that name wins over the shipped one
+    assert load_config("paper").mpc.horizon == 1
+    spec = tmp_path / "study.toml"
+    spec.write_text('[sweep]\nbase = "paper"\n')
+    with pytest.raises(ConfigError, match="a sweep spec, not a run config"):
+        load_config(spec)
+    assert all(p.parent == DEFAULT_CONFIG.parent for p in shipped_configs().values())

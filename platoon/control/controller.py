@@ -93,6 +93,10 @@ class Step:
     #: is safe, or, with ``back_off="minimal"``, backs only as fast as Eq. 13 demands
     held_back: bool = False
 
+    def predicted_world(self) -> np.ndarray:
+        """The predicted positions (x, y) [m] over the horizon, (N, 2), in the world frame."""
+        return np.array([to_world_frame(self.own_pose, s)[:2] for s in self.solution.states[1:]])
+
     @property
     def reference_world(self) -> np.ndarray:
         """The first reference q_e(1|t) = (x [m], y [m], theta [rad]) in the world frame."""

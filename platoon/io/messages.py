@@ -16,9 +16,12 @@ key                                               schema        published by
 ``clock``                                         ``clock``     world: tick ``n`` begins at ``t``
 ``timing/world``                                  ``timing``    world: wall stamps of each tick
 ``alive/<node>``                                  (liveliness)  every node, a Zenoh liveliness token
-``foxglove/tf``                                   ``foxglove.FrameTransform``  recorder (derived)
-``foxglove/scene``                                ``foxglove.SceneUpdate``     recorder (derived)
+``viewer``                                        ``viewer``    viewer: where Foxglove connects
 ================================================  ============  ==================================
+
+The channels derived for Foxglove (``foxglove/tf``, ``foxglove/scene``, ``foxglove/<robot>/gap``,
+``.../wheels``, ``.../status``) are not keys of the bus: the recorder and the viewer make them,
+with the same names in every run (see :mod:`platoon.io.scene`).
 
 Payloads are compact JSON with sorted keys, so equal messages are equal bytes.  Sim time ``t`` is
 in seconds; no wall time appears in world, camera or command payloads.  Wall time lives in
@@ -117,13 +120,18 @@ class Keys:
 
     @property
     def tf(self) -> str:
-        """Derived Foxglove transforms."""
+        """Where recordings before the derived channels kept their transforms (JSON)."""
         return f"{self.root}/foxglove/tf"
 
     @property
     def scene(self) -> str:
-        """Derived Foxglove scene."""
+        """Where recordings before the derived channels kept their scene (JSON)."""
         return f"{self.root}/foxglove/scene"
+
+    @property
+    def viewer(self) -> str:
+        """The live viewer's address (``{"url": "ws://..."}``), served to queries."""
+        return f"{self.root}/viewer"
 
 
 _NUM = {"type": "number"}
@@ -161,6 +169,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "held_back": {"type": "boolean"},
             "lead_frames": {"type": "array", "items": _NUM},
             "step_start": _NUM,
+            "predicted": {"type": "array"},
         },
     },
     "clock": {
@@ -192,6 +201,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "required": ["t", "tick", "sent", "arrivals"],
         "properties": {"t": _NUM, "tick": _INT, "sent": _NUM, "arrivals": {"type": "object"}},
+    },
+    "viewer": {
+        "title": "platoon.Viewer",
+        "type": "object",
+        "required": ["url"],
+        "properties": {"url": {"type": "string"}},
     },
     "done": {
         "title": "platoon.Done",
@@ -234,6 +249,7 @@ def schema_for_key(key: str) -> str | None:
         ("world", "done"): "done",
         ("control", "stop"): "stop",
         ("timing", "world"): "timing",
+        ("viewer",): "viewer",
     }.get(tuple(rest))
 
 

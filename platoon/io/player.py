@@ -1,16 +1,48 @@
-"""Play a recording back onto Zenoh at its recorded pace, like a bag player."""
+"""Play a recording back onto Zenoh at its recorded pace, like a bag player.
+
+Options a bag player is asked for: a start and an end (sim time), topic filters, looping, and a
+Foxglove view of what is played.  The Foxglove scene is derived again from the played world
+poses (whatever the filters say), so old and new recordings show alike.
+"""
 
 from __future__ import annotations
 
+import fnmatch
+import json
 import time
-from collections.abc import Callable
-
-import zenoh
+from collections.abc import Callable, Iterable
+from typing import Any
 
 from platoon.io.bus import free_port, open_router
 from platoon.io.recording import Recording
 
-__all__ = ["play"]
+__all__ = ["play", "select"]
+
+
+def _derived(topic: str) -> bool:
+    """Whether ``topic`` is a channel the recorder derived (new and old names)."""
+    return topic.startswith("foxglove/") or "/foxglove/" in topic
+
+
+def select(
+    rec: Recording, *, start: float | None = None, end: float | None = None, topics: Iterable[str] = ()
+) -> list[tuple[int, str, bytes, bool]]:
+    """The recording's messages to play, in log-time order: (log_ns, topic, payload, shown).
+
+    Messages outside ``start`` .. ``end`` [s] are left out; ``shown`` says whether the topic
+    matches one of ``topics`` (fnmatch on the whole key, ``*`` crossing ``/``; none: all).
+    """
+    patterns = list(topics)
+    lo = -1 if start is None else int(round(start * 1e9))
+    hi = None if end is None else int(round(end * 1e9))
+    out = []
+    for topic in rec.messages:
+        shown = not patterns or any(fnmatch.fnmatchcase(topic, p) for p in patterns)
+        for lt, data in rec.messages.raw(topic):
+            if lt >= lo and (hi is None or lt <= hi):
+                out.append((lt, topic, data, shown))
+    out.sort(key=lambda m: m[0])
+    return out
 
 
 def play(
@@ -20,33 +52,112 @@ def play(
     listen: str | None = None,
     announce: Callable[[str], None] | None = None,
     settle: float = 0.5,
+    start: float | None = None,
+    end: float | None = None,
+    topics: Iterable[str] = (),
+    loop: bool = False,
+    foxglove: tuple[str, int] | None = None,
+    on_viewer: Callable[[str], None] | None = None,
 ) -> int:
-    """Publish every recorded message on its key, spaced by sim time / ``rate`` (0: no pause).
+    """Publish the recorded messages on their keys, spaced by sim time / ``rate`` (0: no pause).
 
     Opens a router on ``listen`` (default a free loopback port) that other nodes connect to;
-    waits ``settle`` seconds for them first.  Returns the number of messages published.
+    waits ``settle`` seconds for them first.  ``foxglove`` (host, port) also serves what is
+    played to Foxglove, with the derived scene.  ``loop`` plays again from the start until
+    interrupted.  Returns the number of messages published.
     """
+    msgs = select(rec, start=start, end=end, topics=topics)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     session = open_router(endpoint)
     if announce is not None:
         announce(endpoint)
-    msgs = sorted((lt, topic, data) for topic, items in rec.messages.items() for lt, _, data in items)
+    view = _View(rec, foxglove) if foxglove is not None else None
+    if view is not None and on_viewer is not None:
+        on_viewer(view.url)
+    published = 0
     try:
-        pubs: dict[str, zenoh.Publisher] = {}
+        pubs: dict[str, Any] = {}
         time.sleep(settle)
-        t0_wall = time.monotonic()
-        t0_log = msgs[0][0] if msgs else 0
-        for lt, topic, data in msgs:
-            if rate > 0:
-                pause = t0_wall + (lt - t0_log) / 1e9 / rate - time.monotonic()
-                if pause > 0:
-                    time.sleep(pause)
-            pub = pubs.get(topic)
-            if pub is None:
-                pub = pubs[topic] = session.declare_publisher(topic)
-            pub.put(data)
+        while True:
+            if view is not None:
+                view.restart()
+            t0_wall = time.monotonic()
+            t0_log = msgs[0][0] if msgs else 0
+            for lt, topic, data, shown in msgs:
+                if rate > 0:
+                    pause = t0_wall + (lt - t0_log) / 1e9 / rate - time.monotonic()
+                    if pause > 0:
+                        time.sleep(pause)
+                if view is not None:
+                    view.show(lt, topic, data, shown)
+                if not shown:
+                    continue
+                pub = pubs.get(topic)
+                if pub is None:
+                    pub = pubs[topic] = session.declare_publisher(topic)
+                pub.put(data)
+                published += 1
+            if not loop or not msgs:
+                break
         for pub in pubs.values():
             pub.undeclare()
-        return len(msgs)
+        return published
     finally:
+        if view is not None:
+            view.stop()
         session.close()
+
+
+class _View:
+    """A Foxglove server showing what the player plays."""
+
+    def __init__(self, rec: Recording, address: tuple[str, int]) -> None:
+        import foxglove
+        from foxglove.websocket import Capability
+
+        self.rec = rec
+        self.context = foxglove.Context()
+        host, port = address
+        self.server = foxglove.start_server(
+            name=f"platoon replay {rec.path.name}", host=host, port=port,
+            capabilities=[Capability.Time], context=self.context,
+        )  # fmt: skip
+        self.url = f"ws://{host}:{self.server.port}"
+        self._channels: dict[str, Any] = {}
+        self.scene: Any = None
+
+    def restart(self) -> None:
+        """A fresh scene for a (new) pass through the recording."""
+        from platoon.io.scene import SceneBuilder
+
+        self.scene = SceneBuilder.for_config(self.rec.config)
+
+    def _channel(self, topic: str, schema: Any, encoding: str) -> Any:
+        import foxglove
+
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=self.context)
+            self._channels[topic] = channel
+        return channel
+
+    def show(self, log_ns: int, topic: str, data: bytes, shown: bool) -> None:
+        """Serve one played message (if ``shown``), and what the scene derives from it."""
+        import foxglove
+
+        self.server.broadcast_time(log_ns)
+        if _derived(topic):
+            return  # derived again below, from the poses
+        info = self.rec.channels.get(topic)
+        try:
+            msg = json.loads(data)
+        except ValueError:
+            msg = None
+        if shown and info is not None and info.encoding == "json":
+            schema = foxglove.Schema(name=info.schema_name, encoding=info.schema_encoding, data=info.schema)
+            self._channel(topic, schema, "json").log(data, log_time=log_ns)
+        for d in self.scene.feed(topic, msg if isinstance(msg, dict) else None):
+            self._channel(d.topic, d.schema, d.encoding).log(d.payload, log_time=d.log_ns)
+
+    def stop(self) -> None:
+        self.server.stop()

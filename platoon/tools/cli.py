@@ -18,7 +18,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from platoon.config import Config, ConfigError, load_config
-from platoon.tools.cli_common import app, console, err, fail, interrupt
+from platoon.tools.cli_common import app, check_listen_address, console, err, fail, interrupt
 
 if TYPE_CHECKING:
     from platoon.tools.launcher import LaunchResult
@@ -103,6 +103,12 @@ def run(
     verbose: bool = typer.Option(
         False, "--verbose", "-v", help="Log at DEBUG level (logs in recordings/<run>.logs/)."
     ),
+    foxglove: str | None = typer.Option(
+        None,
+        "--foxglove",
+        metavar="HOST:PORT",
+        help="Serve the run live to Foxglove at ws://HOST:PORT (8765 is its usual port; 0: any free one).",
+    ),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
     from platoon.control.chain import node_names
@@ -126,6 +132,8 @@ def run(
         fail(str(exc))
     if listen is not None and not listen.startswith("tcp/"):
         fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+    if foxglove is not None:
+        check_listen_address("--foxglove", foxglove)
     known = node_names(cfg.platoon.followers)
     for name in external:
         if name not in known:
@@ -169,6 +177,8 @@ def run(
             log_level="DEBUG" if verbose else "INFO",
             on_router=announce,
             on_waiting=waiting,
+            foxglove=foxglove,
+            on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
         )
     logs = res.recording.parent / (res.recording.stem + ".logs")
     if res.interrupted:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
@@ -14,6 +15,8 @@ if TYPE_CHECKING:
 
 app = typer.Typer(
     add_completion=False,
+    # Help texts are plain: "[s]", "[rad/s]" are units, not rich markup to be swallowed.
+    rich_markup_mode=None,
     no_args_is_help=True,
     help="Two-wheeled robots in a platoon, steered by an exact hybrid MPC.",
 )
@@ -52,3 +55,19 @@ def read_or_fail(path: Path) -> Recording:
     if not rec.messages:
         fail(f"{path}: no messages in the recording")
     return rec
+
+
+def check_listen_address(flag: str, address: str) -> None:
+    """Exit 2 with one line unless ``address`` (HOST:PORT) can be listened on here, now."""
+    from agents.viewer import parse_address
+
+    try:
+        host, port = parse_address(address)
+    except ValueError as exc:
+        fail(f"{flag}: {exc}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        with socket.socket(infos[0][0], socket.SOCK_STREAM) as probe:
+            probe.bind(infos[0][4])
+    except OSError as exc:
+        fail(f"{flag}: cannot listen on {host}:{port}: {exc.strerror or exc}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from platoon.tools.cli_common import app, console, err, fail, read_or_fail
+from platoon.tools.cli_common import app, check_listen_address, console, err, fail, read_or_fail
 
 
 @app.command()
@@ -20,16 +20,55 @@ def replay(
     publish: bool = typer.Option(False, "--publish", help="Play the recording onto Zenoh instead."),
     rate: float = typer.Option(1.0, min=0.0, help="--publish: speed factor (0: as fast as possible)."),
     listen: str | None = typer.Option(None, "--listen", help="--publish: router endpoint."),
+    start: float | None = typer.Option(None, "--start", help="--publish: from this sim time t [s]."),
+    end: float | None = typer.Option(None, "--end", help="--publish: up to this sim time t [s]."),
+    topics: list[str] = typer.Option(
+        [], "--topics", help="--publish: only keys matching this pattern (fnmatch; * crosses /). Repeatable."
+    ),
+    loop: bool = typer.Option(False, "--loop", help="--publish: play again from the start until Ctrl-C."),
+    foxglove: str | None = typer.Option(
+        None, "--foxglove", metavar="HOST:PORT", help="--publish: also serve what is played to Foxglove."
+    ),
 ) -> None:
     """Recompute the recorded commands from the recorded frames and compare, tick by tick."""
     from platoon.config import ConfigError
     from platoon.tools.replay import replay as run_replay
 
+    player_flags = {
+        "--start": start,
+        "--end": end,
+        "--topics": topics or None,
+        "--loop": loop or None,
+        "--foxglove": foxglove,
+        "--listen": listen,
+    }
+    given = [flag for flag, value in player_flags.items() if value is not None]
+    if given and not publish:
+        fail(f"{given[0]} goes with --publish")
+    if start is not None and end is not None and end < start:
+        fail(f"--end ({end:g}) is before --start ({start:g})")
+    address = None
+    if foxglove is not None:
+        from agents.viewer import parse_address
+
+        check_listen_address("--foxglove", foxglove)
+        address = parse_address(foxglove)
     rec = read_or_fail(recording)
     if publish:
         from platoon.io.player import play
 
-        n = play(rec, rate=rate, listen=listen, announce=lambda ep: console.print(f"publishing on {ep}"))
+        n = play(
+            rec,
+            rate=rate,
+            listen=listen,
+            start=start,
+            end=end,
+            topics=topics,
+            loop=loop,
+            foxglove=address,
+            announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
+            on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+        )
         console.print(f"published {n} messages")
         return
     overrides = list(set_) + ([f"mpc.horizon={horizon}"] if horizon is not None else [])
@@ -62,16 +101,27 @@ def replay(
 def info(recording: Path = typer.Argument(..., help="An MCAP recording of a run.")) -> None:
     """Channels, message counts, duration, config and versions of a recording."""
     rec = read_or_fail(recording)
-    times = [lt for msgs in rec.messages.values() for lt, _, _ in msgs]
-    table = Table(title=f"{recording} (run {rec.run}{', truncated' if rec.truncated else ''})")
-    table.add_column("channel")
+    times = [lt for topic in rec.messages for lt, _ in rec.messages.raw(topic)]
+    prefix = f"platoon/{rec.run}"
+    title = f"{recording} (run {rec.run}{', truncated' if rec.truncated else ''}; /... is {prefix}/...)"
+    table = Table(title=title)
+    table.add_column("channel", no_wrap=True)
+    table.add_column("schema")
+    table.add_column("encoding")
     table.add_column("messages", justify="right")
-    for topic in sorted(rec.messages):
-        table.add_row(topic, str(len(rec.messages[topic])))
+    for topic in sorted(rec.messages, key=lambda t: (not t.startswith(prefix), t)):
+        info = rec.channels.get(topic)
+        shown = topic[len(prefix) :] if topic.startswith(prefix + "/") else topic
+        table.add_row(
+            shown,
+            info.schema_name if info else "",
+            info.encoding if info else "",
+            str(len(rec.messages.raw(topic))),
+        )
     console.print(table)
     console.print(
         f"duration: {(max(times) - min(times)) / 1e9:.3f} s sim, "
-        f"{sum(len(v) for v in rec.messages.values())} messages"
+        f"{sum(len(rec.messages.raw(t)) for t in rec.messages)} messages"
     )
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     console.print(f"config: {json.dumps(rec.config)}")

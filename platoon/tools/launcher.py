@@ -142,6 +142,8 @@ def launch(
     log_level: str = "INFO",
     on_router: Callable[[str], None] | None = None,
     on_waiting: Callable[[list[str]], None] | None = None,
+    foxglove: str | None = None,
+    on_viewer: Callable[[str], None] | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -164,6 +166,10 @@ def launch(
         Called with the router's endpoint as soon as it listens (before any node starts).
     on_waiting : callable, optional
         Called, until the first tick, with the nodes not up yet whenever that list changes.
+    foxglove : str, optional
+        ``HOST:PORT``: start a viewer node serving the run to Foxglove there (port 0: any).
+    on_viewer : callable, optional
+        Called with the viewer's ``ws://`` address once its server listens.
     """
     run = run_id or new_run_id()
     keys = Keys(run)
@@ -201,12 +207,15 @@ def launch(
     grace = 10.0
     clock = router.declare_subscriber(keys.clock, _fifo())
     done = router.declare_subscriber(keys.done, _fifo())
+    viewer = router.declare_subscriber(keys.viewer, _fifo())
     try:
         plan = [
             ("recorder", ["recorder", *common, "--record", str(recording)]),
             ("camera", ["camera", *common]),
             ("leader", ["leader", *common]),
         ]
+        if foxglove is not None:
+            plan.append(("viewer", ["viewer", *common, "--foxglove", foxglove]))
         respawn = {"leader": plan[-1][1]}
         respawn.update(
             {
@@ -235,7 +244,19 @@ def launch(
             on_spawn(dict(procs))
         restart = partial(_respawn, respawn, env, log_dir)
         _Supervisor(
-            cfg, procs, router, keys, clock, done, result, on_tick, restart, external, on_waiting
+            cfg,
+            procs,
+            router,
+            keys,
+            clock,
+            done,
+            result,
+            on_tick,
+            restart,
+            external,
+            on_waiting,
+            viewer,
+            on_viewer,
         ).watch()
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM, at any point (nodes still starting included): the world brakes
@@ -260,7 +281,7 @@ def launch(
     finally:
         _end(procs, grace=grace)
         result.returncodes = {n: p.returncode for n, p in procs.items()}
-        for sub in (clock, done):
+        for sub in (clock, done, viewer):
             sub.undeclare()
         router.close()
         result.wall_time = time.monotonic() - t0
@@ -310,6 +331,8 @@ class _Supervisor:
     restart: Callable[[str], subprocess.Popen]
     external: tuple[str, ...]
     on_waiting: Callable[[list[str]], None] | None = None
+    viewer: zenoh.Subscriber | None = None
+    on_viewer: Callable[[str], None] | None = None
 
     def watch(self) -> None:
         """Supervise until the run is over."""
@@ -342,6 +365,10 @@ class _Supervisor:
                     result.ticks += 0 if msg.get("final") else 1
                     if on_tick is not None:
                         on_tick(msg["t"])
+            while self.viewer is not None and (s := self.viewer.try_recv()) is not None:
+                msg = parse(s.payload.to_bytes(), "viewer")
+                if msg is not None and self.on_viewer is not None:
+                    self.on_viewer(msg["url"])
             if self.on_waiting is not None and result.ticks == 0:
                 missing = [n for n in node_names(cfg.platoon.followers) if n not in up]
                 if missing != waiting_for:

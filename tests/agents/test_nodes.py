@@ -376,7 +376,8 @@ def test_recorder_writes_what_it_receives_and_skips_oversized(tmp_path):
     assert [p for _, _, p in rec.messages[KEYS.world_pose("leader")]] == [pose]
     assert KEYS.cmd("f2") not in rec.messages  # oversized: not recorded
     assert KEYS.events in rec.messages  # not JSON, still recorded as received
-    assert [m["child_frame_id"] for m in rec.topic("foxglove/tf")] == ["leader"]
+    assert rec.channels["foxglove/tf"].schema_name == "foxglove.FrameTransforms"
+    assert len(rec.messages.raw("foxglove/tf")) == 1
     assert parse(rec.messages[KEYS.done][0][2], "done") is not None
     assert slept and all(s == recorder.POLL for s in slept)
     # Deterministic: the same messages at the same (sim) log times again.

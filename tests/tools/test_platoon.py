@@ -92,8 +92,12 @@ def test_one_follower_paper_scenario(tmp_path):
         f"platoon/{run}/cmd/f1",
         f"platoon/{run}/cmd/leader",
         f"platoon/{run}/mpc/f1/diagnostics",
-        f"platoon/{run}/foxglove/tf",
-        f"platoon/{run}/foxglove/scene",
+        "foxglove/tf",
+        "foxglove/scene",
+        "foxglove/f1/gap",
+        "foxglove/f1/wheels",
+        "foxglove/f1/status",
+        "foxglove/leader/wheels",
     ):
         assert key in topics, key
     cmd = rec.topic("cmd/f1")[10]
@@ -210,7 +214,9 @@ def test_mcap_library_reads_recording_summary(tmp_path):
         summ = reader.get_summary()
         assert summ is not None and summ.statistics.message_count > 100
         schemas = {s.name for s in summ.schemas.values()}
-    assert {"platoon.Pose", "platoon.Command", "foxglove.FrameTransform", "foxglove.SceneUpdate"} <= schemas
+        channels = {c.topic: c.message_encoding for c in summ.channels.values()}
+    assert {"platoon.Pose", "platoon.Command", "foxglove.FrameTransforms", "foxglove.SceneUpdate"} <= schemas
+    assert channels["foxglove/scene"] == "protobuf" and channels[f"platoon/{res.run}/cmd/f1"] == "json"
 
 
 def test_realtime_clock_paces_and_counts_deadline_misses(tmp_path):
@@ -340,7 +346,7 @@ def test_two_runs_at_once_stay_apart(tmp_path):
     assert a.ok and b.ok and a.run != b.run
     for res in (a, b):
         rec = read_recording(res.recording)
-        assert {t.split("/")[1] for t in rec.messages} == {res.run}
+        assert {t.split("/")[1] for t in rec.messages if not t.startswith("foxglove/")} == {res.run}
         assert len(rec.topic("cmd/f1")) == ticks_of(cfg)
     # Both lockstep runs, one seed: the same commands, each in its own recording.
     ca = [d for _, _, d in read_recording(a.recording).messages[f"platoon/{a.run}/cmd/f1"]]

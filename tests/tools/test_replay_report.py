@@ -197,6 +197,8 @@ def test_report_metrics_agree_with_an_independent_reading(fresh, tmp_path):
     with open(fresh, "rb") as f:
         for _s, ch, msg in make_reader(f).iter_messages():
             parts = ch.topic.split("/")
+            if parts[0] != "platoon":
+                continue  # the channels derived for Foxglove
             m = json.loads(msg.data)
             if parts[2] == "world" and parts[-1] == "pose":
                 poses.setdefault(parts[3], {})[m["t"]] = (m["x"], m["y"])
@@ -347,23 +349,42 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
     assert abs(ss["rms_ratio"]["f3"] - 1.5) < 0.02 and abs(ss["max_peak_ratio"] - 2.0) < 0.02
 
 
-def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path):
+def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path, decode_proto):
     from platoon.io.messages import encode
     from platoon.io.recording import Recorder
+    from platoon.io.scene import SceneBuilder
 
     run = "tfrate"
-    rec = Recorder(tmp_path / "tf.mcap", {}, tf_topic=f"platoon/{run}/foxglove/tf", tf_period=0.055)
+    scene = SceneBuilder(followers=1, d_safe=0.15, robot_radius=0.035, period=0.055)
+    rec = Recorder(tmp_path / "tf.mcap", {}, scene=scene)
     for i in range(9):  # physics substeps of 27.5 ms
         for robot in ("leader", "f1"):
             msg = {"t": round(i * 0.0275, 6), "x": 0.1 * i, "y": 0.0, "theta": 0.0, "robot": robot}
             rec.write(f"platoon/{run}/world/{robot}/pose", encode(msg), msg)
     rec.finish()
-    tfs = read_recording(tmp_path / "tf.mcap").topic("foxglove/tf")
-    assert [(m["child_frame_id"], m["timestamp"]["nsec"]) for m in tfs if m["child_frame_id"] == "f1"] == [
+    back = read_recording(tmp_path / "tf.mcap")
+    info = back.channels["foxglove/tf"]
+    assert (info.encoding, info.schema_name, info.schema_encoding) == (
+        "protobuf",
+        "foxglove.FrameTransforms",
+        "protobuf",
+    )
+    raw_tfs = back.messages.raw("foxglove/tf")
+    tfs = [decode_proto(info.schema_name, info.schema, data).transforms[0] for _, data in raw_tfs]
+    f1 = [(m.child_frame_id, m.timestamp.nanos) for m in tfs if m.child_frame_id == "f1"]
+    assert f1 == [
         ("f1", 0),
         ("f1", 55_000_000),
         ("f1", 110_000_000),
         ("f1", 165_000_000),
         ("f1", 220_000_000),
     ]
-    assert len(tfs) == 10 and len(read_recording(tmp_path / "tf.mcap").topic("world/f1/pose")) == 9
+    assert len(tfs) == 10 and len(back.topic("world/f1/pose")) == 9
+    # The scene and the gap come at the same pace; every scene message decodes with its schema.
+    scenes = back.messages.raw("foxglove/scene")
+    assert len(scenes) == 5
+    scene_info = back.channels["foxglove/scene"]
+    last = decode_proto(scene_info.schema_name, scene_info.schema, scenes[-1][1])
+    assert sorted(e.id for e in last.entities) == ["f1", "leader"]
+    gaps = [m for _, m, _ in back.messages["foxglove/f1/gap"]]
+    assert [round(g["gap"], 9) for g in gaps] == [0.0] * 5  # both robots at the same x in this test

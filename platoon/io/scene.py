@@ -1,0 +1,343 @@
+"""The channels a run derives for Foxglove: one builder for the live view and the recording.
+
+:class:`SceneBuilder` is fed a run's messages (key, decoded JSON) and says what to log on the
+derived channels, whose names are the same in every run, so that one saved Foxglove layout fits
+them all:
+
+=========================  ==========================  ===========================================
+topic                      schema (encoding)           what
+=========================  ==========================  ===========================================
+``foxglove/tf``            ``foxglove.FrameTransforms``  every robot's pose in the ``world`` frame
+                           (protobuf)
+``foxglove/scene``         ``foxglove.SceneUpdate``    robots as discs with a heading arrow, a
+                           (protobuf)                  d_safe circle around each predecessor, each
+                                                       follower's reference point and predicted path;
+                                                       a braked or stale robot in grey
+``foxglove/<robot>/gap``   ``platoon.Gap`` (JSON)      a follower's ground-truth gap and d_safe [m]
+``foxglove/<robot>/wheels`` ``platoon.Wheels`` (JSON)  a robot's commanded wheel speeds [rad/s]
+``foxglove/<robot>/status`` ``platoon.Status`` (JSON)  a follower's MPC step: feasible, cost, modes,
+                                                       solve_ms, held_back, status
+=========================  ==========================  ===========================================
+
+The typed messages are the Foxglove SDK's own (``foxglove.messages``), encoded as the SDK encodes
+them, with the SDK's full protobuf descriptor as their schema.  Transforms and the scene are
+derived at most every ``period`` of sim time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import foxglove
+from foxglove.messages import (
+    ArrowPrimitive,
+    Color,
+    CylinderPrimitive,
+    FrameTransform,
+    FrameTransforms,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    SpherePrimitive,
+    TextPrimitive,
+    Timestamp,
+    Vector3,
+)
+
+from platoon.control.chain import predecessor, robot_names
+
+__all__ = ["Derived", "SceneBuilder", "DERIVED_JSON_SCHEMAS", "TF_TOPIC", "SCENE_TOPIC", "robot_topic"]
+
+TF_TOPIC = "foxglove/tf"
+SCENE_TOPIC = "foxglove/scene"
+
+_NUM = {"type": "number"}
+#: JSON schemas of the derived per-robot channels.
+DERIVED_JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "gap": {
+        "title": "platoon.Gap",
+        "type": "object",
+        "required": ["t", "gap", "d_safe"],
+        "properties": {"t": _NUM, "gap": _NUM, "d_safe": _NUM},
+    },
+    "wheels": {
+        "title": "platoon.Wheels",
+        "type": "object",
+        "required": ["t", "omega_l", "omega_r"],
+        "properties": {"t": _NUM, "omega_l": _NUM, "omega_r": _NUM},
+    },
+    "status": {
+        "title": "platoon.Status",
+        "type": "object",
+        "required": ["t"],
+        "properties": {
+            "t": _NUM,
+            "feasible": {"type": "boolean"},
+            "cost": {"type": ["number", "null"]},
+            "modes": {"type": "array"},
+            "solve_ms": _NUM,
+            "held_back": {"type": "boolean"},
+            "status": {"type": "string"},
+        },
+    },
+}
+_STATUS_FIELDS = ("feasible", "cost", "modes", "solve_ms", "held_back", "status")
+#: A colour per robot (tab10), the leader first; a braked or stale robot is drawn in grey.
+_PALETTE = [
+    (0.12, 0.47, 0.71),
+    (1.0, 0.5, 0.05),
+    (0.17, 0.63, 0.17),
+    (0.84, 0.15, 0.16),
+    (0.58, 0.4, 0.74),
+    (0.55, 0.34, 0.29),
+    (0.89, 0.47, 0.76),
+    (0.74, 0.74, 0.13),
+    (0.09, 0.75, 0.81),
+    (0.5, 0.5, 0.5),
+]
+_GREY = (0.35, 0.35, 0.35)
+
+
+def robot_topic(robot: str, what: str) -> str:
+    """The run-independent derived topic ``foxglove/<robot>/<what>``."""
+    return f"foxglove/{robot}/{what}"
+
+
+def _json_schema(name: str) -> foxglove.Schema:
+    body = DERIVED_JSON_SCHEMAS[name]
+    return foxglove.Schema(name=body["title"], encoding="jsonschema", data=json.dumps(body).encode())
+
+
+@dataclass(frozen=True)
+class Derived:
+    """One message for a derived channel: its topic, schema, message encoding, payload and time."""
+
+    topic: str
+    schema: foxglove.Schema
+    encoding: str  # "protobuf" or "json"
+    payload: bytes
+    log_ns: int
+
+
+def _stamp(t: float) -> Timestamp:
+    ns = int(round(t * 1e9))
+    return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def _yaw(th: float) -> Quaternion:
+    return Quaternion(x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2))
+
+
+def _color(rgb: tuple[float, float, float], a: float = 1.0) -> Color:
+    return Color(r=rgb[0], g=rgb[1], b=rgb[2], a=a)
+
+
+@dataclass
+class _Robot:
+    pose: tuple[float, float, float] | None = None
+    t: float = -math.inf
+    reference: list[float] | None = None
+    predicted: list[list[float]] = field(default_factory=list)
+    stale: bool = False
+    braked: bool = False
+
+
+class SceneBuilder:
+    """Derive the Foxglove channels from a run's messages.
+
+    Parameters
+    ----------
+    followers : int
+        K: the robots are ``leader``, ``f1`` ... ``fK`` (their colours follow the chain).
+    d_safe : float
+        Safe distance [m] (the circle drawn around each predecessor).
+    robot_radius : float
+        Radius of the discs drawn for the robots [m].
+    period : float
+        Least sim time [s] between two derived transforms or scenes (0: at every pose).
+    """
+
+    def __init__(self, *, followers: int, d_safe: float, robot_radius: float, period: float) -> None:
+        self.d_safe, self.radius, self.period = d_safe, robot_radius, period
+        self._order = robot_names(followers)
+        self._robots = {name: _Robot() for name in self._order}
+        self._last_scene = -math.inf
+        self._tf_schema = FrameTransforms.get_schema()
+        self._scene_schema = SceneUpdate.get_schema()
+        self._json = {name: _json_schema(name) for name in DERIVED_JSON_SCHEMAS}
+
+    @classmethod
+    def for_config(cls, cfg: dict[str, Any]) -> SceneBuilder:
+        """The builder for a run's config (the nested dict a recording's metadata holds)."""
+        mpc, world = cfg.get("mpc", {}), cfg.get("world", {})
+        return cls(
+            followers=int(cfg.get("platoon", {}).get("followers", 1)),
+            d_safe=float(mpc.get("d_safe", 0.15)),
+            robot_radius=float(world.get("robot_radius", 0.035)),
+            period=float(mpc.get("Ts", 0.11)) / 2,
+        )
+
+    def _json_msg(self, topic: str, kind: str, body: dict[str, Any], t: float) -> Derived:
+        payload = json.dumps(body, separators=(",", ":"), sort_keys=True).encode()
+        return Derived(topic, self._json[kind], "json", payload, int(round(t * 1e9)))
+
+    def feed(self, key: str, msg: dict[str, Any] | None) -> list[Derived]:
+        """The derived messages that ``msg`` (received on ``key``) makes due; [] for most."""
+        if msg is None or not isinstance(msg.get("t"), (int, float)) or not math.isfinite(msg["t"]):
+            return []
+        parts = key.split("/")
+        if len(parts) < 4 or parts[0] != "platoon" or (len(parts) == 5 and parts[3] not in self._robots):
+            return []
+        kind, t = parts[2], float(msg["t"])
+        if kind == "world" and parts[-1] == "pose" and len(parts) == 5:
+            return self._pose(parts[3], msg, t)
+        if kind == "cmd" and len(parts) == 4 and parts[3] in self._robots:
+            robot = self._robots[parts[3]]
+            robot.braked = False  # a fresh command: the watchdog lets go
+            return [
+                self._json_msg(
+                    robot_topic(parts[3], "wheels"),
+                    "wheels",
+                    {"t": t, "omega_l": msg.get("omega_l"), "omega_r": msg.get("omega_r")},
+                    t,
+                )
+            ]
+        if kind == "mpc" and parts[-1] == "diagnostics" and len(parts) == 5:
+            robot = self._robots[parts[3]]
+            reference, predicted = msg.get("reference"), msg.get("predicted")
+            robot.reference = reference if isinstance(reference, list) else None
+            robot.predicted = predicted if isinstance(predicted, list) else []
+            robot.stale = msg.get("status") in ("stale", "no_observation")
+            body = {"t": t, **{k: msg[k] for k in _STATUS_FIELDS if k in msg}}
+            return [self._json_msg(robot_topic(parts[3], "status"), "status", body, t)]
+        if kind == "world" and parts[-1] == "events":
+            for name in msg.get("robots", []) if msg.get("kind") in ("watchdog_brake", "stop") else []:
+                if name in self._robots:
+                    self._robots[name].braked = True
+        return []
+
+    def _pose(self, name: str, msg: dict[str, Any], t: float) -> list[Derived]:
+        try:
+            pose = (float(msg["x"]), float(msg["y"]), float(msg["theta"]))
+        except (KeyError, TypeError, ValueError):
+            return []
+        robot = self._robots[name]
+        due = t - robot.t >= self.period - 1e-9 or t < robot.t
+        robot.pose = pose
+        if not due:
+            return []
+        robot.t = t
+        out = [self._transform(name, pose, t)]
+        if name == self._order[-1]:  # the last of the chain's poses of this instant: draw it all
+            out += self._gaps(t)
+            if t - self._last_scene >= self.period - 1e-9 or t < self._last_scene:
+                self._last_scene = t
+                out.append(self._scene(t))
+        return out
+
+    def _transform(self, name: str, pose: tuple[float, float, float], t: float) -> Derived:
+        tf = FrameTransform(
+            timestamp=_stamp(t),
+            parent_frame_id="world",
+            child_frame_id=name,
+            translation=Vector3(x=pose[0], y=pose[1], z=0.0),
+            rotation=_yaw(pose[2]),
+        )
+        msg = FrameTransforms(transforms=[tf])
+        return Derived(TF_TOPIC, self._tf_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
+
+    def _gaps(self, t: float) -> list[Derived]:
+        out = []
+        for name in self._order[1:]:
+            me, ahead = self._robots[name].pose, self._robots[predecessor(name)].pose
+            if me is None or ahead is None:
+                continue
+            gap = math.hypot(me[0] - ahead[0], me[1] - ahead[1])
+            out.append(
+                self._json_msg(
+                    robot_topic(name, "gap"), "gap", {"t": t, "gap": gap, "d_safe": self.d_safe}, t
+                )
+            )
+        return out
+
+    def _scene(self, t: float) -> Derived:
+        entities = [
+            self._entity(i, name, pose, t)
+            for i, name in enumerate(self._order)
+            if (pose := self._robots[name].pose) is not None
+        ]
+        msg = SceneUpdate(entities=entities)
+        return Derived(SCENE_TOPIC, self._scene_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
+
+    def _entity(self, index: int, name: str, pose: tuple[float, float, float], t: float) -> SceneEntity:
+        robot = self._robots[name]
+        x, y, th = pose
+        rgb = _GREY if robot.stale or robot.braked else _PALETTE[index % len(_PALETTE)]
+        r = self.radius
+        at = Pose(position=Vector3(x=x, y=y, z=0.01), orientation=_yaw(th))
+        disc = CylinderPrimitive(pose=at, size=Vector3(x=2 * r, y=2 * r, z=0.02), color=_color(rgb, 0.8))
+        arrow = ArrowPrimitive(
+            pose=Pose(position=Vector3(x=x, y=y, z=0.03), orientation=_yaw(th)),
+            shaft_length=1.2 * r,
+            shaft_diameter=0.2 * r,
+            head_length=0.5 * r,
+            head_diameter=0.5 * r,
+            color=_color((1.0, 1.0, 1.0)),
+        )
+        label = TextPrimitive(
+            pose=Pose(position=Vector3(x=x, y=y, z=0.08), orientation=_yaw(0.0)),
+            billboard=True,
+            font_size=12.0,
+            scale_invariant=True,
+            color=_color((1.0, 1.0, 1.0)),
+            text=name,
+        )
+        lines, spheres = [], []
+        if name != self._order[-1]:  # every robot but the last is someone's predecessor
+            ring = [
+                Point3(x=x + self.d_safe * math.cos(a), y=y + self.d_safe * math.sin(a), z=0.005)
+                for a in (2 * math.pi * k / 48 for k in range(48))
+            ]
+            lines.append(
+                LinePrimitive(
+                    type=LinePrimitiveLineType.LineLoop,
+                    thickness=0.004,
+                    points=ring,
+                    color=_color((0.9, 0.2, 0.2), 0.7),
+                )
+            )
+        if robot.reference is not None and len(robot.reference) >= 2:
+            rx, ry = float(robot.reference[0]), float(robot.reference[1])
+            spheres.append(
+                SpherePrimitive(
+                    pose=Pose(position=Vector3(x=rx, y=ry, z=0.01), orientation=_yaw(0.0)),
+                    size=Vector3(x=0.015, y=0.015, z=0.015),
+                    color=_color(rgb),
+                )
+            )
+        if robot.predicted:
+            path = [Point3(x=x, y=y, z=0.01)] + [
+                Point3(x=float(p[0]), y=float(p[1]), z=0.01) for p in robot.predicted if len(p) >= 2
+            ]
+            lines.append(
+                LinePrimitive(
+                    type=LinePrimitiveLineType.LineStrip, thickness=0.003, points=path, color=_color(rgb)
+                )
+            )
+        return SceneEntity(
+            timestamp=_stamp(t),
+            frame_id="world",
+            id=name,
+            cylinders=[disc],
+            arrows=[arrow],
+            texts=[label],
+            lines=lines,
+            spheres=spheres,
+        )
