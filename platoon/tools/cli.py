@@ -260,13 +260,16 @@ def configs() -> None:
 
 @app.command()
 def node(
-    kind: str = typer.Argument(..., help="world, camera, controller, leader or recorder."),
+    kind: str = typer.Argument(..., help="world, camera, controller, leader, recorder or viewer."),
     run_id: str = typer.Option(..., "--run", help="Run id: keys live under platoon/<run>/."),
-    config: Path | None = typer.Option(None, "--config", help="TOML config."),
+    config: Path | None = typer.Option(None, "--config", help="TOML config: a file or a shipped name."),
     robot: str | None = typer.Option(None, "--robot", help="Follower name for a controller."),
     connect: str = typer.Option(..., "--connect", help="Router endpoint, e.g. tcp/127.0.0.1:7447."),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
     record: Path | None = typer.Option(None, "--record", help="Recorder output path."),
+    foxglove: str = typer.Option(
+        "127.0.0.1:8765", "--foxglove", metavar="HOST:PORT", help="Viewer: where its Foxglove server listens."
+    ),
 ) -> None:
     """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
     from agents.__main__ import KINDS, run_node, setup_logging
@@ -282,6 +285,7 @@ def node(
         connect,
         list(set_),
         str(record) if record else None,
+        foxglove=foxglove,
     )
     raise typer.Exit(code)
 
