@@ -62,11 +62,11 @@ def decode_proto():
 
 @pytest.fixture
 def watch_foxglove():
-    """``watch(url, seconds)``: what a Foxglove client sees, subscribed to every channel.
+    """``watch(url, seconds, until=None)``: what a Foxglove client sees, subscribed to every channel.
 
     A plain WebSocket client speaking the Foxglove protocol (subprotocol ``foxglove.sdk.v1``):
     returns ``{"channels": {topic: advertised channel}, "messages": {topic: [(log_ns, payload)]},
-    "times": [server time ns]}``, until ``seconds`` pass or the server goes.
+    "times": [server time ns]}``, until ``until(seen)`` holds, ``seconds`` pass or the server goes.
     """
     import json
     import struct
@@ -74,11 +74,12 @@ def watch_foxglove():
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    def watch(url: str, seconds: float) -> dict:
+    def watch(url: str, seconds: float, until=None) -> dict:
         channels, messages, times, topics = {}, {}, [], {}
+        seen = {"channels": channels, "messages": messages, "times": times}
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
             end = time.monotonic() + seconds
-            while time.monotonic() < end:
+            while time.monotonic() < end and not (until is not None and until(seen)):
                 try:
                     frame = ws.recv(timeout=0.2)
                 except TimeoutError:
@@ -99,6 +100,6 @@ def watch_foxglove():
                     messages.setdefault(topics[sub_id], []).append((log_ns, bytes(frame[13:])))
                 elif frame[0] == 2:  # server time
                     times.append(struct.unpack_from("<Q", frame, 1)[0])
-        return {"channels": channels, "messages": messages, "times": times}
+        return seen
 
     return watch

@@ -168,6 +168,7 @@ def mld_step(
     l: float,
     omega_min: float,
     omega_max: float,
+    margin: float = 0.0,
 ) -> MLDStep:
     """Build the MLD matrices of one step for the given candidate modes.
 
@@ -179,6 +180,9 @@ def mld_step(
         Interval [rad] known to contain theta(k); sizes the big-M of the region constraints.
     omega_min, omega_max : float
         Wheel limits [rad/s] (they bound omega = omega(t-1) + u, sizing the big-M of z).
+    margin : float
+        The heading must stay this far [rad] inside the chosen mode's cell (half-open cells
+        as closed constraints; see ``MPCParams.cell_margin``).
     """
     nd = len(candidates)
     nz = 2 * nd
@@ -210,6 +214,7 @@ def mld_step(
     th_lo, th_hi = theta_range
     for c, j in enumerate(candidates):
         lo, hi = mode_region(j, modes)
+        lo, hi = lo + margin, hi - margin
         M_lo = max(0.0, lo - th_lo) + 1.0
         M_hi = max(0.0, th_hi - hi) + 1.0
         unit = np.zeros(nd)

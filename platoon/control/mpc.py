@@ -12,7 +12,7 @@ import math
 import numbers
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from platoon.control.tracking import TrackingData, tracking_data
 if TYPE_CHECKING:
     from platoon.solvers.result import Backend
 
-__all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command"]
+__all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command", "Resimulated", "resimulate"]
 
 BACKENDS = ("enumeration", "cplex", "brute")
 
@@ -63,6 +63,13 @@ class MPCParams:
         ProxSuite iteration cap per QP (bounds the work on an infeasible sequence).
     feas_tol : float
         Tolerance [m, rad, rad/s] when checking a candidate against the constraints.
+    cell_margin : float
+        How far [rad] inside its mode's cell a predicted heading theta(k), k >= 1, must stay.
+        The cells are half-open, [lo, hi): a QP over one mode sequence can only hold theta(k)
+        in the closed cell, and an optimum on an edge is, for the plant, in the next mode,
+        where its cost is another.  1e-7 rad is far above the QP's constraint accuracy
+        (~1e-12 rad after the polish) and far below anything physical (0.1 um at 1 m); the
+        optimum it can miss, inside a 2e-7 rad band at each edge, is within 1e-12 in cost.
     """
 
     r: float = 0.0205
@@ -79,6 +86,7 @@ class MPCParams:
     qp_eps_abs: float = 1e-9
     qp_max_iter: int = 1000
     feas_tol: float = 1e-9
+    cell_margin: float = 1e-7
 
     def __post_init__(self) -> None:
         positive = ("r", "l", "Ts", "d_safe", "qp_eps_abs", "feas_tol")
@@ -86,6 +94,8 @@ class MPCParams:
             v = getattr(self, name)
             if not _is_number(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not _is_number(self.cell_margin) or not 0 <= self.cell_margin < math.pi / (4 * self.modes):
+            raise ValueError(f"cell_margin must be in [0, pi/(4L)), got {self.cell_margin!r}")
         if not _is_number(self.eps) or self.eps < 0:
             raise ValueError(f"eps must be a non-negative finite number, got {self.eps!r}")
         for name, least in (("modes", 3), ("horizon", 1), ("qp_max_iter", 1)):
@@ -203,6 +213,42 @@ def predict(
         x, y, th = x + v * math.cos(a), y + v * math.sin(a), th + k_th * (wr - wl)
         rows.append((x, y, th))
     return np.array(rows), tuple(seq)
+
+
+@dataclass(frozen=True)
+class Resimulated:
+    """What a wheel-speed sequence really does under the PWA model's own mode rule.
+
+    Attributes
+    ----------
+    cost : float
+        J of Eq. 8, constants included, along the re-simulated states.
+    sequence : tuple of int
+        The extended mode that holds each theta(k) (half-open cells), k = 0..N-1.
+    violation : float
+        The largest violation of Eq. 12 [rad/s] or Eq. 13 [m] (0 when every constraint holds).
+    """
+
+    cost: float
+    sequence: tuple[int, ...]
+    violation: float
+
+
+def resimulate(params: MPCParams, state: Any, leader: Any, omega: np.ndarray) -> Resimulated:
+    """Run ``omega`` (N, 2) [rad/s] from ``state`` through the PWA model, and price it.
+
+    Each step is taken in the mode that holds its heading (half-open cells): an oracle for the
+    answer of any backend, whatever mode sequence that backend reports.
+    """
+    data = tracking_data(params, state, leader)
+    omega = np.asarray(omega, dtype=float).reshape(params.horizon, 2)
+    states, seq = predict(params, data.q0, omega)
+    q, r = np.asarray(params.Q), np.asarray(params.R)
+    du = np.diff(np.vstack([data.q0[3:5], omega]), axis=0)
+    cost = float((q * (states[1:] - data.ref) ** 2).sum() + (r * du**2).sum())
+    box = max(float(np.max(omega - params.omega_max)), float(np.max(params.omega_min - omega)), 0.0)
+    safety = float(np.max(np.einsum("kd,kd->k", data.e, states[1:, :2] - data.pc)))
+    return Resimulated(cost, seq, max(box, safety, 0.0))
 
 
 def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:

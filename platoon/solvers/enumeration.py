@@ -146,8 +146,10 @@ class EnumerationSolver:
             Mt = np.ascontiguousarray(M.transpose(0, 2, 1))
             G = Mt @ M
             width = 2 * math.pi / self.params.modes
-            th_lo = (self._offsets[:, 1:] - 0.5) * width / self._th_norm
-            th_hi = (self._offsets[:, 1:] + 0.5) * width / self._th_norm
+            # theta(k), k >= 1, strictly inside its half-open cell: cell_margin from each edge.
+            m = self.params.cell_margin
+            th_lo = ((self._offsets[:, 1:] - 0.5) * width + m) / self._th_norm
+            th_hi = ((self._offsets[:, 1:] + 0.5) * width - m) / self._th_norm
             fam = _Family(
                 self._offsets,
                 M,
@@ -188,13 +190,15 @@ class EnumerationSolver:
             return np.full(len(offs), -np.inf), np.full(len(offs), np.inf)
         width = 2 * math.pi / self.params.modes
         half = 0.5 * width
-        lo = offs[:, -1] * width - half
-        hi = offs[:, -1] * width + half
+        inner = half - self.params.cell_margin  # k >= 1 keeps off the edges; theta(0) is measured
+        lo = offs[:, -1] * width - inner
+        hi = offs[:, -1] * width + inner
         for k in range(offs.shape[1] - 2, -1, -1):
             centre = offs[:, k] * width
+            reach = inner if k >= 1 else half
             empty = lo > hi
-            lo = np.maximum(centre - half, lo - self._dth_max)
-            hi = np.minimum(centre + half, hi - self._dth_min)
+            lo = np.maximum(centre - reach, lo - self._dth_max)
+            hi = np.minimum(centre + reach, hi - self._dth_min)
             lo[empty] = np.inf  # an empty interval stays empty
         return lo, hi
 

@@ -30,6 +30,7 @@ def build_mld_horizon(params, data: TrackingData) -> list[MLDStep]:
                 params.l,
                 params.omega_min,
                 params.omega_max,
+                margin=params.cell_margin if k >= 1 else 0.0,
             )
         )
     return steps

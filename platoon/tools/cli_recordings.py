@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 
 import typer
 from rich.table import Table
 
-from platoon.tools.cli_common import app, check_listen_address, console, err, fail, read_or_fail
+from platoon.tools.cli_common import app, check_listen_address, console, err, fail, interrupt, read_or_fail
 
 
 @app.command()
@@ -57,6 +58,10 @@ def replay(
     if publish:
         from platoon.io.player import play
 
+        # Ctrl-C and SIGTERM stop the player, even if it was started with them ignored (a shell's
+        # background job, a parent that ignores SIGINT, passes that on).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, interrupt)
         n = play(
             rec,
             rate=rate,

@@ -175,11 +175,13 @@ def test_reachability_pruning_matches_forward_interval_propagation(p):
     for phi in np.linspace(-half, half, 301):
         lo, hi = np.full(len(offs), phi), np.full(len(offs), phi)
         keep = np.ones(len(offs), dtype=bool)
+        inner = half - p.cell_margin  # theta(k), k >= 1, keeps off its cell's edges
         for k in range(1, offs.shape[1]):
-            lo = np.maximum(lo, offs[:, k - 1] * width - half) - dth
-            hi = np.minimum(hi, offs[:, k - 1] * width + half) + dth
-            lo = np.maximum(lo, offs[:, k] * width - half)
-            hi = np.minimum(hi, offs[:, k] * width + half)
+            reach = half if k == 1 else inner
+            lo = np.maximum(lo, offs[:, k - 1] * width - reach) - dth
+            hi = np.minimum(hi, offs[:, k - 1] * width + reach) + dth
+            lo = np.maximum(lo, offs[:, k] * width - inner)
+            hi = np.minimum(hi, offs[:, k] * width + inner)
             keep &= lo <= hi
         assert np.array_equal(keep, solver.reachable(phi))
         kept += keep.sum()

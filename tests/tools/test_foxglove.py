@@ -96,14 +96,27 @@ def live(tmp_path_factory):
 def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, decode_proto):
     proc, record = live
     url = url_of(proc)
-    seen = watch_foxglove(url, 6.0)
+    keys = [
+        f"platoon/live-view/{s}"
+        for s in ("cmd/f1", "cmd/leader", "world/f1/pose", "mpc/f1/diagnostics", "clock", "camera/ready")
+    ]
+
+    def enough(seen) -> bool:  # every key heard from, some scenes, and the sim clock past 2 s
+        msgs = seen["messages"]
+        return (
+            all(msgs.get(k) for k in keys)
+            and len(msgs.get("foxglove/scene", [])) >= 5
+            and len(msgs.get("foxglove/tf", [])) >= 5
+            and max(seen["times"], default=0) > 2e9
+        )
+
+    seen = watch_foxglove(url, 12.0, until=enough)
     code, out = finish(proc)
     assert code == 0, out
     types = {ch["schemaName"] for ch in seen["channels"].values()}
     assert FOXGLOVE_TYPES <= types
     run_keys = [t for t in seen["channels"] if t.startswith("platoon/live-view/")]
-    for suffix in ("cmd/f1", "cmd/leader", "world/f1/pose", "mpc/f1/diagnostics", "clock", "camera/ready"):
-        key = f"platoon/live-view/{suffix}"
+    for key in keys:
         assert key in run_keys, key
         ch = seen["channels"][key]
         assert ch["encoding"] == "json" and ch["schemaName"].startswith("platoon.")
@@ -120,7 +133,7 @@ def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, deco
     assert len(f3.lines) == 1 and len(f3.lines[0].points) == 3  # its predicted path over N = 2
     assert [len(line.points) for line in by_id["f1"].lines] == [48, 3]  # circle, then path
     assert [len(line.points) for line in by_id["leader"].lines] == [48]  # the d_safe circle
-    # The server's clock is the sim time: 6 s of realtime watching sees it go to 2 s and more.
+    # The server's clock is the sim time (a 10 s run).
     assert seen["times"] and 2e9 < max(seen["times"]) < 11e9
 
 

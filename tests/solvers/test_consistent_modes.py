@@ -1,0 +1,99 @@
+"""Every backend's answer costs what it says when the plant runs it (half-open mode cells)."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from platoon.control.mpc import HybridMPC, MPCParams, resimulate
+
+# Found by checking held-out random cases: with closed cells the optimum's theta(2) sits on an
+# edge of mode 3's cell, where the plant is still in mode 4: every backend reported 0.0122276 with
+# modes (4, 4, 3, 3), and the plant, running (4, 4, 4, 3), paid 0.0125856 for those inputs.
+EDGE_STATE = [
+    0.816877582243217,
+    0.029848897175860145,
+    -0.30214507162135495,
+    -0.27014277776544926,
+    -0.15774568094139685,
+]
+EDGE_LEADER = [
+    [1.0370609965449182, -0.045977669235726853],
+    [1.0324983025668708, -0.05311262923359703],
+    [1.0279356085888236, -0.06024758923146722],
+    [1.0233729146107762, -0.0673825492293374],
+]
+
+
+def tolerance(backend: str, cost: float) -> float:
+    return (1e-9 if backend != "cplex" else 1e-6) * max(1.0, abs(cost))
+
+
+@pytest.mark.parametrize("backend", ["enumeration", "brute", "cplex"])
+def test_the_edge_case_costs_what_it_says(backend):
+    p = MPCParams(horizon=4)
+    sol = HybridMPC(p, backend=backend).solve(np.array(EDGE_STATE), np.array(EDGE_LEADER))
+    run = resimulate(p, EDGE_STATE, EDGE_LEADER, sol.omega)
+    assert sol.feasible and run.sequence == sol.sequence and run.violation <= 1e-9
+    assert abs(run.cost - sol.cost) <= tolerance(backend, sol.cost)
+    assert sol.cost == pytest.approx(0.0122276, abs=1e-7)
+
+
+def test_without_the_margin_the_edge_case_is_mispriced():
+    """The oracle catches the flaw the margin fixes (so the test above can fail)."""
+    p = MPCParams(horizon=4, cell_margin=0.0)
+    sol = HybridMPC(p).solve(np.array(EDGE_STATE), np.array(EDGE_LEADER))
+    run = resimulate(p, EDGE_STATE, EDGE_LEADER, sol.omega)
+    assert run.sequence != sol.sequence and run.cost - sol.cost > 3e-4
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def steps(draw):
+    horizon = draw(st.integers(1, 4))
+    p = MPCParams(horizon=horizon, R=draw(st.sampled_from([(0.0, 0.0), (5e-5, 5e-5)])))
+    x, y = draw(finite.filter(lambda v: abs(v) <= 1)), draw(finite.filter(lambda v: abs(v) <= 1))
+    th = draw(st.floats(-3 * math.pi, 3 * math.pi))
+    w = [draw(st.floats(p.omega_min, p.omega_max)) for _ in range(2)]
+    ang, dist = draw(st.floats(-math.pi, math.pi)), draw(st.floats(0.02, 0.4))
+    vx, vy = draw(st.floats(-0.12, 0.12)), draw(st.floats(-0.12, 0.12))
+    lead = [
+        [x + dist * math.cos(ang) + vx * p.Ts * k, y + dist * math.sin(ang) + vy * p.Ts * k]
+        for k in range(1, horizon + 1)
+    ]
+    return p, [x, y, th, *w], lead
+
+
+SOLVERS: dict = {}
+
+
+def solver(p: MPCParams, backend: str) -> HybridMPC:
+    key = (p, backend)
+    if key not in SOLVERS:
+        SOLVERS[key] = HybridMPC(p, backend=backend)
+    SOLVERS[key].reset()
+    return SOLVERS[key]
+
+
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(steps())
+def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
+    p, state, lead = case
+    backends = ["enumeration", "cplex"] + (["brute"] if p.horizon <= 3 else [])
+    sols = {b: solver(p, b).solve(np.array(state), np.array(lead)) for b in backends}
+    feasible = {b: s.feasible for b, s in sols.items()}
+    assert len(set(feasible.values())) == 1, feasible
+    if not feasible["enumeration"]:
+        return
+    best = min(s.cost for s in sols.values())
+    for b, sol in sols.items():
+        run = resimulate(p, state, lead, sol.omega)
+        assert run.sequence == sol.sequence, b
+        assert run.violation <= 1e-6, (b, run.violation)
+        assert abs(run.cost - sol.cost) <= tolerance(b, sol.cost), (b, run.cost, sol.cost)
+        assert sol.cost <= best + tolerance(b, best), (b, sol.cost, best)
