@@ -221,8 +221,8 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     ),
     "mpc.R": (lambda v: all(x >= 0 for x in v), "2 non-negative numbers"),
     "mpc.backend": (
-        lambda v: v in ("enumeration", "cplex", "brute"),
-        'one of "enumeration", "cplex", "brute"',
+        lambda v: v in ("enumeration", "cplex", "daqp", "brute"),
+        'one of "enumeration", "cplex", "daqp", "brute"',
     ),
     "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"), 'one of "hold", "constant_velocity"'),
     "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),

@@ -3,7 +3,8 @@
 ``HybridMPC(params).solve(state, leader)`` returns the optimum of Eqs. 8-13 over every mode
 sequence.  Backends (one adapter each): ``"enumeration"`` (default; exact, ProxSuite QPs, see
 :mod:`platoon.solvers.enumeration`), ``"cplex"`` (the MLD form as one MIQP, the paper's method, see
-:mod:`platoon.solvers.cplex`) and ``"brute"`` (every sequence, no pruning; for tests).
+:mod:`platoon.solvers.cplex`), ``"daqp"`` (the same MIQP on DAQP's open-source branch and bound, see
+:mod:`platoon.solvers.daqp`) and ``"brute"`` (every sequence, no pruning; for tests).
 """
 
 from __future__ import annotations
@@ -22,9 +23,19 @@ from platoon.control.tracking import TrackingData, tracking_data
 if TYPE_CHECKING:
     from platoon.solvers.result import Backend
 
-__all__ = ["MPCParams", "Solution", "HybridMPC", "BACKENDS", "fallback_command", "Resimulated", "resimulate"]
+__all__ = [
+    "MPCParams",
+    "Solution",
+    "HybridMPC",
+    "BACKENDS",
+    "fallback_command",
+    "Resimulated",
+    "resimulate",
+    "trajectory_cost",
+    "predict",
+]
 
-BACKENDS = ("enumeration", "cplex", "brute")
+BACKENDS = ("enumeration", "cplex", "daqp", "brute")
 
 
 def _is_number(v) -> bool:
@@ -67,9 +78,10 @@ class MPCParams:
         How far [rad] inside its mode's cell a predicted heading theta(k), k >= 1, must stay.
         The cells are half-open, [lo, hi): a QP over one mode sequence can only hold theta(k)
         in the closed cell, and an optimum on an edge is, for the plant, in the next mode,
-        where its cost is another.  1e-7 rad is far above the QP's constraint accuracy
-        (~1e-12 rad after the polish) and far below anything physical (0.1 um at 1 m); the
-        optimum it can miss, inside a 2e-7 rad band at each edge, is within 1e-12 in cost.
+        where its cost is another.  1e-5 rad is well above every backend's constraint accuracy
+        (the enumeration's ~1e-12 rad after its polish; CPLEX's and DAQP's feasibility
+        tolerances, 1e-6, which a smaller margin lets a heading cross) and far below anything
+        physical (10 um of lateral offset at 1 m).
     """
 
     r: float = 0.0205
@@ -86,7 +98,7 @@ class MPCParams:
     qp_eps_abs: float = 1e-9
     qp_max_iter: int = 1000
     feas_tol: float = 1e-9
-    cell_margin: float = 1e-7
+    cell_margin: float = 1e-5
 
     def __post_init__(self) -> None:
         positive = ("r", "l", "Ts", "d_safe", "qp_eps_abs", "feas_tol")
@@ -234,6 +246,16 @@ class Resimulated:
     violation: float
 
 
+def trajectory_cost(params: MPCParams, data: TrackingData, omega: np.ndarray, states: np.ndarray) -> float:
+    """J of Eq. 8, constants included, of wheel speeds ``omega`` (N, 2).
+
+    ``states`` (N+1, 3) are the poses they lead to, as :func:`predict` gives them.
+    """
+    q, r = np.asarray(params.Q), np.asarray(params.R)
+    du = np.diff(np.vstack([data.q0[3:5], omega]), axis=0)
+    return float((q * (states[1:] - data.ref) ** 2).sum() + (r * du**2).sum())
+
+
 def resimulate(params: MPCParams, state: Any, leader: Any, omega: np.ndarray) -> Resimulated:
     """Run ``omega`` (N, 2) [rad/s] from ``state`` through the PWA model, and price it.
 
@@ -243,9 +265,7 @@ def resimulate(params: MPCParams, state: Any, leader: Any, omega: np.ndarray) ->
     data = tracking_data(params, state, leader)
     omega = np.asarray(omega, dtype=float).reshape(params.horizon, 2)
     states, seq = predict(params, data.q0, omega)
-    q, r = np.asarray(params.Q), np.asarray(params.R)
-    du = np.diff(np.vstack([data.q0[3:5], omega]), axis=0)
-    cost = float((q * (states[1:] - data.ref) ** 2).sum() + (r * du**2).sum())
+    cost = trajectory_cost(params, data, omega, states)
     box = max(float(np.max(omega - params.omega_max)), float(np.max(params.omega_min - omega)), 0.0)
     safety = float(np.max(np.einsum("kd,kd->k", data.e, states[1:, :2] - data.pc)))
     return Resimulated(cost, seq, max(box, safety, 0.0))
@@ -283,7 +303,7 @@ class HybridMPC:
     ----------
     params : MPCParams, optional
         Defaults to Table I.
-    backend : {"enumeration", "cplex", "brute"}
+    backend : {"enumeration", "cplex", "daqp", "brute"}
         Solver; see the module docstring.
     """
 
@@ -302,6 +322,10 @@ class HybridMPC:
             from platoon.solvers.cplex import MIQPSolver  # optional dependency
 
             self._solver = MIQPSolver(params)
+        elif backend == "daqp":
+            from platoon.solvers.daqp import DAQPSolver  # optional dependency
+
+            self._solver = DAQPSolver(params)
         else:
             # Imported here so that nodes that only need MPCParams do not load ProxSuite.
             from platoon.solvers.enumeration import EnumerationSolver

@@ -33,28 +33,56 @@ class BenchRow:
     enum_p99_ms: float
     cplex_median_ms: float
     cplex_p99_ms: float
+    #: DAQP's branch and bound: its solve call alone, and the problem's build with it
+    daqp_median_ms: float
+    daqp_p99_ms: float
+    daqp_build_solve_median_ms: float
     qps_per_step: float
     sequences_per_step: float
     max_cost_diff: float
     feasibility_mismatches: int
+    #: answers whose cost, re-simulated with the PWA model's own mode rule, differs from the
+    #: reported one beyond the backend's tolerance (1e-9 relative for the enumeration, 1e-6 MIQP)
+    dishonest: int = 0
+    #: the same count per backend
+    dishonest_by_backend: dict | None = None
 
     @property
     def ratio(self) -> float:
         """CPLEX median over enumeration median."""
         return self.cplex_median_ms / self.enum_median_ms
 
+    @property
+    def daqp_ratio(self) -> float:
+        """DAQP's solve-call median over the enumeration's whole-step median."""
+        return self.daqp_median_ms / self.enum_median_ms
+
 
 def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25) -> BenchRow:
-    """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case)."""
+    """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case).
+
+    The three solvers take the same cases in alternating chunks.  Each answer is re-simulated
+    (:func:`platoon.control.mpc.resimulate`); the enumeration is compared with CPLEX (costs and
+    feasibility) and DAQP with both.
+    """
+    from platoon.control.mpc import resimulate
     from platoon.solvers.cplex import build_model  # optional dependency
+    from platoon.solvers.daqp import DAQPSolver  # optional dependency
 
     params = MPCParams(horizon=horizon)
     enum = HybridMPC(params)
+    daqp = DAQPSolver(params)
     cases = random_cases(params, count, seed + 1000 * horizon)
-    t_enum, t_cplex, qps, seqs = [], [], [], []
+    t_enum, t_cplex, t_daqp, t_daqp_all, qps, seqs = [], [], [], [], [], []
     worst, mismatches, infeasible = 0.0, 0, 0
-    # Chunks of cases alternate between the two solvers: the machine drifts, so both see the
-    # same conditions, and neither runs on caches the other has just thrashed.
+    dishonest = {"enumeration": 0, "cplex": 0, "daqp": 0}
+
+    def honest(name: str, state, leader, feasible: bool, omega, cost: float, tol: float) -> None:
+        if feasible and abs(resimulate(params, state, leader, omega).cost - cost) > tol * max(1.0, abs(cost)):
+            dishonest[name] += 1
+
+    # Chunks of cases alternate between the solvers: the machine drifts, so all see the same
+    # conditions, and none runs on caches another has just thrashed.
     for start in range(0, count, chunk):
         block = cases[start : start + chunk]
         miqp = []
@@ -64,19 +92,31 @@ def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, 
                 miqp.append(model.solve(params))
             finally:
                 model.cpx.end()
+        peer = []
+        for state, leader in block:
+            t0 = time.perf_counter()
+            peer.append(daqp.solve(tracking_data(params, state, leader)))
+            t_daqp_all.append(time.perf_counter() - t0)
         sols = []
         for state, leader in block:
             t0 = time.perf_counter()
             sols.append(enum.solve(state, leader))
             t_enum.append(time.perf_counter() - t0)
-        for raw, sol in zip(miqp, sols):
+        for (state, leader), raw, dq, sol in zip(block, miqp, peer, sols):
             t_cplex.append(raw.extra["solve_time"])
+            t_daqp.append(dq.extra["solve_time"])
             qps.append(sol.qps)
             seqs.append(sol.sequences)
-            if sol.feasible != raw.feasible:
+            if not (sol.feasible == raw.feasible == dq.feasible):
                 mismatches += 1
             elif sol.feasible:
-                worst = max(worst, abs(sol.cost - raw.cost) / max(1.0, abs(raw.cost)))
+                best = min(sol.cost, raw.cost, dq.cost)
+                worst = max(
+                    worst, *(abs(c - best) / max(1.0, abs(best)) for c in (sol.cost, raw.cost, dq.cost))
+                )
+            honest("enumeration", state, leader, sol.feasible, sol.omega, sol.cost, 1e-9)
+            honest("cplex", state, leader, raw.feasible, raw.omega, raw.cost, 1e-6)
+            honest("daqp", state, leader, dq.feasible, dq.omega, dq.cost, 1e-6)
             infeasible += not sol.feasible
             if progress is not None:
                 progress()
@@ -89,8 +129,13 @@ def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, 
         enum_p99_ms=ms(t_enum, 99),
         cplex_median_ms=ms(t_cplex, 50),
         cplex_p99_ms=ms(t_cplex, 99),
+        daqp_median_ms=ms(t_daqp, 50),
+        daqp_p99_ms=ms(t_daqp, 99),
+        daqp_build_solve_median_ms=ms(t_daqp_all, 50),
         qps_per_step=float(np.mean(qps)),
         sequences_per_step=float(np.mean(seqs)),
         max_cost_diff=worst,
         feasibility_mismatches=mismatches,
+        dishonest=sum(dishonest.values()),
+        dishonest_by_backend=dishonest,
     )

@@ -18,12 +18,12 @@ from platoon.tools.cli_common import app, completed, console, err, fail
 
 @app.command()
 def bench(
-    horizons: str = typer.Option("1,2,3,4", help="Comma-separated horizons N."),
+    horizons: str = typer.Option("1,2,3,4,5,6", help="Comma-separated horizons N."),
     cases: int = typer.Option(300, min=1, help="Random cases per horizon."),
     seed: int = typer.Option(0, min=0, help="Seed of the case generator."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the rows as JSON."),
 ) -> None:
-    """Enumeration (ProxSuite) against the paper's MIQP (CPLEX), same cases, same run."""
+    """Enumeration (ProxSuite) against the MIQP peers (CPLEX, DAQP), same cases, same run."""
     try:
         hs = [int(h) for h in horizons.split(",") if h.strip()]
     except ValueError:
@@ -32,6 +32,7 @@ def bench(
         fail(f"--horizons: each horizon must be from 1 to 8, got {horizons!r}")
     try:
         import platoon.solvers.cplex  # noqa: F401
+        import platoon.solvers.daqp  # noqa: F401
         from platoon.tools.bench import bench_horizon
     except ImportError as exc:
         fail(str(exc))
@@ -41,22 +42,25 @@ def bench(
             task = prog.add_task(f"N = {h}", total=cases)
             rows.append(bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task)))
     table = Table(
-        title=f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
+        title=f"solve time per step (ms), {cases} cases per N ({platform.processor() or platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()})"
     )
-    for col in (
+    columns = (
         "N",
-        "enum med ms",
-        "enum p99 ms",
-        "CPLEX med ms",
-        "CPLEX p99 ms",
-        "ratio",
-        "QPs/step",
-        "seqs/step",
+        "enum med",
+        "enum p99",
+        "CPLEX med",
+        "vs CPLEX",
+        "DAQP med",
+        "DAQP+build",
+        "vs DAQP",
+        "QPs",
         "infeas.",
         "max dJ",
         "mismatch",
-    ):
+        "dishonest",
+    )
+    for col in columns:
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
@@ -64,19 +68,25 @@ def bench(
             f"{r.enum_median_ms:.3f}",
             f"{r.enum_p99_ms:.3f}",
             f"{r.cplex_median_ms:.3f}",
-            f"{r.cplex_p99_ms:.3f}",
             f"{r.ratio:.1f}x",
+            f"{r.daqp_median_ms:.3f}",
+            f"{r.daqp_build_solve_median_ms:.3f}",
+            f"{r.daqp_ratio:.2f}x",
             f"{r.qps_per_step:.2f}",
-            f"{r.sequences_per_step:.1f}",
             str(r.infeasible),
             f"{r.max_cost_diff:.1e}",
             str(r.feasibility_mismatches),
+            str(r.dishonest),
         )
-    Console(width=max(console.width, 120)).print(table)
+    Console(width=max(console.width, 140)).print(table)
     if json_out is not None:
-        json_out.write_text(json.dumps([dict(vars(r), ratio=r.ratio) for r in rows], indent=2))
-    if any(r.feasibility_mismatches or r.max_cost_diff > 1e-6 for r in rows):
-        err.print("[red]the enumeration disagreed with CPLEX[/]")
+        json_out.write_text(
+            json.dumps([dict(vars(r), ratio=r.ratio, daqp_ratio=r.daqp_ratio) for r in rows], indent=2)
+        )
+    if any(r.feasibility_mismatches or r.max_cost_diff > 1e-6 or r.dishonest for r in rows):
+        err.print(
+            "a backend disagreed beyond its tolerance (see mismatch, max dJ, dishonest)", highlight=False
+        )
         raise typer.Exit(1)
 
 

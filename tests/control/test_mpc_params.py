@@ -65,7 +65,7 @@ def test_backend_is_checked_and_params_typed():
         HybridMPC(MPCParams(), backend="gurobi")
     with pytest.raises(TypeError, match="MPCParams"):
         HybridMPC({"horizon": 2})  # type: ignore[arg-type]
-    assert set(BACKENDS) == {"enumeration", "cplex", "brute"}
+    assert set(BACKENDS) == {"enumeration", "cplex", "daqp", "brute"}
 
 
 def test_leader_shape_and_finiteness_are_checked():

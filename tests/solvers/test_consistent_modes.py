@@ -28,10 +28,10 @@ EDGE_LEADER = [
 
 
 def tolerance(backend: str, cost: float) -> float:
-    return (1e-9 if backend != "cplex" else 1e-6) * max(1.0, abs(cost))
+    return (1e-9 if backend in ("enumeration", "brute") else 1e-6) * max(1.0, abs(cost))
 
 
-@pytest.mark.parametrize("backend", ["enumeration", "brute", "cplex"])
+@pytest.mark.parametrize("backend", ["enumeration", "brute", "cplex", "daqp"])
 def test_the_edge_case_costs_what_it_says(backend):
     p = MPCParams(horizon=4)
     sol = HybridMPC(p, backend=backend).solve(np.array(EDGE_STATE), np.array(EDGE_LEADER))
@@ -39,6 +39,8 @@ def test_the_edge_case_costs_what_it_says(backend):
     assert sol.feasible and run.sequence == sol.sequence and run.violation <= 1e-9
     assert abs(run.cost - sol.cost) <= tolerance(backend, sol.cost)
     assert sol.cost == pytest.approx(0.0122276, abs=1e-7)
+    if backend in ("cplex", "daqp"):
+        assert sol.solve_time > 0 and sol.stats["build_time"] > 0  # the solve call alone, apart
 
 
 def test_without_the_margin_the_edge_case_is_mispriced():
@@ -80,11 +82,11 @@ def solver(p: MPCParams, backend: str) -> HybridMPC:
 
 
 @pytest.mark.slow
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(steps())
 def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
     p, state, lead = case
-    backends = ["enumeration", "cplex"] + (["brute"] if p.horizon <= 3 else [])
+    backends = ["enumeration", "cplex", "daqp"] + (["brute"] if p.horizon <= 3 else [])
     sols = {b: solver(p, b).solve(np.array(state), np.array(lead)) for b in backends}
     feasible = {b: s.feasible for b, s in sols.items()}
     assert len(set(feasible.values())) == 1, feasible

@@ -1,0 +1,169 @@
+"""DAQP's branch and bound as a backend: the MLD form (Eqs. 1, 2, 7, 10-13) as one MIQP.
+
+DAQP (PyPI ``daqp``, an open-source dual active-set solver) takes binary constraints directly:
+a bound with sense 16 must hold at one of its two ends.  It is the peer a user would pick for a
+small MIQP: no licence, and fast at short horizons.  An optional dependency, like CPLEX.
+
+The problem is the one the CPLEX backend builds (:func:`platoon.solvers.mld.build_mld_horizon`,
+the same cells and ``cell_margin``), per step k: u(k) (2), q(k+1) (5; its wheel part boxed:
+Eq. 12), delta(k) (binary, one per candidate mode) and z(k) (2 per candidate).  DAQP wants a
+positive definite Hessian, and this one is singular (z, the wheel speeds, u when R = 0 carry no
+curvature of their own).  Two terms make it definite:
+
+* ``c * sum delta (delta - 1)`` on the binaries, zero at every binary point: exact;
+* a ridge ``rho |x|^2`` on the continuous variables, with rho = 1e-8.  Its bias on the optimum is
+  of order rho against costs of order 1e-3..1 (measured: at most 2e-10 relative), inside the
+  1e-6 tolerance of the MIQP backends; rho = 1e-10 is too small for DAQP's factorisation at
+  N = 3.  The cost reported is the problem's own, evaluated at DAQP's answer (ridge excluded).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+try:
+    import daqp
+except ImportError as exc:  # pragma: no cover - exercised only without the extra
+    raise ImportError("the DAQP backend needs the optional extra: pip install 'platoon[daqp]'") from exc
+
+from platoon.control.tracking import TrackingData
+from platoon.solvers.mld import build_mld_horizon
+from platoon.solvers.result import SequenceResult
+
+__all__ = ["DAQPSolver", "MIQPData", "build_problem"]
+
+_INF = 1e30
+_BINARY, _EQUALITY = 16, 5
+#: Weight of the exact binary term c * delta (delta - 1), and of the ridge on the rest.
+BINARY_WEIGHT = 1e-8
+RIDGE = 1e-8
+
+
+class MIQPData:
+    """One step's MIQP in DAQP's form: ``min 1/2 x'Hx + f'x`` s.t. bounds and ``bl <= Ax <= bu``."""
+
+    def __init__(self, H, f, A, bu, bl, sense, const, q_idx, d_idx, candidates):
+        self.H, self.f, self.A, self.bu, self.bl, self.sense = H, f, A, bu, bl, sense
+        self.const, self.q_idx, self.d_idx, self.candidates = const, q_idx, d_idx, candidates
+
+
+def build_problem(params, data: TrackingData) -> MIQPData:
+    """Assemble the horizon's MIQP for DAQP (not timed as its solve)."""
+    steps = build_mld_horizon(params, data)
+    layout, n = [], 0
+    for st in steps:
+        nd = len(st.candidates)
+        u, q, d, z = (
+            np.arange(n, n + 2),
+            np.arange(n + 2, n + 7),
+            np.arange(n + 7, n + 7 + nd),
+            np.arange(n + 7 + nd, n + 7 + 3 * nd),
+        )
+        layout.append((u, q, d, z))
+        n += 7 + 3 * nd
+    qw, rw = np.asarray(params.Q, dtype=float), np.asarray(params.R, dtype=float)
+    diag = np.full(n, 2.0 * RIDGE)
+    f = np.zeros(n)
+    lo, hi = np.full(n, -_INF), np.full(n, _INF)
+    sense_x = np.zeros(n, dtype=np.int32)
+    rows, rlo, rhi, rsense = [], [], [], []
+    q0 = data.q0
+    for k, (st, (u, q, d, z)) in enumerate(zip(steps, layout)):
+        diag[q[:3]] += 2.0 * qw
+        f[q[:3]] -= 2.0 * qw * data.ref[k]
+        diag[u] += 2.0 * rw
+        diag[d] += 2.0 * BINARY_WEIGHT - 2.0 * RIDGE  # binaries: the exact term, no ridge
+        f[d] -= BINARY_WEIGHT
+        lo[d], hi[d], sense_x[d] = 0.0, 1.0, _BINARY
+        lo[q[3:]], hi[q[3:]] = params.omega_min, params.omega_max
+        prev = layout[k - 1][1] if k else None
+        # q(k+1) - B1 u - B3 z - A q(k) = 0
+        block = np.zeros((5, n))
+        block[:, q] = np.eye(5)
+        block[:, u] -= st.B1
+        block[:, z] -= st.B3
+        rhs = st.A @ q0 if prev is None else np.zeros(5)
+        if prev is not None:
+            block[:, prev] -= st.A
+        rows.append(block)
+        rlo.append(rhs)
+        rhi.append(rhs)
+        rsense.append(np.full(5, _EQUALITY, dtype=np.int32))
+        # E2 delta + E3 z - E1 u - E4 q(k) <= E5
+        ineq = np.zeros((len(st.E5), n))
+        ineq[:, d] = st.E2
+        ineq[:, z] = st.E3
+        ineq[:, u] -= st.E1
+        upper = st.E5 + (st.E4 @ q0 if prev is None else 0.0)
+        if prev is not None:
+            ineq[:, prev] -= st.E4
+        rows.append(ineq)
+        rlo.append(np.full(len(upper), -_INF))
+        rhi.append(upper)
+        rsense.append(np.zeros(len(upper), dtype=np.int32))
+        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k)
+        safety = np.zeros((1, n))
+        safety[0, q[:2]] = data.e[k]
+        rows.append(safety)
+        rlo.append(np.array([-_INF]))
+        rhi.append(np.array([float(data.e[k] @ data.pc[k])]))
+        rsense.append(np.zeros(1, dtype=np.int32))
+    const = float((qw * data.ref**2).sum())
+    return MIQPData(
+        np.diag(diag),
+        f,
+        np.vstack(rows),
+        np.concatenate([hi, *rhi]),
+        np.concatenate([lo, *rlo]),
+        np.concatenate([sense_x, *rsense]),
+        const,
+        [q for _, q, _, _ in layout],
+        [d for _, _, d, _ in layout],
+        [st.candidates for st in steps],
+    )
+
+
+class DAQPSolver:
+    """DAQP MIQP backend with the ``solve(data, previous)`` shape of the others."""
+
+    def __init__(self, params) -> None:
+        self.params = params
+
+    def reset(self) -> None:
+        """Nothing to forget: every step builds its problem afresh."""
+
+    def solve(self, data: TrackingData, previous=None) -> SequenceResult:
+        """Build this step's MIQP and solve it; ``previous`` is not used."""
+        t0 = time.perf_counter()
+        prob = build_problem(self.params, data)
+        build = time.perf_counter() - t0
+        # eps_prox 0: the Hessian is made definite above; presolve 0: its MIQP presolve misreports
+        # some feasible steps (exit flag -2; found by the hypothesis test).
+        x, _, flag, info = daqp.solve(
+            prob.H, prob.f, prob.A, prob.bu, prob.bl, prob.sense, eps_prox=0, presolve=0
+        )
+        res = SequenceResult(False, math.inf, None, None)
+        res.extra = {
+            "solve_time": float(info["solve_time"]),
+            "build_time": build,
+            "nodes": int(info["nodes"]),
+            "daqp_exitflag": int(flag),
+        }
+        res.qps = int(info["nodes"])
+        if flag != 1:
+            return res
+        from platoon.control.mpc import predict, trajectory_cost
+
+        omega = np.array([x[q[3:]] for q in prob.q_idx])
+        sequence = tuple(cands[int(np.argmax(x[d]))] for cands, d in zip(prob.candidates, prob.d_idx))
+        # The cost of DAQP's inputs along its modes, exactly (its z are z = delta P w only to
+        # within its tolerance, and the ridge is no part of the problem).
+        states, _ = predict(self.params, data.q0, omega, sequence)
+        res.feasible = True
+        res.omega = omega
+        res.cost = trajectory_cost(self.params, data, omega, states)
+        res.sequence = sequence
+        return res
