@@ -120,6 +120,8 @@ class FollowerShell:
                 qps=int(sol.qps),
                 reference=step.reference_world.tolist(),
                 predicted=step.predicted_world().tolist(),
+                optimal=sol.optimal,
+                solver_ms=sol.solve_time * 1e3,
                 own_t=own["t"],
                 lead_t=lead["t"],
                 pose=step.own_pose.tolist(),

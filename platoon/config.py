@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,10 @@ class MPCConfig:
     #: "minimal": drive backwards only when Eq. 13 demands it, and only as fast as it demands;
     #: "safety": only when Eq. 13 demands it, then as the optimum says; "always": the optimum
     back_off: str = "minimal"
+    #: seconds a step's solver may take, after which it answers with the best found so far
+    #: (``Solution.status = "time_limit"``); 0: no limit; "auto": none in lockstep (exact and
+    #: deterministic), half the command deadline in realtime (0.5 * run.deadline * Ts)
+    time_budget: float | str = "auto"
 
 
 @dataclass(frozen=True)
@@ -180,6 +185,13 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
+    def time_budget(self) -> float:
+        """The solver's time budget per step [s] (0: none), ``mpc.time_budget`` resolved."""
+        budget = self.mpc.time_budget
+        if budget == "auto":
+            return 0.5 * self.run.deadline * self.mpc.Ts if self.run.clock == "realtime" else 0.0
+        return float(budget)
+
     def mpc_params(self) -> MPCParams:
         """The controller's parameters (validated by MPCParams)."""
         m = self.mpc
@@ -225,6 +237,10 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
         'one of "enumeration", "cplex", "daqp", "brute"',
     ),
     "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"), 'one of "hold", "constant_velocity"'),
+    "mpc.time_budget": (
+        lambda v: v == "auto" or (not isinstance(v, str) and v >= 0),
+        'a number of seconds >= 0 (0: no limit) or "auto"',
+    ),
     "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),
     "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
@@ -272,6 +288,8 @@ def _plain(obj):
 
 def _describe(tp) -> str:
     origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp))
     if origin is tuple:
         args = typing.get_args(tp)
         return f"a list of {len(args)} numbers"
@@ -282,6 +300,13 @@ def _coerce(tp, value, key: str, source: str):
     """Check ``value`` against type ``tp``; returns it converted (ints accepted as floats)."""
     bad = ConfigError(f"{source}: {key}: expected {_describe(tp)}, got {value!r}")
     origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            try:
+                return _coerce(arg, value, key, source)
+            except ConfigError:
+                continue
+        raise bad
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)) or len(value) != len(args):

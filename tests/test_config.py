@@ -98,3 +98,13 @@ def test_shipped_configs_go_by_name_and_a_sweep_spec_is_not_a_run_config(tmp_pat
     with pytest.raises(ConfigError, match="a sweep spec, not a run config"):
         load_config(spec)
     assert all(p.parent == DEFAULT_CONFIG.parent for p in shipped_configs().values())
+
+
+def test_time_budget_is_a_number_or_auto():
+    assert load_config().mpc.time_budget == "auto" and load_config().time_budget() == 0.0  # lockstep: exact
+    rt = load_config(None, ['run.clock="realtime"'])
+    assert rt.time_budget() == pytest.approx(0.5 * rt.run.deadline * rt.mpc.Ts)
+    assert load_config(None, ["mpc.time_budget=0.004"]).time_budget() == 0.004
+    for bad in ('mpc.time_budget="soon"', "mpc.time_budget=-1", "mpc.time_budget=true"):
+        with pytest.raises(ConfigError, match="mpc.time_budget"):
+            load_config(None, [bad])

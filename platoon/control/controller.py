@@ -123,6 +123,8 @@ class FollowerController:
         it; "safety": only when Eq. 13 demands it, at the optimum's speed (see the module
         docstring); "always" (the default here; runs take ``mpc.back_off``, "minimal" unless a
         config says otherwise): apply the optimum as it is.
+    time_budget : float
+        Seconds each solve may take (0, the default: no limit); see :class:`HybridMPC`.
     """
 
     def __init__(
@@ -134,6 +136,7 @@ class FollowerController:
         backend: str = "enumeration",
         own_filter: float = 1.0,
         back_off: str = "always",
+        time_budget: float = 0.0,
     ) -> None:
         if prediction not in ("hold", "constant_velocity"):
             raise ValueError(f"prediction must be 'hold' or 'constant_velocity', got {prediction!r}")
@@ -146,7 +149,7 @@ class FollowerController:
         self.params = params or MPCParams()
         self.prediction = prediction
         self.delay_compensation = delay_compensation
-        self.mpc = HybridMPC(self.params, backend=backend)
+        self.mpc = HybridMPC(self.params, backend=backend, time_budget=time_budget)
         self.omega_prev = np.zeros(2)
         # (start time, command) of commands sent, for delay compensation.
         self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
@@ -291,8 +294,11 @@ class FollowerController:
         return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
 
 
-def from_config(cfg) -> FollowerController:
-    """The follower controller a run's :class:`platoon.config.Config` describes."""
+def from_config(cfg, *, time_budget: float | None = None) -> FollowerController:
+    """The follower controller a run's :class:`platoon.config.Config` describes.
+
+    ``time_budget`` [s] overrides the config's (the replay recomputes with none).
+    """
     m = cfg.mpc
     return FollowerController(
         cfg.mpc_params(),
@@ -301,4 +307,5 @@ def from_config(cfg) -> FollowerController:
         backend=m.backend,
         own_filter=m.own_filter,
         back_off=m.back_off,
+        time_budget=cfg.time_budget() if time_budget is None else time_budget,
     )

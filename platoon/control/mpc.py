@@ -171,7 +171,8 @@ class Solution:
         q_e(k+1|t).
     backend : str
     status : str
-        ``"optimal"``, or ``"infeasible"`` with the fallback applied.
+        ``"optimal"``; ``"infeasible"`` with the fallback applied; ``"time_limit"``: the time
+        budget ran out, and this is the best answer found by then (the fallback if none was).
     sequences : int
         Mode sequences considered (after reachability).
     qps : int
@@ -196,6 +197,11 @@ class Solution:
     qps: int = 0
     solve_time: float = 0.0
     stats: dict = field(default_factory=dict)
+
+    @property
+    def optimal(self) -> bool:
+        """Whether the search was complete (no time budget ran out): the answer is the optimum."""
+        return self.status != "time_limit"
 
     @property
     def command(self) -> np.ndarray:
@@ -305,17 +311,26 @@ class HybridMPC:
         Defaults to Table I.
     backend : {"enumeration", "cplex", "daqp", "brute"}
         Solver; see the module docstring.
+    time_budget : float
+        Seconds a solve may take (0: no limit); past it the enumeration answers with the best
+        sequence found so far (``Solution.status == "time_limit"``).  The MIQP backends run to
+        the end whatever it says.
     """
 
-    def __init__(self, params: MPCParams | None = None, *, backend: str = "enumeration") -> None:
+    def __init__(
+        self, params: MPCParams | None = None, *, backend: str = "enumeration", time_budget: float = 0.0
+    ) -> None:
         if params is None:
             params = MPCParams()
         if not isinstance(params, MPCParams):
             raise TypeError(f"params must be MPCParams, got {type(params).__name__}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if not _is_number(time_budget) or time_budget < 0:
+            raise ValueError(f"time_budget must be a number of seconds >= 0, got {time_budget!r}")
         self.params = params
         self.backend = backend
+        self.time_budget = float(time_budget)
         self._previous: tuple[int, ...] | None = None
         self._solver: Backend
         if backend == "cplex":
@@ -350,18 +365,19 @@ class HybridMPC:
         t0 = time.perf_counter()
         p = self.params
         data = tracking_data(p, state, leader)
-        raw = self._solver.solve(data, self._previous)
+        deadline = t0 + self.time_budget if self.time_budget > 0 else None
+        raw = self._solver.solve(data, self._previous, deadline)
         elapsed = time.perf_counter() - t0
         if raw.extra.get("solve_time") is not None:
             elapsed = raw.extra["solve_time"]
         N = p.horizon
         if raw.feasible and raw.omega is not None:
             omega = raw.omega
-            status = "optimal"
+            status = "optimal" if raw.optimal else "time_limit"
             self._previous = raw.sequence
         else:
             omega = np.repeat(fallback_command(p, data)[None], N, axis=0)
-            status = "infeasible"
+            status = "infeasible" if raw.optimal else "time_limit"
             self._previous = None
         states, seq = predict(p, data.q0, omega, self._previous)
         du = omega.copy()

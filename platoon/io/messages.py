@@ -170,6 +170,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "lead_frames": {"type": "array", "items": _NUM},
             "step_start": _NUM,
             "predicted": {"type": "array"},
+            "optimal": {"type": "boolean"},
+            "solver_ms": _NUM,
         },
     },
     "clock": {

@@ -135,7 +135,7 @@ class DAQPSolver:
     def reset(self) -> None:
         """Nothing to forget: every step builds its problem afresh."""
 
-    def solve(self, data: TrackingData, previous=None) -> SequenceResult:
+    def solve(self, data: TrackingData, previous=None, deadline: float | None = None) -> SequenceResult:
         """Build this step's MIQP and solve it; ``previous`` is not used."""
         t0 = time.perf_counter()
         prob = build_problem(self.params, data)

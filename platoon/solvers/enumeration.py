@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -203,7 +204,9 @@ class EnumerationSolver:
         return lo, hi
 
     # ------------------------------------------------------------------ solve
-    def solve(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> SequenceResult:
+    def solve(
+        self, data: TrackingData, previous: tuple[int, ...] | None = None, deadline: float | None = None
+    ) -> SequenceResult:
         """Optimum over all mode sequences for one step.
 
         Parameters
@@ -289,6 +292,9 @@ class EnumerationSolver:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
                 continue
+            if deadline is not None and time.perf_counter() >= deadline:
+                res.optimal = False  # out of time with sequences left: the best so far
+                break
             # This sequence's rows: heading (theta(k) in its region, k >= 1), then safety.
             C = np.vstack([self._th_rows, np.repeat(P[s], 2, axis=1)])
             lo = np.concatenate([th_lo[s], np.full(N, -INF)])

@@ -31,14 +31,22 @@ class SequenceResult:
     certified_infeasible: int = 0
     pruned: int = 0
     qp_iterations: int = 0
+    #: False when a time budget ran out with sequences left: the best found so far
+    optimal: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
 
 class Backend(Protocol):
     """A solver behind :class:`platoon.control.mpc.HybridMPC`: one step's data in, a result out."""
 
-    def solve(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> SequenceResult:
-        """The optimum over every mode sequence; ``previous`` is the last step's sequence."""
+    def solve(
+        self, data: TrackingData, previous: tuple[int, ...] | None = None, deadline: float | None = None
+    ) -> SequenceResult:
+        """The optimum over every mode sequence; ``previous`` is the last step's sequence.
+
+        ``deadline`` (``time.perf_counter()`` [s]): stop searching then, with the best found so far
+        (``optimal`` False); a backend that cannot stop early ignores it.
+        """
         ...
 
     def reset(self) -> None:

@@ -85,6 +85,7 @@ def follower_metrics(
             ),
             "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
             "held_back_steps": int(sum(1 for d in diags.values() if d.get("held_back"))),
+            "suboptimal_steps": int(sum(1 for d in diags.values() if d.get("optimal") is False)),
             "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
             "omega_overshoot": omega_over,
             "gap_overshoot_m": gap_over,

@@ -88,6 +88,12 @@ def replay(
         bad = sum(1 for m in res.mismatches if m.robot == robot)
         table.add_row(robot, str(n), str(bad), f"{res.max_error[robot]:.3g}")
     console.print(table)
+    if res.suboptimal:
+        early = res.suboptimal[0]
+        console.print(
+            f"{len(res.suboptimal)} ticks ran out of their time budget in the run and decide otherwise "
+            f"with the full search (first: {early.robot} at t = {early.t:.2f} s); not mismatches"
+        )
     if res.missing_frames:
         err.print(f"[yellow]warning:[/] {res.missing_frames} ticks used frames not in the recording")
     first = res.first

@@ -53,6 +53,9 @@ class ReplayResult:
     mismatches: list[Mismatch] = field(default_factory=list)
     max_error: dict[str, float] = field(default_factory=dict)
     missing_frames: int = 0
+    #: ticks the run answered with a time-limited search, where the full one decides otherwise
+    #: (reported apart: no mismatch)
+    suboptimal: list[Mismatch] = field(default_factory=list)
 
     @property
     def matched(self) -> bool:
@@ -115,7 +118,7 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         pred = predecessor(me)
         own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
         cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
-        ctrl = controller_from_config(cfg)
+        ctrl = controller_from_config(cfg, time_budget=0.0)  # the full search, whatever the run had
         held = held_frames(rec, cfg, pred) if rewindow else {}
         res.compared[me] = 0
         res.max_error[me] = 0.0
@@ -147,9 +150,17 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
                 continue
             rec_w = (float(cmd["omega_l"]), float(cmd["omega_r"]))
             new_w = (float(omega[0]), float(omega[1]))
-            res.compared[me] += 1
             err = max(abs(a - b) for a, b in zip(rec_w, new_w))
+            differs = err > tolerance or not all(math.isfinite(v) for v in new_w)
+            if d.get("optimal") is False:
+                # The run's time budget ran out at this tick: the full search may well differ.
+                # The controller goes on from what the run sent, as the run's did.
+                if differs:
+                    res.suboptimal.append(Mismatch(me, tick, t, rec_w, new_w))
+                    ctrl.record_command(t, np.array(rec_w))
+                continue
+            res.compared[me] += 1
             res.max_error[me] = max(res.max_error[me], err)
-            if err > tolerance or not all(math.isfinite(v) for v in new_w):
+            if differs:
                 res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
     return res

@@ -312,7 +312,7 @@ def test_controller_answers_every_ready_with_the_controllers_command():
 
 def _same_but_timing(a: MemoryRouter, b: MemoryRouter) -> bool:
     """Commands equal byte for byte; diagnostics equal but for their wall-clock fields."""
-    strip = ("solve_ms", "step_start")
+    strip = ("solve_ms", "solver_ms", "step_start")
 
     def view(r):
         return [

@@ -99,3 +99,27 @@ def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
         assert run.violation <= 1e-6, (b, run.violation)
         assert abs(run.cost - sol.cost) <= tolerance(b, sol.cost), (b, run.cost, sol.cost)
         assert sol.cost <= best + tolerance(b, best), (b, sol.cost, best)
+
+
+def test_a_time_budget_returns_the_best_so_far_and_says_so():
+    """A budget too short for the search: the answer is feasible, marked, and no better than the optimum."""
+    p = MPCParams(horizon=5)
+    from platoon.solvers.cases import random_cases
+
+    full, rushed = HybridMPC(p), HybridMPC(p, time_budget=1e-9)
+    limited = 0
+    for state, lead in random_cases(p, 60, 3):
+        a, b = full.solve(state, lead), rushed.solve(state, lead)
+        assert a.optimal and a.status in ("optimal", "infeasible")
+        if b.status == "time_limit":
+            limited += 1
+            assert not b.optimal
+            if b.feasible:
+                run = resimulate(p, state, lead, b.omega)
+                assert run.violation <= 1e-9 and abs(run.cost - b.cost) <= 1e-9 * max(1, b.cost)
+                assert b.cost >= a.cost - 1e-9 * max(1, a.cost)
+        else:
+            assert b.status == a.status and (not a.feasible or b.cost == pytest.approx(a.cost, rel=1e-12))
+    assert limited > 0  # the budget bit: some steps needed QPs after the batched bounds
+    with pytest.raises(ValueError, match="time_budget"):
+        HybridMPC(p, time_budget=-1.0)

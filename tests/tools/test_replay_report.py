@@ -388,3 +388,26 @@ def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path, decode
     assert sorted(e.id for e in last.entities) == ["f1", "leader"]
     gaps = [m for _, m, _ in back.messages["foxglove/f1/gap"]]
     assert [round(g["gap"], 9) for g in gaps] == [0.0] * 5  # both robots at the same x in this test
+
+
+@pytest.mark.slow
+def test_time_limited_steps_are_counted_and_replayed_apart(tmp_path):
+    from platoon.tools.analysis import summary
+
+    over = ["mpc.horizon=5", "sim.duration=3.0", "platoon.followers=2", "mpc.time_budget=1e-5"]
+    res = launch(load_config(None, over), None, over, record=tmp_path / "rushed.mcap")
+    assert res.ok
+    rec = read_recording(res.recording)
+    diags = rec.topic("mpc/f1/diagnostics")
+    assert all("optimal" in d and d["solver_ms"] >= 0 for d in diags if d.get("feasible"))
+    metrics = summary(rec)["followers"]
+    rushed = sum(m["suboptimal_steps"] for m in metrics.values())
+    assert rushed == sum(
+        1 for r in ("f1", "f2") for d in rec.topic(f"mpc/{r}/diagnostics") if d.get("optimal") is False
+    )
+    assert rushed > 0
+    out = replay(rec)
+    # Ticks where the budget ran out are compared with the full search apart; the rest match.
+    assert out.matched and sum(out.compared.values()) + rushed == sum(
+        len(rec.topic(f"cmd/{r}")) for r in ("f1", "f2")
+    )
