@@ -11,10 +11,12 @@ positive definite Hessian, and this one is singular (z, the wheel speeds, u when
 curvature of their own).  Two terms make it definite:
 
 * ``c * sum delta (delta - 1)`` on the binaries, zero at every binary point: exact;
-* a ridge ``rho |x|^2`` on the continuous variables, with rho = 1e-8.  Its bias on the optimum is
-  of order rho against costs of order 1e-3..1 (measured: at most 2e-10 relative), inside the
-  1e-6 tolerance of the MIQP backends; rho = 1e-10 is too small for DAQP's factorisation at
-  N = 3.  The cost reported is the problem's own, evaluated at DAQP's answer (ridge excluded).
+* a ridge ``rho |x|^2`` on the continuous variables, with rho = 1e-7.  Its bias on the optimum is
+  of order rho against costs of order 1e-3..1, inside the 1e-6 tolerance of the MIQP backends.
+  Smaller is worse, not better: with 1e-8, DAQP's branch and bound called 1 of 300 feasible N = 4
+  steps infeasible and answered 2 of 300 N = 6 steps 0.2 % and 24 % above the optimum (all three
+  exact with 1e-7); 1e-10 already fails at N = 3.  The cost reported is the problem's own,
+  evaluated at DAQP's answer (ridge excluded).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ _INF = 1e30
 _BINARY, _EQUALITY = 16, 5
 #: Weight of the exact binary term c * delta (delta - 1), and of the ridge on the rest.
 BINARY_WEIGHT = 1e-8
-RIDGE = 1e-8
+RIDGE = 1e-7
 
 
 class MIQPData:

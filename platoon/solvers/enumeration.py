@@ -288,18 +288,22 @@ class EnumerationSolver:
                         todo.remove(int(hit[0]))
                         todo.insert(0, int(hit[0]))
             order = todo
+        qp_time = 0.0  # the longest QP of this solve [s], to judge whether another fits
         for s in order:
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
                 continue
-            if deadline is not None and time.perf_counter() >= deadline:
-                res.optimal = False  # out of time with sequences left: the best so far
+            if deadline is not None and time.perf_counter() + qp_time >= deadline:
+                # No time for another QP (as long as the longest so far): the best so far.
+                res.optimal = False
                 break
+            started = time.perf_counter()
             # This sequence's rows: heading (theta(k) in its region, k >= 1), then safety.
             C = np.vstack([self._th_rows, np.repeat(P[s], 2, axis=1)])
             lo = np.concatenate([th_lo[s], np.full(N, -INF)])
             hi = np.concatenate([th_hi[s], rhs_n[s]])
             x, cost, iters = self._qps.solve(offs[s], G[s], b[s], cc, C, lo, hi)
+            qp_time = max(qp_time, time.perf_counter() - started)
             res.qps += 1
             res.qp_iterations += iters
             if x is not None and cost < best_cost:

@@ -92,13 +92,18 @@ def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
     assert len(set(feasible.values())) == 1, feasible
     if not feasible["enumeration"]:
         return
+    # The MIQP solvers hold constraints to 1e-6 only, so their answers may undercut the exact
+    # optimum by that much: every backend is held to the exact ones at its own tolerance, and to
+    # all at the MIQP floor.
+    best_exact = min(s.cost for b, s in sols.items() if b in ("enumeration", "brute"))
     best = min(s.cost for s in sols.values())
     for b, sol in sols.items():
         run = resimulate(p, state, lead, sol.omega)
         assert run.sequence == sol.sequence, b
-        assert run.violation <= 1e-6, (b, run.violation)
+        assert run.violation <= (1e-9 if b in ("enumeration", "brute") else 1e-6), (b, run.violation)
         assert abs(run.cost - sol.cost) <= tolerance(b, sol.cost), (b, run.cost, sol.cost)
-        assert sol.cost <= best + tolerance(b, best), (b, sol.cost, best)
+        assert sol.cost <= best_exact + tolerance(b, best_exact), (b, sol.cost, best_exact)
+        assert sol.cost <= best + tolerance("cplex", best), (b, sol.cost, best)
 
 
 def test_a_time_budget_returns_the_best_so_far_and_says_so():
