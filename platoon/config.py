@@ -242,7 +242,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
         'a number of seconds >= 0 (0: no limit) or "auto"',
     ),
     "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),
-    "platoon.followers": (lambda v: 0 <= v <= 64, "an integer from 0 to 64"),
+    "platoon.followers": (lambda v: 1 <= v <= 64, "an integer from 1 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),
     "sim.seed": (lambda v: v >= 0, "a non-negative integer"),

@@ -36,11 +36,15 @@ def demo(
     """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
     from platoon.sim.loop import simulate
 
+    # The flags are config keys like any other, checked the same way (--followers 0: exit 2).
+    overrides = list(set_)
+    overrides += [f"platoon.followers={followers}"] if followers is not None else []
+    overrides += [f"sim.duration={duration}"] if duration is not None else []
     try:
-        cfg = load_config(config, set_)
+        cfg = load_config(config, overrides)
     except ConfigError as exc:
         fail(str(exc))
-    res = simulate(cfg, followers, duration)
+    res = simulate(cfg)
     p = cfg.mpc_params()
     gaps = res.gaps()
     table = Table(title=f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s")
@@ -222,7 +226,8 @@ def print_run_table(cfg: Config, res: LaunchResult) -> None:
 
     metrics = summary(read_recording(res.recording))["followers"]
     table = Table(
-        title=f"run {res.run}: {cfg.platoon.followers} followers, N={cfg.mpc.horizon}, "
+        title=f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
+        f"N={cfg.mpc.horizon}, "
         f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
     )
     for col in ("robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega|", "infeasible",

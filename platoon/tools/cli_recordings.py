@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.table import Table
@@ -153,7 +155,8 @@ def report(
     except OSError as exc:
         fail(f"{out}: cannot create: {exc.strerror or exc}")
     metrics = summary(rec)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
+    # Strict JSON: a figure that is undefined (a ratio along a chain of one) is null, not NaN.
+    (out / "metrics.json").write_text(json.dumps(_no_nan(metrics), indent=2, allow_nan=False))
     figs = write_figures(rec, out, metrics["decel_start"], metrics["string_stability"])
     ss = metrics["string_stability"]
     if ss["peak_ratio"]:
@@ -162,3 +165,14 @@ def report(
             f"max RMS ratio {ss['max_rms_ratio']:.2f}"
         )
     console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")
+
+
+def _no_nan(value: Any) -> Any:
+    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_no_nan(v) for v in value]
+    return value

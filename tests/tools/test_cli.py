@@ -3,8 +3,11 @@ import math
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
 
 #: Every test here starts real processes.
 pytestmark = pytest.mark.slow
@@ -138,3 +141,31 @@ def test_configs_lists_the_shipped_configs_and_run_takes_a_name(tmp_path):
         and "no shipped config of that name" in bad.stderr
         and "cannot read config" in bad.stderr
     )
+
+
+def test_metrics_json_is_strict_json_for_a_single_follower(tmp_path):
+    golden = ROOT / "recordings" / "golden" / "realtime_k1.mcap"
+    out = run("report", str(golden), "--out", str(tmp_path / "rep"))
+    assert out.returncode == 0, out.stderr
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in metrics.json")
+
+    metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text(), parse_constant=no_constants)
+    assert metrics["string_stability"]["max_peak_ratio"] is None  # undefined for one follower
+    assert metrics["followers"]["f1"]["min_gap_m"] > 0
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "65"])
+def test_a_run_needs_one_to_64_followers(value):
+    out = run("run", "--followers", value, "--duration", "1")
+    errors = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode == 2 and len(errors) == 1 and "platoon.followers" in errors[0], out.stderr
+    assert "an integer from 1 to 64" in errors[0] and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("args", [("--followers", "0"), ("--followers", "-1"), ("--duration", "-5")])
+def test_demo_checks_its_flags_like_run(args):
+    out = run("demo", *args)
+    errors = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode == 2 and len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
