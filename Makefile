@@ -41,7 +41,7 @@ bench: $(STAMP_TEST)
 # The paper's three simulated settings: run, record, report (reports/<fig>/).
 paper: $(STAMP)
 	for fig in fig6_7 fig8_9 fig10_11; do \
-		$(VENV)/bin/platoon run configs/paper_$$fig.toml --record recordings/paper_$$fig.mcap && \
+		$(VENV)/bin/platoon run configs/paper_$$fig.toml --record recordings/paper_$$fig.mcap --overwrite && \
 		$(VENV)/bin/platoon report recordings/paper_$$fig.mcap --out reports/$$fig || exit 1; \
 	done
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from platoon.control.leader import PROFILES
 from platoon.control.mpc import MPCParams
 from platoon.errors import ConfigError
 from platoon.shipped import CONFIG_DIR, resolve_config
@@ -235,6 +236,10 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "mpc.backend": (
         lambda v: v in ("enumeration", "cplex", "daqp", "brute"),
         'one of "enumeration", "cplex", "daqp", "brute"',
+    ),
+    "leader.profile": (
+        lambda v: v in PROFILES,
+        "one of " + ", ".join(f'"{name}"' for name in sorted(PROFILES)),
     ),
     "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"), 'one of "hold", "constant_velocity"'),
     "mpc.time_budget": (

@@ -99,6 +99,9 @@ def run(
     ),
     external: list[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
     run_id: str | None = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the recording of a run id used before."
+    ),
     controllers_per_process: int | None = typer.Option(
         None,
         "--controllers-per-process",
@@ -143,6 +146,9 @@ def run(
         if name not in known:
             fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
     run_id = run_id or new_run_id()
+    target = record if record is not None else Path("recordings") / f"{run_id}.mcap"
+    if target.exists() and not overwrite:
+        fail(f"{target} exists (run id {run_id} was used before): give another --run-id, or --overwrite")
 
     def announce(endpoint: str) -> None:
         if not external:

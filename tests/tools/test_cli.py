@@ -169,3 +169,22 @@ def test_demo_checks_its_flags_like_run(args):
     out = run("demo", *args)
     errors = [line for line in out.stderr.splitlines() if line.strip()]
     assert out.returncode == 2 and len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
+
+
+def test_a_used_run_id_is_not_overwritten_without_asking(tmp_path):
+    path = tmp_path / "same.mcap"
+    first = run("run", "--duration", "1", "--record", str(path))
+    assert first.returncode == 0, first.stderr
+    size = path.stat().st_size
+    again = run("run", "--duration", "1", "--record", str(path))
+    assert again.returncode == 2 and "--overwrite" in again.stderr and path.stat().st_size == size
+    assert len([line for line in again.stderr.splitlines() if line.strip()]) == 1
+    forced = run("run", "--duration", "1", "--record", str(path), "--overwrite")
+    assert forced.returncode == 0, forced.stderr
+
+
+def test_an_unknown_leader_profile_is_refused_before_anything_starts(tmp_path):
+    t0 = time.monotonic()
+    out = run("run", "--set", 'leader.profile="zigzag"', "--record", str(tmp_path / "z.mcap"))
+    assert out.returncode == 2 and "leader.profile" in out.stderr and "stop_and_go" in out.stderr
+    assert time.monotonic() - t0 < 10 and not (tmp_path / "z.mcap").exists()
