@@ -58,13 +58,16 @@ def play(
     loop: bool = False,
     foxglove: tuple[str, int] | None = None,
     on_viewer: Callable[[str], None] | None = None,
+    wait_for_subscribers: float = 0.0,
 ) -> int:
     """Publish the recorded messages on their keys, spaced by sim time / ``rate`` (0: no pause).
 
     Opens a router on ``listen`` (default a free loopback port) that other nodes connect to;
     waits ``settle`` seconds for them first.  ``foxglove`` (host, port) also serves what is
     played to Foxglove, with the derived scene.  ``loop`` plays again from the start until
-    interrupted.  Returns the number of messages published.
+    interrupted.  ``wait_for_subscribers`` [s]: first wait, at most that long, until some
+    subscriber matches one of the keys to be played (no one listening: nothing is lost).
+    Returns the number of messages published.
     """
     msgs = select(rec, start=start, end=end, topics=topics)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
@@ -77,6 +80,12 @@ def play(
     published = 0
     try:
         pubs: dict[str, Any] = {}
+        if wait_for_subscribers > 0:
+            for topic in sorted({topic for _, topic, _, shown in msgs if shown}):
+                pubs[topic] = session.declare_publisher(topic)
+            deadline = time.monotonic() + wait_for_subscribers
+            while time.monotonic() < deadline and not any(p.matching_status.matching for p in pubs.values()):
+                time.sleep(0.02)
         time.sleep(settle)
         while True:
             if view is not None:

@@ -29,6 +29,12 @@ def replay(
         [], "--topics", help="--publish: only keys matching this pattern (fnmatch; * crosses /). Repeatable."
     ),
     loop: bool = typer.Option(False, "--loop", help="--publish: play again from the start until Ctrl-C."),
+    wait_for_subscribers: float = typer.Option(
+        0.0,
+        "--wait-for-subscribers",
+        min=0.0,
+        help="--publish: first wait up to this long [s] for a subscriber.",
+    ),
     foxglove: str | None = typer.Option(
         None, "--foxglove", metavar="HOST:PORT", help="--publish: also serve what is played to Foxglove."
     ),
@@ -38,6 +44,7 @@ def replay(
     from platoon.tools.replay import replay as run_replay
 
     player_flags = {
+        "--wait-for-subscribers": wait_for_subscribers or None,
         "--start": start,
         "--end": end,
         "--topics": topics or None,
@@ -73,6 +80,7 @@ def replay(
             topics=topics,
             loop=loop,
             foxglove=address,
+            wait_for_subscribers=wait_for_subscribers,
             announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
             on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
         )

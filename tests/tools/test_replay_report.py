@@ -411,3 +411,53 @@ def test_time_limited_steps_are_counted_and_replayed_apart(tmp_path):
     assert out.matched and sum(out.compared.values()) + rushed == sum(
         len(rec.topic(f"cmd/{r}")) for r in ("f1", "f2")
     )
+
+
+@pytest.mark.slow
+def test_the_player_waits_for_a_subscriber_and_loses_nothing(connect_when_up):
+    import time
+
+    import zenoh
+
+    from platoon.io.bus import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    golden = GOLDEN[0]
+    clocks = [m for m in read_recording(golden).topic("clock")]
+    player = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "platoon.tools.cli",
+            "replay",
+            str(golden),
+            "--publish",
+            "--rate",
+            "0",
+            "--topics",
+            "*/clock",
+            "--wait-for-subscribers",
+            "20",
+            "--listen",
+            endpoint,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        session = connect_when_up(endpoint)
+        time.sleep(1.5)  # the player is up and waiting: nobody listens yet
+        sub = session.declare_subscriber("platoon/**", zenoh.handlers.FifoChannel(1 << 16))
+        out, errs = player.communicate(timeout=60)
+        got = []
+        while (s := sub.try_recv()) is not None:
+            got.append(s.payload.to_bytes())
+        sub.undeclare()
+    finally:
+        if player.poll() is None:
+            player.kill()
+            player.wait()
+    assert player.returncode == 0, errs
+    assert len(got) == len(clocks) > 10  # every tick, though the subscriber came late
