@@ -18,6 +18,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from platoon.config import Config, ConfigError, load_config
+from platoon.errors import PlatoonError
 from platoon.tools.cli_common import app, check_listen_address, console, err, fail, interrupt
 
 if TYPE_CHECKING:
@@ -175,21 +176,24 @@ def run(
         def waiting(missing: list[str]) -> None:
             prog.update(task, description=f"waiting for {', '.join(missing)}" if missing else "starting")
 
-        res = launch(
-            cfg,
-            config,
-            overrides,
-            record=record,
-            listen=listen,
-            on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
-            external=tuple(external),
-            run_id=run_id,
-            log_level="DEBUG" if verbose else "INFO",
-            on_router=announce,
-            on_waiting=waiting,
-            foxglove=foxglove,
-            on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
-        )
+        try:
+            res = launch(
+                cfg,
+                config,
+                overrides,
+                record=record,
+                listen=listen,
+                on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
+                external=tuple(external),
+                run_id=run_id,
+                log_level="DEBUG" if verbose else "INFO",
+                on_router=announce,
+                on_waiting=waiting,
+                foxglove=foxglove,
+                on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+            )
+        except PlatoonError as exc:
+            fail(str(exc), code=exc.exit_code)
     logs = res.recording.parent / (res.recording.stem + ".logs")
     if res.interrupted:
         err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")

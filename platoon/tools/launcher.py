@@ -22,6 +22,7 @@ import zenoh
 
 from platoon.config import Config
 from platoon.control.chain import node_names
+from platoon.errors import UsageError
 from platoon.io.bus import free_port, open_router
 from platoon.io.messages import Keys, encode, parse
 from platoon.shipped import resolve_config
@@ -117,7 +118,13 @@ def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:
 def _open_router(listen: str | None) -> tuple[zenoh.Session, str]:
     """A router on ``listen``, or on a free loopback port (another one if it was taken meanwhile)."""
     if listen is not None:
-        return open_router(listen), listen
+        try:
+            return open_router(listen), listen
+        except zenoh.ZError as exc:
+            log.debug("listen on %s: %s", listen, exc)
+            raise UsageError(
+                f"--listen: cannot listen on {listen} (in use, or not an address of this host)"
+            ) from None
     for attempt in range(1, 5):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         try:

@@ -188,3 +188,24 @@ def test_an_unknown_leader_profile_is_refused_before_anything_starts(tmp_path):
     out = run("run", "--set", 'leader.profile="zigzag"', "--record", str(tmp_path / "z.mcap"))
     assert out.returncode == 2 and "leader.profile" in out.stderr and "stop_and_go" in out.stderr
     assert time.monotonic() - t0 < 10 and not (tmp_path / "z.mcap").exists()
+
+
+def test_a_busy_listen_port_is_one_line(tmp_path):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = run(
+            "run",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--duration",
+            "1",
+            "--record",
+            str(tmp_path / "b.mcap"),
+        )
+    errors = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode == 2 and len(errors) == 1 and "cannot listen" in errors[0], out.stderr
+    assert "Traceback" not in out.stderr and not (tmp_path / "b.mcap").exists()
