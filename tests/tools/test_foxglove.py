@@ -70,7 +70,6 @@ def decode_all(seen: dict, topic: str, decode_proto) -> list:
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """A realtime run of three followers for 10 s, served to Foxglove, and its recording."""
-    from websockets.sync.client import connect  # noqa: F401 - the client the fixture below uses
 
     where = tmp_path_factory.mktemp("live")
     record = where / "live.mcap"
