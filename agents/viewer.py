@@ -8,70 +8,29 @@ viewer only listens: a run is the same with and without it.
 
 from __future__ import annotations
 
-import json
 import logging
 from typing import Any
 
-import foxglove
-from foxglove.websocket import Capability
-
 from agents.common import NodeContext
 from platoon.config import Config
-from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, decode, encode, schema_for_key
-from platoon.io.scene import Derived, SceneBuilder
+from platoon.io.live import LiveServer, parse_address
+from platoon.io.messages import MAX_PAYLOAD, Keys, decode, encode
+from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
+
+__all__ = ["parse_address", "serve", "main"]
 
 log = logging.getLogger("agents.viewer")
 
-_GENERIC = {"title": "platoon.Json", "type": "object"}
 
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` as (host, port); ValueError for anything else (port 0: any free one)."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"expected HOST:PORT (e.g. 127.0.0.1:8765), got {text!r}")
-    return host.strip("[]"), int(port)
-
-
-class Channels:
-    """The server's channels, made as their topics first appear."""
-
-    def __init__(self, context: foxglove.Context) -> None:
-        self.context = context
-        self._by_topic: dict[str, foxglove.Channel] = {}
-
-    def key(self, key: str) -> foxglove.Channel:
-        """The JSON channel of a key of the run."""
-        channel = self._by_topic.get(key)
-        if channel is None:
-            body = SCHEMAS.get(schema_for_key(key) or "", _GENERIC)
-            schema = foxglove.Schema(
-                name=body["title"], encoding="jsonschema", data=json.dumps(body).encode()
-            )
-            channel = foxglove.Channel(key, schema=schema, message_encoding="json", context=self.context)
-            self._by_topic[key] = channel
-        return channel
-
-    def derived(self, d: Derived) -> foxglove.Channel:
-        """The channel of a derived message (its schema as the builder gives it)."""
-        channel = self._by_topic.get(d.topic)
-        if channel is None:
-            channel = foxglove.Channel(
-                d.topic, schema=d.schema, message_encoding=d.encoding, context=self.context
-            )
-            self._by_topic[d.topic] = channel
-        return channel
-
-
-def serve(cfg: Config, bus: Bus, keys: Keys, server: Any, context: foxglove.Context) -> int:
+def serve(cfg: Config, bus: Bus, keys: Keys, server: LiveServer) -> int:
     """Serve the run's messages on ``server`` until the world says done; returns 0."""
-    channels = Channels(context)
+    channels = server.channels
     scene = SceneBuilder.for_config(cfg.to_dict())
     sub = bus.subscribe(keys.all, size=1 << 20)
     put_url = bus.serve_latest(keys.viewer)
     bus.ready()
-    put_url(encode({"url": f"ws://{server.host}:{server.port}"}))
+    put_url(encode({"url": server.url}))
     while True:
         key, payload = sub.recv()
         if key == keys.viewer or len(payload) > MAX_PAYLOAD:
@@ -91,34 +50,13 @@ def serve(cfg: Config, bus: Bus, keys: Keys, server: Any, context: foxglove.Cont
             return 0
 
 
-class _Server:
-    """The SDK's server with the host it was asked to bind (the SDK reports only the port)."""
-
-    def __init__(self, host: str, port: int, name: str, context: foxglove.Context) -> None:
-        self.host = host
-        self._server = foxglove.start_server(
-            name=name, host=host, port=port, capabilities=[Capability.Time], context=context
-        )
-
-    @property
-    def port(self) -> int:
-        return self._server.port
-
-    def broadcast_time(self, ns: int) -> None:
-        self._server.broadcast_time(ns)
-
-    def stop(self) -> None:
-        self._server.stop()
-
-
 def main(ctx: NodeContext, address: str) -> int:
     """The viewer process: a Foxglove server on ``address`` (HOST:PORT), fed from Zenoh."""
     host, port = parse_address(address)
-    context = foxglove.Context()
-    server = _Server(host, port, f"platoon run {ctx.run}", context)
-    log.info("Foxglove server on ws://%s:%d", host, server.port)
+    server = LiveServer(host, port, f"platoon run {ctx.run}")
+    log.info("Foxglove server on %s", server.url)
     try:
         with ctx.bus("viewer") as bus:
-            return serve(ctx.cfg, bus, ctx.keys, server, context)
+            return serve(ctx.cfg, bus, ctx.keys, server)
     finally:
         server.stop()

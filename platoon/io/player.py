@@ -121,18 +121,11 @@ class _View:
     """A Foxglove server showing what the player plays."""
 
     def __init__(self, rec: Recording, address: tuple[str, int]) -> None:
-        import foxglove
-        from foxglove.websocket import Capability
+        from platoon.io.live import LiveServer
 
         self.rec = rec
-        self.context = foxglove.Context()
-        host, port = address
-        self.server = foxglove.start_server(
-            name=f"platoon replay {rec.path.name}", host=host, port=port,
-            capabilities=[Capability.Time], context=self.context,
-        )  # fmt: skip
-        self.url = f"ws://{host}:{self.server.port}"
-        self._channels: dict[str, Any] = {}
+        self.server = LiveServer(address[0], address[1], f"platoon replay {rec.path.name}")
+        self.url = self.server.url
         self.scene: Any = None
 
     def restart(self) -> None:
@@ -140,15 +133,6 @@ class _View:
         from platoon.io.scene import SceneBuilder
 
         self.scene = SceneBuilder.for_config(self.rec.config)
-
-    def _channel(self, topic: str, schema: Any, encoding: str) -> Any:
-        import foxglove
-
-        channel = self._channels.get(topic)
-        if channel is None:
-            channel = foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=self.context)
-            self._channels[topic] = channel
-        return channel
 
     def show(self, log_ns: int, topic: str, data: bytes, shown: bool) -> None:
         """Serve one played message (if ``shown``), and what the scene derives from it."""
@@ -162,11 +146,13 @@ class _View:
             msg = json.loads(data)
         except ValueError:
             msg = None
+        channels = self.server.channels
         if shown and info is not None and info.encoding == "json":
             schema = foxglove.Schema(name=info.schema_name, encoding=info.schema_encoding, data=info.schema)
-            self._channel(topic, schema, "json").log(data, log_time=log_ns)
+            channels.get(topic, schema, "json").log(data, log_time=log_ns)
         for d in self.scene.feed(topic, msg if isinstance(msg, dict) else None):
-            self._channel(d.topic, d.schema, d.encoding).log(d.payload, log_time=d.log_ns)
+            channels.derived(d).log(d.payload, log_time=d.log_ns)
 
     def stop(self) -> None:
+        """Stop serving."""
         self.server.stop()

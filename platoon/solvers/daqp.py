@@ -47,9 +47,9 @@ RIDGE = 1e-7
 class MIQPData:
     """One step's MIQP in DAQP's form: ``min 1/2 x'Hx + f'x`` s.t. bounds and ``bl <= Ax <= bu``."""
 
-    def __init__(self, H, f, A, bu, bl, sense, const, q_idx, d_idx, candidates):
+    def __init__(self, H, f, A, bu, bl, sense, q_idx, d_idx, candidates):
         self.H, self.f, self.A, self.bu, self.bl, self.sense = H, f, A, bu, bl, sense
-        self.const, self.q_idx, self.d_idx, self.candidates = const, q_idx, d_idx, candidates
+        self.q_idx, self.d_idx, self.candidates = q_idx, d_idx, candidates
 
 
 def build_problem(params, data: TrackingData) -> MIQPData:
@@ -113,7 +113,6 @@ def build_problem(params, data: TrackingData) -> MIQPData:
         rlo.append(np.array([-_INF]))
         rhi.append(np.array([float(data.e[k] @ data.pc[k])]))
         rsense.append(np.zeros(1, dtype=np.int32))
-    const = float((qw * data.ref**2).sum())
     return MIQPData(
         np.diag(diag),
         f,
@@ -121,7 +120,6 @@ def build_problem(params, data: TrackingData) -> MIQPData:
         np.concatenate([hi, *rhi]),
         np.concatenate([lo, *rlo]),
         np.concatenate([sense_x, *rsense]),
-        const,
         [q for _, q, _, _ in layout],
         [d for _, _, d, _ in layout],
         [st.candidates for st in steps],

@@ -59,7 +59,7 @@ def replay(
         fail(f"--end ({end:g}) is before --start ({start:g})")
     address = None
     if foxglove is not None:
-        from agents.viewer import parse_address
+        from platoon.io.live import parse_address
 
         check_listen_address("--foxglove", foxglove)
         address = parse_address(foxglove)

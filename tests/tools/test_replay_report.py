@@ -269,25 +269,20 @@ def test_paper_claims_hold(tmp_path):
     assert m["fig10_11"]["omega_overshoot"] < 0.6 * m["fig8_9"]["omega_overshoot"]
 
 
-@pytest.mark.slow
-def test_publish_plays_a_recording_onto_zenoh(connect_when_up):
-
-    import zenoh
-
+def start_player(*args: str) -> tuple[subprocess.Popen, str]:
+    """``platoon replay GOLDEN --publish ARGS`` on a free loopback endpoint; returns it and the endpoint."""
     from platoon.io.bus import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    golden = GOLDEN[0]
     player = subprocess.Popen(
         [
             sys.executable,
             "-m",
             "platoon.tools.cli",
             "replay",
-            str(golden),
+            str(GOLDEN[0]),
             "--publish",
-            "--rate",
-            "4",
+            *args,
             "--listen",
             endpoint,
         ],
@@ -296,6 +291,21 @@ def test_publish_plays_a_recording_onto_zenoh(connect_when_up):
         stderr=subprocess.PIPE,
         text=True,
     )
+    return player, endpoint
+
+
+def reap(player: subprocess.Popen) -> None:
+    if player.poll() is None:
+        player.kill()
+        player.wait()
+
+
+@pytest.mark.slow
+def test_publish_plays_a_recording_onto_zenoh(connect_when_up):
+
+    import zenoh
+
+    player, endpoint = start_player("--rate", "4")
     got = []
     try:
         session = connect_when_up(endpoint)
@@ -306,9 +316,7 @@ def test_publish_plays_a_recording_onto_zenoh(connect_when_up):
         sub.undeclare()
         session.close()
     finally:
-        if player.poll() is None:
-            player.kill()
-            player.wait()
+        reap(player)
     assert player.returncode == 0, errs
     n = int(out.split("published ")[1].split()[0])
     assert n > 1000 and len(got) > 0.5 * n
@@ -419,33 +427,8 @@ def test_the_player_waits_for_a_subscriber_and_loses_nothing(connect_when_up):
 
     import zenoh
 
-    from platoon.io.bus import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    golden = GOLDEN[0]
-    clocks = [m for m in read_recording(golden).topic("clock")]
-    player = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "platoon.tools.cli",
-            "replay",
-            str(golden),
-            "--publish",
-            "--rate",
-            "0",
-            "--topics",
-            "*/clock",
-            "--wait-for-subscribers",
-            "20",
-            "--listen",
-            endpoint,
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    clocks = read_recording(GOLDEN[0]).topic("clock")
+    player, endpoint = start_player("--rate", "0", "--topics", "*/clock", "--wait-for-subscribers", "20")
     try:
         session = connect_when_up(endpoint)
         time.sleep(1.5)  # the player is up and waiting: nobody listens yet
@@ -456,8 +439,6 @@ def test_the_player_waits_for_a_subscriber_and_loses_nothing(connect_when_up):
             got.append(s.payload.to_bytes())
         sub.undeclare()
     finally:
-        if player.poll() is None:
-            player.kill()
-            player.wait()
+        reap(player)
     assert player.returncode == 0, errs
     assert len(got) == len(clocks) > 10  # every tick, though the subscriber came late
