@@ -25,6 +25,9 @@ __all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "Z
 
 log = logging.getLogger(__name__)
 
+#: How long [s] a node keeps trying to reach its router before it gives up.
+CONNECT_TIMEOUT = 5.0
+
 
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free on ``host`` a moment ago."""
@@ -79,14 +82,25 @@ class ZenohBus:
     name : str
         Node name, for its liveliness token under ``alive/<name>``.
     keys : platoon.io.messages.Keys
+    connect_timeout : float
+        Seconds to keep trying to reach the router.
     """
 
-    def __init__(self, endpoint: str, name: str, keys: Keys) -> None:
-        try:
-            self.session = open_client(endpoint)
-        except zenoh.ZError as exc:
-            log.debug("connect to %s: %s", endpoint, exc)
-            raise UsageError(f"cannot connect to the router at {endpoint}") from None
+    def __init__(
+        self, endpoint: str, name: str, keys: Keys, connect_timeout: float = CONNECT_TIMEOUT
+    ) -> None:
+        # A node started by hand (on another host, say) may come up a moment before the run's
+        # router listens: it keeps trying for a few seconds before it gives up.
+        deadline = time.monotonic() + connect_timeout
+        while True:
+            try:
+                self.session = open_client(endpoint)
+                break
+            except zenoh.ZError as exc:
+                if time.monotonic() >= deadline:
+                    log.debug("connect to %s: %s", endpoint, exc)
+                    raise UsageError(f"cannot connect to the router at {endpoint}") from None
+                time.sleep(0.1)
         self.keys = keys
         self.name = name
         self._pubs: dict[str, zenoh.Publisher] = {}

@@ -32,3 +32,34 @@ def test_inbox_waits_on_several_keys_with_a_timeout(connect_when_up):
         other.close()
         node.close()
         router.close()
+
+
+def test_a_node_waits_a_moment_for_its_router():
+    """A node started a little before the router still connects (a hand-started node, another host)."""
+    import threading
+
+    from platoon.errors import UsageError
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    got = {}
+
+    def connect():
+        got["bus"] = Node(endpoint, "early", Keys("early"), connect_timeout=5.0)
+
+    t = threading.Thread(target=connect)
+    t.start()
+    time.sleep(0.8)  # the node is trying already
+    router = open_router(endpoint)
+    try:
+        t.join(timeout=10)
+        assert "bus" in got
+        got["bus"].close()
+    finally:
+        router.close()
+    t0 = time.monotonic()
+    try:
+        Node(f"tcp/127.0.0.1:{free_port()}", "late", Keys("late"), connect_timeout=0.5)
+    except UsageError as exc:
+        assert "cannot connect" in str(exc) and 0.5 <= time.monotonic() - t0 < 3
+    else:
+        raise AssertionError("connected to nothing")
