@@ -59,33 +59,38 @@ def box_qp(
     todo = np.flatnonzero(~ok)
     if todo.size == 0:
         return x, bound, ok
-    Gt, bt, xt = G[todo], b[todo], x[todo]
+    Gt, bt = G[todo], b[todo]
+    xt = x[todo]
     n = bt.shape[1]
     eye = _EYES.setdefault(n, np.eye(n))
     bits = 1 << np.arange(n)
     tol_g = 1e-10 * float(np.abs(bt).max()) + 1e-300
     fix_lo, fix_hi = xt < lo, xt > hi
     done = np.zeros(len(todo), dtype=bool)
+    live = np.arange(len(todo))  # rows still iterating: a verified row keeps its iterate
     for _ in range(max_iter):
-        free = ~(fix_lo | fix_hi)
-        xfix = lo * fix_lo + hi * fix_hi
+        gl, bl, fl, fh = Gt[live], bt[live], fix_lo[live], fix_hi[live]
+        free = ~(fl | fh)
+        xfix = lo * fl + hi * fh
         # Fixed rows become identity rows (x_i = bound); their columns move to the right side.
-        rhs = np.where(free, bt - (Gt @ xfix[..., None])[..., 0], xfix)
+        rhs = np.where(free, bl - (gl @ xfix[..., None])[..., 0], xfix)
         if Kinv is not None:
-            xt = (Kinv[todo, free @ bits] @ rhs[..., None])[..., 0]
+            xl = (Kinv[todo[live], free @ bits] @ rhs[..., None])[..., 0]
         else:
-            K = np.where(free[:, :, None] & free[:, None, :], Gt, eye)
-            xt = np.linalg.solve(K, rhs[..., None])[..., 0]
-        grad = (Gt @ xt[..., None])[..., 0] - bt
-        out_lo = free & (xt < lo - tol_x)
-        out_hi = free & (xt > hi + tol_x)
-        wrong = (fix_lo & (grad < -tol_g)) | (fix_hi & (grad > tol_g))
-        # A verified row has nothing to change, so its active set and iterate stay put.
-        done = ~(out_lo | out_hi | wrong).any(axis=1)
-        if done.all():
+            K = np.where(free[:, :, None] & free[:, None, :], gl, eye)
+            xl = np.linalg.solve(K, rhs[..., None])[..., 0]
+        xt[live] = xl
+        grad = (gl @ xl[..., None])[..., 0] - bl
+        out_lo = free & (xl < lo - tol_x)
+        out_hi = free & (xl > hi + tol_x)
+        wrong = (fl & (grad < -tol_g)) | (fh & (grad > tol_g))
+        settled = ~(out_lo | out_hi | wrong).any(axis=1)
+        done[live[settled]] = True
+        fix_lo[live] = (fl & ~wrong) | out_lo
+        fix_hi[live] = (fh & ~wrong) | out_hi
+        live = live[~settled]
+        if live.size == 0:
             break
-        fix_lo = (fix_lo & ~wrong) | out_lo
-        fix_hi = (fix_hi & ~wrong) | out_hi
     if done.any():
         rows = todo[done]
         xd = np.minimum(np.maximum(xt[done], lo), hi)

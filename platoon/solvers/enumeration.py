@@ -15,8 +15,16 @@ from doing as little as possible, exactly:
    box marks the sequence infeasible without a QP.
 4. *Best-first*: the remaining sequences are solved in order of their bound (the previous
    step's shifted sequence first), each stopping the search once its bound cannot beat the
-   incumbent; each relative sequence keeps its own warm-started ProxSuite workspace.
-5. *Infeasible sequences*: a QP that has not converged after a few iterations is settled by a
+   incumbent.
+5. *Bounds from every QP*: each QP solved hands its row multipliers to all sequences left; by
+   weak duality the Lagrangian's minimum over the wheel box is a lower bound on each of their
+   QPs, usually far tighter than the box bound when the safety rows bind (sequences alike bind
+   alike).  Those bounds prune and re-order what is left.
+6. *Certificates from every infeasible QP*: its phase-1 row weights are tried on every
+   sequence left; where the weighted violation cannot be brought to zero anywhere in the box
+   that sequence is infeasible, proved, with no QP.  Sequences sharing the failing prefix of
+   modes share the rows, so one infeasible QP usually settles a whole subtree.
+7. *Infeasible sequences*: a QP that has not converged after a few iterations is settled by a
    phase-1 QP (least worst-case violation), which ProxSuite solves fast either way.
 
 The batched bounds live in :mod:`platoon.solvers.boxqp`, the per-sequence QP in
@@ -69,6 +77,32 @@ class _Family:
     th_hi: np.ndarray
     patterns: BoxPatterns | None  # every box active set, for small n
     dirs: np.ndarray  # (S, N, N, 2): h T[k, i] (cos, sin) of mode i, for the safety rows
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One step's QP data for the S reachable sequences.
+
+    Sequence ``s`` solves ``min cc - 2 b_s'w + w'G_s w`` over the wheel box subject to the
+    heading rows ``th_lo_s <= theta_rows w <= th_hi_s`` and the unit-normalised safety rows
+    ``P_s (wL + wR) <= rhs_n_s``.
+    """
+
+    family: _Family
+    sel: np.ndarray  # indices into the family's sequences
+    keep_all: bool
+    phi: float
+    offs: np.ndarray
+    M: np.ndarray
+    G: np.ndarray
+    Ginv: np.ndarray
+    Kinv: np.ndarray | None
+    b: np.ndarray
+    cc: float
+    P: np.ndarray
+    rhs_n: np.ndarray
+    th_lo: np.ndarray
+    th_hi: np.ndarray
 
 
 class EnumerationSolver:
@@ -203,6 +237,44 @@ class EnumerationSolver:
             lo[empty] = np.inf  # an empty interval stays empty
         return lo, hi
 
+    def _prepare(self, data: TrackingData) -> _Step:
+        """One step's data for every reachable sequence (see :class:`_Step`)."""
+        p = self.params
+        fam = self._family(data.j0)
+        phi = float(data.q0[2]) - float(mode_angle(data.j0, p.modes))
+        keep = self.reachable(phi)
+        keep_all = bool(keep.all())
+        sel = np.flatnonzero(keep)
+        if keep_all:
+            offs, M, Mt, G, Ginv, Kinv = fam.offsets, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv
+        else:
+            offs = fam.offsets[sel]
+            M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
+            Kinv = fam.Kinv[sel] if fam.Kinv is not None else None
+        c = data.c
+        # Safety rows (Eq. 13): e_k . sum_{i<=k} h (wL_i + wR_i) d_i, unit-normalised.
+        P = ((fam.dirs if keep_all else fam.dirs[sel]) @ data.e[:, :, None])[..., 0]
+        norms = np.maximum(np.sqrt(2.0 * (P * P).sum(axis=2)), 1e-300)
+        P /= norms[:, :, None]
+        shift = phi / self._th_norm
+        return _Step(
+            family=fam,
+            sel=sel,
+            keep_all=keep_all,
+            phi=phi,
+            offs=offs,
+            M=M,
+            G=G,
+            Ginv=Ginv,
+            Kinv=Kinv,
+            b=Mt @ c,
+            cc=float(c @ c),
+            P=P,
+            rhs_n=data.safety_rhs[None, :] / norms,
+            th_lo=(fam.th_lo if keep_all else fam.th_lo[sel]) - shift,
+            th_hi=(fam.th_hi if keep_all else fam.th_hi[sel]) - shift,
+        )
+
     # ------------------------------------------------------------------ solve
     def solve(
         self, data: TrackingData, previous: tuple[int, ...] | None = None, deadline: float | None = None
@@ -217,35 +289,16 @@ class EnumerationSolver:
         """
         p = self.params
         N = p.horizon
-        L = p.modes
-        fam = self._family(data.j0)
-        phi = float(data.q0[2]) - float(mode_angle(data.j0, L))
-        keep = self.reachable(phi)
-        keep_all = bool(keep.all())
-        if keep_all:
-            offs, M, Mt, G, Ginv, Kinv = fam.offsets, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv
-        else:
-            sel = np.flatnonzero(keep)
-            offs = fam.offsets[sel]
-            M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
-            Kinv = fam.Kinv[sel] if fam.Kinv is not None else None
+        st = self._prepare(data)
+        fam, sel, keep_all = st.family, st.sel, st.keep_all
+        offs, M, G, Ginv, Kinv = st.offs, st.M, st.G, st.Ginv, st.Kinv
+        b, c, P, rhs_n, th_lo, th_hi = st.b, data.c, st.P, st.rhs_n, st.th_lo, st.th_hi
         S = len(offs)
         res = SequenceResult(False, math.inf, None, None, sequences=S)
         if S == 0:
             return res
-        c = data.c
-        b = Mt @ c
-        e = data.e
-        # Safety rows (Eq. 13): e_k . sum_{i<=k} h (wL_i + wR_i) d_i, unit-normalised.
-        P = ((fam.dirs if keep_all else fam.dirs[sel]) @ e[:, :, None])[..., 0]
-        norms = np.maximum(np.sqrt(2.0 * (P * P).sum(axis=2)), 1e-300)
-        P /= norms[:, :, None]
-        rhs_n = data.safety_rhs[None, :] / norms
-        shift = phi / self._th_norm
-        th_lo = (fam.th_lo if keep_all else fam.th_lo[sel]) - shift
-        th_hi = (fam.th_hi if keep_all else fam.th_hi[sel]) - shift
         tol = p.feas_tol
-        cc = float(c @ c)
+        cc = st.cc
 
         best_cost, best_s, best_w = math.inf, -1, None
         if self.exhaustive:
@@ -289,7 +342,10 @@ class EnumerationSolver:
                         todo.insert(0, int(hit[0]))
             order = todo
         qp_time = 0.0  # the longest QP of this solve [s], to judge whether another fits
-        for s in order:
+        queue = np.asarray(order, dtype=int)
+        while queue.size:
+            s = int(queue[0])
+            queue = queue[1:]
             if lb[s] >= best_cost - 1e-12 * max(1.0, abs(best_cost)):
                 res.pruned += 1
                 continue
@@ -308,6 +364,29 @@ class EnumerationSolver:
             res.qp_iterations += iters
             if x is not None and cost < best_cost:
                 best_cost, best_s, best_w = cost, s, x
+            nu = self._qps.last_duals
+            if self.exhaustive or queue.size == 0:
+                continue
+            farkas = self._qps.last_farkas
+            if farkas is not None:
+                # The weights that made this sequence infeasible, tried on every one left: rows
+                # shared (the same modes so far) fail alike, and similar ones often do.
+                dead = self._farkas_certified(farkas, queue, P, rhs_n, th_lo, th_hi)
+                res.certified_infeasible += int(np.count_nonzero(dead))
+                queue = queue[~dead]
+            if nu is None or queue.size == 0:
+                continue
+            # This QP's multipliers give every sequence left a Lagrangian bound (valid for any
+            # multipliers): sequences alike bind alike, so it is often close to their optimum.
+            nus = np.broadcast_to(nu, (queue.size, nu.size))
+            xs = np.broadcast_to(x, (queue.size, 2 * N))
+            dual = self._dual_bounds(nus, queue, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, xs)
+            lb[queue] = np.maximum(lb[queue], np.where(np.isfinite(dual), dual, -np.inf))
+            bar = best_cost - 1e-12 * max(1.0, abs(best_cost))
+            alive = lb[queue] < bar
+            res.pruned += int(queue.size - np.count_nonzero(alive))
+            queue = queue[alive]
+            queue = queue[np.argsort(lb[queue], kind="stable")]
         if best_s < 0 or best_w is None:
             return res
         r = M[best_s] @ best_w - c
@@ -316,5 +395,62 @@ class EnumerationSolver:
         res.omega = best_w.reshape(N, 2)
         res.sequence = tuple((data.j0 + offs[best_s]).tolist())
         return res
+
+    def _rows(self, idx, P, rhs_n, th_lo, th_hi):
+        """The constraint rows of sequences ``idx``: C (S, 2N-1, 2N), lower and upper bounds."""
+        N = self.params.horizon
+        S = len(idx)
+        C = np.empty((S, 2 * N - 1, 2 * N))
+        C[:, : N - 1] = self._th_rows
+        C[:, N - 1 :] = np.repeat(P[idx], 2, axis=2)
+        lo = np.concatenate([th_lo[idx], np.full((S, N), -INF)], axis=1)
+        hi = np.concatenate([th_hi[idx], rhs_n[idx]], axis=1)
+        return C, lo, hi
+
+    def _farkas_certified(self, y, idx, P, rhs_n, th_lo, th_hi) -> np.ndarray:
+        """Which sequences ``idx`` the row weights ``y`` prove infeasible.
+
+        With ``v(w) = sum_{y>0} y (C w - hi) + sum_{y<0} |y| (lo - C w)``, a weighted sum of
+        violations, ``min over the box of v > feas_tol * |y|_1`` means every wheel speed in the
+        box breaks some row by more than the tolerance: a proof, whatever ``y`` (>= 0 per side).
+        """
+        p = self.params
+        C, lo, hi = self._rows(idx, P, rhs_n, th_lo, th_hi)
+        yp, yn = np.maximum(y, 0.0), np.maximum(-y, 0.0)
+        yn[self.params.horizon - 1 :] = 0.0  # safety rows have no lower bound
+        ys = yp - yn
+        coef = (ys[None, None, :] @ C)[:, 0]
+        low = np.minimum(coef * p.omega_min, coef * p.omega_max).sum(axis=1)
+        value = low - hi @ yp + lo @ yn
+        return value > p.feas_tol * float(np.abs(ys).sum())
+
+    def _dual_bounds(self, nu, idx, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, x) -> np.ndarray:
+        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (S, 2N-1).
+
+        ``nu`` holds, per sequence, multipliers of the heading rows (signed: positive at the
+        upper edge) and of the safety rows (>= 0).  For every sequence ``t`` the Lagrangian
+        ``L_t(w) = J_t(w) + nu_t'(C_t w - bound)`` has a minimum over the wheel box at most
+        ``t``'s QP optimum (weak duality, any multipliers).  Two lower bounds of that minimum,
+        the better one kept: ``L_t``'s unconstrained minimum, and its linearisation at the
+        point ``x_t`` (any point of the box; convexity) minimised over the box, which is exact
+        when ``x_t`` is the Lagrangian's minimiser.
+        """
+        p = self.params
+        N = p.horizon
+        nu_th = nu[:, : N - 1]
+        nu_s = np.maximum(nu[:, N - 1 :], 0.0)
+        shift = nu_th @ self._th_rows + np.repeat(np.einsum("sk,ski->si", nu_s, P[idx]), 2, axis=1)
+        bb = b[idx] - 0.5 * shift
+        const = (
+            (th_hi[idx] * np.maximum(nu_th, 0.0)).sum(axis=1)
+            - (th_lo[idx] * np.maximum(-nu_th, 0.0)).sum(axis=1)
+            + (rhs_n[idx] * nu_s).sum(axis=1)
+        )
+        free_min = cc - np.einsum("si,si->s", bb, (Ginv[idx] @ bb[..., None])[..., 0])
+        Gx = (G[idx] @ x[..., None])[..., 0]
+        value = cc + np.einsum("si,si->s", x, Gx - 2.0 * bb)
+        grad = 2.0 * (Gx - bb)
+        step = np.minimum(grad * (p.omega_min - x), grad * (p.omega_max - x)).sum(axis=1)
+        return np.maximum(free_min, value + step) - const
 
     # ------------------------------------------------------------------ one QP

@@ -3,9 +3,11 @@
 For a fixed mode sequence the tracking problem is a small dense convex QP in the stacked wheel
 speeds ``w`` (2N variables): ``min cc - 2 b'w + w'Gw`` s.t. ``lo <= C w <= hi`` (heading cells,
 safety half-planes) and the wheel box.  :class:`SequenceQP` solves it the way the enumeration
-needs: each relative sequence keeps its own ProxSuite workspace (``init`` once, ``update`` and a
-warm start afterwards); a QP that has not converged after a few iterations is settled by a
-phase-1 QP instead of running to ``max_iter``; the answer is polished on its active set.
+needs: one ProxSuite workspace (``init`` once, then ``update`` and a warm start from the last
+answer, since the sequences one step tries are alike); a QP that has not converged after a few
+iterations is settled by a phase-1 QP instead of running to ``max_iter``; the answer is polished
+on its active set.  Each answer leaves its row multipliers (bounds for other sequences), each
+infeasible verdict its phase-1 row weights (a certificate to try on others).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ _INF = INF
 # Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
 # this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
 # of letting ProxSuite grind to max_iter on an infeasible one.
-_QUICK_ITER = 10
+_QUICK_ITER = 20
 # Phase-1 verdict: the least worst-case violation [m, rad] a sequence needs to be feasible.
 _PHASE1_TOL = 1e-7
 
@@ -51,11 +53,17 @@ class SequenceQP:
         self._n_in = 2 * N - 1
         self._lo = np.full(self._n, params.omega_min, dtype=float)
         self._hi = np.full(self._n, params.omega_max, dtype=float)
-        self._workspaces: dict[tuple[int, ...], Any] = {}
+        self._shared: Any = None  # the warm-started workspace
+        #: Multipliers of the C rows at the last solved QP, in the unscaled cost's units
+        #: (positive: an upper bound active, negative: a lower one); None after an infeasible one.
+        self.last_duals: np.ndarray | None = None
+        #: After an infeasible QP: row weights y (positive: upper bound, negative: lower) of its
+        #: phase 1, a Farkas-style certificate to try on other sequences; else None.
+        self.last_farkas: np.ndarray | None = None
 
     def reset(self) -> None:
-        """Drop every warm-started workspace."""
-        self._workspaces.clear()
+        """Forget the warm start."""
+        self._shared = None
 
     def _new_qp(self, max_iter: int) -> Any:
         qp = _QP(self._n, 0, self._n_in, True)
@@ -76,25 +84,30 @@ class SequenceQP:
         scale = 1.0 / max(float(G.diagonal().max()), 1e-300)
         H = (2.0 * scale) * G
         g = (-2.0 * scale) * b
-        key = tuple(seq.tolist())
-        qp = None if self.exhaustive else self._workspaces.get(key)
-        if qp is not None:
-            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=True)
-            qp.settings.initial_guess = _WARM
-        else:
+        self.last_duals = None
+        self.last_farkas = None
+        qp = self._shared
+        if qp is None or self.exhaustive:
             qp = self._new_qp(_QUICK_ITER)
             qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
             if not self.exhaustive:
-                self._workspaces[key] = qp
+                self._shared = qp
+        else:
+            # One workspace for all sequences, started from the last answer: sequences alike
+            # have answers alike (upkie-style: init once, update and solve afterwards).
+            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=True)
+            qp.settings.initial_guess = _WARM
         qp.solve()
         info = qp.results.info
         iters = int(info.iter)
         if info.status != _SOLVED:
-            # A ProxSuite workspace that stopped at max_iter does not recover on a re-solve:
-            # drop it, and settle the question on fresh ones.
-            self._workspaces.pop(key, None)
-            if not self._phase1_feasible(C, lo, hi):
+            # Not converged quickly: settle feasibility first, then solve on a fresh workspace
+            # (one that stopped at max_iter does not recover on a re-solve).
+            self._shared = None
+            feasible, self.last_farkas = self._phase1(C, lo, hi)
+            if not feasible:
                 return None, math.inf, iters
+            self.last_farkas = None
             qp = self._new_qp(self.params.qp_max_iter)
             qp.settings.eps_primal_inf = 1e-30  # feasibility is settled
             qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
@@ -103,7 +116,10 @@ class SequenceQP:
             iters += int(info.iter)
             if info.status != _SOLVED:
                 return None, math.inf, iters
-        x = self._polish(np.clip(qp.results.x, self._lo, self._hi), qp.results.z, G, b, C, lo, hi)
+        z = qp.results.z
+        # ProxSuite's stationarity reads H x + g + C'z + box terms = 0 on the scaled cost.
+        self.last_duals = z[: len(C)] / scale
+        x = self._polish(np.clip(qp.results.x, self._lo, self._hi), z, G, b, C, lo, hi)
         cost = cc - 2.0 * float(b @ x) + float(x @ G @ x)
         return x, cost, iters
 
@@ -140,13 +156,15 @@ class SequenceQP:
                 return cand
         return x
 
-    def _phase1_feasible(self, C, lo, hi) -> bool:
-        """Whether ``lo <= C w <= hi`` has a solution in the wheel box.
+    def _phase1(self, C, lo, hi) -> tuple[bool, np.ndarray]:
+        """Whether ``lo <= C w <= hi`` has a solution in the wheel box, and the row weights.
 
         Solves min t + 1e-6/2 |(w, t)|^2 s.t. C w - t <= hi, C w + t >= lo, t >= 0: always
         feasible and well conditioned, so ProxSuite converges fast; the linear term makes t
         exactly 0 when the constraints can be met (the small uniform regularisation cannot pay
-        for a violation).  The verdict is read off the returned point's true violation.
+        for a violation).  The verdict is read off the returned point's true violation.  The
+        multipliers of the rows (signed per :attr:`last_farkas`) weigh the rows that cannot be
+        met together: a candidate certificate of infeasibility, checked by whoever uses it.
         """
         n = self._n
         fin_hi = hi < _INF / 2
@@ -185,4 +203,9 @@ class SequenceQP:
         w = np.clip(qp.results.x[:n], self._lo, self._hi)
         cw = C @ w
         viol = max(float(np.max(cw - hi)), float(np.max(lo - cw)), 0.0)
-        return viol <= _PHASE1_TOL
+        z = np.maximum(qp.results.z[: len(A)], 0.0)
+        y = np.zeros(len(C))
+        n_hi = int(fin_hi.sum())
+        y[fin_hi] += z[:n_hi]
+        y[fin_lo] -= z[n_hi:]
+        return viol <= _PHASE1_TOL, y

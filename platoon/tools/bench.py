@@ -58,12 +58,16 @@ class BenchRow:
         return self.daqp_median_ms / self.enum_median_ms
 
 
-def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25) -> BenchRow:
+def bench_horizon(
+    horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25, repeats: int = 5
+) -> BenchRow:
     """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case).
 
-    The three solvers take the same cases in alternating chunks.  Each answer is re-simulated
-    (:func:`platoon.control.mpc.resimulate`); the enumeration is compared with CPLEX (costs and
-    feasibility) and DAQP with both.
+    Each case is timed as the median of ``repeats`` solves; every enumeration repeat starts
+    from the same state (``reset``: no repeat learns from another), every CPLEX repeat solves a
+    model of its own.  The three solvers take the same cases in alternating chunks.  Each
+    answer is re-simulated (:func:`platoon.control.mpc.resimulate`); the enumeration is
+    compared with CPLEX (costs and feasibility) and DAQP with both.
     """
     from platoon.control.mpc import resimulate
     from platoon.solvers.cplex import build_model  # optional dependency
@@ -85,26 +89,41 @@ def bench_horizon(horizon: int, count: int = 300, seed: int = 0, progress=None, 
     # conditions, and none runs on caches another has just thrashed.
     for start in range(0, count, chunk):
         block = cases[start : start + chunk]
-        miqp = []
+        miqp, cplex_times = [], []
         for state, leader in block:
-            model = build_model(params, tracking_data(params, state, leader))
-            try:
-                miqp.append(model.solve(params))
-            finally:
-                model.cpx.end()
+            times = []
+            for _ in range(repeats):
+                model = build_model(params, tracking_data(params, state, leader))
+                try:
+                    raw = model.solve(params)
+                finally:
+                    model.cpx.end()
+                times.append(raw.extra["solve_time"])
+            miqp.append(raw)
+            cplex_times.append(float(np.median(times)))
         peer = []
         for state, leader in block:
-            t0 = time.perf_counter()
-            peer.append(daqp.solve(tracking_data(params, state, leader)))
-            t_daqp_all.append(time.perf_counter() - t0)
+            times, alone = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                dq = daqp.solve(tracking_data(params, state, leader))
+                times.append(time.perf_counter() - t0)
+                alone.append(dq.extra["solve_time"])
+            peer.append(dq)
+            t_daqp_all.append(float(np.median(times)))
+            t_daqp.append(float(np.median(alone)))
         sols = []
         for state, leader in block:
-            t0 = time.perf_counter()
-            sols.append(enum.solve(state, leader))
-            t_enum.append(time.perf_counter() - t0)
+            times = []
+            for _ in range(repeats):
+                enum.reset()
+                t0 = time.perf_counter()
+                sol = enum.solve(state, leader)
+                times.append(time.perf_counter() - t0)
+            sols.append(sol)
+            t_enum.append(float(np.median(times)))
+        t_cplex.extend(cplex_times)
         for (state, leader), raw, dq, sol in zip(block, miqp, peer, sols):
-            t_cplex.append(raw.extra["solve_time"])
-            t_daqp.append(dq.extra["solve_time"])
             qps.append(sol.qps)
             seqs.append(sol.sequences)
             if not (sol.feasible == raw.feasible == dq.feasible):

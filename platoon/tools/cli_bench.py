@@ -21,6 +21,7 @@ def bench(
     horizons: str = typer.Option("1,2,3,4,5,6", help="Comma-separated horizons N."),
     cases: int = typer.Option(300, min=1, help="Random cases per horizon."),
     seed: int = typer.Option(0, min=0, help="Seed of the case generator."),
+    repeats: int = typer.Option(5, min=1, help="Solves per case; its time is their median."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the rows as JSON."),
 ) -> None:
     """Enumeration (ProxSuite) against the MIQP peers (CPLEX, DAQP), same cases, same run."""
@@ -40,7 +41,9 @@ def bench(
     with Progress(console=console, transient=True) as prog:
         for h in hs:
             task = prog.add_task(f"N = {h}", total=cases)
-            rows.append(bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task)))
+            rows.append(
+                bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task), repeats=repeats)
+            )
     table = Table(
         title=f"solve time per step (ms), {cases} cases per N ({platform.processor() or platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()})"
