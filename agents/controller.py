@@ -97,6 +97,9 @@ class FollowerShell:
             "dropped": self.dropped + own_buf.dropped + pred_buf.dropped,
             "rejected": own_buf.rejected + pred_buf.rejected,
             "step_start": step_start,
+            # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
+            "margin": self.ctrl.params.margin,
+            "d_des": self.ctrl.params.desired_distance(self.ctrl.omega_prev),
         }
         own, lead = own_buf.latest, pred_buf.latest
         if own is not None and lead is not None and max(t - own["t"], t - lead["t"]) > self.cfg.mpc.max_age:

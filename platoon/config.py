@@ -55,6 +55,10 @@ class MPCConfig:
     modes: int = MPCParams.modes
     d_safe: float = MPCParams.d_safe
     eps: float = MPCParams.eps
+    #: measurement margin on Eq. 13 [m] (>= 0), or "auto": derived from the camera (pixel size
+    #: over the field, noise, frame age) and the back-off rule, for both robots of a pair
+    #: (:func:`platoon.sim.layout.sensing_margin`); 0 is the paper's loop
+    margin: float | str = MPCParams.margin
     Q: tuple[float, float, float] = MPCParams.Q
     R: tuple[float, float] = MPCParams.R
     omega_min: float = MPCParams.omega_min
@@ -91,10 +95,16 @@ class LeaderConfig:
 
 @dataclass(frozen=True)
 class PlatoonConfig:
-    """followers: K; gap: initial spacing between consecutive robots [m]."""
+    """followers: K; gap: initial spacing between consecutive robots [m]; the spacing policy.
+
+    ``spacing = "constant"`` is the paper's (desired distance d_safe + margin + eps);
+    ``"time_gap"`` adds ``headway`` [s] times the follower's own speed (constant time headway).
+    """
 
     followers: int = 1
     gap: float = 0.2
+    spacing: str = "constant"
+    headway: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -193,10 +203,20 @@ class Config:
             return 0.5 * self.run.deadline * self.mpc.Ts if self.run.clock == "realtime" else 0.0
         return float(budget)
 
+    def margin(self) -> float:
+        """The measurement margin on Eq. 13 [m], ``mpc.margin`` resolved."""
+        if self.mpc.margin == "auto":
+            from platoon.sim.layout import sensing_margin  # pure; the field depends on the chain
+
+            return sensing_margin(self)
+        return float(self.mpc.margin)
+
     def mpc_params(self) -> MPCParams:
         """The controller's parameters (validated by MPCParams)."""
         m = self.mpc
         return MPCParams(
+            margin=self.margin(),
+            headway=self.platoon.headway if self.platoon.spacing == "time_gap" else 0.0,
             r=self.robot.r,
             l=self.robot.l,
             Ts=m.Ts,
@@ -228,6 +248,12 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "mpc.modes": (lambda v: v >= 3, "an integer >= 3"),
     "mpc.d_safe": (lambda v: v > 0, "a positive number"),
     "mpc.eps": (lambda v: v >= 0, "a non-negative number"),
+    "mpc.margin": (
+        lambda v: v == "auto" or (not isinstance(v, str) and v >= 0),
+        'a number of metres >= 0 or "auto"',
+    ),
+    "platoon.spacing": (lambda v: v in ("constant", "time_gap"), 'one of "constant", "time_gap"'),
+    "platoon.headway": (lambda v: 0 <= v <= 10, "a number of seconds from 0 to 10"),
     "mpc.Q": (
         lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
         "3 non-negative numbers, the first two positive",

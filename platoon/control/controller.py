@@ -272,9 +272,10 @@ class FollowerController:
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
         held_back = False
         if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
-            # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is d_safe away.
+            # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is
+            # d_safe + margin away (the tightened distance, or robots would park inside it).
             dist = math.hypot(*(lead_world[0] - pose[:2]))
-            if dist >= p.d_safe:
+            if dist >= p.safe_distance:
                 omega = omega - omega.mean()  # keep the turn, drop the backward part
                 held_back = True
             elif self.back_off == "minimal":
@@ -282,8 +283,8 @@ class FollowerController:
                 ex = lx / max(dist, 1e-9)
                 if ex > 1e-3:
                     # The least backward speed that meets Eq. 13 at k = 0 (the robot moves along
-                    # its heading, the x axis of the moving frame): r Ts s ex = dist - d_safe.
-                    need = (dist - p.d_safe) / (p.r * p.Ts * ex)
+                    # its heading, the x axis of the moving frame): r Ts s ex = dist - d_safe'.
+                    need = (dist - p.safe_distance) / (p.r * p.Ts * ex)
                     mean = float(omega.mean())
                     if need > mean + 1e-9:  # the optimum backs faster than Eq. 13 demands
                         turn = omega - mean

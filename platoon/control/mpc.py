@@ -62,6 +62,14 @@ class MPCParams:
         Safe distance [m] (> 0).
     eps : float
         Margin epsilon [m] (>= 0) added to d_safe for the reference point.
+    margin : float
+        Measurement margin [m] (>= 0) on Eq. 13: the safety point sits d_safe + margin behind
+        the predicted predecessor, so an estimate off by up to ``margin`` still keeps the true
+        gap at d_safe.  0 is the paper's loop.
+    headway : float
+        Time gap h [s] (>= 0) of the spacing policy: the desired distance is
+        d_safe + margin + eps + h v, v = r/2 (omega_L + omega_R) of the last command (clipped at
+        >= 0, held over the horizon).  0 is the paper's constant spacing.
     Q : tuple of 3 floats
         State weights on (x, y, theta) [1/m^2, 1/m^2, 1/rad^2], non-negative.
     R : tuple of 2 floats
@@ -91,6 +99,8 @@ class MPCParams:
     horizon: int = 2
     d_safe: float = 0.15
     eps: float = 0.006
+    margin: float = 0.0
+    headway: float = 0.0
     Q: tuple[float, float, float] = (1.0, 1.0, 0.1)
     R: tuple[float, float] = (5e-5, 5e-5)
     omega_min: float = -2 * math.pi
@@ -108,8 +118,10 @@ class MPCParams:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         if not _is_number(self.cell_margin) or not 0 <= self.cell_margin < math.pi / (4 * self.modes):
             raise ValueError(f"cell_margin must be in [0, pi/(4L)), got {self.cell_margin!r}")
-        if not _is_number(self.eps) or self.eps < 0:
-            raise ValueError(f"eps must be a non-negative finite number, got {self.eps!r}")
+        for name in ("eps", "margin", "headway"):
+            v = getattr(self, name)
+            if not _is_number(v) or v < 0:
+                raise ValueError(f"{name} must be a non-negative finite number, got {v!r}")
         for name, least in (("modes", 3), ("horizon", 1), ("qp_max_iter", 1)):
             v = getattr(self, name)
             if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < least:
@@ -135,6 +147,16 @@ class MPCParams:
         if self.Q[0] <= 0 or self.Q[1] <= 0:
             # With a zero position weight the QPs lose strict convexity and the optimum is a set.
             raise ValueError(f"Q weights on x and y must be positive, got {self.Q!r}")
+
+    @property
+    def safe_distance(self) -> float:
+        """The distance Eq. 13 keeps from the predicted predecessor: d_safe + margin [m]."""
+        return self.d_safe + self.margin
+
+    def desired_distance(self, omega_prev) -> float:
+        """d_des [m] of a step whose last command was ``omega_prev`` = (omega_L, omega_R) [rad/s]."""
+        v = max(0.0, 0.5 * self.r * (float(omega_prev[0]) + float(omega_prev[1])))
+        return self.d_safe + self.margin + self.eps + self.headway * v
 
     @property
     def max_mode_jump(self) -> int:

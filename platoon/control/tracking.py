@@ -73,7 +73,7 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
         raise ValueError("state and leader must be finite")
     # Per-step scalar arithmetic: N is small, and numpy's per-call overhead would dominate.
     x0, y0, th0, wl, wr = q0.tolist()
-    back_e, back_c = params.d_safe + params.eps, params.d_safe
+    back_e, back_c = params.desired_distance((wl, wr)), params.safe_distance
     sqx, sqy, sqt = (math.sqrt(v) for v in params.Q)
     srl, srr = (math.sqrt(v) for v in params.R)
     rows, c = [], [0.0] * (5 * N)

@@ -172,6 +172,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "predicted": {"type": "array"},
             "optimal": {"type": "boolean"},
             "solver_ms": _NUM,
+            "margin": _NUM,
+            "d_des": _NUM,
         },
     },
     "clock": {

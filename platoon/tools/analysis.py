@@ -21,6 +21,22 @@ def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
     return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
 
 
+def _d_des_in_force(diags: dict[int, dict[str, Any]], Ts: float, default: float):
+    """d_des [m] at any time: that of the latest tick at or before it (the command in force).
+
+    Recordings from before the spacing policy carry no ``d_des``: ``default`` (d_safe + eps).
+    """
+    ticks = sorted(t for t, d in diags.items() if d.get("d_des") is not None)
+    times = np.array([t * Ts for t in ticks])
+    values = np.array([diags[t]["d_des"] for t in ticks])
+
+    def at(t: float) -> float:
+        i = int(np.searchsorted(times, t + 1e-9, side="right")) - 1
+        return float(values[max(i, 0)]) if len(values) else default
+
+    return at
+
+
 def _chain_truth(rec: Recording, names: list[str]) -> dict[str, dict[float, np.ndarray]]:
     return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
 
@@ -42,11 +58,14 @@ def follower_metrics(
         pred = predecessor(n)
         cmds = _by_tick(rec.topic(f"cmd/{n}"))
         diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
-        gaps, errs = [], []
+        d_des = _d_des_in_force(diags, Ts, d_safe + eps)
+        gaps, errs, spacing = [], [], []
         for t, pose in truth[n].items():
             lead = truth[pred].get(t)
             if lead is not None:
                 gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
+                if t >= 2.0 - 1e-9:  # after the start-up transient, as string_stability
+                    spacing.append(gaps[-1] - d_des(t))
         for tick in sorted(cmds):
             t = round(tick * Ts, 6)
             pose, lead = truth[n].get(t), truth[pred].get(t)
@@ -55,7 +74,7 @@ def follower_metrics(
             d = lead[:2] - pose[:2]
             dist = float(np.hypot(*d))
             e = d / dist if dist > 1e-9 else np.array([math.cos(pose[2]), math.sin(pose[2])])
-            pe = lead[:2] - (d_safe + eps) * e
+            pe = lead[:2] - d_des(t) * e
             errs.append(float(np.hypot(*(pose[:2] - pe))))
         om = (
             np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())])
@@ -74,6 +93,8 @@ def follower_metrics(
             if len(g_after):
                 gap_over = float(max(0.0, d_safe + eps - g_after.min()))
         solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
+        margins = [d["margin"] for d in diags.values() if d.get("margin") is not None]
+        sp = np.array(spacing)
         out[n] = {
             "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
             "min_gap_m": min(gaps) if gaps else float("nan"),
@@ -91,6 +112,9 @@ def follower_metrics(
             "gap_overshoot_m": gap_over,
             "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
             "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
+            "margin_m": float(margins[-1]) if margins else 0.0,
+            "spacing_error_rms_m": float(np.sqrt(np.mean(sp * sp))) if len(sp) else float("nan"),
+            "spacing_error_peak_m": float(np.abs(sp).max()) if len(sp) else float("nan"),
             "collisions": int(
                 sum(
                     1
@@ -103,23 +127,25 @@ def follower_metrics(
 
 
 def string_stability(
-    rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *, truth=None
+    rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *, truth=None, Ts: float = 0.11
 ) -> dict[str, Any]:
     """Spacing errors along the chain and how they grow from one follower to the next.
 
-    The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - (d_safe + eps) from the ground
-    truth (every substep), for t >= ``from_t`` [s] (after the start-up transient, where every
-    follower closes the same initial gap).  Peak is max |e_k|, RMS the root mean square; the
-    ratios ||e_k|| / ||e_(k-1)|| are given from f2 on.  A chain is string stable in this run
-    when every ratio stays at or below 1.
+    The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - d_des,k(t) from the ground
+    truth (every substep), d_des the run's spacing policy's desired distance of the command in
+    force (d_safe + eps in recordings from before the policy), for t >= ``from_t`` [s] (after
+    the start-up transient, where every follower closes the same initial gap).  Peak is
+    max |e_k|, RMS the root mean square; the ratios ||e_k|| / ||e_(k-1)|| are given from f2
+    on.  A chain is string stable in this run when every ratio stays at or below 1.
     """
     names = rec.robots("cmd")
     truth = truth if truth is not None else _chain_truth(rec, names)
     errors: dict[str, dict[str, float]] = {}
     for a, b in zip(names, names[1:]):
+        d_des = _d_des_in_force(_by_tick(rec.topic(f"mpc/{b}/diagnostics")), Ts, d_safe + eps)
         e = np.array(
             [
-                np.hypot(*(pose[:2] - truth[a][t][:2])) - (d_safe + eps)
+                np.hypot(*(pose[:2] - truth[a][t][:2])) - d_des(t)
                 for t, pose in truth[b].items()
                 if t >= from_t - 1e-9 and t in truth[a]
             ]
@@ -154,7 +180,7 @@ def summary(rec: Recording) -> dict[str, Any]:
     d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
     return {
         "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
-        "string_stability": string_stability(rec, d_safe, eps, truth=truth),
+        "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=mpc.get("Ts", 0.11)),
         "run": rec.run,
         "truncated": rec.truncated,
         "decel_start": decel,
