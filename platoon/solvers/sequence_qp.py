@@ -152,6 +152,15 @@ class SequenceQP:
         ac = A_all @ cand
         tol = self.params.feas_tol
         if np.all(ac <= hi_all + tol) and np.all(ac >= lo_all - tol):
+            # G x + A'lam = b: a row at its upper bound needs lam >= 0, at its lower lam <= 0.
+            # With those signs the candidate meets the KKT conditions, so it *is* the optimum
+            # (convex QP), whatever ProxSuite's approximate answer costs: the answer then does
+            # not depend on where ProxSuite started.
+            lam = sol[n:]
+            tol_lam = 1e-9 * (float(np.abs(b).max()) + 1e-300)
+            up, down = at_hi[act], at_lo[act] & ~at_hi[act]
+            if np.all(lam[up] >= -tol_lam) and np.all(lam[down] <= tol_lam):
+                return cand
             if cand @ G @ cand - 2 * b @ cand <= x @ G @ x - 2 * b @ x:
                 return cand
         return x

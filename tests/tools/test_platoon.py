@@ -64,16 +64,17 @@ def check_platoon(cfg, rec):
     m = summary(rec)["followers"]
     assert sorted(m, key=lambda n: int(n[1:])) == [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]
     for name, fm in m.items():
-        assert fm["min_gap_m"] >= p.d_safe - 0.005, name
+        # Ground truth, with the measurement margin on Eq. 13 (paper.toml: "auto").
+        assert fm["min_gap_m"] >= p.d_safe, (name, fm["min_gap_m"])
         assert fm["max_abs_omega"] <= 2 * math.pi + 1e-9, name
         assert fm["collisions"] == 0
-    # After the leader stops, every follower settles at d_safe + eps +- 2 cm (ground truth).
+    # After the leader stops, every follower settles at d_safe + margin + eps +- 2 cm (truth).
     names = ["leader"] + list(m)
     last = {n: rec.topic(f"world/{n}/pose")[-1] for n in names}
     assert last["leader"]["t"] > prof.duration + 2.0
     for a, b in zip(names, names[1:]):
         gap = math.hypot(last[b]["x"] - last[a]["x"], last[b]["y"] - last[a]["y"])
-        assert abs(gap - (p.d_safe + p.eps)) <= 0.02, (b, gap)
+        assert abs(gap - p.desired_distance((0.0, 0.0))) <= 0.02, (b, gap)
     # Every follower is behind its predecessor: it looks at it, not away.
     for a, b in zip(names, names[1:]):
         d = (last[a]["x"] - last[b]["x"], last[a]["y"] - last[b]["y"])
@@ -130,7 +131,7 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     m = summary(rec)["followers"]
     gaps = {n: fm["min_gap_m"] for n, fm in m.items()}
     print("FIGURE emergency stop min gaps:", {n: round(g, 4) for n, g in gaps.items()})
-    assert min(gaps.values()) >= cfg.mpc.d_safe - 0.005, gaps
+    assert min(gaps.values()) >= cfg.mpc.d_safe, gaps  # ground truth, with the margin
     assert all(fm["collisions"] == 0 for fm in m.values())
     # Followers stood rather than back towards the robot behind them.
     assert sum(fm["held_back_steps"] for fm in m.values()) > 0
@@ -140,24 +141,24 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
         for d in rec.topic(f"mpc/{n}/diagnostics"):
             if not d["feasible"] and "status" not in d:
                 assert cmds[d["tick"]]["omega_l"] == cmds[d["tick"]]["omega_r"], (n, d["tick"])
-    # The paper's loop (frames as they are, backing up to win eps back) closes in further.
-    paper = ["mpc.own_filter=1.0", "mpc.lead_window=0.0", 'mpc.back_off="always"']
+    # The paper's loop (frames as they are, backing up to win eps back, no margin) closes in further.
+    paper = ["mpc.own_filter=1.0", "mpc.lead_window=0.0", 'mpc.back_off="always"', "mpc.margin=0"]
     _, _, rec_paper = run_platoon(tmp_path, over + paper, name="paper_loop")
     worst_paper = min(fm["min_gap_m"] for fm in summary(rec_paper)["followers"].values())
     assert worst_paper < min(gaps.values())
 
 
-def test_a_chain_of_ten_stays_out_of_d_safe_within_the_camera_error(tmp_path):
-    """Issue 6: K = 10, paper scenario.  Deep in the chain followers park at the d_safe boundary;
-    backing out at the optimum's speed (towards d_safe + eps) pushed the next one in, and so on."""
-    over = ["platoon.followers=10", "sim.duration=60.0", "run.controllers_per_process=0"]
+def test_a_chain_of_ten_stays_out_of_d_safe_in_ground_truth(tmp_path):
+    """Issue 14: K = 10, paper scenario, seed 0, default camera.  With the measurement margin on
+    Eq. 13 ("auto") no true gap goes inside d_safe; without it (the estimate alone) one does."""
+    over = ["platoon.followers=10", "sim.duration=60.0", "sim.seed=0", "run.controllers_per_process=0"]
     cfg, _, rec = run_platoon(tmp_path, over)
-    check_platoon(cfg, rec)  # every gap >= d_safe - 5 mm (camera: 4.8 mm pixels at this field)
+    check_platoon(cfg, rec)  # every true gap >= d_safe, no collision, settled at d_des
     worst = min(fm["min_gap_m"] for fm in summary(rec)["followers"].values())
-    _, _, rec_fast = run_platoon(tmp_path, over + ['mpc.back_off="safety"'], name="safety")
-    worst_fast = min(fm["min_gap_m"] for fm in summary(rec_fast)["followers"].values())
-    print(f"FIGURE K=10 worst gap: minimal {worst:.4f} m, safety {worst_fast:.4f} m")
-    assert worst_fast < cfg.mpc.d_safe - 0.005 < worst
+    _, _, rec_bare = run_platoon(tmp_path, over + ["mpc.margin=0"], name="no_margin")
+    worst_bare = min(fm["min_gap_m"] for fm in summary(rec_bare)["followers"].values())
+    print(f"FIGURE K=10 worst true gap: margin auto {worst:.4f} m, margin 0 {worst_bare:.4f} m")
+    assert worst_bare < cfg.mpc.d_safe <= worst
 
 
 def test_controllers_share_processes_and_decide_the_same(tmp_path):

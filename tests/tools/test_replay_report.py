@@ -62,8 +62,9 @@ def test_fresh_lockstep_recording_replays_exactly(fresh):
     assert max(res.max_error.values()) == 0.0
 
 
-def rewrite(src: Path, dst: Path, change):
-    """Copy an MCAP file through the mcap library, passing each message through ``change``."""
+def rewrite(src: Path, dst: Path, change, metadata=lambda name, md: md):
+    """Copy an MCAP file through the mcap library, passing each message through ``change``
+    and each metadata record through ``metadata``."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         reader = make_reader(f)
         w = Writer(g)
@@ -84,8 +85,49 @@ def rewrite(src: Path, dst: Path, change):
                 msg.sequence,
             )
         for md in reader.iter_metadata():
-            w.add_metadata(md.name, md.metadata)
+            w.add_metadata(md.name, metadata(md.name, dict(md.metadata)))
         w.finish()
+
+
+#: Config keys that came after the first recordings, and the behaviour recordings without them had.
+LATER_KEYS = {
+    "mpc": {"own_filter": 1.0, "lead_window": 0.0, "back_off": "always", "margin": 0.0},
+    "platoon": {"spacing": "constant", "headway": 0.0},
+}
+
+
+@pytest.mark.slow
+def test_a_recording_from_before_the_later_keys_replays_with_their_old_behaviour(tmp_path):
+    # Record the old behaviour (the paper's loop, constant spacing, no margin) set explicitly,
+    # then write the config as recordings of that time had it: without those keys at all.
+    over = ["platoon.followers=2", "sim.duration=4.0", "sim.seed=2"] + [
+        f"{section}.{key}={value!r}".replace("'", '"')
+        for section, keys in LATER_KEYS.items()
+        for key, value in keys.items()
+    ]
+    src = tmp_path / "explicit.mcap"
+    assert launch(load_config(None, over), None, over, record=src).ok
+
+    def strip(name, md):
+        if name == "config":
+            cfg = json.loads(md["toml_json"])
+            for section, keys in LATER_KEYS.items():
+                for key in keys:
+                    del cfg[section][key]
+            md["toml_json"] = json.dumps(cfg)
+        return md
+
+    old = tmp_path / "old.mcap"
+    rewrite(src, old, lambda topic, data: data, strip)
+    rec = read_recording(old)
+    assert "own_filter" not in rec.config["mpc"] and "spacing" not in rec.config["platoon"]
+    res = replay(rec)
+    assert res.matched and max(res.max_error.values()) == 0.0
+    # Read with today's defaults instead (observer, minimal back-off, a margin), it would not.
+    today = replay(
+        rec, ["mpc.own_filter=0.3", "mpc.lead_window=0.1", 'mpc.back_off="minimal"', "mpc.margin=0.01"]
+    )
+    assert not today.matched
 
 
 @pytest.mark.slow
