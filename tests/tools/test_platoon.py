@@ -104,7 +104,14 @@ def test_one_follower_paper_scenario(tmp_path):
     cmd = rec.topic("cmd/f1")[10]
     assert {"t", "tick", "omega_l", "omega_r"} <= set(cmd)
     diag = rec.topic("mpc/f1/diagnostics")[10]
-    assert {"t", "tick", "feasible", "cost", "modes", "solve_ms"} <= set(diag)
+    assert {"t", "tick", "feasible", "cost", "modes", "solve_ms", "margin", "d_des"} <= set(diag)
+    # Issue 14: the margin in use, and the desired distance of the step (constant spacing).
+    p = cfg.mpc_params()
+    assert diag["margin"] == pytest.approx(cfg.margin()) and cfg.margin() > 0.01
+    assert diag["d_des"] == pytest.approx(p.d_safe + p.margin + p.eps)
+    fm = summary(rec)["followers"]["f1"]
+    assert fm["margin_m"] == pytest.approx(cfg.margin())
+    assert 0 < fm["spacing_error_rms_m"] <= fm["spacing_error_peak_m"]
     cam = rec.topic("camera/f1/pose")[5]
     assert {"t", "x", "y", "theta"} <= set(cam)
     # Camera frames are 30 fps captures, quantised and noisy around the truth.
