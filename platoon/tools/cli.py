@@ -6,6 +6,7 @@ unreadable file (one clear line, never a traceback), 130 interrupted.
 
 from __future__ import annotations
 
+import json
 import shlex
 import signal
 import sys
@@ -19,7 +20,17 @@ from rich.table import Table
 
 from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
-from platoon.tools.cli_common import app, check_listen_address, console, err, fail, interrupt
+from platoon.tools.cli_common import (
+    app,
+    check_listen_address,
+    check_writable,
+    console,
+    err,
+    fail,
+    interrupt,
+    json_safe,
+    print_tables,
+)
 
 if TYPE_CHECKING:
     from platoon.tools.launcher import LaunchResult
@@ -48,31 +59,26 @@ def demo(
     res = simulate(cfg)
     p = cfg.mpc_params()
     gaps = res.gaps()
-    table = Table(title=f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s")
-    for col in (
-        "robot",
-        "min gap [m]",
-        "final gap [m]",
-        "target [m]",
-        "max |omega|",
-        "infeasible",
-        "solve median [ms]",
-        "solve p99 [ms]",
-    ):
-        table.add_column(col, justify="right")
+    columns = ["robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega| [rad/s]",
+               "infeasible steps", "solve median [ms]", "solve p99 [ms]"]  # fmt: skip
+    rows = []
     for k, name in enumerate(res.names[1:]):
         sm = res.solve_ms[:, k]
-        table.add_row(
-            name,
-            f"{gaps[:, k].min():.4f}",
-            f"{gaps[-1, k]:.4f}",
-            f"{p.d_safe + p.eps:.4f}",
-            f"{np.abs(res.omega[:, k + 1]).max():.3f}",
-            str(int((~res.feasible[:, k]).sum())),
-            f"{np.median(sm):.3f}",
-            f"{np.percentile(sm, 99):.3f}",
+        rows.append(
+            [
+                name,
+                f"{gaps[:, k].min():.4f}",
+                f"{gaps[-1, k]:.4f}",
+                f"{p.desired_distance((0.0, 0.0)):.4f}",
+                f"{np.abs(res.omega[:, k + 1]).max():.3f}",
+                str(int((~res.feasible[:, k]).sum())),
+                f"{np.median(sm):.3f}",
+                f"{np.percentile(sm, 99):.3f}",
+            ]
         )
-    console.print(table)
+    print_tables(
+        f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s", columns, rows
+    )
     closest = float(gaps.min())
     if closest >= p.d_safe:
         console.print("[green]never closer than d_safe[/]")
@@ -110,6 +116,9 @@ def run(
     ),
     verbose: bool = typer.Option(
         False, "--verbose", "-v", help="Log at DEBUG level (logs in recordings/<run>.logs/)."
+    ),
+    json_out: Path | None = typer.Option(
+        None, "--json", help="Also write the run's figures (per follower, as the report's metrics) as JSON."
     ),
     foxglove: str | None = typer.Option(
         None,
@@ -150,6 +159,9 @@ def run(
     target = record if record is not None else Path("recordings") / f"{run_id}.mcap"
     if target.exists() and not overwrite:
         fail(f"{target} exists (run id {run_id} was used before): give another --run-id, or --overwrite")
+    check_writable("--record", target)
+    if json_out is not None:
+        check_writable("--json", json_out)
 
     def announce(endpoint: str) -> None:
         if not external:
@@ -209,7 +221,20 @@ def run(
         fail(f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}", code=1)
     if res.ticks == 0:
         fail(f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}", code=1)
-    print_run_table(cfg, res)
+    metrics = print_run_table(cfg, res)
+    if json_out is not None:
+        done = res.done or {}
+        figures = {
+            "run": res.run,
+            "recording": str(res.recording),
+            "ok": res.ok,
+            "ticks": res.ticks,
+            "wall_time_s": res.wall_time,
+            "collisions": done.get("collisions", 0),
+            "deadline_misses": done.get("deadline_misses", 0),
+            "followers": metrics,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
     if res.failed:
         err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); logs in {logs}")
     if not res.ok:
@@ -229,22 +254,20 @@ def join_command(node: str, run_id: str, config: Path | None, overrides: list[st
     return shlex.join(words)
 
 
-def print_run_table(cfg: Config, res: LaunchResult) -> None:
-    """The per-follower figures of a finished run, then where its recording is."""
+def print_run_table(cfg: Config, res: LaunchResult) -> dict:
+    """The per-follower figures of a finished run, then where its recording is; returns them."""
     from platoon.io.recording import read_recording
     from platoon.tools.analysis import summary
 
     metrics = summary(read_recording(res.recording))["followers"]
-    table = Table(
-        title=f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
-        f"N={cfg.mpc.horizon}, "
-        f"{cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
+    title = (
+        f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
+        f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
     )
-    for col in ("robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega|", "infeasible",
-                "solve med [ms]", "solve p99 [ms]"):  # fmt: skip
-        table.add_column(col, justify="right")
-    for name, m in metrics.items():
-        table.add_row(
+    columns = ["robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega| [rad/s]",
+               "infeasible steps", "solve med [ms]", "solve p99 [ms]"]  # fmt: skip
+    rows = [
+        [
             name,
             f"{m['rms_tracking_error_m']:.4f}",
             f"{m['min_gap_m']:.4f}",
@@ -253,11 +276,16 @@ def print_run_table(cfg: Config, res: LaunchResult) -> None:
             str(m["infeasible_steps"]),
             f"{m['solve_ms_median']:.3f}",
             f"{m['solve_ms_p99']:.3f}",
-        )
-    console.print(table)
+        ]
+        for name, m in metrics.items()
+    ]
+    print_tables(title, columns, rows)
     done = res.done or {}
     extra = f", deadline misses: {done.get('deadline_misses', 0)}" if cfg.run.clock == "realtime" else ""
-    console.print(f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})")
+    console.print(
+        f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})", soft_wrap=True
+    )
+    return metrics
 
 
 @app.command()

@@ -9,11 +9,9 @@ import platform
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.progress import Progress
-from rich.table import Table
 
-from platoon.tools.cli_common import app, completed, console, err, fail
+from platoon.tools.cli_common import app, completed, console, err, fail, print_tables
 
 
 @app.command()
@@ -44,29 +42,15 @@ def bench(
             rows.append(
                 bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task), repeats=repeats)
             )
-    table = Table(
-        title=f"solve time per step (ms), {cases} cases per N ({platform.processor() or platform.machine()}, "
+    title = (
+        f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()})"
     )
-    columns = (
-        "N",
-        "enum med",
-        "enum p99",
-        "CPLEX med",
-        "vs CPLEX",
-        "DAQP med",
-        "DAQP+build",
-        "vs DAQP",
-        "QPs",
-        "infeas.",
-        "max dJ",
-        "mismatch",
-        "dishonest",
-    )
-    for col in columns:
-        table.add_column(col, justify="right")
-    for r in rows:
-        table.add_row(
+    columns = ["N", "enum med [ms]", "enum p99 [ms]", "CPLEX med [ms]", "vs CPLEX", "DAQP med [ms]",
+               "DAQP+build [ms]", "vs DAQP", "QPs per step", "infeasible steps", "max dJ", "mismatch",
+               "dishonest"]  # fmt: skip
+    table_rows = [
+        [
             str(r.horizon),
             f"{r.enum_median_ms:.3f}",
             f"{r.enum_p99_ms:.3f}",
@@ -80,8 +64,10 @@ def bench(
             f"{r.max_cost_diff:.1e}",
             str(r.feasibility_mismatches),
             str(r.dishonest),
-        )
-    Console(width=max(console.width, 140)).print(table)
+        ]
+        for r in rows
+    ]
+    print_tables(title, columns, table_rows)
     if json_out is not None:
         json_out.write_text(
             json.dumps([dict(vars(r), ratio=r.ratio, daqp_ratio=r.daqp_ratio) for r in rows], indent=2)
@@ -140,52 +126,40 @@ def bench_platoon(
                     figures.append(fig)
                     if not fig.ok:
                         err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
-    table = Table(
-        title=f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    title = (
+        f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{platform.python_implementation()} {platform.python_version()})"
     )
-    for col in (
-        "K",
-        "clock",
-        "ctrl/proc",
-        "first tick s",
-        "running s",
-        "total s",
-        "sim-s/wall-s",
-        "misses",
-        "missed ticks in stalls",
-        "longest stall ms",
-        "latency med ms",
-        "latency p99 ms",
-        "round trip p99 ms",
-        "CPU s (top nodes)",
-        "peak MiB",
-        "min gap",
-    ):
-        table.add_column(col, justify="right")
+    columns = ["K", "clock", "ctrl/proc", "first tick [s]", "running [s]", "total [s]", "sim-s / wall-s",
+               "misses", "missed ticks in stalls", "longest stall [ms]", "latency med [ms]",
+               "latency p99 [ms]", "round trip p99 [ms]", "CPU [s] (top nodes)", "peak [MiB]",
+               "min gap [m]"]  # fmt: skip
+    table_rows = []
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
         cpu = ", ".join(f"{name} {c:.1f}" for name, (c, _) in top[:3])
         peak = max((m for _, (_, m) in f.nodes.items() if m == m), default=float("nan"))
-        table.add_row(
-            str(f.followers),
-            f.clock,
-            str(f.controllers_per_process),
-            f"{f.first_tick_s:.2f}",
-            f"{f.running_s:.2f}",
-            f"{f.total_s:.2f}",
-            f"{f.speed:.1f}",
-            str(f.deadline_misses),
-            f"{f.missed_ticks_in_stalls}/{f.missed_ticks}" if f.clock == "realtime" else "",
-            f"{f.probe_max_stall_ms:.0f}" if f.clock == "realtime" else "",
-            f"{f.latency_ms_median:.2f}",
-            f"{f.latency_ms_p99:.2f}",
-            f"{f.round_trip_ms_p99:.1f}",
-            cpu,
-            f"{peak:.0f}",
-            f"{f.min_gap_m:.4f}",
+        table_rows.append(
+            [
+                str(f.followers),
+                f.clock,
+                str(f.controllers_per_process),
+                f"{f.first_tick_s:.2f}",
+                f"{f.running_s:.2f}",
+                f"{f.total_s:.2f}",
+                f"{f.speed:.1f}",
+                str(f.deadline_misses),
+                f"{f.missed_ticks_in_stalls}/{f.missed_ticks}" if f.clock == "realtime" else "",
+                f"{f.probe_max_stall_ms:.0f}" if f.clock == "realtime" else "",
+                f"{f.latency_ms_median:.2f}",
+                f"{f.latency_ms_p99:.2f}",
+                f"{f.round_trip_ms_p99:.1f}",
+                cpu,
+                f"{peak:.0f}",
+                f"{f.min_gap_m:.4f}",
+            ]
         )
-    Console(width=max(console.width, 200)).print(table)
+    print_tables(title, columns, table_rows, keys=3)
     if json_out is not None:
         json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
     if not all(f.ok for f in figures):

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import math
 import socket
+import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import typer
 from rich.console import Console
 from rich.progress import Progress, TaskID
+from rich.table import Table
+from rich.text import Text
 
 if TYPE_CHECKING:
     from platoon.io.recording import Recording
@@ -71,3 +75,82 @@ def check_listen_address(flag: str, address: str) -> None:
             probe.bind(infos[0][4])
     except OSError as exc:
         fail(f"{flag}: cannot listen on {host}:{port}: {exc.strerror or exc}")
+
+
+def fitted_tables(
+    title: str, columns: list[str], rows: list[list[str]], *, keys: int = 1, width: int | None = None
+) -> list[Table]:
+    """The rows as one table if it fits ``width`` (the terminal's), else as several side tables.
+
+    Headers wrap at their spaces (so a unit goes under its name); when even then the table is
+    wider than the terminal, the columns after the first ``keys`` are packed, in order, into as
+    few tables as fit, each repeating the key columns.  Nothing is ever cut.
+    """
+    width = console.width if width is None else width
+
+    def cells(i: int) -> int:
+        return max((len(r[i]) for r in rows), default=0)
+
+    def need(i: int, wrapped: bool) -> int:  # content width: header (or its longest word), cells
+        head = max((len(w) for w in columns[i].split()), default=0) if wrapped else len(columns[i])
+        return max(head, cells(i))
+
+    wrapped = 1 + sum(need(i, False) + 3 for i in range(len(columns))) > width
+    key_w = 1 + sum(need(i, wrapped) + 3 for i in range(keys))
+    groups: list[list[int]] = [[]]
+    used = key_w
+    for i in range(keys, len(columns)):
+        if groups[-1] and used + need(i, wrapped) + 3 > width:
+            groups.append([])
+            used = key_w
+        groups[-1].append(i)
+        used += need(i, wrapped) + 3
+    tables = []
+    for n, group in enumerate(groups):
+        name = title if len(groups) == 1 else f"{title} ({n + 1}/{len(groups)})"
+        table = Table(title=Text(name))
+        for i in [*range(keys), *group]:
+            # Text, not markup: "[m]" is a unit, which rich would swallow as a tag.  Widths are
+            # fixed where headers wrap, so that a header breaks at its spaces, never in a word.
+            table.add_column(Text(columns[i]), justify="right", width=need(i, True) if wrapped else None)
+        for r in rows:
+            table.add_row(*(Text(r[i]) for i in [*range(keys), *group]))
+        tables.append(table)
+    return tables
+
+
+def print_tables(title: str, columns: list[str], rows: list[list[str]], *, keys: int = 1) -> None:
+    """Print :func:`fitted_tables` on the console."""
+    for table in fitted_tables(title, columns, rows, keys=keys):
+        console.print(table)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def check_writable(flag: str, path: Path) -> None:
+    """Exit 2 with one line unless a file can be written at ``path`` (checked before any work).
+
+    Missing folders are fine when they can be made: the nearest existing one must take a file.
+    Nothing is left behind by the check.
+    """
+    if path.is_dir():
+        fail(f"{flag}: {path} is a folder, not a file")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        fail(f"{flag}: cannot write {path}: {folder} is not a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".platoon-probe-"):
+            pass
+    except OSError as exc:
+        fail(f"{flag}: cannot write {path}: {exc.strerror or exc}")

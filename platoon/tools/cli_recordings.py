@@ -3,15 +3,23 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 from pathlib import Path
-from typing import Any
 
 import typer
 from rich.table import Table
 
-from platoon.tools.cli_common import app, check_listen_address, console, err, fail, interrupt, read_or_fail
+from platoon.tools.cli_common import (
+    app,
+    check_listen_address,
+    console,
+    err,
+    fail,
+    interrupt,
+    json_safe,
+    print_tables,
+    read_or_fail,
+)
 
 
 @app.command()
@@ -91,13 +99,17 @@ def replay(
         res = run_replay(rec, overrides, tolerance)
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
-    table = Table(title=f"replay of {recording.name}" + (f" with {' '.join(overrides)}" if overrides else ""))
-    for col in ("robot", "commands", "mismatches", "max |d omega|"):
-        table.add_column(col, justify="right")
-    for robot, n in res.compared.items():
-        bad = sum(1 for m in res.mismatches if m.robot == robot)
-        table.add_row(robot, str(n), str(bad), f"{res.max_error[robot]:.3g}")
-    console.print(table)
+    rows = [
+        [
+            robot,
+            str(n),
+            str(sum(1 for m in res.mismatches if m.robot == robot)),
+            f"{res.max_error[robot]:.3g}",
+        ]
+        for robot, n in res.compared.items()
+    ]
+    title = f"replay of {recording.name}" + (f" with {' '.join(overrides)}" if overrides else "")
+    print_tables(title, ["robot", "commands", "mismatches", "max |d omega| [rad/s]"], rows)
     if res.suboptimal:
         early = res.suboptimal[0]
         console.print(
@@ -111,7 +123,8 @@ def replay(
         console.print(
             f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
             f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
-            f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s"
+            f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
+            soft_wrap=True,
         )
     if not res.matched:
         raise typer.Exit(1)
@@ -175,12 +188,4 @@ def report(
     console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")
 
 
-def _no_nan(value: Any) -> Any:
-    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _no_nan(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_no_nan(v) for v in value]
-    return value
+_no_nan = json_safe
