@@ -81,6 +81,15 @@ def run_node(
     try:
         cfg = load_config(config, overrides)
         Keys(run)
+        if kind == "controller":
+            from platoon.control.chain import robot_names
+
+            followers = robot_names(cfg.platoon.followers)[1:]
+            # One follower, or a group of them, comma-separated (controllers sharing a process).
+            if not robot or any(name not in followers for name in robot.split(",")):
+                raise UsageError(
+                    f"--robot: expected followers of this run ({', '.join(followers)}), got {robot!r}"
+                )
         ctx = NodeContext(cfg, run, connect, robot, joining=join)
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":

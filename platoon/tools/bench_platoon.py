@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from platoon.config import load_config
-from platoon.io.recording import read_recording
+from platoon.io.recording import RecordingError, read_recording
 from platoon.tools.analysis import summary
 from platoon.tools.launcher import auto_grouping, launch
 
@@ -252,7 +252,10 @@ def measure_run(
         fig.speed = duration / fig.running_s
     fig.nodes = dict(sorted(sampler.stats.items()))
     fig.nodes["launcher + router"] = (cpu1.user + cpu1.system - cpu0.user - cpu0.system, math.nan)
-    rec = read_recording(res.recording)
+    try:
+        rec = read_recording(res.recording)
+    except RecordingError:
+        return fig  # the run failed before its recorder wrote anything: ok is False, no figures
     done = rec.topic("world/done")
     fig.deadline_misses = int(done[-1].get("deadline_misses", 0)) if done else 0
     if clock == "realtime":

@@ -49,11 +49,12 @@ def demo(
     from platoon.sim.loop import simulate
 
     # The flags are config keys like any other, checked the same way (--followers 0: exit 2).
-    overrides = list(set_)
-    overrides += [f"platoon.followers={followers}"] if followers is not None else []
-    overrides += [f"sim.duration={duration}"] if duration is not None else []
     try:
-        cfg = load_config(config, overrides)
+        cfg = load_config(config, list(set_))
+        if followers is not None:
+            cfg = cfg.replace("platoon.followers", followers, source="--followers")
+        if duration is not None:
+            cfg = cfg.replace("sim.duration", duration, source="--duration")
     except ConfigError as exc:
         fail(str(exc))
     res = simulate(cfg)
@@ -132,19 +133,26 @@ def run(
     from platoon.tools.launcher import launch, new_run_id
 
     overrides = list(set_)
-    for key, value in (
-        ("platoon.followers", followers),
-        ("mpc.horizon", horizon),
-        ("sim.duration", duration),
-        ("sim.seed", seed),
-        ("run.controllers_per_process", controllers_per_process),
-    ):
-        if value is not None:
-            overrides.append(f"{key}={value}")
-    if clock is not None:
-        overrides.append(f'run.clock="{clock}"')
+    flags = [
+        (flag, key, value)
+        for flag, key, value in (
+            ("--followers", "platoon.followers", followers),
+            ("--horizon", "mpc.horizon", horizon),
+            ("--duration", "sim.duration", duration),
+            ("--seed", "sim.seed", seed),
+            ("--controllers-per-process", "run.controllers_per_process", controllers_per_process),
+            ("--clock", "run.clock", clock),
+        )
+        if value is not None
+    ]
+    # The nodes get the flags as overrides; errors name the flag the user typed.
+    overrides += [
+        f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}" for _, key, value in flags
+    ]
     try:
-        cfg = load_config(config, overrides)
+        cfg = load_config(config, list(set_))
+        for flag, key, value in flags:
+            cfg = cfg.replace(key, value, source=flag)
     except ConfigError as exc:
         fail(str(exc))
     if listen is not None and not listen.startswith("tcp/"):
@@ -313,13 +321,18 @@ def node(
     foxglove: str = typer.Option(
         "127.0.0.1:8765", "--foxglove", metavar="HOST:PORT", help="Viewer: where its Foxglove server listens."
     ),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="Log what the node does (else problems only)."
+    ),
 ) -> None:
     """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
     from agents.__main__ import KINDS, run_node, setup_logging
 
     if kind not in KINDS:
         fail(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    setup_logging()
+    if kind == "viewer":
+        check_listen_address("--foxglove", foxglove)
+    setup_logging("INFO" if verbose else "WARNING")
     code = run_node(
         kind,
         run_id,
@@ -338,11 +351,30 @@ from platoon.tools import cli_bench, cli_recordings  # noqa: E402, F401
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point: a usage error is one line on stderr and exit 2."""
+    from typer.exceptions import TyperException
+
     try:
-        app()
-    except KeyboardInterrupt:
+        code = app(standalone_mode=False)
+    except (KeyboardInterrupt, typer.Abort):
         sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except TyperException as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as always
+            exc.show()  # type: ignore[attr-defined]
+            sys.exit(exc.exit_code)
+        # click's way is usage, a hint and the error on three lines; one is enough, with the hint.
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "platoon"
+        err.print(
+            f"error: {exc.format_message()} (see '{where} --help')",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

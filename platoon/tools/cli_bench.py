@@ -11,7 +11,16 @@ from pathlib import Path
 import typer
 from rich.progress import Progress
 
-from platoon.tools.cli_common import app, completed, console, err, fail, print_tables
+from platoon.tools.cli_common import (
+    app,
+    check_folder,
+    check_writable,
+    completed,
+    console,
+    err,
+    fail,
+    print_tables,
+)
 
 
 @app.command()
@@ -29,6 +38,8 @@ def bench(
         fail(f"--horizons: expected comma-separated integers, got {horizons!r}")
     if not hs or any(h < 1 or h > 8 for h in hs):
         fail(f"--horizons: each horizon must be from 1 to 8, got {horizons!r}")
+    if json_out is not None:
+        check_writable("--json", json_out)
     try:
         import platoon.solvers.cplex  # noqa: F401
         import platoon.solvers.daqp  # noqa: F401
@@ -105,6 +116,9 @@ def bench_platoon(
     modes = [g.strip() for g in groupings.split(",") if g.strip()]
     if not modes or any(g != "auto" and not (g.isdigit() and int(g) >= 1) for g in modes):
         fail(f"--groupings: expected integers >= 1 or 'auto', got {groupings!r}")
+    check_folder("--out", out_dir)
+    if json_out is not None:
+        check_writable("--json", json_out)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = []
     clocks = [("lockstep", duration)] + ([("realtime", realtime_duration)] if realtime_duration > 0 else [])

@@ -136,6 +136,13 @@ def json_safe(value: Any) -> Any:
     return value
 
 
+def check_folder(flag: str, path: Path) -> None:
+    """Exit 2 with one line unless ``path`` is, or can be made, a folder that takes files."""
+    if path.exists() and not path.is_dir():
+        fail(f"{flag}: {path} is a file, not a folder")
+    check_writable(flag, path / "probe")
+
+
 def check_writable(flag: str, path: Path) -> None:
     """Exit 2 with one line unless a file can be written at ``path`` (checked before any work).
 

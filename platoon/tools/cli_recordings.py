@@ -11,6 +11,7 @@ from rich.table import Table
 
 from platoon.tools.cli_common import (
     app,
+    check_folder,
     check_listen_address,
     console,
     err,
@@ -65,6 +66,10 @@ def replay(
         fail(f"{given[0]} goes with --publish")
     if start is not None and end is not None and end < start:
         fail(f"--end ({end:g}) is before --start ({start:g})")
+    if listen is not None:
+        if not listen.startswith("tcp/"):
+            fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+        check_listen_address("--listen", listen[len("tcp/") :])
     address = None
     if foxglove is not None:
         from platoon.io.live import parse_address
@@ -171,6 +176,7 @@ def report(
     from platoon.tools.plots import write_figures
 
     rec = read_or_fail(recording)
+    check_folder("--out", out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

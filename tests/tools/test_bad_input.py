@@ -1,0 +1,214 @@
+"""Every command, fed bad input: exit 2, one line on stderr, no traceback, nothing left behind.
+
+Table-driven: wrong types, out-of-range numbers, unknown keys and values, unreadable and
+unwritable paths, busy ports and unreachable endpoints, for run, node, replay, report, info,
+demo, bench, bench-platoon and configs.  Each case runs the real console entry point in a
+process of its own; afterwards no process carrying the case's marker may be alive, and none of
+the files the case names may exist.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+GOLDEN = ROOT / "recordings" / "golden" / "lockstep_k2.mcap"
+MARK = "badinput"
+
+
+@pytest.fixture(scope="module")
+def busy_port():
+    """A loopback port something already listens on."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s.getsockname()[1]
+
+
+def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
+    """(name, argv, files that must not exist afterwards)."""
+    garbage = tmp / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all")
+    bad_toml = tmp / "bad.toml"
+    bad_toml.write_text("[mpc\nhorizon = ")
+    folder = tmp / "a_folder"
+    folder.mkdir(exist_ok=True)
+    rec, out = tmp / "never.mcap", tmp / "never_dir"
+    run = ["run", "--run-id", MARK, "--record", str(rec)]
+    node = ["node", "controller", "--run", MARK, "--robot", "f1"]
+    up = f"tcp/127.0.0.1:{busy}"
+    return [
+        # run: types, ranges, keys, values, paths, ports
+        ("run followers text", [*run, "--followers", "abc"], [rec]),
+        ("run followers 0", [*run, "--followers", "0"], [rec]),
+        ("run followers -1", [*run, "--followers", "-1"], [rec]),
+        ("run followers 65", [*run, "--followers", "65"], [rec]),
+        ("run duration -5", [*run, "--duration", "-5"], [rec]),
+        ("run duration nan", [*run, "--duration", "nan"], [rec]),
+        ("run horizon 9", [*run, "--horizon", "9"], [rec]),
+        ("run clock", [*run, "--clock", "sometimes"], [rec]),
+        ("run seed -1", [*run, "--seed", "-1"], [rec]),
+        ("run per process -1", [*run, "--controllers-per-process", "-1"], [rec]),
+        ("run unknown section", [*run, "--set", "nosuch.key=1"], [rec]),
+        ("run unknown key", [*run, "--set", "mpc.nosuch=1"], [rec]),
+        ("run set no =", [*run, "--set", "mpc.horizon"], [rec]),
+        ("run set type", [*run, "--set", "mpc.horizon=two"], [rec]),
+        ("run leader profile", [*run, "--set", "leader.profile=zigzag"], [rec]),
+        ("run margin", [*run, "--set", "mpc.margin=-0.01"], [rec]),
+        ("run spacing", [*run, "--set", "platoon.spacing=elastic"], [rec]),
+        ("run backend", [*run, "--set", "mpc.backend=gurobi"], [rec]),
+        ("run no config file", [*run, str(tmp / "nosuch.toml")], [rec]),
+        ("run config not toml", [*run, str(bad_toml)], [rec]),
+        ("run record in /proc", ["run", "--run-id", MARK, "--record", "/proc/x.mcap"], []),
+        ("run record a folder", ["run", "--run-id", MARK, "--record", str(folder)], []),
+        ("run json in /proc", [*run, "--json", "/proc/x.json"], [rec]),
+        ("run json a folder", [*run, "--json", str(folder)], [rec]),
+        ("run listen busy", [*run, "--listen", up], [rec]),
+        ("run listen not tcp", [*run, "--listen", "udp/127.0.0.1:7447"], [rec]),
+        ("run foxglove busy", [*run, "--foxglove", f"127.0.0.1:{busy}"], [rec]),
+        ("run foxglove bogus", [*run, "--foxglove", "bogus"], [rec]),
+        ("run external", [*run, "--external", "nosuch-node"], [rec]),
+        ("run unknown flag", [*run, "--nosuch"], [rec]),
+        # node: kinds, robots, endpoints, keys
+        ("node kind", ["node", "nosuch", "--run", MARK, "--connect", "tcp/127.0.0.1:1"], []),
+        (
+            "node robot",
+            ["node", "controller", "--run", MARK, "--robot", "f9", "--connect", "tcp/127.0.0.1:1"],
+            [],
+        ),
+        ("node endpoint bogus", [*node, "--connect", "bogus"], []),
+        ("node endpoint unreachable", [*node, "--connect", "tcp/127.0.0.1:1"], []),
+        ("node unknown key", [*node, "--connect", "tcp/127.0.0.1:1", "--set", "mpc.nosuch=1"], []),
+        ("node no run", ["node", "controller", "--robot", "f1", "--connect", "tcp/127.0.0.1:1"], []),
+        (
+            "node viewer busy",
+            [
+                "node",
+                "viewer",
+                "--run",
+                MARK,
+                "--connect",
+                "tcp/127.0.0.1:1",
+                "--foxglove",
+                f"127.0.0.1:{busy}",
+            ],
+            [],
+        ),  # fmt: skip
+        # replay
+        ("replay missing", ["replay", str(tmp / "nosuch.mcap")], []),
+        ("replay garbage", ["replay", str(garbage)], []),
+        ("replay folder", ["replay", str(folder)], []),
+        ("replay tolerance", ["replay", str(GOLDEN), "--tolerance", "-1"], []),
+        ("replay horizon", ["replay", str(GOLDEN), "--horizon", "0"], []),
+        ("replay unknown key", ["replay", str(GOLDEN), "--set", "mpc.nosuch=1"], []),
+        ("replay start without publish", ["replay", str(GOLDEN), "--start", "1"], []),
+        ("replay end before start", ["replay", str(GOLDEN), "--publish", "--start", "2", "--end", "1"], []),
+        ("replay rate", ["replay", str(GOLDEN), "--publish", "--rate", "-2"], []),
+        ("replay listen busy", ["replay", str(GOLDEN), "--publish", "--listen", up], []),
+        ("replay foxglove busy", ["replay", str(GOLDEN), "--publish", "--foxglove", f"127.0.0.1:{busy}"], []),
+        # report, info
+        ("report missing", ["report", str(tmp / "nosuch.mcap"), "--out", str(out)], [out]),
+        ("report garbage", ["report", str(garbage), "--out", str(out)], [out]),
+        ("report out in /proc", ["report", str(GOLDEN), "--out", "/proc/rep"], []),
+        ("report no out", ["report", str(GOLDEN)], []),
+        ("info missing", ["info", str(tmp / "nosuch.mcap")], []),
+        ("info garbage", ["info", str(garbage)], []),
+        ("info folder", ["info", str(folder)], []),
+        # demo
+        ("demo followers 0", ["demo", "--followers", "0"], []),
+        ("demo followers -1", ["demo", "--followers", "-1"], []),
+        ("demo duration -5", ["demo", "--duration", "-5"], []),
+        ("demo followers text", ["demo", "--followers", "x"], []),
+        ("demo unknown key", ["demo", "--set", "nosuch.key=1"], []),
+        # bench
+        ("bench horizons 0", ["bench", "--horizons", "0"], []),
+        ("bench horizons 9", ["bench", "--horizons", "9"], []),
+        ("bench horizons text", ["bench", "--horizons", "a,b"], []),
+        ("bench cases 0", ["bench", "--cases", "0"], []),
+        ("bench repeats 0", ["bench", "--repeats", "0"], []),
+        ("bench json in /proc", ["bench", "--horizons", "1", "--cases", "1", "--json", "/proc/x.json"], []),
+        # bench-platoon
+        ("bench-platoon ks 0", ["bench-platoon", "--ks", "0", "--out", str(out)], [out]),
+        ("bench-platoon ks text", ["bench-platoon", "--ks", "x", "--out", str(out)], [out]),
+        ("bench-platoon duration", ["bench-platoon", "--duration", "0", "--out", str(out)], [out]),
+        ("bench-platoon groupings", ["bench-platoon", "--groupings", "0", "--out", str(out)], [out]),
+        ("bench-platoon out in /proc", ["bench-platoon", "--ks", "1", "--out", "/proc/bench"], []),
+        (
+            "bench-platoon json in /proc",
+            ["bench-platoon", "--ks", "1", "--out", str(out), "--json", "/proc/x"],
+            [out],
+        ),
+        # configs, and the app itself
+        ("configs extra", ["configs", "extra"], []),
+        ("unknown command", ["nosuch"], []),
+    ]
+
+
+def alive_with_marker() -> list[str]:
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if MARK in cmd and "pytest" not in cmd:
+            found.append(f"{pid}: {cmd}")
+    return found
+
+
+def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port):
+    table = cases(tmp_path, busy_port)
+
+    def one(case):
+        name, argv, _ = case
+        env = dict(os.environ, COLUMNS="80")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "platoon.tools.cli", *argv],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+            env=env,
+            start_new_session=True,  # its own process group, to end whatever it started
+        )
+        try:
+            out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            out, err = proc.communicate()
+            err = "TIMEOUT (killed after 60 s)\n" + err
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        return name, subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        results = list(pool.map(one, table))
+    problems = []
+    for (name, _, files), (_, p) in zip(table, results):
+        lines = [line for line in p.stderr.splitlines() if line.strip()]
+        if p.returncode != 2:
+            problems.append(f"{name}: exit {p.returncode}: {p.stderr[-300:]}")
+        elif len(lines) != 1 or "Traceback" in p.stderr or not lines[0].startswith("error:"):
+            problems.append(f"{name}: stderr is not one error line: {p.stderr[-300:]!r}")
+        elif len(lines[0]) > 400:
+            problems.append(f"{name}: an error line of {len(lines[0])} characters")
+        for f in files:
+            if f.exists():
+                problems.append(f"{name}: left {f} behind")
+    assert not problems, "\n".join(problems)
+    assert not alive_with_marker()
+    assert not list(tmp_path.glob("**/.platoon-probe-*"))
