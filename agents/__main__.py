@@ -82,13 +82,15 @@ def run_node(
         cfg = load_config(config, overrides)
         Keys(run)
         if kind == "controller":
+            # Before connecting: a wrong --robot is bad usage, whatever the router does.
+            from agents.controller import robots_of
             from platoon.control.chain import robot_names
 
             followers = robot_names(cfg.platoon.followers)[1:]
-            # One follower, or a group of them, comma-separated (controllers sharing a process).
-            if not robot or any(name not in followers for name in robot.split(",")):
+            stray = [r for r in robots_of(robot) if r not in followers]
+            if stray:
                 raise UsageError(
-                    f"--robot: expected followers of this run ({', '.join(followers)}), got {robot!r}"
+                    f"--robot: {', '.join(stray)} not a follower of this run ({', '.join(followers)})"
                 )
         ctx = NodeContext(cfg, run, connect, robot, joining=join)
         log.info("%s node of run %s on %s", kind, run, connect)

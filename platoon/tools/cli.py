@@ -41,8 +41,12 @@ __all__ = ["app", "main"]
 @app.command()
 def demo(
     config: Path | None = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
-    followers: int | None = typer.Option(None, "--followers", "-k", help="Number of followers."),
-    duration: float | None = typer.Option(None, help="Sim time [s]."),
+    followers: int | None = typer.Option(
+        None, "--followers", "-k", help="Number of followers [default: the config's, 1 in paper.toml]."
+    ),
+    duration: float | None = typer.Option(
+        None, help="Sim time [s] [default: the config's, 18 in paper.toml]."
+    ),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
 ) -> None:
     """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
@@ -95,11 +99,21 @@ def demo(
 @app.command()
 def run(
     config: Path | None = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
-    followers: int | None = typer.Option(None, "--followers", "-k", help="Number of followers K."),
-    horizon: int | None = typer.Option(None, "--horizon", "-N", help="MPC horizon N."),
-    clock: str | None = typer.Option(None, "--clock", help="lockstep or realtime."),
-    duration: float | None = typer.Option(None, "--duration", help="Sim time [s]."),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of every noise source."),
+    followers: int | None = typer.Option(
+        None, "--followers", "-k", help="Number of followers K [default: the config's, 1 in paper.toml]."
+    ),
+    horizon: int | None = typer.Option(
+        None, "--horizon", "-N", help="MPC horizon N [default: the config's, 2 in paper.toml]."
+    ),
+    clock: str | None = typer.Option(
+        None, "--clock", help="lockstep or realtime [default: the config's, lockstep in paper.toml]."
+    ),
+    duration: float | None = typer.Option(
+        None, "--duration", help="Sim time [s] [default: the config's, 18 in paper.toml]."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", help="Seed of every noise source [default: the config's, 0]."
+    ),
     record: Path | None = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
     listen: str | None = typer.Option(
