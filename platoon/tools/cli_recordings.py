@@ -13,6 +13,7 @@ from platoon.tools.cli_common import (
     app,
     check_folder,
     check_listen_address,
+    check_writable,
     console,
     err,
     fail,
@@ -47,6 +48,7 @@ def replay(
     foxglove: str | None = typer.Option(
         None, "--foxglove", metavar="HOST:PORT", help="--publish: also serve what is played to Foxglove."
     ),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison as JSON."),
 ) -> None:
     """Recompute the recorded commands from the recorded frames and compare, tick by tick."""
     from platoon.config import ConfigError
@@ -66,6 +68,10 @@ def replay(
         fail(f"{given[0]} goes with --publish")
     if start is not None and end is not None and end < start:
         fail(f"--end ({end:g}) is before --start ({start:g})")
+    if json_out is not None:
+        if publish:
+            fail("--json goes with a comparison, not with --publish")
+        check_writable("--json", json_out)
     if listen is not None:
         if not listen.startswith("tcp/"):
             fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
@@ -131,14 +137,35 @@ def replay(
             f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
             soft_wrap=True,
         )
+    if json_out is not None:
+        figures = {
+            "recording": str(recording),
+            "overrides": overrides,
+            "tolerance": tolerance,
+            "matched": res.matched,
+            "compared": res.compared,
+            "mismatches": {
+                robot: sum(1 for m in res.mismatches if m.robot == robot) for robot in res.compared
+            },
+            "max_abs_domega": res.max_error,
+            "first_mismatch": None if first is None else vars(first),
+            "suboptimal_ticks": len(res.suboptimal),
+            "missing_frames": res.missing_frames,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False, default=list))
     if not res.matched:
         raise typer.Exit(1)
     console.print("[green]all commands match[/]")
 
 
 @app.command()
-def info(recording: Path = typer.Argument(..., help="An MCAP recording of a run.")) -> None:
+def info(
+    recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write what is shown as JSON."),
+) -> None:
     """Channels, message counts, duration, config and versions of a recording."""
+    if json_out is not None:
+        check_writable("--json", json_out)
     rec = read_or_fail(recording)
     times = [lt for topic in rec.messages for lt, _ in rec.messages.raw(topic)]
     prefix = f"platoon/{rec.run}"
@@ -164,6 +191,25 @@ def info(recording: Path = typer.Argument(..., help="An MCAP recording of a run.
     )
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     console.print(f"config: {json.dumps(rec.config)}")
+    if json_out is not None:
+        channels = {}
+        for topic in rec.messages:
+            ch = rec.channels.get(topic)
+            channels[topic] = {
+                "schema": ch.schema_name if ch else None,
+                "encoding": ch.encoding if ch else None,
+                "messages": len(rec.messages.raw(topic)),
+            }
+        figures = {
+            "recording": str(recording),
+            "run": rec.run,
+            "truncated": rec.truncated,
+            "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
+            "channels": channels,
+            "versions": rec.metadata.get("versions", {}),
+            "config": rec.config,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
 
 
 @app.command()

@@ -209,3 +209,66 @@ def test_a_busy_listen_port_is_one_line(tmp_path):
     errors = [line for line in out.stderr.splitlines() if line.strip()]
     assert out.returncode == 2 and len(errors) == 1 and "cannot listen" in errors[0], out.stderr
     assert "Traceback" not in out.stderr and not (tmp_path / "b.mcap").exists()
+
+
+def at_80_columns(*args, timeout=180):
+    import os
+
+    return subprocess.run(
+        [sys.executable, "-m", "platoon.tools.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, COLUMNS="80"),
+    )
+
+
+@pytest.mark.parametrize(
+    "command, units",
+    [
+        ("run", ["[s]", "[default: the config's"]),
+        ("replay", ["[rad/s]", "[s]"]),
+        ("demo", ["[s]"]),
+        ("bench-platoon", ["[s]"]),
+    ],
+)
+def test_help_shows_its_units_at_80_columns(command, units):
+    out = at_80_columns(command, "--help")
+    assert out.returncode == 0, out.stderr
+    for unit in units:
+        assert unit in out.stdout, (command, unit)
+    assert max(len(line) for line in out.stdout.splitlines()) <= 80
+
+
+def test_tables_fit_80_columns_with_their_units(tmp_path):
+    rec = tmp_path / "t.mcap"
+    figures = tmp_path / "run.json"
+    out = at_80_columns(
+        "run", "--followers", "2", "--duration", "2", "--record", str(rec), "--json", str(figures)
+    )
+    assert out.returncode == 0, out.stderr
+    table = [line for line in out.stdout.splitlines() if line[:1] in "┏┃┡│└"]
+    assert len(table) >= 6 and max(len(line) for line in table) <= 80 and "…" not in out.stdout
+    for unit in ("[m]", "[ms]", "[rad/s]"):
+        assert unit in out.stdout, unit
+    assert "infeasible" in out.stdout and "1 follower," not in out.stdout  # "2 followers"
+    # --json: the table's figures, strict JSON, per follower.
+    data = json.loads(figures.read_text())
+    assert set(data["followers"]) == {"f1", "f2"} and data["ok"] is True
+    assert data["followers"]["f1"]["min_gap_m"] > 0.15
+    # The solver benchmark's 13 columns become side tables, none cut.
+    out = at_80_columns("bench", "--horizons", "1", "--cases", "2", "--repeats", "1")
+    assert out.returncode == 0, out.stderr
+    assert max(len(line) for line in out.stdout.splitlines()) <= 80 and "…" not in out.stdout
+    for head in ("[ms]", "vs", "CPLEX", "dishonest", "(1/2)", "(2/2)"):
+        assert head in out.stdout, head
+    # replay and info write JSON for scripts too.
+    out = at_80_columns("replay", str(rec), "--json", str(tmp_path / "replay.json"))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert max(len(line) for line in out.stdout.splitlines()) <= 80
+    rep = json.loads((tmp_path / "replay.json").read_text())
+    assert rep["matched"] is True and rep["compared"] == {"f1": 18, "f2": 18}
+    out = at_80_columns("info", str(rec), "--json", str(tmp_path / "info.json"))
+    assert out.returncode == 0, out.stderr
+    info = json.loads((tmp_path / "info.json").read_text())
+    assert info["run"] == data["run"] and any(t.endswith("/cmd/f1") for t in info["channels"])
