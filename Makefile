@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test test-fast lint bench paper clean
+.PHONY: demo test test-fast lint bench paper paper-sweep clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -44,6 +44,10 @@ paper: $(STAMP)
 		$(VENV)/bin/platoon run configs/paper_$$fig.toml --record recordings/paper_$$fig.mcap --overwrite && \
 		$(VENV)/bin/platoon report recordings/paper_$$fig.mcap --out reports/$$fig || exit 1; \
 	done
+
+paper-sweep: $(STAMP)
+	$(VENV)/bin/platoon sweep configs/sweeps/paper_claims.toml --out reports/paper_sweep --jobs 2
+	$(VENV)/bin/python -m platoon.tools.claims reports/paper_sweep/results.csv
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -10,7 +10,29 @@ import numpy as np
 from platoon.control.chain import predecessor
 from platoon.io.recording import Recording
 
-__all__ = ["follower_metrics", "string_stability", "summary"]
+__all__ = ["follower_metrics", "string_stability", "summary", "FOLLOWER_METRICS"]
+
+#: The keys of each follower's figures in :func:`follower_metrics` (and metrics.json).
+FOLLOWER_METRICS = (
+    "rms_tracking_error_m",
+    "min_gap_m",
+    "final_gap_m",
+    "max_abs_omega",
+    "max_abs_domega",
+    "infeasible_steps",
+    "stale_steps",
+    "held_back_steps",
+    "suboptimal_steps",
+    "unobserved_steps",
+    "omega_overshoot",
+    "gap_overshoot_m",
+    "solve_ms_median",
+    "solve_ms_p99",
+    "margin_m",
+    "spacing_error_rms_m",
+    "spacing_error_peak_m",
+    "collisions",
+)
 
 
 def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:

@@ -254,7 +254,13 @@ def run(
             "wall_time_s": res.wall_time,
             "collisions": done.get("collisions", 0),
             "deadline_misses": done.get("deadline_misses", 0),
-            "followers": metrics,
+            "sim_duration_s": cfg.sim.duration,
+            "followers": metrics["followers"],
+            "string_stability": {
+                k: v
+                for k, v in metrics["string_stability"].items()
+                if k in ("max_peak_ratio", "max_rms_ratio")
+            },
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
     if res.failed:
@@ -277,11 +283,12 @@ def join_command(node: str, run_id: str, config: Path | None, overrides: list[st
 
 
 def print_run_table(cfg: Config, res: LaunchResult) -> dict:
-    """The per-follower figures of a finished run, then where its recording is; returns them."""
+    """Print the per-follower figures of a finished run; returns its analysis summary."""
     from platoon.io.recording import read_recording
     from platoon.tools.analysis import summary
 
-    metrics = summary(read_recording(res.recording))["followers"]
+    full = summary(read_recording(res.recording))
+    metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
         f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
@@ -307,7 +314,7 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     console.print(
         f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})", soft_wrap=True
     )
-    return metrics
+    return full
 
 
 @app.command()
@@ -361,7 +368,7 @@ def node(
 
 
 # The benchmark and recording commands add themselves to app after run and node (--help's order).
-from platoon.tools import cli_bench, cli_recordings  # noqa: E402, F401
+from platoon.tools import cli_bench, cli_recordings, cli_sweep  # noqa: E402, F401
 
 
 def main() -> None:

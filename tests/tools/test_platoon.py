@@ -313,12 +313,20 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path, connect_when_up):
             "clock",
             "world/done",
         ]
-        deadline = time.monotonic() + 2.0
+        # From the run's first tick on (a loaded machine's start-up alone can take seconds), for
+        # 1.5 s: every node is up and running then, and the run has time to end cleanly after.
+        import threading
+
+        ticking = threading.Event()
+        sub = stranger.declare_subscriber("platoon/junk/clock", lambda sample: ticking.set())
+        ticking.wait(timeout=60)
+        deadline = time.monotonic() + 1.5
         while time.monotonic() < deadline and t.is_alive():
             for k in keys:
                 for j in junk:
                     stranger.put(f"platoon/junk/{k}", j)
             time.sleep(0.05)
+        sub.undeclare()
     finally:
         if stranger is not None:
             stranger.close()
