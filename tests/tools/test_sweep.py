@@ -137,9 +137,11 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path):
             "0-2",
             "--duration",
             "6",
+            "--jobs",
+            "2",
             "--out",
             str(out),
-        ],  # fmt: skip
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
