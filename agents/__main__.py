@@ -18,6 +18,8 @@ KINDS = ("world", "camera", "controller", "leader", "recorder", "viewer")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: Environment variable in which the launcher passes its PID to the nodes it starts.
 LAUNCHER_PID = "PLATOON_LAUNCHER_PID"
+#: Where the launcher tells its nodes their credentials are (a folder path, never a password).
+AUTH_ENV = "PLATOON_AUTH"
 log = logging.getLogger("agents")
 
 
@@ -34,6 +36,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--foxglove", default="127.0.0.1:8765", help="viewer: HOST:PORT of its WebSocket server")
     ap.add_argument("--join", action="store_true", help="join a run under way (a restarted node)")
     ap.add_argument("--log-level", default="INFO", choices=LOG_LEVELS, help="logging threshold")
+    ap.add_argument(
+        "--auth", default=None, help=f"credentials file or the run's auth folder (else ${AUTH_ENV}, if set)"
+    )
     return ap
 
 
@@ -71,6 +76,7 @@ def run_node(
     record: str | None = None,
     join: bool = False,
     foxglove: str = "127.0.0.1:8765",
+    auth: str | None = None,
 ) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
@@ -92,7 +98,11 @@ def run_node(
                 raise UsageError(
                     f"--robot: {', '.join(stray)} not a follower of this run ({', '.join(followers)})"
                 )
-        ctx = NodeContext(cfg, run, connect, robot, joining=join)
+        # Credentials come from a file path (the launcher's in the environment), never a password
+        # on the command line, where ps would show it.
+        ctx = NodeContext(
+            cfg, run, connect, robot, joining=join, auth=auth or os.environ.get(AUTH_ENV) or None
+        )
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
             from agents import recorder
@@ -127,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     die_with_launcher()
     setup_logging(a.log_level)
-    return run_node(a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join, a.foxglove)
+    return run_node(
+        a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join, a.foxglove, a.auth
+    )
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ class NodeContext:
     robot: str | None = None
     #: the node joins a run under way (restarted): it syncs to the next tick it sees
     joining: bool = False
+    #: credentials: a node's file, or the run's auth folder (one file per node name); None: none
+    auth: str | None = None
 
     @property
     def keys(self) -> Keys:
@@ -40,9 +42,11 @@ class NodeContext:
 
     def bus(self, name: str) -> ZenohBus:
         """A Zenoh session for the node called ``name`` (its liveliness name); a context manager."""
+        from platoon.io.auth import read_credential
         from platoon.io.bus import ZenohBus
 
-        return ZenohBus(self.endpoint, name, self.keys)
+        cred = read_credential(self.auth, name) if self.auth else None
+        return ZenohBus(self.endpoint, name, self.keys, auth=cred)
 
 
 def nice(increment: int) -> None:

@@ -181,6 +181,9 @@ class RunConfig:
     #: followers' controllers per OS process (each keeps its own Zenoh session and keys);
     #: 0: as many as give one controller process per CPU core
     controllers_per_process: int = 1
+    #: authenticate every node (a random credential each, per run) and let each put only its
+    #: own keys (Zenoh's usrpwd authentication and access control, at the router)
+    secure: bool = True
 
 
 @dataclass(frozen=True)

@@ -36,25 +36,43 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def make_config(mode: str, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> zenoh.Config:
-    """A Zenoh config with scouting off and only the given endpoints."""
+def make_config(
+    mode: str,
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    *,
+    auth: dict[str, str] | None = None,
+    acl: dict | None = None,
+) -> zenoh.Config:
+    """A Zenoh config with scouting off and only the given endpoints.
+
+    ``auth`` is the ``transport/auth/usrpwd`` section (a client's user and password, or a
+    router's with its ``dictionary_file``); ``acl`` the router's ``access_control``
+    (:mod:`platoon.io.auth`).
+    """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if auth is not None:
+        c.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    if acl is not None:
+        c.insert_json5("access_control", json.dumps(acl))
     return c
 
 
-def open_router(endpoint: str) -> zenoh.Session:
+def open_router(
+    endpoint: str, *, auth: dict[str, str] | None = None, acl: dict | None = None
+) -> zenoh.Session:
     """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``)."""
-    return zenoh.open(make_config("router", listen=[endpoint]))
+    return zenoh.open(make_config("router", listen=[endpoint], auth=auth, acl=acl))
 
 
-def open_client(endpoint: str) -> zenoh.Session:
-    """A client session connected to the router at ``endpoint``."""
-    return zenoh.open(make_config("client", connect=[endpoint]))
+def open_client(endpoint: str, *, auth: dict[str, str] | None = None) -> zenoh.Session:
+    """A client session connected to the router at ``endpoint`` (``auth``: user and password)."""
+    return zenoh.open(make_config("client", connect=[endpoint], auth=auth))
 
 
 class _Subscription:
@@ -84,22 +102,30 @@ class ZenohBus:
     keys : platoon.io.messages.Keys
     connect_timeout : float
         Seconds to keep trying to reach the router.
+    auth : dict, optional
+        ``{"user", "password"}`` the router knows this node by (a run with access control).
     """
 
     def __init__(
-        self, endpoint: str, name: str, keys: Keys, connect_timeout: float = CONNECT_TIMEOUT
+        self,
+        endpoint: str,
+        name: str,
+        keys: Keys,
+        connect_timeout: float = CONNECT_TIMEOUT,
+        auth: dict[str, str] | None = None,
     ) -> None:
         # A node started by hand (on another host, say) may come up a moment before the run's
         # router listens: it keeps trying for a few seconds before it gives up.
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                self.session = open_client(endpoint)
+                self.session = open_client(endpoint, auth=auth)
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:
                     log.debug("connect to %s: %s", endpoint, exc)
-                    raise UsageError(f"cannot connect to the router at {endpoint}") from None
+                    why = " (refused: wrong or missing credentials?)" if auth is not None else ""
+                    raise UsageError(f"cannot connect to the router at {endpoint}{why}") from None
                 time.sleep(0.1)
         self.keys = keys
         self.name = name

@@ -197,8 +197,15 @@ def run(
             )
         console.print("start the external nodes with:", highlight=False)
         for name in external:
-            command = join_command(name, run_id, config, overrides, endpoint)
+            auth = target.parent / f"{target.stem}.auth" / f"{name}.json" if cfg.run.secure else None
+            command = join_command(name, run_id, config, overrides, endpoint, auth)
             console.print("  " + command, highlight=False, soft_wrap=True, markup=False)
+        if cfg.run.secure:
+            console.print(
+                "  (copy each --auth file to its host first: the run's credentials, gone when it ends)",
+                highlight=False,
+                soft_wrap=True,
+            )
 
     # Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
     # (a shell's background job, or a parent that ignores SIGINT, passes that on).
@@ -269,8 +276,10 @@ def run(
         raise typer.Exit(1)
 
 
-def join_command(node: str, run_id: str, config: Path | None, overrides: list[str], endpoint: str) -> str:
-    """The command that starts ``node`` of this run on another host."""
+def join_command(
+    node: str, run_id: str, config: Path | None, overrides: list[str], endpoint: str, auth: Path | None = None
+) -> str:
+    """The command that starts ``node`` of this run on another host (``auth``: its credentials)."""
     from platoon.shipped import CONFIG_DIR, resolve_config
 
     kind, _, robot = node.partition("-")
@@ -279,6 +288,8 @@ def join_command(node: str, run_id: str, config: Path | None, overrides: list[st
     label = path.stem if path.parent == CONFIG_DIR.resolve() else str(config)
     words = ["platoon", "node", kind, "--run", run_id] + (["--robot", robot] if robot else [])
     words += ["--config", label] + [w for o in overrides for w in ("--set", o)] + ["--connect", endpoint]
+    if auth is not None:
+        words += ["--auth", str(auth)]
     return shlex.join(words)
 
 
@@ -345,6 +356,11 @@ def node(
     verbose: bool = typer.Option(
         False, "--verbose", "-v", help="Log what the node does (else problems only)."
     ),
+    auth: Path | None = typer.Option(
+        None,
+        "--auth",
+        help='Its credentials, a JSON file {"user": ..., "password": ...} (the run prints which).',
+    ),
 ) -> None:
     """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
     from agents.__main__ import KINDS, run_node, setup_logging
@@ -363,6 +379,7 @@ def node(
         list(set_),
         str(record) if record else None,
         foxglove=foxglove,
+        auth=str(auth) if auth else None,
     )
     raise typer.Exit(code)
 

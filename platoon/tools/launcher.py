@@ -115,11 +115,11 @@ def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:
             p.wait()
 
 
-def _open_router(listen: str | None) -> tuple[zenoh.Session, str]:
+def _open_router(listen: str | None, **secure) -> tuple[zenoh.Session, str]:
     """A router on ``listen``, or on a free loopback port (another one if it was taken meanwhile)."""
     if listen is not None:
         try:
-            return open_router(listen), listen
+            return open_router(listen, **secure), listen
         except zenoh.ZError as exc:
             log.debug("listen on %s: %s", listen, exc)
             raise UsageError(
@@ -128,11 +128,11 @@ def _open_router(listen: str | None) -> tuple[zenoh.Session, str]:
     for attempt in range(1, 5):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         try:
-            return open_router(endpoint), endpoint
+            return open_router(endpoint, **secure), endpoint
         except zenoh.ZError:
             log.debug("port of %s taken meanwhile (attempt %d)", endpoint, attempt)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    return open_router(endpoint), endpoint  # the fifth attempt: its error is the caller's
+    return open_router(endpoint, **secure), endpoint  # the fifth attempt: its error is the caller's
 
 
 def launch(
@@ -184,9 +184,20 @@ def launch(
     log_dir = recording.parent / f"{recording.stem}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     handler = _log_to(log_dir / "launcher.log", log_level)
+    # Credentials, one per node, in <recording stem>.auth/ (0700), gone when the run ends.
+    auth = None
+    secure: dict = {}
+    if cfg.run.secure:
+        from platoon.io.auth import RunAuth, access_control
+
+        nodes = [*node_names(cfg.platoon.followers), "world", "viewer"]
+        auth = RunAuth(recording.parent / f"{recording.stem}.auth", nodes)
+        secure = {"auth": auth.router_auth(), "acl": access_control(keys, nodes)}
     try:
-        router, endpoint = _open_router(listen)
+        router, endpoint = _open_router(listen, **secure)
     except BaseException:
+        if auth is not None:
+            auth.remove()
         _stop_logging(handler)
         raise
     log.info("run %s: router on %s", run, endpoint)
@@ -208,6 +219,8 @@ def launch(
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     env["PLATOON_LAUNCHER_PID"] = str(os.getpid())  # a node ends when this process dies
+    if auth is not None:
+        env["PLATOON_AUTH"] = str(auth.folder)  # the folder's path, never a password
     procs: dict[str, subprocess.Popen] = {}
     result = LaunchResult(run, recording, endpoint=endpoint)
     t0 = time.monotonic()
@@ -291,6 +304,8 @@ def launch(
         for sub in (clock, done, viewer):
             sub.undeclare()
         router.close()
+        if auth is not None:
+            auth.remove()
         result.wall_time = time.monotonic() - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
         _stop_logging(handler)

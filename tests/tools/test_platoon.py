@@ -3,6 +3,7 @@
 import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -256,23 +257,16 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
     endpoint, t, out = launch_in_background(
         tmp_path, ["sim.duration=2.0"], "handmade", external=("controller-f1",)
     )
-    node = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "platoon.tools.cli",
-            "node",
-            "controller",
-            "--run",
-            "handmade",
-            "--robot",
-            "f1",
-            "--connect",
-            endpoint,
-            "--set",
-            "sim.duration=2.0",
-        ]
-    )
+    cred = tmp_path / "handmade.auth" / "controller-f1.json"  # the run's credential for the node
+    deadline = time.monotonic() + 30
+    while not cred.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    cmd = [sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "handmade",
+           "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"]  # fmt: skip
+    # Without the credential the router refuses it (exit 2, one line).
+    bare = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert bare.returncode == 2 and "cannot connect" in bare.stderr, bare.stderr
+    node = subprocess.Popen([*cmd, "--auth", str(cred)])
     try:
         t.join(timeout=60)
         assert node.wait(timeout=30) == 0
@@ -290,7 +284,9 @@ def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path, connect_when_up):
     """Malformed, oversized and wrong-schema payloads on the run's keys: every node keeps going."""
     import time
 
-    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=3.0"], "junk")
+    # Without access control (run.secure off) a stranger reaches every key: the nodes' own
+    # checks are the line tested here (with it on, the router drops such puts first).
+    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=3.0", "run.secure=false"], "junk")
     stranger = None
     try:
         stranger = connect_when_up(endpoint)
@@ -601,6 +597,10 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     endpoint, t, out = launch_in_background(tmp_path, over, "lively", external=("controller-f1",))
+    cred = tmp_path / "lively.auth" / "controller-f1.json"
+    deadline = time.monotonic() + 30
+    while not cred.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
     node = subprocess.Popen(
         [
             sys.executable,
@@ -614,6 +614,8 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
             "f1",
             "--connect",
             endpoint,
+            "--auth",
+            str(cred),
             *sum((["--set", o] for o in over), []),
         ]
     )
