@@ -39,6 +39,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--auth", default=None, help=f"credentials file or the run's auth folder (else ${AUTH_ENV}, if set)"
     )
+    ap.add_argument(
+        "--tls-dir", default=None, help="for a tls/ endpoint: a folder with ca.pem, cert.pem, key.pem"
+    )
     return ap
 
 
@@ -77,6 +80,7 @@ def run_node(
     join: bool = False,
     foxglove: str = "127.0.0.1:8765",
     auth: str | None = None,
+    tls_dir: str | None = None,
 ) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
@@ -101,7 +105,13 @@ def run_node(
         # Credentials come from a file path (the launcher's in the environment), never a password
         # on the command line, where ps would show it.
         ctx = NodeContext(
-            cfg, run, connect, robot, joining=join, auth=auth or os.environ.get(AUTH_ENV) or None
+            cfg,
+            run,
+            connect,
+            robot,
+            joining=join,
+            auth=auth or os.environ.get(AUTH_ENV) or None,
+            tls_dir=tls_dir,
         )
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
@@ -138,7 +148,17 @@ def main(argv: list[str] | None = None) -> int:
     die_with_launcher()
     setup_logging(a.log_level)
     return run_node(
-        a.kind, a.run, a.config, a.robot, a.connect, a.overrides, a.record, a.join, a.foxglove, a.auth
+        a.kind,
+        a.run,
+        a.config,
+        a.robot,
+        a.connect,
+        a.overrides,
+        a.record,
+        a.join,
+        a.foxglove,
+        a.auth,
+        a.tls_dir,
     )
 
 

@@ -29,6 +29,8 @@ class NodeContext:
     joining: bool = False
     #: credentials: a node's file, or the run's auth folder (one file per node name); None: none
     auth: str | None = None
+    #: a folder with ca.pem, cert.pem, key.pem, for a tls/ endpoint
+    tls_dir: str | None = None
 
     @property
     def keys(self) -> Keys:
@@ -46,7 +48,15 @@ class NodeContext:
         from platoon.io.bus import ZenohBus
 
         cred = read_credential(self.auth, name) if self.auth else None
-        return ZenohBus(self.endpoint, name, self.keys, auth=cred)
+        tls = None
+        if self.endpoint.startswith("tls/"):
+            from platoon.errors import UsageError
+            from platoon.io.tls import client_tls
+
+            if not self.tls_dir:
+                raise UsageError("--connect tls/...: give --tls-dir (ca.pem, cert.pem, key.pem)")
+            tls = client_tls(self.tls_dir)
+        return ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
 
 
 def nice(increment: int) -> None:

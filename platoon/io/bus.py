@@ -43,12 +43,13 @@ def make_config(
     *,
     auth: dict[str, str] | None = None,
     acl: dict | None = None,
+    tls: dict | None = None,
 ) -> zenoh.Config:
     """A Zenoh config with scouting off and only the given endpoints.
 
     ``auth`` is the ``transport/auth/usrpwd`` section (a client's user and password, or a
     router's with its ``dictionary_file``); ``acl`` the router's ``access_control``
-    (:mod:`platoon.io.auth`).
+    (:mod:`platoon.io.auth`); ``tls`` the ``transport/link/tls`` section (:mod:`platoon.io.tls`).
     """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -60,19 +61,28 @@ def make_config(
         c.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     if acl is not None:
         c.insert_json5("access_control", json.dumps(acl))
+    if tls is not None:
+        c.insert_json5("transport/link/tls", json.dumps(tls))
     return c
 
 
 def open_router(
-    endpoint: str, *, auth: dict[str, str] | None = None, acl: dict | None = None
+    endpoint: str,
+    *,
+    auth: dict[str, str] | None = None,
+    acl: dict | None = None,
+    tls: dict | None = None,
+    also: Iterable[str] = (),
 ) -> zenoh.Session:
-    """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``)."""
-    return zenoh.open(make_config("router", listen=[endpoint], auth=auth, acl=acl))
+    """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``) and ``also``."""
+    return zenoh.open(make_config("router", listen=[endpoint, *also], auth=auth, acl=acl, tls=tls))
 
 
-def open_client(endpoint: str, *, auth: dict[str, str] | None = None) -> zenoh.Session:
+def open_client(
+    endpoint: str, *, auth: dict[str, str] | None = None, tls: dict | None = None
+) -> zenoh.Session:
     """A client session connected to the router at ``endpoint`` (``auth``: user and password)."""
-    return zenoh.open(make_config("client", connect=[endpoint], auth=auth))
+    return zenoh.open(make_config("client", connect=[endpoint], auth=auth, tls=tls))
 
 
 class _Subscription:
@@ -104,6 +114,8 @@ class ZenohBus:
         Seconds to keep trying to reach the router.
     auth : dict, optional
         ``{"user", "password"}`` the router knows this node by (a run with access control).
+    tls : dict, optional
+        The ``transport/link/tls`` section for a ``tls/`` endpoint (:func:`platoon.io.tls.client_tls`).
     """
 
     def __init__(
@@ -113,13 +125,14 @@ class ZenohBus:
         keys: Keys,
         connect_timeout: float = CONNECT_TIMEOUT,
         auth: dict[str, str] | None = None,
+        tls: dict | None = None,
     ) -> None:
         # A node started by hand (on another host, say) may come up a moment before the run's
         # router listens: it keeps trying for a few seconds before it gives up.
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                self.session = open_client(endpoint, auth=auth)
+                self.session = open_client(endpoint, auth=auth, tls=tls)
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:

@@ -117,7 +117,14 @@ def run(
     record: Path | None = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
     listen: str | None = typer.Option(
-        None, "--listen", help="Router endpoint (default a free loopback port)."
+        None,
+        "--listen",
+        help="Router endpoint, tcp/HOST:PORT or tls/HOST:PORT (default a free loopback port).",
+    ),
+    tls_dir: Path | None = typer.Option(
+        None,
+        "--tls-dir",
+        help="--listen tls/...: the router's ca.pem, cert.pem, key.pem (default: made per run).",
     ),
     external: list[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
     run_id: str | None = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
@@ -169,8 +176,26 @@ def run(
             cfg = cfg.replace(key, value, source=flag)
     except ConfigError as exc:
         fail(str(exc))
-    if listen is not None and not listen.startswith("tcp/"):
-        fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+    if listen is not None and not listen.startswith(("tcp/", "tls/")):
+        fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447 or tls/HOST:PORT, got {listen!r}")
+    if tls_dir is not None:
+        if listen is None or not listen.startswith("tls/"):
+            fail("--tls-dir goes with --listen tls/HOST:PORT")
+        from platoon.io.tls import check_folder as check_tls
+
+        try:
+            check_tls(tls_dir)
+        except PlatoonError as exc:
+            fail(str(exc))
+    if listen is not None and listen.startswith("tcp/"):
+        host = listen[len("tcp/") :].rsplit(":", 1)[0].strip("[]")
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            err.print(
+                f"[yellow]warning:[/] --listen {listen} without TLS: anyone who reaches that address sees "
+                "the run's traffic in clear (credentials included); use tls/" + listen[len("tcp/") :],
+                highlight=False,
+                soft_wrap=True,
+            )
     if foxglove is not None:
         check_listen_address("--foxglove", foxglove)
     known = node_names(cfg.platoon.followers)
@@ -197,8 +222,14 @@ def run(
             )
         console.print("start the external nodes with:", highlight=False)
         for name in external:
-            auth = target.parent / f"{target.stem}.auth" / f"{name}.json" if cfg.run.secure else None
-            command = join_command(name, run_id, config, overrides, endpoint, auth)
+            folder = target.parent / f"{target.stem}.auth"
+            auth = folder / f"{name}.json" if cfg.run.secure else None
+            tls = (
+                (folder / f"{name}.tls" if tls_dir is None else Path("CLIENT-CERT-DIR"))
+                if endpoint.startswith("tls/")
+                else None
+            )
+            command = join_command(name, run_id, config, overrides, endpoint, auth, tls)
             console.print("  " + command, highlight=False, soft_wrap=True, markup=False)
         if cfg.run.secure:
             console.print(
@@ -232,6 +263,7 @@ def run(
                 on_waiting=waiting,
                 foxglove=foxglove,
                 on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+                tls_dir=tls_dir,
             )
         except PlatoonError as exc:
             fail(str(exc), code=exc.exit_code)
@@ -277,7 +309,13 @@ def run(
 
 
 def join_command(
-    node: str, run_id: str, config: Path | None, overrides: list[str], endpoint: str, auth: Path | None = None
+    node: str,
+    run_id: str,
+    config: Path | None,
+    overrides: list[str],
+    endpoint: str,
+    auth: Path | None = None,
+    tls: Path | None = None,
 ) -> str:
     """The command that starts ``node`` of this run on another host (``auth``: its credentials)."""
     from platoon.shipped import CONFIG_DIR, resolve_config
@@ -290,6 +328,8 @@ def join_command(
     words += ["--config", label] + [w for o in overrides for w in ("--set", o)] + ["--connect", endpoint]
     if auth is not None:
         words += ["--auth", str(auth)]
+    if tls is not None:
+        words += ["--tls-dir", str(tls)]
     return shlex.join(words)
 
 
@@ -361,6 +401,11 @@ def node(
         "--auth",
         help='Its credentials, a JSON file {"user": ..., "password": ...} (the run prints which).',
     ),
+    tls_dir: Path | None = typer.Option(
+        None,
+        "--tls-dir",
+        help="--connect tls/...: a folder with ca.pem, cert.pem, key.pem (the run prints which).",
+    ),
 ) -> None:
     """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
     from agents.__main__ import KINDS, run_node, setup_logging
@@ -380,6 +425,7 @@ def node(
         str(record) if record else None,
         foxglove=foxglove,
         auth=str(auth) if auth else None,
+        tls_dir=str(tls_dir) if tls_dir else None,
     )
     raise typer.Exit(code)
 

@@ -151,6 +151,7 @@ def launch(
     on_waiting: Callable[[list[str]], None] | None = None,
     foxglove: str | None = None,
     on_viewer: Callable[[str], None] | None = None,
+    tls_dir: Path | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -177,6 +178,10 @@ def launch(
         ``HOST:PORT``: start a viewer node serving the run to Foxglove there (port 0: any).
     on_viewer : callable, optional
         Called with the viewer's ``ws://`` address once its server listens.
+    tls_dir : Path, optional
+        With ``listen`` on ``tls/``: the router's certificate folder (ca.pem, cert.pem,
+        key.pem); without it the run makes its own CA and certificates (the router's and one
+        per external node, in the auth folder).  The run's own nodes connect over loopback TCP.
     """
     run = run_id or new_run_id()
     keys = Keys(run)
@@ -193,7 +198,18 @@ def launch(
         nodes = [*node_names(cfg.platoon.followers), "world", "viewer"]
         auth = RunAuth(recording.parent / f"{recording.stem}.auth", nodes)
         secure = {"auth": auth.router_auth(), "acl": access_control(keys, nodes)}
+    local_ep: str | None = None  # where the run's own nodes connect, if not the listen endpoint
     try:
+        if listen is not None and listen.startswith("tls/"):
+            from platoon.io.tls import make_run_pki, router_tls
+
+            if tls_dir is None:
+                host = listen[len("tls/") :].rsplit(":", 1)[0].strip("[]")
+                where = auth.folder if auth is not None else recording.parent / f"{recording.stem}.auth"
+                tls_dir = make_run_pki(where, host, list(external))["router"]
+            secure["tls"] = router_tls(tls_dir)
+            local_ep = f"tcp/127.0.0.1:{free_port()}"
+            secure["also"] = [local_ep]
         router, endpoint = _open_router(listen, **secure)
     except BaseException:
         if auth is not None:
@@ -209,7 +225,7 @@ def launch(
         "--config",
         str(resolve_config(config_path).resolve()),
         "--connect",
-        endpoint,
+        local_ep or endpoint,
         "--log-level",
         log_level,
     ]
@@ -370,15 +386,21 @@ class _Supervisor:
         DELETE = zenoh.SampleKind.DELETE
         up: set[str] = set()
         waiting_for: list[str] | None = None
+        gone_since: dict[str, float] = {}
         while result.done is None:
             while (s := alive.try_recv()) is not None:
                 name = str(s.key_expr)[len(prefix) :]
                 if s.kind == DELETE:
                     up.discard(name)
                     if name in external:
-                        gone.add(name)
+                        gone_since.setdefault(name, time.monotonic())
                 else:
                     up.add(name)
+                    gone_since.pop(name, None)
+            # An external node ends as soon as the world says done, and its token can go before
+            # that done reaches us: it counts as lost only if no done follows within a moment.
+            now = time.monotonic()
+            gone.update(n for n, t in gone_since.items() if now - t > 0.5)
             if _take_done(done, result):
                 break
             while (s := clock.try_recv()) is not None:

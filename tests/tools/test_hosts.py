@@ -77,12 +77,14 @@ def end(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.skipif(not CAN_NETNS, reason="needs root and iproute2 to make network namespaces")
-def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path):
+@pytest.mark.parametrize("link", ["tcp", "tls"])
+def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path, link):
+    """Over tcp with the run's credentials, and over tls with per-run certificates as well."""
     a, b = two_hosts
     t0 = time.monotonic()
     port = 7447 + os.getpid() % 1000
     run_id = f"hosts-{uuid.uuid4().hex[:6]}"
-    endpoint = f"tcp/{HOST_A}:{port}"
+    endpoint = f"{link}/{HOST_A}:{port}"
     record = tmp_path / "hosts.mcap"
     out = tmp_path / "run.out"
     with open(out, "w") as sink:
@@ -113,6 +115,8 @@ def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path):
             time.sleep(0.1)
         assert command is not None, out.read_text()
         assert f"--connect {endpoint}" in command and f"--run {run_id}" in command
+        assert "--auth " in command  # the run's credential for it (a file path, no password)
+        assert ("--tls-dir " in command) == (link == "tls")
         node = in_ns(b, *command.split()[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         assert launcher.wait(timeout=60) == 0, out.read_text()
         assert node.wait(timeout=30) == 0
@@ -126,4 +130,52 @@ def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path):
     assert any(c["omega_l"] + c["omega_r"] > 0 for c in cmds)  # it drove
     res = replay(rec)
     assert res.matched and res.compared["f1"] == len(cmds)
-    print(f"two-host run: {time.monotonic() - t0:.1f} s from the namespaces to a replayed recording")
+    print(f"two-host run ({link}): {time.monotonic() - t0:.1f} s from the namespaces to a replayed recording")
+
+
+@pytest.mark.skipif(not CAN_NETNS, reason="needs root and iproute2 to make network namespaces")
+@pytest.mark.parametrize("wrong", ["password", "certificate"])
+def test_a_remote_node_with_a_wrong_credential_is_refused_and_named(two_hosts, tmp_path, wrong):
+    """A wrong password (tcp), or a certificate of another CA (tls): the router refuses the node,
+    which says so (exit 2); the run ends after startup_timeout naming it (exit 1)."""
+    import json
+
+    a, b = two_hosts
+    port = 7447 + (os.getpid() + 17) % 1000
+    run_id = f"wrong-{uuid.uuid4().hex[:6]}"
+    link = "tcp" if wrong == "password" else "tls"
+    endpoint = f"{link}/{HOST_A}:{port}"
+    record = tmp_path / "wrong.mcap"
+    out = tmp_path / "run.out"
+    with open(out, "w") as sink:
+        launcher = in_ns(a, "run", "--listen", endpoint, "--run-id", run_id, "--external", "controller-f1",
+                         "--duration", "3", "--record", str(record), "--set", "run.startup_timeout=6",
+                         stdout=sink, stderr=subprocess.STDOUT)  # fmt: skip
+    node = None
+    try:
+        deadline = time.monotonic() + 30
+        command = None
+        while command is None and time.monotonic() < deadline and launcher.poll() is None:
+            lines = [line.strip() for line in out.read_text().splitlines()]
+            command = next((line for line in lines if line.startswith("platoon node controller")), None)
+            time.sleep(0.1)
+        assert command is not None, out.read_text()
+        words = command.split()[1:]
+        if wrong == "password":
+            bad = tmp_path / "bad.json"
+            bad.write_text(json.dumps({"user": "controller-f1", "password": "not-the-one"}))
+            words[words.index("--auth") + 1] = str(bad)
+        else:
+            from platoon.io.tls import make_run_pki
+
+            other = make_run_pki(tmp_path / "other", HOST_A, ["controller-f1"])["controller-f1"]
+            words[words.index("--tls-dir") + 1] = str(other)
+        node = in_ns(b, *words, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        _, err = node.communicate(timeout=30)
+        assert node.returncode == 2 and "cannot connect" in err, err
+        assert launcher.wait(timeout=60) == 1, out.read_text()
+    finally:
+        end(launcher)
+        if node is not None:
+            end(node)
+    assert "controller-f1 did not join" in out.read_text()
