@@ -78,6 +78,12 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("run foxglove busy", [*run, "--foxglove", f"127.0.0.1:{busy}"], [rec]),
         ("run foxglove bogus", [*run, "--foxglove", "bogus"], [rec]),
         ("run external", [*run, "--external", "nosuch-node"], [rec]),
+        ("run tls-dir without tls", [*run, "--tls-dir", str(folder)], [rec]),
+        (
+            "run tls-dir lacks files",
+            [*run, "--listen", "tls/127.0.0.1:7447", "--tls-dir", str(folder)],
+            [rec],
+        ),
         ("run unknown flag", [*run, "--nosuch"], [rec]),
         # node: kinds, robots, endpoints, keys
         ("node kind", ["node", "nosuch", "--run", MARK, "--connect", "tcp/127.0.0.1:1"], []),
@@ -89,6 +95,13 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("node endpoint bogus", [*node, "--connect", "bogus"], []),
         ("node endpoint unreachable", [*node, "--connect", "tcp/127.0.0.1:1"], []),
         ("node unknown key", [*node, "--connect", "tcp/127.0.0.1:1", "--set", "mpc.nosuch=1"], []),
+        ("node tls without certs", [*node, "--connect", "tls/127.0.0.1:1"], []),
+        (
+            "node auth missing",
+            [*node, "--connect", "tcp/127.0.0.1:1", "--auth", str(tmp / "nosuch.json")],
+            [],
+        ),
+        ("node auth not json", [*node, "--connect", "tcp/127.0.0.1:1", "--auth", str(garbage)], []),
         ("node no run", ["node", "controller", "--robot", "f1", "--connect", "tcp/127.0.0.1:1"], []),
         (
             "node viewer busy",
