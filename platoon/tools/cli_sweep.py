@@ -136,6 +136,9 @@ def sweep(
         + (f" on {scheduler}" if scheduler else f", {jobs} at a time"),
         soft_wrap=True,
     )
+    # Ctrl-C and SIGTERM stop the sweep, even if it was started with them ignored (a shell's
+    # background job, or a parent that ignores SIGINT, passes that on).
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.signal(signal.SIGTERM, interrupt)
     stopped = False
     t0 = time.monotonic()
@@ -147,6 +150,7 @@ def sweep(
         stopped = True
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         sw.write_rows(results, rows, varied)
     mine = [r for r in rows if r.get("hash") in wanted]
     summary = sw.summarise(mine, varied, spec.metrics)
