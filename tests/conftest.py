@@ -13,6 +13,29 @@ def rng():
 
 
 @pytest.fixture
+def command_lines():
+    """``command_lines(marker=None)``: the command lines of this machine's other processes
+    (pytest's own left out), those holding ``marker`` only if one is given."""
+    import os
+    from pathlib import Path
+
+    def lines(marker: str | None = None) -> list[str]:
+        found = []
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit() or int(pid) == os.getpid():
+                continue
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if "pytest" not in cmd and (marker is None or marker in cmd):
+                found.append(cmd)
+        return found
+
+    return lines
+
+
+@pytest.fixture
 def connect_when_up():
     """``connect(endpoint)``: a client session once a router listens there; closed afterwards."""
     from platoon.io.bus import open_client

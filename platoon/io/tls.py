@@ -30,26 +30,24 @@ def check_folder(folder: str | Path, flag: str = "--tls-dir") -> Path:
     return path
 
 
-def router_tls(folder: str | Path) -> dict:
-    """The router's ``transport/link/tls`` section: its certificate, and mutual TLS on."""
+def _section(folder: str | Path, side: str) -> dict:
     path = check_folder(folder)
     return {
         "root_ca_certificate": str(path / "ca.pem"),
-        "listen_certificate": str(path / "cert.pem"),
-        "listen_private_key": str(path / "key.pem"),
+        f"{side}_certificate": str(path / "cert.pem"),
+        f"{side}_private_key": str(path / "key.pem"),
         "enable_mtls": True,
     }
+
+
+def router_tls(folder: str | Path) -> dict:
+    """The router's ``transport/link/tls`` section: its certificate, and mutual TLS on."""
+    return _section(folder, "listen")
 
 
 def client_tls(folder: str | Path) -> dict:
     """A node's ``transport/link/tls`` section: the run's CA and the node's own certificate."""
-    path = check_folder(folder)
-    return {
-        "root_ca_certificate": str(path / "ca.pem"),
-        "connect_certificate": str(path / "cert.pem"),
-        "connect_private_key": str(path / "key.pem"),
-        "enable_mtls": True,
-    }
+    return _section(folder, "connect")
 
 
 def make_run_pki(folder: Path, router_host: str, clients: list[str]) -> dict[str, Path]:

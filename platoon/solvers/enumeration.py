@@ -91,7 +91,6 @@ class _Step:
     family: _Family
     sel: np.ndarray  # indices into the family's sequences
     keep_all: bool
-    phi: float
     offs: np.ndarray
     M: np.ndarray
     G: np.ndarray
@@ -261,7 +260,6 @@ class EnumerationSolver:
             family=fam,
             sel=sel,
             keep_all=keep_all,
-            phi=phi,
             offs=offs,
             M=M,
             G=G,
@@ -378,9 +376,7 @@ class EnumerationSolver:
                 continue
             # This QP's multipliers give every sequence left a Lagrangian bound (valid for any
             # multipliers): sequences alike bind alike, so it is often close to their optimum.
-            nus = np.broadcast_to(nu, (queue.size, nu.size))
-            xs = np.broadcast_to(x, (queue.size, 2 * N))
-            dual = self._dual_bounds(nus, queue, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, xs)
+            dual = self._dual_bounds(nu, queue, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, x)
             lb[queue] = np.maximum(lb[queue], np.where(np.isfinite(dual), dual, -np.inf))
             bar = best_cost - 1e-12 * max(1.0, abs(best_cost))
             alive = lb[queue] < bar
@@ -425,30 +421,26 @@ class EnumerationSolver:
         return value > p.feas_tol * float(np.abs(ys).sum())
 
     def _dual_bounds(self, nu, idx, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, x) -> np.ndarray:
-        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (S, 2N-1).
+        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (2N-1,).
 
-        ``nu`` holds, per sequence, multipliers of the heading rows (signed: positive at the
-        upper edge) and of the safety rows (>= 0).  For every sequence ``t`` the Lagrangian
-        ``L_t(w) = J_t(w) + nu_t'(C_t w - bound)`` has a minimum over the wheel box at most
+        ``nu`` holds multipliers of the heading rows (signed: positive at the upper edge) and of
+        the safety rows (>= 0).  For every sequence ``t`` the Lagrangian
+        ``L_t(w) = J_t(w) + nu'(C_t w - bound)`` has a minimum over the wheel box at most
         ``t``'s QP optimum (weak duality, any multipliers).  Two lower bounds of that minimum,
         the better one kept: ``L_t``'s unconstrained minimum, and its linearisation at the
-        point ``x_t`` (any point of the box; convexity) minimised over the box, which is exact
-        when ``x_t`` is the Lagrangian's minimiser.
+        point ``x`` (2N,) (any point of the box; convexity) minimised over the box, which is
+        exact when ``x`` is the Lagrangian's minimiser.
         """
         p = self.params
         N = p.horizon
-        nu_th = nu[:, : N - 1]
-        nu_s = np.maximum(nu[:, N - 1 :], 0.0)
-        shift = nu_th @ self._th_rows + np.repeat(np.einsum("sk,ski->si", nu_s, P[idx]), 2, axis=1)
+        nu_th = nu[: N - 1]
+        nu_s = np.maximum(nu[N - 1 :], 0.0)
+        shift = nu_th @ self._th_rows + np.repeat(np.einsum("k,ski->si", nu_s, P[idx]), 2, axis=1)
         bb = b[idx] - 0.5 * shift
-        const = (
-            (th_hi[idx] * np.maximum(nu_th, 0.0)).sum(axis=1)
-            - (th_lo[idx] * np.maximum(-nu_th, 0.0)).sum(axis=1)
-            + (rhs_n[idx] * nu_s).sum(axis=1)
-        )
+        const = th_hi[idx] @ np.maximum(nu_th, 0.0) - th_lo[idx] @ np.maximum(-nu_th, 0.0) + rhs_n[idx] @ nu_s
         free_min = cc - np.einsum("si,si->s", bb, (Ginv[idx] @ bb[..., None])[..., 0])
-        Gx = (G[idx] @ x[..., None])[..., 0]
-        value = cc + np.einsum("si,si->s", x, Gx - 2.0 * bb)
+        Gx = G[idx] @ x
+        value = cc + (Gx - 2.0 * bb) @ x
         grad = 2.0 * (Gx - bb)
         step = np.minimum(grad * (p.omega_min - x), grad * (p.omega_max - x)).sum(axis=1)
         return np.maximum(free_min, value + step) - const

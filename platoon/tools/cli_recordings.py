@@ -229,7 +229,7 @@ def report(
         fail(f"{out}: cannot create: {exc.strerror or exc}")
     metrics = summary(rec)
     # Strict JSON: a figure that is undefined (a ratio along a chain of one) is null, not NaN.
-    (out / "metrics.json").write_text(json.dumps(_no_nan(metrics), indent=2, allow_nan=False))
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False))
     figs = write_figures(rec, out, metrics["decel_start"], metrics["string_stability"])
     ss = metrics["string_stability"]
     if ss["peak_ratio"]:
@@ -238,6 +238,3 @@ def report(
             f"max RMS ratio {ss['max_rms_ratio']:.2f}"
         )
     console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")
-
-
-_no_nan = json_safe

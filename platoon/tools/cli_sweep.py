@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import signal
 import time
@@ -83,25 +84,13 @@ def sweep(
             twice = set(extra) & set(spec.keys)
             if twice:
                 raise ConfigError(f"--grid {', '.join(sorted(twice))}: already varied by the spec")
-            spec = sw.SweepSpec(
-                config=spec.config,
-                grid={**spec.grid, **extra},
-                zip=spec.zip,
-                seeds=sw.parse_seeds(seeds) if seeds is not None else spec.seeds,
-                set=spec.set,
-                metrics=spec.metrics,
-            )
+            if seeds is not None:
+                spec = dataclasses.replace(spec, seeds=sw.parse_seeds(seeds))
+            spec = dataclasses.replace(spec, grid={**spec.grid, **extra})
         else:
             spec = sw.SweepSpec(config=target, grid=sw.parse_grid(grid), seeds=sw.parse_seeds(seeds or "0"))
         if metrics is not None:
-            spec = sw.SweepSpec(
-                spec.config,
-                spec.grid,
-                spec.zip,
-                spec.seeds,
-                spec.set,
-                [m.strip() for m in metrics.split(",") if m.strip()],
-            )
+            spec = dataclasses.replace(spec, metrics=[m.strip() for m in metrics.split(",") if m.strip()])
         pts = sw.points(spec, fixed)
     except ConfigError as exc:
         fail(str(exc))

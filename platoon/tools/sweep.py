@@ -28,7 +28,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from platoon.config import Config, ConfigError, apply_overrides, load_config
+from platoon.config import ConfigError, apply_overrides, load_config
 
 __all__ = [
     "SweepSpec",
@@ -194,10 +194,6 @@ def _version() -> str:
         return "unknown"
 
 
-def _base(spec: SweepSpec) -> Config:
-    return load_config(spec.config)
-
-
 def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
     """Every run of ``spec`` (grid product x zip axis x seeds), each config checked.
 
@@ -219,7 +215,7 @@ def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
             raise ConfigError(f"{key} is both varied by the sweep and fixed ({item})")
         if key == "sim.seed":
             raise ConfigError(f"sim.seed is the sweep's seeds; not {item}")
-    base = _base(spec)
+    base = load_config(spec.config)
     # Every axis is a list of {key: value} choices: one key per grid axis, all zip keys at once.
     axes: list[list[dict[str, Any]]] = [[{k: v} for v in values] for k, values in spec.grid.items()]
     if spec.zip:

@@ -7,6 +7,7 @@ which the enumeration uses), on seeded random steps of the benchmark's kind.
 
 from __future__ import annotations
 
+import daqp  # a test extra: the oracle must be there
 import numpy as np
 import pytest
 
@@ -14,8 +15,6 @@ from platoon.control.mpc import MPCParams
 from platoon.control.tracking import tracking_data
 from platoon.solvers.cases import random_cases
 from platoon.solvers.enumeration import EnumerationSolver
-
-daqp = pytest.importorskip("daqp")
 
 
 def sequence_qps(solver: EnumerationSolver, data):
@@ -64,17 +63,15 @@ def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng):
             nu[horizon - 1 :] = np.abs(nu[horizon - 1 :])
             trials.append((nu, rng.uniform(p.omega_min, p.omega_max, n)))
         for nu, point in trials:
-            nus = np.broadcast_to(nu, (len(idx), m))
-            xs = np.broadcast_to(point, (len(idx), n))
             bound = solver._dual_bounds(
-                nus, idx, st.G, st.b, st.cc, st.P, st.rhs_n, st.th_lo, st.th_hi, st.Ginv, xs
+                nu, idx, st.G, st.b, st.cc, st.P, st.rhs_n, st.th_lo, st.th_hi, st.Ginv, point
             )
             gap = opt[feasible] - bound[feasible]
             assert np.all(gap >= -1e-6 * np.maximum(1.0, np.abs(opt[feasible]))), gap.min()
             checked += int(feasible.sum())
         # At the best sequence, its own multipliers and answer make the bound (nearly) exact.
         b0 = solver._dual_bounds(
-            trials[0][0][None],
+            trials[0][0],
             idx[best : best + 1],
             st.G,
             st.b,
@@ -84,7 +81,7 @@ def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng):
             st.th_lo,
             st.th_hi,
             st.Ginv,
-            trials[0][1][None],
+            trials[0][1],
         )[0]
         tight += abs(b0 - opt[best]) <= 1e-6 * max(1.0, abs(opt[best]))
     assert checked > 100

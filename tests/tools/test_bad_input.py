@@ -185,21 +185,7 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
     ]
 
 
-def alive_with_marker() -> list[str]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if MARK in cmd and "pytest" not in cmd:
-            found.append(f"{pid}: {cmd}")
-    return found
-
-
-def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port):
+def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port, command_lines):
     table = cases(tmp_path, busy_port)
 
     def one(case):
@@ -241,5 +227,5 @@ def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port):
             if f.exists():
                 problems.append(f"{name}: left {f} behind")
     assert not problems, "\n".join(problems)
-    assert not alive_with_marker()
+    assert not command_lines(MARK)
     assert not list(tmp_path.glob("**/.platoon-probe-*"))

@@ -20,10 +20,13 @@ import pytest
 from platoon.io.recording import read_recording
 from platoon.tools.replay import replay
 
-pytestmark = pytest.mark.slow
-
 HOST_A, HOST_B = "127.0.5.1", "127.0.5.2"
 CAN_NETNS = os.geteuid() == 0 and shutil.which("ip") is not None
+# The one skip the project allows (issue 12): without root and iproute2 there are no namespaces.
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not CAN_NETNS, reason="needs root and iproute2 to make network namespaces"),
+]
 
 
 def sh(*args: str) -> None:
@@ -66,6 +69,18 @@ def in_ns(ns: str, *args: str, **kwargs) -> subprocess.Popen:
     )
 
 
+def printed_join_command(launcher: subprocess.Popen, out) -> str:
+    """The ``platoon node controller ...`` line the run prints, once it has (within 30 s)."""
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and launcher.poll() is None:
+        lines = [line.strip() for line in out.read_text().splitlines()]
+        command = next((line for line in lines if line.startswith("platoon node controller")), None)
+        if command is not None:
+            return command
+        time.sleep(0.1)
+    raise AssertionError(out.read_text())
+
+
 def end(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         os.killpg(proc.pid, 15)
@@ -76,7 +91,6 @@ def end(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-@pytest.mark.skipif(not CAN_NETNS, reason="needs root and iproute2 to make network namespaces")
 @pytest.mark.parametrize("link", ["tcp", "tls"])
 def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path, link):
     """Over tcp with the run's credentials, and over tls with per-run certificates as well."""
@@ -107,13 +121,7 @@ def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path, link):
     node = None
     try:
         # The join command the run prints, run as printed (on host B).
-        deadline = time.monotonic() + 30
-        command = None
-        while command is None and time.monotonic() < deadline and launcher.poll() is None:
-            lines = [line.strip() for line in out.read_text().splitlines()]
-            command = next((line for line in lines if line.startswith("platoon node controller")), None)
-            time.sleep(0.1)
-        assert command is not None, out.read_text()
+        command = printed_join_command(launcher, out)
         assert f"--connect {endpoint}" in command and f"--run {run_id}" in command
         assert "--auth " in command  # the run's credential for it (a file path, no password)
         assert ("--tls-dir " in command) == (link == "tls")
@@ -133,7 +141,6 @@ def test_a_controller_on_another_host_joins_the_run(two_hosts, tmp_path, link):
     print(f"two-host run ({link}): {time.monotonic() - t0:.1f} s from the namespaces to a replayed recording")
 
 
-@pytest.mark.skipif(not CAN_NETNS, reason="needs root and iproute2 to make network namespaces")
 @pytest.mark.parametrize("wrong", ["password", "certificate"])
 def test_a_remote_node_with_a_wrong_credential_is_refused_and_named(two_hosts, tmp_path, wrong):
     """A wrong password (tcp), or a certificate of another CA (tls): the router refuses the node,
@@ -153,13 +160,7 @@ def test_a_remote_node_with_a_wrong_credential_is_refused_and_named(two_hosts, t
                          stdout=sink, stderr=subprocess.STDOUT)  # fmt: skip
     node = None
     try:
-        deadline = time.monotonic() + 30
-        command = None
-        while command is None and time.monotonic() < deadline and launcher.poll() is None:
-            lines = [line.strip() for line in out.read_text().splitlines()]
-            command = next((line for line in lines if line.startswith("platoon node controller")), None)
-            time.sleep(0.1)
-        assert command is not None, out.read_text()
+        command = printed_join_command(launcher, out)
         words = command.split()[1:]
         if wrong == "password":
             bad = tmp_path / "bad.json"

@@ -126,7 +126,7 @@ def test_without_access_control_the_same_intruder_gets_through(tmp_path):
     assert sum(1 for c in cmds if c["omega_l"] == BAD["omega_l"]) > 10
 
 
-def test_no_password_on_a_command_line_and_none_left_after_a_stop(tmp_path):
+def test_no_password_on_a_command_line_and_none_left_after_a_stop(tmp_path, command_lines):
     rec = tmp_path / "ps.mcap"
     folder = tmp_path / "ps.auth"
     proc = subprocess.Popen(
@@ -161,13 +161,7 @@ def test_no_password_on_a_command_line_and_none_left_after_a_stop(tmp_path):
         passwords = [line.split(":", 1)[1] for line in (folder / "router.dict").read_text().split()]
         assert len(passwords) >= 6
         time.sleep(3.0)  # every node is up
-        lines = []
-        for pid in os.listdir("/proc"):
-            if pid.isdigit():
-                try:
-                    lines.append(Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode())
-                except OSError:
-                    pass
+        lines = command_lines()
         assert any("--run ps" in line for line in lines)  # the run's nodes are there to look at
         assert not [line for line in lines for p in passwords if p in line]
         proc.send_signal(signal.SIGINT)

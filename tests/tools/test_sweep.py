@@ -43,19 +43,6 @@ def close(a: str, b: float) -> bool:
     return (math.isnan(x) and math.isnan(b)) or math.isclose(x, b, rel_tol=1e-9, abs_tol=1e-12)
 
 
-def alive(marker: str) -> list[str]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if pid.isdigit() and int(pid) != os.getpid():
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if marker in cmd and "pytest" not in cmd:
-                found.append(cmd)
-    return found
-
-
 def test_seeds_and_points_expand_as_written():
     assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("0,3,5") == [0, 3, 5]
     spec = SweepSpec(
@@ -123,7 +110,7 @@ def test_the_same_sweep_again_runs_nothing(local):
     assert {p: p.stat().st_mtime_ns for p in (out / "figures").glob("*.png")} == figs  # not redrawn
 
 
-def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path):
+def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_lines):
     out = tmp_path / "stopped"
     proc = subprocess.Popen(
         [
@@ -164,7 +151,7 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path):
     rows = rows_of(out / "results.csv")
     assert 1 <= len(rows) < 6 and all(r["status"] == "0" for r in rows)
     time.sleep(0.5)
-    assert not alive(str(out)), alive(str(out))  # every run of this sweep names its folder
+    assert not command_lines(str(out)), command_lines(str(out))  # every run of this sweep names its folder
     # And on again: only the rest runs.
     res = cli("sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", "6", "--out", str(out))
     assert res.returncode == 0, res.stderr
@@ -210,7 +197,8 @@ def test_the_paper_claims_spec_loads_as_shipped():
 
 
 def test_a_dask_scheduler_gives_the_same_rows(local, tmp_path):
-    distributed = pytest.importorskip("distributed")  # in the test extras: runs in CI
+    import distributed  # a test extra, like the rest of the sweep's cluster path
+
     out, _, _ = local
     cluster = distributed.LocalCluster(
         host="127.0.0.1", n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
