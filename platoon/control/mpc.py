@@ -9,15 +9,17 @@ sequence.  Backends (one adapter each): ``"enumeration"`` (default; exact, ProxS
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numba as nb
 import numpy as np
 
-from platoon.control.model import max_mode_jump, mode_of
+from platoon.control.model import max_mode_jump
 from platoon.control.tracking import TrackingData, tracking_data
 
 if TYPE_CHECKING:
@@ -158,6 +160,11 @@ class MPCParams:
         v = max(0.0, 0.5 * self.r * (float(omega_prev[0]) + float(omega_prev[1])))
         return self.d_safe + self.margin + self.eps + self.headway * v
 
+    @functools.cached_property
+    def weights_sqrt(self) -> tuple[float, float, float, float, float]:
+        """Square roots of (Q_x, Q_y, Q_theta, R_L, R_R): the weights of the least-squares cost."""
+        return tuple(math.sqrt(v) for v in (*self.Q, *self.R))  # type: ignore[return-value]
+
     @property
     def max_mode_jump(self) -> int:
         """Largest mode-index change in one step (exact, from the wheel limits)."""
@@ -239,20 +246,50 @@ def predict(
     Without ``sequence`` each step's mode is the one holding its heading; with it (an optimal
     sequence, whose headings may sit on a region's closed edge) those modes are used.
     """
-    # Scalar arithmetic: N is small and numpy's per-call overhead would dominate.
-    x, y, th = (float(v) for v in q0[:3])
-    h = 0.5 * params.r * params.Ts
-    k_th = params.r / params.l * params.Ts
-    L = params.modes
-    rows, seq = [(x, y, th)], []
-    for k, (wl, wr) in enumerate(np.asarray(omega, dtype=float).tolist()):
-        j = mode_of(th, L) if sequence is None else int(sequence[k])
-        seq.append(j)
-        a = (2.0 * math.pi * j - L * math.pi) / L
-        v = h * (wl + wr)
-        x, y, th = x + v * math.cos(a), y + v * math.sin(a), th + k_th * (wr - wl)
-        rows.append((x, y, th))
-    return np.array(rows), tuple(seq)
+    omega = np.ascontiguousarray(omega, dtype=float)
+    fixed = _NO_MODES if sequence is None else np.asarray(sequence, dtype=np.int64)
+    states, seq, _ = _roll(
+        np.ascontiguousarray(q0, dtype=float),
+        omega,
+        fixed,
+        0.5 * params.r * params.Ts,
+        params.r / params.l * params.Ts,
+        params.modes,
+    )
+    return states, tuple(seq.tolist())
+
+
+_NO_MODES = np.zeros(0, dtype=np.int64)
+
+
+@nb.njit(cache=True, nogil=True)
+def _roll(q0, omega, fixed, h, k_th, L):  # pragma: no cover - compiled
+    """The PWA model's states (N+1, 3) from ``q0`` under ``omega`` (N, 2), the modes, u = du.
+
+    Each step's mode is ``fixed[k]`` when ``fixed`` is given, else the one holding its heading
+    (:func:`platoon.control.model.mode_of`); ``du[k] = omega[k] - omega[k-1]`` with
+    ``omega[-1] = q0[3:5]``.  Compiled: a few flops per step.
+    """
+    N = omega.shape[0]
+    states = np.empty((N + 1, 3))
+    seq = np.empty(N, dtype=np.int64)
+    du = np.empty((N, 2))
+    du[0, 0], du[0, 1] = omega[0, 0] - q0[3], omega[0, 1] - q0[4]
+    for k in range(1, N):
+        du[k, 0], du[k, 1] = omega[k, 0] - omega[k - 1, 0], omega[k, 1] - omega[k - 1, 1]
+    x, y, th = q0[0], q0[1], q0[2]
+    states[0, 0], states[0, 1], states[0, 2] = x, y, th
+    for k in range(N):
+        if fixed.shape[0] > 0:
+            j = fixed[k]
+        else:
+            j = int(np.floor((th * L + (L + 1) * np.pi) / (2.0 * np.pi)))
+        seq[k] = j
+        a = (2.0 * np.pi * j - L * np.pi) / L
+        v = h * (omega[k, 0] + omega[k, 1])
+        x, y, th = x + v * np.cos(a), y + v * np.sin(a), th + k_th * (omega[k, 1] - omega[k, 0])
+        states[k + 1, 0], states[k + 1, 1], states[k + 1, 2] = x, y, th
+    return states, seq, du
 
 
 @dataclass(frozen=True)
@@ -354,6 +391,11 @@ class HybridMPC:
         self.backend = backend
         self.time_budget = float(time_budget)
         self._previous: tuple[int, ...] | None = None
+        self._h = 0.5 * params.r * params.Ts
+        self._k_th = params.r / params.l * params.Ts
+        # Load the compiled kernels now, not in the first step (a realtime run's first tick).
+        warm = tracking_data(params, np.zeros(5), np.zeros((params.horizon, 2)))
+        _roll(warm.q0, np.zeros((params.horizon, 2)), _NO_MODES, self._h, self._k_th, params.modes)
         self._solver: Backend
         if backend == "cplex":
             from platoon.solvers.cplex import MIQPSolver  # optional dependency
@@ -401,10 +443,9 @@ class HybridMPC:
             omega = np.repeat(fallback_command(p, data)[None], N, axis=0)
             status = "infeasible" if raw.optimal else "time_limit"
             self._previous = None
-        states, seq = predict(p, data.q0, omega, self._previous)
-        du = omega.copy()
-        du[0] -= data.q0[3:5]
-        du[1:] -= omega[:-1]
+        fixed = _NO_MODES if self._previous is None else np.array(self._previous, dtype=np.int64)
+        states, modes_used, du = _roll(data.q0, omega, fixed, self._h, self._k_th, p.modes)
+        seq = tuple(modes_used.tolist())
         stats = {
             "unconstrained_hits": raw.unconstrained_hits,
             "certified_infeasible": raw.certified_infeasible,

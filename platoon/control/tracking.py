@@ -9,9 +9,9 @@ the position rows of M depend on the mode sequence.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
+import numba as nb
 import numpy as np
 
 from platoon.control.model import mode_of
@@ -19,9 +19,11 @@ from platoon.control.model import mode_of
 __all__ = ["TrackingData", "tracking_data"]
 
 
-@dataclass(frozen=True)
-class TrackingData:
-    """Everything about one step that does not depend on the mode sequence.
+class TrackingData(NamedTuple):
+    """Everything about one step that does not depend on the mode sequence (immutable).
+
+    A named tuple rather than a frozen dataclass: one is built every step, and at short
+    horizons a frozen dataclass's constructor costs as much as the arithmetic.
 
     Attributes
     ----------
@@ -64,39 +66,57 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
     leader : array (N, 2)
         Predicted leader positions [m] for t+1..t+N in the same frame.
     """
-    q0 = np.asarray(state, dtype=float).reshape(5)
-    lead = np.asarray(leader, dtype=float)
+    q0 = np.ascontiguousarray(state, dtype=float).reshape(5)
+    lead = np.ascontiguousarray(leader, dtype=float)
     N = params.horizon
     if lead.shape != (N, 2):
         raise ValueError(f"leader must have shape ({N}, 2), got {lead.shape}")
-    if not (math.isfinite(q0.sum()) and math.isfinite(lead.sum())):
+    sq = params.weights_sqrt  # sqrt of (Q_x, Q_y, Q_theta, R_L, R_R)
+    table, c, finite = _table(q0, lead, params.desired_distance(q0[3:5]), params.safe_distance, sq)
+    if not finite:
         raise ValueError("state and leader must be finite")
-    # Per-step scalar arithmetic: N is small, and numpy's per-call overhead would dominate.
-    x0, y0, th0, wl, wr = q0.tolist()
-    back_e, back_c = params.desired_distance((wl, wr)), params.safe_distance
-    sqx, sqy, sqt = (math.sqrt(v) for v in params.Q)
-    srl, srr = (math.sqrt(v) for v in params.R)
-    rows, c = [], [0.0] * (5 * N)
-    for k, (lx, ly) in enumerate(lead.tolist()):
-        dx, dy = lx - x0, ly - y0
-        dist = math.hypot(dx, dy)
-        ex, ey = (dx / dist, dy / dist) if dist >= 1e-9 else (math.cos(th0), math.sin(th0))
-        the = math.atan2(ey, ex)
-        # Unwrap to within pi of the *current* heading (docs/design.md, "Reference and safety point").
-        the = th0 + (the - th0 + math.pi) % (2 * math.pi) - math.pi
-        pex, pey = lx - back_e * ex, ly - back_e * ey
-        pcx, pcy = lx - back_c * ex, ly - back_c * ey
-        rows.append((pex, pey, the, ex, ey, pcx, pcy, ex * (pcx - x0) + ey * (pcy - y0)))
-        c[5 * k : 5 * k + 3] = (sqx * (pex - x0), sqy * (pey - y0), sqt * (the - th0))
-    c[3], c[4] = srl * wl, srr * wr  # u(0) = omega(0) - omega(t-1)
-    table = np.array(rows)  # one array, sliced into views
     return TrackingData(
         q0=q0,
-        j0=mode_of(th0, params.modes),
+        j0=mode_of(float(q0[2]), params.modes),
         ref=table[:, 0:3],
         e=table[:, 3:5],
         pc=table[:, 5:7],
         lead=lead,
         safety_rhs=table[:, 7],
-        c=np.array(c),
+        c=c,
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def _table(q0, lead, back_e, back_c, sq):  # pragma: no cover - compiled
+    """Per leader point, the row (p_e, theta_e, e, p_c, e . (p_c - p)); the cost's c; all finite.
+
+    Compiled: a few dozen flops per step, where Python or numpy calls would cost more.
+    """
+    N = lead.shape[0]
+    x0, y0, th0 = q0[0], q0[1], q0[2]
+    table = np.empty((N, 8))
+    c = np.zeros(5 * N)
+    finite = np.isfinite(q0).all() and np.isfinite(lead).all()
+    if not finite:
+        return table, c, False
+    for k in range(N):
+        dx, dy = lead[k, 0] - x0, lead[k, 1] - y0
+        dist = np.hypot(dx, dy)
+        if dist >= 1e-9:
+            ex, ey = dx / dist, dy / dist
+        else:
+            ex, ey = np.cos(th0), np.sin(th0)
+        the = np.arctan2(ey, ex)
+        # Unwrap to within pi of the *current* heading (docs/design.md, "Reference and safety point").
+        the = th0 + (the - th0 + np.pi) % (2 * np.pi) - np.pi
+        pex, pey = lead[k, 0] - back_e * ex, lead[k, 1] - back_e * ey
+        pcx, pcy = lead[k, 0] - back_c * ex, lead[k, 1] - back_c * ey
+        table[k, 0], table[k, 1], table[k, 2] = pex, pey, the
+        table[k, 3], table[k, 4], table[k, 5], table[k, 6] = ex, ey, pcx, pcy
+        table[k, 7] = ex * (pcx - x0) + ey * (pcy - y0)
+        c[5 * k] = sq[0] * (pex - x0)
+        c[5 * k + 1] = sq[1] * (pey - y0)
+        c[5 * k + 2] = sq[2] * (the - th0)
+    c[3], c[4] = sq[3] * q0[3], sq[4] * q0[4]  # u(0) = omega(0) - omega(t-1)
+    return table, c, True

@@ -17,6 +17,13 @@ curvature of their own).  Two terms make it definite:
   steps infeasible and answered 2 of 300 N = 6 steps 0.2 % and 24 % above the optimum (all three
   exact with 1e-7); 1e-10 already fails at N = 3.  The cost reported is the problem's own,
   evaluated at DAQP's answer (ridge excluded).
+
+The ridge is not always small beside the cost: at full wheel speed it weighs about 1e-5, and a
+step whose optimum costs 1e-6 (R = 0, the predecessor just ahead) came back 2.5 times too
+dear.  So the branch and bound picks the modes, and :func:`polish` then solves the QP of the
+wheel speeds along those modes, where the Hessian is definite without any ridge, again on DAQP;
+its answer replaces the branch and bound's when it costs less.  The polish is not part of the
+timed solve (``solve_time``); ``polish_time`` reports it.
 """
 
 from __future__ import annotations
@@ -162,8 +169,72 @@ class DAQPSolver:
         # The cost of DAQP's inputs along its modes, exactly (its z are z = delta P w only to
         # within its tolerance, and the ridge is no part of the problem).
         states, _ = predict(self.params, data.q0, omega, sequence)
+        cost = trajectory_cost(self.params, data, omega, states)
+        t1 = time.perf_counter()
+        polished = polish(self.params, data, sequence)
+        res.extra["polish_time"] = time.perf_counter() - t1
+        if polished is not None:
+            states_p, _ = predict(self.params, data.q0, polished, sequence)
+            cost_p = trajectory_cost(self.params, data, polished, states_p)
+            if cost_p < cost:
+                omega, cost = polished, cost_p
         res.feasible = True
         res.omega = omega
-        res.cost = trajectory_cost(self.params, data, omega, states)
+        res.cost = cost
         res.sequence = sequence
         return res
+
+
+def polish(params, data: TrackingData, sequence: tuple[int, ...]) -> np.ndarray | None:
+    """DAQP's QP for the wheel speeds (N, 2) along a fixed mode ``sequence``, without the ridge.
+
+    The ridge that lets the branch and bound run biases the continuous optimum by up to
+    rho |x|^2, which is not small beside a cost of 1e-6 at full wheel speed.  With the modes
+    fixed, the poses are affine in the wheel speeds w (read off the PWA model, column by
+    column), the cost is a definite quadratic in w (Q_x, Q_y > 0 and the heading rows, or R),
+    and DAQP solves that QP exactly: the cells (same margin), Eq. 12 and Eq. 13 as rows.
+    Returns None when DAQP does not solve it (the branch and bound's answer stands).
+    """
+    from platoon.control.mpc import predict
+
+    N = params.horizon
+    n = 2 * N
+    base, _ = predict(params, data.q0, np.zeros((N, 2)), sequence)
+    J = np.empty((N, 3, n))  # d pose(k+1) / d w
+    for i in range(n):
+        unit = np.zeros(n)
+        unit[i] = 1.0
+        st, _ = predict(params, data.q0, unit.reshape(N, 2), sequence)
+        J[:, :, i] = st[1:] - base[1:]
+    q, r = np.asarray(params.Q, dtype=float), np.asarray(params.R, dtype=float)
+    D = np.eye(n) - np.eye(n, k=-2)  # du = D w - (omega(t-1), 0, ...)
+    du0 = np.zeros(n)
+    du0[:2] = data.q0[3:5]
+    rw = np.tile(r, N)
+    H = np.zeros((n, n))
+    f = np.zeros(n)
+    for k in range(N):
+        H += J[k].T @ (q[:, None] * J[k])
+        f += J[k].T @ (q * (base[k + 1] - data.ref[k]))
+    H += D.T @ (rw[:, None] * D)
+    f -= D.T @ (rw * du0)
+    width = 2.0 * math.pi / params.modes
+    rows, lo, hi = [], [], []
+    for k in range(1, N):  # theta(k) in the cell of its mode, k >= 1 (theta(0) is measured)
+        centre = (2.0 * math.pi * sequence[k] - params.modes * math.pi) / params.modes
+        rows.append(J[k - 1, 2])
+        lo.append(centre - 0.5 * width + params.cell_margin - base[k, 2])
+        hi.append(centre + 0.5 * width - params.cell_margin - base[k, 2])
+    for k in range(N):  # Eq. 13
+        rows.append(data.e[k] @ J[k, :2])
+        lo.append(-_INF)
+        hi.append(float(data.e[k] @ (data.pc[k] - base[k + 1, :2])))
+    A = np.array(rows).reshape(-1, n)
+    bu = np.concatenate([np.full(n, params.omega_max), hi])
+    bl = np.concatenate([np.full(n, params.omega_min), lo])
+    w, _, flag, _ = daqp.solve(
+        2.0 * H, 2.0 * f, A, bu, bl, np.zeros(len(bu), dtype=np.int32), eps_prox=0, presolve=0
+    )
+    if flag != 1:
+        return None
+    return np.clip(np.asarray(w, dtype=float), params.omega_min, params.omega_max).reshape(N, 2)

@@ -36,21 +36,28 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from platoon.control.model import mode_angle
 from platoon.control.tracking import TrackingData
-from platoon.solvers.boxqp import BoxPatterns, box_patterns, box_qp, box_qp_patterns, reduced_inverses
+from platoon.solvers.kernels import (
+    CERTIFIED,
+    EXACT,
+    PRUNED,
+    UNREACHABLE,
+    farkas_dead,
+    lagrangian_bounds,
+    screen,
+    sequence_rows,
+    warm_up,
+)
 from platoon.solvers.result import SequenceResult
 from platoon.solvers.sequence_qp import INF, SequenceQP
 
 __all__ = ["EnumerationSolver", "relative_sequences"]
-
-#: Active-set iterations of the batched box QP where no pattern table is kept (large N).
-_BOX_ITER = 6
 
 
 def relative_sequences(horizon: int, jump: int) -> np.ndarray:
@@ -65,43 +72,50 @@ def relative_sequences(horizon: int, jump: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Family:
-    """Everything about a set of mode sequences that depends only on j0 mod L."""
+    """Everything about the mode sequences that depends only on j0 mod L (contiguous arrays)."""
 
     offsets: np.ndarray
-    M: np.ndarray
+    M: np.ndarray  # (S, 5N, 2N) least-squares matrices
     Mt: np.ndarray
-    G: np.ndarray
-    Ginv: np.ndarray
-    Kinv: np.ndarray | None  # (S, 2^n, n, n) reduced-system inverses, for small n
+    G: np.ndarray  # M'M
     th_lo: np.ndarray  # (S, N-1) region bounds of the heading rows, relative to theta_j0
     th_hi: np.ndarray
-    patterns: BoxPatterns | None  # every box active set, for small n
     dirs: np.ndarray  # (S, N, N, 2): h T[k, i] (cos, sin) of mode i, for the safety rows
 
 
-@dataclass(frozen=True)
-class _Step:
-    """One step's QP data for the S reachable sequences.
+class _Step(NamedTuple):
+    """One step's QP data for every sequence of the family (:func:`kernels.screen`'s outputs).
+
+    The arrays are the solver's work arrays, overwritten by the next step.
 
     Sequence ``s`` solves ``min cc - 2 b_s'w + w'G_s w`` over the wheel box subject to the
     heading rows ``th_lo_s <= theta_rows w <= th_hi_s`` and the unit-normalised safety rows
-    ``P_s (wL + wR) <= rhs_n_s``.
+    ``P_s (wL + wR) <= rhs_n_s``.  ``status`` says what the screen made of it, ``lb`` is a lower
+    bound on its QP (its optimum where ``status`` is EXACT), ``w`` its box minimiser.
     """
 
     family: _Family
-    sel: np.ndarray  # indices into the family's sequences
-    keep_all: bool
-    offs: np.ndarray
-    M: np.ndarray
-    G: np.ndarray
-    Ginv: np.ndarray
-    Kinv: np.ndarray | None
-    b: np.ndarray
     cc: float
+    b: np.ndarray
     P: np.ndarray
     rhs_n: np.ndarray
     th_lo: np.ndarray
     th_hi: np.ndarray
+    w: np.ndarray
+    lb: np.ndarray
+    status: np.ndarray
+    order: np.ndarray  # the open sequences, best bound first (the previous step's shift first)
+    best: int  # the best sequence whose box minimiser meets every row, or -1
+
+    @property
+    def offs(self) -> np.ndarray:
+        """Mode offsets of every sequence of the family."""
+        return self.family.offsets
+
+    @property
+    def G(self) -> np.ndarray:
+        """Hessians of every sequence of the family."""
+        return self.family.G
 
 
 class EnumerationSolver:
@@ -158,10 +172,14 @@ class EnumerationSolver:
         self._qps = SequenceQP(params, exhaustive=exhaustive)
         self._families: dict[int, _Family] = {}
         self._phi_lo, self._phi_hi = self._start_intervals(self._offsets)
+        self._index = {tuple(row): i for i, row in enumerate(self._offsets.tolist())}
+        # screen()'s output arrays per family, overwritten every step (see _Step).
+        self._outputs: dict[int, tuple[np.ndarray, ...]] = {}
+        warm_up()
 
     # ------------------------------------------------------------------ sequences
     def _family(self, j0: int) -> _Family:
-        """Sequence data that depends only on j0 mod L: angles, M, M'M and its inverse."""
+        """Sequence data that depends only on j0 mod L: angles, M and M'M."""
         key = j0 % self.params.modes
         fam = self._families.get(key)
         if fam is None:
@@ -189,12 +207,11 @@ class EnumerationSolver:
                 M,
                 Mt,
                 G,
-                np.linalg.inv(G),
-                reduced_inverses(G),
-                th_lo,
-                th_hi,
-                box_patterns(G, self.params.omega_min, self.params.omega_max),
-                self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :],
+                np.ascontiguousarray(th_lo),
+                np.ascontiguousarray(th_hi),
+                np.ascontiguousarray(
+                    self._h * T[..., None] * np.stack([cos_a, sin_a], axis=-1)[:, None, :, :]
+                ),
             )
             self._families[key] = fam
         return fam
@@ -236,42 +253,52 @@ class EnumerationSolver:
             lo[empty] = np.inf  # an empty interval stays empty
         return lo, hi
 
-    def _prepare(self, data: TrackingData) -> _Step:
-        """One step's data for every reachable sequence (see :class:`_Step`)."""
+    def _prepare(self, data: TrackingData, previous: tuple[int, ...] | None = None) -> _Step:
+        """One step's data, box bounds and screening for every sequence (see :class:`_Step`)."""
         p = self.params
         fam = self._family(data.j0)
         phi = float(data.q0[2]) - float(mode_angle(data.j0, p.modes))
-        keep = self.reachable(phi)
-        keep_all = bool(keep.all())
-        sel = np.flatnonzero(keep)
-        if keep_all:
-            offs, M, Mt, G, Ginv, Kinv = fam.offsets, fam.M, fam.Mt, fam.G, fam.Ginv, fam.Kinv
-        else:
-            offs = fam.offsets[sel]
-            M, Mt, G, Ginv = fam.M[sel], fam.Mt[sel], fam.G[sel], fam.Ginv[sel]
-            Kinv = fam.Kinv[sel] if fam.Kinv is not None else None
-        c = data.c
-        # Safety rows (Eq. 13): e_k . sum_{i<=k} h (wL_i + wR_i) d_i, unit-normalised.
-        P = ((fam.dirs if keep_all else fam.dirs[sel]) @ data.e[:, :, None])[..., 0]
-        norms = np.maximum(np.sqrt(2.0 * (P * P).sum(axis=2)), 1e-300)
-        P /= norms[:, :, None]
-        shift = phi / self._th_norm
-        return _Step(
-            family=fam,
-            sel=sel,
-            keep_all=keep_all,
-            offs=offs,
-            M=M,
-            G=G,
-            Ginv=Ginv,
-            Kinv=Kinv,
-            b=Mt @ c,
-            cc=float(c @ c),
-            P=P,
-            rhs_n=data.safety_rhs[None, :] / norms,
-            th_lo=(fam.th_lo if keep_all else fam.th_lo[sel]) - shift,
-            th_hi=(fam.th_hi if keep_all else fam.th_hi[sel]) - shift,
+        prev = -1
+        if previous is not None and not self.exhaustive:
+            shifted = tuple(j - data.j0 for j in previous[1:]) + (previous[-1] - data.j0,)
+            prev = self._index.get(shifted, -1)
+        out = self._outputs.get(data.j0 % p.modes)
+        if out is None:
+            S, n, N = len(fam.offsets), 2 * p.horizon, p.horizon
+            out = (
+                np.zeros((S, n)),
+                np.zeros((S, N, N)),
+                np.zeros((S, N)),
+                np.zeros((S, N - 1)),
+                np.zeros((S, N - 1)),
+                np.zeros((S, n)),
+                np.zeros(S),
+                np.zeros(S, dtype=np.int8),
+                np.zeros(S, dtype=np.int64),
+            )
+            self._outputs[data.j0 % p.modes] = out
+        best, m = screen(
+            fam.G,
+            fam.Mt,
+            fam.dirs,
+            fam.th_lo,
+            fam.th_hi,
+            self._phi_lo,
+            self._phi_hi,
+            self._th_rows,
+            self._th_norm,
+            data.c,
+            data.e,
+            data.safety_rhs,
+            phi,
+            p.omega_min,
+            p.omega_max,
+            p.feas_tol,
+            prev,
+            out,
         )
+        b, P, rhs_n, th_lo, th_hi, w, lb, status, order = out
+        return _Step(fam, float(data.c @ data.c), b, P, rhs_n, th_lo, th_hi, w, lb, status, order[:m], best)
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -284,63 +311,40 @@ class EnumerationSolver:
         data : TrackingData
         previous : tuple of int, optional
             The previous step's optimal extended sequence; its shift is tried first.
+        deadline : float, optional
+            ``time.perf_counter()`` [s] after which no further QP is started.
         """
         p = self.params
         N = p.horizon
-        st = self._prepare(data)
-        fam, sel, keep_all = st.family, st.sel, st.keep_all
-        offs, M, G, Ginv, Kinv = st.offs, st.M, st.G, st.Ginv, st.Kinv
-        b, c, P, rhs_n, th_lo, th_hi = st.b, data.c, st.P, st.rhs_n, st.th_lo, st.th_hi
-        S = len(offs)
+        st = self._prepare(data, previous)
+        fam, G, b, P, rhs_n, th_lo, th_hi, lb = (
+            st.family,
+            st.G,
+            st.b,
+            st.P,
+            st.rhs_n,
+            st.th_lo,
+            st.th_hi,
+            st.lb,
+        )
+        counts = np.bincount(st.status, minlength=5)
+        S = len(st.status) - int(counts[UNREACHABLE])
         res = SequenceResult(False, math.inf, None, None, sequences=S)
         if S == 0:
             return res
-        tol = p.feas_tol
         cc = st.cc
-
         best_cost, best_s, best_w = math.inf, -1, None
         if self.exhaustive:
-            lb = np.full(S, -math.inf)
-            order: Sequence[int] = range(S)
+            lb = np.full(len(lb), -math.inf)
+            queue = np.flatnonzero(st.status != UNREACHABLE)
         else:
-            if fam.patterns is not None:
-                bp = fam.patterns if keep_all else fam.patterns.take(sel)
-                w, lb, boxed = box_qp_patterns(bp, G, b, cc, p.omega_min, p.omega_max)
-            else:
-                w, lb, boxed = box_qp(
-                    G, b, cc, p.omega_min, p.omega_max, Ginv=Ginv, Kinv=Kinv, max_iter=_BOX_ITER
-                )
-            # A box-QP optimum that meets every other constraint is that sequence's optimum.
-            exact = boxed & ((P @ (w[:, 0::2] + w[:, 1::2])[..., None])[..., 0] <= rhs_n + tol).all(axis=1)
-            if N > 1:
-                th = w @ self._th_rows.T
-                exact &= ((th >= th_lo - tol) & (th <= th_hi + tol)).all(axis=1)
-            hits = np.flatnonzero(exact)
-            res.unconstrained_hits = len(hits)
-            if len(hits):
-                best_s = int(hits[np.argmin(lb[hits])])
-                best_cost, best_w = float(lb[best_s]), w[best_s]
-            # Only sequences whose bound can still beat the incumbent need any more work.
-            bar = best_cost - 1e-12 * max(1.0, abs(best_cost)) if len(hits) else math.inf
-            open_ = ~exact & (lb < bar)
-            res.pruned = S - len(hits) - int(np.count_nonzero(open_))
-            todo: list[int] = []
-            if open_.any():
-                # Box-only certificate of infeasibility for the safety rows.
-                reach = 2.0 * np.minimum(P * p.omega_min, P * p.omega_max).sum(axis=2)
-                cert = open_ & np.any(reach > rhs_n + tol, axis=1)
-                res.certified_infeasible = int(np.count_nonzero(cert))
-                rest = np.flatnonzero(open_ & ~cert)
-                todo = rest[np.argsort(lb[rest], kind="stable")].tolist()
-                if previous is not None and len(todo) > 1:
-                    shifted = np.array(tuple(previous[1:]) + (previous[-1],)) - data.j0
-                    hit = np.flatnonzero(np.all(offs == shifted, axis=1))
-                    if hit.size and int(hit[0]) in todo:
-                        todo.remove(int(hit[0]))
-                        todo.insert(0, int(hit[0]))
-            order = todo
+            res.unconstrained_hits = int(counts[EXACT])
+            res.pruned = int(counts[PRUNED])
+            res.certified_infeasible = int(counts[CERTIFIED])
+            if st.best >= 0:
+                best_s, best_cost, best_w = st.best, float(lb[st.best]), st.w[st.best]
+            queue = st.order
         qp_time = 0.0  # the longest QP of this solve [s], to judge whether another fits
-        queue = np.asarray(order, dtype=int)
         while queue.size:
             s = int(queue[0])
             queue = queue[1:]
@@ -352,32 +356,32 @@ class EnumerationSolver:
                 res.optimal = False
                 break
             started = time.perf_counter()
-            # This sequence's rows: heading (theta(k) in its region, k >= 1), then safety.
-            C = np.vstack([self._th_rows, np.repeat(P[s], 2, axis=1)])
-            lo = np.concatenate([th_lo[s], np.full(N, -INF)])
-            hi = np.concatenate([th_hi[s], rhs_n[s]])
-            x, cost, iters = self._qps.solve(offs[s], G[s], b[s], cc, C, lo, hi)
+            C, lo, hi = sequence_rows(self._th_rows, P[s], rhs_n[s], th_lo[s], th_hi[s], INF)
+            x, cost, iters = self._qps.solve(fam.offsets[s], G[s], b[s], cc, C, lo, hi)
             qp_time = max(qp_time, time.perf_counter() - started)
             res.qps += 1
             res.qp_iterations += iters
             if x is not None and cost < best_cost:
                 best_cost, best_s, best_w = cost, s, x
-            nu = self._qps.last_duals
             if self.exhaustive or queue.size == 0:
                 continue
             farkas = self._qps.last_farkas
             if farkas is not None:
                 # The weights that made this sequence infeasible, tried on every one left: rows
                 # shared (the same modes so far) fail alike, and similar ones often do.
-                dead = self._farkas_certified(farkas, queue, P, rhs_n, th_lo, th_hi)
+                dead = farkas_dead(
+                    farkas, queue, P, rhs_n, th_lo, th_hi, self._th_rows, p.omega_min, p.omega_max, p.feas_tol
+                )
                 res.certified_infeasible += int(np.count_nonzero(dead))
                 queue = queue[~dead]
+            nu = self._qps.last_duals
             if nu is None or queue.size == 0:
                 continue
             # This QP's multipliers give every sequence left a Lagrangian bound (valid for any
             # multipliers): sequences alike bind alike, so it is often close to their optimum.
-            dual = self._dual_bounds(nu, queue, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, x)
-            lb[queue] = np.maximum(lb[queue], np.where(np.isfinite(dual), dual, -np.inf))
+            lagrangian_bounds(
+                nu, queue, G, b, cc, P, rhs_n, th_lo, th_hi, self._th_rows, p.omega_min, p.omega_max, lb
+            )
             bar = best_cost - 1e-12 * max(1.0, abs(best_cost))
             alive = lb[queue] < bar
             res.pruned += int(queue.size - np.count_nonzero(alive))
@@ -385,64 +389,41 @@ class EnumerationSolver:
             queue = queue[np.argsort(lb[queue], kind="stable")]
         if best_s < 0 or best_w is None:
             return res
-        r = M[best_s] @ best_w - c
+        r = fam.M[best_s] @ best_w - data.c
         res.feasible = True
         res.cost = float(r @ r)
         res.omega = best_w.reshape(N, 2)
-        res.sequence = tuple((data.j0 + offs[best_s]).tolist())
+        res.sequence = tuple((data.j0 + fam.offsets[best_s]).tolist())
         return res
 
-    def _rows(self, idx, P, rhs_n, th_lo, th_hi):
-        """The constraint rows of sequences ``idx``: C (S, 2N-1, 2N), lower and upper bounds."""
-        N = self.params.horizon
-        S = len(idx)
-        C = np.empty((S, 2 * N - 1, 2 * N))
-        C[:, : N - 1] = self._th_rows
-        C[:, N - 1 :] = np.repeat(P[idx], 2, axis=2)
-        lo = np.concatenate([th_lo[idx], np.full((S, N), -INF)], axis=1)
-        hi = np.concatenate([th_hi[idx], rhs_n[idx]], axis=1)
-        return C, lo, hi
+    def _rows(self, s: int, st: _Step) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sequence ``s``'s constraint rows ``lo <= C w <= hi`` at step ``st``."""
+        return sequence_rows(self._th_rows, st.P[s], st.rhs_n[s], st.th_lo[s], st.th_hi[s], INF)
 
-    def _farkas_certified(self, y, idx, P, rhs_n, th_lo, th_hi) -> np.ndarray:
-        """Which sequences ``idx`` the row weights ``y`` prove infeasible.
-
-        With ``v(w) = sum_{y>0} y (C w - hi) + sum_{y<0} |y| (lo - C w)``, a weighted sum of
-        violations, ``min over the box of v > feas_tol * |y|_1`` means every wheel speed in the
-        box breaks some row by more than the tolerance: a proof, whatever ``y`` (>= 0 per side).
-        """
+    def _farkas_certified(self, y: np.ndarray, idx: np.ndarray, st: _Step) -> np.ndarray:
+        """Which sequences ``idx`` the row weights ``y`` (2N-1,) prove infeasible (kernels.farkas_dead)."""
         p = self.params
-        C, lo, hi = self._rows(idx, P, rhs_n, th_lo, th_hi)
-        yp, yn = np.maximum(y, 0.0), np.maximum(-y, 0.0)
-        yn[self.params.horizon - 1 :] = 0.0  # safety rows have no lower bound
-        ys = yp - yn
-        coef = (ys[None, None, :] @ C)[:, 0]
-        low = np.minimum(coef * p.omega_min, coef * p.omega_max).sum(axis=1)
-        value = low - hi @ yp + lo @ yn
-        return value > p.feas_tol * float(np.abs(ys).sum())
+        return farkas_dead(
+            y, idx, st.P, st.rhs_n, st.th_lo, st.th_hi, self._th_rows, p.omega_min, p.omega_max, p.feas_tol
+        )
 
-    def _dual_bounds(self, nu, idx, G, b, cc, P, rhs_n, th_lo, th_hi, Ginv, x) -> np.ndarray:
-        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (2N-1,).
-
-        ``nu`` holds multipliers of the heading rows (signed: positive at the upper edge) and of
-        the safety rows (>= 0).  For every sequence ``t`` the Lagrangian
-        ``L_t(w) = J_t(w) + nu'(C_t w - bound)`` has a minimum over the wheel box at most
-        ``t``'s QP optimum (weak duality, any multipliers).  Two lower bounds of that minimum,
-        the better one kept: ``L_t``'s unconstrained minimum, and its linearisation at the
-        point ``x`` (2N,) (any point of the box; convexity) minimised over the box, which is
-        exact when ``x`` is the Lagrangian's minimiser.
-        """
+    def _dual_bounds(self, nu: np.ndarray, idx: np.ndarray, st: _Step) -> np.ndarray:
+        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (2N-1,)."""
         p = self.params
-        N = p.horizon
-        nu_th = nu[: N - 1]
-        nu_s = np.maximum(nu[N - 1 :], 0.0)
-        shift = nu_th @ self._th_rows + np.repeat(np.einsum("k,ski->si", nu_s, P[idx]), 2, axis=1)
-        bb = b[idx] - 0.5 * shift
-        const = th_hi[idx] @ np.maximum(nu_th, 0.0) - th_lo[idx] @ np.maximum(-nu_th, 0.0) + rhs_n[idx] @ nu_s
-        free_min = cc - np.einsum("si,si->s", bb, (Ginv[idx] @ bb[..., None])[..., 0])
-        Gx = G[idx] @ x
-        value = cc + (Gx - 2.0 * bb) @ x
-        grad = 2.0 * (Gx - bb)
-        step = np.minimum(grad * (p.omega_min - x), grad * (p.omega_max - x)).sum(axis=1)
-        return np.maximum(free_min, value + step) - const
-
-    # ------------------------------------------------------------------ one QP
+        lb = np.full(len(st.lb), -np.inf)
+        lagrangian_bounds(
+            nu,
+            idx,
+            st.G,
+            st.b,
+            st.cc,
+            st.P,
+            st.rhs_n,
+            st.th_lo,
+            st.th_hi,
+            self._th_rows,
+            p.omega_min,
+            p.omega_max,
+            lb,
+        )
+        return lb[idx]

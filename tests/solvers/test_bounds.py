@@ -15,17 +15,22 @@ from platoon.control.mpc import MPCParams
 from platoon.control.tracking import tracking_data
 from platoon.solvers.cases import random_cases
 from platoon.solvers.enumeration import EnumerationSolver
+from platoon.solvers.kernels import UNREACHABLE
+
+
+def reachable(st) -> np.ndarray:
+    return np.flatnonzero(st.status != UNREACHABLE)
 
 
 def sequence_qps(solver: EnumerationSolver, data):
     """(step data, rows C, lo, hi, and per sequence: DAQP's optimum or inf if infeasible)."""
     p = solver.params
     st = solver._prepare(data)
-    idx = np.arange(len(st.offs))
-    C, lo, hi = solver._rows(idx, st.P, st.rhs_n, st.th_lo, st.th_hi)
+    rows = [solver._rows(s, st) for s in range(len(st.offs))]
+    C, lo, hi = (np.array([r[i] for r in rows]) for i in range(3))
     n = 2 * p.horizon
-    opt = np.full(len(idx), np.inf)
-    for s in idx:
+    opt = np.full(len(st.offs), np.inf)
+    for s in reachable(st):
         scale = 1.0 / st.G[s].diagonal().max()
         H = 2.0 * scale * st.G[s]
         f = -2.0 * scale * st.b[s]
@@ -45,44 +50,30 @@ def sequence_qps(solver: EnumerationSolver, data):
 def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng):
     p = MPCParams(horizon=horizon)
     solver = EnumerationSolver(p)
-    n, m = 2 * horizon, 2 * horizon - 1
+    m = 2 * horizon - 1
     checked = tight = 0
     for state, leader in random_cases(p, 12, 77 + horizon):
         data = tracking_data(p, state, leader)
         st, C, lo, hi, opt = sequence_qps(solver, data)
-        idx = np.arange(len(st.offs))
-        feasible = np.isfinite(opt)
+        idx = reachable(st)
+        feasible = np.isfinite(opt[idx])
         if not feasible.any():
             continue
         # Multipliers of a real answer (the best sequence's, from ProxSuite) and random ones.
         best = int(np.argmin(opt))
-        x, _, _ = solver._qps.solve(st.offs[best], st.G[best], st.b[best], st.cc, C[best], lo[best], hi[best])
-        trials = [(solver._qps.last_duals, x)]
+        solver._qps.solve(st.offs[best], st.G[best], st.b[best], st.cc, C[best], lo[best], hi[best])
+        trials = [solver._qps.last_duals]
         for _ in range(4):
             nu = rng.normal(size=m) * 10.0 ** rng.uniform(-3, 1)
             nu[horizon - 1 :] = np.abs(nu[horizon - 1 :])
-            trials.append((nu, rng.uniform(p.omega_min, p.omega_max, n)))
-        for nu, point in trials:
-            bound = solver._dual_bounds(
-                nu, idx, st.G, st.b, st.cc, st.P, st.rhs_n, st.th_lo, st.th_hi, st.Ginv, point
-            )
-            gap = opt[feasible] - bound[feasible]
-            assert np.all(gap >= -1e-6 * np.maximum(1.0, np.abs(opt[feasible]))), gap.min()
+            trials.append(nu)
+        for nu in trials:
+            bound = solver._dual_bounds(nu, idx, st)
+            gap = opt[idx][feasible] - bound[feasible]
+            assert np.all(gap >= -1e-6 * np.maximum(1.0, np.abs(opt[idx][feasible]))), gap.min()
             checked += int(feasible.sum())
         # At the best sequence, its own multipliers and answer make the bound (nearly) exact.
-        b0 = solver._dual_bounds(
-            trials[0][0],
-            idx[best : best + 1],
-            st.G,
-            st.b,
-            st.cc,
-            st.P,
-            st.rhs_n,
-            st.th_lo,
-            st.th_hi,
-            st.Ginv,
-            trials[0][1],
-        )[0]
+        b0 = solver._dual_bounds(trials[0], np.array([best]), st)[0]
         tight += abs(b0 - opt[best]) <= 1e-6 * max(1.0, abs(opt[best]))
     assert checked > 100
     assert tight >= 3  # the bound is worth something, not just valid
@@ -97,15 +88,15 @@ def test_farkas_certificates_only_mark_infeasible_sequences(horizon, rng):
     for state, leader in random_cases(p, 40, 91 + horizon):
         data = tracking_data(p, state, leader)
         st, C, lo, hi, opt = sequence_qps(solver, data)
-        idx = np.arange(len(st.offs))
-        infeasible = ~np.isfinite(opt)
+        idx = reachable(st)
+        infeasible = ~np.isfinite(opt[idx])
         weights = [rng.normal(size=m) for _ in range(3)]
-        for s in np.flatnonzero(infeasible)[:12]:
+        for s in idx[infeasible][:12]:
             ok, y = solver._qps._phase1(C[s], lo[s], hi[s])
             assert not ok  # ProxSuite's phase 1 agrees with DAQP
             weights.append(y)
         for y in weights:
-            dead = solver._farkas_certified(y, idx, st.P, st.rhs_n, st.th_lo, st.th_hi)
+            dead = solver._farkas_certified(y, idx, st)
             assert not np.any(dead & ~infeasible), "a feasible sequence was certified infeasible"
             certified += int(dead.sum())
     assert certified > 0
