@@ -16,9 +16,9 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import numba as nb
 import numpy as np
 
+from platoon.control.lazy import compiled
 from platoon.control.model import max_mode_jump
 from platoon.control.tracking import TrackingData, tracking_data
 
@@ -248,7 +248,7 @@ def predict(
     """
     omega = np.ascontiguousarray(omega, dtype=float)
     fixed = _NO_MODES if sequence is None else np.asarray(sequence, dtype=np.int64)
-    states, seq, _ = _roll(
+    states, seq, _ = compiled().roll(
         np.ascontiguousarray(q0, dtype=float),
         omega,
         fixed,
@@ -260,36 +260,6 @@ def predict(
 
 
 _NO_MODES = np.zeros(0, dtype=np.int64)
-
-
-@nb.njit(cache=True, nogil=True)
-def _roll(q0, omega, fixed, h, k_th, L):  # pragma: no cover - compiled
-    """The PWA model's states (N+1, 3) from ``q0`` under ``omega`` (N, 2), the modes, u = du.
-
-    Each step's mode is ``fixed[k]`` when ``fixed`` is given, else the one holding its heading
-    (:func:`platoon.control.model.mode_of`); ``du[k] = omega[k] - omega[k-1]`` with
-    ``omega[-1] = q0[3:5]``.  Compiled: a few flops per step.
-    """
-    N = omega.shape[0]
-    states = np.empty((N + 1, 3))
-    seq = np.empty(N, dtype=np.int64)
-    du = np.empty((N, 2))
-    du[0, 0], du[0, 1] = omega[0, 0] - q0[3], omega[0, 1] - q0[4]
-    for k in range(1, N):
-        du[k, 0], du[k, 1] = omega[k, 0] - omega[k - 1, 0], omega[k, 1] - omega[k - 1, 1]
-    x, y, th = q0[0], q0[1], q0[2]
-    states[0, 0], states[0, 1], states[0, 2] = x, y, th
-    for k in range(N):
-        if fixed.shape[0] > 0:
-            j = fixed[k]
-        else:
-            j = int(np.floor((th * L + (L + 1) * np.pi) / (2.0 * np.pi)))
-        seq[k] = j
-        a = (2.0 * np.pi * j - L * np.pi) / L
-        v = h * (omega[k, 0] + omega[k, 1])
-        x, y, th = x + v * np.cos(a), y + v * np.sin(a), th + k_th * (omega[k, 1] - omega[k, 0])
-        states[k + 1, 0], states[k + 1, 1], states[k + 1, 2] = x, y, th
-    return states, seq, du
 
 
 @dataclass(frozen=True)
@@ -394,8 +364,9 @@ class HybridMPC:
         self._h = 0.5 * params.r * params.Ts
         self._k_th = params.r / params.l * params.Ts
         # Load the compiled kernels now, not in the first step (a realtime run's first tick).
+        self._roll = compiled().roll
         warm = tracking_data(params, np.zeros(5), np.zeros((params.horizon, 2)))
-        _roll(warm.q0, np.zeros((params.horizon, 2)), _NO_MODES, self._h, self._k_th, params.modes)
+        compiled().roll(warm.q0, np.zeros((params.horizon, 2)), _NO_MODES, self._h, self._k_th, params.modes)
         self._solver: Backend
         if backend == "cplex":
             from platoon.solvers.cplex import MIQPSolver  # optional dependency
@@ -444,7 +415,7 @@ class HybridMPC:
             status = "infeasible" if raw.optimal else "time_limit"
             self._previous = None
         fixed = _NO_MODES if self._previous is None else np.array(self._previous, dtype=np.int64)
-        states, modes_used, du = _roll(data.q0, omega, fixed, self._h, self._k_th, p.modes)
+        states, modes_used, du = self._roll(data.q0, omega, fixed, self._h, self._k_th, p.modes)
         seq = tuple(modes_used.tolist())
         stats = {
             "unconstrained_hits": raw.unconstrained_hits,

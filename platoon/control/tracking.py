@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numba as nb
 import numpy as np
 
+from platoon.control.lazy import compiled
 from platoon.control.model import mode_of
 
 __all__ = ["TrackingData", "tracking_data"]
@@ -72,7 +72,7 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
     if lead.shape != (N, 2):
         raise ValueError(f"leader must have shape ({N}, 2), got {lead.shape}")
     sq = params.weights_sqrt  # sqrt of (Q_x, Q_y, Q_theta, R_L, R_R)
-    table, c, finite = _table(q0, lead, params.desired_distance(q0[3:5]), params.safe_distance, sq)
+    table, c, finite = compiled().table(q0, lead, params.desired_distance(q0[3:5]), params.safe_distance, sq)
     if not finite:
         raise ValueError("state and leader must be finite")
     return TrackingData(
@@ -85,38 +85,3 @@ def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData
         safety_rhs=table[:, 7],
         c=c,
     )
-
-
-@nb.njit(cache=True, nogil=True)
-def _table(q0, lead, back_e, back_c, sq):  # pragma: no cover - compiled
-    """Per leader point, the row (p_e, theta_e, e, p_c, e . (p_c - p)); the cost's c; all finite.
-
-    Compiled: a few dozen flops per step, where Python or numpy calls would cost more.
-    """
-    N = lead.shape[0]
-    x0, y0, th0 = q0[0], q0[1], q0[2]
-    table = np.empty((N, 8))
-    c = np.zeros(5 * N)
-    finite = np.isfinite(q0).all() and np.isfinite(lead).all()
-    if not finite:
-        return table, c, False
-    for k in range(N):
-        dx, dy = lead[k, 0] - x0, lead[k, 1] - y0
-        dist = np.hypot(dx, dy)
-        if dist >= 1e-9:
-            ex, ey = dx / dist, dy / dist
-        else:
-            ex, ey = np.cos(th0), np.sin(th0)
-        the = np.arctan2(ey, ex)
-        # Unwrap to within pi of the *current* heading (docs/design.md, "Reference and safety point").
-        the = th0 + (the - th0 + np.pi) % (2 * np.pi) - np.pi
-        pex, pey = lead[k, 0] - back_e * ex, lead[k, 1] - back_e * ey
-        pcx, pcy = lead[k, 0] - back_c * ex, lead[k, 1] - back_c * ey
-        table[k, 0], table[k, 1], table[k, 2] = pex, pey, the
-        table[k, 3], table[k, 4], table[k, 5], table[k, 6] = ex, ey, pcx, pcy
-        table[k, 7] = ex * (pcx - x0) + ey * (pcy - y0)
-        c[5 * k] = sq[0] * (pex - x0)
-        c[5 * k + 1] = sq[1] * (pey - y0)
-        c[5 * k + 2] = sq[2] * (the - th0)
-    c[3], c[4] = sq[3] * q0[3], sq[4] * q0[4]  # u(0) = omega(0) - omega(t-1)
-    return table, c, True

@@ -7,10 +7,9 @@ from doing as little as possible, exactly:
 1. *Reachability*: the heading is a 1-D integrator whose increment is boxed independently per
    step, so the set of headings a sequence can reach under its own region constraints is an
    interval computed exactly; only sequences with a non-empty interval at every step are kept.
-2. *Batched bounds*: all kept sequences' box-constrained least-squares minima are found at
-   once by a batched active-set iteration (:func:`box_qp`), exact where its KKT check passes.
-   Each is a lower bound on its QP, and where it meets every other constraint it *is* the QP's
-   optimum, with no QP solved.
+2. *Box bounds*: every reachable sequence's minimum over the wheel box, by a primal active-set
+   method (:func:`kernels.box_min`).  Each is a lower bound on its QP, and where its minimiser
+   meets every other constraint it *is* the QP's optimum, with no QP solved.
 3. *Certificates*: a step whose safety half-plane cannot be reached by any wheel speeds in the
    box marks the sequence infeasible without a QP.
 4. *Best-first*: the remaining sequences are solved in order of their bound (the previous
@@ -27,8 +26,9 @@ from doing as little as possible, exactly:
 7. *Infeasible sequences*: a QP that has not converged after a few iterations is settled by a
    phase-1 QP (least worst-case violation), which ProxSuite solves fast either way.
 
-The batched bounds live in :mod:`platoon.solvers.boxqp`, the per-sequence QP in
-:mod:`platoon.solvers.sequence_qp`; this module holds the family cache and the search.
+The per-sequence loops (steps 1-3, 5, 6) are compiled, in :mod:`platoon.solvers.kernels`; the
+per-sequence QP lives in :mod:`platoon.solvers.sequence_qp`; this module holds the family cache
+and the search.
 """
 
 from __future__ import annotations
@@ -342,7 +342,8 @@ class EnumerationSolver:
             res.pruned = int(counts[PRUNED])
             res.certified_infeasible = int(counts[CERTIFIED])
             if st.best >= 0:
-                best_s, best_cost, best_w = st.best, float(lb[st.best]), st.w[st.best]
+                # A copy: the work arrays are the next step's, and the answer outlives this one.
+                best_s, best_cost, best_w = st.best, float(lb[st.best]), st.w[st.best].copy()
             queue = st.order
         qp_time = 0.0  # the longest QP of this solve [s], to judge whether another fits
         while queue.size:

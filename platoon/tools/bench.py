@@ -107,7 +107,8 @@ def bench_horizon(
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 dq = daqp.solve(tracking_data(params, state, leader))
-                times.append(time.perf_counter() - t0)
+                # Build and solve: the polish after it (ours, for exact answers) is left out.
+                times.append(time.perf_counter() - t0 - dq.extra.get("polish_time", 0.0))
                 alone.append(dq.extra["solve_time"])
             peer.append(dq)
             t_daqp_all.append(float(np.median(times)))

@@ -134,3 +134,44 @@ def test_the_previous_sequence_goes_first_among_the_open_ones():
         assert sorted(st2.order.tolist()) == sorted(first.tolist())
         moved += 1
     assert moved > 0
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_the_numpy_box_qp_of_the_old_path_agrees_with_box_min(n, rng):
+    # platoon.enumeration still exports the batched numpy box QP; the solver now uses box_min.
+    from platoon.enumeration import box_qp, box_qp_patterns
+    from platoon.solvers.boxqp import box_patterns
+
+    G = np.stack([random_definite(rng, n) for _ in range(40)])
+    b = np.einsum("sij,sj->si", G, rng.uniform(-3, 3, (40, n)))
+    x_np, bound_np, ok = box_qp(G, b, 0.0, -1.0, 1.0, max_iter=4 * n)
+    x_pt, bound_pt, ok_pt = box_qp_patterns(box_patterns(G, -1.0, 1.0), G, b, 0.0, -1.0, 1.0)
+    assert ok.all() and ok_pt.all()
+    for s in range(40):
+        x = np.empty(n)
+        kkt, bound = box_min(G[s], b[s], -1.0, 1.0, x)
+        assert kkt
+        np.testing.assert_allclose(x_np[s], x, atol=1e-8)
+        np.testing.assert_allclose(x_pt[s], x, atol=1e-8)
+        assert bound_np[s] == pytest.approx(bound, rel=1e-8, abs=1e-12)
+        assert bound_pt[s] == pytest.approx(bound, rel=1e-8, abs=1e-12)
+
+
+def test_an_answer_outlives_the_next_solve():
+    # The solver's work arrays are overwritten every step; what it returns must not be them.
+    from platoon.control.mpc import HybridMPC
+
+    p = MPCParams(horizon=3)
+    mpc = HybridMPC(p)
+    cases = random_cases(p, 40, 11)
+    kept = []
+    for state, leader in cases:
+        sol = mpc.solve(state, leader)
+        kept.append((sol, sol.omega.copy(), sol.states.copy(), sol.du.copy()))
+    hits = 0
+    for sol, omega, states, du in kept:
+        np.testing.assert_array_equal(sol.omega, omega)
+        np.testing.assert_array_equal(sol.states, states)
+        np.testing.assert_array_equal(sol.du, du)
+        hits += sol.feasible and sol.stats["unconstrained_hits"] > 0
+    assert hits > 5  # answers taken straight from the work arrays were among them
