@@ -95,7 +95,10 @@ class SequenceQP:
         else:
             # One workspace for all sequences, started from the last answer: sequences alike
             # have answers alike (upkie-style: init once, update and solve afterwards).
-            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=True)
+            # The preconditioner stays the first sequence's: sequences of one step are alike,
+            # and re-equilibrating each costs a tenth of the solve (answers unchanged: they
+            # are polished on their active set below).
+            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=False)
             qp.settings.initial_guess = _WARM
         qp.solve()
         info = qp.results.info
@@ -147,7 +150,14 @@ class SequenceQP:
         K[:n, :n] = G
         K[:n, n:] = A.T
         K[n:, :n] = A
-        sol = np.linalg.lstsq(K, np.concatenate([b, target]), rcond=None)[0]
+        rhs = np.concatenate([b, target])
+        try:
+            # Independent active rows: a plain solve, a fifth of lstsq's cost.
+            sol = np.linalg.solve(K, rhs)
+            if not np.abs(K @ sol - rhs).max() <= 1e-9 * (np.abs(rhs).max() + 1e-300):
+                raise np.linalg.LinAlgError
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]  # dependent rows: the least-norm answer
         cand = np.clip(sol[:n], self._lo, self._hi)
         ac = A_all @ cand
         tol = self.params.feas_tol
