@@ -346,6 +346,7 @@ class EnumerationSolver:
                 best_s, best_cost, best_w = st.best, float(lb[st.best]), st.w[st.best].copy()
             queue = st.order
         qp_time = 0.0  # the longest QP of this solve [s], to judge whether another fits
+        self._qps.begin_step()
         while queue.size:
             s = int(queue[0])
             queue = queue[1:]
@@ -358,10 +359,13 @@ class EnumerationSolver:
                 break
             started = time.perf_counter()
             C, lo, hi = sequence_rows(self._th_rows, P[s], rhs_n[s], th_lo[s], th_hi[s], INF)
-            x, cost, iters = self._qps.solve(fam.offsets[s], G[s], b[s], cc, C, lo, hi)
+            x, cost, iters = self._qps.solve(fam.offsets[s], G[s], b[s], cc, C, lo, hi, deadline)
             qp_time = max(qp_time, time.perf_counter() - started)
             res.qps += 1
             res.qp_iterations += iters
+            if self._qps.timed_out:
+                res.optimal = False  # this sequence is left unsettled: the best so far
+                break
             if x is not None and cost < best_cost:
                 best_cost, best_s, best_w = cost, s, x
             if self.exhaustive or queue.size == 0:

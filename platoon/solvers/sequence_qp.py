@@ -13,6 +13,7 @@ infeasible verdict its phase-1 row weights (a certificate to try on others).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,9 @@ class SequenceQP:
         self._lo = np.full(self._n, params.omega_min, dtype=float)
         self._hi = np.full(self._n, params.omega_max, dtype=float)
         self._shared: Any = None  # the warm-started workspace
+        self._new_step = True
+        #: Whether the last solve gave up for want of time (its None answer is no verdict).
+        self.timed_out = False
         #: Multipliers of the C rows at the last solved QP, in the unscaled cost's units
         #: (positive: an upper bound active, negative: a lower one); None after an infeasible one.
         self.last_duals: np.ndarray | None = None
@@ -65,6 +69,10 @@ class SequenceQP:
         """Forget the warm start."""
         self._shared = None
 
+    def begin_step(self) -> None:
+        """A new MPC step: its first QP re-equilibrates the workspace (its data differ)."""
+        self._new_step = True
+
     def _new_qp(self, max_iter: int) -> Any:
         qp = _QP(self._n, 0, self._n_in, True)
         st = qp.settings
@@ -74,13 +82,20 @@ class SequenceQP:
         st.verbose = False
         return qp
 
-    def solve(self, seq, G, b, cc, C, lo, hi):
+    def solve(self, seq, G, b, cc, C, lo, hi, deadline: float | None = None):
         """Solve one sequence's QP; returns (w or None, cost, iterations).
 
         The cost is scaled so the Hessian's largest diagonal entry is 2 (B's entries are near
         1e-3, so the raw Hessian is near 1e-6 and tolerances would be meaningless); the rows of
         C are already unit vectors, so the residuals are in metres and radians.
+
+        ``deadline`` (``time.perf_counter()`` [s]): a QP that has not converged quickly is given
+        up when no time is left for its phase 1 and full solve (then :attr:`timed_out` is
+        True and the answer None says nothing about the sequence), and its full solve gets no
+        more iterations than the time left allows.
         """
+        self.timed_out = False
+        started = time.perf_counter()
         scale = 1.0 / max(float(G.diagonal().max()), 1e-300)
         H = (2.0 * scale) * G
         g = (-2.0 * scale) * b
@@ -95,10 +110,11 @@ class SequenceQP:
         else:
             # One workspace for all sequences, started from the last answer: sequences alike
             # have answers alike (upkie-style: init once, update and solve afterwards).
-            # The preconditioner stays the first sequence's: sequences of one step are alike,
-            # and re-equilibrating each costs a tenth of the solve (answers unchanged: they
-            # are polished on their active set below).
-            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=False)
+            # The preconditioner is the step's first sequence's: sequences of one step are
+            # alike, and re-equilibrating each costs a tenth of the solve (answers unchanged:
+            # they are polished on their active set below).
+            qp.update(H=H, g=g, C=C, l=lo, u=hi, update_preconditioner=self._new_step)
+            self._new_step = False
             qp.settings.initial_guess = _WARM
         qp.solve()
         info = qp.results.info
@@ -107,17 +123,26 @@ class SequenceQP:
             # Not converged quickly: settle feasibility first, then solve on a fresh workspace
             # (one that stopped at max_iter does not recover on a re-solve).
             self._shared = None
+            max_iter = self.params.qp_max_iter
+            if deadline is not None:
+                # Seconds per iteration as this QP ran them; the phase 1 costs about as much.
+                per_iter = (time.perf_counter() - started) / max(iters, 1)
+                max_iter = min(max_iter, int((deadline - time.perf_counter()) / per_iter) - iters)
+                if max_iter < 1:
+                    self.timed_out = True
+                    return None, math.inf, iters
             feasible, self.last_farkas = self._phase1(C, lo, hi)
             if not feasible:
                 return None, math.inf, iters
             self.last_farkas = None
-            qp = self._new_qp(self.params.qp_max_iter)
+            qp = self._new_qp(max_iter)
             qp.settings.eps_primal_inf = 1e-30  # feasibility is settled
             qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
             qp.solve()
             info = qp.results.info
             iters += int(info.iter)
             if info.status != _SOLVED:
+                self.timed_out = max_iter < self.params.qp_max_iter
                 return None, math.inf, iters
         z = qp.results.z
         # ProxSuite's stationarity reads H x + g + C'z + box terms = 0 on the scaled cost.

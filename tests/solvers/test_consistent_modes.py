@@ -128,3 +128,36 @@ def test_a_time_budget_returns_the_best_so_far_and_says_so():
     assert limited > 0  # the budget bit: some steps needed QPs after the batched bounds
     with pytest.raises(ValueError, match="time_budget"):
         HybridMPC(p, time_budget=-1.0)
+
+
+def test_a_sequence_qp_out_of_time_says_so_and_gives_no_verdict():
+    """With no time left, a QP that needs its phase 1 is given up (timed_out), not called infeasible."""
+    import time
+
+    from platoon.control.tracking import tracking_data
+    from platoon.solvers.cases import random_cases
+    from platoon.solvers.enumeration import EnumerationSolver
+    from platoon.solvers.kernels import OPEN
+
+    p = MPCParams(horizon=6)
+    solver = EnumerationSolver(p)
+    given_up = settled = 0
+    for state, lead in random_cases(p, 40, 21):
+        st = solver._prepare(tracking_data(p, state, lead))
+        for s in np.flatnonzero(st.status == OPEN)[:6]:
+            C, lo, hi = solver._rows(int(s), st)
+            args = (st.offs[s], st.G[s], st.b[s], st.cc, C, lo, hi)
+            solver.reset()
+            x, _, _ = solver._qps.solve(*args)
+            slow = solver._qps._shared is None  # the quick solve did not converge
+            assert not solver._qps.timed_out
+            solver.reset()
+            x_late, _, _ = solver._qps.solve(*args, deadline=time.perf_counter())
+            if slow:
+                assert solver._qps.timed_out and x_late is None
+                given_up += 1
+            else:
+                assert not solver._qps.timed_out and x_late is not None
+                np.testing.assert_allclose(x_late, x, atol=1e-9)
+                settled += 1
+    assert given_up > 0 and settled > 0
