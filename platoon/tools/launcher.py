@@ -95,6 +95,44 @@ def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> su
     return proc
 
 
+_WARM = "from platoon.control.mpc import HybridMPC, MPCParams; HybridMPC(MPCParams())"
+
+
+def kernels_cached() -> bool:
+    """Whether the solver's compiled kernels are in numba's cache beside their sources.
+
+    Looked up without importing numba (a quarter of a second): the cache index files in the
+    ``__pycache__`` folders of :mod:`platoon.solvers.kernels` and :mod:`platoon.control.compiled`.
+    """
+    here = Path(__file__).resolve().parents[1]
+    return all(
+        any((here / folder / "__pycache__").glob(f"{module}.*.nbi"))
+        for folder, module in (("solvers", "kernels"), ("control", "compiled"))
+    )
+
+
+def _warm_kernels(env: dict[str, str], log_dir: Path) -> subprocess.Popen | None:
+    """Compile the kernels in one process before the controllers start, if not yet cached.
+
+    On a fresh install every controller process would otherwise compile them at once (~5 s of
+    CPU each), and a long chain could miss ``run.startup_timeout``.
+    """
+    if kernels_cached():
+        return None
+    out = open(log_dir / "compile.log", "wb")
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-c", _WARM],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
+    finally:
+        out.close()
+
+
 def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:
     deadline = time.monotonic() + grace
     for p in procs.values():
@@ -259,12 +297,19 @@ def launch(
                 for k in range(1, cfg.platoon.followers + 1)
             }
         )
+        local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
+        warm = _warm_kernels(env, log_dir) if local and cfg.mpc.backend in ("enumeration", "brute") else None
+        if warm is not None:
+            procs["compile"] = warm  # reaped with the rest if anything fails meanwhile
         for name, args in plan:
             if name not in external:
                 procs[name] = _spawn(name, args, env, log_dir)
+        if warm is not None:
+            log.info("compiling the solver's kernels (first run on this machine)")
+            warm.wait()
+            del procs["compile"]
         # Controllers, run.controllers_per_process to a process; every name of a group maps
         # to the group's process, so a group that dies is reported (and restarted) by name.
-        local = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
         per = cfg.run.controllers_per_process or auto_grouping(cfg.platoon.followers)
         for i in range(0, len(local), per):
             group = local[i : i + per]
