@@ -175,3 +175,40 @@ def test_an_answer_outlives_the_next_solve():
         np.testing.assert_array_equal(sol.du, du)
         hits += sol.feasible and sol.stats["unconstrained_hits"] > 0
     assert hits > 5  # answers taken straight from the work arrays were among them
+
+
+def test_the_box_certificate_holds_at_the_edge_of_reach():
+    """Leader dead ahead, just inside and just beyond what full reverse reaches in one step.
+
+    Full reverse moves the robot r Ts omega_max back in one period: a predecessor closer than
+    d_safe by less than that leaves step 0 feasible (no certificate may fire), by more, nothing
+    is feasible (the certificate settles every sequence).  The sweep runs down to a few
+    micrometres either side of the edge, so a certificate loosened by any tolerance shows.
+    """
+    p = MPCParams(horizon=3)
+    solver = EnumerationSolver(p)
+    reach = p.r * p.Ts * p.omega_max  # [m] in one step at full reverse
+    n = 2 * p.horizon
+    verdicts = set()
+    for offset in (-3e-4, -3e-5, -3e-6, 3e-6, 3e-5, 3e-4):
+        d = p.safe_distance - reach + offset  # > d_safe - reach: within reach
+        state = np.zeros(5)
+        leader = np.tile([d, 0.0], (p.horizon, 1))
+        data = tracking_data(p, state, leader)
+        st = solver._prepare(data)
+        for s in np.flatnonzero(st.status != UNREACHABLE):
+            C, lo, hi = solver._rows(int(s), st)
+            scale = 1.0 / st.G[s].diagonal().max()
+            _, flag = daqp_qp(
+                2 * scale * st.G[s],
+                -2 * scale * st.b[s],
+                C,
+                np.concatenate([np.full(n, p.omega_max), np.minimum(hi, 1e30)]),
+                np.concatenate([np.full(n, p.omega_min), np.maximum(lo, -1e30)]),
+            )
+            if st.status[s] == CERTIFIED:
+                assert flag == -1, (offset, s)
+            verdicts.add((offset > 0, int(st.status[s]) == CERTIFIED, flag == 1))
+    # Within reach some sequence is feasible and none of those certified; beyond it, certified.
+    assert (True, False, True) in verdicts and (False, True, False) in verdicts
+    assert (True, True, True) not in verdicts
