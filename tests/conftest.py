@@ -89,7 +89,8 @@ def watch_foxglove():
 
     A plain WebSocket client speaking the Foxglove protocol (subprotocol ``foxglove.sdk.v1``):
     returns ``{"channels": {topic: advertised channel}, "messages": {topic: [(log_ns, payload)]},
-    "times": [server time ns]}``, until ``until(seen)`` holds, ``seconds`` pass or the server goes.
+    "times": [server time ns], "statuses": [status messages]}``, until ``until(seen)`` holds,
+    ``seconds`` pass or the server goes.
     """
     import json
     import struct
@@ -99,7 +100,9 @@ def watch_foxglove():
 
     def watch(url: str, seconds: float, until=None) -> dict:
         channels, messages, times, topics = {}, {}, [], {}
-        seen = {"channels": channels, "messages": messages, "times": times}
+        subscribed: set[int] = set()
+        statuses: list[dict] = []
+        seen = {"channels": channels, "messages": messages, "times": times, "statuses": statuses}
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
             end = time.monotonic() + seconds
             while time.monotonic() < end and not (until is not None and until(seen)):
@@ -116,8 +119,25 @@ def watch_foxglove():
                         for ch in msg["channels"]:
                             channels[ch["topic"]] = ch
                             topics[ch["id"]] = ch["topic"]
-                            subs.append({"id": ch["id"], "channelId": ch["id"]})
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                            # Subscribe once per channel (a repeated subscription id is an error).
+                            if ch["id"] not in subscribed:
+                                subscribed.add(ch["id"])
+                                subs.append({"id": ch["id"], "channelId": ch["id"]})
+                        if subs:
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif msg.get("op") == "status":
+                        statuses.append(msg)
+                    if msg.get("op") == "status" and "Unknown channel ID" in msg.get("message", ""):
+                        # The SDK server records a channel for a client only after queueing its
+                        # advertisement, so a subscription that comes back at once can find it
+                        # unknown; ask again.
+                        ch_id = int(msg["message"].rsplit(":", 1)[1])
+                        time.sleep(0.01)
+                        ws.send(
+                            json.dumps(
+                                {"op": "subscribe", "subscriptions": [{"id": ch_id, "channelId": ch_id}]}
+                            )
+                        )
                 elif frame[0] == 1:  # message data: subscription id, log time, payload
                     sub_id, log_ns = struct.unpack_from("<IQ", frame, 1)
                     messages.setdefault(topics[sub_id], []).append((log_ns, bytes(frame[13:])))

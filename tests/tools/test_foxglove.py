@@ -119,7 +119,8 @@ def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, deco
         assert key in run_keys, key
         ch = seen["channels"][key]
         assert ch["encoding"] == "json" and ch["schemaName"].startswith("platoon.")
-        assert seen["messages"].get(key), key  # subscribed, and messages came
+        counts = {k: len(v) for k, v in seen["messages"].items()}
+        assert seen["messages"].get(key), (key, counts, seen["statuses"])  # subscribed, and messages came
         json.loads(seen["messages"][key][-1][1])
     tfs = decode_all(seen, "foxglove/tf", decode_proto)
     assert {t.child_frame_id for m in tfs for t in m.transforms} == {"leader", "f1", "f2", "f3"}
