@@ -18,9 +18,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from platoon.control.lazy import compiled
 from platoon.control.model import max_mode_jump
-from platoon.control.tracking import TrackingData, tracking_data
+from platoon.control.tracking import TrackingData, compiled, tracking_data
 
 if TYPE_CHECKING:
     from platoon.solvers.result import Backend

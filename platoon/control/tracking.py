@@ -9,14 +9,27 @@ the position rows of M depend on the mode sequence.
 
 from __future__ import annotations
 
+import functools
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
 
-from platoon.control.lazy import compiled
 from platoon.control.model import mode_of
 
-__all__ = ["TrackingData", "tracking_data"]
+__all__ = ["TrackingData", "tracking_data", "compiled"]
+
+
+@functools.cache
+def compiled() -> ModuleType:
+    """The module :mod:`platoon.control.compiled`, imported (numba and all) on the first call.
+
+    Importing numba takes a quarter of a second, which a process that never solves (the CLI's
+    other commands, the world, the camera) should not pay.
+    """
+    from platoon.control import compiled as module
+
+    return module
 
 
 class TrackingData(NamedTuple):

@@ -53,6 +53,7 @@ from platoon.solvers.kernels import (
     screen,
     sequence_rows,
     warm_up,
+    work_arrays,
 )
 from platoon.solvers.result import SequenceResult
 from platoon.solvers.sequence_qp import INF, SequenceQP
@@ -264,20 +265,8 @@ class EnumerationSolver:
             prev = self._index.get(shifted, -1)
         out = self._outputs.get(data.j0 % p.modes)
         if out is None:
-            S, n, N = len(fam.offsets), 2 * p.horizon, p.horizon
-            out = (
-                np.zeros((S, n)),
-                np.zeros((S, N, N)),
-                np.zeros((S, N)),
-                np.zeros((S, N - 1)),
-                np.zeros((S, N - 1)),
-                np.zeros((S, n)),
-                np.zeros(S),
-                np.zeros(S, dtype=np.int8),
-                np.zeros(S, dtype=np.int64),
-            )
-            self._outputs[data.j0 % p.modes] = out
-        best, m = screen(
+            out = self._outputs[data.j0 % p.modes] = work_arrays(len(fam.offsets), p.horizon)
+        best, m, cc = screen(
             fam.G,
             fam.Mt,
             fam.dirs,
@@ -298,7 +287,7 @@ class EnumerationSolver:
             out,
         )
         b, P, rhs_n, th_lo, th_hi, w, lb, status, order = out
-        return _Step(fam, float(data.c @ data.c), b, P, rhs_n, th_lo, th_hi, w, lb, status, order[:m], best)
+        return _Step(fam, cc, b, P, rhs_n, th_lo, th_hi, w, lb, status, order[:m], best)
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -358,7 +347,7 @@ class EnumerationSolver:
                 res.optimal = False
                 break
             started = time.perf_counter()
-            C, lo, hi = sequence_rows(self._th_rows, P[s], rhs_n[s], th_lo[s], th_hi[s], INF)
+            C, lo, hi = self._rows(s, st)
             x, cost, iters = self._qps.solve(fam.offsets[s], G[s], b[s], cc, C, lo, hi, deadline)
             qp_time = max(qp_time, time.perf_counter() - started)
             res.qps += 1
@@ -374,9 +363,7 @@ class EnumerationSolver:
             if farkas is not None:
                 # The weights that made this sequence infeasible, tried on every one left: rows
                 # shared (the same modes so far) fail alike, and similar ones often do.
-                dead = farkas_dead(
-                    farkas, queue, P, rhs_n, th_lo, th_hi, self._th_rows, p.omega_min, p.omega_max, p.feas_tol
-                )
+                dead = self._farkas_certified(farkas, queue, st)
                 res.certified_infeasible += int(np.count_nonzero(dead))
                 queue = queue[~dead]
             nu = self._qps.last_duals

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["box_min", "screen", "lagrangian_bounds", "farkas_dead", "sequence_rows", "warm_up"]
+__all__ = ["box_min", "screen", "lagrangian_bounds", "farkas_dead", "sequence_rows", "warm_up", "work_arrays"]
 
 
 #: Status of a sequence after :func:`screen`.
@@ -195,6 +195,8 @@ def screen(
     -------
     best, m : int
         The best exact sequence (-1: none) and the number of open ones.
+    cc : float
+        ``c'c``, the cost's constant.
     """
     b, P, rhs_n, tlo, thi, w, lb, status, order = out
     S, n, _ = G.shape
@@ -275,7 +277,7 @@ def screen(
         if status[s] == OPEN:
             m += 1
     if m == 0:
-        return best, 0
+        return best, 0, cc
     idx = np.empty(m, dtype=np.int64)
     m = 0
     for s in range(S):
@@ -292,7 +294,7 @@ def screen(
         if not (placed and idx[q] == prev):
             order[j] = idx[q]
             j += 1
-    return best, m
+    return best, m, cc
 
 
 @nb.njit(cache=True, nogil=True)
@@ -399,6 +401,22 @@ def farkas_dead(y, queue, P, rhs_n, tlo, thi, th_rows, lo, hi, tol):  # pragma: 
     return dead
 
 
+def work_arrays(S: int, N: int) -> tuple[np.ndarray, ...]:
+    """:func:`screen`'s output arrays for S sequences of horizon N (see its ``out``)."""
+    n = 2 * N
+    return (
+        np.zeros((S, n)),
+        np.zeros((S, N, N)),
+        np.zeros((S, N)),
+        np.zeros((S, N - 1)),
+        np.zeros((S, N - 1)),
+        np.zeros((S, n)),
+        np.zeros(S),
+        np.zeros(S, dtype=np.int8),
+        np.zeros(S, dtype=np.int64),
+    )
+
+
 _warmed = False
 
 
@@ -418,17 +436,7 @@ def warm_up() -> None:
     table = np.zeros((N, 8))
     table[:, 3] = 1.0
     th_rows = np.zeros((N - 1, n))
-    out = (
-        np.zeros((S, n)),
-        np.zeros((S, N, N)),
-        np.zeros((S, N)),
-        np.zeros((S, N - 1)),
-        np.zeros((S, N - 1)),
-        np.zeros((S, n)),
-        np.zeros(S),
-        np.zeros(S, dtype=np.int8),
-        np.zeros(S, dtype=np.int64),
-    )
+    out = work_arrays(S, N)
     screen(
         G,
         np.zeros((S, n, 5 * N)),

@@ -78,11 +78,12 @@ class LaunchResult:
         )
 
 
-def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
-    out = open(log_dir / f"{name}.log", "wb")
+def _popen(argv: list[str], log_path: Path, env: dict[str, str]) -> subprocess.Popen:
+    """A child in its own session, its output in ``log_path``."""
+    out = open(log_path, "wb")
     try:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "agents", *args],
+        return subprocess.Popen(
+            argv,
             stdout=out,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -91,6 +92,10 @@ def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> su
         )
     finally:
         out.close()
+
+
+def _spawn(name: str, args: list[str], env: dict[str, str], log_dir: Path) -> subprocess.Popen:
+    proc = _popen([sys.executable, "-m", "agents", *args], log_dir / f"{name}.log", env)
     log.debug("started %s (pid %d)", name, proc.pid)
     return proc
 
@@ -119,18 +124,7 @@ def _warm_kernels(env: dict[str, str], log_dir: Path) -> subprocess.Popen | None
     """
     if kernels_cached():
         return None
-    out = open(log_dir / "compile.log", "wb")
-    try:
-        return subprocess.Popen(
-            [sys.executable, "-c", _WARM],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,
-        )
-    finally:
-        out.close()
+    return _popen([sys.executable, "-c", _WARM], log_dir / "compile.log", env)
 
 
 def _end(procs: dict[str, subprocess.Popen], grace: float) -> None:

@@ -7,7 +7,6 @@ which the enumeration uses), on seeded random steps of the benchmark's kind.
 
 from __future__ import annotations
 
-import daqp  # a test extra: the oracle must be there
 import numpy as np
 import pytest
 
@@ -22,39 +21,27 @@ def reachable(st) -> np.ndarray:
     return np.flatnonzero(st.status != UNREACHABLE)
 
 
-def sequence_qps(solver: EnumerationSolver, data):
+def sequence_qps(solver: EnumerationSolver, data, sequence_optimum):
     """(step data, rows C, lo, hi, and per sequence: DAQP's optimum or inf if infeasible)."""
-    p = solver.params
     st = solver._prepare(data)
     rows = [solver._rows(s, st) for s in range(len(st.offs))]
     C, lo, hi = (np.array([r[i] for r in rows]) for i in range(3))
-    n = 2 * p.horizon
     opt = np.full(len(st.offs), np.inf)
     for s in reachable(st):
-        scale = 1.0 / st.G[s].diagonal().max()
-        H = 2.0 * scale * st.G[s]
-        f = -2.0 * scale * st.b[s]
-        bu = np.concatenate([np.full(n, p.omega_max), np.minimum(hi[s], 1e30)])
-        bl = np.concatenate([np.full(n, p.omega_min), np.maximum(lo[s], -1e30)])
-        x, _, flag, _ = daqp.solve(
-            H, f, np.ascontiguousarray(C[s]), bu, bl, np.zeros(len(bu), dtype=np.int32)
-        )
-        if flag == 1:
-            opt[s] = st.cc - 2.0 * st.b[s] @ x + x @ st.G[s] @ x
-        else:
-            assert flag == -1, f"DAQP exit flag {flag}"
+        flag, opt[s] = sequence_optimum(solver, st, s)
+        assert flag in (1, -1), f"DAQP exit flag {flag}"
     return st, C, lo, hi, opt
 
 
 @pytest.mark.parametrize("horizon", [3, 4])
-def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng):
+def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng, sequence_optimum):
     p = MPCParams(horizon=horizon)
     solver = EnumerationSolver(p)
     m = 2 * horizon - 1
     checked = tight = 0
     for state, leader in random_cases(p, 12, 77 + horizon):
         data = tracking_data(p, state, leader)
-        st, C, lo, hi, opt = sequence_qps(solver, data)
+        st, C, lo, hi, opt = sequence_qps(solver, data, sequence_optimum)
         idx = reachable(st)
         feasible = np.isfinite(opt[idx])
         if not feasible.any():
@@ -80,14 +67,14 @@ def test_lagrangian_bounds_never_exceed_a_sequence_optimum(horizon, rng):
 
 
 @pytest.mark.parametrize("horizon", [3, 4])
-def test_farkas_certificates_only_mark_infeasible_sequences(horizon, rng):
+def test_farkas_certificates_only_mark_infeasible_sequences(horizon, rng, sequence_optimum):
     p = MPCParams(horizon=horizon)
     solver = EnumerationSolver(p)
     m = 2 * horizon - 1
     certified = 0
     for state, leader in random_cases(p, 40, 91 + horizon):
         data = tracking_data(p, state, leader)
-        st, C, lo, hi, opt = sequence_qps(solver, data)
+        st, C, lo, hi, opt = sequence_qps(solver, data, sequence_optimum)
         idx = reachable(st)
         infeasible = ~np.isfinite(opt[idx])
         weights = [rng.normal(size=m) for _ in range(3)]

@@ -65,10 +65,9 @@ def test_box_min_inside_the_box_is_the_free_minimiser(rng):
 
 
 @pytest.mark.parametrize("horizon", [2, 3, 5])
-def test_screen_keeps_its_promises(horizon):
+def test_screen_keeps_its_promises(horizon, sequence_optimum):
     p = MPCParams(horizon=horizon)
     solver = EnumerationSolver(p)
-    n = 2 * horizon
     seen = dict.fromkeys((EXACT, OPEN, CERTIFIED, PRUNED), 0)
     for state, leader in random_cases(p, 30, 5 + horizon):
         data = tracking_data(p, state, leader)
@@ -85,17 +84,8 @@ def test_screen_keeps_its_promises(horizon):
             np.testing.assert_allclose(st.P[s], raw[..., 0] / norms[:, None], rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(st.rhs_n[s], data.safety_rhs / norms, rtol=1e-12)
             # Each sequence's QP on DAQP.
-            C, lo, hi = solver._rows(s, st)
-            scale = 1.0 / st.G[s].diagonal().max()
-            x, flag = daqp_qp(
-                2 * scale * st.G[s],
-                -2 * scale * st.b[s],
-                C,
-                np.concatenate([np.full(n, p.omega_max), np.minimum(hi, 1e30)]),
-                np.concatenate([np.full(n, p.omega_min), np.maximum(lo, -1e30)]),
-            )
+            flag, opt = sequence_optimum(solver, st, s)
             assert flag in (1, -1)
-            opt = st.cc - 2 * st.b[s] @ x + x @ st.G[s] @ x if flag == 1 else np.inf
             tol = 1e-7 * max(1.0, abs(opt)) if flag == 1 else 0.0
             if st.status[s] == CERTIFIED:
                 assert flag == -1, "certified infeasible, but DAQP solved it"
@@ -177,7 +167,7 @@ def test_an_answer_outlives_the_next_solve():
     assert hits > 5  # answers taken straight from the work arrays were among them
 
 
-def test_the_box_certificate_holds_at_the_edge_of_reach():
+def test_the_box_certificate_holds_at_the_edge_of_reach(sequence_optimum):
     """Leader dead ahead, just inside and just beyond what full reverse reaches in one step.
 
     Full reverse moves the robot r Ts omega_max back in one period: a predecessor closer than
@@ -188,7 +178,6 @@ def test_the_box_certificate_holds_at_the_edge_of_reach():
     p = MPCParams(horizon=3)
     solver = EnumerationSolver(p)
     reach = p.r * p.Ts * p.omega_max  # [m] in one step at full reverse
-    n = 2 * p.horizon
     verdicts = set()
     for offset in (-3e-4, -3e-5, -3e-6, 3e-6, 3e-5, 3e-4):
         d = p.safe_distance - reach + offset  # > d_safe - reach: within reach
@@ -197,15 +186,7 @@ def test_the_box_certificate_holds_at_the_edge_of_reach():
         data = tracking_data(p, state, leader)
         st = solver._prepare(data)
         for s in np.flatnonzero(st.status != UNREACHABLE):
-            C, lo, hi = solver._rows(int(s), st)
-            scale = 1.0 / st.G[s].diagonal().max()
-            _, flag = daqp_qp(
-                2 * scale * st.G[s],
-                -2 * scale * st.b[s],
-                C,
-                np.concatenate([np.full(n, p.omega_max), np.minimum(hi, 1e30)]),
-                np.concatenate([np.full(n, p.omega_min), np.maximum(lo, -1e30)]),
-            )
+            flag, _ = sequence_optimum(solver, st, s)
             if st.status[s] == CERTIFIED:
                 assert flag == -1, (offset, s)
             verdicts.add((offset > 0, int(st.status[s]) == CERTIFIED, flag == 1))
