@@ -11,6 +11,7 @@ from pathlib import Path
 
 from agents.common import NodeContext, nice
 from platoon.config import Config
+from platoon.io.machine import machine_record
 from platoon.io.messages import MAX_PAYLOAD, Keys, decode, parse
 from platoon.io.recording import Recorder
 from platoon.io.scene import SceneBuilder
@@ -89,6 +90,10 @@ def main(ctx: NodeContext, path: Path) -> int:
     # Off the critical path of a tick: let the world, camera and controllers have the cores
     # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
     nice(10)
-    meta = {"config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run}, "versions": versions()}
+    meta = {
+        "config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
+        "versions": versions(),
+        "machine": machine_record(),
+    }
     with ctx.bus("recorder") as bus:
         return run(ctx.cfg, bus, ctx.keys, path, meta)

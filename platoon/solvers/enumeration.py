@@ -43,6 +43,8 @@ import numpy as np
 
 from platoon.control.model import mode_angle
 from platoon.control.tracking import TrackingData
+from platoon.solvers.dense import gram, residual_sq
+from platoon.solvers.dense import warm_up as warm_up_dense
 from platoon.solvers.kernels import (
     CERTIFIED,
     EXACT,
@@ -166,7 +168,7 @@ class EnumerationSolver:
         for k in range(1, N):
             th_rows[k - 1, 0 : 2 * k : 2] = -self._k_th
             th_rows[k - 1, 1 : 2 * k : 2] = self._k_th
-        self._th_norm = np.linalg.norm(th_rows, axis=1)
+        self._th_norm = np.sqrt((th_rows**2).sum(axis=1))
         self._th_rows = th_rows / self._th_norm[:, None] if N > 1 else th_rows
         self._dth_min = self._k_th * (params.omega_min - params.omega_max)
         self._dth_max = self._k_th * (params.omega_max - params.omega_min)
@@ -177,6 +179,7 @@ class EnumerationSolver:
         # screen()'s output arrays per family, overwritten every step (see _Step).
         self._outputs: dict[int, tuple[np.ndarray, ...]] = {}
         warm_up()
+        warm_up_dense()
 
     # ------------------------------------------------------------------ sequences
     def _family(self, j0: int) -> _Family:
@@ -186,7 +189,9 @@ class EnumerationSolver:
         if fam is None:
             N = self.params.horizon
             ang = np.asarray(mode_angle(key + self._offsets, self.params.modes))
-            cos_a, sin_a = np.cos(ang), np.sin(ang)
+            # Scalar libm, not numpy's vectorised cos/sin (their AVX-512 paths round otherwise).
+            cos_a = np.array([math.cos(a) for a in ang.ravel().tolist()]).reshape(ang.shape)
+            sin_a = np.array([math.sin(a) for a in ang.ravel().tolist()]).reshape(ang.shape)
             T = self._lower[None]
             X = (self._sq[0] * self._h) * T * cos_a[:, None, :]
             Y = (self._sq[1] * self._h) * T * sin_a[:, None, :]
@@ -197,7 +202,8 @@ class EnumerationSolver:
             M[:, 1::5, 0::2] = Y
             M[:, 1::5, 1::2] = Y
             Mt = np.ascontiguousarray(M.transpose(0, 2, 1))
-            G = Mt @ M
+            G = np.empty((len(ang), 2 * N, 2 * N))
+            gram(M, G)  # fixed order, not BLAS: the same bits on every CPU
             width = 2 * math.pi / self.params.modes
             # theta(k), k >= 1, strictly inside its half-open cell: cell_margin from each edge.
             m = self.params.cell_margin
@@ -381,9 +387,8 @@ class EnumerationSolver:
             queue = queue[np.argsort(lb[queue], kind="stable")]
         if best_s < 0 or best_w is None:
             return res
-        r = fam.M[best_s] @ best_w - data.c
         res.feasible = True
-        res.cost = float(r @ r)
+        res.cost = residual_sq(fam.M[best_s], best_w, data.c)
         res.omega = best_w.reshape(N, 2)
         res.sequence = tuple((data.j0 + fam.offsets[best_s]).tolist())
         return res

@@ -12,15 +12,59 @@ infeasible verdict its phase-1 row weights (a certificate to try on others).
 
 from __future__ import annotations
 
+import importlib
 import math
+import sys
 import time
+import types
+import warnings
 from typing import Any
 
 import numpy as np
-import proxsuite
 
-__all__ = ["SequenceQP", "INF"]
+from platoon.solvers.dense import matvec, polish, quad_cost
 
+__all__ = ["SequenceQP", "INF", "proxsuite_build"]
+
+
+def _import_generic_proxsuite() -> types.ModuleType:
+    """ProxSuite with its generic (SSE2) build loaded, whatever the CPU offers.
+
+    ``import proxsuite`` picks its AVX-512, AVX2 or generic extension by the CPU (its
+    ``instructionset`` check), and the vectorised builds sum in an order that depends on the
+    packet width and on how the arrays happen to be aligned: the same QP's answer then differs
+    in its last bits between machines, and between two runs of one machine.  The generic build
+    is as fast on these 4-16 variable QPs (docs/benchmarks.md) and gives the same bits on every
+    x86-64 CPU.  The check is the package's only switch, so it is answered for the import.
+    """
+    module = sys.modules.get("proxsuite")
+    if module is None:
+        check = types.ModuleType("proxsuite.instructionset")
+        check.has_AVX512F = check.has_AVX2 = lambda: False  # type: ignore[attr-defined]
+        sys.modules[check.__name__] = check
+        try:
+            module = importlib.import_module("proxsuite")
+        finally:
+            del sys.modules[check.__name__]
+        if getattr(module, "instructionset", None) is check:
+            delattr(module, "instructionset")  # a later import finds the real one
+    if proxsuite_build(module) != "generic":
+        warnings.warn(
+            "ProxSuite was imported before platoon with its vectorised build: the solver's "
+            "answers may differ in their last bits on another CPU",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return module
+
+
+def proxsuite_build(module: types.ModuleType | None = None) -> str:
+    """Which of ProxSuite's builds is loaded: "generic", "avx2" or "avx512"."""
+    name = getattr(getattr(module or proxsuite, "_submodule", None), "__name__", "")
+    return next((b for b in ("avx512", "avx2") if name.endswith("_" + b)), "generic")
+
+
+proxsuite = _import_generic_proxsuite()
 _QP = proxsuite.proxqp.dense.QP
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
@@ -144,61 +188,14 @@ class SequenceQP:
             if info.status != _SOLVED:
                 self.timed_out = max_iter < self.params.qp_max_iter
                 return None, math.inf, iters
-        z = qp.results.z
+        z = np.ascontiguousarray(qp.results.z)
         # ProxSuite's stationarity reads H x + g + C'z + box terms = 0 on the scaled cost.
         self.last_duals = z[: len(C)] / scale
-        x = self._polish(np.clip(qp.results.x, self._lo, self._hi), z, G, b, C, lo, hi)
-        cost = cc - 2.0 * float(b @ x) + float(x @ G @ x)
-        return x, cost, iters
-
-    def _polish(self, x, z, G, b, C, lo, hi):
-        """Refine a ProxSuite solution on its active set by one KKT solve.
-
-        The Hessian is flat along some directions (entries near 1e-6 next to 1e-4), so a
-        tolerance on the residuals leaves wheel speeds off by up to 1e-4 rad/s and the cost by
-        1e-6.  The active constraints, read off the duals and the slacks, are enforced as
-        equalities and the KKT system solved directly; the result is kept only if it is
-        feasible and no worse.
-        """
-        n = self._n
-        A_all = np.vstack([C, np.eye(n)])
-        lo_all = np.concatenate([lo, self._lo])
-        hi_all = np.concatenate([hi, self._hi])
-        ax = A_all @ x
-        at_lo = ((ax - lo_all) < 1e-7) | (z < -1e-9)
-        at_hi = ((hi_all - ax) < 1e-7) | (z > 1e-9)
-        act = at_lo | at_hi
-        A = A_all[act]
-        target = np.where(at_hi, hi_all, lo_all)[act]
-        m = len(A)
-        K = np.zeros((n + m, n + m))
-        K[:n, :n] = G
-        K[:n, n:] = A.T
-        K[n:, :n] = A
-        rhs = np.concatenate([b, target])
-        try:
-            # Independent active rows: a plain solve, a fifth of lstsq's cost.
-            sol = np.linalg.solve(K, rhs)
-            if not np.abs(K @ sol - rhs).max() <= 1e-9 * (np.abs(rhs).max() + 1e-300):
-                raise np.linalg.LinAlgError
-        except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]  # dependent rows: the least-norm answer
-        cand = np.clip(sol[:n], self._lo, self._hi)
-        ac = A_all @ cand
-        tol = self.params.feas_tol
-        if np.all(ac <= hi_all + tol) and np.all(ac >= lo_all - tol):
-            # G x + A'lam = b: a row at its upper bound needs lam >= 0, at its lower lam <= 0.
-            # With those signs the candidate meets the KKT conditions, so it *is* the optimum
-            # (convex QP), whatever ProxSuite's approximate answer costs: the answer then does
-            # not depend on where ProxSuite started.
-            lam = sol[n:]
-            tol_lam = 1e-9 * (float(np.abs(b).max()) + 1e-300)
-            up, down = at_hi[act], at_lo[act] & ~at_hi[act]
-            if np.all(lam[up] >= -tol_lam) and np.all(lam[down] <= tol_lam):
-                return cand
-            if cand @ G @ cand - 2 * b @ cand <= x @ G @ x - 2 * b @ x:
-                return cand
-        return x
+        x = np.clip(qp.results.x, self._lo, self._hi)
+        # Only the active set is read off ProxSuite's answer: the polished point's bits are the
+        # same on every CPU (platoon.solvers.dense).
+        x, _ = polish(x, z, G, b, C, lo, hi, self._lo, self._hi, self.params.feas_tol)
+        return x, quad_cost(cc, b, G, x), iters
 
     def _phase1(self, C, lo, hi) -> tuple[bool, np.ndarray]:
         """Whether ``lo <= C w <= hi`` has a solution in the wheel box, and the row weights.
@@ -245,7 +242,8 @@ class SequenceQP:
         )
         qp.solve()
         w = np.clip(qp.results.x[:n], self._lo, self._hi)
-        cw = C @ w
+        cw = np.empty(len(C))
+        matvec(C, w, cw)
         viol = max(float(np.max(cw - hi)), float(np.max(lo - cw)), 0.0)
         z = np.maximum(qp.results.z[: len(A)], 0.0)
         y = np.zeros(len(C))

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from platoon.io.machine import differences, machine_record
 from platoon.tools.cli_common import (
     app,
     check_folder,
@@ -137,6 +138,11 @@ def replay(
             f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
             soft_wrap=True,
         )
+        recorded_on = rec.metadata.get("machine")
+        if recorded_on:
+            # Answers should not depend on the machine (docs/design.md); say what differs anyway.
+            for line in differences(dict(recorded_on), machine_record()):
+                console.print(f"  recorded on another machine: {line}", highlight=False, soft_wrap=True)
     if json_out is not None:
         figures = {
             "recording": str(recording),
@@ -190,6 +196,8 @@ def info(
         f"{sum(len(rec.messages.raw(t)) for t in rec.messages)} messages"
     )
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
+    if rec.metadata.get("machine"):
+        console.print(f"machine: {json.dumps(rec.metadata['machine'])}", highlight=False)
     console.print(f"config: {json.dumps(rec.config)}")
     if json_out is not None:
         channels = {}
@@ -207,6 +215,7 @@ def info(
             "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
             "channels": channels,
             "versions": rec.metadata.get("versions", {}),
+            "machine": rec.metadata.get("machine", {}),
             "config": rec.config,
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))

@@ -107,12 +107,13 @@ def kernels_cached() -> bool:
     """Whether the solver's compiled kernels are in numba's cache beside their sources.
 
     Looked up without importing numba (a quarter of a second): the cache index files in the
-    ``__pycache__`` folders of :mod:`platoon.solvers.kernels` and :mod:`platoon.control.compiled`.
+    ``__pycache__`` folders of :mod:`platoon.solvers.kernels`, :mod:`platoon.solvers.dense` and
+    :mod:`platoon.control.compiled`.
     """
     here = Path(__file__).resolve().parents[1]
     return all(
         any((here / folder / "__pycache__").glob(f"{module}.*.nbi"))
-        for folder, module in (("solvers", "kernels"), ("control", "compiled"))
+        for folder, module in (("solvers", "kernels"), ("solvers", "dense"), ("control", "compiled"))
     )
 
 
