@@ -37,10 +37,15 @@ DEFAULT_CONFIG = CONFIG_DIR / "paper.toml"
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """Robot geometry. r: wheel radius [m]; l: wheel track [m]."""
+    """Robot geometry and its wheels' physical limit.
+
+    r: wheel radius [m]; l: wheel track [m]; omega_max: the fastest either wheel turns, either
+    way [rad/s] (the world clips every command beyond it; default the limit of Table I).
+    """
 
     r: float = MPCParams.r
     l: float = MPCParams.l
+    omega_max: float = MPCParams.omega_max
 
 
 @dataclass(frozen=True)
@@ -175,9 +180,16 @@ class RunConfig:
     #: realtime: a robot whose newest command is this many control periods old is braked
     watchdog_periods: int = 3
     #: what the launcher does when a node dies: "stop" (brake all, end the run, exit 1),
-    #: "brake" (the world's watchdog brakes that robot, the run goes on), "restart" (start a
-    #: controller or the leader again; it rejoins at the next tick)
+    #: "brake" (that robot stands and the world stops waiting for it; the run goes on to its
+    #: end and exits 1 naming the node), "restart" (start a controller, a controller group,
+    #: the leader or the viewer again; it rejoins at the next tick)
     on_failure: str = "stop"
+    #: restarts allowed per node process; one that needs more fails the run as "stop" would
+    max_restarts: int = 3
+    #: wall seconds before the first restart of a node, doubling with each further restart
+    restart_backoff: float = 0.5
+    #: wall seconds without a tick after which the run fails, naming the nodes it waits for
+    stall_timeout: float = 10.0
     #: followers' controllers per OS process (each keeps its own Zenoh session and keys);
     #: 0: as many as give one controller process per CPU core
     controllers_per_process: int = 1
@@ -246,6 +258,7 @@ class Config:
 _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "robot.r": (lambda v: v > 0, "a positive number"),
     "robot.l": (lambda v: v > 0, "a positive number"),
+    "robot.omega_max": (lambda v: v > 0, "a positive number"),
     "mpc.Ts": (lambda v: v > 0, "a positive number"),
     "mpc.horizon": (lambda v: 1 <= v <= 8, "an integer from 1 to 8"),
     "mpc.modes": (lambda v: v >= 3, "an integer >= 3"),
@@ -309,6 +322,9 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.watchdog_periods": (lambda v: v >= 1, "an integer >= 1"),
     "run.on_failure": (lambda v: v in ("stop", "brake", "restart"), 'one of "stop", "brake", "restart"'),
     "run.controllers_per_process": (lambda v: 0 <= v <= 64, "an integer from 0 (one process per core) to 64"),
+    "run.max_restarts": (lambda v: 0 <= v <= 100, "an integer from 0 to 100"),
+    "run.restart_backoff": (lambda v: 0 <= v <= 60, "a number of seconds from 0 to 60"),
+    "run.stall_timeout": (lambda v: v > 0, "a positive number"),
 }
 
 

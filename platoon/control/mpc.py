@@ -148,6 +148,13 @@ class MPCParams:
         if self.Q[0] <= 0 or self.Q[1] <= 0:
             # With a zero position weight the QPs lose strict convexity and the optimum is a set.
             raise ValueError(f"Q weights on x and y must be positive, got {self.Q!r}")
+        if self.Q[2] == 0 and self.R == (0.0, 0.0):
+            # The position rows see only omega_L + omega_R: without the heading row or an input
+            # weight nothing prices the turn, the QPs are singular and their optimum a set.
+            raise ValueError(
+                "Q_theta = 0 with R = 0 leaves the turn (omega_R - omega_L) unpriced; "
+                "give Q_theta > 0 or an R weight > 0"
+            )
 
     @property
     def safe_distance(self) -> float:

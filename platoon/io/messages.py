@@ -9,6 +9,7 @@ key                                               schema        published by
 ``world/events``                                  ``event``     world: collisions, watchdog brakes
 ``world/done``                                    ``done``      world: the run is over
 ``control/stop``                                  ``stop``      launcher: brake all and end the run
+``control/brake``                                 ``brake``     launcher: these robots stand, the run goes on
 ``camera/<robot>/pose``                           ``pose``      camera: observed pose, ``t`` = capture
 ``camera/ready``                                  ``ready``     camera: all frames due by ``t`` sent
 ``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
@@ -103,6 +104,11 @@ class Keys:
     def stop(self) -> str:
         """The launcher's stop request."""
         return f"{self.root}/control/stop"
+
+    @property
+    def brake(self) -> str:
+        """The launcher's brake request: robots whose node died stand (``on_failure = "brake"``)."""
+        return f"{self.root}/control/brake"
 
     @property
     def timing(self) -> str:
@@ -200,6 +206,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["reason"],
         "properties": {"reason": {"type": "string"}},
     },
+    "brake": {
+        "title": "platoon.Brake",
+        "type": "object",
+        "required": ["robots", "reason"],
+        "properties": {"robots": {"type": "array"}, "reason": {"type": "string"}},
+    },
     "timing": {
         "title": "platoon.Timing",
         "type": "object",
@@ -252,6 +264,7 @@ def schema_for_key(key: str) -> str | None:
         ("world", "events"): "event",
         ("world", "done"): "done",
         ("control", "stop"): "stop",
+        ("control", "brake"): "brake",
         ("timing", "world"): "timing",
         ("viewer",): "viewer",
     }.get(tuple(rest))

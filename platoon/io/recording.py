@@ -13,7 +13,9 @@ Foxglove's 3D panel, and the shipped layout fits every run.  Recordings made bef
 from __future__ import annotations
 
 import json
+import logging
 import math
+import struct
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -29,6 +31,8 @@ if TYPE_CHECKING:
     from platoon.io.scene import Derived, SceneBuilder
 
 __all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "ChannelInfo"]
+
+log = logging.getLogger(__name__)
 
 _GENERIC = {"title": "platoon.Json", "type": "object"}
 
@@ -217,8 +221,13 @@ def read_recording(path: str | Path) -> Recording:
     half a record) is read as far as it goes and marked ``truncated``.  A missing file or one
     that is not MCAP raises :class:`RecordingError`.
     """
+    from mcap.exceptions import McapError
     from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.stream_reader import CRCValidationError, StreamReader
+    from zstandard import ZstdError
+
+    # What a file cut short or damaged raises; anything else is a bug of ours and goes up.
+    damaged = (McapError, CRCValidationError, ZstdError, struct.error)
 
     path = Path(path)
     rec = Recording(path)
@@ -253,7 +262,8 @@ def read_recording(path: str | Path) -> Recording:
                     rec.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, (DataEnd, Footer)):
                     ended = True
-        except Exception:  # noqa: BLE001 - a cut-off record ends the readable part
+        except damaged as exc:  # a cut-off or damaged record ends the readable part
+            log.debug("%s: readable up to a %s", path, type(exc).__name__)
             ended = False
     rec.truncated = not ended
     return rec

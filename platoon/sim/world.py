@@ -17,7 +17,18 @@ from platoon.control.chain import robot_names
 from platoon.control.model import exact_step
 from platoon.sim.layout import platoon_layout
 
-__all__ = ["World"]
+__all__ = ["World", "clip_command"]
+
+
+def clip_command(wheels: tuple[float, float], limit: float) -> tuple[float, float]:
+    """Wheel speeds (omega_L, omega_R) [rad/s] within the robot's physical limit ``limit``.
+
+    A speed beyond the limit by more than 1e-9 rad/s is clipped to it (answers that sit on the
+    bound are not clipped, so they are not counted as saturated); the same pair otherwise.
+    """
+    if all(abs(w) <= limit + 1e-9 for w in wheels):
+        return wheels
+    return (min(max(wheels[0], -limit), limit), min(max(wheels[1], -limit), limit))
 
 
 class World:

@@ -32,6 +32,7 @@ FOLLOWER_METRICS = (
     "spacing_error_rms_m",
     "spacing_error_peak_m",
     "collisions",
+    "saturated_commands",
 )
 
 
@@ -73,6 +74,9 @@ def follower_metrics(
     """
     names = rec.robots("cmd")
     truth = truth if truth is not None else _chain_truth(rec, names)
+    timing = rec.topic("timing/world")
+    # The world's count of each robot's commands clipped to the wheel limit, as of its last tick.
+    saturated = timing[-1].get("saturated", {}) if timing else {}
     out: dict[str, dict[str, float]] = {}
     for n in names:
         if n == "leader":
@@ -144,6 +148,7 @@ def follower_metrics(
                     if e.get("kind") == "collision" and n in e.get("robots", [])
                 )
             ),
+            "saturated_commands": int(saturated.get(n, 0)) if isinstance(saturated, dict) else 0,
         }
     return out
 

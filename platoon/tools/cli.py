@@ -302,7 +302,9 @@ def run(
             },
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
-    if res.failed:
+    if res.hung:
+        err.print(f"[red]node {', '.join(res.hung)} did not end with the run[/]: ended; logs in {logs}")
+    elif res.failed:
         err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); logs in {logs}")
     if not res.ok:
         raise typer.Exit(1)

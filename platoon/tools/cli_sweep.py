@@ -63,6 +63,9 @@ def sweep(
     scheduler: str | None = typer.Option(
         None, "--scheduler", help="A Dask scheduler, tcp://HOST:PORT: its workers run the points."
     ),
+    run_timeout: float = typer.Option(
+        3600.0, "--run-timeout", min=0.001, help="A run not over after this [s] is ended: status 124."
+    ),
 ) -> None:
     """Run a grid of settings times seeds, one real platoon run each; a row per run in results.csv."""
     from platoon.config import ConfigError
@@ -133,7 +136,7 @@ def sweep(
     t0 = time.monotonic()
     try:
         if todo:
-            finished = _run_all(todo, out, keep, jobs, scheduler, rows, results, varied)
+            finished = _run_all(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout)
             stopped = finished < len(todo)
     except KeyboardInterrupt:
         stopped = True
@@ -152,8 +155,20 @@ def sweep(
         raise typer.Exit(1)
 
 
+def _row(point, fut) -> dict[str, Any]:
+    """The row a finished future holds; a run that raised is a failed row, not the sweep's end."""
+    from platoon.tools import sweep as sw
+
+    try:
+        return fut.result()
+    except Exception as exc:  # noqa: BLE001 - any error of one run is that run's row
+        row = sw.row_of(point, 1, math.nan, None)
+        row["error"] = f"{type(exc).__name__}: {exc}"[:300]
+        return row
+
+
 def _run_all(
-    todo, out: Path, keep: str | None, jobs: int, scheduler: str | None, rows, results, varied
+    todo, out: Path, keep: str | None, jobs: int, scheduler: str | None, rows, results, varied, timeout
 ) -> int:
     """Run the points, appending each finished row (and rewriting results.csv); returns how many."""
     from platoon.tools import sweep as sw
@@ -180,7 +195,7 @@ def _run_all(
             )
 
         if scheduler is not None:
-            _on_dask(scheduler, todo, str(out.resolve()), keep, finish)
+            _on_dask(scheduler, todo, str(out.resolve()), keep, finish, timeout)
             return count
         with ThreadPoolExecutor(max_workers=jobs) as pool:
             futures: dict[Future, Any] = {}
@@ -189,11 +204,11 @@ def _run_all(
                 while queue or futures:
                     while queue and len(futures) < jobs:
                         point = queue.pop(0)
-                        futures[pool.submit(sw.execute, point, str(out), keep)] = point
+                        futures[pool.submit(sw.execute, point, str(out), keep, False, timeout)] = point
                     ready, _ = wait(list(futures), return_when=FIRST_COMPLETED, timeout=0.5)
                     for fut in ready:
                         point = futures.pop(fut)
-                        finish(point, fut.result())
+                        finish(point, _row(point, fut))
             except KeyboardInterrupt:
                 # Stop the runs under way as Ctrl-C stops a run; their rows are not kept.
                 sw.stop_all()
@@ -204,7 +219,7 @@ def _run_all(
     return count
 
 
-def _on_dask(address: str, todo, workdir: str, keep: str | None, finish) -> None:
+def _on_dask(address: str, todo, workdir: str, keep: str | None, finish, timeout: float) -> None:
     """Submit every point to the Dask scheduler at ``address``; ``finish`` each row as it comes."""
     try:
         from distributed import Client, as_completed
@@ -218,12 +233,14 @@ def _on_dask(address: str, todo, workdir: str, keep: str | None, finish) -> None
         fail(f"--scheduler: cannot reach {address}: {exc}")
     try:
         futures = {
-            client.submit(sw.execute, p, workdir, keep, True, key=f"platoon-{p.run_id}", pure=False): p
+            client.submit(
+                sw.execute, p, workdir, keep, True, timeout, key=f"platoon-{p.run_id}", pure=False
+            ): p
             for p in todo
         }
         try:
             for fut in as_completed(futures):
-                finish(futures[fut], fut.result())
+                finish(futures[fut], _row(futures[fut], fut))
         except KeyboardInterrupt:
             client.cancel(list(futures))
             raise

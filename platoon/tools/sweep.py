@@ -253,6 +253,24 @@ def stop_all() -> None:
             pass
 
 
+#: A run's status in results.csv when it did not end within the sweep's ``--run-timeout``.
+TIMED_OUT = 124
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End a run's process group: SIGINT (its clean stop), SIGKILL after 10 s; gone already is fine."""
+    for sig, wait in ((signal.SIGINT, 10.0), (signal.SIGKILL, None)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break  # the group is gone: nothing left to end
+        try:
+            proc.wait(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+
+
 def execute(
     point: Point, workdir: str, keep: str | None = None, remote: bool = False, timeout: float = 3600.0
 ) -> dict[str, Any]:
@@ -286,16 +304,17 @@ def execute(
         env=dict(os.environ, COLUMNS="200"),
     )
     RUNNING.add(proc)
+    status: int | None = None
     try:
         _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        # Too slow: stopped as Ctrl-C would, and a row of its own (status 124, as timeout(1)
+        # gives), so the sweep goes on and keeps every other row.
+        _stop(proc)
+        err = (proc.communicate()[1] or "") + f"\nno result within --run-timeout {timeout:g} s"
+        status = TIMED_OUT
     except BaseException:
-        # Interrupted (Ctrl-C, a cancelled task) or too slow: stop the run as Ctrl-C would.
-        try:
-            os.killpg(proc.pid, signal.SIGINT)
-            proc.wait(timeout=10)
-        except (subprocess.TimeoutExpired, ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        _stop(proc)  # interrupted (Ctrl-C, a cancelled task): stop the run as Ctrl-C would
         raise
     finally:
         RUNNING.discard(proc)
@@ -309,10 +328,10 @@ def execute(
         rec.unlink(missing_ok=True)
     host = socket.gethostname()
     where = (lambda p: f"{host}:{p}") if remote else str
-    row = row_of(point, proc.returncode, wall, data)
+    row = row_of(point, proc.returncode if status is None else status, wall, data)
     row["log"] = where(logs)
     row["recording"] = where(rec) if keep and rec.exists() else ""
-    if proc.returncode != 0 and err.strip():
+    if row["status"] != 0 and err.strip():
         row["error"] = err.strip().splitlines()[-1][:300]
     return row
 

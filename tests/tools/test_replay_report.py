@@ -294,6 +294,18 @@ def test_unreadable_and_truncated_files(fresh, tmp_path):
     assert out.returncode == 0 and "truncated" in out.stderr
 
 
+def test_a_reader_bug_is_not_called_a_truncated_file(monkeypatch):
+    # The reader's own error surfaces; only a file cut short or damaged reads as truncated.
+    from platoon.io import recording
+
+    def broken(self, topic, log_time, payload):
+        raise KeyError("own_t")
+
+    monkeypatch.setattr(recording._Messages, "add", broken)
+    with pytest.raises(KeyError, match="own_t"):
+        read_recording(GOLDEN[0])
+
+
 @pytest.mark.slow
 def test_paper_claims_hold(tmp_path):
     """R > 0 tames abrupt wheel acceleration (Figs. 7 vs 9); N = 2 cuts the overshoot at the

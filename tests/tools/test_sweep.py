@@ -219,3 +219,19 @@ def test_a_dask_scheduler_gives_the_same_rows(local, tmp_path):
                 continue
             assert v == mine[k], (k, v, mine[k])
         assert ":" in r["log"]  # host:path, a worker's filesystem
+
+
+def test_a_run_that_hangs_is_a_row_of_its_own_and_the_sweep_goes_on(tmp_path, command_lines):
+    # The 400 s run cannot end within the run timeout: it stands for a run that hangs.
+    out = tmp_path / "hung"
+    res = cli(
+        "sweep", "--grid", "sim.duration=[2,400]", "--seeds", "0", "--run-timeout", "15", "--out", str(out)
+    )
+    assert res.returncode == 1, res.stdout + res.stderr
+    rows = {r["sim.duration"]: r for r in rows_of(out / "results.csv")}
+    assert set(rows) == {"2", "400"}
+    assert rows["2"]["status"] == "0" and math.isfinite(float(rows["2"]["min_gap_m_min"]))
+    hung = rows["400"]
+    assert hung["status"] == "124" and "run-timeout" in hung["error"]
+    assert Path(hung["log"]).is_dir() and (Path(hung["log"]) / "world.log").exists()
+    assert not command_lines(str(out)), command_lines(str(out))

@@ -1,0 +1,276 @@
+"""Faults the supervisor must survive or report: restarts, brakes, hangs, early exits, bad commands.
+
+A fault is injected into a run's real processes without any hook in the package: a
+``sitecustomize`` module on the nodes' PYTHONPATH makes SIGUSR1 exit a node with code 1 and
+SIGUSR2 with code 0, and crashes a node named in ``PLATOON_TEST_CRASH`` as it starts; SIGKILL and
+SIGSTOP come from the test.  Each fault is sent at a tick the run reports (``on_tick``), never
+after a sleep from a process's spawn.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from platoon.config import load_config
+from platoon.io.recording import read_recording
+from platoon.tools.analysis import summary
+from platoon.tools.launcher import launch
+
+pytestmark = pytest.mark.slow
+
+SITECUSTOMIZE = """
+import os, signal
+_cmd = open("/proc/self/cmdline", "rb").read().decode(errors="replace").split("\\0")
+if "agents" in _cmd:
+    _i = _cmd.index("agents")
+    _kind = _cmd[_i + 1] if len(_cmd) > _i + 1 else ""
+    _robot = _cmd[_cmd.index("--robot") + 1] if "--robot" in _cmd else ""
+    _name = f"{_kind}-{_robot}" if _robot else _kind
+    signal.signal(signal.SIGUSR1, lambda *a: os._exit(1))
+    signal.signal(signal.SIGUSR2, lambda *a: os._exit(0))
+    if _name in os.environ.get("PLATOON_TEST_CRASH", "").split(";"):
+        os._exit(1)
+"""
+
+
+@pytest.fixture
+def faults(tmp_path, monkeypatch):
+    """Put the fault injector on the nodes' path; ``faults.crash(name)`` crashes a node at start."""
+    where = tmp_path / "inject"
+    where.mkdir()
+    (where / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(where), os.environ.get("PYTHONPATH", "")]))
+
+    class Faults:
+        @staticmethod
+        def crash(*names: str) -> None:
+            monkeypatch.setenv("PLATOON_TEST_CRASH", ";".join(names))
+
+    return Faults
+
+
+class At:
+    """``on_spawn``/``on_tick`` pair: send ``sig`` to node ``name`` once the run reaches ``tick``."""
+
+    def __init__(self, name: str, sig: int, tick: int, Ts: float) -> None:
+        self.name, self.sig, self.t = name, sig, tick * Ts - 1e-9
+        self.procs: dict = {}
+        self.sent: float | None = None  # time.monotonic() of the signal
+        self.sent_t: float | None = None  # the sim time it was sent at
+
+    def spawn(self, procs) -> None:
+        self.procs.update(procs)
+
+    def tick(self, t: float) -> None:
+        if self.sent is None and t >= self.t:
+            os.kill(self.procs[self.name].pid, self.sig)
+            self.sent, self.sent_t = time.monotonic(), t
+
+
+def no_process_of(run: str) -> list[str]:
+    """Command lines of live processes that name ``run`` (zombies and this process left out)."""
+    left = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if run in cmd and state != "Z":
+            left.append(cmd)
+    return left
+
+
+def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(tmp_path, faults, watch_foxglove):
+    over = ['run.on_failure="restart"', "platoon.followers=1", "sim.duration=30.0"]
+    cfg = load_config(None, over)
+    kill = At("leader", signal.SIGKILL, 20, cfg.mpc.Ts)
+    urls: list[str] = []
+    seen: dict = {}
+    watchers: list[threading.Thread] = []
+
+    def viewer(url: str) -> None:
+        urls.append(url)
+
+        def watch() -> None:  # the leader's ground truth, served after the restart
+            def after_restart(s) -> bool:
+                poses = s["messages"].get(f"platoon/{res_id}/world/leader/pose", [])
+                return kill.sent_t is not None and any(ns > (kill.sent_t + 1.0) * 1e9 for ns, _ in poses)
+
+            seen.update(watch_foxglove(url, 60.0, until=after_restart))
+
+        watchers.append(threading.Thread(target=watch, daemon=True))
+        watchers[-1].start()
+
+    res_id = "leader-restart"
+    res = launch(
+        cfg,
+        None,
+        over,
+        record=tmp_path / "r.mcap",
+        run_id=res_id,
+        foxglove="127.0.0.1:0",
+        on_viewer=viewer,
+        on_spawn=kill.spawn,
+        on_tick=kill.tick,
+    )
+    assert kill.sent is not None
+    assert res.ok and res.restarted == ["leader"], (res.done, res.returncodes)
+    assert len(urls) == 1  # one viewer, started once
+    watchers[0].join(timeout=30)
+    rec = read_recording(res.recording)
+    ticks = [c["tick"] for c in rec.topic("cmd/leader")]
+    assert ticks == list(range(round(30.0 / cfg.mpc.Ts)))  # every tick, the ones after the restart too
+    poses = seen["messages"][f"platoon/{res_id}/world/leader/pose"]
+    assert max(ns for ns, _ in poses) > (kill.sent_t + 1.0) * 1e9  # the viewer still served
+    assert not no_process_of(res_id)
+
+
+def test_a_node_that_crashes_at_start_up_ends_the_run_after_its_restarts(tmp_path, faults):
+    faults.crash("controller-f1")
+    over = ['run.on_failure="restart"', "platoon.followers=2", "run.max_restarts=3"]
+    cfg = load_config(None, over)
+    res = launch(cfg, None, over, record=tmp_path / "crash.mcap", run_id="crashing")
+    assert res.failed == ["controller-f1"] and not res.ok
+    assert res.restarted == ["controller-f1"] * 3
+    assert res.done["reason"] == "stopped: node controller-f1 died (restarted 3 times)"
+    backoffs = sum(cfg.run.restart_backoff * 2**k for k in range(3))
+    print(f"FIGURE start-up crash: run over in {res.wall_time:.2f} s (backoffs {backoffs:.1f} s)")
+    assert res.wall_time <= backoffs + 5.0
+    assert not no_process_of("crashing") and not (tmp_path / "crash.auth").exists()
+
+
+def test_a_controller_group_restarts_as_a_group(tmp_path, faults):
+    over = [
+        'run.on_failure="restart"',
+        "platoon.followers=2",
+        "run.controllers_per_process=2",
+        "sim.duration=15.0",
+    ]
+    cfg = load_config(None, over)
+    kill = At("controller-f1", signal.SIGKILL, 30, cfg.mpc.Ts)
+    res = launch(cfg, None, over, record=tmp_path / "g.mcap", on_spawn=kill.spawn, on_tick=kill.tick)
+    assert res.ok and res.restarted == ["controller-f1", "controller-f2"], res.done
+    logs = sorted(p.name for p in (tmp_path / "g.logs").glob("controller*.log"))
+    assert logs == ["controllers-f1-f2.log"]  # one process for the group, before and after
+    text = (tmp_path / "g.logs" / "controllers-f1-f2.log").read_text()
+    assert text.count("controller node of run") == 2  # started, then restarted (the log appended)
+    rec = read_recording(res.recording)
+    for robot in ("f1", "f2"):
+        assert [c["tick"] for c in rec.topic(f"cmd/{robot}")] == list(range(round(15.0 / cfg.mpc.Ts)))
+
+
+def test_a_node_that_exits_0_before_the_end_is_a_failure(tmp_path, faults):
+    over = ["platoon.followers=2", "sim.duration=20.0"]
+    cfg = load_config(None, over)
+    quit_ = At("controller-f2", signal.SIGUSR2, 20, cfg.mpc.Ts)
+    res = launch(cfg, None, over, record=tmp_path / "q.mcap", on_spawn=quit_.spawn, on_tick=quit_.tick)
+    assert quit_.sent is not None and res.returncodes["controller-f2"] == 0
+    assert res.failed == ["controller-f2"] and not res.ok
+    assert res.done["reason"] == "stopped: node controller-f2 died"
+
+
+def test_lockstep_brake_goes_on_to_the_end_and_the_braked_robot_stands(tmp_path, faults):
+    over = ['run.on_failure="brake"', "platoon.followers=3", "sim.duration=20.0"]
+    cfg = load_config(None, over)
+    kill = At("controller-f2", signal.SIGKILL, 40, cfg.mpc.Ts)  # the leader is driving then
+    res = launch(cfg, None, over, record=tmp_path / "b.mcap", on_spawn=kill.spawn, on_tick=kill.tick)
+    assert res.done["reason"] == "duration" and res.ticks == round(20.0 / cfg.mpc.Ts)
+    assert res.failed == ["controller-f2"] and not res.ok  # the CLI exits 1 naming it
+    rec = read_recording(res.recording)
+    brake = [e for e in rec.topic("world/events") if e["kind"] == "brake"]
+    assert [e["robots"] for e in brake] == [["f2"]]
+    t_brake = brake[0]["t"]
+    f2 = [p for p in rec.topic("world/f2/pose") if p["t"] >= t_brake + cfg.mpc.Ts]
+    assert f2 and max(math.dist((p["x"], p["y"]), (f2[-1]["x"], f2[-1]["y"])) for p in f2) < 1e-9
+    # The robot behind keeps d_safe from the one that stands, in ground truth; nobody collides.
+    f3 = {p["t"]: p for p in rec.topic("world/f3/pose")}
+    gaps = [math.dist((p["x"], p["y"]), (f3[p["t"]]["x"], f3[p["t"]]["y"])) for p in f2 if p["t"] in f3]
+    print(f"FIGURE lockstep brake: f3 to the braked f2 at least {min(gaps):.4f} m")
+    assert min(gaps) >= cfg.mpc.d_safe
+    assert all(m["collisions"] == 0 for m in summary(rec)["followers"].values())
+
+
+@pytest.mark.parametrize("node", ["camera", "recorder"])
+def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node):
+    # The world's own command timeout set long, so the launcher's stall watchdog must see it.
+    over = ["platoon.followers=2", "sim.duration=60.0", "run.cmd_timeout=60.0", "run.stall_timeout=3.0"]
+    cfg = load_config(None, over)
+    stop = At(node, signal.SIGSTOP, 20, cfg.mpc.Ts)
+    run_id = f"stalled-{node}"
+    res = launch(
+        cfg, None, over, record=tmp_path / "s.mcap", run_id=run_id, on_spawn=stop.spawn, on_tick=stop.tick
+    )
+    took = time.monotonic() - stop.sent
+    print(f"FIGURE stall: {node} stopped, the run over {took:.1f} s later ({res.done})")
+    assert res.failed == [node], (res.done, res.returncodes)
+    assert not res.ok and took < cfg.run.stall_timeout + 12.0  # + the world's stop, + ending a stopped node
+    assert not no_process_of(run_id) and not (tmp_path / "s.auth").exists()
+    rec = read_recording(tmp_path / "s.mcap")
+    assert rec.topic("cmd/f1")  # finished or truncated, readable up to the fault
+
+
+def test_the_world_clips_commands_to_the_wheel_limit(tmp_path, connect_when_up):
+    from platoon.io.auth import read_credential
+    from platoon.io.bus import ZenohBus, free_port
+    from platoon.io.messages import Keys, encode, parse
+
+    over = ["platoon.followers=1", "sim.duration=3.0"]
+    cfg = load_config(None, over)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out: dict = {}
+    run = threading.Thread(
+        target=lambda: out.update(
+            res=launch(
+                cfg,
+                None,
+                over,
+                record=tmp_path / "fast.mcap",
+                listen=endpoint,
+                run_id="too-fast",
+                external=("controller-f1",),
+            )
+        )
+    )
+    run.start()
+    keys = Keys("too-fast")
+    cred = tmp_path / "fast.auth" / "controller-f1.json"
+    deadline = time.monotonic() + 30
+    while not cred.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        with ZenohBus(endpoint, "controller-f1", keys, auth=read_credential(cred, "controller-f1")) as bus:
+            ready = bus.subscribe(keys.camera_ready)
+            bus.ready()
+            while True:  # a rogue controller: 50 rad/s on both wheels, every tick
+                msg = parse(ready.recv()[1], "ready")
+                if msg is None:
+                    continue
+                if msg.get("final"):
+                    break
+                bus.put(
+                    keys.cmd("f1"),
+                    encode({"t": msg["t"], "tick": msg["tick"], "omega_l": 50.0, "omega_r": 50.0}),
+                )
+    finally:
+        run.join(timeout=60)
+    res = out["res"]
+    ticks = round(3.0 / cfg.mpc.Ts)
+    assert res.ok and res.done["saturated_commands"] == ticks
+    rec = read_recording(res.recording)
+    # Straight ahead at the limit from the first command (ticks 1 to 5, before it reaches the leader).
+    poses = {round(p["t"], 6): p for p in rec.topic("world/f1/pose")}
+    a, b = poses[round(1 * cfg.mpc.Ts, 6)], poses[round(5 * cfg.mpc.Ts, 6)]
+    speed = math.dist((a["x"], a["y"]), (b["x"], b["y"])) / (b["t"] - a["t"])
+    limit = cfg.robot.r * cfg.robot.omega_max  # r/2 (omega_L + omega_R) at the limit
+    assert speed == pytest.approx(limit, rel=1e-3)
+    assert summary(rec)["followers"]["f1"]["saturated_commands"] == ticks
