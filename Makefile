@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test test-fast lint bench paper paper-sweep clean
+.PHONY: demo test test-fast test-faults lint bench paper paper-sweep clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -27,6 +27,11 @@ test: $(STAMP_TEST)
 # The tests that start no process and brute-force no solver: under a minute.
 test-fast: $(STAMP_TEST)
 	$(PY) -m pytest -q -m "not slow"
+
+# The whole fault matrix: every node kind x way to fail x on_failure x clock, one real run each
+# (make test runs three cells drawn from a seed).
+test-faults: $(STAMP_TEST)
+	PLATOON_FAULT_MATRIX=all $(PY) -m pytest -q tests/tools/test_fault_matrix.py
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check platoon agents tests

@@ -91,19 +91,9 @@ def run_node(
     try:
         cfg = load_config(config, overrides)
         Keys(run)
-        if kind == "controller":
-            # Before connecting: a wrong --robot is bad usage, whatever the router does.
-            from agents.controller import robots_of
-            from platoon.control.chain import robot_names
-
-            followers = robot_names(cfg.platoon.followers)[1:]
-            stray = [r for r in robots_of(robot) if r not in followers]
-            if stray:
-                raise UsageError(
-                    f"--robot: {', '.join(stray)} not a follower of this run ({', '.join(followers)})"
-                )
         # Credentials come from a file path (the launcher's in the environment), never a password
-        # on the command line, where ps would show it.
+        # on the command line, where ps would show it.  With neither --config nor --set the node
+        # takes the run's config from the run itself.
         ctx = NodeContext(
             cfg,
             run,
@@ -112,7 +102,10 @@ def run_node(
             joining=join,
             auth=auth or os.environ.get(AUTH_ENV) or None,
             tls_dir=tls_dir,
+            adopt=config is None and not overrides,
         )
+        if kind == "controller" and not ctx.adopt:
+            ctx.check_robots()  # before connecting: a wrong --robot is bad usage, whatever the router does
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
             from agents import recorder

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
-from platoon.control.chain import node_names, robot_names
+from platoon.control.chain import follower_index, node_names, robot_names
+from platoon.errors import UsageError
 from platoon.io.messages import Keys
 
 if TYPE_CHECKING:
@@ -31,6 +33,10 @@ class NodeContext:
     auth: str | None = None
     #: a folder with ca.pem, cert.pem, key.pem, for a tls/ endpoint
     tls_dir: str | None = None
+    #: take the run's config from the run (started with no --config and no --set)
+    adopt: bool = False
+    #: whether this node's config was checked against the run's (once, on the first bus)
+    agreed: bool = False
 
     @property
     def keys(self) -> Keys:
@@ -50,13 +56,87 @@ class NodeContext:
         cred = read_credential(self.auth, name) if self.auth else None
         tls = None
         if self.endpoint.startswith("tls/"):
-            from platoon.errors import UsageError
             from platoon.io.tls import client_tls
 
             if not self.tls_dir:
                 raise UsageError("--connect tls/...: give --tls-dir (ca.pem, cert.pem, key.pem)")
             tls = client_tls(self.tls_dir)
-        return ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
+        bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
+        if not self.agreed:
+            try:
+                self.agree(bus.fetch(self.keys.config, timeout=AGREE_TIMEOUT))
+            except BaseException:
+                bus.close()
+                raise
+        return bus
+
+    def agree(self, served: bytes | None) -> None:
+        """Check this node's config against the run's, or take the run's when adopting.
+
+        ``served`` is the launcher's answer.  A config that differs raises :class:`UsageError`
+        naming the first keys that do.
+        A run that serves no config (a bus of a test, a launcher of an older platoon) cannot be
+        checked: a node with a config of its own goes on with it, one adopting cannot.
+        """
+        from platoon.config import config_differences, config_from_dict
+
+        self.agreed = True
+        answer = _answer(served)
+        if answer is None:
+            if self.adopt:
+                raise UsageError(f"the run {self.run} serves no config: give it with --config/--set")
+            log.debug("the run serves no config: not checked")
+            return
+        if self.adopt:
+            self.cfg = config_from_dict(answer["config"], f"the config of run {self.run}")
+            if self.robot is not None:
+                self.check_robots()
+            return
+        diff = config_differences(self.cfg.to_dict(), answer["config"])
+        if diff:
+            shown = "; ".join(f"{k}: node {json.dumps(a)}, run {json.dumps(b)}" for k, a, b in diff[:3])
+            more = f" (and {len(diff) - 3} more)" if len(diff) > 3 else ""
+            raise UsageError(f"config differs from the run's: {shown}{more}")
+
+    def check_robots(self) -> None:
+        """A controller's ``--robot``: followers of this run only (:class:`UsageError` else)."""
+        followers = self.names[1:]
+        stray = [r for r in robots_of(self.robot) if r not in followers]
+        if stray:
+            whose = f"run {self.run}" if self.adopt else "the config given"
+            raise UsageError(
+                f"--robot: {', '.join(stray)} not a follower of {whose} ({', '.join(followers)})"
+            )
+
+
+#: Seconds a node waits for the run's config before it declares itself.
+AGREE_TIMEOUT = 5.0
+
+
+def _answer(served: bytes | None) -> dict[str, Any] | None:
+    """The launcher's ``{"config": {...}, "hash": ...}``, or None if none or not of that shape."""
+    if served is None:
+        return None
+    try:
+        msg = json.loads(served)
+    except ValueError:
+        return None
+    return msg if isinstance(msg, dict) and isinstance(msg.get("config"), dict) else None
+
+
+def robots_of(spec: str | None) -> list[str]:
+    """``"f1"`` or ``"f1,f2,f3"`` as a list; :class:`UsageError` for anything else."""
+    robots = [r.strip() for r in (spec or "").split(",") if r.strip()]
+    try:
+        for r in robots:
+            follower_index(r)
+    except ValueError:
+        robots = []
+    if not robots:
+        raise UsageError(f"controller needs --robot f1, f2, ... (or f1,f2,...); got {spec!r}")
+    if len(set(robots)) != len(robots):
+        raise UsageError(f"--robot names a follower twice: {spec!r}")
+    return robots
 
 
 def nice(increment: int) -> None:
@@ -77,9 +157,14 @@ def in_sequence(msg: dict[str, Any] | None, expected: int | None, Ts: float) -> 
 
     Ticks come one by one from the world; anything else on those keys (a replay, a stranger, a
     stale message) is dropped rather than allowed to move a node's clock.  A node that joins a
-    run under way (``expected`` None: restarted) takes the first well-formed tick.
+    run under way (``expected`` None: restarted) takes the first well-formed tick.  A final tick
+    ahead of the expected one is taken too: the run ended there.
     """
     if msg is None:
         return False
     tick = msg["tick"] if expected is None else expected
+    if msg.get("final") is True and msg["tick"] > tick:
+        # The run ended at a later tick than this node has seen: a stop that came while the
+        # world waited, or a node whose input stopped coming.  The end is never stale.
+        tick = msg["tick"]
     return msg["tick"] == tick and abs(msg["t"] - round(tick * Ts, 9)) < 1e-9

@@ -18,12 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence, nice
+from agents.common import NodeContext, in_sequence, nice, robots_of
 from platoon.config import Config
-from platoon.control.chain import follower_index, predecessor
+from platoon.control.chain import predecessor
 from platoon.control.controller import from_config as controller_from_config
 from platoon.control.observation import FrameBuffer, smooth_frames
-from platoon.errors import UsageError
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
 from platoon.sim.layout import platoon_layout
@@ -141,21 +140,6 @@ class FollowerShell:
         diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
         diag["stale_steps"] = self.stale
         self.bus.put(self.diag_key, encode(diag))
-
-
-def robots_of(spec: str | None) -> list[str]:
-    """``"f1"`` or ``"f1,f2,f3"`` as a list; :class:`UsageError` for anything else."""
-    robots = [r.strip() for r in (spec or "").split(",") if r.strip()]
-    try:
-        for r in robots:
-            follower_index(r)
-    except ValueError:
-        robots = []
-    if not robots:
-        raise UsageError(f"controller needs --robot f1, f2, ... (or f1,f2,...); got {spec!r}")
-    if len(set(robots)) != len(robots):
-        raise UsageError(f"--robot names a follower twice: {spec!r}")
-    return robots
 
 
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:

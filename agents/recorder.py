@@ -23,7 +23,8 @@ def versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk", "foxglove-sdk"):
         try:
-            out[pkg] = importlib_metadata.version(pkg)
+            # None for a distribution without a version (seen for a checkout on PYTHONPATH).
+            out[pkg] = importlib_metadata.version(pkg) or "unknown"
         except importlib_metadata.PackageNotFoundError:
             out[pkg] = "unknown"
     return out

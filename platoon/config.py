@@ -8,6 +8,8 @@ expected.  ``--set key=value`` overrides use the same path and the same checks.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import tomllib
 import types
@@ -28,6 +30,8 @@ __all__ = [
     "config_from_dict",
     "apply_overrides",
     "parse_override",
+    "config_hash",
+    "config_differences",
     "DEFAULT_CONFIG",
 ]
 
@@ -441,6 +445,17 @@ def config_from_dict(
     for key, value in (defaults or {}).items():
         flat.setdefault(key, value)
     return _apply(Config(), flat, source)
+
+
+def config_hash(cfg: Config) -> str:
+    """The sha256 of the resolved config's canonical JSON: what a run's nodes and a sweep compare."""
+    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def config_differences(mine: dict[str, Any], theirs: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """``(dotted key, mine, theirs)`` for every key whose values differ (absent: None), sorted."""
+    a, b = _flatten(mine, "<mine>"), _flatten(theirs, "<theirs>")
+    return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
 def apply_overrides(cfg: Config, overrides: list[str] | None) -> Config:

@@ -146,3 +146,65 @@ def watch_foxglove():
         return seen
 
     return watch
+
+
+#: Loaded by every Python process of a run through PYTHONPATH (the ``faults`` fixture): in a
+#: node, SIGUSR1 exits with code 1 and SIGUSR2 with code 0, and a node named in
+#: ``PLATOON_TEST_CRASH`` exits 1 as it starts.  No hook of the package's own.
+SITECUSTOMIZE = """
+import os, signal
+_cmd = open("/proc/self/cmdline", "rb").read().decode(errors="replace").split("\\0")
+if "agents" in _cmd:
+    _i = _cmd.index("agents")
+    _kind = _cmd[_i + 1] if len(_cmd) > _i + 1 else ""
+    _robot = _cmd[_cmd.index("--robot") + 1] if "--robot" in _cmd else ""
+    _name = f"{_kind}-{_robot}" if _robot else _kind
+    signal.signal(signal.SIGUSR1, lambda *a: os._exit(1))
+    signal.signal(signal.SIGUSR2, lambda *a: os._exit(0))
+    if _name in os.environ.get("PLATOON_TEST_CRASH", "").split(";"):
+        os._exit(1)
+"""
+
+
+class FaultAt:
+    """``on_spawn``/``on_tick`` pair: send ``sig`` to node ``name`` once the run reaches ``tick``.
+
+    The fault comes at a tick the run reports, never after a sleep from a process's spawn.
+    """
+
+    def __init__(self, name: str, sig: int, tick: int, Ts: float) -> None:
+        self.name, self.sig, self.t = name, sig, tick * Ts - 1e-9
+        self.procs: dict = {}
+        self.sent: float | None = None  # time.monotonic() of the signal
+        self.sent_t: float | None = None  # the sim time it was sent at
+
+    def spawn(self, procs) -> None:
+        self.procs.update(procs)
+
+    def tick(self, t: float) -> None:
+        import os
+
+        if self.sent is None and t >= self.t:
+            os.kill(self.procs[self.name].pid, self.sig)
+            self.sent, self.sent_t = time.monotonic(), t
+
+
+@pytest.fixture
+def faults(tmp_path, monkeypatch):
+    """The fault injector on the nodes' path: ``faults.At(name, sig, tick, Ts)`` sends a signal
+    at a tick, ``faults.crash(name, ...)`` makes those nodes crash as they start."""
+    import os
+
+    where = tmp_path / "inject"
+    where.mkdir()
+    (where / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(where), os.environ.get("PYTHONPATH", "")]))
+
+    class Faults:
+        At = FaultAt
+
+        @staticmethod
+        def crash(*names: str) -> None:
+            monkeypatch.setenv("PLATOON_TEST_CRASH", ";".join(names))
+
+    return Faults

@@ -10,6 +10,7 @@ key                                               schema        published by
 ``world/done``                                    ``done``      world: the run is over
 ``control/stop``                                  ``stop``      launcher: brake all and end the run
 ``control/brake``                                 ``brake``     launcher: these robots stand, the run goes on
+``config``                                        (queryable)   launcher: the run's config and its hash
 ``camera/<robot>/pose``                           ``pose``      camera: observed pose, ``t`` = capture
 ``camera/ready``                                  ``ready``     camera: all frames due by ``t`` sent
 ``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
@@ -109,6 +110,11 @@ class Keys:
     def brake(self) -> str:
         """The launcher's brake request: robots whose node died stand (``on_failure = "brake"``)."""
         return f"{self.root}/control/brake"
+
+    @property
+    def config(self) -> str:
+        """Where the launcher answers queries with the run's resolved config and its hash."""
+        return f"{self.root}/config"
 
     @property
     def timing(self) -> str:

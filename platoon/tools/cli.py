@@ -267,21 +267,12 @@ def run(
             )
         except PlatoonError as exc:
             fail(str(exc), code=exc.exit_code)
-    logs = res.recording.parent / (res.recording.stem + ".logs")
+    code, line = outcome(cfg, res)
     if res.interrupted:
-        err.print(f"interrupted: robots braked, nodes stopped, recording {res.recording} finished")
-        raise typer.Exit(130)
-    if res.missing:
-        fail(
-            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
-            f"(router at {res.endpoint}); logs in {logs}",
-            code=1,
-        )
-    if res.done is None:
-        bad = {n: c for n, c in res.returncodes.items() if c}
-        fail(f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}", code=1)
-    if res.ticks == 0:
-        fail(f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}", code=1)
+        err.print(line)
+        raise typer.Exit(code)
+    if res.missing or res.done is None or res.ticks == 0:
+        fail(line, code=code)
     metrics = print_run_table(cfg, res)
     if json_out is not None:
         done = res.done or {}
@@ -302,12 +293,43 @@ def run(
             },
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+    if line:
+        err.print(line, style="red", highlight=False, soft_wrap=True)
+    if code:
+        raise typer.Exit(code)
+
+
+def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
+    """A run's exit code and its last line (empty when it went well): what ``platoon run`` says.
+
+    0 done; 1 a node failed, was missing or hung, or the run never ticked; 130 interrupted.
+    The line names the nodes and the reason (the world's done, the restarts, the stall).
+    """
+    logs = res.recording.parent / (res.recording.stem + ".logs")
+    if res.interrupted:
+        return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
+    if res.missing:
+        return 1, (
+            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
+            f"(router at {res.endpoint}); logs in {logs}"
+        )
+    if res.done is None and res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.reason}); logs in {logs}"
+    if res.done is None:
+        world = res.returncodes.get("world")
+        if world is not None:  # no done: the world ended without one
+            return 1, f"run {res.run} failed: the world exited {world} before the run's end; logs in {logs}"
+        bad = {n: c for n, c in res.returncodes.items() if c}
+        return 1, f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}"
+    if res.ticks == 0:
+        return 1, f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}"
     if res.hung:
-        err.print(f"[red]node {', '.join(res.hung)} did not end with the run[/]: ended; logs in {logs}")
-    elif res.failed:
-        err.print(f"[red]node {', '.join(res.failed)} died[/] ({res.done.get('reason')}); logs in {logs}")
-    if not res.ok:
-        raise typer.Exit(1)
+        return 1, f"node {', '.join(res.hung)} did not end with the run: ended; logs in {logs}"
+    if res.failed and res.done.get("reason") == "duration":  # on_failure = "brake"
+        return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
+    if res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
+    return (0, "") if res.ok else (1, f"run {res.run} failed ({res.done.get('reason')}); logs in {logs}")
 
 
 def join_command(

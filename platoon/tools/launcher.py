@@ -20,7 +20,7 @@ from pathlib import Path
 
 import zenoh
 
-from platoon.config import Config
+from platoon.config import Config, config_hash
 from platoon.control.chain import node_names
 from platoon.errors import UsageError
 from platoon.io.bus import free_port, open_router
@@ -63,6 +63,8 @@ class LaunchResult:
     ticks: int = 0
     #: nodes that did not end by themselves after the world's done, and were ended (hung)
     hung: list[str] = field(default_factory=list)
+    #: why the launcher stopped the run, if it did (also in the world's done, when it had one)
+    reason: str = ""
 
     @property
     def missing(self) -> list[str]:
@@ -311,7 +313,7 @@ def launch(
     auth = None
     secure: dict = {}
     router = None
-    subs: list[zenoh.Subscriber] = []
+    subs: list = []  # the router's subscribers and queryable, undeclared at the end
     procs: dict[str, subprocess.Popen] = {}
     result = LaunchResult(run, recording)
     t0 = time.monotonic()
@@ -340,6 +342,10 @@ def launch(
         # Declared before anything can happen, and undeclared in the finally whatever happens.
         for key in (keys.clock, keys.done, keys.viewer, keys.events, keys.camera_ready):
             subs.append(router.declare_subscriber(key, _fifo()))
+        # Every node, local or remote, checks its config against this (or takes it) before it
+        # declares itself: a node with another config cannot join the run unseen.
+        served = encode({"config": cfg.to_dict(), "hash": config_hash(cfg)})
+        answer = router.declare_queryable(keys.config, lambda query: query.reply(keys.config, served))
         if on_router is not None:
             on_router(endpoint)
         common = [
@@ -365,6 +371,7 @@ def launch(
         if on_spawn is not None:
             on_spawn(dict(procs))
         clock, done, viewer, events, ready = subs
+        subs.append(answer)  # undeclared with the subscribers
         _Supervisor(
             cfg,
             procs,
@@ -519,6 +526,8 @@ class _Supervisor:
     quiet: dict[str, float] = field(default_factory=dict)
     #: units and external nodes already dealt with (braked for good)
     handled: set[str] = field(default_factory=set)
+    #: units that failed by hanging (stopped for run.stall_timeout), not by exiting
+    hung: set[str] = field(default_factory=set)
     progress: float = 0.0  # when the last tick came (or the run started)
     tick: int = -1  # the newest tick of the clock
     ready_tick: int = -1  # the newest tick the camera announced its frames of
@@ -614,16 +623,19 @@ class _Supervisor:
             since = self.quiet.setdefault(label, now)
             if code not in (None, 0) or now - since > (0.5 if code == 0 else self.cfg.run.stall_timeout):
                 failed.append(label)
+                if code is None:
+                    self.hung.add(label)
         return failed
 
-    def _act(self, failed: list[str]) -> bool:
+    def _act(self, failed: list[str], why: str = "") -> bool:
         """Apply ``run.on_failure`` to failed units (labels) and external nodes (names).
 
-        Also starts the restarts that are due.  Returns True when the run is stopped.
+        Also starts the restarts that are due.  Returns True when the run is stopped (``why``,
+        if given, is the stop's reason).
         """
         cfg, result, now = self.cfg, self.result, time.monotonic()
         stop: list[str] = []
-        why = ""
+        restarted = ""
         for label in failed:
             unit = self.units.get(label)
             names = list(unit.names) if unit is not None else [label]
@@ -644,16 +656,18 @@ class _Supervisor:
                         cfg.run.max_restarts,
                     )
                     continue
-                why = f" (restarted {n} times)"
+                restarted = f" (restarted {n} times)"
             elif cfg.run.on_failure == "brake" and spare:
                 self._brake(label, unit, names)
                 continue
             stop += names
+            if label in self.hung and not why:
+                why = f"node {label} hung (stopped for {cfg.run.stall_timeout:g} s)"
         for label, when in list(self.due.items()):
             if now >= when:
                 self._respawn(label)
         if stop:
-            self._stop(stop, f"node {', '.join(stop)} died{why}")
+            self._stop(stop, why or f"node {', '.join(stop)} died{restarted}")
             return True
         return False
 
@@ -698,10 +712,16 @@ class _Supervisor:
             return False
         suspects = self._suspects()
         log.error("no tick for %.1f s: waiting for %s", now - self.progress, ", ".join(suspects))
-        for n in suspects:
-            self.result.seen_failing.setdefault(n, now)
-        self._stop(suspects, f"no tick for {cfg.run.stall_timeout:g} s: waiting for {', '.join(suspects)}")
-        return True
+        # The nodes it waits for have failed: on_failure decides (a hung controller restarted).
+        labels = list(dict.fromkeys(self._label_of(n) for n in suspects))
+        self.progress = now
+        return self._act(
+            labels, f"no tick for {cfg.run.stall_timeout:g} s: waiting for {', '.join(suspects)}"
+        )
+
+    def _label_of(self, name: str) -> str:
+        """The label of the local unit that runs node ``name`` (the name itself otherwise)."""
+        return next((label for label, u in self.units.items() if name in u.names), name)
 
     def _suspects(self) -> list[str]:
         """The nodes a stalled run waits for.
@@ -721,6 +741,7 @@ class _Supervisor:
     def _stop(self, names: list[str], reason: str) -> None:
         """Stop the run: the world brakes every robot and ends it; the recording is finished."""
         self.result.failed = list(names)
+        self.result.reason = reason
         world = self.procs["world"]
         if world.poll() is not None:
             return

@@ -28,7 +28,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from platoon.config import ConfigError, apply_overrides, load_config
+from platoon.config import ConfigError, apply_overrides, config_hash, load_config
 
 __all__ = [
     "SweepSpec",
@@ -234,7 +234,8 @@ def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
                 raise ConfigError(
                     f"point {', '.join(f'{k}={json.dumps(v)}' for k, v in values.items())}: {exc}"
                 ) from None
-            key = json.dumps({"config": cfg.to_dict(), "seed": seed, "version": version}, sort_keys=True)
+            # The config's own hash (sim.seed in it), the one a run's nodes compare, and the version.
+            key = json.dumps({"config": config_hash(cfg), "version": version}, sort_keys=True)
             out.append(Point(values, seed, overrides, spec.config, hashlib.sha256(key.encode()).hexdigest()))
     return out
 

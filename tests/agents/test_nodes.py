@@ -69,6 +69,17 @@ def run_leader(cfg, script):
     return code, router
 
 
+def test_a_final_tick_ahead_ends_a_node_and_one_behind_does_not():
+    from agents.common import in_sequence
+
+    Ts = 0.11
+    final = {"t": round(22 * Ts, 9), "tick": 22, "final": True}
+    assert in_sequence(final, 21, Ts)  # the run ended while this node waited for tick 21
+    assert not in_sequence({"t": round(22 * Ts, 9), "tick": 22}, 21, Ts)  # a tick ahead: no
+    assert not in_sequence({**final, "tick": 20, "t": round(20 * Ts, 9)}, 21, Ts)  # stale: no
+    assert not in_sequence({**final, "t": 1.0}, 21, Ts)  # its time and tick disagree: no
+
+
 def test_leader_answers_each_tick_in_sequence_and_drops_the_rest():
     cfg = load_config()
     Ts = cfg.mpc.Ts
@@ -108,8 +119,10 @@ def test_leader_stops_on_done_and_waits_for_ticks():
 class Commander:
     """Plays every controller and the leader: answers each clock tick with fixed wheel speeds."""
 
-    def __init__(self, cfg, wheels: dict[str, tuple[float, float]], junk: int = 0) -> None:
-        self.cfg, self.wheels, self.junk = cfg, wheels, junk
+    def __init__(
+        self, cfg, wheels: dict[str, tuple[float, float]], junk: int = 0, camera: bool = True
+    ) -> None:
+        self.cfg, self.wheels, self.junk, self.camera = cfg, wheels, junk, camera
         self.answered = -1
 
     def __call__(self, router: MemoryRouter) -> bool:
@@ -118,6 +131,8 @@ class Commander:
             return False
         tick = ticks[-1]
         self.answered = tick["tick"]
+        if self.camera:  # plays the camera too: its frames of the tick are out
+            router.put(KEYS.camera_ready, encode({"t": tick["t"], "tick": tick["tick"], "frames": {}}))
         if self.junk:
             self.junk -= 1
             router.put(KEYS.cmd("f1"), b"{broken")
@@ -128,8 +143,8 @@ class Commander:
         return True
 
 
-def run_world(cfg, wheels, junk=0):
-    router = MemoryRouter(on_idle=Commander(cfg, wheels, junk))
+def run_world(cfg, wheels, junk=0, camera=True):
+    router = MemoryRouter(on_idle=Commander(cfg, wheels, junk, camera))
     router.alive.update(expected_nodes(cfg.platoon.followers))
     code = world.run(cfg, router.bus("world"), KEYS)
     return code, router
@@ -169,7 +184,54 @@ def test_world_fails_the_run_when_a_command_never_comes():
     code, router = run_world(cfg, {"leader": (1.0, 1.0)})  # f1's controller never answers
     assert code == 1
     (done,) = decoded(router, KEYS.done)
-    assert done["tick"] == 0 and done["failed"] == ["f1"]
+    assert done["tick"] == 0 and done["failed"] == ["f1"] and done["reason"] == "no command from ['f1']"
+    # The final tick goes out with the done, so every other node ends at once.
+    assert decoded(router, KEYS.clock)[-1] == {"t": 0.0, "tick": 0, "final": True}
+    assert decoded(router, KEYS.camera_ready)[-1]["final"]
+
+
+def test_world_names_the_camera_when_its_frames_never_come():
+    cfg = load_config(None, ["sim.duration=1.1"])
+    code, router = run_world(cfg, {"leader": (1.0, 1.0)}, camera=False)  # nothing from the camera
+    assert code == 1
+    (done,) = decoded(router, KEYS.done)
+    assert done["failed"] == ["camera"] and done["reason"] == "no frames from the camera"
+
+
+def test_world_clips_commands_to_the_wheel_limit_and_counts_them():
+    cfg = load_config(None, ["sim.duration=0.55", "robot.omega_max=3.0"])
+    code, router = run_world(cfg, {"leader": (1.0, 1.0), "f1": (3.0 + 1e-10, 9.0)})
+    assert code == 0
+    timing = decoded(router, KEYS.timing)
+    assert [t.get("saturated", {}).get("f1") for t in timing] == [1, 2, 3, 4, 5]  # 9.0 clipped
+    assert "leader" not in timing[-1]["saturated"]  # 3 + 1e-10 sits on the bound: not counted
+    (done,) = decoded(router, KEYS.done)
+    assert done["saturated_commands"] == 5
+    end = decoded(router, KEYS.world_pose("f1"))[-1]
+    start = decoded(router, KEYS.world_pose("f1"))[0]
+    # Wheels at (3 + 1e-10, 3): the heading turns by r/l * 1e-10 * t, all but straight at r * 3.
+    travelled = math.dist((start["x"], start["y"]), (end["x"], end["y"]))
+    assert travelled == pytest.approx(cfg.robot.r * 3.0 * 0.55, rel=1e-9)
+
+
+def test_a_brake_request_releases_a_robot_and_the_world_goes_on():
+    cfg = load_config(None, ["sim.duration=0.55", "platoon.followers=2"])
+    commander = Commander(cfg, {"leader": (1.0, 1.0), "f1": (1.0, 1.0)})  # f2 never commands
+
+    def brake_then_command(router: MemoryRouter) -> bool:
+        if commander.answered < 0:  # the launcher's request, as the first tick waits for f2
+            router.put(KEYS.brake, encode({"robots": ["f2"], "reason": "node controller-f2 died"}))
+        return commander(router)
+
+    router = MemoryRouter(on_idle=brake_then_command)
+    router.alive.update(expected_nodes(cfg.platoon.followers))
+    assert world.run(cfg, router.bus("world"), KEYS) == 0
+    (done,) = decoded(router, KEYS.done)
+    assert done["reason"] == "duration"
+    brakes = [e for e in decoded(router, KEYS.events) if e["kind"] == "brake"]
+    assert [e["robots"] for e in brakes] == [["f2"]]
+    f2 = decoded(router, KEYS.world_pose("f2"))
+    assert f2[0]["x"] == f2[-1]["x"] and f2[0]["y"] == f2[-1]["y"]  # it stands
 
 
 def test_world_waits_for_every_node_before_the_first_tick():

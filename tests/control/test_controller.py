@@ -163,7 +163,7 @@ def test_brake_is_remembered_for_delay_compensation():
 
 
 def test_controller_node_robot_lists():
-    from agents.controller import robots_of
+    from agents.common import robots_of
 
     assert robots_of("f1") == ["f1"] and robots_of("f1,f2, f3") == ["f1", "f2", "f3"]
     for bad in (None, "", "leader", "f0", "f1,f1", "g2"):

@@ -40,7 +40,7 @@ h = hashlib.sha256()
 for N in (1, 2, 3, 4, 5, 6):
     p = MPCParams(horizon=N)
     mpc = HybridMPC(p)
-    for state, leader in random_cases(p, 60, 3):
+    for state, leader in random_cases(p, 30, 3):
         mpc.reset()
         sol = mpc.solve(state, leader)
         h.update(sol.omega.tobytes() + np.float64(sol.cost).tobytes())

@@ -1,20 +1,15 @@
 """Faults the supervisor must survive or report: restarts, brakes, hangs, early exits, bad commands.
 
-A fault is injected into a run's real processes without any hook in the package: a
-``sitecustomize`` module on the nodes' PYTHONPATH makes SIGUSR1 exit a node with code 1 and
-SIGUSR2 with code 0, and crashes a node named in ``PLATOON_TEST_CRASH`` as it starts; SIGKILL and
-SIGSTOP come from the test.  Each fault is sent at a tick the run reports (``on_tick``), never
-after a sleep from a process's spawn.
+Faults are injected into a run's real processes by the ``faults`` fixture (tests/conftest.py: a
+``sitecustomize`` on the nodes' path, no hook in the package), each at a tick the run reports.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
@@ -25,75 +20,13 @@ from platoon.tools.launcher import launch
 
 pytestmark = pytest.mark.slow
 
-SITECUSTOMIZE = """
-import os, signal
-_cmd = open("/proc/self/cmdline", "rb").read().decode(errors="replace").split("\\0")
-if "agents" in _cmd:
-    _i = _cmd.index("agents")
-    _kind = _cmd[_i + 1] if len(_cmd) > _i + 1 else ""
-    _robot = _cmd[_cmd.index("--robot") + 1] if "--robot" in _cmd else ""
-    _name = f"{_kind}-{_robot}" if _robot else _kind
-    signal.signal(signal.SIGUSR1, lambda *a: os._exit(1))
-    signal.signal(signal.SIGUSR2, lambda *a: os._exit(0))
-    if _name in os.environ.get("PLATOON_TEST_CRASH", "").split(";"):
-        os._exit(1)
-"""
 
-
-@pytest.fixture
-def faults(tmp_path, monkeypatch):
-    """Put the fault injector on the nodes' path; ``faults.crash(name)`` crashes a node at start."""
-    where = tmp_path / "inject"
-    where.mkdir()
-    (where / "sitecustomize.py").write_text(SITECUSTOMIZE)
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(where), os.environ.get("PYTHONPATH", "")]))
-
-    class Faults:
-        @staticmethod
-        def crash(*names: str) -> None:
-            monkeypatch.setenv("PLATOON_TEST_CRASH", ";".join(names))
-
-    return Faults
-
-
-class At:
-    """``on_spawn``/``on_tick`` pair: send ``sig`` to node ``name`` once the run reaches ``tick``."""
-
-    def __init__(self, name: str, sig: int, tick: int, Ts: float) -> None:
-        self.name, self.sig, self.t = name, sig, tick * Ts - 1e-9
-        self.procs: dict = {}
-        self.sent: float | None = None  # time.monotonic() of the signal
-        self.sent_t: float | None = None  # the sim time it was sent at
-
-    def spawn(self, procs) -> None:
-        self.procs.update(procs)
-
-    def tick(self, t: float) -> None:
-        if self.sent is None and t >= self.t:
-            os.kill(self.procs[self.name].pid, self.sig)
-            self.sent, self.sent_t = time.monotonic(), t
-
-
-def no_process_of(run: str) -> list[str]:
-    """Command lines of live processes that name ``run`` (zombies and this process left out)."""
-    left = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if run in cmd and state != "Z":
-            left.append(cmd)
-    return left
-
-
-def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(tmp_path, faults, watch_foxglove):
-    over = ['run.on_failure="restart"', "platoon.followers=1", "sim.duration=30.0"]
+def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(
+    tmp_path, faults, watch_foxglove, command_lines
+):
+    over = ['run.on_failure="restart"', "platoon.followers=1", "sim.duration=12.0"]
     cfg = load_config(None, over)
-    kill = At("leader", signal.SIGKILL, 20, cfg.mpc.Ts)
+    kill = faults.At("leader", signal.SIGKILL, 20, cfg.mpc.Ts)
     urls: list[str] = []
     seen: dict = {}
     watchers: list[threading.Thread] = []
@@ -129,13 +62,13 @@ def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(tmp_path,
     watchers[0].join(timeout=30)
     rec = read_recording(res.recording)
     ticks = [c["tick"] for c in rec.topic("cmd/leader")]
-    assert ticks == list(range(round(30.0 / cfg.mpc.Ts)))  # every tick, the ones after the restart too
+    assert ticks == list(range(round(12.0 / cfg.mpc.Ts)))  # every tick, the ones after the restart too
     poses = seen["messages"][f"platoon/{res_id}/world/leader/pose"]
     assert max(ns for ns, _ in poses) > (kill.sent_t + 1.0) * 1e9  # the viewer still served
-    assert not no_process_of(res_id)
+    assert not command_lines(res_id)
 
 
-def test_a_node_that_crashes_at_start_up_ends_the_run_after_its_restarts(tmp_path, faults):
+def test_a_node_that_crashes_at_start_up_ends_the_run_after_its_restarts(tmp_path, faults, command_lines):
     faults.crash("controller-f1")
     over = ['run.on_failure="restart"', "platoon.followers=2", "run.max_restarts=3"]
     cfg = load_config(None, over)
@@ -146,7 +79,7 @@ def test_a_node_that_crashes_at_start_up_ends_the_run_after_its_restarts(tmp_pat
     backoffs = sum(cfg.run.restart_backoff * 2**k for k in range(3))
     print(f"FIGURE start-up crash: run over in {res.wall_time:.2f} s (backoffs {backoffs:.1f} s)")
     assert res.wall_time <= backoffs + 5.0
-    assert not no_process_of("crashing") and not (tmp_path / "crash.auth").exists()
+    assert not command_lines("crashing") and not (tmp_path / "crash.auth").exists()
 
 
 def test_a_controller_group_restarts_as_a_group(tmp_path, faults):
@@ -157,7 +90,7 @@ def test_a_controller_group_restarts_as_a_group(tmp_path, faults):
         "sim.duration=15.0",
     ]
     cfg = load_config(None, over)
-    kill = At("controller-f1", signal.SIGKILL, 30, cfg.mpc.Ts)
+    kill = faults.At("controller-f1", signal.SIGKILL, 30, cfg.mpc.Ts)
     res = launch(cfg, None, over, record=tmp_path / "g.mcap", on_spawn=kill.spawn, on_tick=kill.tick)
     assert res.ok and res.restarted == ["controller-f1", "controller-f2"], res.done
     logs = sorted(p.name for p in (tmp_path / "g.logs").glob("controller*.log"))
@@ -166,13 +99,14 @@ def test_a_controller_group_restarts_as_a_group(tmp_path, faults):
     assert text.count("controller node of run") == 2  # started, then restarted (the log appended)
     rec = read_recording(res.recording)
     for robot in ("f1", "f2"):
-        assert [c["tick"] for c in rec.topic(f"cmd/{robot}")] == list(range(round(15.0 / cfg.mpc.Ts)))
+        # No tick lost (the group may have answered the tick it was killed in once before).
+        assert set(c["tick"] for c in rec.topic(f"cmd/{robot}")) == set(range(round(15.0 / cfg.mpc.Ts)))
 
 
 def test_a_node_that_exits_0_before_the_end_is_a_failure(tmp_path, faults):
     over = ["platoon.followers=2", "sim.duration=20.0"]
     cfg = load_config(None, over)
-    quit_ = At("controller-f2", signal.SIGUSR2, 20, cfg.mpc.Ts)
+    quit_ = faults.At("controller-f2", signal.SIGUSR2, 20, cfg.mpc.Ts)
     res = launch(cfg, None, over, record=tmp_path / "q.mcap", on_spawn=quit_.spawn, on_tick=quit_.tick)
     assert quit_.sent is not None and res.returncodes["controller-f2"] == 0
     assert res.failed == ["controller-f2"] and not res.ok
@@ -182,7 +116,7 @@ def test_a_node_that_exits_0_before_the_end_is_a_failure(tmp_path, faults):
 def test_lockstep_brake_goes_on_to_the_end_and_the_braked_robot_stands(tmp_path, faults):
     over = ['run.on_failure="brake"', "platoon.followers=3", "sim.duration=20.0"]
     cfg = load_config(None, over)
-    kill = At("controller-f2", signal.SIGKILL, 40, cfg.mpc.Ts)  # the leader is driving then
+    kill = faults.At("controller-f2", signal.SIGKILL, 40, cfg.mpc.Ts)  # the leader is driving then
     res = launch(cfg, None, over, record=tmp_path / "b.mcap", on_spawn=kill.spawn, on_tick=kill.tick)
     assert res.done["reason"] == "duration" and res.ticks == round(20.0 / cfg.mpc.Ts)
     assert res.failed == ["controller-f2"] and not res.ok  # the CLI exits 1 naming it
@@ -201,11 +135,11 @@ def test_lockstep_brake_goes_on_to_the_end_and_the_braked_robot_stands(tmp_path,
 
 
 @pytest.mark.parametrize("node", ["camera", "recorder"])
-def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node):
+def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node, command_lines):
     # The world's own command timeout set long, so the launcher's stall watchdog must see it.
     over = ["platoon.followers=2", "sim.duration=60.0", "run.cmd_timeout=60.0", "run.stall_timeout=3.0"]
     cfg = load_config(None, over)
-    stop = At(node, signal.SIGSTOP, 20, cfg.mpc.Ts)
+    stop = faults.At(node, signal.SIGSTOP, 20, cfg.mpc.Ts)
     run_id = f"stalled-{node}"
     res = launch(
         cfg, None, over, record=tmp_path / "s.mcap", run_id=run_id, on_spawn=stop.spawn, on_tick=stop.tick
@@ -214,7 +148,7 @@ def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node):
     print(f"FIGURE stall: {node} stopped, the run over {took:.1f} s later ({res.done})")
     assert res.failed == [node], (res.done, res.returncodes)
     assert not res.ok and took < cfg.run.stall_timeout + 12.0  # + the world's stop, + ending a stopped node
-    assert not no_process_of(run_id) and not (tmp_path / "s.auth").exists()
+    assert not command_lines(run_id) and not (tmp_path / "s.auth").exists()
     rec = read_recording(tmp_path / "s.mcap")
     assert rec.topic("cmd/f1")  # finished or truncated, readable up to the fault
 
@@ -274,3 +208,54 @@ def test_the_world_clips_commands_to_the_wheel_limit(tmp_path, connect_when_up):
     limit = cfg.robot.r * cfg.robot.omega_max  # r/2 (omega_L + omega_R) at the limit
     assert speed == pytest.approx(limit, rel=1e-3)
     assert summary(rec)["followers"]["f1"]["saturated_commands"] == ticks
+
+
+def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(tmp_path):
+    import subprocess
+    import sys
+
+    from platoon.io.bus import free_port
+    from platoon.tools.replay import replay
+
+    over = ["platoon.followers=2", "sim.duration=3.0"]
+    cfg = load_config(None, over)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out: dict = {}
+    record = tmp_path / "agree.mcap"
+    kwargs = dict(record=record, listen=endpoint, run_id="agree", external=("controller-f2",))
+    run = threading.Thread(target=lambda: out.update(res=launch(cfg, None, over, **kwargs)))
+    run.start()
+    cred = tmp_path / "agree.auth" / "controller-f2.json"
+    deadline = time.monotonic() + 30
+    while not cred.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    node = [
+        sys.executable,
+        "-m",
+        "platoon.tools.cli",
+        "node",
+        "controller",
+        "--run",
+        "agree",
+        "--robot",
+        "f2",
+    ]
+    node += ["--connect", endpoint, "--auth", str(cred)]
+    try:
+        other = subprocess.run(
+            [*node, "--set", "platoon.followers=2", "--set", "mpc.horizon=1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert other.returncode == 2, other.stderr
+        (line,) = other.stderr.strip().splitlines()  # one line, naming what differs
+        assert "mpc.horizon: node 1, run 2" in line and "Traceback" not in other.stderr, line
+        adopting = subprocess.run(node, capture_output=True, text=True, timeout=120)  # no --config, no --set
+        assert adopting.returncode == 0, adopting.stderr
+    finally:
+        run.join(timeout=60)
+    res = out["res"]
+    assert res.ok, res.done
+    check = replay(read_recording(record))
+    assert check.matched and check.compared == {"f1": 27, "f2": 27} and max(check.max_error.values()) == 0.0

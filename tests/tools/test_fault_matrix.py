@@ -1,0 +1,127 @@
+"""The fault matrix: every node kind x every way to fail x every on_failure x both clocks.
+
+Each cell is a real run (``--foxglove`` on) into which one fault is injected at a tick drawn from
+the seed (the ``faults`` fixture of tests/conftest.py).  Each must end, or go on, as the README's fault table
+says: its exit code and last line name the node; no process of the run is left; the credentials
+are gone; the recording is finished, or read as truncated with everything up to the fault; and
+no robot gets closer than d_safe to the robot ahead of it after the fault.
+
+``make test`` runs three cells drawn from a seed; ``make test-faults`` runs them all
+(``PLATOON_FAULT_MATRIX=all``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import random
+import signal
+from dataclasses import dataclass
+
+import pytest
+
+from platoon.config import load_config
+from platoon.control.chain import robot_names
+from platoon.io.recording import read_recording
+from platoon.tools.cli import outcome
+from platoon.tools.launcher import launch
+
+pytestmark = pytest.mark.slow
+
+KINDS = ("world", "camera", "leader", "recorder", "viewer", "controller", "group")
+WAYS = {"kill": signal.SIGKILL, "exit1": signal.SIGUSR1, "exit0": signal.SIGUSR2, "hang": signal.SIGSTOP}
+POLICIES = ("stop", "brake", "restart")
+CLOCKS = ("lockstep", "realtime")
+#: Nodes a run can restart or go on without (the rest stop it whatever run.on_failure says).
+SPARE = ("leader", "viewer", "controller", "group")
+
+CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
+SEED = 22
+CHOSEN = CELLS if os.environ.get("PLATOON_FAULT_MATRIX") == "all" else random.Random(SEED).sample(CELLS, 3)
+
+
+@dataclass(frozen=True)
+class Expected:
+    """What a cell must do: its exit code, the nodes its last line names, restarts, its end."""
+
+    code: int
+    names: tuple[str, ...]
+    restarted: bool = False
+    to_the_end: bool = False  # the run reaches its end (brake, or restarts that succeeded)
+
+
+def expected(kind: str, policy: str) -> Expected:
+    """The README's fault table, as code."""
+    names = {"group": ("controller-f1", "controller-f2"), "controller": ("controller-f1",)}.get(kind, (kind,))
+    if kind not in SPARE or policy == "stop":
+        return Expected(1, names)
+    if policy == "brake":
+        return Expected(1, names, to_the_end=True)
+    return Expected(0, (), restarted=True, to_the_end=True)
+
+
+def _node(kind: str) -> str:
+    return {"controller": "controller-f1", "group": "controller-f1"}.get(kind, kind)
+
+
+@pytest.mark.parametrize("cell", CHOSEN, ids=lambda c: "-".join(c))
+def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lines, cell):
+    kind, way, policy, clock = cell
+    rng = random.Random(f"{SEED}-{'-'.join(cell)}")
+    over = [
+        f'run.clock="{clock}"',
+        f'run.on_failure="{policy}"',
+        "platoon.followers=2",
+        f"run.controllers_per_process={2 if kind == 'group' else 1}",
+        "sim.duration=6.0",
+        "run.stall_timeout=2.0",
+        "run.restart_backoff=0.2",
+    ]
+    cfg = load_config(None, over)
+    tick = rng.randint(8, 20)
+    fault = faults.At(_node(kind), WAYS[way], tick, cfg.mpc.Ts)
+    run_id = f"fm-{'-'.join(cell)}"
+    res = launch(
+        cfg,
+        None,
+        over,
+        record=tmp_path / "m.mcap",
+        run_id=run_id,
+        foxglove="127.0.0.1:0",
+        on_spawn=fault.spawn,
+        on_tick=fault.tick,
+    )
+    assert fault.sent is not None, "the fault was never sent"
+    want = expected(kind, policy)
+    code, line = outcome(cfg, res)
+    print(f"FIGURE cell {run_id}: exit {code}, {line or 'ok'}")
+    assert code == want.code, (line, res.done, res.returncodes)
+    for name in want.names:
+        assert name in line, line
+    if want.restarted:
+        assert res.restarted and set(res.restarted) <= {"leader", "viewer", "controller-f1", "controller-f2"}
+    if want.to_the_end:
+        assert res.done is not None and res.done["reason"] == "duration", res.done
+    assert not command_lines(run_id)
+    assert not (tmp_path / "m.auth").exists()
+    rec = read_recording(tmp_path / "m.mcap")
+    # Everything up to the fault is there (a recorder that died loses at most its last chunk).
+    lost = 6 if kind == "recorder" else 0
+    assert max(c["tick"] for c in rec.topic("cmd/leader")) >= tick - 1 - lost
+    gap = closest_after(rec, cfg, fault.sent_t)
+    print(f"FIGURE cell {run_id}: closest gap after the fault {gap:.4f} m")
+    assert gap >= cfg.mpc.d_safe, gap
+
+
+def closest_after(rec, cfg, t0: float) -> float:
+    """The smallest ground-truth distance of a robot to the one ahead of it from ``t0`` on [m]."""
+    names = robot_names(cfg.platoon.followers)
+    truth = {n: {round(p["t"], 9): p for p in rec.topic(f"world/{n}/pose")} for n in names}
+    gaps = [
+        math.dist((a["x"], a["y"]), (truth[back][t]["x"], truth[back][t]["y"]))
+        for ahead, back in zip(names, names[1:])
+        for t, a in truth[ahead].items()
+        if t >= t0 and t in truth[back]
+    ]
+    return min(gaps, default=math.inf)
