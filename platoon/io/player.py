@@ -72,13 +72,14 @@ def play(
     msgs = select(rec, start=start, end=end, topics=topics)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     session = open_router(endpoint)
-    if announce is not None:
-        announce(endpoint)
-    view = _View(rec, foxglove) if foxglove is not None else None
-    if view is not None and on_viewer is not None:
-        on_viewer(view.url)
+    view = None
     published = 0
-    try:
+    try:  # from the router's opening on: whatever happens next, it is closed
+        if announce is not None:
+            announce(endpoint)
+        view = _View(rec, foxglove) if foxglove is not None else None
+        if view is not None and on_viewer is not None:
+            on_viewer(view.url)
         pubs: dict[str, Any] = {}
         if wait_for_subscribers > 0:
             for topic in sorted({topic for _, topic, _, shown in msgs if shown}):

@@ -572,9 +572,25 @@ class _Supervisor:
             gone = [n for n, t in gone_since.items() if now - t > 0.5 and n not in self.handled]
             if self._act(self._failed() + gone) or self._stalled() or world.poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
-                _take_done(self.done, result)
+                if not _take_done(self.done, result) and world.poll() is not None:
+                    self._end_for_the_world(world.returncode)
                 break
             time.sleep(0.005)
+
+    def _end_for_the_world(self, code: int) -> None:
+        """The world died without its done: end the run in its place, as its ``finish`` would.
+
+        A final tick (one past the newest, which every node takes) ends the camera, the leader
+        and the controllers, and a done ends the recorder, whose file is then finished.
+        """
+        reason = f"the world exited {code} at tick {self.tick}"
+        tick = self.tick + 1
+        final = {"t": round(tick * self.cfg.mpc.Ts, 9), "tick": tick, "final": True}
+        self.router.put(self.keys.clock, encode(final))
+        self.router.put(self.keys.camera_ready, encode({**final, "frames": {}}))
+        done = {"t": final["t"], "tick": tick, "reason": reason, "failed": ["world"]}
+        self.router.put(self.keys.done, encode(done))
+        self.result.done, self.result.failed, self.result.reason = done, ["world"], reason
 
     def _messages(self) -> None:
         """Take the clock (progress), the viewer's address, the world's events and camera/ready."""

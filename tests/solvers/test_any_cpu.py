@@ -29,13 +29,16 @@ ELSEWHERE = [
     {"NUMBA_CPU_NAME": "generic"},
 ]
 
-#: Solves seeded random cases at every horizon and prints one hash of every answer's bits.
+#: Solves seeded random cases at every horizon and prints one hash of every answer's bits, then
+#: replays each golden recording (argv) and prints whether every command matched exactly.
 ANSWERS = """
-import hashlib, numpy as np
+import hashlib, sys, numpy as np
 from threadpoolctl import threadpool_info
 from platoon.control.mpc import HybridMPC, MPCParams
+from platoon.io.recording import read_recording
 from platoon.solvers.cases import random_cases
 from platoon.solvers.sequence_qp import proxsuite_build
+from platoon.tools.replay import replay
 h = hashlib.sha256()
 for N in (1, 2, 3, 4, 5, 6):
     p = MPCParams(horizon=N)
@@ -45,7 +48,9 @@ for N in (1, 2, 3, 4, 5, 6):
         sol = mpc.solve(state, leader)
         h.update(sol.omega.tobytes() + np.float64(sol.cost).tobytes())
 core = [i["architecture"] for i in threadpool_info() if i["user_api"] == "blas"][0]
-print(core, proxsuite_build(), h.hexdigest())
+exact = [replay(read_recording(path)) for path in sys.argv[1:]]
+exact = all(r.matched and max(r.max_error.values()) == 0.0 for r in exact)
+print(core, proxsuite_build(), h.hexdigest(), exact)
 """
 
 
@@ -54,38 +59,27 @@ def _env(extra: dict[str, str]) -> dict[str, str]:
     return {**env, **extra}
 
 
+def _answers(extra: dict[str, str]) -> list[str]:
+    """(BLAS core, ProxSuite build, answers' hash, goldens exact) of a process under ``extra``."""
+    args = [sys.executable, "-c", ANSWERS, *map(str, GOLDEN)]
+    out = subprocess.run(args, capture_output=True, text=True, env=_env(extra), cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
 @pytest.mark.slow
-def test_the_solver_answers_with_the_same_bits_whatever_kernels_are_picked():
-    here = subprocess.run([sys.executable, "-c", ANSWERS], capture_output=True, text=True, env=_env({}))
-    assert here.returncode == 0, here.stderr
-    _, build, digest = here.stdout.split()
-    assert build == "generic"
+def test_answers_and_goldens_have_the_same_bits_whatever_kernels_are_picked():
+    assert len(GOLDEN) >= 2
+    _, build, digest, exact = _answers({})
+    assert build == "generic" and exact == "True"
     cores = set()
     for extra in ELSEWHERE:
-        out = subprocess.run([sys.executable, "-c", ANSWERS], capture_output=True, text=True, env=_env(extra))
-        assert out.returncode == 0, out.stderr
-        core, _, other = out.stdout.split()
+        core, _, other, exact = _answers(extra)
         if "OPENBLAS_CORETYPE" in extra:
             cores.add(core)
-        assert other == digest, extra
+        assert other == digest, extra  # every answer's bits
+        assert exact == "True", extra  # the goldens replay exactly
     assert len(cores) == 3  # three kernel sets really ran (OpenBLAS names Prescott "Katmai")
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("extra", ELSEWHERE, ids=lambda e: "=".join(*e.items()))
-def test_goldens_replay_exactly_with_another_cpus_kernels(extra):
-    assert GOLDEN
-    for path in GOLDEN:
-        out = subprocess.run(
-            [sys.executable, "-m", "platoon.tools.cli", "replay", str(path)],
-            capture_output=True,
-            text=True,
-            env=_env(extra),
-            cwd=ROOT,
-            timeout=300,
-        )
-        assert out.returncode == 0, out.stdout + out.stderr
-        assert "all commands match" in out.stdout
 
 
 def test_proxsuite_runs_its_generic_build_and_says_so_when_it_cannot():

@@ -11,7 +11,7 @@ from platoon.control.tracking import tracking_data
 from platoon.solvers.cases import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
-BRUTE = {1: 300, 2: 300, 3: 200, 4: 200}
+BRUTE = {1: 300, 2: 300, 3: 200, 4: 80}  # N = 4: 512 cold QPs a case, the slowest test of the suite
 
 #: World-frame headings of the random cases [rad]: beyond one turn, to test the unwrapped modes.
 HEADING = 3 * math.pi

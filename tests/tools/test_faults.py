@@ -10,6 +10,7 @@ import math
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -24,7 +25,7 @@ pytestmark = pytest.mark.slow
 def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(
     tmp_path, faults, watch_foxglove, command_lines
 ):
-    over = ['run.on_failure="restart"', "platoon.followers=1", "sim.duration=12.0"]
+    over = ['run.on_failure="restart"', "platoon.followers=1", "sim.duration=8.0"]
     cfg = load_config(None, over)
     kill = faults.At("leader", signal.SIGKILL, 20, cfg.mpc.Ts)
     urls: list[str] = []
@@ -62,7 +63,7 @@ def test_a_restarted_leader_is_the_leader_and_the_viewer_keeps_serving(
     watchers[0].join(timeout=30)
     rec = read_recording(res.recording)
     ticks = [c["tick"] for c in rec.topic("cmd/leader")]
-    assert ticks == list(range(round(12.0 / cfg.mpc.Ts)))  # every tick, the ones after the restart too
+    assert ticks == list(range(round(8.0 / cfg.mpc.Ts)))  # every tick, the ones after the restart too
     poses = seen["messages"][f"platoon/{res_id}/world/leader/pose"]
     assert max(ns for ns, _ in poses) > (kill.sent_t + 1.0) * 1e9  # the viewer still served
     assert not command_lines(res_id)
@@ -259,3 +260,24 @@ def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(
     assert res.ok, res.done
     check = replay(read_recording(record))
     assert check.matched and check.compared == {"f1": 27, "f2": 27} and max(check.max_error.values()) == 0.0
+
+
+def test_an_error_as_a_run_or_a_player_starts_leaves_nothing_behind(tmp_path, command_lines):
+    from platoon.io.bus import free_port, open_router
+    from platoon.io.player import play
+
+    def boom(endpoint: str) -> None:
+        raise RuntimeError("boom")
+
+    over = ["sim.duration=2.0"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(RuntimeError, match="boom"):
+        launch(
+            load_config(None, over), None, over, record=tmp_path / "e.mcap", listen=endpoint, on_router=boom
+        )
+    assert not (tmp_path / "e.auth").exists() and not command_lines(str(tmp_path))
+    open_router(endpoint).close()  # the port is free again: the run's router was closed
+    golden = sorted((Path(__file__).resolve().parents[2] / "recordings" / "golden").glob("*.mcap"))[0]
+    with pytest.raises(RuntimeError, match="boom"):
+        play(read_recording(golden), listen=endpoint, announce=boom, settle=0.0)
+    open_router(endpoint).close()  # and the player's

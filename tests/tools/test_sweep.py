@@ -225,7 +225,7 @@ def test_a_run_that_hangs_is_a_row_of_its_own_and_the_sweep_goes_on(tmp_path, co
     # The 400 s run cannot end within the run timeout: it stands for a run that hangs.
     out = tmp_path / "hung"
     res = cli(
-        "sweep", "--grid", "sim.duration=[2,400]", "--seeds", "0", "--run-timeout", "8", "--out", str(out)
+        "sweep", "--grid", "sim.duration=[2,400]", "--seeds", "0", "--run-timeout", "6", "--out", str(out)
     )
     assert res.returncode == 1, res.stdout + res.stderr
     rows = {r["sim.duration"]: r for r in rows_of(out / "results.csv")}
