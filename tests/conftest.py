@@ -208,3 +208,45 @@ def faults(tmp_path, monkeypatch):
             monkeypatch.setenv("PLATOON_TEST_CRASH", ";".join(names))
 
     return Faults
+
+
+@pytest.fixture
+def background_run(tmp_path):
+    """``start(overrides, run_id, **launch_kwargs)``: a run on a free loopback endpoint in a
+    thread, for a test to play the other end.
+
+    The returned object has ``endpoint``, ``thread``, ``result()`` (the LaunchResult, after
+    joining the thread) and ``credential(node)`` (the path of the node's credential file, once the
+    run has made it).  Its recording is ``tmp_path/<run_id>.mcap``.
+    """
+    import threading
+
+    from platoon.config import load_config
+    from platoon.io.bus import free_port
+    from platoon.tools.launcher import launch
+
+    class Background:
+        def __init__(self, overrides, run_id: str, **kwargs) -> None:
+            self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+            self.run_id = run_id
+            self.out: dict = {}
+            cfg = load_config(None, overrides)
+            record = tmp_path / f"{run_id}.mcap"
+            args = dict(record=record, listen=self.endpoint, run_id=run_id, **kwargs)
+            self.thread = threading.Thread(
+                target=lambda: self.out.update(res=launch(cfg, None, overrides, **args))
+            )
+            self.thread.start()
+
+        def credential(self, node: str, timeout: float = 30.0):
+            path = tmp_path / f"{self.run_id}.auth" / f"{node}.json"
+            deadline = time.monotonic() + timeout
+            while not path.exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            return path
+
+        def result(self, timeout: float = 60.0):
+            self.thread.join(timeout=timeout)
+            return self.out["res"]
+
+    return Background

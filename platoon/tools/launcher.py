@@ -633,8 +633,8 @@ class _Supervisor:
             proc = self.procs[unit.names[0]]
             code = proc.poll()
             if code is None and not (look and _state(proc) in ("T", "t")):
-                if code is None and look:
-                    self.quiet.pop(label, None)
+                if look:
+                    self.quiet.pop(label, None)  # running again (a SIGCONT): not hung
                 continue
             since = self.quiet.setdefault(label, now)
             if code not in (None, 0) or now - since > (0.5 if code == 0 else self.cfg.run.stall_timeout):

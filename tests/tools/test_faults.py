@@ -154,34 +154,16 @@ def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node, comm
     assert rec.topic("cmd/f1")  # finished or truncated, readable up to the fault
 
 
-def test_the_world_clips_commands_to_the_wheel_limit(tmp_path, connect_when_up):
+def test_the_world_clips_commands_to_the_wheel_limit(background_run):
     from platoon.io.auth import read_credential
-    from platoon.io.bus import ZenohBus, free_port
+    from platoon.io.bus import ZenohBus
     from platoon.io.messages import Keys, encode, parse
 
     over = ["platoon.followers=1", "sim.duration=3.0"]
     cfg = load_config(None, over)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    out: dict = {}
-    run = threading.Thread(
-        target=lambda: out.update(
-            res=launch(
-                cfg,
-                None,
-                over,
-                record=tmp_path / "fast.mcap",
-                listen=endpoint,
-                run_id="too-fast",
-                external=("controller-f1",),
-            )
-        )
-    )
-    run.start()
+    run = background_run(over, "too-fast", external=("controller-f1",))
+    endpoint, cred = run.endpoint, run.credential("controller-f1")
     keys = Keys("too-fast")
-    cred = tmp_path / "fast.auth" / "controller-f1.json"
-    deadline = time.monotonic() + 30
-    while not cred.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
     try:
         with ZenohBus(endpoint, "controller-f1", keys, auth=read_credential(cred, "controller-f1")) as bus:
             ready = bus.subscribe(keys.camera_ready)
@@ -197,8 +179,7 @@ def test_the_world_clips_commands_to_the_wheel_limit(tmp_path, connect_when_up):
                     encode({"t": msg["t"], "tick": msg["tick"], "omega_l": 50.0, "omega_r": 50.0}),
                 )
     finally:
-        run.join(timeout=60)
-    res = out["res"]
+        res = run.result()
     ticks = round(3.0 / cfg.mpc.Ts)
     assert res.ok and res.done["saturated_commands"] == ticks
     rec = read_recording(res.recording)
@@ -211,25 +192,14 @@ def test_the_world_clips_commands_to_the_wheel_limit(tmp_path, connect_when_up):
     assert summary(rec)["followers"]["f1"]["saturated_commands"] == ticks
 
 
-def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(tmp_path):
+def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(tmp_path, background_run):
     import subprocess
     import sys
 
-    from platoon.io.bus import free_port
     from platoon.tools.replay import replay
 
-    over = ["platoon.followers=2", "sim.duration=3.0"]
-    cfg = load_config(None, over)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    out: dict = {}
-    record = tmp_path / "agree.mcap"
-    kwargs = dict(record=record, listen=endpoint, run_id="agree", external=("controller-f2",))
-    run = threading.Thread(target=lambda: out.update(res=launch(cfg, None, over, **kwargs)))
-    run.start()
-    cred = tmp_path / "agree.auth" / "controller-f2.json"
-    deadline = time.monotonic() + 30
-    while not cred.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    run = background_run(["platoon.followers=2", "sim.duration=3.0"], "agree", external=("controller-f2",))
+    endpoint, cred = run.endpoint, run.credential("controller-f2")
     node = [
         sys.executable,
         "-m",
@@ -255,10 +225,9 @@ def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(
         adopting = subprocess.run(node, capture_output=True, text=True, timeout=120)  # no --config, no --set
         assert adopting.returncode == 0, adopting.stderr
     finally:
-        run.join(timeout=60)
-    res = out["res"]
+        res = run.result()
     assert res.ok, res.done
-    check = replay(read_recording(record))
+    check = replay(read_recording(tmp_path / "agree.mcap"))
     assert check.matched and check.compared == {"f1": 27, "f2": 27} and max(check.max_error.values()) == 0.0
 
 

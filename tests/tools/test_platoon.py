@@ -30,35 +30,6 @@ def run_platoon(tmp_path, overrides, name="run"):
     return cfg, res, read_recording(res.recording)
 
 
-def launch_in_background(tmp_path, overrides, run_id, **kwargs):
-    """Start a run on a free loopback endpoint in a thread, for a test to play the other end.
-
-    Returns (endpoint, thread, out): ``out["res"]`` holds the LaunchResult once the thread ends.
-    """
-    import threading
-
-    from platoon.io.bus import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = load_config(None, overrides)
-    out = {}
-    t = threading.Thread(
-        target=lambda: out.update(
-            res=launch(
-                cfg,
-                None,
-                overrides,
-                record=tmp_path / f"{run_id}.mcap",
-                listen=endpoint,
-                run_id=run_id,
-                **kwargs,
-            )
-        )
-    )
-    t.start()
-    return endpoint, t, out
-
-
 def check_platoon(cfg, rec):
     p = cfg.mpc_params()
     prof = profile(cfg.leader.profile)
@@ -252,15 +223,11 @@ def test_run_cli_bad_config_exits_2():
     assert out.returncode == 2 and "camera.fps" in out.stderr and "Traceback" not in out.stderr
 
 
-def test_node_started_by_hand_joins_a_run(tmp_path):
+def test_node_started_by_hand_joins_a_run(tmp_path, background_run):
     """`platoon run --listen --external` waits for a `platoon node` started separately."""
-    endpoint, t, out = launch_in_background(
-        tmp_path, ["sim.duration=2.0"], "handmade", external=("controller-f1",)
-    )
-    cred = tmp_path / "handmade.auth" / "controller-f1.json"  # the run's credential for the node
-    deadline = time.monotonic() + 30
-    while not cred.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    run = background_run(["sim.duration=2.0"], "handmade", external=("controller-f1",))
+    endpoint = run.endpoint
+    cred = run.credential("controller-f1")  # the run's credential for the node
     cmd = [sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "handmade",
            "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"]  # fmt: skip
     # Without the credential the router refuses it (exit 2, one line).
@@ -268,25 +235,24 @@ def test_node_started_by_hand_joins_a_run(tmp_path):
     assert bare.returncode == 2 and "cannot connect" in bare.stderr, bare.stderr
     node = subprocess.Popen([*cmd, "--auth", str(cred)])
     try:
-        t.join(timeout=60)
+        res = run.result(timeout=60)
         assert node.wait(timeout=30) == 0
     finally:
         if node.poll() is None:
             node.kill()
             node.wait()
-    res = out["res"]
     assert res.ok and res.run == "handmade"
     rec = read_recording(res.recording)
     assert len(rec.topic("cmd/f1")) == ticks_of(load_config(None, ["sim.duration=2.0"]))
 
 
-def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path, connect_when_up):
+def test_garbage_on_the_bus_is_dropped_and_counted(tmp_path, connect_when_up, background_run):
     """Malformed, oversized and wrong-schema payloads on the run's keys: every node keeps going."""
-    import time
 
     # Without access control (run.secure off) a stranger reaches every key: the nodes' own
     # checks are the line tested here (with it on, the router drops such puts first).
-    endpoint, t, out = launch_in_background(tmp_path, ["sim.duration=3.0", "run.secure=false"], "junk")
+    run = background_run(["sim.duration=3.0", "run.secure=false"], "junk")
+    endpoint, t, out = run.endpoint, run.thread, run.out
     stranger = None
     try:
         stranger = connect_when_up(endpoint)
@@ -370,7 +336,6 @@ def _kill_later(name, after):
     import os
     import signal
     import threading
-    import time
 
     def cb(procs):
         def kill():
@@ -456,7 +421,6 @@ def _run_processes(run: str) -> list[int]:
 def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
     import os
     import signal
-    import time
 
     rec_path = tmp_path / "sig.mcap"
     p = subprocess.Popen(
@@ -508,7 +472,6 @@ def test_recording_survives_a_hard_kill(tmp_path):
     import os
     import signal
     import threading
-    import time
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     cfg = load_config(None, over)
@@ -591,16 +554,18 @@ def test_a_restarted_controller_rejoins_and_the_run_completes(tmp_path):
     assert m["f2"]["min_gap_m"] >= cfg.mpc.d_safe - 0.005 and m["f2"]["collisions"] == 0
 
 
-def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
+def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path, background_run):
     """An external node has no process here: its liveliness token going away is the failure."""
-    import time
+
+    import threading
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
-    endpoint, t, out = launch_in_background(tmp_path, over, "lively", external=("controller-f1",))
-    cred = tmp_path / "lively.auth" / "controller-f1.json"
-    deadline = time.monotonic() + 30
-    while not cred.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    ticking = threading.Event()  # the run's second second: the node has joined and commands
+    run = background_run(
+        over, "lively", external=("controller-f1",), on_tick=lambda t: t >= 1.0 and ticking.set()
+    )
+    endpoint, t, out = run.endpoint, run.thread, run.out
+    cred = run.credential("controller-f1")
     node = subprocess.Popen(
         [
             sys.executable,
@@ -620,7 +585,7 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path):
         ]
     )
     try:
-        time.sleep(4.0)
+        assert ticking.wait(timeout=60), "the run never reached 1 s"
         node.kill()
         killed = time.monotonic()
         t.join(timeout=30)
@@ -663,7 +628,6 @@ def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
     run_id = f"orphans-{os.getpid()}"
     cli = subprocess.Popen(
