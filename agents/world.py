@@ -137,9 +137,11 @@ class WorldNode:
         cfg = self.cfg
         have: set[str] = set()
         # The deadline runs from when the tick actually went out: a world that woke late is not a
-        # controller's miss.  A node being restarted gets the start-up allowance, not the tick's.
+        # controller's miss.  A node being restarted gets the start-up allowance, not the tick's,
+        # and with "brake" the launcher decides (a hung node is released by its stall check).
         deadline = max(self.wall0 + tick * self.Ts, time.monotonic()) + cfg.run.deadline * self.Ts
-        allowance = cfg.run.startup_timeout if cfg.run.on_failure == "restart" else cfg.run.cmd_timeout
+        spare = cfg.run.on_failure in ("restart", "brake")
+        allowance = cfg.run.startup_timeout if spare else cfg.run.cmd_timeout
         patience = time.monotonic() + allowance
         waited = False
         while len(have | self.released) < len(self.names):

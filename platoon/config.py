@@ -180,6 +180,7 @@ class RunConfig:
     deadline: float = 0.5
     startup_timeout: float = 30.0
     #: lockstep: wall seconds the world waits for a tick's commands before the run fails
+    #: (on_failure "restart" or "brake": startup_timeout, and the launcher decides)
     cmd_timeout: float = 1.0
     #: realtime: a robot whose newest command is this many control periods old is braked
     watchdog_periods: int = 3

@@ -65,6 +65,8 @@ class LaunchResult:
     hung: list[str] = field(default_factory=list)
     #: why the launcher stopped the run, if it did (also in the world's done, when it had one)
     reason: str = ""
+    #: restarted nodes that had not joined yet when the run ended (ended with it, not hung)
+    unjoined: list[str] = field(default_factory=list)
 
     @property
     def missing(self) -> list[str]:
@@ -78,7 +80,7 @@ class LaunchResult:
             self.done is not None
             and self.done.get("reason") == "duration"
             and not self.failed
-            and all(c == 0 for c in self.returncodes.values())
+            and all(c == 0 for n, c in self.returncodes.items() if n not in self.unjoined)
         )
 
 
@@ -412,11 +414,14 @@ def launch(
         grace = 1.0  # anything else: end the nodes quickly
         raise
     finally:
+        for name in result.unjoined:  # restarted too late to see the run's end: ended at once
+            if procs[name].poll() is None:
+                procs[name].terminate()
         ended = _end(procs, grace=grace)
         result.returncodes = {n: p.returncode for n, p in procs.items()}
         if result.done is not None and not result.interrupted and not result.failed:
             # Nodes that had to be ended after the world's done (hung): the run failed with them.
-            result.hung = [n for n in ended if n != "compile"]
+            result.hung = [n for n in ended if n != "compile" and n not in result.unjoined]
             result.failed = list(result.hung)
         for sub in subs:
             sub.undeclare()
@@ -533,6 +538,8 @@ class _Supervisor:
     ready_tick: int = -1  # the newest tick the camera announced its frames of
     waiting: dict | None = None  # the world's newest "waiting" event
     checked: float = 0.0  # when the processes' states were last read
+    final: bool = False  # whether the world's final tick has gone out
+    up: set[str] = field(default_factory=set)  # nodes holding their liveliness token
 
     def watch(self) -> None:
         """Supervise until the run is over."""
@@ -541,10 +548,12 @@ class _Supervisor:
             self._loop(alive)
         finally:
             alive.undeclare()
+            # Restarted nodes that had not joined when the run ended never saw its end.
+            self.result.unjoined = [n for n in dict.fromkeys(self.result.restarted) if n not in self.up]
 
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
-        up: set[str] = set()
+        up = self.up
         waiting_for: list[str] | None = None
         gone_since: dict[str, float] = {}
         self.progress = time.monotonic()
@@ -577,13 +586,13 @@ class _Supervisor:
                 break
             time.sleep(0.005)
 
-    def _end_for_the_world(self, code: int) -> None:
+    def _end_for_the_world(self, code: int, reason: str = "") -> None:
         """The world died without its done: end the run in its place, as its ``finish`` would.
 
         A final tick (one past the newest, which every node takes) ends the camera, the leader
         and the controllers, and a done ends the recorder, whose file is then finished.
         """
-        reason = f"the world exited {code} at tick {self.tick}"
+        reason = reason or f"the world exited {code} at tick {self.tick}"
         tick = self.tick + 1
         final = {"t": round(tick * self.cfg.mpc.Ts, 9), "tick": tick, "final": True}
         self.router.put(self.keys.clock, encode(final))
@@ -592,17 +601,23 @@ class _Supervisor:
         self.router.put(self.keys.done, encode(done))
         self.result.done, self.result.failed, self.result.reason = done, ["world"], reason
 
-    def _messages(self) -> None:
-        """Take the clock (progress), the viewer's address, the world's events and camera/ready."""
+    def _clock(self) -> None:
+        """Take the clock's ticks: progress, and whether the final one has gone out."""
         while (s := self.clock.try_recv()) is not None:
             msg = parse(s.payload.to_bytes(), "clock")
             if msg is not None:
-                if not msg.get("final"):
+                if msg.get("final"):
+                    self.final = True
+                else:
                     self.result.ticks += 1
                     self.tick = max(self.tick, msg["tick"])
                     self.progress = time.monotonic()
                 if self.on_tick is not None:
                     self.on_tick(msg["t"])
+
+    def _messages(self) -> None:
+        """Take the clock (progress), the viewer's address, the world's events and camera/ready."""
+        self._clock()
         while (s := self.viewer.try_recv()) is not None:
             msg = parse(s.payload.to_bytes(), "viewer")
             if msg is not None and self.on_viewer is not None:
@@ -619,8 +634,8 @@ class _Supervisor:
     def _failed(self) -> list[str]:
         """Labels of the local units that failed.
 
-        Failed: exited non-zero, or exited 0 or stayed stopped before the run was done (for half
-        a second, or ``run.stall_timeout`` when stopped).
+        Failed: exited non-zero, exited 0 before the world's final tick, or stayed stopped for
+        ``run.stall_timeout``.
         """
         now = time.monotonic()
         look = now - self.checked > 0.5  # reading /proc of every process: twice a second
@@ -636,8 +651,14 @@ class _Supervisor:
                 if look:
                     self.quiet.pop(label, None)  # running again (a SIGCONT): not hung
                 continue
+            if code == 0:
+                # A node ends by itself only after the world's final tick, which it must have
+                # seen first (so the clock, drained now, has it too): before it, a failure.
+                self._clock()
+                if self.final:
+                    continue
             since = self.quiet.setdefault(label, now)
-            if code not in (None, 0) or now - since > (0.5 if code == 0 else self.cfg.run.stall_timeout):
+            if code is not None or now - since > self.cfg.run.stall_timeout:
                 failed.append(label)
                 if code is None:
                     self.hung.add(label)
@@ -763,7 +784,12 @@ class _Supervisor:
             return
         self.router.put(self.keys.stop, encode({"reason": reason}))
         if _state(world) in ("T", "t"):
-            return  # a stopped world cannot answer: it is ended with the rest
+            # A stopped world cannot answer: ended, and the run ended in its place.
+            world.kill()
+            world.wait()
+            self._end_for_the_world(world.returncode, f"stopped: {reason}")
+            self.result.failed = list(names)
+            return
         try:
             world.wait(timeout=10)
         except subprocess.TimeoutExpired:
