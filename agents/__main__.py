@@ -127,6 +127,9 @@ def run_node(
         log.info("%s node interrupted", kind)
         return 130
     except PlatoonError as exc:
+        if exc.exit_code == 0:  # nothing wrong (a restarted node that came after the end)
+            log.info("%s node: %s", kind, exc)
+            return 0
         print(f"error: {kind}: {exc}", file=sys.stderr)
         return exc.exit_code
     except Exception:

@@ -62,6 +62,8 @@ class NodeContext:
                 raise UsageError("--connect tls/...: give --tls-dir (ca.pem, cert.pem, key.pem)")
             tls = client_tls(self.tls_dir)
         bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
+        if self.joining:
+            bus.after_ready = self._over_already
         if not self.agreed:
             try:
                 self.agree(bus.fetch(self.keys.config, timeout=AGREE_TIMEOUT))
@@ -97,6 +99,17 @@ class NodeContext:
             shown = "; ".join(f"{k}: node {json.dumps(a)}, run {json.dumps(b)}" for k, a, b in diff[:3])
             more = f" (and {len(diff) - 3} more)" if len(diff) > 3 else ""
             raise UsageError(f"config differs from the run's: {shown}{more}")
+
+    def _over_already(self, bus: ZenohBus) -> None:
+        """A restarted node, subscribed and declared: if the world's done is out, end now.
+
+        Its subscriptions went first, so a done after this is received as usual; one before it
+        is what the launcher serves (a node restarted as the run ended would wait for ever).
+        """
+        from platoon.errors import RunOver
+
+        if bus.fetch(self.keys.done, timeout=1.0) is not None:
+            raise RunOver(f"run {self.run} is over")
 
     def check_robots(self) -> None:
         """A controller's ``--robot``: followers of this run only (:class:`UsageError` else)."""

@@ -47,3 +47,9 @@ class NodeError(PlatoonError):
     """A node, or the run it belongs to, failed while running."""
 
     exit_code = 1
+
+
+class RunOver(PlatoonError):
+    """A node joined a run that has already ended (a late restart): nothing to do, exit 0."""
+
+    exit_code = 0

@@ -145,6 +145,8 @@ class ZenohBus:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list[zenoh.Subscriber | zenoh.Queryable] = []
         self.token: zenoh.LivelinessToken | None = None
+        #: called once with this bus right after the token is declared (every subscription in)
+        self.after_ready: Callable[[ZenohBus], None] | None = None
 
     def ready(self) -> None:
         """Declare the liveliness token: call it once every subscriber is declared.
@@ -160,6 +162,8 @@ class ZenohBus:
             gc.collect()
             gc.freeze()
             self.token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+            if self.after_ready is not None:
+                self.after_ready(self)
 
     def declare_publisher(self, key: str) -> None:
         """Declare a publisher on ``key`` now (see :meth:`put`)."""

@@ -65,8 +65,6 @@ class LaunchResult:
     hung: list[str] = field(default_factory=list)
     #: why the launcher stopped the run, if it did (also in the world's done, when it had one)
     reason: str = ""
-    #: restarted nodes that had not joined yet when the run ended (ended with it, not hung)
-    unjoined: list[str] = field(default_factory=list)
 
     @property
     def missing(self) -> list[str]:
@@ -80,7 +78,7 @@ class LaunchResult:
             self.done is not None
             and self.done.get("reason") == "duration"
             and not self.failed
-            and all(c == 0 for n, c in self.returncodes.items() if n not in self.unjoined)
+            and all(c == 0 for c in self.returncodes.values())
         )
 
 
@@ -348,6 +346,9 @@ def launch(
         # declares itself: a node with another config cannot join the run unseen.
         served = encode({"config": cfg.to_dict(), "hash": config_hash(cfg)})
         answer = router.declare_queryable(keys.config, lambda query: query.reply(keys.config, served))
+        # The world's done, once it came, for a node restarted as the run ended (the world may
+        # be gone by then): it sees the run is over and ends.
+        over = router.declare_queryable(keys.done, partial(_answer_done, result, keys.done))
         if on_router is not None:
             on_router(endpoint)
         common = [
@@ -373,7 +374,7 @@ def launch(
         if on_spawn is not None:
             on_spawn(dict(procs))
         clock, done, viewer, events, ready = subs
-        subs.append(answer)  # undeclared with the subscribers
+        subs += [answer, over]  # undeclared with the subscribers
         _Supervisor(
             cfg,
             procs,
@@ -414,14 +415,11 @@ def launch(
         grace = 1.0  # anything else: end the nodes quickly
         raise
     finally:
-        for name in result.unjoined:  # restarted too late to see the run's end: ended at once
-            if procs[name].poll() is None:
-                procs[name].terminate()
         ended = _end(procs, grace=grace)
         result.returncodes = {n: p.returncode for n, p in procs.items()}
         if result.done is not None and not result.interrupted and not result.failed:
             # Nodes that had to be ended after the world's done (hung): the run failed with them.
-            result.hung = [n for n in ended if n != "compile" and n not in result.unjoined]
+            result.hung = [n for n in ended if n != "compile"]
             result.failed = list(result.hung)
         for sub in subs:
             sub.undeclare()
@@ -548,8 +546,6 @@ class _Supervisor:
             self._loop(alive)
         finally:
             alive.undeclare()
-            # Restarted nodes that had not joined when the run ended never saw its end.
-            self.result.unjoined = [n for n in dict.fromkeys(self.result.restarted) if n not in self.up]
 
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
@@ -794,6 +790,12 @@ class _Supervisor:
             world.wait(timeout=10)
         except subprocess.TimeoutExpired:
             log.warning("the world did not end within 10 s of the stop request: ending it")
+
+
+def _answer_done(result: LaunchResult, key: str, query: zenoh.Query) -> None:
+    """Reply with the run's done message once there is one."""
+    if result.done is not None:
+        query.reply(key, encode(result.done))
 
 
 def _take_done(done, result: LaunchResult) -> bool:
