@@ -546,6 +546,10 @@ class _Supervisor:
             self._loop(alive)
         finally:
             alive.undeclare()
+            # The process failed, not one robot of it: a group's every node is named (the world
+            # names only the robot whose command was missing).
+            names = [n for label in map(self._label_of, self.result.failed) for n in self._names_of(label)]
+            self.result.failed = list(dict.fromkeys(names))
 
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
@@ -751,6 +755,11 @@ class _Supervisor:
         return self._act(
             labels, f"no tick for {cfg.run.stall_timeout:g} s: waiting for {', '.join(suspects)}"
         )
+
+    def _names_of(self, label: str) -> tuple[str, ...]:
+        """The node names the unit ``label`` runs (the label itself for an external node)."""
+        unit = self.units.get(label)
+        return unit.names if unit is not None else (label,)
 
     def _label_of(self, name: str) -> str:
         """The label of the local unit that runs node ``name`` (the name itself otherwise)."""
