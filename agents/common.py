@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -66,7 +67,7 @@ class NodeContext:
             bus.after_ready = self._over_already
         if not self.agreed:
             try:
-                self.agree(bus.fetch(self.keys.config, timeout=AGREE_TIMEOUT))
+                self.agree(_served_config(bus, self.keys.config))
             except BaseException:
                 bus.close()
                 raise
@@ -124,6 +125,22 @@ class NodeContext:
 
 #: Seconds a node waits for the run's config before it declares itself.
 AGREE_TIMEOUT = 5.0
+
+
+def _served_config(bus: ZenohBus, key: str) -> bytes | None:
+    """The run's config as the launcher serves it, asked again until :data:`AGREE_TIMEOUT`.
+
+    A node may connect in the moment between the router's opening and its queryable's
+    declaration: a get then finds no queryable and ends at once, empty.  Asking once would let
+    a node with another config in unchecked.
+    """
+    deadline = time.monotonic() + AGREE_TIMEOUT
+    while True:
+        left = deadline - time.monotonic()
+        served = bus.fetch(key, timeout=max(0.1, min(1.0, left)))
+        if served is not None or left <= 0:
+            return served
+        time.sleep(0.05)
 
 
 def _answer(served: bytes | None) -> dict[str, Any] | None:

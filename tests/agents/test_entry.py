@@ -52,3 +52,36 @@ def test_a_value_error_from_a_bug_is_not_bad_usage(monkeypatch):
 
     monkeypatch.setattr(leader, "main", broken)
     assert entry.run_node("leader", "r", None, None, "tcp/127.0.0.1:1", []) == 1
+
+
+def test_a_node_connecting_before_the_runs_config_is_served_is_still_checked():
+    """The launcher declares its config queryable just after its router opens; a node in between
+    must ask again, not go on unchecked."""
+    import threading
+
+    from agents.common import NodeContext
+    from platoon.config import config_hash, load_config
+    from platoon.errors import UsageError
+    from platoon.io.bus import free_port, open_router
+    from platoon.io.messages import Keys, encode
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("late")
+    run_cfg = load_config(None, [])
+    served = encode({"config": run_cfg.to_dict(), "hash": config_hash(run_cfg)})
+    router = open_router(endpoint)
+    declared = threading.Event()
+
+    def declare_late() -> None:
+        declared.wait(0.5)  # after the node has asked once and found no one
+        router.declare_queryable(keys.config, lambda q: q.reply(keys.config, served))
+
+    late = threading.Thread(target=declare_late)
+    late.start()
+    try:
+        ctx = NodeContext(cfg=load_config(None, ["mpc.horizon=1"]), run="late", endpoint=endpoint)
+        with pytest.raises(UsageError, match="mpc.horizon"):
+            ctx.bus("leader")
+    finally:
+        late.join()
+        router.close()
