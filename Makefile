@@ -37,6 +37,7 @@ lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check platoon agents tests
 	$(VENV)/bin/ruff format --check platoon agents tests
 	$(VENV)/bin/mypy platoon agents
+	$(VENV)/bin/lint-imports
 
 # Solver benchmark (enumeration against CPLEX), then whole platoons of 1, 5, 10, 20 followers.
 bench: $(STAMP_TEST)
@@ -52,7 +53,7 @@ paper: $(STAMP)
 
 paper-sweep: $(STAMP)
 	$(VENV)/bin/platoon sweep configs/sweeps/paper_claims.toml --out reports/paper_sweep --jobs 2
-	$(VENV)/bin/python -m platoon.tools.claims reports/paper_sweep/results.csv
+	$(VENV)/bin/python -m platoon.studies.claims reports/paper_sweep/results.csv
 
 clean:
 	rm -rf $(VENV) build *.egg-info

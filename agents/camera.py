@@ -14,9 +14,9 @@ import numpy as np
 
 from agents.common import NodeContext, in_sequence
 from platoon.config import Config
-from platoon.control.chain import robot_names
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
+from platoon.problem.chain import robot_names
 from platoon.sim.camera import CameraModel, interpolate
 
 

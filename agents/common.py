@@ -10,9 +10,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
-from platoon.control.chain import follower_index, node_names, robot_names
 from platoon.errors import UsageError
 from platoon.io.messages import Keys
+from platoon.problem.chain import follower_index, node_names, robot_names
 
 if TYPE_CHECKING:
     from platoon.io.bus import ZenohBus

@@ -20,12 +20,11 @@ import numpy as np
 
 from agents.common import NodeContext, in_sequence, nice, robots_of
 from platoon.config import Config
-from platoon.control.chain import predecessor
 from platoon.control.controller import from_config as controller_from_config
 from platoon.control.observation import FrameBuffer, smooth_frames
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
-from platoon.sim.layout import platoon_layout
+from platoon.problem.chain import predecessor
 
 
 def _count(value: Any) -> int:
@@ -54,7 +53,7 @@ class FollowerShell:
         self.stale = 0
         #: frames dropped before they reached a buffer (a ``camera/ready`` out of sequence)
         self.dropped = 0
-        _, field = platoon_layout(cfg, cfg.platoon.followers)
+        _, field = cfg.layout()
         # Own frames: only the newest is used; the predecessor's newest 16 are averaged.
         self.frames = {me: FrameBuffer(field, size=1), self.pred: FrameBuffer(field)}
         self.subs = {

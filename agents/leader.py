@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from agents.common import NodeContext, in_sequence
 from platoon.config import Config
-from platoon.control.leader import profile
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
+from platoon.problem.leader import profile
 
 
 def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:

@@ -16,9 +16,9 @@ import numpy as np
 
 from agents.common import NodeContext, expected_nodes
 from platoon.config import Config
-from platoon.control.chain import robot_names
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus, Sample
+from platoon.problem.chain import robot_names
 from platoon.sim.world import World, clip_command
 
 log = logging.getLogger("agents.world")

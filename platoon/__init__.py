@@ -17,6 +17,7 @@ before the wings; they re-export the moved modules so that existing imports keep
 
 from platoon.config import load_config
 from platoon.control.controller import FollowerController
-from platoon.control.mpc import HybridMPC, MPCParams, Solution
+from platoon.control.mpc import HybridMPC, Solution
+from platoon.problem.params import MPCParams
 
 __all__ = ["FollowerController", "HybridMPC", "MPCParams", "Solution", "load_config"]

@@ -18,9 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from platoon.control.leader import PROFILES
-from platoon.control.mpc import MPCParams
+import numpy as np
+
 from platoon.errors import ConfigError
+from platoon.problem.layout import measurement_margin, start_poses
+from platoon.problem.leader import PROFILES
+from platoon.problem.params import MPCParams
 from platoon.shipped import CONFIG_DIR, resolve_config
 
 __all__ = [
@@ -66,7 +69,7 @@ class MPCConfig:
     eps: float = MPCParams.eps
     #: measurement margin on Eq. 13 [m] (>= 0), or "auto": derived from the camera (pixel size
     #: over the field, noise, frame age) and the back-off rule, for both robots of a pair
-    #: (:func:`platoon.sim.layout.sensing_margin`); 0 is the paper's loop
+    #: (:meth:`Config.sensing_margin`); 0 is the paper's loop
     margin: float | str = MPCParams.margin
     Q: tuple[float, float, float] = MPCParams.Q
     R: tuple[float, float] = MPCParams.R
@@ -223,13 +226,28 @@ class Config:
             return 0.5 * self.run.deadline * self.mpc.Ts if self.run.clock == "realtime" else 0.0
         return float(budget)
 
-    def margin(self) -> float:
-        """The measurement margin on Eq. 13 [m], ``mpc.margin`` resolved."""
-        if self.mpc.margin == "auto":
-            from platoon.sim.layout import sensing_margin  # pure; the field depends on the chain
+    def layout(self, followers: int | None = None) -> tuple[np.ndarray, tuple[float, float]]:
+        """Start poses (K+1, 3) [m, m, rad] of ``followers`` (default: the platoon's), camera field [m]."""
+        k = self.platoon.followers if followers is None else followers
+        lead = (self.leader.x, self.leader.y, self.leader.theta)
+        return start_poses(lead, self.platoon.gap, k, (self.camera.field_w, self.camera.field_h))
 
-            return sensing_margin(self)
-        return float(self.mpc.margin)
+    def sensing_margin(self) -> float:
+        """The margin on Eq. 13 [m] that this camera calls for (see ``measurement_margin``)."""
+        cam = self.camera
+        return measurement_margin(
+            self.layout()[1],
+            (cam.width_px, cam.height_px),
+            cam.noise_pos,
+            cam.latency + 1.0 / cam.fps,
+            self.mpc.Ts,
+            backs_at_full_speed=self.mpc.back_off == "always",
+            full_speed=self.robot.r * self.mpc.omega_max,
+        )
+
+    def margin(self) -> float:
+        """The measurement margin on Eq. 13 [m], ``mpc.margin`` resolved ("auto": :meth:`sensing_margin`)."""
+        return self.sensing_margin() if self.mpc.margin == "auto" else float(self.mpc.margin)
 
     def mpc_params(self) -> MPCParams:
         """The controller's parameters (validated by MPCParams)."""

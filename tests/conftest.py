@@ -223,7 +223,7 @@ def background_run(tmp_path):
 
     from platoon.config import load_config
     from platoon.io.bus import free_port
-    from platoon.tools.launcher import launch
+    from platoon.runtime.launcher import launch
 
     class Background:
         def __init__(self, overrides, run_id: str, **kwargs) -> None:

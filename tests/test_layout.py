@@ -11,16 +11,17 @@ IO_LIBRARIES = {"zenoh", "mcap", "pymunk", "typer", "matplotlib", "rich"}
 #: module -> the libraries it may load beyond numpy (nothing of IO_LIBRARIES in any case)
 PURE = {
     "platoon": set(),
-    "platoon.mpc": set(),
     "platoon.config": set(),
     "platoon.control.controller": set(),
     "platoon.control.observation": set(),
     "platoon.sim": set(),
-    "platoon.sim.layout": set(),
+    "platoon.problem.layout": set(),
+    "platoon.problem.model": set(),
+    "platoon.problem.tracking": set(),
     "platoon.sim.camera": set(),
     "platoon.sim.loop": set(),
     "platoon.solvers.enumeration": {"proxsuite"},
-    "platoon.solvers.cases": set(),
+    "platoon.studies.cases": set(),
     "platoon.io.transport": set(),
     "platoon.io.messages": set(),
     "agents.controller": set(),
@@ -46,23 +47,27 @@ def test_the_controller_node_loads_no_pymunk_even_with_its_bus():
     assert "zenoh" in loaded and not loaded & {"pymunk", "mcap", "typer", "matplotlib"}
 
 
-def test_old_module_paths_still_import_the_same_objects():
-    import platoon.control.mpc
-    import platoon.mpc
-    import platoon.tools.launcher
-    from platoon import FollowerController, HybridMPC, MPCParams, Solution, load_config
-    from platoon.enumeration import EnumerationSolver, SequenceResult
-    from platoon.launcher import launch
-    from platoon.sim import simulate
-    from platoon.world import platoon_layout
+def test_one_path_per_module_and_the_public_names_stay():
+    import importlib
+    import pathlib
 
-    assert platoon.mpc is platoon.control.mpc and launch is platoon.tools.launcher.launch
-    assert HybridMPC is platoon.control.mpc.HybridMPC and MPCParams().horizon == 2
-    assert callable(simulate) and callable(platoon_layout) and callable(load_config)
-    assert {EnumerationSolver.__module__, SequenceResult.__module__} == {
-        "platoon.solvers.enumeration",
-        "platoon.solvers.result",
-    }
+    import platoon
+    from platoon import FollowerController, HybridMPC, MPCParams, Solution, load_config
+
+    here = pathlib.Path(platoon.__file__).parent
+    assert sorted(p.name for p in here.glob("*.py")) == [
+        "__init__.py",
+        "config.py",
+        "errors.py",
+        "shipped.py",
+    ]
+    for old in ("platoon.mpc", "platoon.cli", "platoon.launcher", "platoon.world", "platoon.tools"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(old)
+    assert HybridMPC.__module__ == "platoon.control.mpc" and MPCParams().horizon == 2
     assert FollowerController.__module__ == "platoon.control.controller" and Solution.__name__ == "Solution"
-    out = subprocess.run([sys.executable, "-m", "platoon.cli", "--help"], capture_output=True, text=True)
+    assert callable(load_config)
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.commands.cli", "--help"], capture_output=True, text=True
+    )
     assert out.returncode == 0 and "run" in out.stdout

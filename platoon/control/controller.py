@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from platoon.control.model import exact_step
-from platoon.control.mpc import HybridMPC, MPCParams, Solution
+from platoon.control.mpc import HybridMPC, Solution
+from platoon.problem.model import exact_step
+from platoon.problem.params import MPCParams
 
 __all__ = ["to_moving_frame", "to_world_frame", "predict_leader", "FollowerController", "Step", "from_config"]
 

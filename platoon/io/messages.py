@@ -37,8 +37,8 @@ import json
 import math
 from typing import Any
 
-from platoon.control.chain import robot_names
 from platoon.errors import UsageError
+from platoon.problem.chain import robot_names
 
 __all__ = [
     "Keys",

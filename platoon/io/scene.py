@@ -51,7 +51,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from platoon.control.chain import predecessor, robot_names
+from platoon.problem.chain import predecessor, robot_names
 
 __all__ = ["Derived", "SceneBuilder", "DERIVED_JSON_SCHEMAS", "TF_TOPIC", "SCENE_TOPIC", "robot_topic"]
 

@@ -14,8 +14,7 @@ import math
 import numpy as np
 
 from platoon.config import Config
-from platoon.control.chain import robot_names
-from platoon.sim.layout import platoon_layout
+from platoon.problem.chain import robot_names
 
 __all__ = ["CameraModel", "interpolate"]
 
@@ -78,7 +77,7 @@ class CameraModel:
     def from_config(cls, cfg: Config) -> CameraModel:
         """The camera a run's config describes, over every robot and the field they start in."""
         c = cfg.camera
-        _, field = platoon_layout(cfg, cfg.platoon.followers)
+        _, field = cfg.layout()
         faults = {k: getattr(c, k) for k in ("drop", "burst", "burst_len", "spike", "spike_latency", "bad")}
         return cls(
             robot_names(cfg.platoon.followers),

@@ -11,11 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from platoon.config import Config
-from platoon.control.chain import robot_names
 from platoon.control.controller import from_config as controller_from_config
-from platoon.control.leader import profile
-from platoon.control.model import exact_step
-from platoon.sim.layout import platoon_layout
+from platoon.problem.chain import robot_names
+from platoon.problem.leader import profile
+from platoon.problem.model import exact_step
 
 __all__ = ["SimResult", "robot_names", "simulate"]
 
@@ -62,7 +61,7 @@ def simulate(cfg: Config, followers: int | None = None, duration: float | None =
     ctrls = [controller_from_config(cfg) for _ in range(K)]
     steps = int(round(T_end / Ts))
     poses = np.empty((steps + 1, K + 1, 3))
-    poses[0] = platoon_layout(cfg, K)[0]
+    poses[0] = cfg.layout(K)[0]
     omega = np.zeros((steps, K + 1, 2))
     ref = np.zeros((steps, K, 3))
     feas = np.zeros((steps, K), dtype=bool)

@@ -13,9 +13,8 @@ import numpy as np
 import pymunk
 
 from platoon.config import Config
-from platoon.control.chain import robot_names
-from platoon.control.model import exact_step
-from platoon.sim.layout import platoon_layout
+from platoon.problem.chain import robot_names
+from platoon.problem.model import exact_step
 
 __all__ = ["World", "clip_command"]
 
@@ -87,7 +86,7 @@ class World:
     def from_config(cls, cfg: Config) -> World:
         """The world a run's config describes: every robot at its start pose."""
         w = cfg.world
-        poses, _ = platoon_layout(cfg, cfg.platoon.followers)
+        poses, _ = cfg.layout()
         return cls(
             robot_names(cfg.platoon.followers),
             poses,

@@ -25,8 +25,8 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("the CPLEX backend needs the optional extra: pip install 'platoon[cplex]'") from exc
 
-from platoon.control.model import MLDStep
-from platoon.control.tracking import TrackingData
+from platoon.problem.model import MLDStep
+from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 

@@ -38,7 +38,7 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("the DAQP backend needs the optional extra: pip install 'platoon[daqp]'") from exc
 
-from platoon.control.tracking import TrackingData
+from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 
@@ -162,7 +162,7 @@ class DAQPSolver:
         res.qps = int(info["nodes"])
         if flag != 1:
             return res
-        from platoon.control.mpc import predict, trajectory_cost
+        from platoon.problem.predict import predict, trajectory_cost
 
         omega = np.array([x[q[3:]] for q in prob.q_idx])
         sequence = tuple(cands[int(np.argmax(x[d]))] for cands, d in zip(prob.candidates, prob.d_idx))
@@ -195,7 +195,7 @@ def polish(params, data: TrackingData, sequence: tuple[int, ...]) -> np.ndarray 
     and DAQP solves that QP exactly: the cells (same margin), Eq. 12 and Eq. 13 as rows.
     Returns None when DAQP does not solve it (the branch and bound's answer stands).
     """
-    from platoon.control.mpc import predict
+    from platoon.problem.predict import predict
 
     N = params.horizon
     n = 2 * N

@@ -41,8 +41,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from platoon.control.model import mode_angle
-from platoon.control.tracking import TrackingData
+from platoon.problem.model import mode_angle
+from platoon.problem.tracking import TrackingData
 from platoon.solvers.dense import gram, residual_sq
 from platoon.solvers.dense import warm_up as warm_up_dense
 from platoon.solvers.kernels import (

@@ -425,7 +425,7 @@ def warm_up() -> None:
 
     Called when a solver is built, so the first step of a realtime run does not pay for it.  The
     arguments have the types and memory layouts of the real calls (``e`` and ``rhs`` are column
-    views of one table, as :func:`platoon.control.tracking.tracking_data` makes them), since
+    views of one table, as :func:`platoon.problem.tracking.tracking_data` makes them), since
     numba compiles one version per layout.
     """
     global _warmed

@@ -6,8 +6,8 @@ measured one and big-M values sized by the reachable headings.
 
 from __future__ import annotations
 
-from platoon.control.model import MLDStep, max_heading_step, mld_step
-from platoon.control.tracking import TrackingData
+from platoon.problem.model import MLDStep, max_heading_step, mld_step
+from platoon.problem.tracking import TrackingData
 
 __all__ = ["build_mld_horizon"]
 

@@ -7,7 +7,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from platoon.control.tracking import TrackingData
+from platoon.problem.tracking import TrackingData
 
 __all__ = ["SequenceResult", "Backend"]
 

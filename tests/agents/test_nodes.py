@@ -19,14 +19,13 @@ import pytest
 from agents import camera, controller, leader, recorder, world
 from agents.common import expected_nodes
 from platoon.config import load_config
-from platoon.control.chain import robot_names
 from platoon.control.controller import from_config
-from platoon.control.leader import profile
 from platoon.control.observation import smooth_frames
 from platoon.io.messages import Keys, decode, encode, parse
 from platoon.io.recording import read_recording
 from platoon.io.transport import Drained, MemoryRouter, key_matches
-from platoon.sim.layout import platoon_layout
+from platoon.problem.chain import robot_names
+from platoon.problem.leader import profile
 
 KEYS = Keys("contract")
 
@@ -160,7 +159,7 @@ def test_world_moves_robots_by_their_commands_and_counts_bad_ones():
     done = decoded(router, KEYS.done)
     assert [d["reason"] for d in done] == ["duration"]
     assert done[0]["tick"] == ticks and done[0]["dropped"] == 3 and done[0]["collisions"] == 0
-    start, _ = platoon_layout(cfg, cfg.platoon.followers)
+    start, _ = cfg.layout()
     for i, name in enumerate(robot_names(cfg.platoon.followers)):
         poses = decoded(router, KEYS.world_pose(name))
         # Ground truth at t = 0 and after every substep of every tick.
@@ -252,7 +251,7 @@ def truth_script(cfg, ticks: int, speed: float, junk: bool = False):
     """World poses of every substep up to each tick, then the tick: robots driving along +x."""
     Ts, sub = cfg.mpc.Ts, cfg.world.substeps
     names = robot_names(cfg.platoon.followers)
-    start, _ = platoon_layout(cfg, cfg.platoon.followers)
+    start, _ = cfg.layout()
 
     def pose(i, t):
         return encode(
@@ -284,9 +283,9 @@ def test_camera_delivers_frames_after_their_latency_on_the_pixel_grid():
     cfg = load_config(None, ["camera.noise_pos=0", "camera.noise_theta=0", "platoon.followers=2"])
     ticks, speed = 12, 0.05
     router = run_camera(cfg, ticks, speed, junk=True)
-    _, field = platoon_layout(cfg, cfg.platoon.followers)
+    _, field = cfg.layout()
     px = field[0] / cfg.camera.width_px, field[1] / cfg.camera.height_px
-    start, _ = platoon_layout(cfg, cfg.platoon.followers)
+    start, _ = cfg.layout()
     readies = decoded(router, KEYS.camera_ready)
     assert [m["tick"] for m in readies] == list(range(ticks))
     last = readies[-1]

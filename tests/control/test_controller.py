@@ -7,8 +7,8 @@ import pytest
 
 from platoon.config import load_config
 from platoon.control.controller import FollowerController, from_config
-from platoon.control.mpc import MPCParams
 from platoon.control.observation import smooth_frames
+from platoon.problem.params import MPCParams
 
 
 def test_unknown_and_out_of_range_arguments_are_refused():
@@ -172,7 +172,7 @@ def test_controller_node_robot_lists():
 
 
 def test_auto_grouping_gives_one_controller_process_per_core():
-    from platoon.tools.launcher import auto_grouping
+    from platoon.runtime.launcher import auto_grouping
 
     assert [auto_grouping(k, cores=2) for k in (1, 2, 5, 10, 20)] == [1, 1, 3, 5, 10]
     assert auto_grouping(7, cores=4) == 2 and auto_grouping(3, cores=1) == 3

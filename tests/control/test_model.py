@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from platoon.control.model import (
+from platoon.problem.model import (
     augmented_matrices,
     euler_step,
     exact_step,

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from platoon.control.mpc import BACKENDS, HybridMPC, MPCParams
+from platoon.control.mpc import HybridMPC
+from platoon.problem.params import BACKENDS, MPCParams
 
 
 def test_defaults_are_table1_with_final_choices():

@@ -7,10 +7,10 @@ import pytest
 
 from platoon.config import load_config
 from platoon.control.controller import FollowerController
-from platoon.control.mpc import HybridMPC, MPCParams
-from platoon.control.tracking import tracking_data
+from platoon.control.mpc import HybridMPC
 from platoon.errors import ConfigError
-from platoon.sim.layout import sensing_margin
+from platoon.problem.params import MPCParams
+from platoon.problem.tracking import tracking_data
 
 
 @pytest.mark.parametrize("name", ["margin", "headway"])
@@ -75,15 +75,15 @@ def test_auto_margin_follows_the_camera_formula():
     pixels = math.hypot(0.0025, 0.0025)
     error = pixels + 3 * math.sqrt(2) * cam.noise_pos
     age = cam.latency + 1 / cam.fps
-    assert sensing_margin(cfg) == pytest.approx(error * (1 + age / cfg.mpc.Ts))
-    assert cfg.mpc_params().margin == pytest.approx(sensing_margin(cfg))
+    assert cfg.sensing_margin() == pytest.approx(error * (1 + age / cfg.mpc.Ts))
+    assert cfg.mpc_params().margin == pytest.approx(cfg.sensing_margin())
     # Finer pixels, no noise: smaller; a longer chain (bigger field, same pixel count): larger.
     fine = load_config(None, ["mpc.margin=auto", "camera.noise_pos=0", "camera.width_px=6400"])
-    assert sensing_margin(fine) < sensing_margin(cfg)
-    assert sensing_margin(cfg.replace("platoon.followers", 20)) > sensing_margin(cfg)
+    assert fine.sensing_margin() < cfg.sensing_margin()
+    assert cfg.replace("platoon.followers", 20).sensing_margin() > cfg.sensing_margin()
     # "always" lets a predecessor back at full speed for the frame age.
     always = cfg.replace("mpc.back_off", "always")
-    assert sensing_margin(always) == pytest.approx(error + cfg.robot.r * cfg.mpc.omega_max * age)
+    assert always.sensing_margin() == pytest.approx(error + cfg.robot.r * cfg.mpc.omega_max * age)
 
 
 def test_config_keys_of_the_policy():

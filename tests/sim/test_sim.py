@@ -2,8 +2,8 @@ import numpy as np
 
 from platoon.config import load_config
 from platoon.control.controller import FollowerController, predict_leader, to_moving_frame
-from platoon.control.leader import PROFILES
-from platoon.control.mpc import MPCParams
+from platoon.problem.leader import PROFILES
+from platoon.problem.params import MPCParams
 from platoon.sim.loop import simulate
 
 

@@ -3,9 +3,8 @@ import math
 import numpy as np
 
 from platoon.config import load_config
-from platoon.control.model import exact_step
+from platoon.problem.model import exact_step
 from platoon.sim.camera import CameraModel, interpolate
-from platoon.sim.layout import platoon_layout
 from platoon.sim.world import World
 
 R, L = 0.0205, 0.053
@@ -39,7 +38,7 @@ def test_collisions_are_reported_once_when_robots_touch():
 
 def test_layout_grows_field_and_keeps_chain_inside():
     cfg = load_config(overrides=["platoon.followers=10"])
-    poses, (fw, fh) = platoon_layout(cfg, 10)
+    poses, (fw, fh) = cfg.layout(10)
     assert poses[:, :2].min() >= 0.1 - 1e-12
     assert fw > cfg.camera.field_w and fh > cfg.camera.field_h
     gaps = np.hypot(*np.diff(poses[:, :2], axis=0).T)

@@ -34,11 +34,12 @@ ELSEWHERE = [
 ANSWERS = """
 import hashlib, sys, numpy as np
 from threadpoolctl import threadpool_info
-from platoon.control.mpc import HybridMPC, MPCParams
+from platoon.control.mpc import HybridMPC
+from platoon.problem.params import MPCParams
 from platoon.io.recording import read_recording
-from platoon.solvers.cases import random_cases
+from platoon.studies.cases import random_cases
 from platoon.solvers.sequence_qp import proxsuite_build
-from platoon.tools.replay import replay
+from platoon.analysis.replay import replay
 h = hashlib.sha256()
 for N in (1, 2, 3, 4, 5, 6):
     p = MPCParams(horizon=N)

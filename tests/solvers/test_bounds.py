@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from platoon.control.mpc import MPCParams
-from platoon.control.tracking import tracking_data
-from platoon.solvers.cases import random_cases
+from platoon.problem.params import MPCParams
+from platoon.problem.tracking import tracking_data
 from platoon.solvers.enumeration import EnumerationSolver
 from platoon.solvers.kernels import UNREACHABLE
+from platoon.studies.cases import random_cases
 
 
 def reachable(st) -> np.ndarray:

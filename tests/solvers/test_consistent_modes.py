@@ -7,7 +7,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from platoon.control.mpc import HybridMPC, MPCParams, resimulate
+from platoon.control.mpc import HybridMPC
+from platoon.problem.params import MPCParams
+from platoon.problem.predict import resimulate
 
 # Found by checking held-out random cases: with closed cells the optimum's theta(2) sits on an
 # edge of mode 3's cell, where the plant is still in mode 4: every backend reported 0.0122276 with
@@ -109,7 +111,7 @@ def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
 def test_a_time_budget_returns_the_best_so_far_and_says_so():
     """A budget too short for the search: the answer is feasible, marked, and no better than the optimum."""
     p = MPCParams(horizon=5)
-    from platoon.solvers.cases import random_cases
+    from platoon.studies.cases import random_cases
 
     full, rushed = HybridMPC(p), HybridMPC(p, time_budget=1e-9)
     limited = 0
@@ -134,10 +136,10 @@ def test_a_sequence_qp_out_of_time_says_so_and_gives_no_verdict():
     """With no time left, a QP that needs its phase 1 is given up (timed_out), not called infeasible."""
     import time
 
-    from platoon.control.tracking import tracking_data
-    from platoon.solvers.cases import random_cases
+    from platoon.problem.tracking import tracking_data
     from platoon.solvers.enumeration import EnumerationSolver
     from platoon.solvers.kernels import OPEN
+    from platoon.studies.cases import random_cases
 
     p = MPCParams(horizon=6)
     solver = EnumerationSolver(p)

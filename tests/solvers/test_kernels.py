@@ -13,12 +13,12 @@ import daqp  # a test extra: the oracle must be there
 import numpy as np
 import pytest
 
-from platoon.control.model import mode_angle
-from platoon.control.mpc import MPCParams
-from platoon.control.tracking import tracking_data
-from platoon.solvers.cases import random_cases
+from platoon.problem.model import mode_angle
+from platoon.problem.params import MPCParams
+from platoon.problem.tracking import tracking_data
 from platoon.solvers.enumeration import EnumerationSolver
 from platoon.solvers.kernels import CERTIFIED, EXACT, OPEN, PRUNED, UNREACHABLE, box_min
+from platoon.studies.cases import random_cases
 
 
 def daqp_qp(H, f, A, bu, bl):
@@ -127,10 +127,9 @@ def test_the_previous_sequence_goes_first_among_the_open_ones():
 
 
 @pytest.mark.parametrize("n", [2, 4])
-def test_the_numpy_box_qp_of_the_old_path_agrees_with_box_min(n, rng):
-    # platoon.enumeration still exports the batched numpy box QP; the solver now uses box_min.
-    from platoon.enumeration import box_qp, box_qp_patterns
-    from platoon.solvers.boxqp import box_patterns
+def test_box_min_agrees_with_the_numpy_box_qp_oracle(n, rng):
+    # The batched numpy box QP the solver used before box_min, kept as an oracle of it.
+    from boxqp_oracle import box_patterns, box_qp, box_qp_patterns
 
     G = np.stack([random_definite(rng, n) for _ in range(40)])
     b = np.einsum("sij,sj->si", G, rng.uniform(-3, 3, (40, n)))

@@ -5,10 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from platoon.control.model import max_heading_step, mode_region, pwa_input_matrix
-from platoon.control.mpc import HybridMPC, MPCParams
-from platoon.control.tracking import tracking_data
-from platoon.solvers.cases import random_case
+from platoon.control.mpc import HybridMPC
+from platoon.problem.model import max_heading_step, mode_region, pwa_input_matrix
+from platoon.problem.params import MPCParams
+from platoon.problem.tracking import tracking_data
+from platoon.studies.cases import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
 BRUTE = {1: 300, 2: 300, 3: 200, 4: 80}  # N = 4: 512 cold QPs a case, the slowest test of the suite

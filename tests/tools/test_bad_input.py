@@ -192,7 +192,7 @@ def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port, comman
         name, argv, _ = case
         env = dict(os.environ, COLUMNS="80")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "platoon.tools.cli", *argv],
+            [sys.executable, "-m", "platoon.commands.cli", *argv],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

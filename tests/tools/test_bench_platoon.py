@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from platoon.tools.bench_platoon import StallProbe, missed_in_stalls
+from platoon.studies.bench_platoon import StallProbe, missed_in_stalls
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow
 
 def run(*args, timeout=120):
     return subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", *args], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "platoon.commands.cli", *args], capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -102,7 +102,8 @@ def test_bad_usage_exits_2_with_one_line(args, match):
 def test_an_external_node_that_never_joins_is_named_within_the_timeout(tmp_path):
     t0 = time.monotonic()
     out = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "run", "--run-id", "nobody", "--external", "controller-f1",
+        [sys.executable, "-m", "platoon.commands.cli", "run", "--run-id", "nobody",
+         "--external", "controller-f1",
          "--duration", "10", "--set", "run.startup_timeout=5", "--record", str(tmp_path / "x.mcap")],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -215,7 +216,7 @@ def at_80_columns(*args, timeout=180):
     import os
 
     return subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", *args],
+        [sys.executable, "-m", "platoon.commands.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,

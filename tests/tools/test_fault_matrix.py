@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import pytest
 
+from platoon.commands.cli import outcome
 from platoon.config import load_config
-from platoon.control.chain import robot_names
 from platoon.io.recording import read_recording
-from platoon.tools.cli import outcome
-from platoon.tools.launcher import launch
+from platoon.problem.chain import robot_names
+from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
+from platoon.analysis.metrics import summary
 from platoon.config import load_config
 from platoon.io.recording import read_recording
-from platoon.tools.analysis import summary
-from platoon.tools.launcher import launch
+from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
@@ -196,14 +196,14 @@ def test_a_node_with_another_config_is_refused_and_one_with_none_takes_the_runs(
     import subprocess
     import sys
 
-    from platoon.tools.replay import replay
+    from platoon.analysis.replay import replay
 
     run = background_run(["platoon.followers=2", "sim.duration=3.0"], "agree", external=("controller-f2",))
     endpoint, cred = run.endpoint, run.credential("controller-f2")
     node = [
         sys.executable,
         "-m",
-        "platoon.tools.cli",
+        "platoon.commands.cli",
         "node",
         "controller",
         "--run",

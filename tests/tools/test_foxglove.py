@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from platoon.analysis.replay import replay
 from platoon.io.recording import read_recording
-from platoon.tools.replay import replay
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ FOXGLOVE_TYPES = {"foxglove.SceneUpdate", "foxglove.FrameTransforms"}
 def start(*args: str, cwd: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(
-        [sys.executable, "-m", "platoon.cli", *args],
+        [sys.executable, "-m", "platoon.commands.cli", *args],
         cwd=cwd,
         env=env,
         text=True,
@@ -152,7 +152,10 @@ def test_a_recording_holds_the_sdk_descriptors_and_replays(live, decode_proto):
     res = replay(rec)
     assert res.matched and min(res.compared.values()) > 80
     info = subprocess.run(
-        [sys.executable, "-m", "platoon.cli", "info", str(record)], capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "platoon.commands.cli", "info", str(record)],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert info.returncode == 0
     assert re.search(r"foxglove/scene +│ foxglove.SceneUpdate +│ protobuf", info.stdout), info.stdout
@@ -198,7 +201,7 @@ def test_the_shipped_layout_fits_every_run(live, tmp_path):
         [
             sys.executable,
             "-m",
-            "platoon.cli",
+            "platoon.commands.cli",
             "run",
             "--duration",
             "2",
@@ -229,7 +232,7 @@ def test_a_live_viewer_does_not_change_a_lockstep_run(tmp_path):
             [
                 sys.executable,
                 "-m",
-                "platoon.cli",
+                "platoon.commands.cli",
                 "run",
                 "--followers",
                 "2",
@@ -270,7 +273,7 @@ def test_bad_foxglove_addresses_are_one_line(tmp_path):
             ("bogus.invalid:1", "cannot listen"),
         ):
             out = subprocess.run(
-                [sys.executable, "-m", "platoon.cli", "run", "--foxglove", value],
+                [sys.executable, "-m", "platoon.commands.cli", "run", "--foxglove", value],
                 capture_output=True,
                 text=True,
                 timeout=60,

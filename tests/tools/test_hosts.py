@@ -17,8 +17,8 @@ import uuid
 
 import pytest
 
+from platoon.analysis.replay import replay
 from platoon.io.recording import read_recording
-from platoon.tools.replay import replay
 
 HOST_A, HOST_B = "127.0.5.1", "127.0.5.2"
 CAN_NETNS = os.geteuid() == 0 and shutil.which("ip") is not None
@@ -63,7 +63,7 @@ def two_hosts():
 
 def in_ns(ns: str, *args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen(
-        ["ip", "netns", "exec", ns, sys.executable, "-m", "platoon.cli", *args],
+        ["ip", "netns", "exec", ns, sys.executable, "-m", "platoon.commands.cli", *args],
         start_new_session=True,
         **kwargs,
     )

@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
+from platoon.analysis.metrics import summary
 from platoon.config import load_config
-from platoon.control.leader import profile
 from platoon.io.recording import read_recording
-from platoon.tools.analysis import summary
-from platoon.tools.launcher import launch
+from platoon.problem.leader import profile
+from platoon.runtime.launcher import launch
 
 #: Every test here starts real processes.
 pytestmark = pytest.mark.slow
@@ -163,7 +163,7 @@ def test_controllers_share_processes_and_decide_the_same(tmp_path):
         b = [d for _, _, d in rec_solo.messages[f"platoon/{solo.run}/cmd/{robot}"]]
         assert len(a) == ticks_of(cfg) and a == b, robot
     # Per-controller control latency is measured in both (timing/world + step_start).
-    from platoon.tools.bench_platoon import latency_figures
+    from platoon.studies.bench_platoon import latency_figures
 
     lat, trips = latency_figures(rec)
     n = ticks_of(cfg)
@@ -215,7 +215,7 @@ def test_realtime_clock_paces_and_counts_deadline_misses(tmp_path):
 
 def test_run_cli_bad_config_exits_2():
     out = subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", "run", "--set", "camera.fps=-1"],
+        [sys.executable, "-m", "platoon.commands.cli", "run", "--set", "camera.fps=-1"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -228,7 +228,7 @@ def test_node_started_by_hand_joins_a_run(tmp_path, background_run):
     run = background_run(["sim.duration=2.0"], "handmade", external=("controller-f1",))
     endpoint = run.endpoint
     cred = run.credential("controller-f1")  # the run's credential for the node
-    cmd = [sys.executable, "-m", "platoon.tools.cli", "node", "controller", "--run", "handmade",
+    cmd = [sys.executable, "-m", "platoon.commands.cli", "node", "controller", "--run", "handmade",
            "--robot", "f1", "--connect", endpoint, "--set", "sim.duration=2.0"]  # fmt: skip
     # Without the credential the router refuses it (exit 2, one line).
     bare = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
@@ -427,7 +427,7 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
         [
             sys.executable,
             "-m",
-            "platoon.tools.cli",
+            "platoon.commands.cli",
             "run",
             "--clock",
             "realtime",
@@ -496,14 +496,14 @@ def test_recording_survives_a_hard_kill(tmp_path):
         f"last tick seen {ticks[-1]:.2f} s"
     )
     out = subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", "info", str(res.recording)],
+        [sys.executable, "-m", "platoon.commands.cli", "info", str(res.recording)],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert out.returncode == 0 and "truncated" in out.stderr
     out = subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", "replay", str(res.recording)],
+        [sys.executable, "-m", "platoon.commands.cli", "replay", str(res.recording)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -570,7 +570,7 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path, backgrou
         [
             sys.executable,
             "-m",
-            "platoon.tools.cli",
+            "platoon.commands.cli",
             "node",
             "controller",
             "--run",
@@ -634,7 +634,7 @@ def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
         [
             sys.executable,
             "-m",
-            "platoon.cli",
+            "platoon.commands.cli",
             "run",
             "--run-id",
             run_id,

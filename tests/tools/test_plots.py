@@ -2,8 +2,8 @@
 
 import pytest
 
-from platoon.control.chain import robot_names
-from platoon.tools.plots import robot_styles
+from platoon.analysis.plots import robot_styles
+from platoon.problem.chain import robot_names
 
 
 @pytest.mark.parametrize("followers", [1, 8, 10, 11, 20, 21, 64])

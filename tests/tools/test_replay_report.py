@@ -10,12 +10,12 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from platoon.analysis.replay import held_frames, recorded_config, replay
 from platoon.config import load_config
-from platoon.control.chain import predecessor
 from platoon.control.observation import smooth_frames
 from platoon.io.recording import read_recording
-from platoon.tools.launcher import launch
-from platoon.tools.replay import held_frames, recorded_config, replay
+from platoon.problem.chain import predecessor
+from platoon.runtime.launcher import launch
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
@@ -23,7 +23,7 @@ GOLDEN = sorted((ROOT / "recordings" / "golden").glob("*.mcap"))
 
 def cli(*args, timeout=180):
     return subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", *args],
+        [sys.executable, "-m", "platoon.commands.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -315,7 +315,7 @@ def test_paper_claims_hold(tmp_path):
         cfg_path = ROOT / "configs" / f"paper_{name}.toml"
         res = launch(load_config(cfg_path), cfg_path, [], record=tmp_path / f"{name}.mcap")
         assert res.ok
-        from platoon.tools.analysis import summary
+        from platoon.analysis.metrics import summary
 
         m[name] = summary(read_recording(res.recording))["followers"]["f1"]
         assert m[name]["min_gap_m"] >= 0.15 - 1e-3
@@ -332,7 +332,7 @@ def start_player(*args: str) -> tuple[subprocess.Popen, str]:
         [
             sys.executable,
             "-m",
-            "platoon.tools.cli",
+            "platoon.commands.cli",
             "replay",
             str(GOLDEN[0]),
             "--publish",
@@ -381,9 +381,9 @@ def test_string_stability_against_a_chain_with_known_errors(tmp_path):
     """Synthetic ground truth: follower k's spacing error is a sine of amplitude k mm."""
     import numpy as np
 
+    from platoon.analysis.metrics import string_stability
     from platoon.io.messages import encode
     from platoon.io.recording import Recorder
-    from platoon.tools.analysis import string_stability
 
     d_safe, eps, run = 0.15, 0.006, "synthetic"
     rec = Recorder(tmp_path / "chain.mcap", {"config": {"toml_json": "{}", "run": run}})
@@ -454,7 +454,7 @@ def test_recorder_derives_transforms_at_most_once_per_tf_period(tmp_path, decode
 
 @pytest.mark.slow
 def test_time_limited_steps_are_counted_and_replayed_apart(tmp_path):
-    from platoon.tools.analysis import summary
+    from platoon.analysis.metrics import summary
 
     over = ["mpc.horizon=5", "sim.duration=3.0", "platoon.followers=2", "mpc.time_budget=1e-5"]
     res = launch(load_config(None, over), None, over, record=tmp_path / "rushed.mcap")

@@ -22,11 +22,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from platoon.analysis.metrics import summary
 from platoon.config import load_config
 from platoon.io.bus import free_port, open_client
 from platoon.io.recording import read_recording
-from platoon.tools.analysis import summary
-from platoon.tools.launcher import launch
+from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
@@ -133,7 +133,7 @@ def test_no_password_on_a_command_line_and_none_left_after_a_stop(tmp_path, comm
         [
             sys.executable,
             "-m",
-            "platoon.tools.cli",
+            "platoon.commands.cli",
             "run",
             "--clock",
             "realtime",

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from platoon.analysis.metrics import summary
 from platoon.io.recording import read_recording
-from platoon.tools.analysis import summary
-from platoon.tools.sweep import SweepSpec, parse_seeds, points
+from platoon.studies.sweep import SweepSpec, parse_seeds, points
 
 pytestmark = pytest.mark.slow
 
@@ -25,7 +25,7 @@ SWEEP = ["--grid", "mpc.horizon=[1,2]", "--seeds", "0-1", "--duration", "3"]
 
 def cli(*args, timeout=300, **kwargs):
     return subprocess.run(
-        [sys.executable, "-m", "platoon.tools.cli", *args],
+        [sys.executable, "-m", "platoon.commands.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -116,7 +116,7 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
         [
             sys.executable,
             "-m",
-            "platoon.tools.cli",
+            "platoon.commands.cli",
             "sweep",
             "--grid",
             "mpc.horizon=[1,2]",
@@ -186,7 +186,7 @@ def test_a_flag_may_not_fix_what_the_grid_varies(tmp_path):
 
 
 def test_the_paper_claims_spec_loads_as_shipped():
-    from platoon.tools.sweep import read_spec
+    from platoon.studies.sweep import read_spec
 
     spec = read_spec(ROOT / "configs" / "sweeps" / "paper_claims.toml")
     pts = points(spec)

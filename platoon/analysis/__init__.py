@@ -1,0 +1,1 @@
+"""Analysis of recordings: metrics, figures and replay of the controllers."""

@@ -1,0 +1,214 @@
+"""Metrics of a recorded run, computed from its ground truth, commands and diagnostics."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from platoon.io.recording import Recording
+from platoon.problem.chain import predecessor
+
+__all__ = ["follower_metrics", "string_stability", "summary", "FOLLOWER_METRICS"]
+
+#: The keys of each follower's figures in :func:`follower_metrics` (and metrics.json).
+FOLLOWER_METRICS = (
+    "rms_tracking_error_m",
+    "min_gap_m",
+    "final_gap_m",
+    "max_abs_omega",
+    "max_abs_domega",
+    "infeasible_steps",
+    "stale_steps",
+    "held_back_steps",
+    "suboptimal_steps",
+    "unobserved_steps",
+    "omega_overshoot",
+    "gap_overshoot_m",
+    "solve_ms_median",
+    "solve_ms_p99",
+    "margin_m",
+    "spacing_error_rms_m",
+    "spacing_error_peak_m",
+    "collisions",
+    "saturated_commands",
+)
+
+
+def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    return {m["tick"]: m for m in msgs if "tick" in m}
+
+
+def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
+    return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
+
+
+def _d_des_in_force(diags: dict[int, dict[str, Any]], Ts: float, default: float):
+    """d_des [m] at any time: that of the latest tick at or before it (the command in force).
+
+    Recordings from before the spacing policy carry no ``d_des``: ``default`` (d_safe + eps).
+    """
+    ticks = sorted(t for t, d in diags.items() if d.get("d_des") is not None)
+    times = np.array([t * Ts for t in ticks])
+    values = np.array([diags[t]["d_des"] for t in ticks])
+
+    def at(t: float) -> float:
+        i = int(np.searchsorted(times, t + 1e-9, side="right")) - 1
+        return float(values[max(i, 0)]) if len(values) else default
+
+    return at
+
+
+def _chain_truth(rec: Recording, names: list[str]) -> dict[str, dict[float, np.ndarray]]:
+    return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+
+
+def follower_metrics(
+    rec: Recording, d_safe: float, eps: float, Ts: float, decel_start: float | None = None, *, truth=None
+) -> dict[str, dict[str, float]]:
+    """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
+
+    ``rms_tracking_error_m`` is the RMS over control ticks of the ground-truth distance from the
+    follower to the reference point p_e built from its predecessor's ground truth at that tick.
+    """
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
+    timing = rec.topic("timing/world")
+    # The world's count of each robot's commands clipped to the wheel limit, as of its last tick.
+    saturated = timing[-1].get("saturated", {}) if timing else {}
+    out: dict[str, dict[str, float]] = {}
+    for n in names:
+        if n == "leader":
+            continue
+        pred = predecessor(n)
+        cmds = _by_tick(rec.topic(f"cmd/{n}"))
+        diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
+        d_des = _d_des_in_force(diags, Ts, d_safe + eps)
+        gaps, errs, spacing = [], [], []
+        for t, pose in truth[n].items():
+            lead = truth[pred].get(t)
+            if lead is not None:
+                gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
+                if t >= 2.0 - 1e-9:  # after the start-up transient, as string_stability
+                    spacing.append(gaps[-1] - d_des(t))
+        for tick in sorted(cmds):
+            t = round(tick * Ts, 6)
+            pose, lead = truth[n].get(t), truth[pred].get(t)
+            if pose is None or lead is None:
+                continue
+            d = lead[:2] - pose[:2]
+            dist = float(np.hypot(*d))
+            e = d / dist if dist > 1e-9 else np.array([math.cos(pose[2]), math.sin(pose[2])])
+            pe = lead[:2] - d_des(t) * e
+            errs.append(float(np.hypot(*(pose[:2] - pe))))
+        om = (
+            np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())])
+            if cmds
+            else np.zeros((0, 2))
+        )
+        t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
+        gap_t = np.array([t for t in truth[n] if truth[pred].get(t) is not None])
+        omega_over, gap_over = 0.0, 0.0
+        if decel_start is not None and len(om):
+            after = t_cmd >= decel_start
+            settle = om[t_cmd >= t_cmd[-1] - 1.0].mean(axis=0)  # the last second
+            if after.any():
+                omega_over = float(max(0.0, (settle - om[after].min(axis=0)).max()))
+            g_after = np.array(gaps)[gap_t >= decel_start] if len(gaps) else np.zeros(0)
+            if len(g_after):
+                gap_over = float(max(0.0, d_safe + eps - g_after.min()))
+        solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
+        margins = [d["margin"] for d in diags.values() if d.get("margin") is not None]
+        sp = np.array(spacing)
+        out[n] = {
+            "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
+            "min_gap_m": min(gaps) if gaps else float("nan"),
+            "final_gap_m": gaps[-1] if gaps else float("nan"),
+            "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
+            "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
+            "infeasible_steps": int(
+                sum(1 for d in diags.values() if not d.get("feasible", False) and "status" not in d)
+            ),
+            "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
+            "held_back_steps": int(sum(1 for d in diags.values() if d.get("held_back"))),
+            "suboptimal_steps": int(sum(1 for d in diags.values() if d.get("optimal") is False)),
+            "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
+            "omega_overshoot": omega_over,
+            "gap_overshoot_m": gap_over,
+            "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
+            "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
+            "margin_m": float(margins[-1]) if margins else 0.0,
+            "spacing_error_rms_m": float(np.sqrt(np.mean(sp * sp))) if len(sp) else float("nan"),
+            "spacing_error_peak_m": float(np.abs(sp).max()) if len(sp) else float("nan"),
+            "collisions": int(
+                sum(
+                    1
+                    for e in rec.topic("world/events")
+                    if e.get("kind") == "collision" and n in e.get("robots", [])
+                )
+            ),
+            "saturated_commands": int(saturated.get(n, 0)) if isinstance(saturated, dict) else 0,
+        }
+    return out
+
+
+def string_stability(
+    rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *, truth=None, Ts: float = 0.11
+) -> dict[str, Any]:
+    """Spacing errors along the chain and how they grow from one follower to the next.
+
+    The spacing error of follower k is e_k(t) = |p_k - p_(k-1)| - d_des,k(t) from the ground
+    truth (every substep), d_des the run's spacing policy's desired distance of the command in
+    force (d_safe + eps in recordings from before the policy), for t >= ``from_t`` [s] (after
+    the start-up transient, where every follower closes the same initial gap).  Peak is
+    max |e_k|, RMS the root mean square; the ratios ||e_k|| / ||e_(k-1)|| are given from f2
+    on.  A chain is string stable in this run when every ratio stays at or below 1.
+    """
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
+    errors: dict[str, dict[str, float]] = {}
+    for a, b in zip(names, names[1:]):
+        d_des = _d_des_in_force(_by_tick(rec.topic(f"mpc/{b}/diagnostics")), Ts, d_safe + eps)
+        e = np.array(
+            [
+                np.hypot(*(pose[:2] - truth[a][t][:2])) - d_des(t)
+                for t, pose in truth[b].items()
+                if t >= from_t - 1e-9 and t in truth[a]
+            ]
+        )
+        if len(e):
+            errors[b] = {"peak_m": float(np.abs(e).max()), "rms_m": float(np.sqrt(np.mean(e * e)))}
+    peak_ratio, rms_ratio = {}, {}
+    followers = list(errors)
+    for prev, cur in zip(followers, followers[1:]):
+        p0, r0 = errors[prev]["peak_m"], errors[prev]["rms_m"]
+        peak_ratio[cur] = errors[cur]["peak_m"] / p0 if p0 > 0 else float("nan")
+        rms_ratio[cur] = errors[cur]["rms_m"] / r0 if r0 > 0 else float("nan")
+    return {
+        "from_t": from_t,
+        "errors": errors,
+        "peak_ratio": peak_ratio,
+        "rms_ratio": rms_ratio,
+        "max_peak_ratio": max(peak_ratio.values(), default=float("nan")),
+        "max_rms_ratio": max(rms_ratio.values(), default=float("nan")),
+    }
+
+
+def summary(rec: Recording) -> dict[str, Any]:
+    """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
+    from platoon.problem.leader import PROFILES
+
+    cfg = rec.config
+    mpc = cfg.get("mpc", {})
+    prof = PROFILES.get(cfg.get("leader", {}).get("profile", ""))
+    decel = prof.decel_start if prof is not None else None
+    truth = _chain_truth(rec, rec.robots("cmd"))  # every world pose, decoded once for both
+    d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
+    return {
+        "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
+        "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=mpc.get("Ts", 0.11)),
+        "run": rec.run,
+        "truncated": rec.truncated,
+        "decel_start": decel,
+    }

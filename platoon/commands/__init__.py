@@ -1,0 +1,1 @@
+"""The command line: the typer app and its commands (run, node, demo; benchmarks; recordings; sweep)."""

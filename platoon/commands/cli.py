@@ -1,0 +1,489 @@
+"""The ``platoon`` command line (typer).
+
+Exit codes, for every command: 0 done, 1 a failure in the run, 2 bad usage, bad config or an
+unreadable file (one clear line, never a traceback), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import signal
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import typer
+from rich.progress import Progress
+from rich.table import Table
+
+from platoon.commands.common import (
+    app,
+    check_listen_address,
+    check_writable,
+    console,
+    err,
+    fail,
+    interrupt,
+    json_safe,
+    print_tables,
+)
+from platoon.config import Config, ConfigError, load_config
+from platoon.errors import PlatoonError
+
+if TYPE_CHECKING:
+    from platoon.runtime.launcher import LaunchResult
+
+__all__ = ["app", "main"]
+
+
+@app.command()
+def demo(
+    config: Path | None = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
+    followers: int | None = typer.Option(
+        None, "--followers", "-k", help="Number of followers [default: the config's, 1 in paper.toml]."
+    ),
+    duration: float | None = typer.Option(
+        None, help="Sim time [s] [default: the config's, 18 in paper.toml]."
+    ),
+    set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+) -> None:
+    """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
+    from platoon.sim.loop import simulate
+
+    # The flags are config keys like any other, checked the same way (--followers 0: exit 2).
+    try:
+        cfg = load_config(config, list(set_))
+        if followers is not None:
+            cfg = cfg.replace("platoon.followers", followers, source="--followers")
+        if duration is not None:
+            cfg = cfg.replace("sim.duration", duration, source="--duration")
+    except ConfigError as exc:
+        fail(str(exc))
+    res = simulate(cfg)
+    p = cfg.mpc_params()
+    gaps = res.gaps()
+    columns = ["robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega| [rad/s]",
+               "infeasible steps", "solve median [ms]", "solve p99 [ms]"]  # fmt: skip
+    rows = []
+    for k, name in enumerate(res.names[1:]):
+        sm = res.solve_ms[:, k]
+        rows.append(
+            [
+                name,
+                f"{gaps[:, k].min():.4f}",
+                f"{gaps[-1, k]:.4f}",
+                f"{p.desired_distance((0.0, 0.0)):.4f}",
+                f"{np.abs(res.omega[:, k + 1]).max():.3f}",
+                str(int((~res.feasible[:, k]).sum())),
+                f"{np.median(sm):.3f}",
+                f"{np.percentile(sm, 99):.3f}",
+            ]
+        )
+    print_tables(
+        f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s", columns, rows
+    )
+    closest = float(gaps.min())
+    if closest >= p.d_safe:
+        console.print("[green]never closer than d_safe[/]")
+    elif closest >= p.d_safe - 0.005:
+        console.print(
+            f"[yellow]closest {closest:.4f} m: within 5 mm of d_safe (PWA model error, held predecessor)[/]"
+        )
+    else:
+        console.print(f"[red]came {p.d_safe - closest:.4f} m closer than d_safe[/]")
+        raise typer.Exit(1)
+
+
+@app.command()
+def run(
+    config: Path | None = typer.Argument(None, help="TOML config (default configs/paper.toml)."),
+    followers: int | None = typer.Option(
+        None, "--followers", "-k", help="Number of followers K [default: the config's, 1 in paper.toml]."
+    ),
+    horizon: int | None = typer.Option(
+        None, "--horizon", "-N", help="MPC horizon N [default: the config's, 2 in paper.toml]."
+    ),
+    clock: str | None = typer.Option(
+        None, "--clock", help="lockstep or realtime [default: the config's, lockstep in paper.toml]."
+    ),
+    duration: float | None = typer.Option(
+        None, "--duration", help="Sim time [s] [default: the config's, 18 in paper.toml]."
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", help="Seed of every noise source [default: the config's, 0]."
+    ),
+    record: Path | None = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    listen: str | None = typer.Option(
+        None,
+        "--listen",
+        help="Router endpoint, tcp/HOST:PORT or tls/HOST:PORT (default a free loopback port).",
+    ),
+    tls_dir: Path | None = typer.Option(
+        None,
+        "--tls-dir",
+        help="--listen tls/...: the router's ca.pem, cert.pem, key.pem (default: made per run).",
+    ),
+    external: list[str] = typer.Option([], "--external", help="A node started by hand (e.g. controller-f1)."),
+    run_id: str | None = typer.Option(None, "--run-id", help="Run id (default: a new one)."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the recording of a run id used before."
+    ),
+    controllers_per_process: int | None = typer.Option(
+        None,
+        "--controllers-per-process",
+        help="Followers' controllers per OS process (default 1; 0: one controller process per core).",
+    ),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="Log at DEBUG level (logs in recordings/<run>.logs/)."
+    ),
+    json_out: Path | None = typer.Option(
+        None, "--json", help="Also write the run's figures (per follower, as the report's metrics) as JSON."
+    ),
+    foxglove: str | None = typer.Option(
+        None,
+        "--foxglove",
+        metavar="HOST:PORT",
+        help="Serve the run live to Foxglove at ws://HOST:PORT (8765 is its usual port; 0: any free one).",
+    ),
+) -> None:
+    """Run the platoon as separate processes over Zenoh and record it to MCAP."""
+    from platoon.problem.chain import node_names
+    from platoon.runtime.launcher import launch, new_run_id
+
+    overrides = list(set_)
+    flags = [
+        (flag, key, value)
+        for flag, key, value in (
+            ("--followers", "platoon.followers", followers),
+            ("--horizon", "mpc.horizon", horizon),
+            ("--duration", "sim.duration", duration),
+            ("--seed", "sim.seed", seed),
+            ("--controllers-per-process", "run.controllers_per_process", controllers_per_process),
+            ("--clock", "run.clock", clock),
+        )
+        if value is not None
+    ]
+    # The nodes get the flags as overrides; errors name the flag the user typed.
+    overrides += [
+        f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}" for _, key, value in flags
+    ]
+    try:
+        cfg = load_config(config, list(set_))
+        for flag, key, value in flags:
+            cfg = cfg.replace(key, value, source=flag)
+    except ConfigError as exc:
+        fail(str(exc))
+    if listen is not None and not listen.startswith(("tcp/", "tls/")):
+        fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447 or tls/HOST:PORT, got {listen!r}")
+    if tls_dir is not None:
+        if listen is None or not listen.startswith("tls/"):
+            fail("--tls-dir goes with --listen tls/HOST:PORT")
+        from platoon.io.tls import check_folder as check_tls
+
+        try:
+            check_tls(tls_dir)
+        except PlatoonError as exc:
+            fail(str(exc))
+    if listen is not None and listen.startswith("tcp/"):
+        host = listen[len("tcp/") :].rsplit(":", 1)[0].strip("[]")
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            err.print(
+                f"[yellow]warning:[/] --listen {listen} without TLS: anyone who reaches that address sees "
+                "the run's traffic in clear (credentials included); use tls/" + listen[len("tcp/") :],
+                highlight=False,
+                soft_wrap=True,
+            )
+    if foxglove is not None:
+        check_listen_address("--foxglove", foxglove)
+    known = node_names(cfg.platoon.followers)
+    for name in external:
+        if name not in known:
+            fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
+    run_id = run_id or new_run_id()
+    target = record if record is not None else Path("recordings") / f"{run_id}.mcap"
+    if target.exists() and not overwrite:
+        fail(f"{target} exists (run id {run_id} was used before): give another --run-id, or --overwrite")
+    check_writable("--record", target)
+    if json_out is not None:
+        check_writable("--json", json_out)
+
+    def announce(endpoint: str) -> None:
+        if not external:
+            return
+        if listen is None:
+            err.print(
+                f"[yellow]warning:[/] the router listens on loopback only ({endpoint}): a node on "
+                "another host cannot reach it (give --listen)",
+                highlight=False,
+                soft_wrap=True,
+            )
+        console.print("start the external nodes with:", highlight=False)
+        for name in external:
+            folder = target.parent / f"{target.stem}.auth"
+            auth = folder / f"{name}.json" if cfg.run.secure else None
+            tls = (
+                (folder / f"{name}.tls" if tls_dir is None else Path("CLIENT-CERT-DIR"))
+                if endpoint.startswith("tls/")
+                else None
+            )
+            command = join_command(name, run_id, config, overrides, endpoint, auth, tls)
+            console.print("  " + command, highlight=False, soft_wrap=True, markup=False)
+        if cfg.run.secure:
+            console.print(
+                "  (copy each --auth file to its host first: the run's credentials, gone when it ends)",
+                highlight=False,
+                soft_wrap=True,
+            )
+
+    # Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
+    # (a shell's background job, or a parent that ignores SIGINT, passes that on).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+    with Progress(console=console, transient=True) as prog:
+        task = prog.add_task("starting", total=cfg.sim.duration)
+
+        def waiting(missing: list[str]) -> None:
+            prog.update(task, description=f"waiting for {', '.join(missing)}" if missing else "starting")
+
+        try:
+            res = launch(
+                cfg,
+                config,
+                overrides,
+                record=record,
+                listen=listen,
+                on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
+                external=tuple(external),
+                run_id=run_id,
+                log_level="DEBUG" if verbose else "INFO",
+                on_router=announce,
+                on_waiting=waiting,
+                foxglove=foxglove,
+                on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+                tls_dir=tls_dir,
+            )
+        except PlatoonError as exc:
+            fail(str(exc), code=exc.exit_code)
+    code, line = outcome(cfg, res)
+    if res.interrupted:
+        err.print(line)
+        raise typer.Exit(code)
+    if res.missing or res.done is None or res.ticks == 0:
+        fail(line, code=code)
+    metrics = print_run_table(cfg, res)
+    if json_out is not None:
+        done = res.done or {}
+        figures = {
+            "run": res.run,
+            "recording": str(res.recording),
+            "ok": res.ok,
+            "ticks": res.ticks,
+            "wall_time_s": res.wall_time,
+            "collisions": done.get("collisions", 0),
+            "deadline_misses": done.get("deadline_misses", 0),
+            "sim_duration_s": cfg.sim.duration,
+            "followers": metrics["followers"],
+            "string_stability": {
+                k: v
+                for k, v in metrics["string_stability"].items()
+                if k in ("max_peak_ratio", "max_rms_ratio")
+            },
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+    if line:
+        err.print(line, style="red", highlight=False, soft_wrap=True)
+    if code:
+        raise typer.Exit(code)
+
+
+def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
+    """A run's exit code and its last line (empty when it went well): what ``platoon run`` says.
+
+    0 done; 1 a node failed, was missing or hung, or the run never ticked; 130 interrupted.
+    The line names the nodes and the reason (the world's done, the restarts, the stall).
+    """
+    logs = res.recording.parent / (res.recording.stem + ".logs")
+    if res.interrupted:
+        return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
+    if res.missing:
+        return 1, (
+            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
+            f"(router at {res.endpoint}); logs in {logs}"
+        )
+    if res.done is None and res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.reason}); logs in {logs}"
+    if res.done is None:
+        world = res.returncodes.get("world")
+        if world is not None:  # no done: the world ended without one
+            return 1, f"run {res.run} failed: the world exited {world} before the run's end; logs in {logs}"
+        bad = {n: c for n, c in res.returncodes.items() if c}
+        return 1, f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}"
+    if res.ticks == 0:
+        return 1, f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}"
+    if res.hung:
+        return 1, f"node {', '.join(res.hung)} did not end with the run: ended; logs in {logs}"
+    if res.failed and res.done.get("reason") == "duration":  # on_failure = "brake"
+        return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
+    if res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
+    return (0, "") if res.ok else (1, f"run {res.run} failed ({res.done.get('reason')}); logs in {logs}")
+
+
+def join_command(
+    node: str,
+    run_id: str,
+    config: Path | None,
+    overrides: list[str],
+    endpoint: str,
+    auth: Path | None = None,
+    tls: Path | None = None,
+) -> str:
+    """The command that starts ``node`` of this run on another host (``auth``: its credentials)."""
+    from platoon.shipped import CONFIG_DIR, resolve_config
+
+    kind, _, robot = node.partition("-")
+    path = resolve_config(config).resolve()
+    # A shipped config goes by its name (the other host has the same package); others by path.
+    label = path.stem if path.parent == CONFIG_DIR.resolve() else str(config)
+    words = ["platoon", "node", kind, "--run", run_id] + (["--robot", robot] if robot else [])
+    words += ["--config", label] + [w for o in overrides for w in ("--set", o)] + ["--connect", endpoint]
+    if auth is not None:
+        words += ["--auth", str(auth)]
+    if tls is not None:
+        words += ["--tls-dir", str(tls)]
+    return shlex.join(words)
+
+
+def print_run_table(cfg: Config, res: LaunchResult) -> dict:
+    """Print the per-follower figures of a finished run; returns its analysis summary."""
+    from platoon.analysis.metrics import summary
+    from platoon.io.recording import read_recording
+
+    full = summary(read_recording(res.recording))
+    metrics = full["followers"]
+    title = (
+        f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
+        f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
+    )
+    columns = ["robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega| [rad/s]",
+               "infeasible steps", "solve med [ms]", "solve p99 [ms]"]  # fmt: skip
+    rows = [
+        [
+            name,
+            f"{m['rms_tracking_error_m']:.4f}",
+            f"{m['min_gap_m']:.4f}",
+            f"{m['final_gap_m']:.4f}",
+            f"{m['max_abs_omega']:.3f}",
+            str(m["infeasible_steps"]),
+            f"{m['solve_ms_median']:.3f}",
+            f"{m['solve_ms_p99']:.3f}",
+        ]
+        for name, m in metrics.items()
+    ]
+    print_tables(title, columns, rows)
+    done = res.done or {}
+    extra = f", deadline misses: {done.get('deadline_misses', 0)}" if cfg.run.clock == "realtime" else ""
+    console.print(
+        f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})", soft_wrap=True
+    )
+    return full
+
+
+@app.command()
+def configs() -> None:
+    """The configs that ship with platoon: give a name to `platoon run` instead of a path."""
+    from platoon.shipped import CONFIG_DIR, describe, shipped_configs
+
+    table = Table(title=f"shipped configs ({CONFIG_DIR})")
+    table.add_column("name")
+    table.add_column("what")
+    for name, path in shipped_configs().items():
+        table.add_row(name, describe(path))
+    console.print(table)
+
+
+@app.command()
+def node(
+    kind: str = typer.Argument(..., help="world, camera, controller, leader, recorder or viewer."),
+    run_id: str = typer.Option(..., "--run", help="Run id: keys live under platoon/<run>/."),
+    config: Path | None = typer.Option(None, "--config", help="TOML config: a file or a shipped name."),
+    robot: str | None = typer.Option(None, "--robot", help="Follower name for a controller."),
+    connect: str = typer.Option(..., "--connect", help="Router endpoint, e.g. tcp/127.0.0.1:7447."),
+    set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    record: Path | None = typer.Option(None, "--record", help="Recorder output path."),
+    foxglove: str = typer.Option(
+        "127.0.0.1:8765", "--foxglove", metavar="HOST:PORT", help="Viewer: where its Foxglove server listens."
+    ),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="Log what the node does (else problems only)."
+    ),
+    auth: Path | None = typer.Option(
+        None,
+        "--auth",
+        help='Its credentials, a JSON file {"user": ..., "password": ...} (the run prints which).',
+    ),
+    tls_dir: Path | None = typer.Option(
+        None,
+        "--tls-dir",
+        help="--connect tls/...: a folder with ca.pem, cert.pem, key.pem (the run prints which).",
+    ),
+) -> None:
+    """Start one node by hand (it may run on another host; see `platoon run --listen`)."""
+    from agents.__main__ import KINDS, run_node, setup_logging
+
+    if kind not in KINDS:
+        fail(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if kind == "viewer":
+        check_listen_address("--foxglove", foxglove)
+    setup_logging("INFO" if verbose else "WARNING")
+    code = run_node(
+        kind,
+        run_id,
+        str(config) if config else None,
+        robot,
+        connect,
+        list(set_),
+        str(record) if record else None,
+        foxglove=foxglove,
+        auth=str(auth) if auth else None,
+        tls_dir=str(tls_dir) if tls_dir else None,
+    )
+    raise typer.Exit(code)
+
+
+# The benchmark and recording commands add themselves to app after run and node (--help's order).
+from platoon.commands import bench, recordings, sweep  # noqa: E402, F401
+
+
+def main() -> None:
+    """Console-script entry point: a usage error is one line on stderr and exit 2."""
+    from typer.exceptions import TyperException
+
+    try:
+        code = app(standalone_mode=False)
+    except (KeyboardInterrupt, typer.Abort):
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except TyperException as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as always
+            exc.show()  # type: ignore[attr-defined]
+            sys.exit(exc.exit_code)
+        # click's way is usage, a hint and the error on three lines; one is enough, with the hint.
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "platoon"
+        err.print(
+            f"error: {exc.format_message()} (see '{where} --help')",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""``platoon replay``, ``info`` and ``report``: what a recording says, and whether it replays."""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from platoon.commands.common import (
+    app,
+    check_folder,
+    check_listen_address,
+    check_writable,
+    console,
+    err,
+    fail,
+    interrupt,
+    json_safe,
+    print_tables,
+    read_or_fail,
+)
+from platoon.io.machine import differences, machine_record
+
+
+@app.command()
+def replay(
+    recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
+    tolerance: float = typer.Option(0.0, min=0.0, help="Largest |delta omega| [rad/s] that still matches."),
+    horizon: int | None = typer.Option(None, "--horizon", "-N", help="What-if: another horizon."),
+    set_: list[str] = typer.Option([], "--set", help="What-if: override a config key."),
+    publish: bool = typer.Option(False, "--publish", help="Play the recording onto Zenoh instead."),
+    rate: float = typer.Option(1.0, min=0.0, help="--publish: speed factor (0: as fast as possible)."),
+    listen: str | None = typer.Option(None, "--listen", help="--publish: router endpoint."),
+    start: float | None = typer.Option(None, "--start", help="--publish: from this sim time t [s]."),
+    end: float | None = typer.Option(None, "--end", help="--publish: up to this sim time t [s]."),
+    topics: list[str] = typer.Option(
+        [], "--topics", help="--publish: only keys matching this pattern (fnmatch; * crosses /). Repeatable."
+    ),
+    loop: bool = typer.Option(False, "--loop", help="--publish: play again from the start until Ctrl-C."),
+    wait_for_subscribers: float = typer.Option(
+        0.0,
+        "--wait-for-subscribers",
+        min=0.0,
+        help="--publish: first wait up to this long [s] for a subscriber.",
+    ),
+    foxglove: str | None = typer.Option(
+        None, "--foxglove", metavar="HOST:PORT", help="--publish: also serve what is played to Foxglove."
+    ),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison as JSON."),
+) -> None:
+    """Recompute the recorded commands from the recorded frames and compare, tick by tick."""
+    from platoon.analysis.replay import replay as run_replay
+    from platoon.config import ConfigError
+
+    player_flags = {
+        "--wait-for-subscribers": wait_for_subscribers or None,
+        "--start": start,
+        "--end": end,
+        "--topics": topics or None,
+        "--loop": loop or None,
+        "--foxglove": foxglove,
+        "--listen": listen,
+    }
+    given = [flag for flag, value in player_flags.items() if value is not None]
+    if given and not publish:
+        fail(f"{given[0]} goes with --publish")
+    if start is not None and end is not None and end < start:
+        fail(f"--end ({end:g}) is before --start ({start:g})")
+    if json_out is not None:
+        if publish:
+            fail("--json goes with a comparison, not with --publish")
+        check_writable("--json", json_out)
+    if listen is not None:
+        if not listen.startswith("tcp/"):
+            fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
+        check_listen_address("--listen", listen[len("tcp/") :])
+    address = None
+    if foxglove is not None:
+        from platoon.io.live import parse_address
+
+        check_listen_address("--foxglove", foxglove)
+        address = parse_address(foxglove)
+    rec = read_or_fail(recording)
+    if publish:
+        from platoon.io.player import play
+
+        # Ctrl-C and SIGTERM stop the player, even if it was started with them ignored (a shell's
+        # background job, a parent that ignores SIGINT, passes that on).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, interrupt)
+        n = play(
+            rec,
+            rate=rate,
+            listen=listen,
+            start=start,
+            end=end,
+            topics=topics,
+            loop=loop,
+            foxglove=address,
+            wait_for_subscribers=wait_for_subscribers,
+            announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
+            on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+        )
+        console.print(f"published {n} messages")
+        return
+    overrides = list(set_) + ([f"mpc.horizon={horizon}"] if horizon is not None else [])
+    try:
+        res = run_replay(rec, overrides, tolerance)
+    except (ConfigError, ValueError) as exc:
+        fail(str(exc))
+    rows = [
+        [
+            robot,
+            str(n),
+            str(sum(1 for m in res.mismatches if m.robot == robot)),
+            f"{res.max_error[robot]:.3g}",
+        ]
+        for robot, n in res.compared.items()
+    ]
+    title = f"replay of {recording.name}" + (f" with {' '.join(overrides)}" if overrides else "")
+    print_tables(title, ["robot", "commands", "mismatches", "max |d omega| [rad/s]"], rows)
+    if res.suboptimal:
+        early = res.suboptimal[0]
+        console.print(
+            f"{len(res.suboptimal)} ticks ran out of their time budget in the run and decide otherwise "
+            f"with the full search (first: {early.robot} at t = {early.t:.2f} s); not mismatches"
+        )
+    if res.missing_frames:
+        err.print(f"[yellow]warning:[/] {res.missing_frames} ticks used frames not in the recording")
+    first = res.first
+    if first is not None:
+        console.print(
+            f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
+            f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
+            f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
+            soft_wrap=True,
+        )
+        recorded_on = rec.metadata.get("machine")
+        if recorded_on:
+            # Answers should not depend on the machine (docs/design.md); say what differs anyway.
+            for line in differences(dict(recorded_on), machine_record()):
+                console.print(f"  recorded on another machine: {line}", highlight=False, soft_wrap=True)
+    if json_out is not None:
+        figures = {
+            "recording": str(recording),
+            "overrides": overrides,
+            "tolerance": tolerance,
+            "matched": res.matched,
+            "compared": res.compared,
+            "mismatches": {
+                robot: sum(1 for m in res.mismatches if m.robot == robot) for robot in res.compared
+            },
+            "max_abs_domega": res.max_error,
+            "first_mismatch": None if first is None else vars(first),
+            "suboptimal_ticks": len(res.suboptimal),
+            "missing_frames": res.missing_frames,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False, default=list))
+    if not res.matched:
+        raise typer.Exit(1)
+    console.print("[green]all commands match[/]")
+
+
+@app.command()
+def info(
+    recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write what is shown as JSON."),
+) -> None:
+    """Channels, message counts, duration, config and versions of a recording."""
+    if json_out is not None:
+        check_writable("--json", json_out)
+    rec = read_or_fail(recording)
+    times = [lt for topic in rec.messages for lt, _ in rec.messages.raw(topic)]
+    prefix = f"platoon/{rec.run}"
+    title = f"{recording} (run {rec.run}{', truncated' if rec.truncated else ''}; /... is {prefix}/...)"
+    table = Table(title=title)
+    table.add_column("channel", no_wrap=True)
+    table.add_column("schema")
+    table.add_column("encoding")
+    table.add_column("messages", justify="right")
+    for topic in sorted(rec.messages, key=lambda t: (not t.startswith(prefix), t)):
+        info = rec.channels.get(topic)
+        shown = topic[len(prefix) :] if topic.startswith(prefix + "/") else topic
+        table.add_row(
+            shown,
+            info.schema_name if info else "",
+            info.encoding if info else "",
+            str(len(rec.messages.raw(topic))),
+        )
+    console.print(table)
+    console.print(
+        f"duration: {(max(times) - min(times)) / 1e9:.3f} s sim, "
+        f"{sum(len(rec.messages.raw(t)) for t in rec.messages)} messages"
+    )
+    console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
+    if rec.metadata.get("machine"):
+        console.print(f"machine: {json.dumps(rec.metadata['machine'])}", highlight=False)
+    console.print(f"config: {json.dumps(rec.config)}")
+    if json_out is not None:
+        channels = {}
+        for topic in rec.messages:
+            ch = rec.channels.get(topic)
+            channels[topic] = {
+                "schema": ch.schema_name if ch else None,
+                "encoding": ch.encoding if ch else None,
+                "messages": len(rec.messages.raw(topic)),
+            }
+        figures = {
+            "recording": str(recording),
+            "run": rec.run,
+            "truncated": rec.truncated,
+            "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
+            "channels": channels,
+            "versions": rec.metadata.get("versions", {}),
+            "machine": rec.metadata.get("machine", {}),
+            "config": rec.config,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+
+
+@app.command()
+def report(
+    recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
+    out: Path = typer.Option(..., "--out", help="Directory for metrics.json and the figures."),
+) -> None:
+    """Metrics (metrics.json) and figures (PNG) of a recorded run."""
+    from platoon.analysis.metrics import summary
+    from platoon.analysis.plots import write_figures
+
+    rec = read_or_fail(recording)
+    check_folder("--out", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        fail(f"{out}: cannot create: {exc.strerror or exc}")
+    metrics = summary(rec)
+    # Strict JSON: a figure that is undefined (a ratio along a chain of one) is null, not NaN.
+    (out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False))
+    figs = write_figures(rec, out, metrics["decel_start"], metrics["string_stability"])
+    ss = metrics["string_stability"]
+    if ss["peak_ratio"]:
+        console.print(
+            f"string stability (t >= {ss['from_t']:g} s): max peak ratio {ss['max_peak_ratio']:.2f}, "
+            f"max RMS ratio {ss['max_rms_ratio']:.2f}"
+        )
+    console.print(f"wrote {out / 'metrics.json'} and {len(figs)} figures")

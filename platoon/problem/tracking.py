@@ -1,0 +1,100 @@
+"""The tracking problem of one MPC step: reference, safety points and the cost as least squares.
+
+Pure functions of (parameters, state, leader prediction); docs/design.md, "Reference and safety point".
+The decision variable everywhere is the stacked wheel-speed sequence
+``w = (omega_L(0), omega_R(0), ..., omega_L(N-1), omega_R(N-1))`` [rad/s]; ``u(k)`` follows as
+``omega(k) - omega(k-1)``.  The cost of Eq. 8, constants included, is ``|M w - c|^2`` where only
+the position rows of M depend on the mode sequence.
+"""
+
+from __future__ import annotations
+
+import functools
+from types import ModuleType
+from typing import NamedTuple
+
+import numpy as np
+
+from platoon.problem.model import mode_of
+
+__all__ = ["TrackingData", "tracking_data", "compiled"]
+
+
+@functools.cache
+def compiled() -> ModuleType:
+    """The module :mod:`platoon.problem.compiled`, imported (numba and all) on the first call.
+
+    Importing numba takes a quarter of a second, which a process that never solves (the CLI's
+    other commands, the world, the camera) should not pay.
+    """
+    from platoon.problem import compiled as module
+
+    return module
+
+
+class TrackingData(NamedTuple):
+    """Everything about one step that does not depend on the mode sequence (immutable).
+
+    A named tuple rather than a frozen dataclass: one is built every step, and at short
+    horizons a frozen dataclass's constructor costs as much as the arithmetic.
+
+    Attributes
+    ----------
+    q0 : array (5,)
+        (x, y, theta, omega_L(t-1), omega_R(t-1)).
+    j0 : int
+        Extended mode holding theta(t).
+    ref : array (N, 3)
+        q_e(k+1|t) = (p_e(k), theta_e(k)).
+    e : array (N, 2)
+        Unit vectors from the follower to the predicted leader.
+    pc : array (N, 2)
+        Safety points p_c(k).
+    lead : array (N, 2)
+        Predicted leader positions.
+    safety_rhs : array (N,)
+        ``e_k . (p_c(k) - p(t))``: Eq. 13 reads ``e_k . (p(k+1) - p(t)) <= safety_rhs[k]``.
+    c : array (5N,)
+        Right-hand side of the least-squares cost (weights applied).
+    """
+
+    q0: np.ndarray
+    j0: int
+    ref: np.ndarray
+    e: np.ndarray
+    pc: np.ndarray
+    lead: np.ndarray
+    safety_rhs: np.ndarray
+    c: np.ndarray
+
+
+def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData:
+    """Build the sequence-independent data of one step.
+
+    Parameters
+    ----------
+    params : MPCParams
+    state : array (5,)
+        (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]) in any frame.
+    leader : array (N, 2)
+        Predicted leader positions [m] for t+1..t+N in the same frame.
+    """
+    q0 = np.ascontiguousarray(state, dtype=float).reshape(5)
+    lead = np.ascontiguousarray(leader, dtype=float)
+    N = params.horizon
+    if lead.shape != (N, 2):
+        raise ValueError(f"leader must have shape ({N}, 2), got {lead.shape}")
+    sq = params.weights_sqrt  # sqrt of (Q_x, Q_y, Q_theta, R_L, R_R)
+    table, c, finite = compiled().table(q0, lead, params.desired_distance(q0[3:5]), params.safe_distance, sq)
+    if not finite:
+        raise ValueError("state and leader must be finite")
+    return TrackingData(
+        q0=q0,
+        j0=mode_of(float(q0[2]), params.modes),
+        ref=table[:, 0:3],
+        e=table[:, 3:5],
+        pc=table[:, 5:7],
+        lead=lead,
+        safety_rhs=table[:, 7],
+        c=c,
+    )

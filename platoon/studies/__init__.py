@@ -1,0 +1,1 @@
+"""Studies: parameter sweeps, the paper's claims across seeds, the benchmarks and their seeded cases."""

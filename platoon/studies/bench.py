@@ -1,0 +1,162 @@
+"""Solver benchmark: exact enumeration (ProxSuite) against the paper's MIQP (CPLEX), side by side.
+
+Cases are seeded random states: half in the paper's moving frame (x = y = theta = 0), half in a
+world frame; leaders in every direction (ahead and behind) at 2-40 cm, so some are closer
+than d_safe and infeasible; previous wheel speeds anywhere in the limits; leader predictions
+held or moving.  Both backends solve the same cases in alternating chunks (the machine is noisy,
+so only ratios in one run mean anything).  CPLEX's time is its ``solve()`` alone, the model built
+beforehand; the enumeration's is the whole ``HybridMPC.solve`` call.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from platoon.control.mpc import HybridMPC
+from platoon.problem.params import MPCParams
+from platoon.problem.tracking import tracking_data
+from platoon.studies.cases import random_cases
+
+__all__ = ["random_cases", "BenchRow", "bench_horizon"]
+
+
+@dataclass
+class BenchRow:
+    """Results for one horizon; times in milliseconds."""
+
+    horizon: int
+    cases: int
+    infeasible: int
+    enum_median_ms: float
+    enum_p99_ms: float
+    cplex_median_ms: float
+    cplex_p99_ms: float
+    #: DAQP's branch and bound: its solve call alone, and the problem's build with it
+    daqp_median_ms: float
+    daqp_p99_ms: float
+    daqp_build_solve_median_ms: float
+    qps_per_step: float
+    sequences_per_step: float
+    max_cost_diff: float
+    feasibility_mismatches: int
+    #: answers whose cost, re-simulated with the PWA model's own mode rule, differs from the
+    #: reported one beyond the backend's tolerance (1e-9 relative for the enumeration, 1e-6 MIQP)
+    dishonest: int = 0
+    #: the same count per backend
+    dishonest_by_backend: dict | None = None
+
+    @property
+    def ratio(self) -> float:
+        """CPLEX median over enumeration median."""
+        return self.cplex_median_ms / self.enum_median_ms
+
+    @property
+    def daqp_ratio(self) -> float:
+        """DAQP's solve-call median over the enumeration's whole-step median."""
+        return self.daqp_median_ms / self.enum_median_ms
+
+
+def bench_horizon(
+    horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25, repeats: int = 5
+) -> BenchRow:
+    """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case).
+
+    Each case is timed as the median of ``repeats`` solves; every enumeration repeat starts
+    from the same state (``reset``: no repeat learns from another), every CPLEX repeat solves a
+    model of its own.  The three solvers take the same cases in alternating chunks.  Each
+    answer is re-simulated (:func:`platoon.control.mpc.resimulate`); the enumeration is
+    compared with CPLEX (costs and feasibility) and DAQP with both.
+    """
+    from platoon.problem.predict import resimulate
+    from platoon.solvers.cplex import build_model  # optional dependency
+    from platoon.solvers.daqp import DAQPSolver  # optional dependency
+
+    params = MPCParams(horizon=horizon)
+    enum = HybridMPC(params)
+    daqp = DAQPSolver(params)
+    cases = random_cases(params, count, seed + 1000 * horizon)
+    t_enum, t_cplex, t_daqp, t_daqp_all, qps, seqs = [], [], [], [], [], []
+    worst, mismatches, infeasible = 0.0, 0, 0
+    dishonest = {"enumeration": 0, "cplex": 0, "daqp": 0}
+
+    def honest(name: str, state, leader, feasible: bool, omega, cost: float, tol: float) -> None:
+        if feasible and abs(resimulate(params, state, leader, omega).cost - cost) > tol * max(1.0, abs(cost)):
+            dishonest[name] += 1
+
+    # Chunks of cases alternate between the solvers: the machine drifts, so all see the same
+    # conditions, and none runs on caches another has just thrashed.
+    for start in range(0, count, chunk):
+        block = cases[start : start + chunk]
+        miqp, cplex_times = [], []
+        for state, leader in block:
+            times = []
+            for _ in range(repeats):
+                model = build_model(params, tracking_data(params, state, leader))
+                try:
+                    raw = model.solve(params)
+                finally:
+                    model.cpx.end()
+                times.append(raw.extra["solve_time"])
+            miqp.append(raw)
+            cplex_times.append(float(np.median(times)))
+        peer = []
+        for state, leader in block:
+            times, alone = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                dq = daqp.solve(tracking_data(params, state, leader))
+                # Build and solve: the polish after it (ours, for exact answers) is left out.
+                times.append(time.perf_counter() - t0 - dq.extra.get("polish_time", 0.0))
+                alone.append(dq.extra["solve_time"])
+            peer.append(dq)
+            t_daqp_all.append(float(np.median(times)))
+            t_daqp.append(float(np.median(alone)))
+        sols = []
+        for state, leader in block:
+            times = []
+            for _ in range(repeats):
+                enum.reset()
+                t0 = time.perf_counter()
+                sol = enum.solve(state, leader)
+                times.append(time.perf_counter() - t0)
+            sols.append(sol)
+            t_enum.append(float(np.median(times)))
+        t_cplex.extend(cplex_times)
+        for (state, leader), raw, dq, sol in zip(block, miqp, peer, sols):
+            qps.append(sol.qps)
+            seqs.append(sol.sequences)
+            if not (sol.feasible == raw.feasible == dq.feasible):
+                mismatches += 1
+            elif sol.feasible:
+                best = min(sol.cost, raw.cost, dq.cost)
+                worst = max(
+                    worst, *(abs(c - best) / max(1.0, abs(best)) for c in (sol.cost, raw.cost, dq.cost))
+                )
+            honest("enumeration", state, leader, sol.feasible, sol.omega, sol.cost, 1e-9)
+            honest("cplex", state, leader, raw.feasible, raw.omega, raw.cost, 1e-6)
+            honest("daqp", state, leader, dq.feasible, dq.omega, dq.cost, 1e-6)
+            infeasible += not sol.feasible
+            if progress is not None:
+                progress()
+    ms = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
+    return BenchRow(
+        horizon=horizon,
+        cases=count,
+        infeasible=infeasible,
+        enum_median_ms=ms(t_enum, 50),
+        enum_p99_ms=ms(t_enum, 99),
+        cplex_median_ms=ms(t_cplex, 50),
+        cplex_p99_ms=ms(t_cplex, 99),
+        daqp_median_ms=ms(t_daqp, 50),
+        daqp_p99_ms=ms(t_daqp, 99),
+        daqp_build_solve_median_ms=ms(t_daqp_all, 50),
+        qps_per_step=float(np.mean(qps)),
+        sequences_per_step=float(np.mean(seqs)),
+        max_cost_diff=worst,
+        feasibility_mismatches=mismatches,
+        dishonest=sum(dishonest.values()),
+        dishonest_by_backend=dishonest,
+    )

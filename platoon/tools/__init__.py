@@ -1,1 +1,0 @@
-"""Tools: the launcher, replay, analysis, figures, benchmarks and the ``platoon`` command line."""
