@@ -12,7 +12,6 @@ import logging
 import os
 import signal
 import sys
-from pathlib import Path
 
 KINDS = ("world", "camera", "controller", "leader", "recorder", "viewer")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -109,8 +108,9 @@ def run_node(
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
             from agents import recorder
+            from platoon.runtime.paths import RunPaths
 
-            return recorder.main(ctx, Path(record) if record else Path("recordings") / f"{run}.mcap")
+            return recorder.main(ctx, RunPaths.of(run, record).recording)
         if kind == "viewer":
             from agents import viewer
 

@@ -10,6 +10,8 @@ import json
 import shlex
 import signal
 import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,6 +33,7 @@ from platoon.commands.common import (
 )
 from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
+from platoon.runtime.paths import RunPaths
 
 if TYPE_CHECKING:
     from platoon.runtime.launcher import LaunchResult
@@ -150,32 +153,69 @@ def run(
     ),
 ) -> None:
     """Run the platoon as separate processes over Zenoh and record it to MCAP."""
-    from platoon.problem.chain import node_names
-    from platoon.runtime.launcher import launch, new_run_id
+    from platoon.runtime.launcher import new_run_id
+    from platoon.runtime.paths import RunPaths
 
-    overrides = list(set_)
-    flags = [
-        (flag, key, value)
-        for flag, key, value in (
-            ("--followers", "platoon.followers", followers),
-            ("--horizon", "mpc.horizon", horizon),
-            ("--duration", "sim.duration", duration),
-            ("--seed", "sim.seed", seed),
-            ("--controllers-per-process", "run.controllers_per_process", controllers_per_process),
-            ("--clock", "run.clock", clock),
+    flags = {
+        "--followers": ("platoon.followers", followers),
+        "--horizon": ("mpc.horizon", horizon),
+        "--duration": ("sim.duration", duration),
+        "--seed": ("sim.seed", seed),
+        "--controllers-per-process": ("run.controllers_per_process", controllers_per_process),
+        "--clock": ("run.clock", clock),
+    }
+    cfg, overrides = _run_config(config, list(set_), flags)
+    _check_endpoints(listen, tls_dir, foxglove)
+    _check_external(cfg, external)
+    run_id = run_id or new_run_id()
+    paths = RunPaths.of(run_id, record)
+    if paths.recording.exists() and not overwrite:
+        fail(
+            f"{paths.recording} exists (run id {run_id} was used before): "
+            "give another --run-id, or --overwrite"
         )
-        if value is not None
-    ]
-    # The nodes get the flags as overrides; errors name the flag the user typed.
-    overrides += [
-        f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}" for _, key, value in flags
+    check_writable("--record", paths.recording)
+    if json_out is not None:
+        check_writable("--json", json_out)
+    joining = _Joining(cfg, run_id, config, overrides, paths, tuple(external), listen, tls_dir)
+    res = _launch_with_progress(
+        cfg,
+        config,
+        overrides,
+        record=record,
+        listen=listen,
+        external=tuple(external),
+        run_id=run_id,
+        log_level="DEBUG" if verbose else "INFO",
+        on_router=joining.announce,
+        foxglove=foxglove,
+        tls_dir=tls_dir,
+    )
+    _end_run(cfg, res, json_out)
+
+
+def _run_config(
+    config: Path | None, set_: list[str], flags: Mapping[str, tuple[str, object]]
+) -> tuple[Config, list[str]]:
+    """The run's config and the overrides its nodes get: ``--set`` and the flags given.
+
+    The nodes get the flags as overrides; errors name the flag the user typed.
+    """
+    given = [(flag, key, value) for flag, (key, value) in flags.items() if value is not None]
+    overrides = set_ + [
+        f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}" for _, key, value in given
     ]
     try:
-        cfg = load_config(config, list(set_))
-        for flag, key, value in flags:
+        cfg = load_config(config, set_)
+        for flag, key, value in given:
             cfg = cfg.replace(key, value, source=flag)
     except ConfigError as exc:
         fail(str(exc))
+    return cfg, overrides
+
+
+def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | None) -> None:
+    """``--listen``, ``--tls-dir`` and ``--foxglove``: usable, or exit 2 (clear text: a warning)."""
     if listen is not None and not listen.startswith(("tcp/", "tls/")):
         fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447 or tls/HOST:PORT, got {listen!r}")
     if tls_dir is not None:
@@ -198,22 +238,39 @@ def run(
             )
     if foxglove is not None:
         check_listen_address("--foxglove", foxglove)
+
+
+def _check_external(cfg: Config, external: list[str]) -> None:
+    """Every ``--external`` a node of this run, or exit 2."""
+    from platoon.problem.chain import node_names
+
     known = node_names(cfg.platoon.followers)
     for name in external:
         if name not in known:
             fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
-    run_id = run_id or new_run_id()
-    target = record if record is not None else Path("recordings") / f"{run_id}.mcap"
-    if target.exists() and not overwrite:
-        fail(f"{target} exists (run id {run_id} was used before): give another --run-id, or --overwrite")
-    check_writable("--record", target)
-    if json_out is not None:
-        check_writable("--json", json_out)
 
-    def announce(endpoint: str) -> None:
-        if not external:
+
+@dataclass(frozen=True)
+class _Joining:
+    """What the user needs to start the external nodes of a run by hand, said once the router listens."""
+
+    cfg: Config
+    run_id: str
+    config: Path | None
+    overrides: list[str]
+    paths: RunPaths
+    external: tuple[str, ...]
+    listen: str | None
+    tls_dir: Path | None
+
+    def announce(self, endpoint: str) -> None:
+        """Print each external node's ``platoon node`` command line (nothing when there is none)."""
+        from platoon.io.auth import credential_file
+        from platoon.io.tls import client_folder
+
+        if not self.external:
             return
-        if listen is None:
+        if self.listen is None:
             err.print(
                 f"[yellow]warning:[/] the router listens on loopback only ({endpoint}): a node on "
                 "another host cannot reach it (give --listen)",
@@ -221,25 +278,30 @@ def run(
                 soft_wrap=True,
             )
         console.print("start the external nodes with:", highlight=False)
-        for name in external:
-            folder = target.parent / f"{target.stem}.auth"
-            auth = folder / f"{name}.json" if cfg.run.secure else None
-            tls = (
-                (folder / f"{name}.tls" if tls_dir is None else Path("CLIENT-CERT-DIR"))
-                if endpoint.startswith("tls/")
-                else None
-            )
-            command = join_command(name, run_id, config, overrides, endpoint, auth, tls)
+        folder = self.paths.auth
+        for name in self.external:
+            auth = credential_file(folder, name) if self.cfg.run.secure else None
+            tls = None
+            if endpoint.startswith("tls/"):
+                tls = client_folder(folder, name) if self.tls_dir is None else Path("CLIENT-CERT-DIR")
+            command = join_command(name, self.run_id, self.config, self.overrides, endpoint, auth, tls)
             console.print("  " + command, highlight=False, soft_wrap=True, markup=False)
-        if cfg.run.secure:
+        if self.cfg.run.secure:
             console.print(
                 "  (copy each --auth file to its host first: the run's credentials, gone when it ends)",
                 highlight=False,
                 soft_wrap=True,
             )
 
-    # Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
-    # (a shell's background job, or a parent that ignores SIGINT, passes that on).
+
+def _launch_with_progress(cfg: Config, config: Path | None, overrides: list[str], **kwargs) -> LaunchResult:
+    """:func:`~platoon.runtime.launcher.launch` with a progress bar; a usage error exits 2.
+
+    Ctrl-C and SIGTERM shut the run down, even if this process was started with them ignored
+    (a shell's background job, or a parent that ignores SIGINT, passes that on).
+    """
+    from platoon.runtime.launcher import launch
+
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, interrupt)
     with Progress(console=console, transient=True) as prog:
@@ -249,24 +311,21 @@ def run(
             prog.update(task, description=f"waiting for {', '.join(missing)}" if missing else "starting")
 
         try:
-            res = launch(
+            return launch(
                 cfg,
                 config,
                 overrides,
-                record=record,
-                listen=listen,
                 on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
-                external=tuple(external),
-                run_id=run_id,
-                log_level="DEBUG" if verbose else "INFO",
-                on_router=announce,
                 on_waiting=waiting,
-                foxglove=foxglove,
                 on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
-                tls_dir=tls_dir,
+                **kwargs,
             )
         except PlatoonError as exc:
             fail(str(exc), code=exc.exit_code)
+
+
+def _end_run(cfg: Config, res: LaunchResult, json_out: Path | None) -> None:
+    """Say how the run went (the table, the last line), write ``--json``, exit with the run's code."""
     code, line = outcome(cfg, res)
     if res.interrupted:
         err.print(line)
@@ -305,7 +364,7 @@ def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
     0 done; 1 a node failed, was missing or hung, or the run never ticked; 130 interrupted.
     The line names the nodes and the reason (the world's done, the restarts, the stall).
     """
-    logs = res.recording.parent / (res.recording.stem + ".logs")
+    logs = RunPaths(res.recording).logs
     if res.interrupted:
         return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
     if res.missing:

@@ -29,7 +29,7 @@ from typing import Any
 from platoon.errors import UsageError
 from platoon.io.messages import Keys
 
-__all__ = ["RunAuth", "access_control", "read_credential", "writes_of"]
+__all__ = ["RunAuth", "access_control", "credential_file", "read_credential", "writes_of"]
 
 #: Messages a node sends to read (all nodes, on the whole run).
 _READ = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
@@ -163,7 +163,7 @@ class RunAuth:
 
     def path(self, node: str) -> Path:
         """The credential file of ``node``."""
-        return self.folder / f"{node}.json"
+        return credential_file(self.folder, node)
 
     @property
     def dictionary(self) -> Path:
@@ -183,11 +183,16 @@ class RunAuth:
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
+def credential_file(folder: Path, node: str) -> Path:
+    """The credential file of ``node`` in a run's auth folder."""
+    return folder / f"{node}.json"
+
+
 def read_credential(source: str | Path, node: str) -> dict[str, str]:
     """``{"user", "password"}`` of ``node``: ``source`` is its file, or a run's auth folder."""
     path = Path(source)
     if path.is_dir():
-        path = path / f"{node}.json"
+        path = credential_file(path, node)
     try:
         data = json.loads(path.read_text())
     except OSError as exc:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from platoon.errors import UsageError
 
-__all__ = ["make_run_pki", "router_tls", "client_tls", "check_folder"]
+__all__ = ["check_folder", "client_folder", "client_tls", "make_run_pki", "router_tls"]
 
 _FILES = ("ca.pem", "cert.pem", "key.pem")
 
@@ -48,6 +48,11 @@ def router_tls(folder: str | Path) -> dict:
 def client_tls(folder: str | Path) -> dict:
     """A node's ``transport/link/tls`` section: the run's CA and the node's own certificate."""
     return _section(folder, "connect")
+
+
+def client_folder(folder: Path, node: str) -> Path:
+    """The certificate folder made for external node ``node`` in a run's auth folder."""
+    return folder / f"{node}.tls"
 
 
 def make_run_pki(folder: Path, router_host: str, clients: list[str]) -> dict[str, Path]:
@@ -102,7 +107,7 @@ def make_run_pki(folder: Path, router_host: str, clients: list[str]) -> dict[str
                 san = x509.DNSName(host)
             builder = builder.add_extension(x509.SubjectAlternativeName([san]), critical=False)
         cert = builder.sign(ca_key, hashes.SHA256())
-        out = folder / f"{name}.tls"
+        out = client_folder(folder, name)
         out.mkdir(parents=True, mode=0o700, exist_ok=True)
         (out / "ca.pem").write_bytes(ca_pem)
         (out / "cert.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))

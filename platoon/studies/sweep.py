@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from platoon.config import ConfigError, apply_overrides, config_hash, load_config
+from platoon.runtime.paths import RunPaths
 
 __all__ = [
     "SweepSpec",
@@ -286,8 +287,8 @@ def execute(
     runs.mkdir(parents=True, exist_ok=True)
     keep_dir = Path(keep) if keep else runs
     keep_dir.mkdir(parents=True, exist_ok=True)
-    rec = keep_dir / f"{point.run_id}.mcap"
-    figures = runs / f"{point.run_id}.json"
+    rec = RunPaths.of(point.run_id, folder=keep_dir).recording
+    figures = RunPaths.of(point.run_id, folder=runs).metrics
     figures.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "platoon.commands.cli", "run"]
     if point.config is not None:
@@ -320,7 +321,7 @@ def execute(
     finally:
         RUNNING.discard(proc)
     wall = time.monotonic() - t0
-    logs = rec.parent / f"{rec.stem}.logs"
+    logs = RunPaths(rec).logs
     if logs.exists() and keep_dir != runs:
         shutil.move(str(logs), str(runs / logs.name))  # logs stay with the sweep, recordings apart
         logs = runs / logs.name

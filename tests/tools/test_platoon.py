@@ -1,5 +1,6 @@
 """The real platoon: a Zenoh router on loopback, one OS process per node, a real MCAP file."""
 
+import json
 import math
 import subprocess
 import sys
@@ -332,26 +333,37 @@ def test_two_runs_at_once_stay_apart(tmp_path):
     assert ca == cb
 
 
-def _kill_later(name, after):
-    import os
-    import signal
-    import threading
+class _KillAt:
+    """SIGKILL node ``name`` once the run's clock reaches sim time ``t`` [s]: on an event of the
+    run (its tick), not a fixed time after the processes were spawned (a slow start would let
+    that land before tick 0)."""
 
-    def cb(procs):
-        def kill():
-            time.sleep(after)
-            os.kill(procs[name].pid, signal.SIGKILL)
-            cb.killed = time.monotonic()
+    def __init__(self, name: str, t: float) -> None:
+        self.name, self.t = name, t
+        self.procs: dict = {}
+        self.killed: float | None = None
 
-        threading.Thread(target=kill, daemon=True).start()
+    def spawned(self, procs) -> None:
+        self.procs = procs
 
-    return cb
+    def tick(self, t: float) -> None:
+        import os
+        import signal
+
+        if self.killed is None and t >= self.t:
+            os.kill(self.procs[self.name].pid, signal.SIGKILL)
+            self.killed = time.monotonic()
+
+    def launch(self, cfg, over, record, **kwargs):
+        res = launch(cfg, None, over, record=record, on_spawn=self.spawned, on_tick=self.tick, **kwargs)
+        assert self.killed is not None, f"the run never reached t = {self.t} s"
+        return res
 
 
 def test_watchdog_brakes_a_robot_whose_controller_was_killed(tmp_path):
     over = ['run.clock="realtime"', 'run.on_failure="brake"', "platoon.followers=2", "sim.duration=5.0"]
     cfg = load_config(None, over)
-    res = launch(cfg, None, over, record=tmp_path / "wd.mcap", on_spawn=_kill_later("controller-f1", 2.5))
+    res = _KillAt("controller-f1", 1.5).launch(cfg, over, tmp_path / "wd.mcap")
     assert res.failed == ["controller-f1"] and res.done["reason"] == "duration"
     rec = read_recording(res.recording)
     brakes = [e for e in rec.topic("world/events") if e["kind"] == "watchdog_brake"]
@@ -373,15 +385,9 @@ def test_a_dead_node_stops_the_run_by_default(tmp_path):
 
     over = ["platoon.followers=2", "sim.duration=60.0", "run.cmd_timeout=30.0"]
     cfg = load_config(None, over)
-    seen = {}
-
-    killer = _kill_later("controller-f2", 2.0)
-
-    def cb(procs):
-        seen.update(procs)
-        killer(procs)
-
-    res = launch(cfg, None, over, record=tmp_path / "stop.mcap", on_spawn=cb)
+    killer = _KillAt("controller-f2", 2.0)
+    res = killer.launch(cfg, over, tmp_path / "stop.mcap")
+    seen = killer.procs
     assert not res.ok and res.failed == ["controller-f2"]
     detect = res.seen_failing["controller-f2"] - killer.killed
     print(f"FIGURE dead node: seen {detect * 1e3:.0f} ms after SIGKILL, run over in {res.wall_time:.1f} s")
@@ -418,17 +424,27 @@ def _run_processes(run: str) -> list[int]:
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
+def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
     import os
     import signal
 
+    import zenoh
+
+    from platoon.io.bus import free_port
+    from platoon.io.messages import Keys
+
     rec_path = tmp_path / "sig.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     p = subprocess.Popen(
         [
             sys.executable,
             "-m",
             "platoon.commands.cli",
             "run",
+            "--listen",
+            endpoint,
+            "--set",
+            "run.secure=false",  # so that this test may listen to the clock
             "--clock",
             "realtime",
             "--duration",
@@ -443,7 +459,18 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
         text=True,
     )
     try:
-        time.sleep(4.0)
+        # The signal comes while the run runs: once its clock is past 1 s of sim time.
+        clock = connect_when_up(endpoint, tries=600).declare_subscriber(
+            Keys(f"sig{sig}").clock, zenoh.handlers.FifoChannel(1 << 12)
+        )
+        deadline, t = time.monotonic() + 60, 0.0
+        while t < 1.0 and time.monotonic() < deadline:
+            s = clock.try_recv()
+            if s is None:
+                time.sleep(0.01)
+            else:
+                t = json.loads(s.payload.to_bytes()).get("t", 0.0)
+        assert t >= 1.0, "the run never ticked"
         t0 = time.monotonic()
         p.send_signal(getattr(signal, sig))
         out, errs = p.communicate(timeout=10)
@@ -471,21 +498,21 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig):
 def test_recording_survives_a_hard_kill(tmp_path):
     import os
     import signal
-    import threading
 
     over = ['run.clock="realtime"', "sim.duration=60.0"]
     cfg = load_config(None, over)
     ticks: list[float] = []
 
-    def kill(procs):
-        def go():
-            time.sleep(4.0)
+    procs: dict = {}
+
+    def tick(t: float) -> None:
+        ticks.append(t)
+        if t >= 2.5 and procs:  # the run's third second: every node has written for a while
             for p in procs.values():
                 os.kill(p.pid, signal.SIGKILL)
+            procs.clear()
 
-        threading.Thread(target=go, daemon=True).start()
-
-    res = launch(cfg, None, over, record=tmp_path / "killed.mcap", on_spawn=kill, on_tick=ticks.append)
+    res = launch(cfg, None, over, record=tmp_path / "killed.mcap", on_spawn=procs.update, on_tick=tick)
     assert not res.ok
     rec = read_recording(res.recording)
     assert rec.truncated
@@ -542,9 +569,7 @@ def test_camera_faults_are_survived_and_counted(tmp_path):
 def test_a_restarted_controller_rejoins_and_the_run_completes(tmp_path):
     over = ['run.on_failure="restart"', "platoon.followers=2", "sim.duration=40.0"]
     cfg = load_config(None, over)
-    res = launch(
-        cfg, None, over, record=tmp_path / "restart.mcap", on_spawn=_kill_later("controller-f2", 1.5)
-    )
+    res = _KillAt("controller-f2", 1.5).launch(cfg, over, tmp_path / "restart.mcap")
     assert res.restarted == ["controller-f2"], res.returncodes
     assert res.ok and res.done["reason"] == "duration"
     rec = read_recording(res.recording)

@@ -160,8 +160,15 @@ def test_no_password_on_a_command_line_and_none_left_after_a_stop(tmp_path, comm
         assert all((f.stat().st_mode & 0o777) == 0o600 for f in files)
         passwords = [line.split(":", 1)[1] for line in (folder / "router.dict").read_text().split()]
         assert len(passwords) >= 6
-        time.sleep(3.0)  # every node is up
+        # Every node's process is there (the world starts last), not a guess at how long that takes
+        # (the recorder's line holds pytest's tmp path, which command_lines leaves out).
+        kinds = ("agents camera", "agents leader", "agents controller", "agents world")
+        while time.monotonic() < deadline and not all(
+            any(k in line for line in command_lines("--run ps")) for k in kinds
+        ):
+            time.sleep(0.05)
         lines = command_lines()
+        assert all(any(k in line for line in lines) for k in kinds), lines
         assert any("--run ps" in line for line in lines)  # the run's nodes are there to look at
         assert not [line for line in lines for p in passwords if p in line]
         proc.send_signal(signal.SIGINT)

@@ -1,0 +1,390 @@
+"""Supervising a run until the world says done or it fails, acting on ``run.on_failure``."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from platoon.config import Config
+from platoon.io.messages import Keys, encode, parse
+from platoon.problem.chain import node_names
+from platoon.runtime.processes import Unit, process_state
+from platoon.runtime.router import fifo
+
+__all__ = ["LaunchResult", "Supervisor", "take_done"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LaunchResult:
+    """How a run went: its id and recording, each node's exit code, the world's done message."""
+
+    run: str
+    recording: Path
+    returncodes: dict[str, int] = field(default_factory=dict)
+    wall_time: float = 0.0
+    done: dict | None = None
+    failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    restarted: list[str] = field(default_factory=list)
+    #: when (time.monotonic()) the launcher saw each failed node go
+    seen_failing: dict[str, float] = field(default_factory=dict)
+    #: the router's endpoint, where nodes connect
+    endpoint: str = ""
+    #: clock ticks that ran (0: the run never started)
+    ticks: int = 0
+    #: nodes that did not end by themselves after the world's done, and were ended (hung)
+    hung: list[str] = field(default_factory=list)
+    #: why the launcher stopped the run, if it did (also in the world's done, when it had one)
+    reason: str = ""
+
+    @property
+    def missing(self) -> list[str]:
+        """Nodes that had not joined when the world gave up waiting (``run.startup_timeout``)."""
+        return list(self.done.get("missing", [])) if self.done is not None else []
+
+    @property
+    def ok(self) -> bool:
+        """Whether the run went its whole duration with no node failing."""
+        return (
+            self.done is not None
+            and self.done.get("reason") == "duration"
+            and not self.failed
+            and all(c == 0 for c in self.returncodes.values())
+        )
+
+
+#: Nodes a run can start again (``on_failure = "restart"``) or do without (``"brake"``).
+SPARE = ("leader", "controller-", "controllers-", "viewer")
+
+
+def node_of(robot: str) -> str:
+    """The liveliness name of the node that commands ``robot`` (``leader``, ``controller-f2``)."""
+    return robot if robot == "leader" else f"controller-{robot}"
+
+
+@dataclass
+class Supervisor:
+    """Watches a run until the world says done, or it fails, acting on ``run.on_failure``.
+
+    Local nodes are watched by their process (an exit is seen within milliseconds; one stopped
+    or traced for ``run.stall_timeout`` counts as hung), nodes started elsewhere by their
+    liveliness token.  Restarts wait ``run.restart_backoff`` doubling each time, at most
+    ``run.max_restarts`` per process; a group of controllers restarts as a group.  No tick for
+    ``run.stall_timeout`` fails the run, naming the nodes whose output is missing.
+    """
+
+    cfg: Config
+    procs: dict[str, subprocess.Popen]
+    units: dict[str, Unit]
+    router: zenoh.Session
+    keys: Keys
+    clock: zenoh.Subscriber
+    done: zenoh.Subscriber
+    viewer: zenoh.Subscriber
+    events: zenoh.Subscriber
+    ready: zenoh.Subscriber
+    result: LaunchResult
+    on_tick: Callable[[float], None] | None
+    restart: Callable[[Unit], subprocess.Popen]
+    external: tuple[str, ...]
+    on_waiting: Callable[[list[str]], None] | None = None
+    on_viewer: Callable[[str], None] | None = None
+    #: label -> restarts so far; label -> when its next restart is due (time.monotonic())
+    restarts: dict[str, int] = field(default_factory=dict)
+    due: dict[str, float] = field(default_factory=dict)
+    #: label -> when it was first seen exited 0, or stopped (a run's node ends only after done)
+    quiet: dict[str, float] = field(default_factory=dict)
+    #: units and external nodes already dealt with (braked for good)
+    handled: set[str] = field(default_factory=set)
+    #: units that failed by hanging (stopped for run.stall_timeout), not by exiting
+    hung: set[str] = field(default_factory=set)
+    progress: float = 0.0  # when the last tick came (or the run started)
+    tick: int = -1  # the newest tick of the clock
+    ready_tick: int = -1  # the newest tick the camera announced its frames of
+    waiting: dict | None = None  # the world's newest "waiting" event
+    checked: float = 0.0  # when the processes' states were last read
+    final: bool = False  # whether the world's final tick has gone out
+    up: set[str] = field(default_factory=set)  # nodes holding their liveliness token
+
+    def watch(self) -> None:
+        """Supervise until the run is over."""
+        alive = self.router.liveliness().declare_subscriber(self.keys.alive("*"), fifo(), history=True)
+        try:
+            self._loop(alive)
+        finally:
+            alive.undeclare()
+            # The process failed, not one robot of it: a group's every node is named (the world
+            # names only the robot whose command was missing).
+            names = [n for label in map(self._label_of, self.result.failed) for n in self._names_of(label)]
+            self.result.failed = list(dict.fromkeys(names))
+
+    def _loop(self, alive: zenoh.Subscriber) -> None:
+        prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
+        up = self.up
+        waiting_for: list[str] | None = None
+        gone_since: dict[str, float] = {}
+        self.progress = time.monotonic()
+        while result.done is None:
+            while (s := alive.try_recv()) is not None:
+                name = str(s.key_expr)[len(prefix) :]
+                if s.kind == zenoh.SampleKind.DELETE:
+                    up.discard(name)
+                    if name in self.external:
+                        gone_since.setdefault(name, time.monotonic())
+                else:
+                    up.add(name)
+                    gone_since.pop(name, None)
+            if take_done(self.done, result):
+                break
+            self._messages()
+            if self.on_waiting is not None and result.ticks == 0:
+                missing = [n for n in node_names(self.cfg.platoon.followers) if n not in up]
+                if missing != waiting_for:
+                    waiting_for = missing
+                    self.on_waiting(missing)
+            # An external node ends as soon as the world says done, and its token can go before
+            # that done reaches us: it counts as lost only if no done follows within a moment.
+            now = time.monotonic()
+            gone = [n for n, t in gone_since.items() if now - t > 0.5 and n not in self.handled]
+            if self._act(self._failed() + gone) or self._stalled() or world.poll() is not None:
+                time.sleep(0.2)  # a done message may still be in flight
+                if not take_done(self.done, result) and world.poll() is not None:
+                    self._end_for_the_world(world.returncode)
+                break
+            time.sleep(0.005)
+
+    def _end_for_the_world(self, code: int, reason: str = "") -> None:
+        """The world died without its done: end the run in its place, as its ``finish`` would.
+
+        A final tick (one past the newest, which every node takes) ends the camera, the leader
+        and the controllers, and a done ends the recorder, whose file is then finished.
+        """
+        reason = reason or f"the world exited {code} at tick {self.tick}"
+        tick = self.tick + 1
+        final = {"t": round(tick * self.cfg.mpc.Ts, 9), "tick": tick, "final": True}
+        self.router.put(self.keys.clock, encode(final))
+        self.router.put(self.keys.camera_ready, encode({**final, "frames": {}}))
+        done = {"t": final["t"], "tick": tick, "reason": reason, "failed": ["world"]}
+        self.router.put(self.keys.done, encode(done))
+        self.result.done, self.result.failed, self.result.reason = done, ["world"], reason
+
+    def _clock(self) -> None:
+        """Take the clock's ticks: progress, and whether the final one has gone out."""
+        while (s := self.clock.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "clock")
+            if msg is not None:
+                if msg.get("final"):
+                    self.final = True
+                else:
+                    self.result.ticks += 1
+                    self.tick = max(self.tick, msg["tick"])
+                    self.progress = time.monotonic()
+                if self.on_tick is not None:
+                    self.on_tick(msg["t"])
+
+    def _messages(self) -> None:
+        """Take the clock (progress), the viewer's address, the world's events and camera/ready."""
+        self._clock()
+        while (s := self.viewer.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "viewer")
+            if msg is not None and self.on_viewer is not None:
+                self.on_viewer(msg["url"])
+        while (s := self.events.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "event")
+            if msg is not None and msg["kind"] == "waiting":
+                self.waiting = msg
+        while (s := self.ready.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "ready")
+            if msg is not None:
+                self.ready_tick = max(self.ready_tick, msg["tick"])
+
+    def _failed(self) -> list[str]:
+        """Labels of the local units that failed.
+
+        Failed: exited non-zero, exited 0 before the world's final tick, or stayed stopped for
+        ``run.stall_timeout``.
+        """
+        now = time.monotonic()
+        look = now - self.checked > 0.5  # reading /proc of every process: twice a second
+        if look:
+            self.checked = now
+        failed = []
+        for label, unit in self.units.items():
+            if label == "world" or label in self.due or label in self.handled:
+                continue
+            proc = self.procs[unit.names[0]]
+            code = proc.poll()
+            if code is None and not (look and process_state(proc) in ("T", "t")):
+                if look:
+                    self.quiet.pop(label, None)  # running again (a SIGCONT): not hung
+                continue
+            if code == 0:
+                # A node ends by itself only after the world's final tick, which it must have
+                # seen first (so the clock, drained now, has it too): before it, a failure.
+                self._clock()
+                if self.final:
+                    continue
+            since = self.quiet.setdefault(label, now)
+            if code is not None or now - since > self.cfg.run.stall_timeout:
+                failed.append(label)
+                if code is None:
+                    self.hung.add(label)
+        return failed
+
+    def _act(self, failed: list[str], why: str = "") -> bool:
+        """Apply ``run.on_failure`` to failed units (labels) and external nodes (names).
+
+        Also starts the restarts that are due.  Returns True when the run is stopped (``why``,
+        if given, is the stop's reason).
+        """
+        cfg, result, now = self.cfg, self.result, time.monotonic()
+        stop: list[str] = []
+        restarted = ""
+        for label in failed:
+            unit = self.units.get(label)
+            names = list(unit.names) if unit is not None else [label]
+            for name in names:
+                if name not in result.seen_failing:
+                    log.warning("node %s failed (on_failure = %s)", name, cfg.run.on_failure)
+                    result.seen_failing[name] = now
+            spare = label.startswith(SPARE)
+            if cfg.run.on_failure == "restart" and unit is not None and spare:
+                n = self.restarts.get(label, 0)
+                if n < cfg.run.max_restarts:
+                    self.due[label] = now + cfg.run.restart_backoff * 2**n
+                    log.info(
+                        "restarting %s in %.2f s (restart %d of %d)",
+                        label,
+                        self.due[label] - now,
+                        n + 1,
+                        cfg.run.max_restarts,
+                    )
+                    continue
+                restarted = f" (restarted {n} times)"
+            elif cfg.run.on_failure == "brake" and spare:
+                self._brake(label, unit, names)
+                continue
+            stop += names
+            if label in self.hung and not why:
+                why = f"node {label} hung (stopped for {cfg.run.stall_timeout:g} s)"
+        for label, when in list(self.due.items()):
+            if now >= when:
+                self._respawn(label)
+        if stop:
+            self._stop(stop, why or f"node {', '.join(stop)} died{restarted}")
+            return True
+        return False
+
+    def _brake(self, label: str, unit: Unit | None, names: list[str]) -> None:
+        """``on_failure = "brake"``: the unit's robots stand and the world stops waiting for them."""
+        self.handled.add(label)
+        self.result.failed += [n for n in names if n not in self.result.failed]
+        if unit is not None and self.procs[unit.names[0]].poll() is None:
+            self.procs[unit.names[0]].kill()  # hung: it cannot command anything any more
+        robots = (
+            unit.robots
+            if unit is not None
+            else [n.removeprefix("controller-") for n in names if n != "viewer"]
+        )
+        if robots:
+            self.router.put(self.keys.brake, encode({"robots": robots, "reason": f"node {label} died"}))
+
+    def _respawn(self, label: str) -> None:
+        """Start the unit ``label`` again (its old process ended first, if hung)."""
+        unit = self.units[label]
+        old = self.procs[unit.names[0]]
+        if old.poll() is None:
+            old.kill()
+            old.wait()
+        del self.due[label]
+        self.quiet.pop(label, None)
+        self.restarts[label] = self.restarts.get(label, 0) + 1
+        self.procs.update(dict.fromkeys(unit.names, self.restart(unit)))
+        self.result.restarted += list(unit.names)
+        self.progress = time.monotonic()  # the stall clock starts again with the new process
+
+    def _stalled(self) -> bool:
+        """Whether the run has stalled: then it is stopped, naming whom it waits for.
+
+        Stalled: no tick for ``run.stall_timeout``, after the start-up allowance before the first.
+        """
+        cfg, now = self.cfg, time.monotonic()
+        if self.due:
+            self.progress = now  # a restart under way: the world waits for it
+        allowed = cfg.run.stall_timeout + (cfg.run.startup_timeout if self.tick < 0 else 0.0)
+        if now - self.progress <= allowed:
+            return False
+        suspects = self._suspects()
+        log.error("no tick for %.1f s: waiting for %s", now - self.progress, ", ".join(suspects))
+        # The nodes it waits for have failed: on_failure decides (a hung controller restarted).
+        labels = list(dict.fromkeys(self._label_of(n) for n in suspects))
+        self.progress = now
+        return self._act(
+            labels, f"no tick for {cfg.run.stall_timeout:g} s: waiting for {', '.join(suspects)}"
+        )
+
+    def _names_of(self, label: str) -> tuple[str, ...]:
+        """The node names the unit ``label`` runs (the label itself for an external node)."""
+        unit = self.units.get(label)
+        return unit.names if unit is not None else (label,)
+
+    def _label_of(self, name: str) -> str:
+        """The label of the local unit that runs node ``name`` (the name itself otherwise)."""
+        return next((label for label, u in self.units.items() if name in u.names), name)
+
+    def _suspects(self) -> list[str]:
+        """The nodes a stalled run waits for.
+
+        Stopped processes; else the camera, if its frames of the tick are not out; else the
+        robots the world said it waits for; else the world.
+        """
+        stopped = [n for n, p in self.procs.items() if process_state(p) in ("T", "t")]
+        if stopped:
+            return stopped
+        if self.ready_tick < self.tick:
+            return ["camera"]
+        if self.waiting is not None and self.waiting.get("tick") == self.tick:
+            return [node_of(r) for r in self.waiting.get("robots", [])]
+        return ["world"]
+
+    def _stop(self, names: list[str], reason: str) -> None:
+        """Stop the run: the world brakes every robot and ends it; the recording is finished."""
+        self.result.failed = list(names)
+        self.result.reason = reason
+        world = self.procs["world"]
+        if world.poll() is not None:
+            return
+        self.router.put(self.keys.stop, encode({"reason": reason}))
+        if process_state(world) in ("T", "t"):
+            # A stopped world cannot answer: ended, and the run ended in its place.
+            world.kill()
+            world.wait()
+            self._end_for_the_world(world.returncode, f"stopped: {reason}")
+            self.result.failed = list(names)
+            return
+        try:
+            world.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            log.warning("the world did not end within 10 s of the stop request: ending it")
+
+
+def take_done(done, result: LaunchResult) -> bool:
+    """Take the world's done message if it has come; anything else on the key is skipped.
+
+    The nodes a done names as failed (the world's command timeout) are the run's failed ones.
+    """
+    while result.done is None and (sample := done.try_recv()) is not None:
+        result.done = parse(sample.payload.to_bytes(), "done")
+    if result.done is not None and not result.failed:
+        failed = result.done.get("failed")
+        if isinstance(failed, list) and all(isinstance(n, str) for n in failed):
+            result.failed = [n if n in ("camera", "world") else node_of(n) for n in failed]
+    return result.done is not None
