@@ -71,3 +71,33 @@ def test_one_path_per_module_and_the_public_names_stay():
         [sys.executable, "-m", "platoon.commands.cli", "--help"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "run" in out.stdout
+
+
+#: Functions allowed a body over 80 lines, and why (a comment at each says so too).
+LONG_ON_PURPOSE = {
+    "platoon/solvers/kernels.py:screen": "compiled kernel: one loop in one order (bits on every CPU)",
+    "platoon/solvers/kernels.py:box_min": "compiled kernel: one loop in one order (bits on every CPU)",
+}
+
+
+def _bodies(root):
+    """(body lines, "path:function") of every function, from the first statement after the docstring."""
+    import ast
+
+    for f in sorted([*root.joinpath("platoon").rglob("*.py"), *root.joinpath("agents").rglob("*.py")]):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                body = node.body
+                first = body[0]
+                if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                    body = body[1:]
+                if body:
+                    yield body[-1].end_lineno - body[0].lineno + 1, f"{f.relative_to(root)}:{node.name}"
+
+
+def test_no_function_body_is_over_80_lines_but_the_compiled_kernels_listed():
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    long = {name: n for n, name in _bodies(root) if n > 80}
+    assert set(long) == set(LONG_ON_PURPOSE), long

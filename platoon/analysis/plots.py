@@ -8,6 +8,7 @@ run, and says so in the panel where there is nothing to show.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,67 +53,91 @@ def _nothing(ax, why: str) -> None:
     ax.set_yticks([])
 
 
+@dataclass
+class _Sheet:
+    """Where the figures go and what every time axis shares: the run's end and the leader's deceleration."""
+
+    out: Path
+    t_end: float
+    Ts: float
+    decel_start: float | None
+    paths: list[Path] = field(default_factory=list)
+
+    def timeline(self, ax) -> None:
+        """A time axis over the run, with the leader's deceleration marked if it happened."""
+        ax.set_xlim(0.0, max(self.t_end, self.Ts))
+        ax.set_xlabel("time [s]")
+        if self.decel_start is not None and self.decel_start < self.t_end:
+            ax.axvline(self.decel_start, ls=":", c="k", lw=1, label="leader decelerates")
+
+    def save(self, fig, name: str) -> None:
+        """Write ``fig`` as ``out/name`` and close it."""
+        p = self.out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        self.paths.append(p)
+
+
 def write_figures(
     rec: Recording, out: Path, decel_start: float | None, stability: dict | None = None
 ) -> list[Path]:
     """Write the report's PNG figures into ``out``; returns their paths."""
-    cfg = rec.config
-    mpc = cfg.get("mpc", {})
-    d_safe, w_min, w_max = (
-        mpc.get("d_safe", 0.15),
-        mpc.get("omega_min", -2 * math.pi),
-        mpc.get("omega_max", 2 * math.pi),
-    )
-    Ts = mpc.get("Ts", 0.11)
+    mpc = rec.config.get("mpc", {})
     followers = rec.robots("mpc")
     names = ["leader"] + followers
     style = robot_styles(names)
     poses = {n: _series(rec.topic(f"world/{n}/pose"), "t", "x", "y") for n in names}
     t_end = max((float(p[0][-1]) for p in poses.values() if len(p[0])), default=0.0)
-    paths: list[Path] = []
-
-    def timeline(ax) -> None:
-        ax.set_xlim(0.0, max(t_end, Ts))
-        ax.set_xlabel("time [s]")
-        if decel_start is not None and decel_start < t_end:  # only an event that happened in the run
-            ax.axvline(decel_start, ls=":", c="k", lw=1, label="leader decelerates")
-
-    def save(fig, name):
-        p = out / name
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-
+    sheet = _Sheet(out, t_end, mpc.get("Ts", 0.11), decel_start)
+    limits = (mpc.get("omega_min", -2 * math.pi), mpc.get("omega_max", 2 * math.pi))
     for f in followers:
-        t, x, y = poses[f]
-        diags = [d for d in rec.topic(f"mpc/{f}/diagnostics") if "reference" in d]
-        td = np.array([d["t"] for d in diags])
-        ref = np.array([d["reference"] for d in diags]) if diags else np.zeros((0, 3))
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.plot(t, x, c="C0", label="x")
-        ax.plot(t, y, c="C1", label="y")
-        if len(ref):  # each reference in its state's colour
-            ax.plot(td + Ts, ref[:, 0], "--", c="C0", label="x reference")
-            ax.plot(td + Ts, ref[:, 1], "--", c="C1", label="y reference")
-        timeline(ax)
-        ax.set_ylabel("x, y [m]")
-        ax.set_title(f"{f}: state (solid) and reference (dashed)")
-        _legend_outside(ax)
-        save(fig, f"{f}_state.png")
+        _state_figure(sheet, rec, f, poses[f])
+        _input_figure(sheet, rec, f, limits)
+    _plane_figure(sheet, names, poses, style)
+    _gap_figure(sheet, names, poses, style, mpc.get("d_safe", 0.15))
+    _solve_time_figure(sheet, rec, followers, style)
+    if stability and stability.get("errors"):
+        _string_stability_figure(sheet, stability)
+    return sheet.paths
 
-        tc, wl, wr = _series(rec.topic(f"cmd/{f}"), "t", "omega_l", "omega_r")
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.step(tc, wl, where="post", c="C2", label="omega_L")
-        ax.step(tc, wr, where="post", c="C3", label="omega_R")
-        for i, b in enumerate((w_min, w_max)):
-            ax.axhline(b, c="r", lw=0.8, ls="--", label="limits" if i == 0 else None)
-        timeline(ax)
-        ax.set_ylabel("wheel speed [rad/s]")
-        ax.set_title(f"{f}: input")
-        _legend_outside(ax)
-        save(fig, f"{f}_input.png")
 
+def _state_figure(sheet: _Sheet, rec: Recording, f: str, pose: tuple) -> None:
+    """X and y of follower ``f`` against its reference q_e(k+1|t), each in its state's colour."""
+    t, x, y = pose
+    diags = [d for d in rec.topic(f"mpc/{f}/diagnostics") if "reference" in d]
+    td = np.array([d["t"] for d in diags])
+    ref = np.array([d["reference"] for d in diags]) if diags else np.zeros((0, 3))
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, x, c="C0", label="x")
+    ax.plot(t, y, c="C1", label="y")
+    if len(ref):
+        ax.plot(td + sheet.Ts, ref[:, 0], "--", c="C0", label="x reference")
+        ax.plot(td + sheet.Ts, ref[:, 1], "--", c="C1", label="y reference")
+    sheet.timeline(ax)
+    ax.set_ylabel("x, y [m]")
+    ax.set_title(f"{f}: state (solid) and reference (dashed)")
+    _legend_outside(ax)
+    sheet.save(fig, f"{f}_state.png")
+
+
+def _input_figure(sheet: _Sheet, rec: Recording, f: str, limits: tuple[float, float]) -> None:
+    """Follower ``f``'s wheel speeds as commanded, with the limits of Eq. 12."""
+    tc, wl, wr = _series(rec.topic(f"cmd/{f}"), "t", "omega_l", "omega_r")
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.step(tc, wl, where="post", c="C2", label="omega_L")
+    ax.step(tc, wr, where="post", c="C3", label="omega_R")
+    for i, b in enumerate(limits):
+        ax.axhline(b, c="r", lw=0.8, ls="--", label="limits" if i == 0 else None)
+    sheet.timeline(ax)
+    ax.set_ylabel("wheel speed [rad/s]")
+    ax.set_title(f"{f}: input")
+    _legend_outside(ax)
+    sheet.save(fig, f"{f}_input.png")
+
+
+def _plane_figure(sheet: _Sheet, names: list[str], poses: dict, style: dict) -> None:
+    """Every robot's path in the plane, start and end marked."""
     fig, ax = plt.subplots(figsize=(7.5, 5))
     for n in names:
         _, x, y = poses[n]
@@ -125,8 +150,11 @@ def write_figures(
     ax.set_ylabel("y [m]")
     ax.set_title("paths (square: start, dot: end)")
     _legend_outside(ax)
-    save(fig, "plane.png")
+    sheet.save(fig, "plane.png")
 
+
+def _gap_figure(sheet: _Sheet, names: list[str], poses: dict, style: dict, d_safe: float) -> None:
+    """Each follower's ground-truth gap to its predecessor, with d_safe."""
     fig, ax = plt.subplots(figsize=(8, 4))
     for a, b in zip(names, names[1:]):
         ta, xa, ya = poses[a]
@@ -134,12 +162,15 @@ def write_figures(
         m = min(len(ta), len(tb))
         ax.plot(tb[:m], np.hypot(xb[:m] - xa[:m], yb[:m] - ya[:m]), label=f"{b} to {a}", **style[b], lw=1)
     ax.axhline(d_safe, c="r", ls="--", lw=1, label="d_safe")
-    timeline(ax)
+    sheet.timeline(ax)
     ax.set_ylabel("gap [m]")
     ax.set_title("gap to the predecessor (ground truth)")
     _legend_outside(ax)
-    save(fig, "gap.png")
+    sheet.save(fig, "gap.png")
 
+
+def _solve_time_figure(sheet: _Sheet, rec: Recording, followers: list[str], style: dict) -> None:
+    """The distribution of each follower's controller step time."""
     fig, ax = plt.subplots(figsize=(8, 4))
     data = [[d["solve_ms"] for d in rec.topic(f"mpc/{f}/diagnostics")] for f in followers]
     shown = [(f, ms) for f, ms in zip(followers, data) if ms]
@@ -153,30 +184,31 @@ def write_figures(
         ax.set_title("time per controller step (box: quartiles, whiskers: 1st-99th percentile)")
     else:
         _nothing(ax, "no controller step was recorded")
-    save(fig, "solve_time.png")
+    sheet.save(fig, "solve_time.png")
 
-    if stability and stability.get("errors"):
-        errs = stability["errors"]
-        ks = [int(n[1:]) for n in errs]
-        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
-        ax1.plot(ks, [e["peak_m"] * 1e3 for e in errs.values()], "o-", c="C0", label="peak |e_k|")
-        ax1.plot(ks, [e["rms_m"] * 1e3 for e in errs.values()], "s-", c="C1", label="RMS e_k")
-        ax1.set_xlabel("follower k")
-        ax1.set_ylabel("spacing error [mm]")
-        ax1.set_title(f"spacing error (t >= {stability['from_t']:g} s)")
-        ax1.set_xticks(ks)
-        ax1.legend(fontsize=8)
-        ax2.set_title("amplification along the chain")
-        if stability["peak_ratio"]:
-            kr = [int(n[1:]) for n in stability["peak_ratio"]]
-            ax2.plot(kr, list(stability["peak_ratio"].values()), "o-", c="C0", label="peak ratio")
-            ax2.plot(kr, list(stability["rms_ratio"].values()), "s-", c="C1", label="RMS ratio")
-            ax2.axhline(1.0, c="k", ls=":", lw=1)
-            ax2.set_xlabel("follower k")
-            ax2.set_ylabel("||e_k|| / ||e_(k-1)||")
-            ax2.set_xticks(kr)
-            ax2.legend(fontsize=8)
-        else:
-            _nothing(ax2, "one follower: no ratio along a chain\n(it takes two or more)")
-        save(fig, "string_stability.png")
-    return paths
+
+def _string_stability_figure(sheet: _Sheet, stability: dict) -> None:
+    """Spacing errors along the chain, and their amplification from each follower to the next."""
+    errs = stability["errors"]
+    ks = [int(n[1:]) for n in errs]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax1.plot(ks, [e["peak_m"] * 1e3 for e in errs.values()], "o-", c="C0", label="peak |e_k|")
+    ax1.plot(ks, [e["rms_m"] * 1e3 for e in errs.values()], "s-", c="C1", label="RMS e_k")
+    ax1.set_xlabel("follower k")
+    ax1.set_ylabel("spacing error [mm]")
+    ax1.set_title(f"spacing error (t >= {stability['from_t']:g} s)")
+    ax1.set_xticks(ks)
+    ax1.legend(fontsize=8)
+    ax2.set_title("amplification along the chain")
+    if stability["peak_ratio"]:
+        kr = [int(n[1:]) for n in stability["peak_ratio"]]
+        ax2.plot(kr, list(stability["peak_ratio"].values()), "o-", c="C0", label="peak ratio")
+        ax2.plot(kr, list(stability["rms_ratio"].values()), "s-", c="C1", label="RMS ratio")
+        ax2.axhline(1.0, c="k", ls=":", lw=1)
+        ax2.set_xlabel("follower k")
+        ax2.set_ylabel("||e_k|| / ||e_(k-1)||")
+        ax2.set_xticks(kr)
+        ax2.legend(fontsize=8)
+    else:
+        _nothing(ax2, "one follower: no ratio along a chain\n(it takes two or more)")
+    sheet.save(fig, "string_stability.png")

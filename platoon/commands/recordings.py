@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+from collections.abc import Mapping
 from pathlib import Path
 
 import typer
@@ -52,9 +53,6 @@ def replay(
     json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison as JSON."),
 ) -> None:
     """Recompute the recorded commands from the recorded frames and compare, tick by tick."""
-    from platoon.analysis.replay import replay as run_replay
-    from platoon.config import ConfigError
-
     player_flags = {
         "--wait-for-subscribers": wait_for_subscribers or None,
         "--start": start,
@@ -64,6 +62,37 @@ def replay(
         "--foxglove": foxglove,
         "--listen": listen,
     }
+    _check_replay_flags(player_flags, publish, start, end, json_out, listen, foxglove)
+    rec = read_or_fail(recording)
+    if publish:
+        from platoon.io.live import parse_address
+
+        _publish(
+            rec,
+            rate=rate,
+            listen=listen,
+            start=start,
+            end=end,
+            topics=topics,
+            loop=loop,
+            foxglove=parse_address(foxglove) if foxglove is not None else None,
+            wait_for_subscribers=wait_for_subscribers,
+        )
+        return
+    overrides = list(set_) + ([f"mpc.horizon={horizon}"] if horizon is not None else [])
+    _compare(rec, recording, overrides, tolerance, json_out)
+
+
+def _check_replay_flags(
+    player_flags: Mapping[str, object],
+    publish: bool,
+    start: float | None,
+    end: float | None,
+    json_out: Path | None,
+    listen: str | None,
+    foxglove: str | None,
+) -> None:
+    """The flags of ``platoon replay`` go together, or exit 2 naming the first that does not."""
     given = [flag for flag, value in player_flags.items() if value is not None]
     if given and not publish:
         fail(f"{given[0]} goes with --publish")
@@ -77,82 +106,55 @@ def replay(
         if not listen.startswith("tcp/"):
             fail(f"--listen: expected an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
         check_listen_address("--listen", listen[len("tcp/") :])
-    address = None
     if foxglove is not None:
-        from platoon.io.live import parse_address
-
         check_listen_address("--foxglove", foxglove)
-        address = parse_address(foxglove)
-    rec = read_or_fail(recording)
-    if publish:
-        from platoon.io.player import play
 
-        # Ctrl-C and SIGTERM stop the player, even if it was started with them ignored (a shell's
-        # background job, a parent that ignores SIGINT, passes that on).
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, interrupt)
-        n = play(
-            rec,
-            rate=rate,
-            listen=listen,
-            start=start,
-            end=end,
-            topics=topics,
-            loop=loop,
-            foxglove=address,
-            wait_for_subscribers=wait_for_subscribers,
-            announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
-            on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
-        )
-        console.print(f"published {n} messages")
-        return
-    overrides = list(set_) + ([f"mpc.horizon={horizon}"] if horizon is not None else [])
+
+def _publish(rec, **kwargs) -> None:
+    """``--publish``: play the recording onto Zenoh (and Foxglove), then say how much went out.
+
+    Ctrl-C and SIGTERM stop the player, even if it was started with them ignored (a shell's
+    background job, a parent that ignores SIGINT, passes that on).
+    """
+    from platoon.io.player import play
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+    n = play(
+        rec,
+        announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
+        on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+        **kwargs,
+    )
+    console.print(f"published {n} messages")
+
+
+def _compare(rec, recording: Path, overrides: list[str], tolerance: float, json_out: Path | None) -> None:
+    """Replay the controllers and compare: the table, the first mismatch, ``--json``; exit 1 if any."""
+    from platoon.analysis.replay import replay as run_replay
+    from platoon.config import ConfigError
+
     try:
         res = run_replay(rec, overrides, tolerance)
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
+    mismatches = {robot: sum(1 for m in res.mismatches if m.robot == robot) for robot in res.compared}
     rows = [
-        [
-            robot,
-            str(n),
-            str(sum(1 for m in res.mismatches if m.robot == robot)),
-            f"{res.max_error[robot]:.3g}",
-        ]
+        [robot, str(n), str(mismatches[robot]), f"{res.max_error[robot]:.3g}"]
         for robot, n in res.compared.items()
     ]
     title = f"replay of {recording.name}" + (f" with {' '.join(overrides)}" if overrides else "")
     print_tables(title, ["robot", "commands", "mismatches", "max |d omega| [rad/s]"], rows)
-    if res.suboptimal:
-        early = res.suboptimal[0]
-        console.print(
-            f"{len(res.suboptimal)} ticks ran out of their time budget in the run and decide otherwise "
-            f"with the full search (first: {early.robot} at t = {early.t:.2f} s); not mismatches"
-        )
-    if res.missing_frames:
-        err.print(f"[yellow]warning:[/] {res.missing_frames} ticks used frames not in the recording")
-    first = res.first
-    if first is not None:
-        console.print(
-            f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
-            f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
-            f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
-            soft_wrap=True,
-        )
-        recorded_on = rec.metadata.get("machine")
-        if recorded_on:
-            # Answers should not depend on the machine (docs/design.md); say what differs anyway.
-            for line in differences(dict(recorded_on), machine_record()):
-                console.print(f"  recorded on another machine: {line}", highlight=False, soft_wrap=True)
+    _say_what_differs(rec, res)
     if json_out is not None:
+        first = res.first
         figures = {
             "recording": str(recording),
             "overrides": overrides,
             "tolerance": tolerance,
             "matched": res.matched,
             "compared": res.compared,
-            "mismatches": {
-                robot: sum(1 for m in res.mismatches if m.robot == robot) for robot in res.compared
-            },
+            "mismatches": mismatches,
             "max_abs_domega": res.max_error,
             "first_mismatch": None if first is None else vars(first),
             "suboptimal_ticks": len(res.suboptimal),
@@ -162,6 +164,32 @@ def replay(
     if not res.matched:
         raise typer.Exit(1)
     console.print("[green]all commands match[/]")
+
+
+def _say_what_differs(rec, res) -> None:
+    """The ticks out of budget, the frames missing, the first mismatch and how the machines differ."""
+    if res.suboptimal:
+        early = res.suboptimal[0]
+        console.print(
+            f"{len(res.suboptimal)} ticks ran out of their time budget in the run and decide otherwise "
+            f"with the full search (first: {early.robot} at t = {early.t:.2f} s); not mismatches"
+        )
+    if res.missing_frames:
+        err.print(f"[yellow]warning:[/] {res.missing_frames} ticks used frames not in the recording")
+    first = res.first
+    if first is None:
+        return
+    console.print(
+        f"first mismatch: {first.robot} at t = {first.t:.2f} s (tick {first.tick}): "
+        f"recorded ({first.recorded[0]:.6g}, {first.recorded[1]:.6g}), "
+        f"replayed ({first.replayed[0]:.6g}, {first.replayed[1]:.6g}) rad/s",
+        soft_wrap=True,
+    )
+    recorded_on = rec.metadata.get("machine")
+    if recorded_on:
+        # Answers should not depend on the machine (docs/design.md); say what differs anyway.
+        for line in differences(dict(recorded_on), machine_record()):
+            console.print(f"  recorded on another machine: {line}", highlight=False, soft_wrap=True)
 
 
 @app.command()

@@ -68,7 +68,6 @@ def sweep(
     ),
 ) -> None:
     """Run a grid of settings times seeds, one real platoon run each; a row per run in results.csv."""
-    from platoon.config import ConfigError
     from platoon.studies import sweep as sw
 
     fixed = list(set_)
@@ -79,6 +78,49 @@ def sweep(
     ):
         if value is not None:
             fixed.append(f"{key}={value}")
+    spec, pts = _spec_and_points(target, grid, seeds, metrics, fixed)
+    if scheduler is not None and not scheduler.startswith("tcp://"):
+        fail(f"--scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
+    check_folder("--out", out)
+    if recordings is not None:
+        if not keep_recordings:
+            fail("--recordings goes with --keep-recordings")
+        check_folder("--recordings", recordings)
+    out.mkdir(parents=True, exist_ok=True)
+    keep = str((recordings or out / "recordings").resolve()) if keep_recordings else None
+    results = out / "results.csv"
+    rows = sw.read_rows(results)
+    wanted = {p.hash for p in pts}
+    done = {r["hash"] for r in rows if r.get("status") == 0 and r.get("hash") in wanted}
+    rows = [r for r in rows if not (r.get("status") != 0 and r.get("hash") in wanted)]  # failed: again
+    todo = [p for p in pts if p.hash not in done]
+    varied = spec.keys
+    console.print(
+        f"sweep: {len(pts)} runs ({len(pts) // len(spec.seeds)} points x {len(spec.seeds)} seeds), "
+        f"{len(pts) - len(todo)} done before, {len(todo)} to run"
+        + (f" on {scheduler}" if scheduler else f", {jobs} at a time"),
+        soft_wrap=True,
+    )
+    t0 = time.monotonic()
+    stopped = _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout)
+    mine = [r for r in rows if r.get("hash") in wanted]
+    summary = sw.summarise(mine, varied, spec.metrics)
+    _report(out, summary, varied, spec.metrics, redraw=bool(todo))
+    console.print(f"results: {results} ({len(mine)} rows, {time.monotonic() - t0:.1f} s)", soft_wrap=True)
+    if stopped:
+        console.print(f"stopped: {len(mine)} of {len(pts)} runs have a row", soft_wrap=True)
+        raise typer.Exit(130)
+    if any(r.get("status") != 0 for r in mine):
+        raise typer.Exit(1)
+
+
+def _spec_and_points(
+    target: str | None, grid: list[str], seeds: str | None, metrics: str | None, fixed: list[str]
+):
+    """The sweep's spec (a spec file, or a config with ``--grid``) and its points; exit 2 if bad."""
+    from platoon.config import ConfigError
+    from platoon.studies import sweep as sw
+
     try:
         if _is_spec(target):
             assert target is not None
@@ -106,34 +148,20 @@ def sweep(
             f"--metrics: unknown {', '.join(bad) or '(none given)'}; "
             f"columns are e.g. {', '.join(sw.DEFAULT_METRICS)}"
         )
-    if scheduler is not None and not scheduler.startswith("tcp://"):
-        fail(f"--scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
-    check_folder("--out", out)
-    if recordings is not None:
-        if not keep_recordings:
-            fail("--recordings goes with --keep-recordings")
-        check_folder("--recordings", recordings)
-    out.mkdir(parents=True, exist_ok=True)
-    keep = str((recordings or out / "recordings").resolve()) if keep_recordings else None
-    results = out / "results.csv"
-    rows = sw.read_rows(results)
-    wanted = {p.hash for p in pts}
-    done = {r["hash"] for r in rows if r.get("status") == 0 and r.get("hash") in wanted}
-    rows = [r for r in rows if not (r.get("status") != 0 and r.get("hash") in wanted)]  # failed: again
-    todo = [p for p in pts if p.hash not in done]
-    varied = spec.keys
-    console.print(
-        f"sweep: {len(pts)} runs ({len(pts) // len(spec.seeds)} points x {len(spec.seeds)} seeds), "
-        f"{len(pts) - len(todo)} done before, {len(todo)} to run"
-        + (f" on {scheduler}" if scheduler else f", {jobs} at a time"),
-        soft_wrap=True,
-    )
-    # Ctrl-C and SIGTERM stop the sweep, even if it was started with them ignored (a shell's
-    # background job, or a parent that ignores SIGINT, passes that on).
+    return spec, pts
+
+
+def _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout) -> bool:
+    """Run the points ``todo``, the rows written whatever happens; whether the sweep was stopped.
+
+    Ctrl-C and SIGTERM stop the sweep, even if it was started with them ignored (a shell's
+    background job, or a parent that ignores SIGINT, passes that on).
+    """
+    from platoon.studies import sweep as sw
+
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.signal(signal.SIGTERM, interrupt)
     stopped = False
-    t0 = time.monotonic()
     try:
         if todo:
             finished = _run_all(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout)
@@ -144,15 +172,7 @@ def sweep(
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
         sw.write_rows(results, rows, varied)
-    mine = [r for r in rows if r.get("hash") in wanted]
-    summary = sw.summarise(mine, varied, spec.metrics)
-    _report(out, summary, varied, spec.metrics, redraw=bool(todo))
-    console.print(f"results: {results} ({len(mine)} rows, {time.monotonic() - t0:.1f} s)", soft_wrap=True)
-    if stopped:
-        console.print(f"stopped: {len(mine)} of {len(pts)} runs have a row", soft_wrap=True)
-        raise typer.Exit(130)
-    if any(r.get("status") != 0 for r in mine):
-        raise typer.Exit(1)
+    return stopped
 
 
 def _row(point, fut) -> dict[str, Any]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,6 +26,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     raise ImportError("the CPLEX backend needs the optional extra: pip install 'platoon[cplex]'") from exc
 
 from platoon.problem.model import MLDStep
+from platoon.problem.params import MPCParams
 from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
@@ -44,7 +45,7 @@ class MIQPModel:
     d_idx: list[list[int]]
     build_time: float
 
-    def solve(self, params) -> SequenceResult:
+    def solve(self, params: MPCParams) -> SequenceResult:
         """Solve the built model; the result's ``solve_time`` is CPLEX's solve call alone [s]."""
         t0 = time.perf_counter()
         self.cpx.solve()
@@ -82,11 +83,19 @@ class MIQPModel:
         return res
 
 
-def build_model(params, data: TrackingData) -> MIQPModel:
+def build_model(params: MPCParams, data: TrackingData) -> MIQPModel:
     """Assemble the horizon MIQP from the MLD steps (not timed as the solve)."""
     t0 = time.perf_counter()
     steps = build_mld_horizon(params, data)
-    N = params.horizon
+    cpx = _quiet_cplex()
+    idx = _variables(cpx, params, steps)
+    _constraints(cpx, steps, data, idx)
+    _objective(cpx, params, data, idx)
+    return MIQPModel(cpx, steps, idx.u, idx.q, idx.d, time.perf_counter() - t0)
+
+
+def _quiet_cplex() -> cplex.Cplex:
+    """A CPLEX problem that prints nothing, on one thread, with gaps tight enough to be exact."""
     cpx = cplex.Cplex()
     cpx.set_log_stream(None)
     cpx.set_results_stream(None)
@@ -98,101 +107,112 @@ def build_model(params, data: TrackingData) -> MIQPModel:
     prm.mip.tolerances.absmipgap.set(1e-12)
     prm.mip.tolerances.integrality.set(0.0)
     cpx.objective.set_sense(cpx.objective.sense.minimize)
+    return cpx
 
-    names_lb, names_ub, types = [], [], []
-    count = 0
 
-    def add(n, lb, ub, typ):
-        nonlocal count
-        idx = list(range(count, count + n))
-        count += n
-        names_lb.extend(lb if isinstance(lb, list) else [lb] * n)
-        names_ub.extend(ub if isinstance(ub, list) else [ub] * n)
-        types.extend([typ] * n)
-        return idx
+@dataclass
+class _Index:
+    """Column indices of each step's variables: u(k) (2), q(k+1) (5), delta (per mode), z (2 per mode)."""
 
-    u_idx, q_idx, d_idx, z_idx = [], [], [], []
-    inf = cplex.infinity
-    for k in range(N):
-        u_idx.append(add(2, -inf, inf, "C"))
-        q_idx.append(
-            add(
-                5,
-                [-inf, -inf, -inf, params.omega_min, params.omega_min],
-                [inf, inf, inf, params.omega_max, params.omega_max],
-                "C",
-            )
-        )
-        nd = len(steps[k].candidates)
-        d_idx.append(add(nd, 0.0, 1.0, "B"))
-        z_idx.append(add(2 * nd, -inf, inf, "C"))
-    cpx.variables.add(lb=names_lb, ub=names_ub, types="".join(types))
+    u: list[list[int]] = field(default_factory=list)
+    q: list[list[int]] = field(default_factory=list)
+    d: list[list[int]] = field(default_factory=list)
+    z: list[list[int]] = field(default_factory=list)
 
-    q0 = data.q0
-    lin_rows, senses, rhs = [], [], []
 
-    def lin(terms: dict[int, float], sense: str, value: float):
+def _variables(cpx: cplex.Cplex, params: MPCParams, steps: list[MLDStep]) -> _Index:
+    """Add every step's variables with their bounds (q's wheel speeds within Eq. 12)."""
+    lbs: list[float] = []
+    ubs: list[float] = []
+    types: list[str] = []
+
+    def add(lb: list[float], ub: list[float], typ: str) -> list[int]:
+        first = len(lbs)
+        lbs.extend(lb)
+        ubs.extend(ub)
+        types.extend([typ] * len(lb))
+        return list(range(first, len(lbs)))
+
+    idx, inf = _Index(), cplex.infinity
+    w_lo, w_hi = params.omega_min, params.omega_max
+    for st in steps:
+        nd = len(st.candidates)
+        idx.u.append(add([-inf] * 2, [inf] * 2, "C"))
+        idx.q.append(add([-inf, -inf, -inf, w_lo, w_lo], [inf, inf, inf, w_hi, w_hi], "C"))
+        idx.d.append(add([0.0] * nd, [1.0] * nd, "B"))
+        idx.z.append(add([-inf] * (2 * nd), [inf] * (2 * nd), "C"))
+    cpx.variables.add(lb=lbs, ub=ubs, types="".join(types))
+    return idx
+
+
+def _add_terms(terms: dict[int, float], idx: list[int], coefs, sign: float) -> None:
+    """``terms += sign * coefs`` on the columns ``idx`` (zeros left out)."""
+    for i, coef in zip(idx, coefs):
+        if coef != 0.0:
+            terms[i] = terms.get(i, 0.0) + sign * coef
+
+
+def _constraints(cpx: cplex.Cplex, steps: list[MLDStep], data: TrackingData, idx: _Index) -> None:
+    """The MLD dynamics and inequalities of every step (Eqs. 1-2, 7), and Eq. 13."""
+    rows, senses, rhs = [], [], []
+
+    def lin(terms: dict[int, float], sense: str, value: float) -> None:
         ind = [i for i, v in terms.items() if v != 0.0]
-        lin_rows.append(cplex.SparsePair(ind=ind, val=[terms[i] for i in ind]))
+        rows.append(cplex.SparsePair(ind=ind, val=[terms[i] for i in ind]))
         senses.append(sense)
         rhs.append(float(value))
 
     for k, st in enumerate(steps):
-        prev = None if k == 0 else q_idx[k - 1]
-
-        def add_terms(terms: dict[int, float], idx, coefs, sign: float) -> None:
-            for i, coef in zip(idx, coefs):
-                if coef != 0.0:
-                    terms[i] = terms.get(i, 0.0) + sign * coef
+        prev = None if k == 0 else idx.q[k - 1]
 
         def state_terms(terms: dict[int, float], coefs, prev: list[int] | None = prev) -> float:
             """Move ``-coefs . q(k)`` to the left side; returns the constant it makes at k = 0."""
             if prev is None:
-                return float(coefs @ q0)
-            add_terms(terms, prev, coefs, -1.0)
+                return float(coefs @ data.q0)
+            _add_terms(terms, prev, coefs, -1.0)
             return 0.0
 
         # q(k+1) - B1 u - B3 z - A q(k) = 0   (B2 = 0: delta enters through z only)
         for a in range(5):
-            terms: dict[int, float] = {q_idx[k][a]: 1.0}
+            terms: dict[int, float] = {idx.q[k][a]: 1.0}
             const = state_terms(terms, st.A[a])
-            add_terms(terms, u_idx[k], st.B1[a], -1.0)
-            add_terms(terms, z_idx[k], st.B3[a], -1.0)
+            _add_terms(terms, idx.u[k], st.B1[a], -1.0)
+            _add_terms(terms, idx.z[k], st.B3[a], -1.0)
             lin(terms, "E", const)
         # E2 delta + E3 z - E1 u - E4 q(k) <= E5
         for row in range(len(st.E5)):
             terms = {}
-            add_terms(terms, d_idx[k], st.E2[row], 1.0)
-            add_terms(terms, z_idx[k], st.E3[row], 1.0)
-            add_terms(terms, u_idx[k], st.E1[row], -1.0)
-            const = st.E5[row] + state_terms(terms, st.E4[row])
-            lin(terms, "L", const)
-        # Eq. 13, normalised by d_safe: e_k . p(k+1) <= e_k . p_c(k)
+            _add_terms(terms, idx.d[k], st.E2[row], 1.0)
+            _add_terms(terms, idx.z[k], st.E3[row], 1.0)
+            _add_terms(terms, idx.u[k], st.E1[row], -1.0)
+            lin(terms, "L", st.E5[row] + state_terms(terms, st.E4[row]))
+        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k)
         e = data.e[k]
-        lin({q_idx[k][0]: e[0], q_idx[k][1]: e[1]}, "L", float(e @ data.pc[k]))
-    cpx.linear_constraints.add(lin_expr=lin_rows, senses="".join(senses), rhs=rhs)
+        lin({idx.q[k][0]: e[0], idx.q[k][1]: e[1]}, "L", float(e @ data.pc[k]))
+    cpx.linear_constraints.add(lin_expr=rows, senses="".join(senses), rhs=rhs)
 
-    # Objective (CPLEX minimises c'x + 1/2 x'Hx): sum |xi(k+1) - ref|_Q^2 + |u(k)|_R^2.
+
+def _objective(cpx: cplex.Cplex, params: MPCParams, data: TrackingData, idx: _Index) -> None:
+    """Eq. 8 as CPLEX takes it (c'x + 1/2 x'Hx + offset): sum |xi(k+1) - ref|_Q^2 + |u(k)|_R^2."""
     Q, R = params.Q, params.R
     quad, lin_obj, offset = [], [], 0.0
-    for k in range(N):
+    for k in range(params.horizon):
         for a in range(3):
-            quad.append((q_idx[k][a], q_idx[k][a], 2.0 * Q[a]))
-            lin_obj.append((q_idx[k][a], -2.0 * Q[a] * data.ref[k, a]))
+            quad.append((idx.q[k][a], idx.q[k][a], 2.0 * Q[a]))
+            lin_obj.append((idx.q[k][a], -2.0 * Q[a] * data.ref[k, a]))
             offset += Q[a] * data.ref[k, a] ** 2
         for b in range(2):
             if R[b] > 0:
-                quad.append((u_idx[k][b], u_idx[k][b], 2.0 * R[b]))
+                quad.append((idx.u[k][b], idx.u[k][b], 2.0 * R[b]))
     cpx.objective.set_linear(lin_obj)
     cpx.objective.set_quadratic_coefficients(quad)
     cpx.objective.set_offset(offset)
-    return MIQPModel(cpx, steps, u_idx, q_idx, d_idx, time.perf_counter() - t0)
 
 
 class MIQPSolver:
     """CPLEX MIQP backend with the same ``solve(data, previous)`` shape as the enumeration."""
 
-    def __init__(self, params) -> None:
+    def __init__(self, params: MPCParams) -> None:
         self.params = params
 
     def reset(self) -> None:

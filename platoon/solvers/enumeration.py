@@ -312,16 +312,7 @@ class EnumerationSolver:
         p = self.params
         N = p.horizon
         st = self._prepare(data, previous)
-        fam, G, b, P, rhs_n, th_lo, th_hi, lb = (
-            st.family,
-            st.G,
-            st.b,
-            st.P,
-            st.rhs_n,
-            st.th_lo,
-            st.th_hi,
-            st.lb,
-        )
+        fam, G, b, lb = st.family, st.G, st.b, st.lb
         counts = np.bincount(st.status, minlength=5)
         S = len(st.status) - int(counts[UNREACHABLE])
         res = SequenceResult(False, math.inf, None, None, sequences=S)
@@ -363,28 +354,8 @@ class EnumerationSolver:
                 break
             if x is not None and cost < best_cost:
                 best_cost, best_s, best_w = cost, s, x
-            if self.exhaustive or queue.size == 0:
-                continue
-            farkas = self._qps.last_farkas
-            if farkas is not None:
-                # The weights that made this sequence infeasible, tried on every one left: rows
-                # shared (the same modes so far) fail alike, and similar ones often do.
-                dead = self._farkas_certified(farkas, queue, st)
-                res.certified_infeasible += int(np.count_nonzero(dead))
-                queue = queue[~dead]
-            nu = self._qps.last_duals
-            if nu is None or queue.size == 0:
-                continue
-            # This QP's multipliers give every sequence left a Lagrangian bound (valid for any
-            # multipliers): sequences alike bind alike, so it is often close to their optimum.
-            lagrangian_bounds(
-                nu, queue, G, b, cc, P, rhs_n, th_lo, th_hi, self._th_rows, p.omega_min, p.omega_max, lb
-            )
-            bar = best_cost - 1e-12 * max(1.0, abs(best_cost))
-            alive = lb[queue] < bar
-            res.pruned += int(queue.size - np.count_nonzero(alive))
-            queue = queue[alive]
-            queue = queue[np.argsort(lb[queue], kind="stable")]
+            if not self.exhaustive and queue.size:
+                queue = self._narrow(queue, st, res, best_cost)
         if best_s < 0 or best_w is None:
             return res
         res.feasible = True
@@ -392,6 +363,37 @@ class EnumerationSolver:
         res.omega = best_w.reshape(N, 2)
         res.sequence = tuple((data.j0 + fam.offsets[best_s]).tolist())
         return res
+
+    def _narrow(self, queue: np.ndarray, st: _Step, res: SequenceResult, best_cost: float) -> np.ndarray:
+        """What is left to solve after a QP, by what that QP taught: fewer, best bound first.
+
+        A Farkas certificate (the QP was infeasible) is tried on every sequence left; the QP's
+        multipliers give each one left a Lagrangian bound, and those that cannot beat
+        ``best_cost`` go.  Counts what it certifies and prunes into ``res``.
+        """
+        p = self.params
+        farkas = self._qps.last_farkas
+        if farkas is not None:
+            # The weights that made this sequence infeasible, tried on every one left: rows
+            # shared (the same modes so far) fail alike, and similar ones often do.
+            dead = self._farkas_certified(farkas, queue, st)
+            res.certified_infeasible += int(np.count_nonzero(dead))
+            queue = queue[~dead]
+        nu = self._qps.last_duals
+        if nu is None or queue.size == 0:
+            return queue
+        # This QP's multipliers give every sequence left a Lagrangian bound (valid for any
+        # multipliers): sequences alike bind alike, so it is often close to their optimum.
+        lb = st.lb
+        lagrangian_bounds(
+            nu, queue, st.G, st.b, st.cc, st.P, st.rhs_n, st.th_lo, st.th_hi, self._th_rows,
+            p.omega_min, p.omega_max, lb,
+        )  # fmt: skip
+        bar = best_cost - 1e-12 * max(1.0, abs(best_cost))
+        alive = lb[queue] < bar
+        res.pruned += int(queue.size - np.count_nonzero(alive))
+        queue = queue[alive]
+        return queue[np.argsort(lb[queue], kind="stable")]
 
     def _rows(self, s: int, st: _Step) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sequence ``s``'s constraint rows ``lo <= C w <= hi`` at step ``st``."""

@@ -61,6 +61,9 @@ def _reduced_solve(G, rhs, free, out, L):  # pragma: no cover - compiled
         out[idx[a]] = y[a]
 
 
+# Over 80 lines on purpose (a compiled kernel): one loop in one written order; split into
+# functions, numba's inlining may reorder the floating-point work, and the answers must keep
+# their bits on every CPU (tests/solvers/test_any_cpu.py).
 @nb.njit(cache=True, nogil=True)
 def box_min(G, b, lo, hi, x):  # pragma: no cover - compiled
     """Minimise ``x'Gx - 2b'x`` over ``lo <= x <= hi`` (G positive definite) into ``x``.
@@ -156,6 +159,8 @@ def box_min(G, b, lo, hi, x):  # pragma: no cover - compiled
     return kkt, f + step
 
 
+# Over 80 lines on purpose (a compiled kernel), for the reason box_min gives; it also runs once
+# per sequence of a step, where a call per stage would cost more than the stage.
 @nb.njit(cache=True, nogil=True)
 def screen(
     G, Mt, dirs, th_lo0, th_hi0, phi_lo, phi_hi, th_rows, th_norm, c, e, rhs, phi, lo, hi, tol, prev, out

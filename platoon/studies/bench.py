@@ -11,7 +11,7 @@ beforehand; the enumeration's is the whole ``HybridMPC.solve`` call.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -59,6 +59,97 @@ class BenchRow:
         return self.daqp_median_ms / self.enum_median_ms
 
 
+def _time_cplex(params: MPCParams, block: list, repeats: int) -> tuple[list, list[float]]:
+    """CPLEX's answers to ``block`` and the median of ``repeats`` solve times each (a model each)."""
+    from platoon.solvers.cplex import build_model  # optional dependency
+
+    answers, medians = [], []
+    for state, leader in block:
+        times = []
+        for _ in range(repeats):
+            model = build_model(params, tracking_data(params, state, leader))
+            try:
+                raw = model.solve(params)
+            finally:
+                model.cpx.end()
+            times.append(raw.extra["solve_time"])
+        answers.append(raw)
+        medians.append(float(np.median(times)))
+    return answers, medians
+
+
+def _time_daqp(daqp, params: MPCParams, block: list, repeats: int) -> tuple[list, list[float], list[float]]:
+    """DAQP's answers to ``block``, its solve times alone and with the build (medians of ``repeats``).
+
+    The polish after it (ours, for exact answers) is left out of both.
+    """
+    answers, alone, with_build = [], [], []
+    for state, leader in block:
+        times, solve = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            dq = daqp.solve(tracking_data(params, state, leader))
+            times.append(time.perf_counter() - t0 - dq.extra.get("polish_time", 0.0))
+            solve.append(dq.extra["solve_time"])
+        answers.append(dq)
+        with_build.append(float(np.median(times)))
+        alone.append(float(np.median(solve)))
+    return answers, alone, with_build
+
+
+def _time_enumeration(enum: HybridMPC, block: list, repeats: int) -> tuple[list, list[float]]:
+    """The enumeration's answers to ``block`` and its step times (each repeat from a reset)."""
+    answers, medians = [], []
+    for state, leader in block:
+        times = []
+        for _ in range(repeats):
+            enum.reset()
+            t0 = time.perf_counter()
+            sol = enum.solve(state, leader)
+            times.append(time.perf_counter() - t0)
+        answers.append(sol)
+        medians.append(float(np.median(times)))
+    return answers, medians
+
+
+@dataclass
+class _Tally:
+    """The three backends' answers compared case by case, and each re-simulated on its own."""
+
+    params: MPCParams
+    qps: list[int] = field(default_factory=list)
+    seqs: list[int] = field(default_factory=list)
+    worst: float = 0.0
+    mismatches: int = 0
+    infeasible: int = 0
+    dishonest: dict[str, int] = field(default_factory=lambda: {"enumeration": 0, "cplex": 0, "daqp": 0})
+
+    def compare(self, case: tuple, sol, raw, dq) -> None:
+        """Feasibility and costs of one case: the enumeration (``sol``), CPLEX (``raw``), DAQP (``dq``)."""
+        self.qps.append(sol.qps)
+        self.seqs.append(sol.sequences)
+        if not (sol.feasible == raw.feasible == dq.feasible):
+            self.mismatches += 1
+        elif sol.feasible:
+            costs = (sol.cost, raw.cost, dq.cost)
+            best = min(costs)
+            self.worst = max(self.worst, *(abs(c - best) / max(1.0, abs(best)) for c in costs))
+        self._honest("enumeration", case, sol.feasible, sol.omega, sol.cost, 1e-9)
+        self._honest("cplex", case, raw.feasible, raw.omega, raw.cost, 1e-6)
+        self._honest("daqp", case, dq.feasible, dq.omega, dq.cost, 1e-6)
+        self.infeasible += not sol.feasible
+
+    def _honest(self, name: str, case: tuple, feasible: bool, omega, cost: float, tol: float) -> None:
+        """Count ``name`` dishonest when its cost is not what its wheel speeds really cost."""
+        from platoon.problem.predict import resimulate
+
+        state, leader = case
+        if feasible and abs(resimulate(self.params, state, leader, omega).cost - cost) > tol * max(
+            1.0, abs(cost)
+        ):
+            self.dishonest[name] += 1
+
+
 def bench_horizon(
     horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25, repeats: int = 5
 ) -> BenchRow:
@@ -70,77 +161,31 @@ def bench_horizon(
     answer is re-simulated (:func:`platoon.control.mpc.resimulate`); the enumeration is
     compared with CPLEX (costs and feasibility) and DAQP with both.
     """
-    from platoon.problem.predict import resimulate
-    from platoon.solvers.cplex import build_model  # optional dependency
     from platoon.solvers.daqp import DAQPSolver  # optional dependency
 
     params = MPCParams(horizon=horizon)
     enum = HybridMPC(params)
     daqp = DAQPSolver(params)
     cases = random_cases(params, count, seed + 1000 * horizon)
-    t_enum, t_cplex, t_daqp, t_daqp_all, qps, seqs = [], [], [], [], [], []
-    worst, mismatches, infeasible = 0.0, 0, 0
-    dishonest = {"enumeration": 0, "cplex": 0, "daqp": 0}
-
-    def honest(name: str, state, leader, feasible: bool, omega, cost: float, tol: float) -> None:
-        if feasible and abs(resimulate(params, state, leader, omega).cost - cost) > tol * max(1.0, abs(cost)):
-            dishonest[name] += 1
-
+    t_enum, t_cplex, t_daqp, t_daqp_all = [], [], [], []
+    tally = _Tally(params)
     # Chunks of cases alternate between the solvers: the machine drifts, so all see the same
     # conditions, and none runs on caches another has just thrashed.
     for start in range(0, count, chunk):
         block = cases[start : start + chunk]
-        miqp, cplex_times = [], []
-        for state, leader in block:
-            times = []
-            for _ in range(repeats):
-                model = build_model(params, tracking_data(params, state, leader))
-                try:
-                    raw = model.solve(params)
-                finally:
-                    model.cpx.end()
-                times.append(raw.extra["solve_time"])
-            miqp.append(raw)
-            cplex_times.append(float(np.median(times)))
-        peer = []
-        for state, leader in block:
-            times, alone = [], []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                dq = daqp.solve(tracking_data(params, state, leader))
-                # Build and solve: the polish after it (ours, for exact answers) is left out.
-                times.append(time.perf_counter() - t0 - dq.extra.get("polish_time", 0.0))
-                alone.append(dq.extra["solve_time"])
-            peer.append(dq)
-            t_daqp_all.append(float(np.median(times)))
-            t_daqp.append(float(np.median(alone)))
-        sols = []
-        for state, leader in block:
-            times = []
-            for _ in range(repeats):
-                enum.reset()
-                t0 = time.perf_counter()
-                sol = enum.solve(state, leader)
-                times.append(time.perf_counter() - t0)
-            sols.append(sol)
-            t_enum.append(float(np.median(times)))
-        t_cplex.extend(cplex_times)
-        for (state, leader), raw, dq, sol in zip(block, miqp, peer, sols):
-            qps.append(sol.qps)
-            seqs.append(sol.sequences)
-            if not (sol.feasible == raw.feasible == dq.feasible):
-                mismatches += 1
-            elif sol.feasible:
-                best = min(sol.cost, raw.cost, dq.cost)
-                worst = max(
-                    worst, *(abs(c - best) / max(1.0, abs(best)) for c in (sol.cost, raw.cost, dq.cost))
-                )
-            honest("enumeration", state, leader, sol.feasible, sol.omega, sol.cost, 1e-9)
-            honest("cplex", state, leader, raw.feasible, raw.omega, raw.cost, 1e-6)
-            honest("daqp", state, leader, dq.feasible, dq.omega, dq.cost, 1e-6)
-            infeasible += not sol.feasible
+        miqp, times = _time_cplex(params, block, repeats)
+        t_cplex.extend(times)
+        peer, alone, with_build = _time_daqp(daqp, params, block, repeats)
+        t_daqp.extend(alone)
+        t_daqp_all.extend(with_build)
+        sols, times = _time_enumeration(enum, block, repeats)
+        t_enum.extend(times)
+        for case, raw, dq, sol in zip(block, miqp, peer, sols):
+            tally.compare(case, sol, raw, dq)
             if progress is not None:
                 progress()
+    qps, seqs, worst, mismatches = tally.qps, tally.seqs, tally.worst, tally.mismatches
+    infeasible, dishonest = tally.infeasible, tally.dishonest
     ms = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
     return BenchRow(
         horizon=horizon,
