@@ -13,10 +13,10 @@ from typing import Any
 
 from agents.common import NodeContext
 from platoon.config import Config
-from platoon.io.live import LiveServer, parse_address
+from platoon.io.live import LiveServer
 from platoon.io.messages import MAX_PAYLOAD, Keys, decode, encode
 from platoon.io.scene import SceneBuilder
-from platoon.io.transport import Bus
+from platoon.io.transport import Bus, parse_address
 
 __all__ = ["parse_address", "serve", "main"]
 

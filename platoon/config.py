@@ -23,7 +23,7 @@ import numpy as np
 from platoon.errors import ConfigError
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES
-from platoon.problem.params import MPCParams
+from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, SPACINGS, MPCParams, one_of
 from platoon.shipped import CONFIG_DIR, resolve_config
 
 __all__ = [
@@ -291,27 +291,21 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
         lambda v: v == "auto" or (not isinstance(v, str) and v >= 0),
         'a number of metres >= 0 or "auto"',
     ),
-    "platoon.spacing": (lambda v: v in ("constant", "time_gap"), 'one of "constant", "time_gap"'),
+    "platoon.spacing": (lambda v: v in SPACINGS, one_of(SPACINGS)),
     "platoon.headway": (lambda v: 0 <= v <= 10, "a number of seconds from 0 to 10"),
     "mpc.Q": (
         lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
         "3 non-negative numbers, the first two positive",
     ),
     "mpc.R": (lambda v: all(x >= 0 for x in v), "2 non-negative numbers"),
-    "mpc.backend": (
-        lambda v: v in ("enumeration", "cplex", "daqp", "brute"),
-        'one of "enumeration", "cplex", "daqp", "brute"',
-    ),
-    "leader.profile": (
-        lambda v: v in PROFILES,
-        "one of " + ", ".join(f'"{name}"' for name in sorted(PROFILES)),
-    ),
-    "mpc.prediction": (lambda v: v in ("hold", "constant_velocity"), 'one of "hold", "constant_velocity"'),
+    "mpc.backend": (lambda v: v in BACKENDS, one_of(BACKENDS)),
+    "leader.profile": (lambda v: v in PROFILES, one_of(tuple(sorted(PROFILES)))),
+    "mpc.prediction": (lambda v: v in PREDICTIONS, one_of(PREDICTIONS)),
     "mpc.time_budget": (
         lambda v: v == "auto" or (not isinstance(v, str) and v >= 0),
         'a number of seconds >= 0 (0: no limit) or "auto"',
     ),
-    "mpc.back_off": (lambda v: v in ("safety", "minimal", "always"), 'one of "safety", "minimal", "always"'),
+    "mpc.back_off": (lambda v: v in BACK_OFF, one_of(BACK_OFF)),
     "platoon.followers": (lambda v: 1 <= v <= 64, "an integer from 1 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),

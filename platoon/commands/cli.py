@@ -228,8 +228,9 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
         except PlatoonError as exc:
             fail(str(exc))
     if listen is not None and listen.startswith("tcp/"):
-        host = listen[len("tcp/") :].rsplit(":", 1)[0].strip("[]")
-        if host not in ("127.0.0.1", "localhost", "::1"):
+        from platoon.io.transport import endpoint_host
+
+        if endpoint_host(listen) not in ("127.0.0.1", "localhost", "::1"):
             err.print(
                 f"[yellow]warning:[/] --listen {listen} without TLS: anyone who reaches that address sees "
                 "the run's traffic in clear (credentials included); use tls/" + listen[len("tcp/") :],

@@ -65,7 +65,7 @@ def read_or_fail(path: Path) -> Recording:
 
 def check_listen_address(flag: str, address: str) -> None:
     """Exit 2 with one line unless ``address`` (HOST:PORT) can be listened on here, now."""
-    from platoon.io.live import parse_address
+    from platoon.io.transport import parse_address
 
     try:
         host, port = parse_address(address)

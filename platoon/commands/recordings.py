@@ -65,7 +65,7 @@ def replay(
     _check_replay_flags(player_flags, publish, start, end, json_out, listen, foxglove)
     rec = read_or_fail(recording)
     if publish:
-        from platoon.io.live import parse_address
+        from platoon.io.transport import parse_address
 
         _publish(
             rec,

@@ -32,7 +32,7 @@ import numpy as np
 
 from platoon.control.mpc import HybridMPC, Solution
 from platoon.problem.model import exact_step
-from platoon.problem.params import MPCParams
+from platoon.problem.params import BACK_OFF, PREDICTIONS, MPCParams, one_of
 
 __all__ = ["to_moving_frame", "to_world_frame", "predict_leader", "FollowerController", "Step", "from_config"]
 
@@ -77,7 +77,7 @@ def predict_leader(
     if mode == "hold" or velocity is None:
         return np.tile(last, (horizon, 1))
     if mode != "constant_velocity":
-        raise ValueError(f"unknown prediction {mode!r}; expected 'hold' or 'constant_velocity'")
+        raise ValueError(f"unknown prediction {mode!r}; expected {one_of(PREDICTIONS)}")
     k = np.arange(1, horizon + 1)[:, None]
     return last + np.asarray(velocity, dtype=float) * (k * Ts + ahead)
 
@@ -139,12 +139,12 @@ class FollowerController:
         back_off: str = "always",
         time_budget: float = 0.0,
     ) -> None:
-        if prediction not in ("hold", "constant_velocity"):
-            raise ValueError(f"prediction must be 'hold' or 'constant_velocity', got {prediction!r}")
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be {one_of(PREDICTIONS)}, got {prediction!r}")
         if not 0.0 < own_filter <= 1.0:
             raise ValueError(f"own_filter must be in (0, 1], got {own_filter!r}")
-        if back_off not in ("safety", "minimal", "always"):
-            raise ValueError(f"back_off must be 'safety', 'minimal' or 'always', got {back_off!r}")
+        if back_off not in BACK_OFF:
+            raise ValueError(f"back_off must be {one_of(BACK_OFF)}, got {back_off!r}")
         self.own_filter = float(own_filter)
         self.back_off = back_off
         self.params = params or MPCParams()

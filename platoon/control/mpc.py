@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from platoon.problem.model import mode_angle
 from platoon.problem.params import BACKENDS, MPCParams, finite_number
 from platoon.problem.predict import NO_MODES
 from platoon.problem.tracking import TrackingData, compiled, tracking_data
@@ -101,7 +102,7 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
     the speed that violates it least: brake to a standstill when that is safe, otherwise back
     away just enough, or as hard as the limits allow.
     """
-    ang = (2.0 * math.pi * data.j0 - params.modes * math.pi) / params.modes
+    ang = float(mode_angle(data.j0, params.modes))
     # violation(s) = e0 . (B_xy [s, s]) - rhs0 = a * s - rhs0, with s the common wheel speed.
     ex, ey = data.e[0].tolist()
     a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
@@ -148,8 +149,7 @@ class HybridMPC:
         self.backend = backend
         self.time_budget = float(time_budget)
         self._previous: tuple[int, ...] | None = None
-        self._h = 0.5 * params.r * params.Ts
-        self._k_th = params.r / params.l * params.Ts
+        self._h, self._k_th = params.step_gains
         # Load the compiled kernels now, not in the first step (a realtime run's first tick).
         self._roll = compiled().roll
         warm = tracking_data(params, np.zeros(5), np.zeros((params.horizon, 2)))

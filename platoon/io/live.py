@@ -14,17 +14,9 @@ from foxglove.websocket import Capability
 from platoon.io.messages import SCHEMAS, schema_for_key
 from platoon.io.scene import Derived
 
-__all__ = ["parse_address", "LiveServer", "Channels"]
+__all__ = ["LiveServer", "Channels"]
 
 _GENERIC = {"title": "platoon.Json", "type": "object"}
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` as (host, port); ValueError for anything else (port 0: any free one)."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"expected HOST:PORT (e.g. 127.0.0.1:8765), got {text!r}")
-    return host.strip("[]"), int(port)
 
 
 class LiveServer:

@@ -18,6 +18,8 @@ from collections.abc import Callable
 from typing import Protocol
 
 __all__ = [
+    "endpoint_host",
+    "parse_address",
     "Sample",
     "Subscription",
     "Bus",
@@ -278,3 +280,16 @@ class MemoryBus:
     def close(self) -> None:
         """See :meth:`Bus.close`."""
         self.closed = True
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` as (host, port); ValueError for anything else (port 0: any free one)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"expected HOST:PORT (e.g. 127.0.0.1:8765), got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` (IPv6 brackets off)."""
+    return endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")

@@ -11,7 +11,15 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from platoon.problem import model
+
 __all__ = ["table", "roll"]
+
+# Eq. 5's mode rule and linearisation heading, compiled from their one definition in model.py.
+# numba's cache notices edits to this file only: tests/control/test_model.py checks roll's modes
+# against model.mode_of, so a stale cache after an edit of model.py fails there.
+_mode_of = nb.njit(inline="always")(model.mode_of)
+_mode_angle = nb.njit(inline="always")(model.mode_angle)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -70,9 +78,9 @@ def roll(q0, omega, fixed, h, k_th, L):  # pragma: no cover - compiled
         if fixed.shape[0] > 0:
             j = fixed[k]
         else:
-            j = int(np.floor((th * L + (L + 1) * np.pi) / (2.0 * np.pi)))
+            j = _mode_of(th, L)
         seq[k] = j
-        a = (2.0 * np.pi * j - L * np.pi) / L
+        a = _mode_angle(j, L)
         v = h * (omega[k, 0] + omega[k, 1])
         x, y, th = x + v * np.cos(a), y + v * np.sin(a), th + k_th * (omega[k, 1] - omega[k, 0])
         states[k + 1, 0], states[k + 1, 1], states[k + 1, 2] = x, y, th

@@ -20,6 +20,8 @@ __all__ = [
     "euler_step",
     "mode_angle",
     "mode_region",
+    "inner_region",
+    "step_gains",
     "mode_of",
     "paper_index",
     "pwa_input_matrix",
@@ -35,6 +37,14 @@ __all__ = [
 def unicycle_rates(r: float, l: float, omega_l: float, omega_r: float) -> tuple[float, float]:
     """Forward speed [m/s] and yaw rate [rad/s] for wheel speeds [rad/s] (Eq. 4)."""
     return 0.5 * r * (omega_l + omega_r), r / l * (omega_r - omega_l)
+
+
+def step_gains(r: float, l: float, Ts: float) -> tuple[float, float]:
+    """(h, k) of one step of Ts [s]: h (omega_L + omega_R) [m] forward, k (omega_R - omega_L) [rad] turned.
+
+    Eq. 4's r/2 and r/l times the step, written once for every model and solver that steps.
+    """
+    return 0.5 * r * Ts, r / l * Ts
 
 
 def exact_step(pose: np.ndarray, omega: np.ndarray, dt: float, r: float, l: float) -> np.ndarray:
@@ -82,6 +92,16 @@ def mode_region(j: int, modes: int) -> tuple[float, float]:
     return c - half, c + half
 
 
+def inner_region(j: int, modes: int, margin: float) -> tuple[float, float]:
+    """:func:`mode_region` of ``j`` shrunk by ``margin`` [rad] from each edge.
+
+    The closed interval a predicted heading theta(k), k >= 1, is held to: half-open cells as
+    closed constraints (``MPCParams.cell_margin``).
+    """
+    lo, hi = mode_region(j, modes)
+    return lo + margin, hi - margin
+
+
 def mode_of(theta: float, modes: int) -> int:
     """Extended mode index whose region holds ``theta`` (no wrapping: any real heading)."""
     return math.floor((theta * modes + (modes + 1) * math.pi) / (2.0 * math.pi))
@@ -95,14 +115,8 @@ def paper_index(j: int | np.ndarray, modes: int) -> int | np.ndarray:
 def pwa_input_matrix(j: int, modes: int, Ts: float, r: float, l: float) -> np.ndarray:
     """B_i of Eq. 5 for (extended) mode ``j``: 3x2, maps (omega_L, omega_R) to a pose step."""
     c = mode_angle(j, modes)
-    h = 0.5 * r * Ts
-    return np.array(
-        [
-            [h * math.cos(c), h * math.cos(c)],
-            [h * math.sin(c), h * math.sin(c)],
-            [-r / l * Ts, r / l * Ts],
-        ]
-    )
+    h, k = step_gains(r, l, Ts)
+    return np.array([[h * math.cos(c), h * math.cos(c)], [h * math.sin(c), h * math.sin(c)], [-k, k]])
 
 
 def pwa_step(pose: np.ndarray, omega: np.ndarray, modes: int, Ts: float, r: float, l: float) -> np.ndarray:
@@ -186,7 +200,8 @@ def mld_step(
     """
     nd = len(candidates)
     nz = 2 * nd
-    Bth = np.array([-r / l * Ts, r / l * Ts])
+    h, k = step_gains(r, l, Ts)
+    Bth = np.array([-k, k])
     A = np.eye(5)
     A[2, 3:] = Bth
     B1 = np.zeros((5, 2))
@@ -197,7 +212,6 @@ def mld_step(
     for c in range(nd):
         B3[0, 2 * c] = 1.0
         B3[1, 2 * c + 1] = 1.0
-    h = 0.5 * r * Ts
     Mz = h * 2.0 * max(abs(omega_min), abs(omega_max)) * 1.01 + 1e-9
     rows_e1, rows_e2, rows_e3, rows_e4, rows_e5 = [], [], [], [], []
 
@@ -213,8 +227,7 @@ def mld_step(
     row(e2=-ones, e5=-1.0)  # sum(delta) >= 1
     th_lo, th_hi = theta_range
     for c, j in enumerate(candidates):
-        lo, hi = mode_region(j, modes)
-        lo, hi = lo + margin, hi - margin
+        lo, hi = inner_region(j, modes, margin)
         M_lo = max(0.0, lo - th_lo) + 1.0
         M_hi = max(0.0, th_hi - hi) + 1.0
         unit = np.zeros(nd)

@@ -10,11 +10,22 @@ import math
 import numbers
 from dataclasses import dataclass
 
-from platoon.problem.model import max_mode_jump
+from platoon.problem.model import max_mode_jump, step_gains, unicycle_rates
 
-__all__ = ["BACKENDS", "MPCParams", "finite_number"]
+__all__ = ["BACKENDS", "BACK_OFF", "PREDICTIONS", "SPACINGS", "MPCParams", "finite_number", "one_of"]
 
 BACKENDS = ("enumeration", "cplex", "daqp", "brute")
+#: How a follower may drive backwards (``FollowerController(back_off=...)``, ``mpc.back_off``).
+BACK_OFF = ("safety", "minimal", "always")
+#: How a follower predicts its predecessor over the horizon (``mpc.prediction``).
+PREDICTIONS = ("hold", "constant_velocity")
+#: Spacing policies (``platoon.spacing``): the paper's constant distance, or a time headway.
+SPACINGS = ("constant", "time_gap")
+
+
+def one_of(values: tuple[str, ...]) -> str:
+    """``one of "a", "b", "c"``: the allowed values as an error message names them."""
+    return "one of " + ", ".join(f'"{v}"' for v in values)
 
 
 def finite_number(v: object) -> bool:
@@ -142,13 +153,18 @@ class MPCParams:
 
     def desired_distance(self, omega_prev) -> float:
         """d_des [m] of a step whose last command was ``omega_prev`` = (omega_L, omega_R) [rad/s]."""
-        v = max(0.0, 0.5 * self.r * (float(omega_prev[0]) + float(omega_prev[1])))
+        v = max(0.0, unicycle_rates(self.r, self.l, float(omega_prev[0]), float(omega_prev[1]))[0])
         return self.d_safe + self.margin + self.eps + self.headway * v
 
     @functools.cached_property
     def weights_sqrt(self) -> tuple[float, float, float, float, float]:
         """Square roots of (Q_x, Q_y, Q_theta, R_L, R_R): the weights of the least-squares cost."""
         return tuple(math.sqrt(v) for v in (*self.Q, *self.R))  # type: ignore[return-value]
+
+    @property
+    def step_gains(self) -> tuple[float, float]:
+        """(h, k) of one step: h (omega_L + omega_R) [m] forward, k (omega_R - omega_L) [rad] turned."""
+        return step_gains(self.r, self.l, self.Ts)
 
     @property
     def max_mode_jump(self) -> int:

@@ -30,8 +30,7 @@ def predict(
         np.ascontiguousarray(q0, dtype=float),
         omega,
         fixed,
-        0.5 * params.r * params.Ts,
-        params.r / params.l * params.Ts,
+        *params.step_gains,
         params.modes,
     )
     return states, tuple(seq.tolist())

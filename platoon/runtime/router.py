@@ -17,6 +17,7 @@ from platoon.errors import UsageError
 from platoon.io.auth import RunAuth, access_control
 from platoon.io.bus import free_port, open_router
 from platoon.io.messages import Keys, encode
+from platoon.io.transport import endpoint_host
 
 __all__ = ["RunRouter", "answer_done", "fifo", "open_listening"]
 
@@ -106,8 +107,7 @@ class RunRouter:
             from platoon.io.tls import make_run_pki, router_tls
 
             if tls_dir is None:
-                host = listen[len("tls/") :].rsplit(":", 1)[0].strip("[]")
-                tls_dir = make_run_pki(auth_folder, host, list(external))["router"]
+                tls_dir = make_run_pki(auth_folder, endpoint_host(listen), list(external))["router"]
             secure["tls"] = router_tls(tls_dir)
             self.local = f"tcp/127.0.0.1:{free_port()}"
             secure["also"] = [self.local]

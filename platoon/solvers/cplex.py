@@ -31,7 +31,7 @@ from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 
-__all__ = ["MIQPModel", "MIQPSolver", "build_mld_horizon", "build_model"]
+__all__ = ["MIQPModel", "MIQPSolver", "build_model"]
 
 
 @dataclass

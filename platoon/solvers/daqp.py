@@ -38,12 +38,14 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("the DAQP backend needs the optional extra: pip install 'platoon[daqp]'") from exc
 
+from platoon.problem.model import inner_region
 from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 
 __all__ = ["DAQPSolver", "MIQPData", "build_problem"]
 
+#: What stands for "no bound" in DAQP's rows (far beyond any bound of the problem).
 _INF = 1e30
 _BINARY, _EQUALITY = 16, 5
 #: Weight of the exact binary term c * delta (delta - 1), and of the ridge on the rest.
@@ -218,13 +220,12 @@ def polish(params, data: TrackingData, sequence: tuple[int, ...]) -> np.ndarray 
         f += J[k].T @ (q * (base[k + 1] - data.ref[k]))
     H += D.T @ (rw[:, None] * D)
     f -= D.T @ (rw * du0)
-    width = 2.0 * math.pi / params.modes
     rows, lo, hi = [], [], []
     for k in range(1, N):  # theta(k) in the cell of its mode, k >= 1 (theta(0) is measured)
-        centre = (2.0 * math.pi * sequence[k] - params.modes * math.pi) / params.modes
+        cell_lo, cell_hi = inner_region(sequence[k], params.modes, params.cell_margin)
         rows.append(J[k - 1, 2])
-        lo.append(centre - 0.5 * width + params.cell_margin - base[k, 2])
-        hi.append(centre + 0.5 * width - params.cell_margin - base[k, 2])
+        lo.append(cell_lo - base[k, 2])
+        hi.append(cell_hi - base[k, 2])
     for k in range(N):  # Eq. 13
         rows.append(data.e[k] @ J[k, :2])
         lo.append(-_INF)

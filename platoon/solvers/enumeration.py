@@ -145,8 +145,7 @@ class EnumerationSolver:
             ).reshape(-1, N)
         else:
             self._offsets = relative_sequences(N, params.max_mode_jump)
-        self._h = 0.5 * params.r * params.Ts
-        self._k_th = params.r / params.l * params.Ts
+        self._h, self._k_th = params.step_gains
         self._lower = np.tril(np.ones((N, N)))
         # Sequence-independent rows of M: heading and input-change rows.
         sq = np.sqrt(np.asarray(params.Q, dtype=float))

@@ -70,7 +70,6 @@ _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 _WARM = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 #: What stands for "no bound" in a constraint row.
 INF = 1e20
-_INF = INF
 # Feasible sequence QPs converge in a handful of ProxSuite iterations; one that has not after
 # this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
 # of letting ProxSuite grind to max_iter on an infeasible one.
@@ -208,8 +207,8 @@ class SequenceQP:
         met together: a candidate certificate of infeasibility, checked by whoever uses it.
         """
         n = self._n
-        fin_hi = hi < _INF / 2
-        fin_lo = lo > -_INF / 2
+        fin_hi = hi < INF / 2
+        fin_lo = lo > -INF / 2
         A = np.vstack(
             [
                 np.hstack([C[fin_hi], -np.ones((int(fin_hi.sum()), 1))]),
@@ -235,10 +234,10 @@ class SequenceQP:
             None,
             None,
             A,
-            np.full(len(A), -_INF),
+            np.full(len(A), -INF),
             ub,
             np.append(self._lo, 0.0),
-            np.append(self._hi, _INF),
+            np.append(self._hi, INF),
         )
         qp.solve()
         w = np.clip(qp.results.x[:n], self._lo, self._hi)

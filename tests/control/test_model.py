@@ -159,3 +159,23 @@ def test_mld_step_reproduces_pwa_and_excludes_other_modes(theta, wl, wr, ul, ur)
             bad = z.copy()
             bad[2 * c] += 1e-3
             assert not _mld_feasible(step, q, u, delta, bad)
+
+
+def test_the_compiled_roll_takes_the_modes_and_angles_of_the_model():
+    """roll (compiled, cached) uses model.mode_of and mode_angle: the same answers, to the bit."""
+    from platoon.problem.compiled import roll
+
+    rng = np.random.default_rng(3)
+    h, k = 0.5 * 0.0205 * 0.11, 0.0205 / 0.053 * 0.11
+    for _ in range(200):
+        q0 = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-10, 10), 0.0, 0.0])
+        omega = rng.uniform(-2 * math.pi, 2 * math.pi, (3, 2))
+        states, seq, _ = roll(q0, omega, np.zeros(0, dtype=np.int64), h, k, L)
+        x, y, th = q0[:3]
+        for step in range(3):
+            j = mode_of(th, L)
+            assert seq[step] == j
+            a = mode_angle(j, L)
+            v = h * (omega[step, 0] + omega[step, 1])
+            x, y, th = x + v * math.cos(a), y + v * math.sin(a), th + k * (omega[step, 1] - omega[step, 0])
+            assert (states[step + 1] == np.array([x, y, th])).all()
