@@ -31,9 +31,9 @@ def versions() -> dict[str, str]:
 
 
 #: How long the recorder sleeps when its queue is empty [s].  Draining in batches instead of
-#: blocking on every message spares a thread wake-up per message (about 100 a tick at K = 10):
-#: recorder CPU 2.8 -> 2.2 s over a K = 10, 60 s lockstep run.  ``publish_time`` is the time a
-#: message was taken from the queue, so it may lag the arrival by up to this much.
+#: blocking on every message spares a thread wake-up per message (about 100 a tick at K = 10;
+#: the CPU it saves: docs/benchmarks.md, "Design choices, measured").  ``publish_time`` is the
+#: time a message was taken from the queue, so it may lag the arrival by up to this much.
 POLL = 0.01
 
 

@@ -36,6 +36,10 @@ FOLLOWER_METRICS = (
 )
 
 
+#: Ground truth of a chain: robot -> sim time t [s] (rounded to 1 us) -> pose (x, y, theta).
+Truth = dict[str, dict[float, np.ndarray]]
+
+
 def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
     return {m["tick"]: m for m in msgs if "tick" in m}
 
@@ -60,12 +64,18 @@ def _d_des_in_force(diags: dict[int, dict[str, Any]], Ts: float, default: float)
     return at
 
 
-def _chain_truth(rec: Recording, names: list[str]) -> dict[str, dict[float, np.ndarray]]:
+def _chain_truth(rec: Recording, names: list[str]) -> Truth:
     return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
 
 
 def follower_metrics(
-    rec: Recording, d_safe: float, eps: float, Ts: float, decel_start: float | None = None, *, truth=None
+    rec: Recording,
+    d_safe: float,
+    eps: float,
+    Ts: float,
+    decel_start: float | None = None,
+    *,
+    truth: Truth | None = None,
 ) -> dict[str, dict[str, float]]:
     """Per follower: RMS tracking error, minimum gap, wheel speeds, infeasible steps, solve times.
 
@@ -94,14 +104,14 @@ def follower_metrics(
                     spacing.append(gaps[-1] - d_des(t))
         for tick in sorted(cmds):
             t = round(tick * Ts, 6)
-            pose, lead = truth[n].get(t), truth[pred].get(t)
-            if pose is None or lead is None:
+            own, ahead = truth[n].get(t), truth[pred].get(t)
+            if own is None or ahead is None:
                 continue
-            d = lead[:2] - pose[:2]
+            d = ahead[:2] - own[:2]
             dist = float(np.hypot(*d))
-            e = d / dist if dist > 1e-9 else np.array([math.cos(pose[2]), math.sin(pose[2])])
-            pe = lead[:2] - d_des(t) * e
-            errs.append(float(np.hypot(*(pose[:2] - pe))))
+            e = d / dist if dist > 1e-9 else np.array([math.cos(own[2]), math.sin(own[2])])
+            pe = ahead[:2] - d_des(t) * e
+            errs.append(float(np.hypot(*(own[:2] - pe))))
         om = (
             np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())])
             if cmds
@@ -154,7 +164,13 @@ def follower_metrics(
 
 
 def string_stability(
-    rec: Recording, d_safe: float, eps: float, from_t: float = 2.0, *, truth=None, Ts: float = 0.11
+    rec: Recording,
+    d_safe: float,
+    eps: float,
+    from_t: float = 2.0,
+    *,
+    truth: Truth | None = None,
+    Ts: float = 0.11,
 ) -> dict[str, Any]:
     """Spacing errors along the chain and how they grow from one follower to the next.
 

@@ -6,6 +6,7 @@ import functools
 import json
 import os
 import platform
+from functools import partial
 from pathlib import Path
 
 import typer
@@ -50,9 +51,7 @@ def bench(
     with Progress(console=console, transient=True) as prog:
         for h in hs:
             task = prog.add_task(f"N = {h}", total=cases)
-            rows.append(
-                bench_horizon(h, cases, seed, progress=lambda task=task: prog.advance(task), repeats=repeats)
-            )
+            rows.append(bench_horizon(h, cases, seed, progress=partial(prog.advance, task), repeats=repeats))
     title = (
         f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()})"

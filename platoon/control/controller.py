@@ -18,8 +18,8 @@ on in every shipped run config but the ``paper_fig*`` ones):
 * and then only as far as safety demands (``back_off="minimal"``): when Eq. 13
   does demand backing, the follower backs at the least speed that puts it back on the d_safe
   boundary in one step, not at the optimum's speed, which aims for d_safe + ε and so pushes
-  the next follower, parked at its own d_safe boundary, ε further in.  Measured on the paper
-  scenario: worst gap of K = 10, d_safe - 8.6 mm -> - 3.3 mm; K = 20, - 15.8 -> - 8.7 mm.
+  the next follower, parked at its own d_safe boundary, ε further in (what it gains on the
+  paper scenario: docs/benchmarks.md, "Design choices, measured").
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from platoon.config import Config
 from platoon.control.mpc import HybridMPC, Solution
 from platoon.problem.model import exact_step
 from platoon.problem.params import BACK_OFF, PREDICTIONS, MPCParams, one_of
@@ -296,7 +297,7 @@ class FollowerController:
         return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
 
 
-def from_config(cfg, *, time_budget: float | None = None) -> FollowerController:
+def from_config(cfg: Config, *, time_budget: float | None = None) -> FollowerController:
     """The follower controller a run's :class:`platoon.config.Config` describes.
 
     ``time_budget`` [s] overrides the config's (the replay recomputes with none).

@@ -174,7 +174,7 @@ class HybridMPC:
         self._previous = None
         self._solver.reset()
 
-    def solve(self, state, leader) -> Solution:
+    def solve(self, state: np.ndarray, leader: np.ndarray) -> Solution:
         """Solve one step.
 
         Parameters

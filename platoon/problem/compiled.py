@@ -1,8 +1,8 @@
 """Compiled per-step arithmetic of the controller (numba): the tracking table and the roll-out.
 
 A few dozen flops per step each, where Python or numpy calls cost more than the arithmetic.
-Imported lazily (:func:`platoon.problem.tracking.compiled`): importing numba takes a quarter of a
-second, which a process that never solves (the CLI's other commands, the world, the camera)
+Imported lazily (:func:`platoon.problem.tracking.compiled`): importing numba takes a noticeable
+part of a second, which a process that never solves (the CLI's other commands, the world, the camera)
 should not pay.
 """
 

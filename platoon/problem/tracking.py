@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from platoon.problem.model import mode_of
+from platoon.problem.params import MPCParams
 
 __all__ = ["TrackingData", "tracking_data", "compiled"]
 
@@ -24,7 +25,7 @@ __all__ = ["TrackingData", "tracking_data", "compiled"]
 def compiled() -> ModuleType:
     """The module :mod:`platoon.problem.compiled`, imported (numba and all) on the first call.
 
-    Importing numba takes a quarter of a second, which a process that never solves (the CLI's
+    Importing numba takes a noticeable part of a second, which a process that never solves (the CLI's
     other commands, the world, the camera) should not pay.
     """
     from platoon.problem import compiled as module
@@ -68,7 +69,7 @@ class TrackingData(NamedTuple):
     c: np.ndarray
 
 
-def tracking_data(params, state: np.ndarray, leader: np.ndarray) -> TrackingData:
+def tracking_data(params: MPCParams, state: np.ndarray, leader: np.ndarray) -> TrackingData:
     """Build the sequence-independent data of one step.
 
     Parameters

@@ -82,7 +82,7 @@ WARM = "from platoon.control.mpc import HybridMPC, MPCParams; HybridMPC(MPCParam
 def kernels_cached() -> bool:
     """Whether the solver's compiled kernels are in numba's cache beside their sources.
 
-    Looked up without importing numba (a quarter of a second): the cache index files in the
+    Looked up without importing numba (slow to import): the cache index files in the
     ``__pycache__`` folders of the modules in :data:`COMPILED`.
     """
     for module in COMPILED:
@@ -98,8 +98,8 @@ def kernels_cached() -> bool:
 def warm_kernels(env: dict[str, str], log_dir: Path) -> subprocess.Popen | None:
     """Compile the kernels in one process before the controllers start, if not yet cached.
 
-    On a fresh install every controller process would otherwise compile them at once (~5 s of
-    CPU each), and a long chain could miss ``run.startup_timeout``.
+    On a fresh install every controller process would otherwise compile them at once (seconds
+    of CPU each), and a long chain could miss ``run.startup_timeout``.
     """
     if kernels_cached():
         return None

@@ -218,7 +218,9 @@ class MIQPSolver:
     def reset(self) -> None:
         """Nothing to forget: every step builds its model afresh."""
 
-    def solve(self, data: TrackingData, previous=None, deadline: float | None = None) -> SequenceResult:
+    def solve(
+        self, data: TrackingData, previous: tuple[int, ...] | None = None, deadline: float | None = None
+    ) -> SequenceResult:
         """Build this step's MIQP, solve it, free it; ``previous`` is not used."""
         model = build_model(self.params, data)
         try:

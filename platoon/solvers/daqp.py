@@ -13,14 +13,13 @@ curvature of their own).  Two terms make it definite:
 * ``c * sum delta (delta - 1)`` on the binaries, zero at every binary point: exact;
 * a ridge ``rho |x|^2`` on the continuous variables, with rho = 1e-7.  Its bias on the optimum is
   of order rho against costs of order 1e-3..1, inside the 1e-6 tolerance of the MIQP backends.
-  Smaller is worse, not better: with 1e-8, DAQP's branch and bound called 1 of 300 feasible N = 4
-  steps infeasible and answered 2 of 300 N = 6 steps 0.2 % and 24 % above the optimum (all three
-  exact with 1e-7); 1e-10 already fails at N = 3.  The cost reported is the problem's own,
-  evaluated at DAQP's answer (ridge excluded).
+  Smaller is worse, not better: a smaller ridge made DAQP's branch and bound call feasible steps
+  infeasible and answer others above the optimum (docs/benchmarks.md, "Design choices,
+  measured").  The cost reported is the problem's own, evaluated at DAQP's answer (ridge
+  excluded).
 
 The ridge is not always small beside the cost: at full wheel speed it weighs about 1e-5, and a
-step whose optimum costs 1e-6 (R = 0, the predecessor just ahead) came back 2.5 times too
-dear.  So the branch and bound picks the modes, and :func:`polish` then solves the QP of the
+step whose optimum is far cheaper than that came back too dear.  So the branch and bound picks the modes, and :func:`polish` then solves the QP of the
 wheel speeds along those modes, where the Hessian is definite without any ridge, again on DAQP;
 its answer replaces the branch and bound's when it costs less.  The polish is not part of the
 timed solve (``solve_time``); ``polish_time`` reports it.
@@ -30,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,6 +39,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     raise ImportError("the DAQP backend needs the optional extra: pip install 'platoon[daqp]'") from exc
 
 from platoon.problem.model import inner_region
+from platoon.problem.params import MPCParams
 from platoon.problem.tracking import TrackingData
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
@@ -53,15 +54,34 @@ BINARY_WEIGHT = 1e-8
 RIDGE = 1e-7
 
 
+@dataclass(frozen=True)
 class MIQPData:
-    """One step's MIQP in DAQP's form: ``min 1/2 x'Hx + f'x`` s.t. bounds and ``bl <= Ax <= bu``."""
+    """One step's MIQP in DAQP's form: ``min 1/2 x'Hx + f'x`` s.t. bounds and ``bl <= Ax <= bu``.
 
-    def __init__(self, H, f, A, bu, bl, sense, q_idx, d_idx, candidates):
-        self.H, self.f, self.A, self.bu, self.bl, self.sense = H, f, A, bu, bl, sense
-        self.q_idx, self.d_idx, self.candidates = q_idx, d_idx, candidates
+    The first n rows of (bl, bu) bound the variables themselves (DAQP's simple bounds).
+    """
+
+    #: Hessian (n, n)
+    H: np.ndarray
+    #: linear term (n,)
+    f: np.ndarray
+    #: constraint rows (m, n), after the n simple bounds
+    A: np.ndarray
+    #: upper bounds (n + m,)
+    bu: np.ndarray
+    #: lower bounds (n + m,)
+    bl: np.ndarray
+    #: DAQP's sense per bound row (binary, equality, or 0)
+    sense: np.ndarray
+    #: columns of q(k+1) per step k
+    q_idx: list[np.ndarray]
+    #: columns of the mode binaries per step k
+    d_idx: list[np.ndarray]
+    #: the candidate modes per step k (the binaries' order)
+    candidates: list[tuple[int, ...]]
 
 
-def build_problem(params, data: TrackingData) -> MIQPData:
+def build_problem(params: MPCParams, data: TrackingData) -> MIQPData:
     """Assemble the horizon's MIQP for DAQP (not timed as its solve)."""
     steps = build_mld_horizon(params, data)
     layout, n = [], 0
@@ -144,7 +164,9 @@ class DAQPSolver:
     def reset(self) -> None:
         """Nothing to forget: every step builds its problem afresh."""
 
-    def solve(self, data: TrackingData, previous=None, deadline: float | None = None) -> SequenceResult:
+    def solve(
+        self, data: TrackingData, previous: tuple[int, ...] | None = None, deadline: float | None = None
+    ) -> SequenceResult:
         """Build this step's MIQP and solve it; ``previous`` is not used."""
         t0 = time.perf_counter()
         prob = build_problem(self.params, data)
@@ -187,7 +209,7 @@ class DAQPSolver:
         return res
 
 
-def polish(params, data: TrackingData, sequence: tuple[int, ...]) -> np.ndarray | None:
+def polish(params: MPCParams, data: TrackingData, sequence: tuple[int, ...]) -> np.ndarray | None:
     """DAQP's QP for the wheel speeds (N, 2) along a fixed mode ``sequence``, without the ridge.
 
     The ridge that lets the branch and bound run biases the continuous optimum by up to

@@ -7,12 +7,13 @@ measured one and big-M values sized by the reachable headings.
 from __future__ import annotations
 
 from platoon.problem.model import MLDStep, max_heading_step, mld_step
+from platoon.problem.params import MPCParams
 from platoon.problem.tracking import TrackingData
 
 __all__ = ["build_mld_horizon"]
 
 
-def build_mld_horizon(params, data: TrackingData) -> list[MLDStep]:
+def build_mld_horizon(params: MPCParams, data: TrackingData) -> list[MLDStep]:
     """The MLD matrices of each prediction step for this measurement (candidates, big-M)."""
     m = params.max_mode_jump
     dmax = max_heading_step(params.Ts, params.r, params.l, params.omega_min, params.omega_max)

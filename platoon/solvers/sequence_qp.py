@@ -18,13 +18,13 @@ import sys
 import time
 import types
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from platoon.solvers.dense import matvec, polish, quad_cost
 
-__all__ = ["SequenceQP", "INF", "proxsuite_build"]
+__all__ = ["INF", "QPAnswer", "SequenceQP", "proxsuite_build"]
 
 
 def _import_generic_proxsuite() -> types.ModuleType:
@@ -78,6 +78,17 @@ _QUICK_ITER = 20
 _PHASE1_TOL = 1e-7
 
 
+class QPAnswer(NamedTuple):
+    """One sequence QP's answer."""
+
+    #: the optimal wheel-speed sequence (2N,) [rad/s]; None: infeasible, or not settled in time
+    w: np.ndarray | None
+    #: J of Eq. 8 at ``w``, constants included; inf without one
+    cost: float
+    #: ProxSuite's iterations, all its solves of this QP together
+    iterations: int
+
+
 class SequenceQP:
     """ProxSuite QPs of the mode sequences of one horizon.
 
@@ -125,8 +136,21 @@ class SequenceQP:
         st.verbose = False
         return qp
 
-    def solve(self, seq, G, b, cc, C, lo, hi, deadline: float | None = None):
-        """Solve one sequence's QP; returns (w or None, cost, iterations).
+    def solve(
+        self,
+        seq: np.ndarray,
+        G: np.ndarray,
+        b: np.ndarray,
+        cc: float,
+        C: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        deadline: float | None = None,
+    ) -> QPAnswer:
+        """Solve one sequence's QP (``seq``: its mode offsets, for the record).
+
+        Returns a :class:`QPAnswer`: the wheel speeds w (None when infeasible or not settled), J of
+        Eq. 8 at w (inf without one), and ProxSuite's iterations.
 
         The cost is scaled so the Hessian's largest diagonal entry is 2 (B's entries are near
         1e-3, so the raw Hessian is near 1e-6 and tolerances would be meaningless); the rows of
@@ -173,10 +197,10 @@ class SequenceQP:
                 max_iter = min(max_iter, int((deadline - time.perf_counter()) / per_iter) - iters)
                 if max_iter < 1:
                     self.timed_out = True
-                    return None, math.inf, iters
+                    return QPAnswer(None, math.inf, iters)
             feasible, self.last_farkas = self._phase1(C, lo, hi)
             if not feasible:
-                return None, math.inf, iters
+                return QPAnswer(None, math.inf, iters)
             self.last_farkas = None
             qp = self._new_qp(max_iter)
             qp.settings.eps_primal_inf = 1e-30  # feasibility is settled
@@ -186,7 +210,7 @@ class SequenceQP:
             iters += int(info.iter)
             if info.status != _SOLVED:
                 self.timed_out = max_iter < self.params.qp_max_iter
-                return None, math.inf, iters
+                return QPAnswer(None, math.inf, iters)
         z = np.ascontiguousarray(qp.results.z)
         # ProxSuite's stationarity reads H x + g + C'z + box terms = 0 on the scaled cost.
         self.last_duals = z[: len(C)] / scale
@@ -194,7 +218,7 @@ class SequenceQP:
         # Only the active set is read off ProxSuite's answer: the polished point's bits are the
         # same on every CPU (platoon.solvers.dense).
         x, _ = polish(x, z, G, b, C, lo, hi, self._lo, self._hi, self.params.feas_tol)
-        return x, quad_cost(cc, b, G, x), iters
+        return QPAnswer(x, quad_cost(cc, b, G, x), iters)
 
     def _phase1(self, C, lo, hi) -> tuple[bool, np.ndarray]:
         """Whether ``lo <= C w <= hi`` has a solution in the wheel box, and the row weights.

@@ -11,6 +11,7 @@ beforehand; the enumeration's is the whole ``HybridMPC.solve`` call.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,7 +142,7 @@ class _Tally:
 
     def _honest(self, name: str, case: tuple, feasible: bool, omega, cost: float, tol: float) -> None:
         """Count ``name`` dishonest when its cost is not what its wheel speeds really cost."""
-        from platoon.problem.predict import resimulate
+        from platoon.problem.oracle import resimulate
 
         state, leader = case
         if feasible and abs(resimulate(self.params, state, leader, omega).cost - cost) > tol * max(
@@ -151,14 +152,19 @@ class _Tally:
 
 
 def bench_horizon(
-    horizon: int, count: int = 300, seed: int = 0, progress=None, chunk: int = 25, repeats: int = 5
+    horizon: int,
+    count: int = 300,
+    seed: int = 0,
+    progress: Callable[[], None] | None = None,
+    chunk: int = 25,
+    repeats: int = 5,
 ) -> BenchRow:
     """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case).
 
     Each case is timed as the median of ``repeats`` solves; every enumeration repeat starts
     from the same state (``reset``: no repeat learns from another), every CPLEX repeat solves a
     model of its own.  The three solvers take the same cases in alternating chunks.  Each
-    answer is re-simulated (:func:`platoon.control.mpc.resimulate`); the enumeration is
+    answer is re-simulated (:func:`platoon.problem.oracle.resimulate`, plain Python); the enumeration is
     compared with CPLEX (costs and feasibility) and DAQP with both.
     """
     from platoon.solvers.daqp import DAQPSolver  # optional dependency

@@ -35,7 +35,7 @@ import numpy as np
 
 from platoon.analysis.metrics import summary
 from platoon.config import load_config
-from platoon.io.recording import RecordingError, read_recording
+from platoon.io.recording import Recording, RecordingError, read_recording
 from platoon.runtime.launcher import auto_grouping, launch
 
 __all__ = ["RunFigures", "StallProbe", "measure_run", "missed_in_stalls", "auto_grouping", "latency_figures"]
@@ -77,7 +77,7 @@ class RunFigures:
         return asdict(self)
 
 
-def latency_figures(rec) -> tuple[np.ndarray, np.ndarray]:
+def latency_figures(rec: Recording) -> tuple[np.ndarray, np.ndarray]:
     """Control latencies and tick round trips [ms] of a recording (empty without timing)."""
     timing = {m["tick"]: m for m in rec.topic("timing/world")}
     names = rec.robots("mpc")
@@ -197,7 +197,9 @@ class StallProbe:
             proc.wait()
 
 
-def missed_in_stalls(rec, stalls: list[tuple[float, float]], robots: int, window: float) -> tuple[int, int]:
+def missed_in_stalls(
+    rec: Recording, stalls: list[tuple[float, float]], robots: int, window: float
+) -> tuple[int, int]:
     """Ticks with a missed command, and those whose first ``window`` [s] overlaps a stall."""
     missed = [tm["sent"] for tm in rec.topic("timing/world") if len(tm["arrivals"]) < robots]
     hit = sum(

@@ -8,8 +8,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from platoon.control.mpc import HybridMPC
+from platoon.problem.oracle import resimulate
 from platoon.problem.params import MPCParams
-from platoon.problem.predict import resimulate
 
 # Found by checking held-out random cases: with closed cells the optimum's theta(2) sits on an
 # edge of mode 3's cell, where the plant is still in mode 4: every backend reported 0.0122276 with
@@ -163,3 +163,24 @@ def test_a_sequence_qp_out_of_time_says_so_and_gives_no_verdict():
                 np.testing.assert_allclose(x_late, x, atol=1e-9)
                 settled += 1
     assert given_up > 0 and settled > 0
+
+
+def test_the_oracle_and_the_kernels_price_the_same_plant_two_ways():
+    """resimulate (plain Python) against predict + trajectory_cost (compiled roll and reference):
+    independent implementations of Eqs. 5 and 8 that must agree to rounding."""
+    from platoon.problem.predict import predict, trajectory_cost
+    from platoon.problem.tracking import tracking_data
+    from platoon.studies.cases import random_cases
+
+    rng = np.random.default_rng(11)
+    for horizon in (1, 3, 5):
+        p = MPCParams(horizon=horizon, headway=0.3, margin=0.01)
+        for state, lead in random_cases(p, 40, horizon):
+            omega = rng.uniform(p.omega_min, p.omega_max, (horizon, 2))
+            data = tracking_data(p, state, lead)
+            states, seq = predict(p, data.q0, omega)
+            run = resimulate(p, state, lead, omega)
+            assert run.sequence == seq
+            assert run.cost == pytest.approx(trajectory_cost(p, data, omega, states), rel=1e-12, abs=1e-15)
+            safety = float(np.max(np.einsum("kd,kd->k", data.e, states[1:, :2] - data.pc)))
+            assert run.violation == pytest.approx(max(safety, 0.0), abs=1e-12)

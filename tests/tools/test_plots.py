@@ -22,7 +22,37 @@ def test_no_two_robots_look_alike(followers):
     assert len(set(colours)) == len(colours)
 
 
-def test_a_robot_keeps_its_look_however_it_is_asked():
-    assert (
-        robot_styles(robot_names(8))["f5"] == robot_styles(["leader", *[f"f{k}" for k in range(1, 9)]])["f5"]
-    )
+def test_a_robot_has_the_same_look_in_every_figure_of_a_report(tmp_path, monkeypatch):
+    """The plane, the gaps and the step times of a real report: each robot one colour throughout."""
+    from pathlib import Path
+
+    from matplotlib.colors import to_rgba
+
+    from platoon.analysis import plots
+    from platoon.io.recording import read_recording
+
+    figures = {}
+
+    def keep(sheet, fig, name):  # the figure as drawn, before it is written and closed
+        figures[name] = fig
+        sheet.paths.append(sheet.out / name)
+
+    monkeypatch.setattr(plots._Sheet, "save", keep)
+    rec = read_recording(Path(__file__).resolve().parents[2] / "recordings" / "golden" / "lockstep_k2.mcap")
+    plots.write_figures(rec, tmp_path, decel_start=None)
+    looks: dict[str, set] = {}
+    for line in figures["plane.png"].axes[0].get_lines():
+        if not line.get_label().startswith("_"):
+            looks.setdefault(line.get_label(), set()).add(to_rgba(line.get_color()))
+    for line in figures["gap.png"].axes[0].get_lines():
+        robot = line.get_label().split(" to ")[0]
+        if robot in looks:
+            looks[robot].add(to_rgba(line.get_color()))
+    boxes = figures["solve_time.png"].axes[0]
+    names = [t.get_text() for t in boxes.get_xticklabels()]
+    for name, patch in zip(names, boxes.patches):
+        looks[name].add(to_rgba(patch.get_facecolor(), alpha=1.0)[:3] + (1.0,))
+    assert set(looks) == {"leader", "f1", "f2"} and names == ["f1", "f2"]
+    assert all(len(colours) == 1 for colours in looks.values()), looks
+    assert looks["leader"] == {to_rgba("black")}
+    assert len({next(iter(c)) for c in looks.values()}) == 3  # and no two alike
