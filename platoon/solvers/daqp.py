@@ -19,9 +19,10 @@ curvature of their own).  Two terms make it definite:
   excluded).
 
 The ridge is not always small beside the cost: at full wheel speed it weighs about 1e-5, and a
-step whose optimum is far cheaper than that came back too dear.  So the branch and bound picks the modes, and :func:`polish` then solves the QP of the
-wheel speeds along those modes, where the Hessian is definite without any ridge, again on DAQP;
-its answer replaces the branch and bound's when it costs less.  The polish is not part of the
+step whose optimum is far cheaper than that came back too dear.  So the branch and bound picks
+the modes, and :func:`polish` then solves the QP of the wheel speeds along those modes, where
+the Hessian is definite without any ridge, again on DAQP; its answer replaces the branch and
+bound's when it costs less.  The polish is not part of the
 timed solve (``solve_time``); ``polish_time`` reports it.
 """
 
