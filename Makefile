@@ -31,7 +31,7 @@ test-fast: $(STAMP_TEST)
 # The whole fault matrix: every node kind x way to fail x on_failure x clock, one real run each
 # (make test runs three cells drawn from a seed).
 test-faults: $(STAMP_TEST)
-	PLATOON_FAULT_MATRIX=all $(PY) -m pytest -q tests/tools/test_fault_matrix.py
+	PLATOON_FAULT_MATRIX=all $(PY) -m pytest -q tests/runtime/test_fault_matrix.py
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check platoon agents tests

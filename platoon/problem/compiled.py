@@ -16,7 +16,7 @@ from platoon.problem import model
 __all__ = ["table", "roll"]
 
 # Eq. 5's mode rule and linearisation heading, compiled from their one definition in model.py.
-# numba's cache notices edits to this file only: tests/control/test_model.py checks roll's modes
+# numba's cache notices edits to this file only: tests/problem/test_model.py checks roll's modes
 # against model.mode_of, so a stale cache after an edit of model.py fails there.
 _mode_of = nb.njit(inline="always")(model.mode_of)
 _mode_angle = nb.njit(inline="always")(model.mode_angle)

@@ -3,7 +3,7 @@
 ``python -m platoon.studies.claims reports/paper_sweep/results.csv`` prints, per setting (N, R),
 the mean and standard deviation of max |d omega| and of the omega overshoot after the leader's
 deceleration, and in what fraction of seeds each claim holds, with the thresholds of
-``tests/tools/test_replay_report.py::test_paper_claims_hold``:
+``tests/analysis/test_replay_report.py::test_paper_claims_hold``:
 
 1. R > 0 tames abrupt wheel acceleration: max |d omega| with R = 5e-5 I below 0.5x that with
    R = 0, for the same N and seed;
