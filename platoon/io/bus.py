@@ -21,7 +21,7 @@ from platoon.errors import UsageError
 from platoon.io.messages import Keys
 from platoon.io.transport import Inbox, Sample
 
-__all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "ZenohBus", "Node"]
+__all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "ZenohBus"]
 
 log = logging.getLogger(__name__)
 
@@ -270,6 +270,3 @@ class ZenohBus:
                 log.debug("undeclare on closing: %s", exc)
         self.session.close()
 
-
-#: The name this class had before the Bus interface (kept for existing code).
-Node = ZenohBus

@@ -2,7 +2,7 @@
 
 import time
 
-from platoon.io.bus import Node, free_port, open_router
+from platoon.io.bus import ZenohBus, free_port, open_router
 from platoon.io.messages import Keys
 
 
@@ -10,7 +10,7 @@ def test_inbox_waits_on_several_keys_with_a_timeout(connect_when_up):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router(endpoint)
     keys = Keys("inbox")
-    node = Node(endpoint, "test", keys)
+    node = ZenohBus(endpoint, "test", keys)
     other = connect_when_up(endpoint)
     try:
         box = node.inbox(keys.cmd("*"), keys.stop)
@@ -44,7 +44,7 @@ def test_a_node_waits_a_moment_for_its_router():
     got = {}
 
     def connect():
-        got["bus"] = Node(endpoint, "early", Keys("early"), connect_timeout=5.0)
+        got["bus"] = ZenohBus(endpoint, "early", Keys("early"), connect_timeout=5.0)
 
     t = threading.Thread(target=connect)
     t.start()
@@ -58,7 +58,7 @@ def test_a_node_waits_a_moment_for_its_router():
         router.close()
     t0 = time.monotonic()
     try:
-        Node(f"tcp/127.0.0.1:{free_port()}", "late", Keys("late"), connect_timeout=0.5)
+        ZenohBus(f"tcp/127.0.0.1:{free_port()}", "late", Keys("late"), connect_timeout=0.5)
     except UsageError as exc:
         assert "cannot connect" in str(exc) and 0.5 <= time.monotonic() - t0 < 3
     else:
