@@ -61,9 +61,12 @@ def test_one_path_per_module_and_the_public_names_stay():
         "errors.py",
         "shipped.py",
     ]
-    for old in ("platoon.mpc", "platoon.cli", "platoon.launcher", "platoon.world", "platoon.tools"):
+    for old in ("platoon.mpc", "platoon.cli", "platoon.launcher", "platoon.world"):
         with pytest.raises(ModuleNotFoundError):
             importlib.import_module(old)
+    assert not list(
+        here.joinpath("tools").glob("*.py")
+    )  # (a folder left by an old checkout holds caches only)
     assert HybridMPC.__module__ == "platoon.control.mpc" and MPCParams().horizon == 2
     assert FollowerController.__module__ == "platoon.control.controller" and Solution.__name__ == "Solution"
     assert callable(load_config)
