@@ -487,8 +487,7 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
     print(f"FIGURE {sig}: exit 130 after {took:.2f} s")
     assert took < 5.0
     assert "interrupted" in errs and "Traceback" not in errs
-    time.sleep(0.2)
-    assert _run_processes(f"sig{sig}") == []
+    assert _run_processes(f"sig{sig}") == []  # the launcher reaped every node before it exited
     rec = read_recording(rec_path)
     assert not rec.truncated  # summary and footer written
     assert any(e["kind"] == "stop" for e in rec.topic("world/events"))

@@ -150,8 +150,8 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
     assert proc.returncode == 130, stdout + stderr
     rows = rows_of(out / "results.csv")
     assert 1 <= len(rows) < 6 and all(r["status"] == "0" for r in rows)
-    time.sleep(0.5)
-    assert not command_lines(str(out)), command_lines(str(out))  # every run of this sweep names its folder
+    # Reaped before the sweep exited (every run of this sweep names its folder).
+    assert not command_lines(str(out)), command_lines(str(out))
     # And on again: only the rest runs.
     res = cli("sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", "6", "--out", str(out))
     assert res.returncode == 0, res.stderr
