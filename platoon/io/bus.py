@@ -269,4 +269,3 @@ class ZenohBus:
             except zenoh.ZError as exc:  # already gone with a session that broke
                 log.debug("undeclare on closing: %s", exc)
         self.session.close()
-
