@@ -17,6 +17,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from platoon.io.recording import Recording  # noqa: E402
 
@@ -63,14 +65,14 @@ class _Sheet:
     decel_start: float | None
     paths: list[Path] = field(default_factory=list)
 
-    def timeline(self, ax) -> None:
+    def timeline(self, ax: Axes) -> None:
         """A time axis over the run, with the leader's deceleration marked if it happened."""
         ax.set_xlim(0.0, max(self.t_end, self.Ts))
         ax.set_xlabel("time [s]")
         if self.decel_start is not None and self.decel_start < self.t_end:
             ax.axvline(self.decel_start, ls=":", c="k", lw=1, label="leader decelerates")
 
-    def save(self, fig, name: str) -> None:
+    def save(self, fig: Figure, name: str) -> None:
         """Write ``fig`` as ``out/name`` and close it."""
         p = self.out / name
         fig.tight_layout()

@@ -198,7 +198,7 @@ def _run_all(
     with Progress(*columns, console=console, transient=True) as prog:
         task = prog.add_task("runs", total=len(todo))
 
-        def finish(point, row: dict[str, Any]) -> None:
+        def finish(point: sw.Point, row: dict[str, Any]) -> None:
             nonlocal count
             count += 1
             rows.append(row)

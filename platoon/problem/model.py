@@ -215,7 +215,13 @@ def mld_step(
     Mz = h * 2.0 * max(abs(omega_min), abs(omega_max)) * 1.01 + 1e-9
     rows_e1, rows_e2, rows_e3, rows_e4, rows_e5 = [], [], [], [], []
 
-    def row(e1=None, e2=None, e3=None, e4=None, e5=0.0):
+    def row(
+        e1: np.ndarray | None = None,
+        e2: np.ndarray | None = None,
+        e3: np.ndarray | None = None,
+        e4: np.ndarray | None = None,
+        e5: float = 0.0,
+    ) -> None:
         rows_e1.append(np.zeros(2) if e1 is None else e1)
         rows_e2.append(np.zeros(nd) if e2 is None else e2)
         rows_e3.append(np.zeros(nz) if e3 is None else e3)

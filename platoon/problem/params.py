@@ -8,7 +8,10 @@ from __future__ import annotations
 import functools
 import math
 import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from platoon.problem.model import max_mode_jump, step_gains, unicycle_rates
 
@@ -151,7 +154,7 @@ class MPCParams:
         """The distance Eq. 13 keeps from the predicted predecessor: d_safe + margin [m]."""
         return self.d_safe + self.margin
 
-    def desired_distance(self, omega_prev) -> float:
+    def desired_distance(self, omega_prev: Sequence[float] | np.ndarray) -> float:
         """d_des [m] of a step whose last command was ``omega_prev`` = (omega_L, omega_R) [rad/s]."""
         v = max(0.0, unicycle_rates(self.r, self.l, float(omega_prev[0]), float(omega_prev[1]))[0])
         return self.d_safe + self.margin + self.eps + self.headway * v

@@ -376,7 +376,7 @@ class Supervisor:
             log.warning("the world did not end within 10 s of the stop request: ending it")
 
 
-def take_done(done, result: LaunchResult) -> bool:
+def take_done(done: zenoh.Subscriber, result: LaunchResult) -> bool:
     """Take the world's done message if it has come; anything else on the key is skipped.
 
     The nodes a done names as failed (the world's command timeout) are the run's failed ones.

@@ -165,7 +165,7 @@ def _constraints(cpx: cplex.Cplex, steps: list[MLDStep], data: TrackingData, idx
     for k, st in enumerate(steps):
         prev = None if k == 0 else idx.q[k - 1]
 
-        def state_terms(terms: dict[int, float], coefs, prev: list[int] | None = prev) -> float:
+        def state_terms(terms: dict[int, float], coefs: np.ndarray, prev: list[int] | None = prev) -> float:
             """Move ``-coefs . q(k)`` to the left side; returns the constant it makes at k = 0."""
             if prev is None:
                 return float(coefs @ data.q0)

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from platoon.control.mpc import HybridMPC
+from platoon.control.mpc import HybridMPC, Solution
 from platoon.problem.params import MPCParams
 from platoon.problem.tracking import tracking_data
+from platoon.solvers.result import SequenceResult
 from platoon.studies.cases import random_cases
 
 __all__ = ["random_cases", "BenchRow", "bench_horizon"]
@@ -125,7 +126,7 @@ class _Tally:
     infeasible: int = 0
     dishonest: dict[str, int] = field(default_factory=lambda: {"enumeration": 0, "cplex": 0, "daqp": 0})
 
-    def compare(self, case: tuple, sol, raw, dq) -> None:
+    def compare(self, case: tuple, sol: Solution, raw: SequenceResult, dq: SequenceResult) -> None:
         """Feasibility and costs of one case: the enumeration (``sol``), CPLEX (``raw``), DAQP (``dq``)."""
         self.qps.append(sol.qps)
         self.seqs.append(sol.sequences)

@@ -109,9 +109,10 @@ class _Sampler:
         self._tick = os.sysconf("SC_CLK_TCK")
         self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def watch(self, procs) -> None:
+    def watch(self, procs: dict[str, subprocess.Popen]) -> None:
         for p in procs.values():
-            self.procs.setdefault(p.pid, _label(list(p.args)))
+            argv = [str(a) for a in p.args] if isinstance(p.args, list | tuple) else [str(p.args)]
+            self.procs.setdefault(p.pid, _label(argv))
 
     def _sample(self) -> None:
         for pid, label in list(self.procs.items()):
