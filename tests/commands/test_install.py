@@ -77,7 +77,7 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     assert len(list((tmp_path / "recordings").glob("*.logs/compile.log"))) == 1
     package = Path(where.strip()).parent
     assert list((package / "solvers" / "__pycache__").glob("kernels.screen-*.nbi"))
-    assert list((package / "control" / "__pycache__").glob("compiled.table-*.nbi"))
+    assert list((package / "problem" / "__pycache__").glob("compiled.table-*.nbi"))
     help_ = subprocess.run(
         [str(installed / "platoon"), "node", "--help"],
         cwd=tmp_path,
