@@ -51,8 +51,13 @@ def demo(
         None, help="Sim time [s] [default: the config's, 18 in paper.toml]."
     ),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    json_out: Path | None = typer.Option(
+        None, "--json", help="Also write the run's figures (wall and running time [s], gaps) as JSON."
+    ),
 ) -> None:
     """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
+    import time
+
     from platoon.sim.loop import simulate
 
     # The flags are config keys like any other, checked the same way (--followers 0: exit 2).
@@ -64,7 +69,12 @@ def demo(
             cfg = cfg.replace("sim.duration", duration, source="--duration")
     except ConfigError as exc:
         fail(str(exc))
-    res = simulate(cfg)
+    if json_out is not None:
+        check_writable("--json", json_out)
+    t0, first = time.monotonic(), []
+    res = simulate(cfg, on_tick=lambda n: first.append(time.monotonic()) if n == 0 else None)
+    end = time.monotonic()
+    running = end - first[0] if first else float("nan")
     p = cfg.mpc_params()
     gaps = res.gaps()
     columns = ["robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega| [rad/s]",
@@ -85,9 +95,23 @@ def demo(
             ]
         )
     print_tables(
-        f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s", columns, rows
+        f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s sim in "
+        f"{end - t0:.2f} s wall, {running:.2f} s running",
+        columns,
+        rows,
     )
     closest = float(gaps.min())
+    if json_out is not None:
+        figures = {
+            "followers": cfg.platoon.followers,
+            "ticks": len(res.t),
+            "sim_duration_s": cfg.sim.duration,
+            "wall_time_s": end - t0,
+            "startup_s": first[0] - t0 if first else float("nan"),
+            "running_s": running,
+            "min_gap_m": closest,
+        }
+        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
     if closest >= p.d_safe:
         console.print("[green]never closer than d_safe[/]")
     elif closest >= p.d_safe - 0.005:
@@ -342,6 +366,8 @@ def _end_run(cfg: Config, res: LaunchResult, json_out: Path | None) -> None:
             "ok": res.ok,
             "ticks": res.ticks,
             "wall_time_s": res.wall_time,
+            "startup_s": res.startup_s,
+            "running_s": res.running_s,
             "collisions": done.get("collisions", 0),
             "deadline_misses": done.get("deadline_misses", 0),
             "sim_duration_s": cfg.sim.duration,
@@ -426,7 +452,8 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
-        f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall"
+        f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall, "
+        f"{res.running_s:.2f} s running"
     )
     columns = ["robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega| [rad/s]",
                "infeasible steps", "solve med [ms]", "solve p99 [ms]"]  # fmt: skip

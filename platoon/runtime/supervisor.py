@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import subprocess
 import time
 from collections.abc import Callable
@@ -44,6 +45,22 @@ class LaunchResult:
     hung: list[str] = field(default_factory=list)
     #: why the launcher stopped the run, if it did (also in the world's done, when it had one)
     reason: str = ""
+    #: when (time.monotonic()) the launch began, the first tick came, and the world's done came
+    started: float = field(default_factory=time.monotonic)
+    first_tick_at: float | None = None
+    done_at: float | None = None
+
+    @property
+    def startup_s(self) -> float:
+        """Seconds from the launch to the first tick (nan if the run never ticked)."""
+        return self.first_tick_at - self.started if self.first_tick_at is not None else math.nan
+
+    @property
+    def running_s(self) -> float:
+        """Seconds from the first tick to the world's done: the run's running phase (nan if none)."""
+        if self.first_tick_at is None or self.done_at is None:
+            return math.nan
+        return self.done_at - self.first_tick_at
 
     @property
     def missing(self) -> list[str]:
@@ -175,6 +192,7 @@ class Supervisor:
         done = {"t": final["t"], "tick": tick, "reason": reason, "failed": ["world"]}
         self.router.put(self.keys.done, encode(done))
         self.result.done, self.result.failed, self.result.reason = done, ["world"], reason
+        self.result.done_at = time.monotonic()
 
     def _clock(self) -> None:
         """Take the clock's ticks: progress, and whether the final one has gone out."""
@@ -184,6 +202,8 @@ class Supervisor:
                 if msg.get("final"):
                     self.final = True
                 else:
+                    if self.result.first_tick_at is None:
+                        self.result.first_tick_at = time.monotonic()
                     self.result.ticks += 1
                     self.tick = max(self.tick, msg["tick"])
                     self.progress = time.monotonic()
@@ -383,6 +403,8 @@ def take_done(done: zenoh.Subscriber, result: LaunchResult) -> bool:
     """
     while result.done is None and (sample := done.try_recv()) is not None:
         result.done = parse(sample.payload.to_bytes(), "done")
+        if result.done is not None:
+            result.done_at = time.monotonic()
     if result.done is not None and not result.failed:
         failed = result.done.get("failed")
         if isinstance(failed, list) and all(isinstance(n, str) for n in failed):

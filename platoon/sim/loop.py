@@ -6,6 +6,7 @@ reference the multi-process platoon is checked against, and what ``platoon demo`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,8 +52,17 @@ class SimResult:
         return np.hypot(d[..., 0], d[..., 1])
 
 
-def simulate(cfg: Config, followers: int | None = None, duration: float | None = None) -> SimResult:
-    """Run the closed loop for ``duration`` [s] (default from the config)."""
+def simulate(
+    cfg: Config,
+    followers: int | None = None,
+    duration: float | None = None,
+    on_tick: Callable[[int], None] | None = None,
+) -> SimResult:
+    """Run the closed loop for ``duration`` [s] (default from the config).
+
+    ``on_tick(n)`` is called as tick n begins (after every controller is built), so a caller with
+    a clock can time the running phase apart from the start-up.
+    """
     K = cfg.platoon.followers if followers is None else followers
     T_end = cfg.sim.duration if duration is None else duration
     params = cfg.mpc_params()
@@ -67,6 +77,8 @@ def simulate(cfg: Config, followers: int | None = None, duration: float | None =
     feas = np.zeros((steps, K), dtype=bool)
     solve_ms = np.zeros((steps, K))
     for n in range(steps):
+        if on_tick is not None:
+            on_tick(n)
         t = n * Ts
         omega[n, 0] = prof.wheels(t, r, l)
         for k, ctrl in enumerate(ctrls):

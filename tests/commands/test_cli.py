@@ -19,10 +19,14 @@ def run(*args, timeout=120):
     )
 
 
-def test_demo_runs_and_reports():
-    out = run("demo")
+def test_demo_runs_and_reports(tmp_path):
+    figures = tmp_path / "demo.json"
+    out = run("demo", "--json", str(figures))
     assert out.returncode == 0, out.stderr
     assert "never closer than d_safe" in out.stdout and "f1" in out.stdout
+    data = json.loads(figures.read_text())
+    assert data["ticks"] == round(data["sim_duration_s"] / 0.11) and data["min_gap_m"] > 0.15
+    assert 0 < data["running_s"] < data["wall_time_s"] and data["startup_s"] > 0
 
 
 def test_bench_smoke(tmp_path):
@@ -257,6 +261,8 @@ def test_tables_fit_80_columns_with_their_units(tmp_path):
     data = json.loads(figures.read_text())
     assert set(data["followers"]) == {"f1", "f2"} and data["ok"] is True
     assert data["followers"]["f1"]["min_gap_m"] > 0.15
+    # The running phase, first tick to the world's done, apart from the start-up.
+    assert 0 < data["startup_s"] and 0 < data["running_s"] < data["wall_time_s"] - data["startup_s"] + 1e-9
     # The solver benchmark's 13 columns become side tables, none cut.
     out = at_80_columns("bench", "--horizons", "1", "--cases", "2", "--repeats", "1")
     assert out.returncode == 0, out.stderr
