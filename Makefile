@@ -39,9 +39,11 @@ lint: $(STAMP_TEST)
 	$(VENV)/bin/mypy platoon agents
 	$(VENV)/bin/lint-imports
 
-# Solver benchmark (enumeration against CPLEX), then whole platoons of 1, 5, 10, 20 followers.
+# Solver benchmark (enumeration against CPLEX); the runtime against the in-process loop (--quick:
+# K = 1, 10, 20); then whole platoons of 1, 5, 10, 20 followers, lockstep and realtime.
 bench: $(STAMP_TEST)
 	$(VENV)/bin/platoon bench
+	$(VENV)/bin/platoon bench-platoon --quick --json recordings/bench/quick.json
 	$(VENV)/bin/platoon bench-platoon --json recordings/bench/platoon.json
 
 # The paper's three simulated settings: run, record, report (reports/<fig>/).

@@ -102,9 +102,21 @@ def bench_platoon(
     ),
     out_dir: Path = typer.Option(Path("recordings/bench"), "--out", help="Where the runs' MCAP files go."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON."),
+    quick: bool = typer.Option(
+        False,
+        "--quick",
+        help="K = 1, 10, 20, 60 s lockstep, defaults: the runtime's cost against the in-process loop.",
+    ),
 ) -> None:
-    """Whole platoons of K followers: speed in lockstep, deadline misses and latency in realtime."""
-    from platoon.studies.bench_platoon import auto_grouping, measure_run
+    """Whole platoons of K followers: speed in lockstep, deadline misses and latency in realtime.
+
+    Each lockstep run's running phase (first tick to the world's done) is set against the same
+    controllers in one process (``platoon demo``), run here too: the ratio is the runtime's cost.
+    """
+    from platoon.studies.bench_platoon import auto_grouping, in_process_running, measure_run
+
+    if quick:
+        ks, duration, realtime_duration, groupings = "1,10,20", 60.0, 0.0, "1"
 
     try:
         k_list = [int(k) for k in ks.split(",") if k.strip()]
@@ -136,6 +148,8 @@ def bench_platoon(
                         progress=functools.partial(completed, prog, task),
                     )
                     prog.remove_task(task)
+                    if clock == "lockstep":
+                        fig.in_process_running_s = in_process_running(k, dur, out_dir / f"k{k}_demo.json")
                     figures.append(fig)
                     if not fig.ok:
                         err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
@@ -146,7 +160,8 @@ def bench_platoon(
     columns = ["K", "clock", "ctrl/proc", "first tick [s]", "running [s]", "total [s]", "sim-s / wall-s",
                "misses", "missed ticks in stalls", "longest stall [ms]", "latency med [ms]",
                "latency p99 [ms]", "round trip p99 [ms]", "CPU [s] (top nodes)", "peak [MiB]",
-               "min gap [m]"]  # fmt: skip
+               "min gap [m]", "in one process [s]", "ratio", "msgs / tick",
+               "CPU [ms] / tick"]  # fmt: skip
     table_rows = []
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
@@ -170,6 +185,10 @@ def bench_platoon(
                 cpu,
                 f"{peak:.0f}",
                 f"{f.min_gap_m:.4f}",
+                f"{f.in_process_running_s:.2f}",
+                f"{f.ratio:.1f}",
+                f"{f.messages_per_tick:.1f}",
+                ", ".join(f"{kind} {ms:.1f}" for kind, ms in f.cpu_ms_per_tick().items()),
             ]
         )
     print_tables(title, columns, table_rows, keys=3)

@@ -38,7 +38,16 @@ from platoon.config import load_config
 from platoon.io.recording import Recording, RecordingError, read_recording
 from platoon.runtime.launcher import auto_grouping, launch
 
-__all__ = ["RunFigures", "StallProbe", "measure_run", "missed_in_stalls", "auto_grouping", "latency_figures"]
+__all__ = [
+    "RunFigures",
+    "StallProbe",
+    "auto_grouping",
+    "in_process_running",
+    "latency_figures",
+    "measure_run",
+    "messages_per_tick",
+    "missed_in_stalls",
+]
 
 
 @dataclass
@@ -71,10 +80,46 @@ class RunFigures:
     probe_realtime: bool = False
     #: process label -> (CPU seconds, peak resident MiB)
     nodes: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: ticks that ran, and the messages the run's nodes published per tick (as recorded: every
+    #: key of the run but the recorder's derived Foxglove channels)
+    ticks: int = 0
+    messages_per_tick: float = math.nan
+    #: the same controllers in one process (``platoon demo``), its running phase [s], if measured
+    in_process_running_s: float = math.nan
+
+    @property
+    def ratio(self) -> float:
+        """The running phase over the in-process loop's (nan unless both were measured)."""
+        return self.running_s / self.in_process_running_s
+
+    def cpu_ms_per_tick(self) -> dict[str, float]:
+        """CPU [ms] per tick of each kind of process (the controllers summed, the launcher apart)."""
+        kinds: dict[str, float] = {}
+        for label, (cpu, _) in self.nodes.items():
+            kind = label.split()[0].split("-")[0] if not label.startswith("launcher") else "launcher"
+            kinds[kind] = kinds.get(kind, 0.0) + cpu
+        return {k: 1e3 * v / self.ticks for k, v in sorted(kinds.items())} if self.ticks else {}
 
     def as_dict(self) -> dict:
-        """The figures as a plain dict (for JSON)."""
-        return asdict(self)
+        """The figures as a plain dict (for JSON), the derived ones included."""
+        return {**asdict(self), "ratio": self.ratio, "cpu_ms_per_tick": self.cpu_ms_per_tick()}
+
+
+def messages_per_tick(rec: Recording) -> float:
+    """Messages the run's nodes published per tick, as recorded (derived Foxglove channels left out)."""
+    ticks = sum(1 for m in rec.topic("clock") if not m.get("final"))
+    sent = sum(len(msgs) for topic, msgs in rec.messages.items() if topic.startswith(f"platoon/{rec.run}/"))
+    return sent / ticks if ticks else math.nan
+
+
+def in_process_running(followers: int, duration: float, out: Path) -> float:
+    """The running phase [s] of the same controllers in one process: ``platoon demo --json``."""
+    cmd = [sys.executable, "-m", "platoon.commands.cli", "demo", "--followers", str(followers)]
+    cmd += ["--duration", f"{duration:g}", "--json", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0 or not out.exists():
+        return math.nan
+    return float(json.loads(out.read_text()).get("running_s") or math.nan)
 
 
 def latency_figures(rec: Recording) -> tuple[np.ndarray, np.ndarray]:
@@ -249,9 +294,10 @@ def measure_run(
     cpu1 = os.times()
     fig.ok = res.ok
     fig.total_s = end - t0
+    fig.ticks = res.ticks
     if first:
         fig.first_tick_s = first[0] - t0
-        fig.running_s = end - first[0]
+        fig.running_s = res.running_s  # first tick to the world's done
         fig.speed = duration / fig.running_s
     fig.nodes = dict(sorted(sampler.stats.items()))
     fig.nodes["launcher + router"] = (cpu1.user + cpu1.system - cpu0.user - cpu0.system, math.nan)
@@ -268,6 +314,7 @@ def measure_run(
         fig.missed_ticks, fig.missed_ticks_in_stalls = missed_in_stalls(
             rec, probe.stalls, followers + 1, cfg.run.deadline * cfg.mpc.Ts
         )
+    fig.messages_per_tick = messages_per_tick(rec)
     lat, trips = latency_figures(rec)
     if len(lat):
         fig.latency_ms_median, fig.latency_ms_p99 = float(np.median(lat)), float(np.percentile(lat, 99))

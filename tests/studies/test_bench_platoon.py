@@ -45,3 +45,46 @@ def test_missed_ticks_are_matched_to_the_stalls_they_fall_in():
     # second (10.30 to 10.392).
     assert missed_in_stalls(_Rec(timing), stalls, robots=2, window=0.055) == (3, 2)
     assert missed_in_stalls(_Rec(timing), [], robots=2, window=0.055) == (3, 0)
+
+
+@pytest.mark.slow
+def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
+    """Counted, so that a change that sends more (or fewer) messages is seen and its commit says why.
+
+    K = 3, 20 lockstep ticks: per robot the world's pose 4 times a tick (its substeps) and once at
+    the start, one command, one camera frame per frame period; per follower one diagnostics; the
+    clock and camera/ready each tick and once more at the end (the final tick), the timing each
+    tick, one done.
+    """
+    from collections import Counter
+
+    from platoon.config import load_config
+    from platoon.io.recording import read_recording
+    from platoon.runtime.launcher import launch
+    from platoon.studies.bench_platoon import messages_per_tick
+
+    over = ["platoon.followers=3", "sim.duration=2.2"]
+    res = launch(load_config(None, over), None, over, record=tmp_path / "m.mcap")
+    assert res.ok and res.ticks == 20
+    rec = read_recording(res.recording)
+    per_key = Counter()
+    for topic, msgs in rec.messages.items():
+        if topic.startswith(f"platoon/{rec.run}/"):
+            key = topic.split("/", 2)[2]
+            for robot in ("leader", "f1", "f2", "f3"):
+                key = key.replace(f"/{robot}/", "/<robot>/").removesuffix(f"/{robot}")
+            per_key[key] += len(msgs)
+    frames = len(rec.topic("camera/f1/pose"))
+    assert all(len(rec.topic(f"camera/{r}/pose")) == frames for r in ("leader", "f2", "f3"))
+    assert 0 < frames <= round(2.2 * 30) + 1
+    assert per_key == {
+        "world/<robot>/pose": 4 * (4 * 20 + 1),
+        "camera/<robot>/pose": 4 * frames,
+        "cmd": 4 * 20,
+        "mpc/<robot>/diagnostics": 3 * 20,
+        "clock": 21,
+        "camera/ready": 21,
+        "timing/world": 20,
+        "world/done": 1,
+    }, per_key
+    assert messages_per_tick(rec) == sum(per_key.values()) / 20
