@@ -160,8 +160,7 @@ def bench_platoon(
     columns = ["K", "clock", "ctrl/proc", "first tick [s]", "running [s]", "total [s]", "sim-s / wall-s",
                "misses", "missed ticks in stalls", "longest stall [ms]", "latency med [ms]",
                "latency p99 [ms]", "round trip p99 [ms]", "CPU [s] (top nodes)", "peak [MiB]",
-               "min gap [m]", "in one process [s]", "ratio", "msgs / tick",
-               "CPU [ms] / tick"]  # fmt: skip
+               "min gap [m]", "in one process [s]", "ratio", "msgs / tick"]  # fmt: skip
     table_rows = []
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
@@ -188,10 +187,17 @@ def bench_platoon(
                 f"{f.in_process_running_s:.2f}",
                 f"{f.ratio:.1f}",
                 f"{f.messages_per_tick:.1f}",
-                ", ".join(f"{kind} {ms:.1f}" for kind, ms in f.cpu_ms_per_tick().items()),
             ]
         )
     print_tables(title, columns, table_rows, keys=3)
+    kinds = sorted({kind for f in figures for kind in f.cpu_ms_per_tick()})
+    cpu_rows = [
+        [str(f.followers), f.clock, str(f.controllers_per_process)]
+        + [f"{f.cpu_ms_per_tick().get(kind, float('nan')):.1f}" for kind in kinds]
+        for f in figures
+    ]
+    cpu_title = "CPU [ms] per tick, by kind of process (controllers summed)"
+    print_tables(cpu_title, ["K", "clock", "ctrl/proc", *kinds], cpu_rows, keys=3)
     if json_out is not None:
         json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
     if not all(f.ok for f in figures):
