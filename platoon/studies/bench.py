@@ -145,10 +145,11 @@ class _Tally:
         """Count ``name`` dishonest when its cost is not what its wheel speeds really cost."""
         from platoon.problem.oracle import resimulate
 
+        if not feasible:
+            return
         state, leader = case
-        if feasible and abs(resimulate(self.params, state, leader, omega).cost - cost) > tol * max(
-            1.0, abs(cost)
-        ):
+        true = resimulate(self.params, state, leader, omega).cost
+        if abs(true - cost) > tol * max(1.0, abs(cost)):
             self.dishonest[name] += 1
 
 
