@@ -153,6 +153,15 @@ def bench_platoon(
                     figures.append(fig)
                     if not fig.ok:
                         err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
+    _print_platoon_tables(figures)
+    if json_out is not None:
+        json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
+    if not all(f.ok for f in figures):
+        raise typer.Exit(1)
+
+
+def _print_platoon_tables(figures: list) -> None:
+    """The platoon benchmark's tables: one row per run, then CPU per tick by kind of process."""
     title = (
         f"platoon benchmark ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{platform.python_implementation()} {platform.python_version()})"
@@ -198,7 +207,3 @@ def bench_platoon(
     ]
     cpu_title = "CPU [ms] per tick, by kind of process (controllers summed)"
     print_tables(cpu_title, ["K", "clock", "ctrl/proc", *kinds], cpu_rows, keys=3)
-    if json_out is not None:
-        json_out.write_text(json.dumps([f.as_dict() for f in figures], indent=2))
-    if not all(f.ok for f in figures):
-        raise typer.Exit(1)
