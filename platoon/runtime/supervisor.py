@@ -160,6 +160,7 @@ class Supervisor:
                     up.add(name)
                     gone_since.pop(name, None)
             if take_done(self.done, result):
+                self._clock()  # the last ticks' clocks may be waiting behind the done: counted too
                 break
             self._messages()
             if self.on_waiting is not None and result.ticks == 0:

@@ -65,9 +65,8 @@ def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
 
     over = ["platoon.followers=3", "sim.duration=2.2"]
     res = launch(load_config(None, over), None, over, record=tmp_path / "m.mcap")
-    assert res.ok
+    assert res.ok and res.ticks == 20  # the launcher counts every tick, the last one too
     rec = read_recording(res.recording)
-    # Ticks as the recording has them (the launcher may read the done before the last clock).
     assert sum(1 for m in rec.topic("clock") if not m.get("final")) == 20
     per_key = Counter()
     for topic, msgs in rec.messages.items():
