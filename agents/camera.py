@@ -1,8 +1,9 @@
 """Camera node: ground truth in, observed poses out, each delivered ``latency`` after capture.
 
 Per clock tick it waits until it holds every robot's ground truth up to the tick's time, makes
-the frames captured since the last tick, publishes those due by now, then ``camera/ready`` with
-the capture time of the newest frame of each robot it has delivered.
+the frames captured since the last tick, publishes those due by now (in one ``camera/poses``
+message), then ``camera/ready`` with the capture time of the newest frame of each robot it has
+delivered, the frames sent per robot and the ``camera/poses`` messages sent so far.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 
 from agents.common import NodeContext, in_sequence
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, parse
+from platoon.io.messages import Keys, encode, parse, poses_payload, split
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import robot_names
 from platoon.sim.camera import CameraModel, interpolate
@@ -29,26 +30,26 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     pending: list[tuple[float, int, str, float, bytes]] = []
     delivered: dict[str, float] = {}
     sent: dict[str, int] = {}  # frames published per robot, so a reader knows when it has all
+    batches = 0  # camera/poses messages published
     order = 0
     dropped = 0
-    poses = bus.subscribe(keys.world_pose("*"))
+    poses = bus.subscribe(keys.world_poses)
     clock = bus.subscribe(keys.clock)
-    pose_keys = {n: keys.camera_pose(n) for n in names}
-    for key in pose_keys.values():
-        bus.declare_publisher(key)
+    bus.declare_publisher(keys.camera_poses)
     put_ready = bus.serve_latest(keys.camera_ready)
     bus.ready()
 
     def take(sample: Sample) -> None:
         nonlocal dropped
-        msg = parse(sample[1], "pose")
-        hist = history.get(str(msg.get("robot"))) if msg is not None else None
-        if msg is None or hist is None:
-            dropped += 1
-        elif not hist or msg["t"] > hist[-1][0]:
-            hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
-            if len(hist) > 256:
-                del hist[:128]
+        for robot, _, payload in split(sample[1]) or [("", 0.0, b"")]:
+            msg = parse(payload, "pose") if robot in history else None
+            hist = history[robot] if msg is not None else None
+            if msg is None or hist is None:
+                dropped += 1
+            elif not hist or msg["t"] > hist[-1][0]:
+                hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
+                if len(hist) > 256:
+                    del hist[:128]
 
     expected = 0
     while True:
@@ -82,14 +83,17 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
                     payload = json.dumps(obs, separators=(",", ":"), sort_keys=True).encode()
                     heapq.heappush(pending, (tf + delay, order, n, tf, payload))
                     order += 1
+        out = []
         while pending and pending[0][0] <= t + 1e-9:
             _, _, n, captured, payload = heapq.heappop(pending)
-            bus.put(pose_keys[n], payload)
+            out.append(payload)
             delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
             sent[n] = sent.get(n, 0) + 1
-        put_ready(
-            encode({"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent, "dropped": dropped})
-        )
+        if out:
+            bus.put(keys.camera_poses, poses_payload(t, out))
+            batches += 1
+        ready = {"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent, "dropped": dropped}
+        put_ready(encode({**ready, "batches": batches}))
 
 
 def main(ctx: NodeContext) -> int:

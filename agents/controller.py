@@ -1,6 +1,7 @@
 """Controller node for one or several followers: camera frames in, a wheel command out every tick.
 
-At each ``camera/ready`` a follower takes its own and its predecessor's newest delivered frames,
+At each ``camera/ready`` a follower takes its own and its predecessor's newest delivered frames
+(from the ``camera/poses`` messages the ready counts; one subscription per process),
 rolls its own pose forward over the camera latency by the commands it sent, solves the hybrid
 MPC in the moving frame and publishes the command and diagnostics.  Before its first frames
 arrive it commands a standstill.
@@ -22,7 +23,7 @@ from agents.common import NodeContext, in_sequence, nice, robots_of
 from platoon.config import Config
 from platoon.control.controller import from_config as controller_from_config
 from platoon.control.observation import FrameBuffer, smooth_frames
-from platoon.io.messages import Keys, encode, parse
+from platoon.io.messages import Keys, encode, parse, split
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import predecessor
 
@@ -49,44 +50,19 @@ class FollowerShell:
         self.ctrl = controller_from_config(cfg)
         self.ctrl.warm_up()  # build the solver's caches now, not in the first ticks
         self.bus = bus
-        self.received = {me: 0, self.pred: 0}
         self.stale = 0
         #: frames dropped before they reached a buffer (a ``camera/ready`` out of sequence)
         self.dropped = 0
         _, field = cfg.layout()
         # Own frames: only the newest is used; the predecessor's newest 16 are averaged.
         self.frames = {me: FrameBuffer(field, size=1), self.pred: FrameBuffer(field)}
-        self.subs = {
-            me: bus.subscribe(keys.camera_pose(me)),
-            self.pred: bus.subscribe(keys.camera_pose(self.pred)),
-        }
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)
         bus.declare_publisher(self.cmd_key)
         bus.declare_publisher(self.diag_key)
 
-    def sync(self, msg: dict[str, Any]) -> None:
-        """Joining a run under way: frames sent before ``msg`` went by unseen."""
-        for robot in self.received:
-            self.received[robot] = _count(msg.get("sent", {}).get(robot, 0))
-
-    def _take(self, robot: str, sample: Sample) -> None:
-        self.received[robot] += 1
-        # Malformed, NaN or outside the field: counted, and the last good estimate stays.
-        self.frames[robot].offer(parse(sample[1], "pose"))
-
     def step(self, msg: dict, step_start: float) -> None:
-        """Answer one ``camera/ready``: take the frames it announces, solve, publish."""
+        """Answer one ``camera/ready`` (its frames taken): solve, publish."""
         t, tick = msg["t"], msg["tick"]
-        sent = msg.get("sent", {})
-        for robot, sub in self.subs.items():
-            want = _count(sent.get(robot, 0))
-            # Every frame the camera says it sent is in before the step (good or not).
-            while True:
-                while (s := sub.try_recv()) is not None:
-                    self._take(robot, s)
-                if self.received[robot] >= want:
-                    break
-                self._take(robot, sub.recv())
         t0 = time.perf_counter()
         own_buf, pred_buf = self.frames[self.me], self.frames[self.pred]
         diag = {
@@ -141,6 +117,57 @@ class FollowerShell:
         self.bus.put(self.diag_key, encode(diag))
 
 
+class Frames:
+    """The process's subscription to ``camera/poses``: each frame to the followers that use it.
+
+    Parameters
+    ----------
+    bus : Bus
+        The bus it subscribes on (the first follower's).
+    keys : Keys
+    shells : list of FollowerShell
+    """
+
+    def __init__(self, bus: Bus, keys: Keys, shells: list[FollowerShell]) -> None:
+        self.sub = bus.subscribe(keys.camera_poses)
+        self.shells = shells
+        #: ``camera/poses`` messages taken (good or not), to match ``camera/ready``'s count
+        self.received = 0
+        self.users: dict[str, list[FollowerShell]] = {}
+        for shell in shells:
+            for robot in shell.frames:
+                self.users.setdefault(robot, []).append(shell)
+
+    def sync(self, msg: dict[str, Any]) -> None:
+        """Joining a run under way: messages sent before ``msg`` went by unseen."""
+        self.received = _count(msg.get("batches", 0))
+
+    def take_until(self, msg: dict[str, Any]) -> None:
+        """Every ``camera/poses`` message the camera says it sent is in (good or not)."""
+        want = _count(msg.get("batches", 0))
+        while True:
+            while (s := self.sub.try_recv()) is not None:
+                self._take(s)
+            if self.received >= want:
+                return
+            self._take(self.sub.recv())
+
+    def _take(self, sample: Sample) -> None:
+        self.received += 1
+        frames = split(sample[1])
+        if frames is None:  # unreadable: whose frames they were is unknown
+            for shell in self.shells:
+                shell.dropped += 1
+            return
+        for robot, _, payload in frames:
+            users = self.users.get(robot)
+            if users:
+                # Malformed, NaN or outside the field: counted, and the last good estimate stays.
+                frame = parse(payload, "pose")
+                for shell in users:
+                    shell.frames[robot].offer(frame)
+
+
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
     """Step every follower of ``buses`` (name -> its own bus) on each ``camera/ready``; returns 0.
 
@@ -148,6 +175,7 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
     """
     shells = [FollowerShell(cfg, bus, keys, me) for me, bus in buses.items()]
     first = shells[0]
+    frames = Frames(first.bus, keys, shells)
     ready = first.bus.subscribe(keys.camera_ready)
     for shell in shells:
         shell.bus.ready()
@@ -166,11 +194,11 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
                 shell.dropped += 1
             continue
         if expected is None:
-            for shell in shells:
-                shell.sync(msg)
+            frames.sync(msg)
         expected = msg["tick"] + 1
         if msg.get("final"):
             return 0
+        frames.take_until(msg)
         for shell in shells:
             shell.step(msg, time.monotonic())
 

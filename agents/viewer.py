@@ -14,7 +14,7 @@ from typing import Any
 from agents.common import NodeContext
 from platoon.config import Config
 from platoon.io.live import LiveServer
-from platoon.io.messages import MAX_PAYLOAD, Keys, decode, encode
+from platoon.io.messages import MAX_PAYLOAD, Keys, decode, encode, per_robot
 from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus, parse_address
 
@@ -41,7 +41,11 @@ def serve(cfg: Config, bus: Bus, keys: Keys, server: LiveServer) -> int:
             msg = None
         t = msg.get("t") if msg is not None else None
         log_ns = int(round(t * 1e9)) if isinstance(t, (int, float)) and t == t and abs(t) < 1e9 else None
-        channels.key(key).log(payload, log_time=log_ns)
+        poses = per_robot(key, payload)  # every robot's pose of an instant: on its own channel
+        items: list[tuple[str, Any, bytes]] = poses or [(key, t, payload)]
+        for topic, at, data in items:
+            ns = log_ns if at is t else int(round(at * 1e9))
+            channels.key(topic).log(data, log_time=ns)
         for d in scene.feed(key, msg):
             channels.derived(d).log(d.payload, log_time=d.log_ns)
         if key == keys.clock and log_ns is not None:

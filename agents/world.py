@@ -1,6 +1,7 @@
 """World node: the clock master, applying wheel commands to the pymunk world.
 
-It publishes ground truth at every physics substep, and collision events.
+It publishes ground truth at every physics substep (every robot's in one message), and collision
+events.
 
 Lockstep: tick n starts when its clock message goes out and ends when every robot's command for
 tick n is in.  Realtime: ticks start every Ts of wall time; a command not in by ``deadline * Ts``
@@ -16,7 +17,7 @@ import numpy as np
 
 from agents.common import NodeContext, expected_nodes
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, parse
+from platoon.io.messages import Keys, encode, parse, poses_payload
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import robot_names
 from platoon.sim.world import World, clip_command
@@ -60,9 +61,7 @@ class WorldNode:
         self.inbox = bus.inbox(keys.cmd("*"), keys.stop, keys.brake)
         # camera/ready, to tell a camera that sent nothing from controllers that did not answer.
         self.ready_sub = bus.subscribe(keys.camera_ready)
-        self.pose_keys = [keys.world_pose(n) for n in self.names]
-        for k in self.pose_keys:
-            bus.declare_publisher(k)
+        bus.declare_publisher(keys.world_poses)
         self.put_clock = bus.serve_latest(keys.clock)
         bus.ready()
 
@@ -175,10 +174,12 @@ class WorldNode:
 
     # ------------------------------------------------------------------ what goes out
     def publish_poses(self, t: float) -> None:
-        """Ground truth of every robot at ``t``."""
-        for i, n in enumerate(self.names):
-            x, y, th = self.world.poses[i].tolist()
-            self.bus.put(self.pose_keys[i], encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
+        """Ground truth of every robot at ``t``, in one message (recorded per robot)."""
+        poses = [
+            encode({"t": t, "x": x, "y": y, "theta": th, "robot": n})
+            for n, (x, y, th) in zip(self.names, self.world.poses.tolist())
+        ]
+        self.bus.put(self.keys.world_poses, poses_payload(t, poses))
 
     def watchdog(self, tick: int, t: float) -> None:
         """Realtime: a robot whose newest command is too old (or whose node is gone) is braked."""

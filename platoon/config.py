@@ -199,11 +199,15 @@ class RunConfig:
     #: wall seconds without a tick after which the run fails, naming the nodes it waits for
     stall_timeout: float = 10.0
     #: followers' controllers per OS process (each keeps its own Zenoh session and keys);
-    #: 0: as many as give one controller process per CPU core
-    controllers_per_process: int = 1
+    #: 0: as many as give one controller process per CPU core (the default: on two cores it
+    #: saves most of the start-up and a wake-up per follower per tick, docs/benchmarks.md)
+    controllers_per_process: int = 0
     #: authenticate every node (a random credential each, per run) and let each put only its
     #: own keys (Zenoh's usrpwd authentication and access control, at the router)
     secure: bool = True
+    #: start the run's nodes by forking them from one process that imported their code once
+    #: (``agents.zygote``); false: each is a fresh ``python -m agents`` (same code, same bits)
+    fork_server: bool = True
 
 
 @dataclass(frozen=True)

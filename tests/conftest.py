@@ -150,19 +150,38 @@ def watch_foxglove():
 
 #: Loaded by every Python process of a run through PYTHONPATH (the ``faults`` fixture): in a
 #: node, SIGUSR1 exits with code 1 and SIGUSR2 with code 0, and a node named in
-#: ``PLATOON_TEST_CRASH`` exits 1 as it starts.  No hook of the package's own.
+#: ``PLATOON_TEST_CRASH`` exits 1 as it starts.  A node forked by the fork server never starts
+#: an interpreter: in the fork server, the title each node takes arms it.  No hook of the
+#: package's own.
 SITECUSTOMIZE = """
 import os, signal
-_cmd = open("/proc/self/cmdline", "rb").read().decode(errors="replace").split("\\0")
-if "agents" in _cmd:
-    _i = _cmd.index("agents")
-    _kind = _cmd[_i + 1] if len(_cmd) > _i + 1 else ""
-    _robot = _cmd[_cmd.index("--robot") + 1] if "--robot" in _cmd else ""
-    _name = f"{_kind}-{_robot}" if _robot else _kind
+
+
+def _arm(cmd):
+    if "agents.zygote" in cmd:  # the fork server: arm each node it forks, once it is named
+        import setproctitle
+
+        real = setproctitle.setproctitle
+
+        def title(text, real=real):
+            real(text)
+            _arm(text.split(" "))
+
+        setproctitle.setproctitle = title
+        return
+    if "agents" not in cmd:
+        return
+    i = cmd.index("agents")
+    kind = cmd[i + 1] if len(cmd) > i + 1 else ""
+    robot = cmd[cmd.index("--robot") + 1] if "--robot" in cmd else ""
+    name = f"{kind}-{robot}" if robot else kind
     signal.signal(signal.SIGUSR1, lambda *a: os._exit(1))
     signal.signal(signal.SIGUSR2, lambda *a: os._exit(0))
-    if _name in os.environ.get("PLATOON_TEST_CRASH", "").split(";"):
+    if name in os.environ.get("PLATOON_TEST_CRASH", "").split(";"):
         os._exit(1)
+
+
+_arm(open("/proc/self/cmdline", "rb").read().decode(errors="replace").split("\\0"))
 """
 
 

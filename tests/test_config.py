@@ -81,7 +81,6 @@ def test_the_long_chain_config_is_paper_toml_with_a_longer_chain_and_a_finer_cam
         "platoon.followers": 20,
         "camera.width_px": 1920,
         "camera.height_px": 1080,
-        "run.controllers_per_process": 0,
     }
 
 

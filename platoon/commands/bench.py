@@ -22,6 +22,8 @@ from platoon.commands.common import (
     fail,
     print_tables,
 )
+from platoon.config import load_config
+from platoon.errors import UsageError
 
 
 @app.command()
@@ -107,6 +109,11 @@ def bench_platoon(
         "--quick",
         help="K = 1, 10, 20, 60 s lockstep, defaults: the runtime's cost against the in-process loop.",
     ),
+    overrides: list[str] = typer.Option(
+        [],
+        "--set",
+        help="Override a config key of every run: section.key=value (e.g. run.fork_server=false).",
+    ),
 ) -> None:
     """Whole platoons of K followers: speed in lockstep, deadline misses and latency in realtime.
 
@@ -116,7 +123,7 @@ def bench_platoon(
     from platoon.studies.bench_platoon import auto_grouping, in_process_running, measure_run
 
     if quick:
-        ks, duration, realtime_duration, groupings = "1,10,20", 60.0, 0.0, "1"
+        ks, duration, realtime_duration, groupings = "1,10,20", 60.0, 0.0, "auto"
 
     try:
         k_list = [int(k) for k in ks.split(",") if k.strip()]
@@ -128,6 +135,10 @@ def bench_platoon(
     if not modes or any(g != "auto" and not (g.isdigit() and int(g) >= 1) for g in modes):
         fail(f"--groupings: expected integers >= 1 or 'auto', got {groupings!r}")
     check_folder("--out", out_dir)
+    try:
+        load_config(None, overrides)
+    except UsageError as exc:
+        fail(f"--set: {exc}")
     if json_out is not None:
         check_writable("--json", json_out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -145,6 +156,7 @@ def bench_platoon(
                         dur,
                         per,
                         out_dir / f"k{k}_{clock}_{per}.mcap",
+                        extra=overrides,
                         progress=functools.partial(completed, prog, task),
                     )
                     prog.remove_task(task)

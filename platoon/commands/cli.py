@@ -161,7 +161,7 @@ def run(
     controllers_per_process: int | None = typer.Option(
         None,
         "--controllers-per-process",
-        help="Followers' controllers per OS process (default 1; 0: one controller process per core).",
+        help="Followers' controllers per OS process (default 0: one controller process per core).",
     ),
     verbose: bool = typer.Option(
         False, "--verbose", "-v", help="Log at DEBUG level (logs in recordings/<run>.logs/)."

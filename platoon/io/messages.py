@@ -5,13 +5,13 @@ Keys live under ``platoon/<run>/``:
 ================================================  ============  ==================================
 key                                               schema        published by
 ================================================  ============  ==================================
-``world/<robot>/pose``                            ``pose``      world: ground truth, every substep
+``world/poses``                                   ``poses``     world: every robot's ground truth, per substep
 ``world/events``                                  ``event``     world: collisions, watchdog brakes
 ``world/done``                                    ``done``      world: the run is over
 ``control/stop``                                  ``stop``      launcher: brake all and end the run
 ``control/brake``                                 ``brake``     launcher: these robots stand, the run goes on
 ``config``                                        (queryable)   launcher: the run's config and its hash
-``camera/<robot>/pose``                           ``pose``      camera: observed pose, ``t`` = capture
+``camera/poses``                                  ``poses``     camera: the frames delivered at a tick
 ``camera/ready``                                  ``ready``     camera: all frames due by ``t`` sent
 ``cmd/<robot>``                                   ``command``   controller / leader: wheel speeds
 ``mpc/<robot>/diagnostics``                       ``diagnostics`` controller
@@ -20,6 +20,12 @@ key                                               schema        published by
 ``alive/<node>``                                  (liveliness)  every node, a Zenoh liveliness token
 ``viewer``                                        ``viewer``    viewer: where Foxglove connects
 ================================================  ============  ==================================
+
+On the wire the world and the camera send one message per instant (``poses``: ``{"t", "poses"}``,
+a list of ``pose`` objects that name their robot); a recording keeps them as they were before, one
+channel per robot (``world/<robot>/pose``, ``camera/<robot>/pose``, ``t`` of a frame = its capture),
+each payload the bytes of its object in the list (:func:`split`), so readers of recordings, old and
+new, see one kind of file.
 
 The channels derived for Foxglove (``foxglove/tf``, ``foxglove/scene``, ``foxglove/<robot>/gap``,
 ``.../wheels``, ``.../status``) are not keys of the bus: the recorder and the viewer make them,
@@ -37,6 +43,8 @@ import json
 import math
 from typing import Any
 
+import msgspec
+
 from platoon.errors import UsageError
 from platoon.problem.chain import robot_names
 
@@ -50,6 +58,10 @@ __all__ = [
     "parse",
     "conforms",
     "MAX_PAYLOAD",
+    "split",
+    "loads",
+    "poses_payload",
+    "per_robot",
 ]
 
 #: Payloads above this size are dropped unread [bytes].
@@ -66,12 +78,22 @@ class Keys:
         self.root = f"platoon/{run}"
 
     def world_pose(self, robot: str) -> str:
-        """Ground truth of ``robot``."""
+        """Ground truth of ``robot``: a recording's channel (the wire has :attr:`world_poses`)."""
         return f"{self.root}/world/{robot}/pose"
 
     def camera_pose(self, robot: str) -> str:
-        """Observed pose of ``robot``."""
+        """Observed pose of ``robot``: a recording's channel (the wire has :attr:`camera_poses`)."""
         return f"{self.root}/camera/{robot}/pose"
+
+    @property
+    def world_poses(self) -> str:
+        """Ground truth of every robot at one instant (the wire; recorded per robot)."""
+        return f"{self.root}/world/poses"
+
+    @property
+    def camera_poses(self) -> str:
+        """The frames the camera delivers at one tick (the wire; recorded per robot)."""
+        return f"{self.root}/camera/poses"
 
     def cmd(self, robot: str) -> str:
         """Wheel command of ``robot``."""
@@ -155,6 +177,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object",
         "required": ["t", "x", "y", "theta"],
         "properties": {"t": _NUM, "x": _NUM, "y": _NUM, "theta": _NUM, "robot": {"type": "string"}},
+    },
+    "poses": {
+        "title": "platoon.Poses",
+        "type": "object",
+        "required": ["t", "poses"],
+        "properties": {"t": _NUM, "poses": {"type": "array"}},
     },
     "command": {
         "title": "platoon.Command",
@@ -244,9 +272,21 @@ def encode(msg: dict[str, Any]) -> bytes:
     return json.dumps(msg, separators=(",", ":"), sort_keys=True, allow_nan=False).encode()
 
 
+#: msgspec's decoder of any JSON: the same Python values as ``json.loads``, a few times faster.
+_ANY = msgspec.json.Decoder()
+
+
+def loads(payload: bytes) -> Any:
+    """``json.loads``, fast: msgspec first, ``json`` for what only it reads (NaN tokens, 1e999)."""
+    try:
+        return _ANY.decode(payload)
+    except msgspec.DecodeError:
+        return json.loads(payload)
+
+
 def decode(payload: bytes) -> dict[str, Any]:
     """JSON object from bytes; ValueError if it is not one."""
-    msg = json.loads(payload)
+    msg = loads(payload)
     if not isinstance(msg, dict):
         raise ValueError("payload is not a JSON object")
     return msg
@@ -258,7 +298,7 @@ def schema_for_key(key: str) -> str | None:
     if len(parts) < 3 or parts[0] != "platoon":
         return None
     rest = parts[2:]
-    if rest[-1] == "pose" and rest[0] in ("world", "camera"):
+    if rest[-1] == "pose" and rest[0] in ("world", "camera") and len(rest) == 3:
         return "pose"
     if rest[0] == "cmd":
         return "command"
@@ -266,6 +306,8 @@ def schema_for_key(key: str) -> str | None:
         return "diagnostics"
     return {
         ("clock",): "clock",
+        ("world", "poses"): "poses",
+        ("camera", "poses"): "poses",
         ("camera", "ready"): "ready",
         ("world", "events"): "event",
         ("world", "done"): "done",
@@ -345,3 +387,90 @@ def parse(payload: bytes, schema: str) -> dict[str, Any] | None:
     except ValueError:
         return None
     return msg if conforms(msg, SCHEMAS[schema]) else None
+
+
+def poses_payload(t: float, poses: list[bytes]) -> bytes:
+    """One ``poses`` message from the payloads of its ``pose`` objects (as :func:`encode` writes).
+
+    Joined as bytes, so each object's bytes in the list are the bytes it has on its own: the
+    recorder splits them back unchanged (:func:`split`).
+    """
+    return b'{"poses":[' + b",".join(poses) + b'],"t":' + json.dumps(t).encode() + b"}"
+
+
+class _Poses(msgspec.Struct):
+    poses: list[msgspec.Raw]
+
+
+class _Whose(msgspec.Struct):
+    robot: str
+    t: float
+
+
+_POSES = msgspec.json.Decoder(_Poses)
+_WHOSE = msgspec.json.Decoder(_Whose)
+
+
+def _split_slowly(payload: bytes) -> list[tuple[str, float, bytes]] | None:
+    """:func:`split` for what msgspec refuses: JSON's NaN tokens of a broken camera, say."""
+    try:
+        msg = json.loads(payload)
+    except ValueError:
+        return None
+    poses = msg.get("poses") if isinstance(msg, dict) else None
+    if not isinstance(poses, list):
+        return None
+    out = []
+    for pose in poses:
+        if (
+            isinstance(pose, dict)
+            and isinstance(pose.get("robot"), str)
+            and type(pose.get("t")) in (int, float)
+        ):
+            # Written by json.dumps with these settings: written again, the bytes are the same.
+            out.append(
+                (
+                    pose["robot"],
+                    float(pose["t"]),
+                    json.dumps(pose, separators=(",", ":"), sort_keys=True).encode(),
+                )
+            )
+    return out
+
+
+def split(payload: bytes) -> list[tuple[str, float, bytes]] | None:
+    """A ``poses`` message as (robot, t, the pose's own bytes) per pose; None if unreadable.
+
+    A pose that names no robot or has no time is left out.  The bytes of each pose are those it
+    has in the message, which are those :func:`encode` gives it alone.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        return None
+    try:
+        raws = _POSES.decode(payload).poses
+        out = []
+        for raw in raws:
+            whose = _WHOSE.decode(raw)
+            out.append((whose.robot, whose.t, bytes(raw)))
+        return out
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return _split_slowly(payload)
+
+
+#: Keys (after ``platoon/<run>/``) whose messages hold poses of every robot, and their robots' kind.
+_BATCHED = {"world/poses": "world", "camera/poses": "camera"}
+
+
+def per_robot(key: str, payload: bytes) -> list[tuple[str, float, bytes]] | None:
+    """A ``world/poses`` or ``camera/poses`` message as (robot's key, t, bytes) per pose.
+
+    The robot's key is the ``world/<robot>/pose`` or ``camera/<robot>/pose`` of a recording.
+    None for any other key, and for such a message that cannot be read (kept as it came).
+    """
+    root, _, rest = key.partition("/")
+    run, _, rest = rest.partition("/")
+    kind = _BATCHED.get(rest)
+    poses = split(payload) if kind is not None else None
+    if poses is None:
+        return None
+    return [(f"{root}/{run}/{kind}/{robot}/pose", t, data) for robot, t, data in poses]

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 from mcap.writer import CompressionType, Writer
 
 from platoon.errors import RecordingError
-from platoon.io.messages import SCHEMAS, schema_for_key
+from platoon.io.messages import SCHEMAS, loads, per_robot, schema_for_key
 
 if TYPE_CHECKING:
     from platoon.io.scene import Derived, SceneBuilder
@@ -100,21 +100,33 @@ class Recorder:
     def write(
         self, key: str, payload: bytes, msg: dict[str, Any] | None = None, wall_ns: int | None = None
     ) -> None:
-        """Record one message of ``key`` exactly as received; ``msg`` is its decoded form."""
+        """Record one message of ``key`` exactly as received; ``msg`` is its decoded form.
+
+        A ``world/poses`` or ``camera/poses`` message goes in as the messages it holds, one per
+        robot on its ``world/<robot>/pose`` or ``camera/<robot>/pose`` channel (the bytes of each
+        as they are in the message; ``t`` of each its own), as recordings always had them.
+        """
         wall_ns = time.time_ns() if wall_ns is None else wall_ns
-        if msg is not None and isinstance(msg.get("t"), (int, float)) and math.isfinite(msg["t"]):
-            self._t = float(msg["t"])
-        log_ns = int(round(self._t * 1e9))
-        self._w.add_message(self._channel(key), log_ns, payload, wall_ns, self._seq)
+        poses = per_robot(key, payload)
+        if poses is not None:
+            for topic, at, data in poses:
+                self._add(topic, at, data, wall_ns)
+        else:
+            self._add(key, msg.get("t") if msg is not None else None, payload, wall_ns)
         # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
         # being filled.
         self._file.flush()
-        self._seq += 1
-        self.count += 1
         if self._scene is not None:
             for d in self._scene.feed(key, msg):
                 self._w.add_message(self._derived_channel(d), d.log_ns, d.payload, wall_ns, self._seq)
                 self._seq += 1
+
+    def _add(self, topic: str, t: Any, payload: bytes, wall_ns: int) -> None:
+        if isinstance(t, (int, float)) and math.isfinite(t):
+            self._t = float(t)
+        self._w.add_message(self._channel(topic), int(round(self._t * 1e9)), payload, wall_ns, self._seq)
+        self._seq += 1
+        self.count += 1
 
     def finish(self) -> None:
         """Write the summary and footer and close the file."""
@@ -161,7 +173,7 @@ class _Messages(Mapping):
                 out = []
                 for lt, data in self._raw[topic]:
                     try:
-                        out.append((lt, json.loads(data), data))
+                        out.append((lt, loads(data), data))
                     except ValueError:
                         continue  # not JSON: not a message of ours
             self._decoded[topic] = out

@@ -7,7 +7,8 @@ them all:
 =========================  ==========================  ===========================================
 topic                      schema (encoding)           what
 =========================  ==========================  ===========================================
-``foxglove/tf``            ``foxglove.FrameTransforms``  every robot's pose in the ``world`` frame
+``foxglove/tf``            ``foxglove.FrameTransforms``  every robot's pose in the ``world`` frame (a run's
+                                                       recording: every robot's in one message)
                            (protobuf)
 ``foxglove/scene``         ``foxglove.SceneUpdate``    robots as discs with a heading arrow, a
                            (protobuf)                  d_safe circle around each predecessor, each
@@ -196,6 +197,8 @@ class SceneBuilder:
         if len(parts) < 4 or parts[0] != "platoon" or (len(parts) == 5 and parts[3] not in self._robots):
             return []
         kind, t = parts[2], float(msg["t"])
+        if kind == "world" and parts[-1] == "poses" and len(parts) == 4:
+            return self._instant(msg, t)
         if kind == "world" and parts[-1] == "pose" and len(parts) == 5:
             return self._pose(parts[3], msg, t)
         if kind == "cmd" and len(parts) == 4 and parts[3] in self._robots:
@@ -242,15 +245,44 @@ class SceneBuilder:
                 out.append(self._scene(t))
         return out
 
-    def _transform(self, name: str, pose: tuple[float, float, float], t: float) -> Derived:
-        tf = FrameTransform(
+    def _instant(self, msg: dict[str, Any], t: float) -> list[Derived]:
+        """Every robot's ground truth at ``t`` (a ``world/poses`` message): one transform message."""
+        named = []
+        for pose in msg.get("poses", []):
+            name = pose.get("robot") if isinstance(pose, dict) else None
+            robot = self._robots.get(name) if isinstance(name, str) else None
+            try:
+                xyth = (float(pose["x"]), float(pose["y"]), float(pose["theta"]))
+            except (KeyError, TypeError, ValueError):
+                continue
+            if robot is not None:
+                robot.pose = xyth
+                named.append((pose["robot"], xyth))
+        if not named or not (t - self._last_scene >= self.period - 1e-9 or t < self._last_scene):
+            return []
+        self._last_scene = t
+        for name, _ in named:
+            self._robots[name].t = t
+        tfs = [self._frame(name, xyth, t) for name, xyth in named]
+        data = FrameTransforms(transforms=tfs).encode()
+        return [
+            Derived(TF_TOPIC, self._tf_schema, "protobuf", data, int(round(t * 1e9))),
+            *self._gaps(t),
+            self._scene(t),
+        ]
+
+    @staticmethod
+    def _frame(name: str, pose: tuple[float, float, float], t: float) -> FrameTransform:
+        return FrameTransform(
             timestamp=_stamp(t),
             parent_frame_id="world",
             child_frame_id=name,
             translation=Vector3(x=pose[0], y=pose[1], z=0.0),
             rotation=_yaw(pose[2]),
         )
-        msg = FrameTransforms(transforms=[tf])
+
+    def _transform(self, name: str, pose: tuple[float, float, float], t: float) -> Derived:
+        msg = FrameTransforms(transforms=[self._frame(name, pose, t)])
         return Derived(TF_TOPIC, self._tf_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
 
     def _gaps(self, t: float) -> list[Derived]:

@@ -20,7 +20,7 @@ from pathlib import Path
 from platoon.config import Config
 from platoon.io.messages import Keys, encode
 from platoon.runtime.paths import RunPaths
-from platoon.runtime.processes import Unit, await_compile, end_all, spawn, warm_kernels
+from platoon.runtime.processes import Child, ForkServer, Unit, await_compile, end_all, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
 from platoon.runtime.supervisor import LaunchResult, Supervisor
 from platoon.shipped import resolve_config
@@ -82,7 +82,7 @@ def launch(
     on_tick: Callable[[float], None] | None = None,
     external: tuple[str, ...] = (),
     run_id: str | None = None,
-    on_spawn: Callable[[dict[str, subprocess.Popen]], None] | None = None,
+    on_spawn: Callable[[dict[str, Child]], None] | None = None,
     log_level: str = "INFO",
     on_router: Callable[[str], None] | None = None,
     on_waiting: Callable[[list[str]], None] | None = None,
@@ -125,12 +125,17 @@ def launch(
     paths = RunPaths.of(run, record)
     paths.logs.mkdir(parents=True, exist_ok=True)
     handler = _log_to(paths.logs / "launcher.log", log_level)
-    procs: dict[str, subprocess.Popen] = {}
+    procs: dict[str, Child] = {}
     result = LaunchResult(run, paths.recording)
     t0 = time.monotonic()
     grace = 10.0
     router: RunRouter | None = None
+    server: ForkServer | None = None
     try:
+        if cfg.run.fork_server:  # importing the nodes' code while the router opens
+            server = ForkServer(
+                _server_args(run, config_path, overrides, log_level), _node_env(None), paths.logs
+            )
         # Credentials, one per node, in <recording stem>.auth/ (0700), gone when the run ends.
         router = RunRouter(
             cfg, keys, paths.auth, listen=listen, tls_dir=tls_dir, external=external, done=lambda: result.done
@@ -140,10 +145,9 @@ def launch(
         if on_router is not None:
             on_router(router.endpoint)
         env = _node_env(router)
-        units = plan(
-            cfg, _node_args(run, config_path, overrides, router.connect, log_level), paths, foxglove, external
-        )
-        start(cfg, units, procs, env, paths.logs)
+        common = _node_args(run, config_path, overrides, router.connect, log_level)
+        units = plan(cfg, common, paths, foxglove, external)
+        start(cfg, units, procs, env, paths.logs, server)
         if on_spawn is not None:
             on_spawn(dict(procs))
         assert router.session is not None
@@ -160,7 +164,9 @@ def launch(
             ready=router.ready,
             result=result,
             on_tick=on_tick,
-            restart=lambda unit: spawn(unit.label, [*unit.args, "--join"], env, paths.logs, append=True),
+            restart=lambda unit: spawn(
+                unit.label, [*unit.args, "--join"], env, paths.logs, append=True, server=server
+            ),
             external=external,
             on_waiting=on_waiting,
             on_viewer=on_viewer,
@@ -173,6 +179,8 @@ def launch(
         raise
     finally:
         finish(result, procs, grace, router)
+        if server is not None:
+            server.close()
         result.wall_time = time.monotonic() - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
         _stop_logging(handler)
@@ -190,20 +198,26 @@ def _node_args(
     return common
 
 
-def _node_env(router: RunRouter) -> dict[str, str]:
+def _server_args(run: str, config_path: Path | None, overrides: list[str], log_level: str) -> list[str]:
+    """The fork server's arguments: the run's config, as its nodes get it (no endpoint yet)."""
+    args = ["--run", run, "--config", str(resolve_config(config_path).resolve()), "--log-level", log_level]
+    for o in overrides:
+        args += ["--set", o]
+    return args
+
+
+def _node_env(router: RunRouter | None) -> dict[str, str]:
     """The nodes' environment: this checkout importable, the launcher's PID, the credentials' folder."""
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     env["PLATOON_LAUNCHER_PID"] = str(os.getpid())  # a node ends when this process dies
-    if router.auth is not None:
+    if router is not None and router.auth is not None:
         env["PLATOON_AUTH"] = str(router.auth.folder)  # the folder's path, never a password
     return env
 
 
-def _interrupted(
-    router: RunRouter | None, keys: Keys, procs: dict[str, subprocess.Popen], result: LaunchResult
-) -> None:
+def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], result: LaunchResult) -> None:
     """Ctrl-C or SIGTERM, at any point (nodes still starting included).
 
     The world brakes every robot and ends the run, the recorder finishes the file, the rest are
@@ -224,15 +238,13 @@ def _interrupted(
             pass
 
 
-def finish(
-    result: LaunchResult, procs: dict[str, subprocess.Popen], grace: float, router: RunRouter | None
-) -> None:
+def finish(result: LaunchResult, procs: dict[str, Child], grace: float, router: RunRouter | None) -> None:
     """End every node still running (``grace`` [s] first), note their exits, close the router.
 
     Nodes that had to be ended after the world's done (hung) fail the run with them.
     """
     ended = end_all(procs, grace=grace)
-    result.returncodes = {n: p.returncode for n, p in procs.items()}
+    result.returncodes = {n: p.wait() for n, p in procs.items()}  # every one has ended
     if result.done is not None and not result.interrupted and not result.failed:
         result.hung = [n for n in ended if n != "compile"]
         result.failed = list(result.hung)
@@ -241,13 +253,26 @@ def finish(
 
 
 def start(
-    cfg: Config, units: list[Unit], procs: dict[str, subprocess.Popen], env: dict[str, str], log_dir: Path
+    cfg: Config,
+    units: list[Unit],
+    procs: dict[str, Child],
+    env: dict[str, str],
+    log_dir: Path,
+    server: ForkServer | None = None,
 ) -> None:
     """Start every unit into ``procs`` (each node name -> its process); the kernels compiled first.
 
-    On a fresh install the solver's kernels are compiled once in a process of their own while
-    the other nodes start, before the controllers do (each would compile them otherwise).
+    With a fork server that is ready every node is forked from it (it compiled the kernels, if
+    they were not cached, while importing).  Without: on a fresh install the solver's kernels are
+    compiled once in a process of their own while the other nodes start, before the controllers
+    do (each would compile them otherwise).
     """
+    if server is not None and server.wait_ready(max(120.0, cfg.run.startup_timeout)):
+        for unit in units:
+            procs.update(
+                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
+            )
+        return
     controllers = [u for u in units if u.label.startswith(("controller-", "controllers-"))]
     solves = controllers and cfg.mpc.backend in ("enumeration", "brute")
     warm = warm_kernels(env, log_dir) if solves else None

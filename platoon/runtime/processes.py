@@ -6,15 +6,22 @@ Every child is started in a session (process group) of its own and ended by its 
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
+import os
+import selectors
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, TypeAlias
 
 __all__ = [
+    "Child",
+    "ForkServer",
+    "Forked",
     "Unit",
     "await_compile",
     "end_all",
@@ -48,6 +55,147 @@ class Unit:
         ]
 
 
+class Forked:
+    """A node forked by the :class:`ForkServer`, waited for as a child (``Popen``'s ways).
+
+    The launcher is a child subreaper, so the node, once its fork-server parent's intermediate
+    has exited, is this process's child: ``waitpid`` gives its exit code, and its PID cannot
+    pass to another process until it is reaped here.
+    """
+
+    def __init__(self, pid: int, args: list[str]) -> None:
+        self.pid, self.args = pid, args
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        """The exit code (negative: the signal), or None while it runs."""
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # not ours to wait for: gone, its code unknown
+                self.returncode = 1
+                return self.returncode
+            if pid == self.pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Wait for the exit; ``subprocess.TimeoutExpired`` after ``timeout`` [s]."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while (code := self.poll()) is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            time.sleep(0.002)
+        return code
+
+    def send_signal(self, sig: int) -> None:
+        """Signal the node, if it has not been reaped (its PID is still its own)."""
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        """SIGTERM."""
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        """SIGKILL."""
+        self.send_signal(signal.SIGKILL)
+
+
+#: A node's process: spawned, or forked by the fork server.
+Child: TypeAlias = "subprocess.Popen[Any] | Forked"
+
+
+def become_subreaper() -> bool:
+    """Make this process a child subreaper (Linux), so forked nodes end up its children."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    pr_set_child_subreaper = 36
+    return bool(ctypes.CDLL(None).prctl(pr_set_child_subreaper, 1, 0, 0, 0) == 0)
+
+
+class ForkServer:
+    """The launcher's end of ``python -m agents.zygote`` (:mod:`agents.zygote`).
+
+    Parameters
+    ----------
+    common : list of str
+        The run and its config: ``--run``, ``--config``, ``--set``..., ``--log-level``.
+    env : dict
+        Its environment (each node's comes with the request to fork it).
+    log_dir : Path
+        Where ``zygote.log`` goes.
+    """
+
+    def __init__(self, common: list[str], env: dict[str, str], log_dir: Path) -> None:
+        become_subreaper()
+        with open(log_dir / "zygote.log", "wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "agents.zygote", *common],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=out,
+                env=env,
+                start_new_session=True,
+            )
+        self.ready: bool | None = None  # None: not known yet
+
+    def _answer(self, timeout: float) -> dict[str, Any] | None:
+        assert self.proc.stdout is not None
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            if not sel.select(timeout):
+                return None
+        line = self.proc.stdout.readline()
+        try:
+            return json.loads(line) if line else None
+        except ValueError:
+            return None
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Whether it has imported everything within ``timeout`` [s] (it is ended if not)."""
+        if self.ready is None:
+            self.ready = bool((self._answer(timeout) or {}).get("ready"))
+            if not self.ready:
+                log.warning("the fork server is not ready (see zygote.log): nodes are spawned")
+                self.close()
+        return self.ready
+
+    def fork(
+        self, args: list[str], log_path: Path, env: dict[str, str], append: bool = False
+    ) -> Forked | None:
+        """Fork the node ``python -m agents ARGS`` with ``env``; None if the fork server cannot."""
+        if not self.ready or self.proc.poll() is not None:
+            return None
+        assert self.proc.stdin is not None
+        try:
+            request = {"args": args, "log": str(log_path), "append": append, "env": env}
+            self.proc.stdin.write((json.dumps(request) + "\n").encode())
+            self.proc.stdin.flush()
+        except OSError:
+            return None
+        answer = self._answer(10.0) or {}
+        if "pid" not in answer:
+            log.warning("the fork server could not fork %s: %s", args[0], answer.get("error"))
+            return None
+        return Forked(int(answer["pid"]), [sys.executable, "-m", "agents", *args])
+
+    def close(self) -> None:
+        """End the fork server (its stdin closed; killed if it does not go)."""
+        self.ready = False
+        try:
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+            self.proc.wait(timeout=2.0)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
 def popen(argv: list[str], log_path: Path, env: dict[str, str], append: bool = False) -> subprocess.Popen:
     """A child in its own session, its output in ``log_path`` (after what is there, if ``append``)."""
     out = open(log_path, "ab" if append else "wb")
@@ -65,11 +213,22 @@ def popen(argv: list[str], log_path: Path, env: dict[str, str], append: bool = F
 
 
 def spawn(
-    name: str, args: list[str], env: dict[str, str], log_dir: Path, append: bool = False
-) -> subprocess.Popen:
-    """Start node process ``name`` (``python -m agents ARGS``), its output in ``<log_dir>/<name>.log``."""
-    proc = popen([sys.executable, "-m", "agents", *args], log_dir / f"{name}.log", env, append)
-    log.debug("started %s (pid %d)", name, proc.pid)
+    name: str,
+    args: list[str],
+    env: dict[str, str],
+    log_dir: Path,
+    append: bool = False,
+    server: ForkServer | None = None,
+) -> Child:
+    """Start node process ``name`` (``python -m agents ARGS``), its output in ``<log_dir>/<name>.log``.
+
+    Forked by ``server`` when there is one that can (imports paid once), else spawned.
+    """
+    forked = server.fork(args, log_dir / f"{name}.log", env, append) if server is not None else None
+    proc: Child = forked or popen(
+        [sys.executable, "-m", "agents", *args], log_dir / f"{name}.log", env, append
+    )
+    log.debug("%s %s (pid %d)", "forked" if forked else "started", name, proc.pid)
     return proc
 
 
@@ -106,7 +265,7 @@ def warm_kernels(env: dict[str, str], log_dir: Path) -> subprocess.Popen | None:
     return popen([sys.executable, "-c", WARM], log_dir / "compile.log", env)
 
 
-def await_compile(warm: subprocess.Popen, procs: dict[str, subprocess.Popen], timeout: float) -> None:
+def await_compile(warm: subprocess.Popen, procs: dict[str, Child], timeout: float) -> None:
     """Wait for the kernels' compile, but no longer than ``timeout`` [s] or until a node dies.
 
     A node that died meanwhile is the supervisor's to report; a compile that failed or took too
@@ -122,13 +281,13 @@ def await_compile(warm: subprocess.Popen, procs: dict[str, subprocess.Popen], ti
         log.warning("compiling the kernels failed (exit %s): see compile.log", warm.returncode)
 
 
-def end_all(procs: dict[str, subprocess.Popen], grace: float) -> list[str]:
+def end_all(procs: dict[str, Child], grace: float) -> list[str]:
     """End every node: ``grace`` seconds to finish on its own, then SIGTERM, then SIGKILL.
 
     A stopped node (SIGSTOP) can do nothing with the time given: it is killed at once.  Returns
     the names of the nodes that did not end by themselves.
     """
-    ended: list[subprocess.Popen] = []
+    ended: list[Child] = []
     for p in procs.values():
         if p.poll() is None and process_state(p) in ("T", "t"):
             log.warning("pid %d is stopped: killed", p.pid)
@@ -155,7 +314,7 @@ def end_all(procs: dict[str, subprocess.Popen], grace: float) -> list[str]:
     return [n for n, p in procs.items() if p in ended]
 
 
-def process_state(proc: subprocess.Popen) -> str:
+def process_state(proc: Child) -> str:
     """The process's state letter from /proc (R, S, D, T: stopped, Z, ...); "" when gone or unknown."""
     try:
         with open(f"/proc/{proc.pid}/stat", encoding="ascii") as f:

@@ -15,7 +15,7 @@ import zenoh
 from platoon.config import Config
 from platoon.io.messages import Keys, encode, parse
 from platoon.problem.chain import node_names
-from platoon.runtime.processes import Unit, process_state
+from platoon.runtime.processes import Child, Unit, process_state
 from platoon.runtime.router import fifo
 
 __all__ = ["LaunchResult", "Supervisor", "take_done"]
@@ -99,7 +99,7 @@ class Supervisor:
     """
 
     cfg: Config
-    procs: dict[str, subprocess.Popen]
+    procs: dict[str, Child]
     units: dict[str, Unit]
     router: zenoh.Session
     keys: Keys
@@ -110,7 +110,7 @@ class Supervisor:
     ready: zenoh.Subscriber
     result: LaunchResult
     on_tick: Callable[[float], None] | None
-    restart: Callable[[Unit], subprocess.Popen]
+    restart: Callable[[Unit], Child]
     external: tuple[str, ...]
     on_waiting: Callable[[list[str]], None] | None = None
     on_viewer: Callable[[str], None] | None = None
@@ -175,7 +175,7 @@ class Supervisor:
             if self._act(self._failed() + gone) or self._stalled() or world.poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
                 if not take_done(self.done, result) and world.poll() is not None:
-                    self._end_for_the_world(world.returncode)
+                    self._end_for_the_world(world.poll() or 0)
                 break
             time.sleep(0.005)
 
@@ -387,8 +387,7 @@ class Supervisor:
         if process_state(world) in ("T", "t"):
             # A stopped world cannot answer: ended, and the run ended in its place.
             world.kill()
-            world.wait()
-            self._end_for_the_world(world.returncode, f"stopped: {reason}")
+            self._end_for_the_world(world.wait(), f"stopped: {reason}")
             self.result.failed = list(names)
             return
         try:

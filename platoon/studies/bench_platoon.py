@@ -37,6 +37,7 @@ from platoon.analysis.metrics import summary
 from platoon.config import load_config
 from platoon.io.recording import Recording, RecordingError, read_recording
 from platoon.runtime.launcher import auto_grouping, launch
+from platoon.runtime.processes import Child
 
 __all__ = [
     "RunFigures",
@@ -106,9 +107,28 @@ class RunFigures:
 
 
 def messages_per_tick(rec: Recording) -> float:
-    """Messages the run's nodes published per tick, as recorded (derived Foxglove channels left out)."""
+    """Messages the run's nodes published per tick (derived Foxglove channels left out).
+
+    A recording keeps each robot's pose on a channel of its own; on the wire of a run since the
+    batched poses, the world sent one message per instant (one per distinct time of its
+    channels) and the camera the number its last ``camera/ready`` counts.
+    """
     ticks = sum(1 for m in rec.topic("clock") if not m.get("final"))
-    sent = sum(len(msgs) for topic, msgs in rec.messages.items() if topic.startswith(f"platoon/{rec.run}/"))
+    prefix = f"platoon/{rec.run}/"
+    readies = rec.topic("camera/ready")
+    batched = any("batches" in m for m in readies)
+    sent, instants = 0, set[int]()
+    for topic in rec.messages:
+        if not topic.startswith(prefix):
+            continue
+        parts = topic[len(prefix) :].split("/")
+        if batched and len(parts) == 3 and parts[0] in ("world", "camera") and parts[2] == "pose":
+            if parts[0] == "world":
+                instants.update(lt for lt, _ in rec.messages.raw(topic))
+            continue
+        sent += len(rec.messages.raw(topic))
+    if batched:
+        sent += len(instants) + max(int(m.get("batches", 0)) for m in readies)
     return sent / ticks if ticks else math.nan
 
 
@@ -154,7 +174,7 @@ class _Sampler:
         self._tick = os.sysconf("SC_CLK_TCK")
         self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def watch(self, procs: dict[str, subprocess.Popen]) -> None:
+    def watch(self, procs: dict[str, Child]) -> None:
         for p in procs.values():
             argv = [str(a) for a in p.args] if isinstance(p.args, list | tuple) else [str(p.args)]
             self.procs.setdefault(p.pid, _label(argv))

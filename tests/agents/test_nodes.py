@@ -21,7 +21,7 @@ from agents.common import expected_nodes
 from platoon.config import load_config
 from platoon.control.controller import from_config
 from platoon.control.observation import smooth_frames
-from platoon.io.messages import Keys, decode, encode, parse
+from platoon.io.messages import Keys, decode, encode, parse, per_robot, poses_payload
 from platoon.io.recording import read_recording
 from platoon.io.transport import Drained, MemoryRouter, key_matches
 from platoon.problem.chain import robot_names
@@ -49,7 +49,13 @@ def clock(tick: int, Ts: float, **extra) -> bytes:
 
 
 def decoded(router: MemoryRouter, expr: str) -> list[dict]:
-    return [json.loads(p) for p in router.published(expr)]
+    """Messages on keys matching ``expr``; a robot's pose key finds its poses in the batches."""
+    out = []
+    for key, payload in router.log:
+        for k, _, p in per_robot(key, payload) or [(key, 0.0, payload)]:
+            if key_matches(expr, k):
+                out.append(json.loads(p))
+    return out
 
 
 def test_key_expressions_match_as_zenoh_does():
@@ -266,9 +272,9 @@ def truth_script(cfg, ticks: int, speed: float, junk: bool = False):
 
     for tick in range(ticks + 1):
         times = [0.0] if tick == 0 else [(tick - 1) * Ts + (s + 1) * Ts / sub for s in range(sub)]
-        batch = [(KEYS.world_pose(n), pose(i, t)) for t in times for i, n in enumerate(names)]
+        batch = [(KEYS.world_poses, poses_payload(t, [pose(i, t) for i in range(len(names))])) for t in times]
         if junk and tick == 2:
-            batch.insert(0, (KEYS.world_pose("leader"), b"[1, 2]"))
+            batch.insert(0, (KEYS.world_poses, b"[1, 2]"))
         batch.append((KEYS.clock, clock(tick, Ts, **({"final": True} if tick == ticks else {}))))
         yield batch
 
@@ -315,24 +321,23 @@ def camera_script(cfg, ticks: int, lead_x: float, bad: dict[int, bytes]):
     """Per tick: one frame of f1 and one of the leader (captured 50 ms before), then ready."""
     Ts = cfg.mpc.Ts
     sent = {"f1": 0, "leader": 0}
+    batches = 0
     for tick in range(ticks + 1):
         t = round(tick * Ts, 9)
         batch = []
         if tick >= 1:  # no frame before tick 1: the controller must brake, not guess
             tc = t - 0.05
-            batch += [
-                (KEYS.camera_pose("f1"), frame("f1", tc, 0.3, 0.3)),
-                (KEYS.camera_pose("leader"), frame("leader", tc, lead_x, 0.3)),
-            ]
+            frames = [frame("f1", tc, 0.3, 0.3), frame("leader", tc, lead_x, 0.3)]
+            batch.append((KEYS.camera_poses, poses_payload(t, frames)))
             sent["f1"] += 1
             sent["leader"] += 1
-        if tick in bad:
-            batch.append((KEYS.camera_pose("leader"), bad[tick]))
+        if tick in bad:  # a message of its own
+            batch.append((KEYS.camera_poses, bad[tick]))
             sent["leader"] += 1
+        batches += len(batch)
         final = {"final": True} if tick == ticks else {}
-        batch.append(
-            (KEYS.camera_ready, encode({"t": t, "tick": tick, "frames": {}, "sent": dict(sent), **final}))
-        )
+        ready = {"t": t, "tick": tick, "frames": {}, "sent": dict(sent), "batches": batches}
+        batch.append((KEYS.camera_ready, encode({**ready, **final})))
         yield batch
 
 
@@ -346,7 +351,8 @@ def run_controller(cfg, ticks, lead_x, bad):
 def test_controller_answers_every_ready_with_the_controllers_command():
     cfg = load_config()
     ticks, lead_x = 6, 0.65
-    bad = {3: b"\x00garbage", 4: frame("leader", 0.3, 99.0, 0.3)}  # malformed; outside the field
+    # Unreadable; a frame outside the field.
+    bad = {3: b"\x00garbage", 4: poses_payload(0.4, [frame("leader", 0.3, 99.0, 0.3)])}
     router = run_controller(cfg, ticks, lead_x, bad)
     cmds = decoded(router, KEYS.cmd("f1"))
     diags = decoded(router, KEYS.diagnostics("f1"))

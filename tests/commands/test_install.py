@@ -72,9 +72,10 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
-    # A fresh install: the launcher compiled the kernels once, before the controllers, into the
-    # installed package's numba cache.
-    assert len(list((tmp_path / "recordings").glob("*.logs/compile.log"))) == 1
+    # A fresh install: the fork server compiled the kernels once, before any node was forked, into
+    # the installed package's numba cache.
+    logs = list((tmp_path / "recordings").glob("*.logs/zygote.log"))
+    assert len(logs) == 1 and "compiling the solver's kernels" in logs[0].read_text()
     package = Path(where.strip()).parent
     assert list((package / "solvers" / "__pycache__").glob("kernels.screen-*.nbi"))
     assert list((package / "problem" / "__pycache__").glob("compiled.table-*.nbi"))

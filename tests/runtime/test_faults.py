@@ -115,7 +115,13 @@ def test_a_node_that_exits_0_before_the_end_is_a_failure(tmp_path, faults):
 
 
 def test_lockstep_brake_goes_on_to_the_end_and_the_braked_robot_stands(tmp_path, faults):
-    over = ['run.on_failure="brake"', "platoon.followers=3", "sim.duration=20.0"]
+    # One controller per process: the one killed is f2's alone.
+    over = [
+        'run.on_failure="brake"',
+        "platoon.followers=3",
+        "sim.duration=20.0",
+        "run.controllers_per_process=1",
+    ]
     cfg = load_config(None, over)
     kill = faults.At("controller-f2", signal.SIGKILL, 40, cfg.mpc.Ts)  # the leader is driving then
     res = launch(cfg, None, over, record=tmp_path / "b.mcap", on_spawn=kill.spawn, on_tick=kill.tick)

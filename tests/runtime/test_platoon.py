@@ -630,6 +630,15 @@ def test_losing_a_hand_started_node_is_seen_by_its_liveliness(tmp_path, backgrou
     assert seen_after < 5.0
 
 
+def _kind_of(pid: int) -> str:
+    """The node kind a process's command line names (``python -m agents KIND ...``)."""
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+        words = f.read().replace(b"\0", b" ").decode().split()
+    if "agents.zygote" in words:
+        return "zygote"
+    return words[words.index("agents") + 1] if "agents" in words else ""
+
+
 def _processes_of_run(run_id: str) -> list[int]:
     """PIDs whose command line names ``run_id`` (read from /proc)."""
     import os
@@ -680,7 +689,9 @@ def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
         while time.monotonic() < deadline and (not recording.exists() or recording.stat().st_size < 20_000):
             time.sleep(0.2)
         nodes = [p for p in _processes_of_run(run_id) if p != cli.pid]
-        assert len(nodes) == 5, "the run did not start its nodes"
+        kinds = sorted(_kind_of(p) for p in nodes)
+        # The five nodes (forked, each named as if spawned) and the fork server.
+        assert kinds == ["camera", "controller", "leader", "recorder", "world", "zygote"], kinds
         cli.kill()
         cli.wait()
         deadline = time.monotonic() + 5

@@ -51,10 +51,10 @@ def test_missed_ticks_are_matched_to_the_stalls_they_fall_in():
 def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
     """Counted, so that a change that sends more (or fewer) messages is seen and its commit says why.
 
-    K = 3, 20 lockstep ticks: per robot the world's pose 4 times a tick (its substeps) and once at
-    the start, one command, one camera frame per frame period; per follower one diagnostics; the
-    clock and camera/ready each tick and once more at the end (the final tick), the timing each
-    tick, one done.
+    K = 3, 20 lockstep ticks: the world's poses of every robot 4 times a tick (its substeps) and
+    once at the start, in one message each (recorded per robot); the camera's frames of a tick in
+    one message; per robot one command; per follower one diagnostics; the clock and camera/ready
+    each tick and once more at the end (the final tick), the timing each tick, one done.
     """
     from collections import Counter
 
@@ -88,4 +88,8 @@ def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
         "timing/world": 20,
         "world/done": 1,
     }, per_key
-    assert messages_per_tick(rec) == sum(per_key.values()) / 20
+    batches = rec.topic("camera/ready")[-2]["batches"]  # the last before the final tick
+    # 20 ticks, frames delivered from the camera's latency on (its first tick or two: none).
+    assert 18 <= batches <= 20
+    wire = sum(per_key.values()) - per_key["world/<robot>/pose"] - per_key["camera/<robot>/pose"]
+    assert messages_per_tick(rec) == (wire + (4 * 20 + 1) + batches) / 20

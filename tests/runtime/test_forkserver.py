@@ -1,0 +1,142 @@
+"""The fork server: a forked node looks, dies and reports like a spawned one (agents/zygote.py)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from platoon.io.bus import free_port
+from platoon.runtime.processes import Forked, ForkServer
+
+
+def _common(run: str) -> list[str]:
+    """The run and its config: the fork server's arguments (a node's, but for the endpoint)."""
+    return ["--run", run, "--log-level", "INFO", "--set", "platoon.followers=3"]
+
+
+def _node(kind: str, common: list[str], *more: str) -> list[str]:
+    # Nobody listens on the endpoint: a node keeps trying to connect (bus.CONNECT_TIMEOUT), alive.
+    return [kind, *common, "--connect", f"tcp/127.0.0.1:{free_port()}", *more]
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PLATOON_LAUNCHER_PID=str(os.getpid()))
+
+
+@pytest.fixture
+def server(tmp_path):
+    made = []
+
+    def make(common: list[str]) -> ForkServer:
+        fs = ForkServer(common, _env(), tmp_path)
+        made.append(fs)
+        assert fs.wait_ready(120.0), (tmp_path / "zygote.log").read_text()
+        return fs
+
+    yield make
+    for fs in made:
+        fs.close()
+
+
+def _cmdline(pid: int) -> str:
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+        return f.read().replace(b"\0", b" ").decode().strip()
+
+
+def _ppid(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[1])
+
+
+def test_a_forked_node_is_named_and_is_the_launchers_child(server, tmp_path):
+    common = _common("fz1")
+    fs = server(common)
+    node = fs.fork(_node("controller", common, "--robot", "f1,f2"), tmp_path / "c.log", _env())
+    assert isinstance(node, Forked)
+    try:
+        # Named as a spawned node is, kind, run and every robot written out; the server names none.
+        deadline = time.monotonic() + 5
+        while "--robot" not in _cmdline(node.pid) and time.monotonic() < deadline:
+            time.sleep(0.01)  # named once it is the launcher's child
+        line = _cmdline(node.pid)
+        assert " -m agents controller --run fz1 " in line and line.endswith("--robot f1,f2"), line
+        assert "--robot" not in _cmdline(fs.proc.pid) and "agents.zygote" in _cmdline(fs.proc.pid)
+        # Reparented to this process (a child subreaper): waited for here, in a session of its own.
+        deadline = time.monotonic() + 5
+        while _ppid(node.pid) != os.getpid() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _ppid(node.pid) == os.getpid()
+        assert os.getsid(node.pid) == node.pid
+        assert node.poll() is None
+        node.send_signal(signal.SIGKILL)
+        assert node.wait(timeout=5) == -signal.SIGKILL
+        node.kill()  # reaped: signalling it again does nothing (its PID is no longer its own)
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+
+
+def test_a_forked_node_exits_as_a_spawned_one_and_logs_to_its_own_file(server, tmp_path):
+    common = _common("fz2")
+    fs = server(common)
+    log = tmp_path / "bad.log"
+    log.write_text("before\n")
+    node = fs.fork(_node("controller", common, "--robot", "f9"), log, _env(), append=True)
+    assert node is not None
+    assert node.wait(timeout=10) == 2  # bad usage: exit 2, one line
+    text = log.read_text()
+    assert text.startswith("before\n") and "error: controller:" in text and "f9" in text
+    with pytest.raises(subprocess.TimeoutExpired):
+        Forked(fs.proc.pid, ["zygote"]).wait(timeout=0.05)  # one that runs on: waited for in vain
+
+
+def test_a_forked_node_dies_with_its_launcher(tmp_path):
+    """The launcher (here a child process) killed hard: the node it had forked ends too."""
+    import sys
+
+    script = f"""
+import os, sys, time
+from pathlib import Path
+from platoon.runtime.processes import ForkServer
+common = {_common("fz3")!r}
+args = {_node("controller", _common("fz3"), "--robot", "f1")!r}
+env = dict(os.environ, PLATOON_LAUNCHER_PID=str(os.getpid()))
+fs = ForkServer(common, env, Path({str(tmp_path)!r}))
+assert fs.wait_ready(120.0)
+node = fs.fork(args, Path({str(tmp_path / "c.log")!r}), env)
+print(node.pid, flush=True)
+time.sleep(60)
+"""
+    launcher = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    pid = None
+    try:
+        assert launcher.stdout is not None
+        pid = int(launcher.stdout.readline())
+        deadline = time.monotonic() + 5
+        while "--robot f1" not in _cmdline(pid) and time.monotonic() < deadline:
+            time.sleep(0.01)  # named once it is the launcher's child
+        assert "--robot f1" in _cmdline(pid)
+        launcher.kill()
+        launcher.wait()
+        deadline = time.monotonic() + 5
+        while os.path.exists(f"/proc/{pid}") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        # Gone, or a zombie that init reaps: not running on.
+        assert (
+            not os.path.exists(f"/proc/{pid}")
+            or "Z" in open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1][:3]
+        )
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+        if pid is not None and os.path.exists(f"/proc/{pid}"):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
