@@ -173,6 +173,11 @@ class SceneBuilder:
         self._tf_schema = FrameTransforms.get_schema()
         self._scene_schema = SceneUpdate.get_schema()
         self._json = {name: _json_schema(name) for name in DERIVED_JSON_SCHEMAS}
+        # The d_safe circle, made once: each scene places it with its line's pose.
+        self._ring = [
+            Point3(x=d_safe * math.cos(a), y=d_safe * math.sin(a), z=0.0)
+            for a in (2 * math.pi * k / 48 for k in range(48))
+        ]
 
     @classmethod
     def for_config(cls, cfg: dict[str, Any]) -> SceneBuilder:
@@ -333,15 +338,12 @@ class SceneBuilder:
         )
         lines, spheres = [], []
         if name != self._order[-1]:  # every robot but the last is someone's predecessor
-            ring = [
-                Point3(x=x + self.d_safe * math.cos(a), y=y + self.d_safe * math.sin(a), z=0.005)
-                for a in (2 * math.pi * k / 48 for k in range(48))
-            ]
             lines.append(
                 LinePrimitive(
                     type=LinePrimitiveLineType.LineLoop,
+                    pose=Pose(position=Vector3(x=x, y=y, z=0.005), orientation=_yaw(0.0)),
                     thickness=0.004,
-                    points=ring,
+                    points=self._ring,
                     color=_color((0.9, 0.2, 0.2), 0.7),
                 )
             )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import os
 import re
 import subprocess
@@ -133,6 +134,10 @@ def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, deco
     assert len(f3.lines) == 1 and len(f3.lines[0].points) == 3  # its predicted path over N = 2
     assert [len(line.points) for line in by_id["f1"].lines] == [48, 3]  # circle, then path
     assert [len(line.points) for line in by_id["leader"].lines] == [48]  # the d_safe circle
+    # The circle: d_safe around its robot (points about the line's pose, at the robot's disc).
+    ring, disc = by_id["leader"].lines[0], by_id["leader"].cylinders[0]
+    assert (ring.pose.position.x, ring.pose.position.y) == (disc.pose.position.x, disc.pose.position.y)
+    assert all(abs(math.hypot(p.x, p.y) - 0.15) < 1e-12 for p in ring.points)  # paper.toml's d_safe
     # The server's clock is the sim time (a 10 s run).
     assert seen["times"] and 2e9 < max(seen["times"]) < 11e9
 
