@@ -91,3 +91,28 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
         [str(installed / "platoon"), "configs"], cwd=tmp_path, capture_output=True, text=True, timeout=60
     )
     assert configs.returncode == 0 and "long_chain" in configs.stdout and "site-packages" in configs.stdout
+
+
+def test_the_wheel_runs_from_a_read_only_install(installed, tmp_path):
+    """The install folder mounted read-only (a mount namespace of its own: root writes through
+    permissions): nothing of a run writes there; numba keeps its cache in the user's folder."""
+    venv = installed.parent
+    home = tmp_path / "home"
+    home.mkdir()
+    script = (
+        f"mount --bind {venv} {venv} && mount -o remount,bind,ro {venv} && "
+        f"! touch {venv}/probe 2>/dev/null && "
+        f"HOME={home} {installed / 'platoon'} run --duration 3 --set run.fork_server=true"
+    )
+    out = subprocess.run(
+        ["unshare", "--mount", "--propagation", "private", "sh", "-c", script],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
+    assert not (venv / "probe").exists()
+    # The kernels' cache could not go beside the sources: it went to the user's cache folder.
+    assert list(home.glob(".cache/numba/**/kernels.screen-*.nbi"))
