@@ -18,9 +18,10 @@ forks each node it is asked for.  A forked node is the node it would have been:
 
 Protocol, one JSON line each way: the launcher writes ``{"args": [...], "log": PATH, "append":
 bool, "env": {...}}`` (the node's environment: the run's credentials folder is made after the fork
-server starts); the fork server answers ``{"pid": N}`` (or ``{"error": "..."}``).  It answers
-``{"ready": true}`` once, when everything is imported, and ends when its stdin closes.  It never
-opens a Zenoh session (a forked child must not inherit Zenoh's threads).
+server starts); the fork server answers ``{"pid": N}`` (or ``{"error": "..."}``).  It says
+``{"ready": "nodes"}`` once the nodes' code is imported, builds the run's solver on
+``{"preload": "solver"}`` and says ``{"ready": true}`` (:func:`serve`), and ends when its stdin
+closes.  It never opens a Zenoh session (a forked child must not inherit Zenoh's threads).
 """
 
 from __future__ import annotations
@@ -47,9 +48,14 @@ log = logging.getLogger("agents.zygote")
 REPARENT_TIMEOUT = 5.0
 
 
-def preload(argv: list[str]) -> None:
-    """Import every node's modules and build the run's solver (its kernels loaded) once."""
+def preload_nodes() -> None:
+    """Import every node's modules (the solver's compiled kernels are loaded later)."""
     from agents import camera, controller, leader, recorder, viewer, world  # noqa: F401  (to be inherited)
+
+
+def preload_solver(argv: list[str]) -> None:
+    """Build the run's solver once: numba imported, the kernels loaded (or compiled)."""
+    from agents import controller
     from platoon.config import load_config
 
     a = _parser().parse_args(argv)
@@ -147,25 +153,44 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def serve(argv: list[str]) -> int:
-    """Preload, say ready, then fork a node per request line until stdin closes; returns 0."""
+    """Preload, say ready, then answer a request per line until stdin closes; returns 0.
+
+    Two stages, so that the nodes without a solver start while the solver's kernels load: first
+    the nodes' modules (``{"ready": "nodes"}``), then, on ``{"preload": "solver"}``, the run's
+    solver (``{"ready": true}``).  Any other request is a node to fork (``{"pid": N}``).
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher's Ctrl-C is for the nodes
     out = sys.stdout
     sys.stdout = sys.stderr  # nothing but answers on the launcher's pipe
-    preload(argv)
-    # What the nodes inherit is out of the collector's way: a collection in a node walks none of
-    # it (nor writes to its pages, which stay shared with the other nodes).
-    gc.collect()
-    gc.freeze()
-    out.write(json.dumps({"ready": True}) + "\n")
-    out.flush()
-    for line in sys.stdin:
-        try:
-            answer: dict[str, Any] = {"pid": fork_node(json.loads(line))}
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            answer = {"error": f"{type(exc).__name__}: {exc}"}
+
+    def say(answer: dict[str, Any]) -> None:
         out.write(json.dumps(answer) + "\n")
         out.flush()
+
+    preload_nodes()
+    _freeze()
+    say({"ready": "nodes"})
+    for line in sys.stdin:
+        try:
+            request = json.loads(line)
+            if request.get("preload") == "solver":
+                preload_solver(argv)
+                _freeze()
+                say({"ready": True})
+                continue
+            say({"pid": fork_node(request)})
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            say({"error": f"{type(exc).__name__}: {exc}"})
     return 0
+
+
+def _freeze() -> None:
+    """What the nodes inherit, out of the collector's way.
+
+    A collection in a node then walks none of it (nor writes to its pages, which stay shared).
+    """
+    gc.collect()
+    gc.freeze()
 
 
 if __name__ == "__main__":

@@ -262,16 +262,22 @@ def start(
 ) -> None:
     """Start every unit into ``procs`` (each node name -> its process); the kernels compiled first.
 
-    With a fork server that is ready every node is forked from it (it compiled the kernels, if
-    they were not cached, while importing).  Without: on a fresh install the solver's kernels are
+    With a fork server that is ready every node is forked from it: those without a solver first,
+    then the controllers and the world once it has built the run's solver (the kernels compiled
+    then, if they were not cached).  Without: on a fresh install the solver's kernels are
     compiled once in a process of their own while the other nodes start, before the controllers
     do (each would compile them otherwise).
     """
     if server is not None and server.wait_ready(max(120.0, cfg.run.startup_timeout)):
-        for unit in units:
-            procs.update(
-                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
-            )
+        later = [
+            u for u in units if u.label.startswith(("controller-", "controllers-")) or u.label == "world"
+        ]
+        for unit in [*(u for u in units if u not in later), None, *later]:
+            if unit is None:  # the nodes without a solver start while it loads
+                server.load_solver(max(120.0, cfg.run.startup_timeout))
+                continue
+            proc = spawn(unit.label, list(unit.args), env, log_dir, server=server)
+            procs.update(dict.fromkeys(unit.names, proc))
         return
     controllers = [u for u in units if u.label.startswith(("controller-", "controllers-"))]
     solves = controllers and cfg.mpc.backend in ("enumeration", "brute")

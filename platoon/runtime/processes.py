@@ -155,13 +155,34 @@ class ForkServer:
             return None
 
     def wait_ready(self, timeout: float) -> bool:
-        """Whether it has imported everything within ``timeout`` [s] (it is ended if not)."""
+        """Whether it has imported the nodes' code within ``timeout`` [s] (it is ended if not)."""
         if self.ready is None:
             self.ready = bool((self._answer(timeout) or {}).get("ready"))
             if not self.ready:
                 log.warning("the fork server is not ready (see zygote.log): nodes are spawned")
                 self.close()
         return self.ready
+
+    def load_solver(self, timeout: float) -> bool:
+        """Have it build the run's solver (the kernels compiled if need be); whether it did.
+
+        Nodes forked before this do not inherit the kernels, nodes forked after do.  It is
+        ended if it cannot within ``timeout`` [s]: the nodes still to come are spawned.
+        """
+        if not self.ready or self.proc.poll() is not None:
+            return False
+        assert self.proc.stdin is not None
+        try:
+            self.proc.stdin.write(b'{"preload": "solver"}\n')
+            self.proc.stdin.flush()
+        except OSError:
+            self.close()
+            return False
+        if (self._answer(timeout) or {}).get("ready") is not True:
+            log.warning("the fork server could not build the solver (see zygote.log): nodes are spawned")
+            self.close()
+            return False
+        return True
 
     def fork(
         self, args: list[str], log_path: Path, env: dict[str, str], append: bool = False
