@@ -13,6 +13,7 @@ import os
 import secrets
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -132,7 +133,9 @@ def launch(
     router: RunRouter | None = None
     server: ForkServer | None = None
     try:
-        if cfg.run.fork_server:  # importing the nodes' code while the router opens
+        # Importing the nodes' code while the router opens; Linux only (a forked node is the
+        # launcher's child by PR_SET_CHILD_SUBREAPER): elsewhere each node is spawned.
+        if cfg.run.fork_server and sys.platform.startswith("linux"):
             server = ForkServer(
                 _server_args(run, config_path, overrides, log_level), _node_env(None), paths.logs
             )
