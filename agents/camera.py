@@ -15,7 +15,7 @@ import numpy as np
 
 from agents.common import NodeContext, in_sequence
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, parse, poses_payload, split
+from platoon.io.messages import Keys, encode, parse, poses, poses_payload
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import robot_names
 from platoon.sim.camera import CameraModel, interpolate
@@ -33,7 +33,7 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     batches = 0  # camera/poses messages published
     order = 0
     dropped = 0
-    poses = bus.subscribe(keys.world_poses)
+    truth = bus.subscribe(keys.world_poses)
     clock = bus.subscribe(keys.clock)
     bus.declare_publisher(keys.camera_poses)
     put_ready = bus.serve_latest(keys.camera_ready)
@@ -41,9 +41,12 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
 
     def take(sample: Sample) -> None:
         nonlocal dropped
-        for robot, _, payload in split(sample[1]) or [("", 0.0, b"")]:
-            msg = parse(payload, "pose") if robot in history else None
-            hist = history[robot] if msg is not None else None
+        batch = poses(sample[1])
+        if batch is None:  # unreadable
+            dropped += 1
+            return
+        for robot, msg in batch:
+            hist = history.get(robot) if msg is not None else None
             if msg is None or hist is None:
                 dropped += 1
             elif not hist or msg["t"] > hist[-1][0]:
@@ -64,11 +67,11 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
         # Ground truth up to t for every robot (poses precede the clock on the same link,
         # but they sit in another channel: wait until they are all in).
         while True:
-            while (s := poses.try_recv()) is not None:
+            while (s := truth.try_recv()) is not None:
                 take(s)
             if all(h and h[-1][0] >= t - 1e-9 for h in history.values()):
                 break
-            take(poses.recv())
+            take(truth.recv())
         for k in cam.frames_until(t):
             tf = cam.frame_time(k)
             for n in names:

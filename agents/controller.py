@@ -23,7 +23,7 @@ from agents.common import NodeContext, in_sequence, nice, robots_of
 from platoon.config import Config
 from platoon.control.controller import from_config as controller_from_config
 from platoon.control.observation import FrameBuffer, smooth_frames
-from platoon.io.messages import Keys, encode, parse, split
+from platoon.io.messages import Keys, encode, parse, poses
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import predecessor
 
@@ -154,18 +154,15 @@ class Frames:
 
     def _take(self, sample: Sample) -> None:
         self.received += 1
-        frames = split(sample[1])
+        frames = poses(sample[1])
         if frames is None:  # unreadable: whose frames they were is unknown
             for shell in self.shells:
                 shell.dropped += 1
             return
-        for robot, _, payload in frames:
-            users = self.users.get(robot)
-            if users:
-                # Malformed, NaN or outside the field: counted, and the last good estimate stays.
-                frame = parse(payload, "pose")
-                for shell in users:
-                    shell.frames[robot].offer(frame)
+        for robot, frame in frames:
+            # Malformed, NaN or outside the field: counted, and the last good estimate stays.
+            for shell in self.users.get(robot, ()):
+                shell.frames[robot].offer(frame)
 
 
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:

@@ -42,9 +42,10 @@ def serve(cfg: Config, bus: Bus, keys: Keys, server: LiveServer) -> int:
         t = msg.get("t") if msg is not None else None
         log_ns = int(round(t * 1e9)) if isinstance(t, (int, float)) and t == t and abs(t) < 1e9 else None
         poses = per_robot(key, payload)  # every robot's pose of an instant: on its own channel
-        items: list[tuple[str, Any, bytes]] = poses or [(key, t, payload)]
-        for topic, at, data in items:
-            ns = log_ns if at is t else int(round(at * 1e9))
+        items: list[tuple[str, int | None, bytes]] = [
+            (topic, int(round(at * 1e9)), data) for topic, at, data in poses or []
+        ]
+        for topic, ns, data in items or [(key, log_ns, payload)]:
             channels.key(topic).log(data, log_time=ns)
         for d in scene.feed(key, msg):
             channels.derived(d).log(d.payload, log_time=d.log_ns)

@@ -59,6 +59,7 @@ __all__ = [
     "conforms",
     "MAX_PAYLOAD",
     "split",
+    "poses",
     "loads",
     "poses_payload",
     "per_robot",
@@ -411,31 +412,47 @@ _POSES = msgspec.json.Decoder(_Poses)
 _WHOSE = msgspec.json.Decoder(_Whose)
 
 
-def _split_slowly(payload: bytes) -> list[tuple[str, float, bytes]] | None:
-    """:func:`split` for what msgspec refuses: JSON's NaN tokens of a broken camera, say."""
+def _named(payload: bytes) -> list[dict[str, Any]] | None:
+    """The pose objects of a ``poses`` message that name their robot and time; None if unreadable."""
     try:
-        msg = json.loads(payload)
+        msg = loads(payload)
     except ValueError:
         return None
-    poses = msg.get("poses") if isinstance(msg, dict) else None
-    if not isinstance(poses, list):
+    items = msg.get("poses") if isinstance(msg, dict) else None
+    if not isinstance(items, list):
         return None
-    out = []
-    for pose in poses:
-        if (
-            isinstance(pose, dict)
-            and isinstance(pose.get("robot"), str)
-            and type(pose.get("t")) in (int, float)
-        ):
-            # Written by json.dumps with these settings: written again, the bytes are the same.
-            out.append(
-                (
-                    pose["robot"],
-                    float(pose["t"]),
-                    json.dumps(pose, separators=(",", ":"), sort_keys=True).encode(),
-                )
-            )
-    return out
+    return [
+        p
+        for p in items
+        if isinstance(p, dict) and isinstance(p.get("robot"), str) and type(p.get("t")) in (int, float)
+    ]
+
+
+def poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
+    """A ``poses`` message as (robot, the pose or None if not of the ``pose`` schema) per pose.
+
+    What a node that uses the poses reads (one decode of the whole message); the same poses,
+    and the same verdicts, as :func:`split` followed by :func:`parse` of each.  None if unreadable.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        return None
+    named = _named(payload)
+    if named is None:
+        return None
+    schema = SCHEMAS["pose"]
+    return [(p["robot"], p if conforms(p, schema) else None) for p in named]
+
+
+def _split_slowly(payload: bytes) -> list[tuple[str, float, bytes]] | None:
+    """:func:`split` for what msgspec refuses: JSON's NaN tokens of a broken camera, say."""
+    named = _named(payload)
+    if named is None:
+        return None
+    # Written by json.dumps with these settings: written again, the bytes are the same.
+    return [
+        (p["robot"], float(p["t"]), json.dumps(p, separators=(",", ":"), sort_keys=True).encode())
+        for p in named
+    ]
 
 
 def split(payload: bytes) -> list[tuple[str, float, bytes]] | None:

@@ -275,12 +275,15 @@ def start(
         later = [
             u for u in units if u.label.startswith(("controller-", "controllers-")) or u.label == "world"
         ]
-        for unit in [*(u for u in units if u not in later), None, *later]:
-            if unit is None:  # the nodes without a solver start while it loads
-                server.load_solver(max(120.0, cfg.run.startup_timeout))
-                continue
-            proc = spawn(unit.label, list(unit.args), env, log_dir, server=server)
-            procs.update(dict.fromkeys(unit.names, proc))
+        for unit in (u for u in units if u not in later):
+            procs.update(
+                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
+            )
+        server.load_solver(max(120.0, cfg.run.startup_timeout))  # while the nodes above start
+        for unit in later:
+            procs.update(
+                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
+            )
         return
     controllers = [u for u in units if u.label.startswith(("controller-", "controllers-"))]
     solves = controllers and cfg.mpc.backend in ("enumeration", "brute")

@@ -142,6 +142,18 @@ class ForkServer:
             )
         self.ready: bool | None = None  # None: not known yet
 
+    def _ask(self, request: dict[str, Any], timeout: float) -> dict[str, Any] | None:
+        """Send one request line, read its answer; None if it cannot be sent or is not answered."""
+        if not self.ready or self.proc.poll() is not None:
+            return None
+        assert self.proc.stdin is not None
+        try:
+            self.proc.stdin.write((json.dumps(request) + "\n").encode())
+            self.proc.stdin.flush()
+        except OSError:
+            return None
+        return self._answer(timeout)
+
     def _answer(self, timeout: float) -> dict[str, Any] | None:
         assert self.proc.stdout is not None
         with selectors.DefaultSelector() as sel:
@@ -169,16 +181,9 @@ class ForkServer:
         Nodes forked before this do not inherit the kernels, nodes forked after do.  It is
         ended if it cannot within ``timeout`` [s]: the nodes still to come are spawned.
         """
-        if not self.ready or self.proc.poll() is not None:
+        if not self.ready:
             return False
-        assert self.proc.stdin is not None
-        try:
-            self.proc.stdin.write(b'{"preload": "solver"}\n')
-            self.proc.stdin.flush()
-        except OSError:
-            self.close()
-            return False
-        if (self._answer(timeout) or {}).get("ready") is not True:
+        if (self._ask({"preload": "solver"}, timeout) or {}).get("ready") is not True:
             log.warning("the fork server could not build the solver (see zygote.log): nodes are spawned")
             self.close()
             return False
@@ -188,16 +193,10 @@ class ForkServer:
         self, args: list[str], log_path: Path, env: dict[str, str], append: bool = False
     ) -> Forked | None:
         """Fork the node ``python -m agents ARGS`` with ``env``; None if the fork server cannot."""
-        if not self.ready or self.proc.poll() is not None:
+        if not self.ready:
             return None
-        assert self.proc.stdin is not None
-        try:
-            request = {"args": args, "log": str(log_path), "append": append, "env": env}
-            self.proc.stdin.write((json.dumps(request) + "\n").encode())
-            self.proc.stdin.flush()
-        except OSError:
-            return None
-        answer = self._answer(10.0) or {}
+        request = {"args": args, "log": str(log_path), "append": append, "env": env}
+        answer = self._ask(request, 10.0) or {}
         if "pid" not in answer:
             log.warning("the fork server could not fork %s: %s", args[0], answer.get("error"))
             return None

@@ -54,6 +54,11 @@ def installed(tmp_path_factory):
     return venv / "bin"
 
 
+def _run(argv: list[str], cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
+    """``argv`` run in ``cwd``, its output captured as text."""
+    return subprocess.run([str(a) for a in argv], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
 def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     where = subprocess.run(
         [str(installed / "python"), "-c", "import platoon; print(platoon.__file__)"],
@@ -63,13 +68,7 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
         check=True,
     ).stdout
     assert str(installed.parent) in where, where  # the wheel's platoon, not the checkout's
-    out = subprocess.run(
-        [str(installed / "platoon"), "run", "--duration", "3"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
+    out = _run([installed / "platoon", "run", "--duration", "3"], tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
     # A fresh install: the fork server compiled the kernels once, before any node was forked, into
@@ -79,17 +78,9 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     package = Path(where.strip()).parent
     assert list((package / "solvers" / "__pycache__").glob("kernels.screen-*.nbi"))
     assert list((package / "problem" / "__pycache__").glob("compiled.table-*.nbi"))
-    help_ = subprocess.run(
-        [str(installed / "platoon"), "node", "--help"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    help_ = _run([installed / "platoon", "node", "--help"], tmp_path, timeout=60)
     assert help_.returncode == 0 and "--connect" in help_.stdout
-    configs = subprocess.run(
-        [str(installed / "platoon"), "configs"], cwd=tmp_path, capture_output=True, text=True, timeout=60
-    )
+    configs = _run([installed / "platoon", "configs"], tmp_path, timeout=60)
     assert configs.returncode == 0 and "long_chain" in configs.stdout and "site-packages" in configs.stdout
 
 
@@ -104,13 +95,7 @@ def test_the_wheel_runs_from_a_read_only_install(installed, tmp_path):
         f"! touch {venv}/probe 2>/dev/null && "
         f"HOME={home} {installed / 'platoon'} run --duration 3 --set run.fork_server=true"
     )
-    out = subprocess.run(
-        ["unshare", "--mount", "--propagation", "private", "sh", "-c", script],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    out = _run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script], tmp_path, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
     assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
     assert not (venv / "probe").exists()

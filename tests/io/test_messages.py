@@ -121,3 +121,18 @@ def test_parse_agrees_with_the_schema_read_literally(schema, data):
     assert (parse(json.dumps(msg).encode(), schema) is not None) == _reference(
         json.loads(json.dumps(msg)), SCHEMAS[schema]
     )
+
+
+def test_poses_reads_what_split_then_parse_read():
+    """The nodes' one decode of a poses message: the same poses and verdicts as split + parse."""
+    from platoon.io.messages import poses, poses_payload, split
+
+    good = encode({"t": 0.1, "x": 0.5, "y": 0.3, "theta": 0.0, "robot": "f1"})
+    nan = b'{"robot":"leader","t":0.1,"theta":0.0,"x":NaN,"y":0.3}'
+    wrong = json.dumps({"robot": "f2", "t": 0.1, "x": "a", "y": 0.3, "theta": 0.0}, sort_keys=True).encode()
+    nameless = encode({"t": 0.1, "x": 0.5, "y": 0.3, "theta": 0.0})
+    for batch in ([good], [good, wrong], [nan, good], [good, nameless, wrong], []):
+        payload = poses_payload(0.1, batch)
+        assert poses(payload) == [(r, parse(p, "pose")) for r, _, p in split(payload)], batch
+    assert [m is None for _, m in poses(poses_payload(0.1, [nan, good, wrong]))] == [True, False, True]
+    assert poses(b"\x00garbage") is None and split(b"\x00garbage") is None
