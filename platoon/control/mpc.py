@@ -29,6 +29,7 @@ __all__ = [
     "Solution",
     "HybridMPC",
     "fallback_command",
+    "load_step_kernels",
 ]
 
 
@@ -119,6 +120,16 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
     return np.array([s, s])
 
 
+def load_step_kernels(params: MPCParams) -> None:
+    """Load (or compile) the per-step kernels of :mod:`platoon.problem.compiled` with the real calls' types.
+
+    Done when a controller is built, not in its first step (a realtime run's first tick).
+    """
+    h, k_th = params.step_gains
+    warm = tracking_data(params, np.zeros(5), np.zeros((params.horizon, 2)))
+    compiled().roll(warm.q0, np.zeros((params.horizon, 2)), NO_MODES, h, k_th, params.modes)
+
+
 class HybridMPC:
     """Hybrid MPC controller: a plain object with ``solve``.
 
@@ -150,10 +161,8 @@ class HybridMPC:
         self.time_budget = float(time_budget)
         self._previous: tuple[int, ...] | None = None
         self._h, self._k_th = params.step_gains
-        # Load the compiled kernels now, not in the first step (a realtime run's first tick).
         self._roll = compiled().roll
-        warm = tracking_data(params, np.zeros(5), np.zeros((params.horizon, 2)))
-        compiled().roll(warm.q0, np.zeros((params.horizon, 2)), NO_MODES, self._h, self._k_th, params.modes)
+        load_step_kernels(params)
         self._solver: Backend
         if backend == "cplex":
             from platoon.solvers.cplex import MIQPSolver  # optional dependency

@@ -32,9 +32,14 @@ def table(q0, lead, back_e, back_c, sq):  # pragma: no cover - compiled
     x0, y0, th0 = q0[0], q0[1], q0[2]
     rows = np.empty((N, 8))
     c = np.zeros(5 * N)
-    finite = np.isfinite(q0).all() and np.isfinite(lead).all()
-    if not finite:
-        return rows, c, False
+    # Loops, not np.isfinite(...).all(): numba compiles array expressions for seconds.
+    for i in range(q0.shape[0]):
+        if not np.isfinite(q0[i]):
+            return rows, c, False
+    for k in range(N):
+        for i in range(lead.shape[1]):
+            if not np.isfinite(lead[k, i]):
+                return rows, c, False
     for k in range(N):
         dx, dy = lead[k, 0] - x0, lead[k, 1] - y0
         dist = np.hypot(dx, dy)

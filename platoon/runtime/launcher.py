@@ -249,7 +249,7 @@ def finish(result: LaunchResult, procs: dict[str, Child], grace: float, router: 
     ended = end_all(procs, grace=grace)
     result.returncodes = {n: p.wait() for n, p in procs.items()}  # every one has ended
     if result.done is not None and not result.interrupted and not result.failed:
-        result.hung = [n for n in ended if n != "compile"]
+        result.hung = [n for n in ended if not n.startswith("compile-")]
         result.failed = list(result.hung)
     if router is not None:
         router.close()
@@ -265,44 +265,41 @@ def start(
 ) -> None:
     """Start every unit into ``procs`` (each node name -> its process); the kernels compiled first.
 
-    With a fork server that is ready every node is forked from it: those without a solver first,
-    then the controllers and the world once it has built the run's solver (the kernels compiled
-    then, if they were not cached).  Without: on a fresh install the solver's kernels are
-    compiled once in a process of their own while the other nodes start, before the controllers
-    do (each would compile them otherwise).
+    On a fresh install the solver's kernels are compiled in processes of their own
+    (:func:`warm_kernels`) while the nodes without a solver start, before the controllers and the
+    world do (each controller would compile them otherwise).  With a fork server that is ready
+    every node is forked from it: those without a solver first, then the controllers and the
+    world once it has built the run's solver (its kernels loaded from the cache).
     """
-    if server is not None and server.wait_ready(max(120.0, cfg.run.startup_timeout)):
-        later = [
-            u for u in units if u.label.startswith(("controller-", "controllers-")) or u.label == "world"
-        ]
-        for unit in (u for u in units if u not in later):
-            procs.update(
-                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
-            )
-        server.load_solver(max(120.0, cfg.run.startup_timeout))  # while the nodes above start
-        for unit in later:
-            procs.update(
-                dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server))
-            )
-        return
-    controllers = [u for u in units if u.label.startswith(("controller-", "controllers-"))]
-    solves = controllers and cfg.mpc.backend in ("enumeration", "brute")
-    warm = warm_kernels(env, log_dir) if solves else None
-    if warm is not None:
-        procs["compile"] = warm  # reaped with the rest if anything fails meanwhile
-    for unit in units:
-        if unit in controllers or unit.label == "world":
-            continue
-        procs.update(dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir)))
-    if warm is not None:
+    solves = cfg.mpc.backend in ("enumeration", "brute") and any(_solves(u) for u in units)
+    warms = warm_kernels(env, log_dir) if solves else []
+    for i, warm in enumerate(warms, 1):
+        procs[f"compile-{i}"] = warm  # reaped with the rest if anything fails meanwhile
+    forks = server is not None and server.wait_ready(max(120.0, cfg.run.startup_timeout))
+    later = [u for u in units if _solves(u) or u.label == "world"]
+    for unit in (u for u in units if u not in later):
+        _start(unit, procs, env, log_dir, server)
+    if warms:
         log.info("compiling the solver's kernels (first run on this machine)")
-        await_compile(warm, procs, timeout=max(120.0, cfg.run.startup_timeout))
-        if warm.poll() is None:
-            warm.kill()
-            warm.wait()
-        del procs["compile"]
-    for unit in [*controllers, *(u for u in units if u.label == "world")]:
-        procs.update(dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir)))
+        await_compile(warms, procs, timeout=max(120.0, cfg.run.startup_timeout))
+        for i in range(1, len(warms) + 1):
+            del procs[f"compile-{i}"]
+    if forks and server is not None:
+        server.load_solver(max(120.0, cfg.run.startup_timeout))  # while the nodes above start
+    for unit in later:
+        _start(unit, procs, env, log_dir, server)
+
+
+def _start(
+    unit: Unit, procs: dict[str, Child], env: dict[str, str], log_dir: Path, server: ForkServer | None
+) -> None:
+    """Start ``unit`` (forked by ``server`` if it can) as the process of each of its nodes."""
+    procs.update(dict.fromkeys(unit.names, spawn(unit.label, list(unit.args), env, log_dir, server=server)))
+
+
+def _solves(unit: Unit) -> bool:
+    """Whether ``unit`` runs controllers (whose processes build a solver)."""
+    return unit.label.startswith(("controller-", "controllers-"))
 
 
 def _log_to(path: Path, level: str) -> logging.Handler:

@@ -5,6 +5,7 @@ Every child is started in a session (process group) of its own and ended by its 
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import logging
@@ -24,6 +25,7 @@ __all__ = [
     "Forked",
     "Unit",
     "await_compile",
+    "cache_folder",
     "end_all",
     "kernels_cached",
     "popen",
@@ -255,50 +257,82 @@ def spawn(
 #: The modules whose numba kernels are cached (``cache=True``).
 COMPILED = ("platoon.solvers.kernels", "platoon.solvers.dense", "platoon.problem.compiled")
 
-WARM = "from platoon.control.mpc import HybridMPC, MPCParams; HybridMPC(MPCParams())"
+#: What compiles the kernels on a fresh install: two processes (the machine's two cores), each
+#: a disjoint part (numba writes one cache file per kernel), about the same work each.
+COMPILE = (
+    "from platoon.solvers.kernels import warm_up; warm_up()",
+    "from platoon.solvers.dense import warm_up; warm_up()\n"
+    "from platoon.control.mpc import MPCParams, load_step_kernels; load_step_kernels(MPCParams())",
+)
 
 
 def kernels_cached() -> bool:
-    """Whether the solver's compiled kernels are in numba's cache beside their sources.
+    """Whether the solver's compiled kernels are in numba's cache.
 
-    Looked up without importing numba (slow to import): the cache index files in the
-    ``__pycache__`` folders of the modules in :data:`COMPILED`.
+    Looked up without importing numba (slow to import): the cache index files of the modules in
+    :data:`COMPILED`, in the folder numba would use (:func:`cache_folder`).
     """
     for module in COMPILED:
         spec = importlib.util.find_spec(module)
         if spec is None or spec.origin is None:
             return False
         source = Path(spec.origin)
-        if not any((source.parent / "__pycache__").glob(f"{source.stem}.*.nbi")):
+        if not any(cache_folder(source).glob(f"{source.stem}.*.nbi")):
             return False
     return True
 
 
-def warm_kernels(env: dict[str, str], log_dir: Path) -> subprocess.Popen | None:
-    """Compile the kernels in one process before the controllers start, if not yet cached.
+def cache_folder(source: Path) -> Path:
+    """The folder numba caches the kernels of ``source`` in (as ``numba.core.caching`` picks it).
+
+    ``NUMBA_CACHE_DIR`` if set, else the ``__pycache__`` beside the source if it can be written
+    (a checkout, a user's install), else the user's cache folder (a read-only install).
+    """
+    folder = os.path.dirname(os.path.abspath(source))
+    sub = f"{os.path.basename(folder)}_{hashlib.sha1(folder.encode()).hexdigest()}"
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(os.environ["NUMBA_CACHE_DIR"]) / sub
+    beside = Path(folder) / "__pycache__"
+    if os.access(beside if beside.exists() else folder, os.W_OK):
+        return beside
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Caches" / "numba" / sub
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba" / sub
+
+
+def warm_kernels(env: dict[str, str], log_dir: Path) -> list[subprocess.Popen]:
+    """Compile the kernels before the controllers start, if not yet cached: the compilers.
 
     On a fresh install every controller process would otherwise compile them at once (seconds
-    of CPU each), and a long chain could miss ``run.startup_timeout``.
+    of CPU each), and a long chain could miss ``run.startup_timeout``.  The parts of
+    :data:`COMPILE` compile side by side, ``compile-1.log``, ``compile-2.log`` their output.
     """
     if kernels_cached():
-        return None
-    return popen([sys.executable, "-c", WARM], log_dir / "compile.log", env)
+        return []
+    logs = [log_dir / f"compile-{i}.log" for i in range(1, len(COMPILE) + 1)]
+    return [popen([sys.executable, "-c", code], out, env) for code, out in zip(COMPILE, logs)]
 
 
-def await_compile(warm: subprocess.Popen, procs: dict[str, Child], timeout: float) -> None:
+def await_compile(warms: list[subprocess.Popen], procs: dict[str, Child], timeout: float) -> None:
     """Wait for the kernels' compile, but no longer than ``timeout`` [s] or until a node dies.
 
     A node that died meanwhile is the supervisor's to report; a compile that failed or took too
-    long leaves each controller to compile for itself (slower, same answers).
+    long leaves each controller to compile for itself (slower, same answers).  The compilers
+    still running then are ended.
     """
     deadline = time.monotonic() + timeout
-    while warm.poll() is None:
-        if time.monotonic() > deadline or any(p.poll() is not None for p in procs.values() if p is not warm):
+    nodes = [p for p in procs.values() if p not in warms]
+    while any(w.poll() is None for w in warms):
+        if time.monotonic() > deadline or any(p.poll() is not None for p in nodes):
             log.warning("compiling the kernels: given up waiting (they compile per controller)")
-            return
+            break
         time.sleep(0.02)
-    if warm.returncode != 0:
-        log.warning("compiling the kernels failed (exit %s): see compile.log", warm.returncode)
+    for w in warms:
+        if w.poll() is None:
+            w.kill()
+            w.wait()
+        elif w.returncode != 0:
+            log.warning("compiling the kernels failed (exit %s): see compile-*.log", w.returncode)
 
 
 def end_all(procs: dict[str, Child], grace: float) -> list[str]:

@@ -197,12 +197,24 @@ def polish(x, z, G, b, C, lo, hi, wlo, whi, tol):  # pragma: no cover - compiled
     n = x.shape[0]
     A, lo_all, hi_all, at_hi, act = _active_rows(x, z, C, lo, hi, wlo, whi)
     m = A.shape[0]
-    rows = np.flatnonzero(_independent(A, act))
-    k = rows.shape[0]
+    # Loops, not flatnonzero or slice assignment: the same values, and numba compiles those
+    # (with their error messages) for seconds on a cold cache.
+    keep = _independent(A, act)
+    k = 0
+    for i in range(m):
+        k += keep[i]
+    rows = np.empty(k, dtype=np.int64)
+    k = 0
+    for i in range(m):
+        if keep[i]:
+            rows[k] = i
+            k += 1
     K = np.zeros((n + k, n + k))
     rhs = np.zeros(n + k)
-    K[:n, :n] = G
-    rhs[:n] = b
+    for i in range(n):
+        for j in range(n):
+            K[i, j] = G[i, j]
+        rhs[i] = b[i]
     for q in range(k):
         i = rows[q]
         for j in range(n):
@@ -221,7 +233,10 @@ def polish(x, z, G, b, C, lo, hi, wlo, whi, tol):  # pragma: no cover - compiled
         if ac[i] > hi_all[i] + tol or ac[i] < lo_all[i] - tol:
             return x, False
     # G x + A'lam = b: a row at its upper bound needs lam >= 0, at its lower lam <= 0.
-    tol_lam = 1e-9 * max(np.abs(b).max(), 1e-300)
+    big = abs(b[0])
+    for i in range(1, n):
+        big = max(big, abs(b[i]))
+    tol_lam = 1e-9 * max(big, 1e-300)
     signs = True
     for q in range(k):
         lam = sol[n + q]

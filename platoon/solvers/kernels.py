@@ -289,7 +289,15 @@ def screen(
         if status[s] == OPEN:
             idx[m] = s
             m += 1
-    idx = idx[np.argsort(lb[idx], kind="mergesort")]
+    # By bound, ties in index order: a stable insertion sort (m is small), the order a stable
+    # argsort gives, without the seconds numba spends compiling one on a cold cache.
+    for q in range(1, m):
+        s, key = idx[q], lb[idx[q]]
+        j = q - 1
+        while j >= 0 and lb[idx[j]] > key:
+            idx[j + 1] = idx[j]
+            j -= 1
+        idx[j + 1] = s
     placed = prev >= 0 and status[prev] == OPEN
     j = 0
     if placed:

@@ -71,10 +71,11 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     out = _run([installed / "platoon", "run", "--duration", "3"], tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
-    # A fresh install: the fork server compiled the kernels once, before any node was forked, into
-    # the installed package's numba cache.
-    logs = list((tmp_path / "recordings").glob("*.logs/zygote.log"))
-    assert len(logs) == 1 and "compiling the solver's kernels" in logs[0].read_text()
+    # A fresh install: the kernels compiled once, by the launcher's two compilers side by side
+    # before the controllers were forked, into the installed package's numba cache.
+    logs = list((tmp_path / "recordings").glob("*.logs"))
+    assert len(logs) == 1 and "compiling the solver's kernels" in (logs[0] / "launcher.log").read_text()
+    assert sorted(p.name for p in logs[0].glob("compile-*.log")) == ["compile-1.log", "compile-2.log"]
     package = Path(where.strip()).parent
     assert list((package / "solvers" / "__pycache__").glob("kernels.screen-*.nbi"))
     assert list((package / "problem" / "__pycache__").glob("compiled.table-*.nbi"))
@@ -93,11 +94,15 @@ def test_the_wheel_runs_from_a_read_only_install(installed, tmp_path):
     script = (
         f"mount --bind {venv} {venv} && mount -o remount,bind,ro {venv} && "
         f"! touch {venv}/probe 2>/dev/null && "
-        f"HOME={home} {installed / 'platoon'} run --duration 3 --set run.fork_server=true"
+        f"HOME={home} {installed / 'platoon'} run --duration 3 --set run.fork_server=true && "
+        f"HOME={home} {installed / 'platoon'} run --duration 3"
     )
     out = _run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script], tmp_path, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
+    assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 2
     assert not (venv / "probe").exists()
-    # The kernels' cache could not go beside the sources: it went to the user's cache folder.
+    # The kernels' cache could not go beside the sources: it went to the user's cache folder,
+    # where the second run found it (no compilers started).
     assert list(home.glob(".cache/numba/**/kernels.screen-*.nbi"))
+    first, second = sorted((tmp_path / "recordings").glob("*.logs"))
+    assert len(list(first.glob("compile-*.log"))) == 2 and not list(second.glob("compile-*.log"))
