@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import foxglove
+import msgspec
 from foxglove.messages import (
     ArrowPrimitive,
     Color,
@@ -178,6 +179,21 @@ class SceneBuilder:
             Point3(x=d_safe * math.cos(a), y=d_safe * math.sin(a), z=0.0)
             for a in (2 * math.pi * k / 48 for k in range(48))
         ]
+        # What every scene draws alike, made once (a scene is a few hundred of these objects).
+        self._paint = {
+            name: (_color(rgb, 0.8), _color(rgb))
+            for name, rgb in [
+                *((n, _PALETTE[i % len(_PALETTE)]) for i, n in enumerate(self._order)),
+                ("", _GREY),
+            ]
+        }
+        self._white, self._red = _color((1.0, 1.0, 1.0)), _color((0.9, 0.2, 0.2), 0.7)
+        self._level = _yaw(0.0)
+        self._disc = Vector3(x=2 * robot_radius, y=2 * robot_radius, z=0.02)
+        self._dot = Vector3(x=0.015, y=0.015, z=0.015)
+        # Sorted keys and compact, as json.dumps(sort_keys=True) gave them, a tenth of its cost;
+        # Foxglove reads the numbers alike (a non-finite one is null, which it reads, not NaN).
+        self._encode = msgspec.json.Encoder(order="sorted").encode
 
     @classmethod
     def for_config(cls, cfg: dict[str, Any]) -> SceneBuilder:
@@ -191,8 +207,7 @@ class SceneBuilder:
         )
 
     def _json_msg(self, topic: str, kind: str, body: dict[str, Any], t: float) -> Derived:
-        payload = json.dumps(body, separators=(",", ":"), sort_keys=True).encode()
-        return Derived(topic, self._json[kind], "json", payload, int(round(t * 1e9)))
+        return Derived(topic, self._json[kind], "json", self._encode(body), int(round(t * 1e9)))
 
     def feed(self, key: str, msg: dict[str, Any] | None) -> list[Derived]:
         """The derived messages that ``msg`` (received on ``key``) makes due; [] for most."""
@@ -305,35 +320,37 @@ class SceneBuilder:
         return out
 
     def _scene(self, t: float) -> Derived:
+        stamp = _stamp(t)
         entities = [
-            self._entity(i, name, pose, t)
-            for i, name in enumerate(self._order)
+            self._entity(name, pose, stamp)
+            for name in self._order
             if (pose := self._robots[name].pose) is not None
         ]
         msg = SceneUpdate(entities=entities)
         return Derived(SCENE_TOPIC, self._scene_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
 
-    def _entity(self, index: int, name: str, pose: tuple[float, float, float], t: float) -> SceneEntity:
+    def _entity(self, name: str, pose: tuple[float, float, float], stamp: Timestamp) -> SceneEntity:
         robot = self._robots[name]
         x, y, th = pose
-        rgb = _GREY if robot.stale or robot.braked else _PALETTE[index % len(_PALETTE)]
-        r = self.radius
-        at = Pose(position=Vector3(x=x, y=y, z=0.01), orientation=_yaw(th))
-        disc = CylinderPrimitive(pose=at, size=Vector3(x=2 * r, y=2 * r, z=0.02), color=_color(rgb, 0.8))
+        face, solid = self._paint["" if robot.stale or robot.braked else name]
+        r, turn, level = self.radius, _yaw(th), self._level
+        disc = CylinderPrimitive(
+            pose=Pose(position=Vector3(x=x, y=y, z=0.01), orientation=turn), size=self._disc, color=face
+        )
         arrow = ArrowPrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=0.03), orientation=_yaw(th)),
+            pose=Pose(position=Vector3(x=x, y=y, z=0.03), orientation=turn),
             shaft_length=1.2 * r,
             shaft_diameter=0.2 * r,
             head_length=0.5 * r,
             head_diameter=0.5 * r,
-            color=_color((1.0, 1.0, 1.0)),
+            color=self._white,
         )
         label = TextPrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=0.08), orientation=_yaw(0.0)),
+            pose=Pose(position=Vector3(x=x, y=y, z=0.08), orientation=level),
             billboard=True,
             font_size=12.0,
             scale_invariant=True,
-            color=_color((1.0, 1.0, 1.0)),
+            color=self._white,
             text=name,
         )
         lines, spheres = [], []
@@ -341,32 +358,25 @@ class SceneBuilder:
             lines.append(
                 LinePrimitive(
                     type=LinePrimitiveLineType.LineLoop,
-                    pose=Pose(position=Vector3(x=x, y=y, z=0.005), orientation=_yaw(0.0)),
+                    pose=Pose(position=Vector3(x=x, y=y, z=0.005), orientation=level),
                     thickness=0.004,
                     points=self._ring,
-                    color=_color((0.9, 0.2, 0.2), 0.7),
+                    color=self._red,
                 )
             )
         if robot.reference is not None and len(robot.reference) >= 2:
             rx, ry = float(robot.reference[0]), float(robot.reference[1])
-            spheres.append(
-                SpherePrimitive(
-                    pose=Pose(position=Vector3(x=rx, y=ry, z=0.01), orientation=_yaw(0.0)),
-                    size=Vector3(x=0.015, y=0.015, z=0.015),
-                    color=_color(rgb),
-                )
-            )
+            at = Pose(position=Vector3(x=rx, y=ry, z=0.01), orientation=level)
+            spheres.append(SpherePrimitive(pose=at, size=self._dot, color=solid))
         if robot.predicted:
             path = [Point3(x=x, y=y, z=0.01)] + [
                 Point3(x=float(p[0]), y=float(p[1]), z=0.01) for p in robot.predicted if len(p) >= 2
             ]
             lines.append(
-                LinePrimitive(
-                    type=LinePrimitiveLineType.LineStrip, thickness=0.003, points=path, color=_color(rgb)
-                )
+                LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.003, points=path, color=solid)
             )
         return SceneEntity(
-            timestamp=_stamp(t),
+            timestamp=stamp,
             frame_id="world",
             id=name,
             cylinders=[disc],
