@@ -343,6 +343,7 @@ def _launch_with_progress(cfg: Config, config: Path | None, overrides: list[str]
                 on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
                 on_waiting=waiting,
                 on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+                on_compile=lambda: prog.update(task, description="compiling the solver (first run here)"),
                 **kwargs,
             )
         except PlatoonError as exc:

@@ -90,6 +90,7 @@ def launch(
     foxglove: str | None = None,
     on_viewer: Callable[[str], None] | None = None,
     tls_dir: Path | None = None,
+    on_compile: Callable[[], None] | None = None,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -120,6 +121,9 @@ def launch(
         With ``listen`` on ``tls/``: the router's certificate folder (ca.pem, cert.pem,
         key.pem); without it the run makes its own CA and certificates (the router's and one
         per external node, in the auth folder).  The run's own nodes connect over loopback TCP.
+    on_compile : callable, optional
+        Called if the solver's kernels are not cached yet, as their compile begins (the first
+        run on a machine: seconds more of start-up).
     """
     run = run_id or new_run_id()
     keys = Keys(run)
@@ -150,7 +154,7 @@ def launch(
         env = _node_env(router)
         common = _node_args(run, config_path, overrides, router.connect, log_level)
         units = plan(cfg, common, paths, foxglove, external)
-        start(cfg, units, procs, env, paths.logs, server)
+        start(cfg, units, procs, env, paths.logs, server, on_compile)
         if on_spawn is not None:
             on_spawn(dict(procs))
         assert router.session is not None
@@ -262,6 +266,7 @@ def start(
     env: dict[str, str],
     log_dir: Path,
     server: ForkServer | None = None,
+    on_compile: Callable[[], None] | None = None,
 ) -> None:
     """Start every unit into ``procs`` (each node name -> its process); the kernels compiled first.
 
@@ -281,6 +286,8 @@ def start(
         _start(unit, procs, env, log_dir, server)
     if warms:
         log.info("compiling the solver's kernels (first run on this machine)")
+        if on_compile is not None:
+            on_compile()
         await_compile(warms, procs, timeout=max(120.0, cfg.run.startup_timeout))
         for i in range(1, len(warms) + 1):
             del procs[f"compile-{i}"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 import subprocess
 import sys
 import sysconfig
@@ -68,8 +69,12 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
         check=True,
     ).stdout
     assert str(installed.parent) in where, where  # the wheel's platoon, not the checkout's
-    out = _run([installed / "platoon", "run", "--duration", "3"], tmp_path)
+    # On a terminal (script(1) gives it one), as a newcomer's first run: its progress says why
+    # the start takes longer.
+    command = shlex.join([str(installed / "platoon"), "run", "--duration", "3"])
+    out = _run(["script", "-qec", command, "/dev/null"], tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
+    assert "compiling the solver (first run here)" in out.stdout
     assert len(list((tmp_path / "recordings").glob("*.mcap"))) == 1
     # A fresh install: the kernels compiled once, by the launcher's two compilers side by side
     # before the controllers were forked, into the installed package's numba cache.
