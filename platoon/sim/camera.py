@@ -111,8 +111,9 @@ class CameraModel:
         spikes included.  A broken frame has a NaN or an out-of-field position.
         """
         rng = self._rng[name]
-        n = rng.standard_normal(3)
-        u_drop, u_burst, u_spike, u_bad, u_kind = rng.random(5)
+        # Python floats, not numpy scalars: the same values, a third of the arithmetic's cost.
+        n = rng.standard_normal(3).tolist()
+        u_drop, u_burst, u_spike, u_bad, u_kind = rng.random(5).tolist()
         if self._burst_left[name] > 0:
             self._burst_left[name] -= 1
             return None
@@ -122,9 +123,10 @@ class CameraModel:
         if u_drop < self.drop:
             return None
         delay = self.latency + (self.spike_latency if u_spike < self.spike else 0.0)
-        x = (math.floor(pose[0] / self.px[0]) + 0.5) * self.px[0] + self.noise_pos * n[0]
-        y = (math.floor(pose[1] / self.px[1]) + 0.5) * self.px[1] + self.noise_pos * n[1]
-        th = pose[2] + self.noise_theta * n[2]
+        px, py, pth = pose.tolist()
+        x = (math.floor(px / self.px[0]) + 0.5) * self.px[0] + self.noise_pos * n[0]
+        y = (math.floor(py / self.px[1]) + 0.5) * self.px[1] + self.noise_pos * n[1]
+        th = pth + self.noise_theta * n[2]
         th = math.atan2(math.sin(th), math.cos(th))
         if u_bad < self.bad:
             x = float("nan") if u_kind < 0.5 else self.field[0] + 1.0
