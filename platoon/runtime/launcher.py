@@ -278,20 +278,21 @@ def start(
     """
     solves = cfg.mpc.backend in ("enumeration", "brute") and any(_solves(u) for u in units)
     warms = warm_kernels(env, log_dir) if solves else []
-    for i, warm in enumerate(warms, 1):
-        procs[f"compile-{i}"] = warm  # reaped with the rest if anything fails meanwhile
-    forks = server is not None and server.wait_ready(max(120.0, cfg.run.startup_timeout))
+    compilers = {f"compile-{i}": warm for i, warm in enumerate(warms, 1)}
+    procs.update(compilers)  # reaped with the rest if anything fails meanwhile
+    if server is not None:
+        server.wait_ready(max(120.0, cfg.run.startup_timeout))  # not ready: nodes are spawned
     later = [u for u in units if _solves(u) or u.label == "world"]
     for unit in (u for u in units if u not in later):
         _start(unit, procs, env, log_dir, server)
-    if warms:
+    if compilers:
         log.info("compiling the solver's kernels (first run on this machine)")
         if on_compile is not None:
             on_compile()
         await_compile(warms, procs, timeout=max(120.0, cfg.run.startup_timeout))
-        for i in range(1, len(warms) + 1):
-            del procs[f"compile-{i}"]
-    if forks and server is not None:
+        for name in compilers:
+            del procs[name]
+    if server is not None:
         server.load_solver(max(120.0, cfg.run.startup_timeout))  # while the nodes above start
     for unit in later:
         _start(unit, procs, env, log_dir, server)

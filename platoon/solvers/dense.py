@@ -200,10 +200,7 @@ def polish(x, z, G, b, C, lo, hi, wlo, whi, tol):  # pragma: no cover - compiled
     # Loops, not flatnonzero or slice assignment: the same values, and numba compiles those
     # (with their error messages) for seconds on a cold cache.
     keep = _independent(A, act)
-    k = 0
-    for i in range(m):
-        k += keep[i]
-    rows = np.empty(k, dtype=np.int64)
+    rows = np.empty(m, dtype=np.int64)  # the kept rows' indices, in rows[:k]
     k = 0
     for i in range(m):
         if keep[i]:
