@@ -34,8 +34,8 @@ test-faults: $(STAMP_TEST)
 	PLATOON_FAULT_MATRIX=all $(PY) -m pytest -q tests/runtime/test_fault_matrix.py
 
 lint: $(STAMP_TEST)
-	$(VENV)/bin/ruff check platoon agents tests
-	$(VENV)/bin/ruff format --check platoon agents tests
+	$(VENV)/bin/ruff check platoon agents tests examples
+	$(VENV)/bin/ruff format --check platoon agents tests examples
 	$(VENV)/bin/mypy platoon agents
 	$(VENV)/bin/lint-imports
 

@@ -68,6 +68,20 @@ def die_with_launcher() -> None:
         sys.exit(1)
 
 
+def command_line(
+    kind: str, run: str, config: str | None, robot: str | None, connect: str, overrides: list[str]
+) -> str:
+    """The node's command line as ``python -m agents`` takes it (what the recording names)."""
+    import shlex
+
+    args = ["python", "-m", "agents", kind, "--run", run]
+    args += ["--robot", robot] if robot else []
+    args += ["--config", config] if config else []
+    for o in overrides:
+        args += ["--set", o]
+    return shlex.join([*args, "--connect", connect])
+
+
 def run_node(
     kind: str,
     run: str,
@@ -102,6 +116,7 @@ def run_node(
             auth=auth or os.environ.get(AUTH_ENV) or None,
             tls_dir=tls_dir,
             adopt=config is None and not overrides,
+            command=command_line(kind, run, config, robot, connect, overrides),
         )
         if kind == "controller" and not ctx.adopt:
             ctx.check_robots()  # before connecting: a wrong --robot is bad usage, whatever the router does

@@ -13,10 +13,11 @@ import json
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence
+from agents.common import NodeContext
 from platoon.config import Config
 from platoon.io.messages import Keys, encode, parse, poses, poses_payload
 from platoon.io.transport import Bus, Sample
+from platoon.io.wire import in_sequence
 from platoon.problem.chain import robot_names
 from platoon.sim.camera import CameraModel, interpolate
 

@@ -5,19 +5,29 @@ from __future__ import annotations
 import json
 import logging
 import os
-import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from platoon.config import Config
 from platoon.errors import UsageError
-from platoon.io.messages import Keys
+from platoon.io.messages import Keys, encode
+from platoon.io.wire import config_answer, served_config
 from platoon.problem.chain import follower_index, node_names, robot_names
 
 if TYPE_CHECKING:
     from platoon.io.bus import ZenohBus
 
 log = logging.getLogger("agents")
+
+
+def platoon_version() -> str:
+    """The installed platoon's version ("unknown" for a checkout on ``PYTHONPATH``)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("platoon") or "unknown"
+    except metadata.PackageNotFoundError:
+        return "unknown"
 
 
 @dataclass
@@ -38,6 +48,8 @@ class NodeContext:
     adopt: bool = False
     #: whether this node's config was checked against the run's (once, on the first bus)
     agreed: bool = False
+    #: the command line it was started with (provenance), e.g. ``python -m agents camera --run ID``
+    command: str = ""
 
     @property
     def keys(self) -> Keys:
@@ -63,15 +75,29 @@ class NodeContext:
                 raise UsageError("--connect tls/...: give --tls-dir (ca.pem, cert.pem, key.pem)")
             tls = client_tls(self.tls_dir)
         bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
+        bus.announce = encode(self.provenance(name))
         if self.joining:
             bus.after_ready = self._over_already
         if not self.agreed:
             try:
-                self.agree(_served_config(bus, self.keys.config))
+                self.agree(served_config(bus, self.keys.config))
             except BaseException:
                 bus.close()
                 raise
         return bus
+
+    def provenance(self, name: str) -> dict[str, str]:
+        """What the node ``name`` is, for the recording's ``nodes``: its kind, version and command.
+
+        A controller's kind is its controller's (``controller.kind``), the leader's its profile's
+        (``leader:<profile>``), any other node's its name.
+        """
+        info = {"node": name, "kind": name, "version": platoon_version(), "command": self.command}
+        if name.startswith("controller-"):
+            info.update(robot=name[len("controller-") :], kind=self.cfg.controller.kind)
+        elif name == "leader":
+            info.update(robot="leader", kind=f"leader:{self.cfg.leader.profile}")
+        return info
 
     def agree(self, served: bytes | None) -> None:
         """Check this node's config against the run's, or take the run's when adopting.
@@ -84,7 +110,7 @@ class NodeContext:
         from platoon.config import config_differences, config_from_dict
 
         self.agreed = True
-        answer = _answer(served)
+        answer = config_answer(served)
         if answer is None:
             if self.adopt:
                 raise UsageError(f"the run {self.run} serves no config: give it with --config/--set")
@@ -123,37 +149,6 @@ class NodeContext:
             )
 
 
-#: Seconds a node waits for the run's config before it declares itself.
-AGREE_TIMEOUT = 5.0
-
-
-def _served_config(bus: ZenohBus, key: str) -> bytes | None:
-    """The run's config as the launcher serves it, asked again until :data:`AGREE_TIMEOUT`.
-
-    A node may connect in the moment between the router's opening and its queryable's
-    declaration: a get then finds no queryable and ends at once, empty.  Asking once would let
-    a node with another config in unchecked.
-    """
-    deadline = time.monotonic() + AGREE_TIMEOUT
-    while True:
-        left = deadline - time.monotonic()
-        served = bus.fetch(key, timeout=max(0.1, min(1.0, left)))
-        if served is not None or left <= 0:
-            return served
-        time.sleep(0.05)
-
-
-def _answer(served: bytes | None) -> dict[str, Any] | None:
-    """The launcher's ``{"config": {...}, "hash": ...}``, or None if none or not of that shape."""
-    if served is None:
-        return None
-    try:
-        msg = json.loads(served)
-    except ValueError:
-        return None
-    return msg if isinstance(msg, dict) and isinstance(msg.get("config"), dict) else None
-
-
 def robots_of(spec: str | None) -> list[str]:
     """``"f1"`` or ``"f1,f2,f3"`` as a list; :class:`UsageError` for anything else."""
     robots = [r.strip() for r in (spec or "").split(",") if r.strip()]
@@ -180,21 +175,3 @@ def nice(increment: int) -> None:
 def expected_nodes(followers: int) -> list[str]:
     """Liveliness names of the nodes the world waits for before the first tick."""
     return node_names(followers)
-
-
-def in_sequence(msg: dict[str, Any] | None, expected: int | None, Ts: float) -> bool:
-    """Whether a clock-like message is the next tick: number ``expected`` at ``expected * Ts``.
-
-    Ticks come one by one from the world; anything else on those keys (a replay, a stranger, a
-    stale message) is dropped rather than allowed to move a node's clock.  A node that joins a
-    run under way (``expected`` None: restarted) takes the first well-formed tick.  A final tick
-    ahead of the expected one is taken too: the run ended there.
-    """
-    if msg is None:
-        return False
-    tick = msg["tick"] if expected is None else expected
-    if msg.get("final") is True and msg["tick"] > tick:
-        # The run ended at a later tick than this node has seen: a stop that came while the
-        # world waited, or a node whose input stopped coming.  The end is never stale.
-        tick = msg["tick"]
-    return msg["tick"] == tick and abs(msg["t"] - round(tick * Ts, 9)) < 1e-9

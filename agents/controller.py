@@ -2,9 +2,9 @@
 
 At each ``camera/ready`` a follower takes its own and its predecessor's newest delivered frames
 (from the ``camera/poses`` messages the ready counts; one subscription per process),
-rolls its own pose forward over the camera latency by the commands it sent, solves the hybrid
-MPC in the moving frame and publishes the command and diagnostics.  Before its first frames
-arrive it commands a standstill.
+gives them to its controller (``controller.kind``, :mod:`platoon.control.protocol`: the hybrid
+MPC by default) and publishes the command and diagnostics.  Before its first frames arrive the
+hybrid MPC commands a standstill.
 
 ``--robot f1,f2,f3`` runs several followers in one process (``run.controllers_per_process``):
 each keeps its own Zenoh session, keys and liveliness token, and they step one after the other
@@ -15,25 +15,23 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import Any
+from collections import deque
 
 import numpy as np
 
-from agents.common import NodeContext, in_sequence, nice, robots_of
+from agents.common import NodeContext, nice, robots_of
 from platoon.config import Config
-from platoon.control.controller import from_config as controller_from_config
-from platoon.control.observation import FrameBuffer, smooth_frames
-from platoon.io.messages import Keys, encode, parse, poses
-from platoon.io.transport import Bus, Sample
+from platoon.control.observation import FrameBuffer
+from platoon.control.protocol import Observation
+from platoon.control.registry import build as build_controller
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.transport import Bus
+from platoon.io.wire import FrameFeed, in_sequence
 from platoon.problem.chain import predecessor
 
 
-def _count(value: Any) -> int:
-    return value if isinstance(value, int) and not isinstance(value, bool) else 0
-
-
 class FollowerShell:
-    """One follower's bus side: its frames, counters and controller.
+    """One follower's bus side: its frames, counters and controller (any kind, the protocol's).
 
     Parameters
     ----------
@@ -47,21 +45,32 @@ class FollowerShell:
 
     def __init__(self, cfg: Config, bus: Bus, keys: Keys, me: str) -> None:
         self.cfg, self.me, self.pred = cfg, me, predecessor(me)
-        self.ctrl = controller_from_config(cfg)
-        self.ctrl.warm_up()  # build the solver's caches now, not in the first ticks
+        self.ctrl = build_controller(cfg, me)
+        warm_up = getattr(self.ctrl, "warm_up", None)
+        if callable(warm_up):
+            warm_up()  # build the solver's caches now, not in the first ticks
         self.bus = bus
         self.stale = 0
         #: frames dropped before they reached a buffer (a ``camera/ready`` out of sequence)
         self.dropped = 0
         _, field = cfg.layout()
-        # Own frames: only the newest is used; the predecessor's newest 16 are averaged.
-        self.frames = {me: FrameBuffer(field, size=1), self.pred: FrameBuffer(field)}
+        self.frames = {me: FrameBuffer(field), self.pred: FrameBuffer(field)}
+        #: (start time [s], omega_L, omega_R [rad/s]) of the commands sent, newest last
+        self.sent: deque[tuple[float, float, float]] = deque(maxlen=64)
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)
         bus.declare_publisher(self.cmd_key)
         bus.declare_publisher(self.diag_key)
 
+    def observation(self, t: float, tick: int) -> Observation:
+        """What the controller is given at this tick (the frames held, the commands sent)."""
+        frames, delivered = {}, {}
+        for robot, buf in self.frames.items():
+            frames[robot] = tuple(buf.frames)
+            delivered[robot] = buf.take_fresh()
+        return Observation(t, tick, self.me, self.pred, frames, delivered, tuple(self.sent))
+
     def step(self, msg: dict, step_start: float) -> None:
-        """Answer one ``camera/ready`` (its frames taken): solve, publish."""
+        """Answer one ``camera/ready`` (its frames taken): decide, publish."""
         t, tick = msg["t"], msg["tick"]
         t0 = time.perf_counter()
         own_buf, pred_buf = self.frames[self.me], self.frames[self.pred]
@@ -71,98 +80,22 @@ class FollowerShell:
             "dropped": self.dropped + own_buf.dropped + pred_buf.dropped,
             "rejected": own_buf.rejected + pred_buf.rejected,
             "step_start": step_start,
-            # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
-            "margin": self.ctrl.params.margin,
-            "d_des": self.ctrl.params.desired_distance(self.ctrl.omega_prev),
         }
-        own, lead = own_buf.latest, pred_buf.latest
-        if own is not None and lead is not None and max(t - own["t"], t - lead["t"]) > self.cfg.mpc.max_age:
-            # The view of itself or its predecessor is too old: brake.
+        decision = self.ctrl.decide(self.observation(t, tick))
+        wl, wr = float(decision.omega[0]), float(decision.omega[1])
+        self.sent.append((t, wl, wr))
+        diag.update(decision.diagnostics)
+        diag["d_des"] = float(decision.d_des)
+        if decision.plan is not None and "predicted" not in diag:
+            diag["predicted"] = np.asarray(decision.plan, dtype=float).tolist()
+        for key, default in (("feasible", True), ("cost", None), ("modes", [])):
+            diag.setdefault(key, default)
+        if diag.get("status") == "stale":
             self.stale += 1
-            omega = self.ctrl.brake(t)
-            diag.update(
-                feasible=False, cost=None, modes=[], qps=0, status="stale", own_t=own["t"], lead_t=lead["t"]
-            )
-        elif own is not None and lead is not None:
-            lead_xy, used = smooth_frames(pred_buf.frames, self.cfg.mpc.lead_window)
-            step = self.ctrl.step(
-                np.array([own["x"], own["y"], own["theta"]]), lead_xy, now=t, own_t=own["t"], lead_t=lead["t"]
-            )
-            omega = step.omega
-            sol = step.solution
-            diag.update(
-                feasible=bool(sol.feasible),
-                cost=sol.cost if sol.feasible else None,
-                modes=list(sol.modes),
-                qps=int(sol.qps),
-                reference=step.reference_world.tolist(),
-                predicted=step.predicted_world().tolist(),
-                optimal=sol.optimal,
-                solver_ms=sol.solve_time * 1e3,
-                own_t=own["t"],
-                lead_t=lead["t"],
-                pose=step.own_pose.tolist(),
-                held_back=step.held_back,
-                lead_frames=used,
-            )
-        else:
-            omega = self.ctrl.brake(t)
-            diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
-        self.bus.put(
-            self.cmd_key,
-            encode({"t": t, "tick": tick, "omega_l": float(omega[0]), "omega_r": float(omega[1])}),
-        )
+        self.bus.put(self.cmd_key, encode({"t": t, "tick": tick, "omega_l": wl, "omega_r": wr}))
         diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
         diag["stale_steps"] = self.stale
         self.bus.put(self.diag_key, encode(diag))
-
-
-class Frames:
-    """The process's subscription to ``camera/poses``: each frame to the followers that use it.
-
-    Parameters
-    ----------
-    bus : Bus
-        The bus it subscribes on (the first follower's).
-    keys : Keys
-    shells : list of FollowerShell
-    """
-
-    def __init__(self, bus: Bus, keys: Keys, shells: list[FollowerShell]) -> None:
-        self.sub = bus.subscribe(keys.camera_poses)
-        self.shells = shells
-        #: ``camera/poses`` messages taken (good or not), to match ``camera/ready``'s count
-        self.received = 0
-        self.users: dict[str, list[FollowerShell]] = {}
-        for shell in shells:
-            for robot in shell.frames:
-                self.users.setdefault(robot, []).append(shell)
-
-    def sync(self, msg: dict[str, Any]) -> None:
-        """Joining a run under way: messages sent before ``msg`` went by unseen."""
-        self.received = _count(msg.get("batches", 0))
-
-    def take_until(self, msg: dict[str, Any]) -> None:
-        """Every ``camera/poses`` message the camera says it sent is in (good or not)."""
-        want = _count(msg.get("batches", 0))
-        while True:
-            while (s := self.sub.try_recv()) is not None:
-                self._take(s)
-            if self.received >= want:
-                return
-            self._take(self.sub.recv())
-
-    def _take(self, sample: Sample) -> None:
-        self.received += 1
-        frames = poses(sample[1])
-        if frames is None:  # unreadable: whose frames they were is unknown
-            for shell in self.shells:
-                shell.dropped += 1
-            return
-        for robot, frame in frames:
-            # Malformed, NaN or outside the field: counted, and the last good estimate stays.
-            for shell in self.users.get(robot, ()):
-                shell.frames[robot].offer(frame)
 
 
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
@@ -172,7 +105,16 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
     """
     shells = [FollowerShell(cfg, bus, keys, me) for me, bus in buses.items()]
     first = shells[0]
-    frames = Frames(first.bus, keys, shells)
+    users: dict[str, list[FrameBuffer]] = {}
+    for shell in shells:
+        for robot, buf in shell.frames.items():
+            users.setdefault(robot, []).append(buf)
+
+    def unreadable() -> None:
+        for shell in shells:
+            shell.dropped += 1
+
+    frames = FrameFeed(first.bus.subscribe(keys.camera_poses), users, unreadable)
     ready = first.bus.subscribe(keys.camera_ready)
     for shell in shells:
         shell.bus.ready()

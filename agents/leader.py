@@ -1,17 +1,18 @@
-"""Leader node: on each clock tick, the scripted profile's wheel speeds for the leader robot."""
+"""Leader node: on each clock tick, the wheel speeds of the leader path (``leader.profile``)."""
 
 from __future__ import annotations
 
-from agents.common import NodeContext, in_sequence
+from agents.common import NodeContext
 from platoon.config import Config
+from platoon.control.leaders import leader_path
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
-from platoon.problem.leader import profile
+from platoon.io.wire import in_sequence
 
 
 def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:
     """Answer every clock tick with the leader's command until the run ends; returns 0."""
-    prof = profile(cfg.leader.profile)
+    prof = leader_path(cfg)
     clock = bus.subscribe(keys.clock)
     done = bus.subscribe(keys.done)
     cmd_key = keys.cmd("leader")

@@ -9,10 +9,11 @@ from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext, nice
+from agents.common import NodeContext, expected_nodes, nice, platoon_version
 from platoon.config import Config
+from platoon.control.leaders import leader_record
 from platoon.io.machine import machine_record
-from platoon.io.messages import MAX_PAYLOAD, Keys, decode, parse
+from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, conforms, decode, parse
 from platoon.io.recording import Recorder
 from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
@@ -20,8 +21,8 @@ from platoon.io.transport import Bus
 
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages a recording depends on."""
-    out = {"python": platform.python_version()}
-    for pkg in ("platoon", "numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk", "foxglove-sdk"):
+    out = {"python": platform.python_version(), "platoon": platoon_version()}
+    for pkg in ("numpy", "proxsuite", "eclipse-zenoh", "mcap", "pymunk", "foxglove-sdk"):
         try:
             # None for a distribution without a version (seen for a checkout on PYTHONPATH).
             out[pkg] = importlib_metadata.version(pkg) or "unknown"
@@ -35,6 +36,39 @@ def versions() -> dict[str, str]:
 #: the CPU it saves: docs/benchmarks.md, "Design choices, measured").  ``publish_time`` is the
 #: time a message was taken from the queue, so it may lag the arrival by up to this much.
 POLL = 0.01
+
+
+class Provenance:
+    """What each node of the run said it is (its ``node/<node>`` message), for the ``nodes`` record.
+
+    Keyed by robot for the controllers and the leader, by node name for the rest; a node the run
+    needs that said nothing (started by someone else, e.g. an SDK node) is ``{"kind": "external"}``.
+    """
+
+    def __init__(self, cfg: Config, keys: Keys, metadata: dict[str, dict[str, str]]) -> None:
+        self.prefix = keys.node("")
+        version = metadata.get("versions", {}).get("platoon", "unknown")
+        self.expected = {name: _entry_name(name) for name in expected_nodes(cfg.platoon.followers)}
+        self.seen: dict[str, dict] = {"recorder": {"kind": "recorder", "version": version, "command": ""}}
+
+    def take(self, msg: dict | None) -> None:
+        """Note one ``node`` message (ignored if malformed)."""
+        if msg is not None and conforms(msg, SCHEMAS["node"]):
+            self.seen[_entry_name(msg["node"])] = {
+                k: msg[k] for k in ("kind", "version", "command") if k in msg
+            }
+
+    def record(self) -> dict[str, str]:
+        """The metadata record: entry name -> its JSON."""
+        out = dict(self.seen)
+        for entry in self.expected.values():
+            out.setdefault(entry, {"kind": "external"})
+        return {k: json.dumps(v, sort_keys=True) for k, v in sorted(out.items())}
+
+
+def _entry_name(node: str) -> str:
+    """``controller-f1`` -> ``f1``; other nodes by their name."""
+    return node[len("controller-") :] if node.startswith("controller-") else node
 
 
 def run(
@@ -58,6 +92,7 @@ def run(
     rec = Recorder(
         path, metadata, scene=SceneBuilder.for_config(cfg.to_dict()), chunk_size=min(256, 10 * robots) * 1024
     )
+    nodes = Provenance(cfg, keys, metadata)
     try:
         sub = bus.subscribe(keys.all, size=1 << 20)
         bus.ready()
@@ -78,11 +113,14 @@ def run(
             except ValueError:
                 msg = None
             rec.write(key, payload, msg)
-            if key == keys.done and parse(payload, "done") is not None:
+            if key.startswith(nodes.prefix):
+                nodes.take(msg)
+            elif key == keys.done and parse(payload, "done") is not None:
                 done_at = time.monotonic()
             elif done_at is not None:
                 done_at = time.monotonic()
     finally:
+        rec.add_metadata("nodes", nodes.record())
         rec.finish()
 
 
@@ -95,6 +133,7 @@ def main(ctx: NodeContext, path: Path) -> int:
         "config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
         "versions": versions(),
         "machine": machine_record(),
+        "leader": leader_record(ctx.cfg),
     }
     with ctx.bus("recorder") as bus:
         return run(ctx.cfg, bus, ctx.keys, path, meta)

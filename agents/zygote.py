@@ -55,15 +55,17 @@ def preload_nodes() -> None:
 
 def preload_solver(argv: list[str]) -> None:
     """Build the run's solver once: numba imported, the kernels loaded (or compiled)."""
-    from agents import controller
     from platoon.config import load_config
+    from platoon.control.registry import build
 
     a = _parser().parse_args(argv)
     cfg = load_config(a.config, a.overrides)
     if cfg.platoon.followers > 0:
         if not kernels_cached():
             log.info("compiling the solver's kernels (first run on this machine)")
-        controller.controller_from_config(cfg).warm_up()
+        warm_up = getattr(build(cfg, "f1"), "warm_up", None)
+        if callable(warm_up):  # the hybrid MPC's, or whatever a user's controller builds
+            warm_up()
 
 
 def _redirect(log: str, append: bool) -> None:

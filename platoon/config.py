@@ -22,7 +22,7 @@ import numpy as np
 
 from platoon.errors import ConfigError
 from platoon.problem.layout import measurement_margin, start_poses
-from platoon.problem.leader import PROFILES
+from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, SPACINGS, MPCParams, one_of
 from platoon.shipped import CONFIG_DIR, resolve_config
 
@@ -96,13 +96,36 @@ class MPCConfig:
 
 
 @dataclass(frozen=True)
+class ControllerConfig:
+    """Which controller drives the followers (docs: README, "Bring your own controller").
+
+    kind: "hybrid_mpc" (the paper's, configured by ``[mpc]``), "pure_pursuit" (the baseline),
+    a name registered in the entry-point group ``platoon.controllers``, or "package.module:Class".
+    kp [1/s], ki [1/s^2]: the pure-pursuit baseline's PI gains on the spacing error.
+    """
+
+    kind: str = "hybrid_mpc"
+    kp: float = 1.0
+    ki: float = 0.2
+
+
+@dataclass(frozen=True)
 class LeaderConfig:
-    """The leader: scripted profile name and initial pose [m, m, rad]."""
+    """The leader: its scripted path and its initial pose [m, m, rad].
+
+    profile: a shipped profile (``paper``, ``curve``, ``stop_and_go``, ``emergency_stop``,
+    ``figure_eight``, ``lane_change``), ``"waypoints"`` (drive through ``waypoints``, rows
+    [t, x, y] of [s, m, m], or the rows of the CSV file ``path`` with columns t, x, y), a name
+    registered in the entry-point group ``platoon.leaders``, or ``"package.module:function"``
+    (see :mod:`platoon.control.leaders`).
+    """
 
     profile: str = "paper"
     x: float = 0.45
     y: float = 0.30
     theta: float = 0.4
+    waypoints: tuple[tuple[float, float, float], ...] = ()
+    path: str = ""
 
 
 @dataclass(frozen=True)
@@ -216,6 +239,7 @@ class Config:
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
     leader: LeaderConfig = field(default_factory=LeaderConfig)
     platoon: PlatoonConfig = field(default_factory=PlatoonConfig)
     sim: SimConfig = field(default_factory=SimConfig)
@@ -303,7 +327,16 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     ),
     "mpc.R": (lambda v: all(x >= 0 for x in v), "2 non-negative numbers"),
     "mpc.backend": (lambda v: v in BACKENDS, one_of(BACKENDS)),
-    "leader.profile": (lambda v: v in PROFILES, one_of(tuple(sorted(PROFILES)))),
+    "controller.kind": (
+        lambda v: bool(v.strip()) and v.count(":") <= 1,
+        'a controller name (e.g. "hybrid_mpc", "pure_pursuit") or "package.module:Class"',
+    ),
+    "controller.kp": (lambda v: v >= 0, "a non-negative number"),
+    "controller.ki": (lambda v: v >= 0, "a non-negative number"),
+    "leader.profile": (
+        lambda v: v in PROFILES or v == "waypoints" or v.count(":") == 1 or v in registered_leaders(),
+        one_of((*sorted(PROFILES), "waypoints")) + ', a registered name or "package.module:function"',
+    ),
     "mpc.prediction": (lambda v: v in PREDICTIONS, one_of(PREDICTIONS)),
     "mpc.time_budget": (
         lambda v: v == "auto" or (not isinstance(v, str) and v >= 0),
@@ -363,6 +396,8 @@ def _describe(tp) -> str:
         return " or ".join(_describe(a) for a in typing.get_args(tp))
     if origin is tuple:
         args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0]).removeprefix('a ')}s"
         return f"a list of {len(args)} numbers"
     return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
 
@@ -380,6 +415,10 @@ def _coerce(tp, value, key: str, source: str):
         raise bad
     if origin is tuple:
         args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:  # any length, each of one type
+            if not isinstance(value, (list, tuple)):
+                raise bad
+            return tuple(_coerce(args[0], v, key, source) for v in value)
         if not isinstance(value, (list, tuple)) or len(value) != len(args):
             raise bad
         return tuple(_coerce(a, v, key, source) for a, v in zip(args, value))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -211,14 +212,25 @@ def string_stability(
     }
 
 
-def summary(rec: Recording) -> dict[str, Any]:
-    """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
+def leader_events(rec: Recording) -> list[dict[str, Any]]:
+    """The leader path's events (``{"t", "name"}``) as the recording holds them.
+
+    Recordings before the ``leader`` record ran a shipped profile: its events by its name.
+    """
+    raw = rec.metadata.get("leader", {}).get("events")
+    if raw is not None:
+        return list(json.loads(raw))
     from platoon.problem.leader import PROFILES
 
+    prof = PROFILES.get(rec.config.get("leader", {}).get("profile", ""))
+    return [{"t": t, "name": name} for t, name in prof.events] if prof is not None else []
+
+
+def summary(rec: Recording) -> dict[str, Any]:
+    """Metrics with the run's own d_safe, eps and Ts (from the recorded config)."""
     cfg = rec.config
     mpc = cfg.get("mpc", {})
-    prof = PROFILES.get(cfg.get("leader", {}).get("profile", ""))
-    decel = prof.decel_start if prof is not None else None
+    decel = next((e["t"] for e in leader_events(rec) if e["name"] == "decel_start"), None)
     truth = _chain_truth(rec, rec.robots("cmd"))  # every world pose, decoded once for both
     d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
     return {
@@ -227,4 +239,8 @@ def summary(rec: Recording) -> dict[str, Any]:
         "run": rec.run,
         "truncated": rec.truncated,
         "decel_start": decel,
+        "leader": {
+            "profile": rec.metadata.get("leader", {}).get("profile", cfg.get("leader", {}).get("profile")),
+            "events": leader_events(rec),
+        },
     }

@@ -12,6 +12,7 @@ inside the field, newer than the newest) and averages over the new window.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,8 +20,9 @@ from typing import Any
 import numpy as np
 
 from platoon.config import Config, apply_overrides, config_from_dict
-from platoon.control.controller import from_config as controller_from_config
-from platoon.control.observation import FrameBuffer, smooth_frames
+from platoon.control.observation import FrameBuffer
+from platoon.control.protocol import Observation
+from platoon.control.registry import build as build_controller
 from platoon.io.messages import SCHEMAS, conforms
 from platoon.io.recording import Recording
 from platoon.problem.chain import predecessor
@@ -55,11 +57,13 @@ class ReplayResult:
     #: ticks the run answered with a time-limited search, where the full one decides otherwise
     #: (reported apart: no mismatch)
     suboptimal: list[Mismatch] = field(default_factory=list)
+    #: followers not recomputed, and why (their controller cannot be built here)
+    skipped: dict[str, str] = field(default_factory=dict)
 
     @property
     def matched(self) -> bool:
-        """Whether every command compared matched (and any was)."""
-        return not self.mismatches and sum(self.compared.values()) > 0
+        """Whether every command compared matched (and any was, or a follower was skipped)."""
+        return not self.mismatches and (sum(self.compared.values()) > 0 or bool(self.skipped))
 
     @property
     def first(self) -> Mismatch | None:
@@ -85,11 +89,14 @@ def _frames(rec: Recording, robot: str) -> dict[float, dict[str, Any]]:
     return {round(m["t"], 9): m for m in rec.topic(f"camera/{robot}/pose")}
 
 
-def held_frames(rec: Recording, cfg: Config, robot: str) -> dict[int, list[dict[str, Any]]]:
+def held_frames(
+    rec: Recording, cfg: Config, robot: str, fresh: dict[int, int] | None = None
+) -> dict[int, list[dict[str, Any]]]:
     """Per tick: the frames of ``robot`` that a controller following it held.
 
     The policy is :class:`platoon.control.observation.FrameBuffer`'s, fed the frames in the
-    order they arrived, as many as ``camera/ready`` says were sent.
+    order they arrived, as many as ``camera/ready`` says were sent.  ``fresh``, if given, is
+    filled with how many of them each tick delivered.
     """
     _, field_size = cfg.layout()
     arrived = rec.topic(f"camera/{robot}/pose")  # in the order the recorder got them
@@ -103,63 +110,122 @@ def held_frames(rec: Recording, cfg: Config, robot: str) -> dict[int, list[dict[
         taken = max(taken, sent)
         if isinstance(ready.get("tick"), int):
             out[ready["tick"]] = list(held.frames)
+            if fresh is not None:
+                fresh[ready["tick"]] = held.take_fresh()
     return out
 
 
+def _observation(
+    tick: int, t: float, me: str, pred: str, frames: tuple[list, list], fresh: tuple[int, int], sent: list
+) -> Observation:
+    own, lead = frames
+    held = {me: tuple(own), pred: tuple(lead)}
+    return Observation(t, tick, me, pred, held, {me: fresh[0], pred: fresh[1]}, tuple(sent[-64:]))
+
+
+def _mpc_frames(d: dict[str, Any], own_frames: dict, pred_frames: dict, held: dict | None) -> tuple | None:
+    """The own frame and the predecessor's frames a hybrid-MPC step used, from its diagnostics.
+
+    Recordings before ``lead_frames``: the newest only.  None when a frame is missing.
+    """
+    if d.get("status") == "no_observation":
+        return [], []
+    if not all(isinstance(d.get(k), (int, float)) for k in ("own_t", "lead_t")):
+        return None  # not a hybrid MPC's diagnostics (a foreign node's): nothing to rebuild from
+    own = own_frames.get(round(d["own_t"], 9))
+    lead = pred_frames.get(round(d["lead_t"], 9))
+    if d.get("status") == "stale":
+        return ([own], [lead]) if own is not None and lead is not None else None
+    times = d.get("lead_frames", [d["lead_t"]])
+    used = held.get(d["tick"], []) if held is not None else [pred_frames.get(round(tf, 9)) for tf in times]
+    frames = [f for f in used if f is not None]
+    if own is None or lead is None or not used or len(frames) < len(used):
+        return None
+    return [own], frames
+
+
+def _recompute(
+    rec: Recording, cfg: Config, me: str, rewindow: bool, res: ReplayResult, tolerance: float
+) -> None:
+    """Recompute ``me``'s commands and compare them with the recorded ones (into ``res``)."""
+    pred = predecessor(me)
+    own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
+    cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
+    mpc = cfg.controller.kind == "hybrid_mpc"
+    if mpc:
+        # The full search, whatever the run had.  Unless asked to re-window, the MPC averages
+        # every frame its diagnostics say it used (the run's window already chose them).
+        same = (
+            cfg
+            if rewindow
+            else dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, lead_window=math.inf))
+        )
+        ctrl = build_controller(same, me, time_budget=0.0)
+    else:
+        ctrl = build_controller(cfg, me)
+    fresh: dict[str, dict[int, int]] = {me: {}, pred: {}}
+    held = held_frames(rec, cfg, pred, fresh[pred]) if rewindow or not mpc else None
+    held_own = held_frames(rec, cfg, me, fresh[me]) if not mpc else {}
+    sent: list[tuple[float, float, float]] = []
+    res.compared[me] = 0
+    res.max_error[me] = 0.0
+    for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
+        tick, t = d["tick"], d["t"]
+        if mpc:
+            got = _mpc_frames(d, own_frames, pred_frames, held)
+            if got is None:
+                res.missing_frames += 1
+                continue
+            counts = (len(got[0]), len(got[1]))
+        else:  # any other controller: the frames it held, rebuilt as ``camera/ready`` counts them
+            got = (held_own.get(tick, []), (held or {}).get(tick, []))
+            counts = (fresh[me].get(tick, 0), fresh[pred].get(tick, 0))
+        omega = ctrl.decide(_observation(tick, t, me, pred, got, counts, sent)).omega
+        cmd = cmds.get(tick)
+        if cmd is None:
+            continue
+        rec_w = (float(cmd["omega_l"]), float(cmd["omega_r"]))
+        new_w = (float(omega[0]), float(omega[1]))
+        sent.append((t, *rec_w))
+        err = max(abs(a - b) for a, b in zip(rec_w, new_w))
+        differs = err > tolerance or not all(math.isfinite(v) for v in new_w)
+        if d.get("optimal") is False:
+            # The run's time budget ran out at this tick: the full search may well differ.
+            # The controller goes on from what the run sent, as the run's did.
+            if differs:
+                res.suboptimal.append(Mismatch(me, tick, t, rec_w, new_w))
+                record = getattr(ctrl, "record_command", None)
+                if callable(record):
+                    record(t, np.array(rec_w))
+            continue
+        res.compared[me] += 1
+        res.max_error[me] = max(res.max_error[me], err)
+        if differs:
+            res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
+
+
 def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float = 0.0) -> ReplayResult:
-    """Recompute every follower's commands from the recorded frames and compare."""
+    """Recompute every follower's commands from the recorded frames and compare.
+
+    A follower whose controller the replay cannot build here (a node not platoon's own, by the
+    recording's ``nodes`` provenance) is skipped and named in ``ReplayResult.skipped``.
+    """
     cfg = recorded_config(rec, overrides)
     # Another averaging window takes other frames: rebuild what each controller held.
     rewindow = cfg.mpc.lead_window != recorded_config(rec).mpc.lead_window
-    followers = rec.robots("mpc")
     res = ReplayResult()
-    for me in followers:
-        pred = predecessor(me)
-        own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
-        cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
-        ctrl = controller_from_config(cfg, time_budget=0.0)  # the full search, whatever the run had
-        held = held_frames(rec, cfg, pred) if rewindow else {}
-        res.compared[me] = 0
-        res.max_error[me] = 0.0
-        for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
-            tick, t = d["tick"], d["t"]
-            if d.get("status") in ("no_observation", "stale"):
-                omega = ctrl.brake(t)
-            else:
-                own = own_frames.get(round(d["own_t"], 9))
-                lead = pred_frames.get(round(d["lead_t"], 9))
-                # The frames the controller averaged (recordings before lead_frames: the newest).
-                times = d.get("lead_frames", [d["lead_t"]])
-                used = held.get(tick, []) if rewindow else [pred_frames.get(round(tf, 9)) for tf in times]
-                frames = [f for f in used if f is not None]
-                if own is None or lead is None or not used or len(frames) < len(used):
-                    res.missing_frames += 1
-                    continue
-                lead_xy, _ = smooth_frames(frames, cfg.mpc.lead_window if rewindow else math.inf)
-                step = ctrl.step(
-                    np.array([own["x"], own["y"], own["theta"]]),
-                    lead_xy,
-                    now=t,
-                    own_t=own["t"],
-                    lead_t=lead["t"],
-                )
-                omega = step.omega
-            cmd = cmds.get(tick)
-            if cmd is None:
-                continue
-            rec_w = (float(cmd["omega_l"]), float(cmd["omega_r"]))
-            new_w = (float(omega[0]), float(omega[1]))
-            err = max(abs(a - b) for a, b in zip(rec_w, new_w))
-            differs = err > tolerance or not all(math.isfinite(v) for v in new_w)
-            if d.get("optimal") is False:
-                # The run's time budget ran out at this tick: the full search may well differ.
-                # The controller goes on from what the run sent, as the run's did.
-                if differs:
-                    res.suboptimal.append(Mismatch(me, tick, t, rec_w, new_w))
-                    ctrl.record_command(t, np.array(rec_w))
-                continue
-            res.compared[me] += 1
-            res.max_error[me] = max(res.max_error[me], err)
-            if differs:
-                res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
+    nodes = rec.nodes
+    for me in rec.robots("mpc"):
+        kind = nodes.get(me, {}).get("kind", cfg.controller.kind)
+        if kind == "external":
+            res.skipped[me] = "its controller was not platoon's own (an external node)"
+            continue
+        _recompute(
+            rec,
+            cfg if kind == cfg.controller.kind else cfg.replace("controller.kind", kind),
+            me,
+            rewindow,
+            res,
+            tolerance,
+        )
     return res

@@ -22,6 +22,7 @@ from rich.table import Table
 
 from platoon.commands.common import (
     app,
+    check_controller,
     check_listen_address,
     check_writable,
     console,
@@ -69,6 +70,7 @@ def demo(
             cfg = cfg.replace("sim.duration", duration, source="--duration")
     except ConfigError as exc:
         fail(str(exc))
+    check_controller(cfg)
     if json_out is not None:
         check_writable("--json", json_out)
     t0, first = time.monotonic(), []
@@ -235,7 +237,7 @@ def _run_config(
             cfg = cfg.replace(key, value, source=flag)
     except ConfigError as exc:
         fail(str(exc))
-    return cfg, overrides
+    return check_controller(cfg), overrides
 
 
 def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | None) -> None:
@@ -490,6 +492,19 @@ def configs() -> None:
     table.add_column("what")
     for name, path in shipped_configs().items():
         table.add_row(name, describe(path))
+    console.print(table)
+
+
+@app.command()
+def controllers() -> None:
+    """The follower controllers there are: give one to `--set controller.kind=NAME`."""
+    from platoon.control.registry import GROUP, available
+
+    table = Table(title=f'follower controllers (shipped, entry points "{GROUP}"; or "package.module:Class")')
+    table.add_column("kind")
+    table.add_column("class")
+    for name, where in available().items():
+        table.add_row(name, where)
     console.print(table)
 
 

@@ -15,6 +15,8 @@ from rich.progress import Progress, TaskID
 from rich.table import Table
 from rich.text import Text
 
+from platoon.config import Config, ConfigError
+
 if TYPE_CHECKING:
     from platoon.io.recording import Recording
 
@@ -61,6 +63,23 @@ def read_or_fail(path: Path) -> Recording:
     if not rec.messages:
         fail(f"{path}: no messages in the recording")
     return rec
+
+
+def check_controller(cfg: Config) -> Config:
+    """The run's plug-ins build, or exit 2.
+
+    ``controller.kind`` names a controller that imports and meets the protocol, and
+    ``leader.profile`` a path that builds (its waypoints read and checked).
+    """
+    from platoon.control.leaders import check_leader
+    from platoon.control.registry import resolve
+
+    try:
+        resolve(cfg.controller.kind)
+        check_leader(cfg)
+    except ConfigError as exc:
+        fail(str(exc))
+    return cfg
 
 
 def check_listen_address(flag: str, address: str) -> None:

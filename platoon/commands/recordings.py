@@ -145,6 +145,8 @@ def _compare(rec, recording: Path, overrides: list[str], tolerance: float, json_
     ]
     title = f"replay of {recording.name}" + (f" with {' '.join(overrides)}" if overrides else "")
     print_tables(title, ["robot", "commands", "mismatches", "max |d omega| [rad/s]"], rows)
+    for robot, why in res.skipped.items():
+        console.print(f"{robot}: skipped, {why}", highlight=False)
     _say_what_differs(rec, res)
     if json_out is not None:
         first = res.first
@@ -159,6 +161,7 @@ def _compare(rec, recording: Path, overrides: list[str], tolerance: float, json_
             "first_mismatch": None if first is None else vars(first),
             "suboptimal_ticks": len(res.suboptimal),
             "missing_frames": res.missing_frames,
+            "skipped": res.skipped,
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False, default=list))
     if not res.matched:
@@ -197,7 +200,7 @@ def info(
     recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write what is shown as JSON."),
 ) -> None:
-    """Channels, message counts, duration, config and versions of a recording."""
+    """Channels, message counts, duration, the nodes that ran (provenance), config and versions."""
     if json_out is not None:
         check_writable("--json", json_out)
     rec = read_or_fail(recording)
@@ -223,6 +226,12 @@ def info(
         f"duration: {(max(times) - min(times)) / 1e9:.3f} s sim, "
         f"{sum(len(rec.messages.raw(t)) for t in rec.messages)} messages"
     )
+    nodes = rec.nodes
+    if nodes:
+        console.print(
+            "nodes: " + ", ".join(f"{name}: {_provenance(n)}" for name, n in _in_order(nodes)),
+            highlight=False,
+        )
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     if rec.metadata.get("machine"):
         console.print(f"machine: {json.dumps(rec.metadata['machine'])}", highlight=False)
@@ -245,8 +254,54 @@ def info(
             "versions": rec.metadata.get("versions", {}),
             "machine": rec.metadata.get("machine", {}),
             "config": rec.config,
+            "nodes": nodes,
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+
+
+def _provenance(node: dict) -> str:
+    """``pure_pursuit (platoon 0.1.0)``, or ``external`` for a node not platoon's own."""
+    kind = str(node.get("kind", "?"))
+    return f"{kind} (platoon {node['version']})" if node.get("version") else kind
+
+
+def _in_order(nodes: dict) -> list:
+    """Leader and followers first (f1, f2, ... in number order), then the other nodes by name."""
+
+    def key(name: str) -> tuple:
+        if name == "leader":
+            return (0, 0, name)
+        if name[:1] == "f" and name[1:].isdigit():
+            return (1, int(name[1:]), name)
+        return (2, 0, name)
+
+    return sorted(nodes.items(), key=lambda kv: key(kv[0]))
+
+
+@app.command()
+def export(
+    recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
+    out: Path = typer.Option(..., "--out", help="Directory for the tables (one file each)."),
+    fmt: str = typer.Option("csv", "--format", help="csv, or parquet (needs pyarrow: platoon[analysis])."),
+) -> None:
+    """The recording as tables: poses, commands, frames, diagnostics, events (units in the names)."""
+    from platoon.analysis.export import FORMATS, write_tables
+
+    if fmt not in FORMATS:
+        fail(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fmt == "parquet":
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            fail("--format parquet needs pyarrow: pip install 'platoon[analysis]'")
+    rec = read_or_fail(recording)
+    check_folder("--out", out)
+    try:
+        paths = write_tables(rec, out, fmt)
+    except OSError as exc:
+        fail(f"{out}: cannot write: {exc.strerror or exc}")
+    for name, path in paths.items():
+        console.print(f"{name}: {path}", highlight=False)
 
 
 @app.command()

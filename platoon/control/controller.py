@@ -32,10 +32,20 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.control.mpc import HybridMPC, Solution
+from platoon.control.observation import smooth_frames
+from platoon.control.protocol import Decision, Observation
 from platoon.problem.model import exact_step
 from platoon.problem.params import BACK_OFF, PREDICTIONS, MPCParams, one_of
 
-__all__ = ["to_moving_frame", "to_world_frame", "predict_leader", "FollowerController", "Step", "from_config"]
+__all__ = [
+    "to_moving_frame",
+    "to_world_frame",
+    "predict_leader",
+    "FollowerController",
+    "HybridMPCPolicy",
+    "Step",
+    "from_config",
+]
 
 
 def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -312,3 +322,79 @@ def from_config(cfg: Config, *, time_budget: float | None = None) -> FollowerCon
         back_off=m.back_off,
         time_budget=cfg.time_budget() if time_budget is None else time_budget,
     )
+
+
+class HybridMPCPolicy:
+    """The hybrid MPC as a follower controller of the protocol (``controller.kind = "hybrid_mpc"``).
+
+    Each tick it takes its own newest frame and the mean of its predecessor's frames within
+    ``mpc.lead_window`` of the newest, brakes when either is older than ``mpc.max_age`` or
+    missing, and otherwise steps :class:`FollowerController` (``from_config``).
+
+    Parameters
+    ----------
+    cfg : Config
+    robot : str
+        The follower it drives.
+    rng : numpy.random.Generator
+        Unused: the hybrid MPC draws nothing.
+    time_budget : float, optional
+        Seconds a solve may take, overriding the config's (``replay`` passes 0).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        robot: str,
+        rng: np.random.Generator | None = None,
+        *,
+        time_budget: float | None = None,
+    ) -> None:
+        self.cfg, self.robot = cfg, robot
+        self.ctrl = from_config(cfg, time_budget=time_budget)
+
+    def warm_up(self) -> None:
+        """Build the solver's caches now, not in the first ticks (:meth:`FollowerController.warm_up`)."""
+        self.ctrl.warm_up()
+
+    def record_command(self, t: float, omega: np.ndarray) -> None:
+        """The command sent at ``t`` [s] was ``omega`` [rad/s] (for delay compensation)."""
+        self.ctrl.record_command(t, omega)
+
+    def decide(self, obs: Observation) -> Decision:
+        """Brake on a missing or stale view; otherwise solve the MPC (see the class docstring)."""
+        ctrl, t = self.ctrl, obs.t
+        # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
+        diag: dict = {"margin": ctrl.params.margin}
+        d_des = ctrl.params.desired_distance(ctrl.omega_prev)
+        own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
+        if own is None or lead is None:
+            diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
+            return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
+        if max(t - own["t"], t - lead["t"]) > self.cfg.mpc.max_age:
+            # The view of itself or its predecessor is too old: brake.
+            diag.update(
+                feasible=False, cost=None, modes=[], qps=0, status="stale", own_t=own["t"], lead_t=lead["t"]
+            )
+            return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
+        lead_xy, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
+        step = ctrl.step(
+            np.array([own["x"], own["y"], own["theta"]]), lead_xy, now=t, own_t=own["t"], lead_t=lead["t"]
+        )
+        sol = step.solution
+        diag.update(
+            feasible=bool(sol.feasible),
+            cost=sol.cost if sol.feasible else None,
+            modes=list(sol.modes),
+            qps=int(sol.qps),
+            reference=step.reference_world.tolist(),
+            predicted=step.predicted_world().tolist(),
+            optimal=sol.optimal,
+            solver_ms=sol.solve_time * 1e3,
+            own_t=own["t"],
+            lead_t=lead["t"],
+            pose=step.own_pose.tolist(),
+            held_back=step.held_back,
+            lead_frames=used,
+        )
+        return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag)

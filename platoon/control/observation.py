@@ -8,7 +8,7 @@ rebuilds what a controller held from a recording.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -46,6 +46,8 @@ class FrameBuffer:
         self.frames: deque[Frame] = deque(maxlen=size)
         self.dropped = 0
         self.rejected = 0
+        #: frames kept since :meth:`take_fresh` was last called
+        self.fresh = 0
 
     @property
     def latest(self) -> Frame | None:
@@ -63,10 +65,16 @@ class FrameBuffer:
         if self.frames and frame["t"] <= self.frames[-1]["t"]:
             return False
         self.frames.append(frame)
+        self.fresh += 1
         return True
 
+    def take_fresh(self) -> int:
+        """How many frames were kept since the last call (at most the frames held)."""
+        n, self.fresh = min(self.fresh, len(self.frames)), 0
+        return n
 
-def smooth_frames(frames: Iterable[Frame], window: float) -> tuple[np.ndarray, list[float]]:
+
+def smooth_frames(frames: Iterable[Mapping[str, Any]], window: float) -> tuple[np.ndarray, list[float]]:
     """Mean position [m] of the frames captured within ``window`` [s] of the newest one.
 
     ``frames`` are dicts with ``t``, ``x``, ``y`` in capture order.  Returns the mean and the

@@ -48,10 +48,13 @@ _DELIVER = [
 
 
 def writes_of(keys: Keys, node: str) -> tuple[list[str], list[str]]:
-    """(keys ``node`` may put on, keys it may serve to queries) for a node name of the run."""
+    """(keys ``node`` may put on, keys it may serve to queries) for a node name of the run.
+
+    Every node may put its own ``node/<node>`` (provenance) besides what the table says.
+    """
     if node.startswith("controller-"):
         robot = node[len("controller-") :]
-        return [keys.cmd(robot), keys.diagnostics(robot)], []
+        return [keys.cmd(robot), keys.diagnostics(robot), keys.node(node)], []
     table: dict[str, tuple[list[str], list[str]]] = {
         "world": (
             [f"{keys.root}/world/**", keys.clock, keys.camera_ready, keys.timing],
@@ -64,7 +67,8 @@ def writes_of(keys: Keys, node: str) -> tuple[list[str], list[str]]:
     }
     if node not in table:
         raise ValueError(f"no such node kind: {node!r}")
-    return table[node]
+    puts, served = table[node]
+    return [*puts, keys.node(node)], served
 
 
 def access_control(keys: Keys, nodes: list[str]) -> dict[str, Any]:

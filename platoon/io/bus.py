@@ -147,6 +147,8 @@ class ZenohBus:
         self.token: zenoh.LivelinessToken | None = None
         #: called once with this bus right after the token is declared (every subscription in)
         self.after_ready: Callable[[ZenohBus], None] | None = None
+        #: what this node is (a ``node`` message), sent once before its first put; None: nothing
+        self.announce: bytes | None = None
 
     def ready(self) -> None:
         """Declare the liveliness token: call it once every subscriber is declared.
@@ -177,7 +179,15 @@ class ZenohBus:
         return pub
 
     def put(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` (blocking, never dropping, under congestion)."""
+        """Publish ``payload`` on ``key`` (blocking, never dropping, under congestion).
+
+        The first put of a node with an :attr:`announce` sends that first, on ``node/<name>``:
+        a node's first message comes after the recorder is up (the world waits for it before
+        its first tick, and the others answer ticks), so the recording has it.
+        """
+        if self.announce is not None:
+            note, self.announce = self.announce, None
+            self._publisher(self.keys.node(self.name)).put(note)
         self._publisher(key).put(payload)
 
     def serve_latest(self, key: str) -> Callable[[bytes], None]:

@@ -18,6 +18,7 @@ key                                               schema        published by
 ``clock``                                         ``clock``     world: tick ``n`` begins at ``t``
 ``timing/world``                                  ``timing``    world: wall stamps of each tick
 ``alive/<node>``                                  (liveliness)  every node, a Zenoh liveliness token
+``node/<node>``                                   ``node``      every platoon node, once: what it is
 ``viewer``                                        ``viewer``    viewer: where Foxglove connects
 ================================================  ============  ==================================
 
@@ -148,6 +149,10 @@ class Keys:
         """Liveliness token of ``node``."""
         return f"{self.root}/alive/{node}"
 
+    def node(self, node: str) -> str:
+        """Where ``node`` says, once, what it is (kind, version, command: provenance)."""
+        return f"{self.root}/node/{node}"
+
     @property
     def all(self) -> str:
         """Every key of the run."""
@@ -259,6 +264,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["url"],
         "properties": {"url": {"type": "string"}},
     },
+    "node": {
+        "title": "platoon.Node",
+        "type": "object",
+        "required": ["node", "kind", "version"],
+        "properties": {
+            "node": {"type": "string"},
+            "robot": {"type": "string"},
+            "kind": {"type": "string"},
+            "version": {"type": "string"},
+            "command": {"type": "string"},
+        },
+    },
     "done": {
         "title": "platoon.Done",
         "type": "object",
@@ -305,6 +322,8 @@ def schema_for_key(key: str) -> str | None:
         return "command"
     if rest[0] == "mpc" and rest[-1] == "diagnostics":
         return "diagnostics"
+    if rest[0] == "node" and len(rest) == 2:
+        return "node"
     return {
         ("clock",): "clock",
         ("world", "poses"): "poses",

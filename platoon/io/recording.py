@@ -128,6 +128,10 @@ class Recorder:
         self._seq += 1
         self.count += 1
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """One more metadata record (before :meth:`finish`), e.g. what only the run's end knows."""
+        self._w.add_metadata(name, data)
+
     def finish(self) -> None:
         """Write the summary and footer and close the file."""
         self._w.finish()
@@ -218,6 +222,25 @@ class Recording:
         if run:
             return run
         return next((t.split("/")[1] for t in self.messages if t.startswith("platoon/")), "")
+
+    @property
+    def nodes(self) -> dict[str, dict[str, Any]]:
+        """Provenance: per robot (``f1``, ``leader``) or node (``world``), ``{"kind", "version", "command"}``.
+
+        From the ``nodes`` metadata record; a recording cut short has none, and then the
+        ``node/<node>`` messages say what they can (nodes that sent none are missing).
+        Recordings before provenance: empty.
+        """
+        raw = self.metadata.get("nodes")
+        if raw:
+            return {k: json.loads(v) for k, v in raw.items()}
+        out: dict[str, dict[str, Any]] = {}
+        for topic in self.messages:
+            parts = topic.split("/")
+            if len(parts) == 4 and parts[2] == "node":
+                for m in self.topic(f"node/{parts[3]}"):
+                    out[m.get("robot") or m.get("node") or parts[3]] = m
+        return out
 
     @property
     def config(self) -> dict[str, Any]:

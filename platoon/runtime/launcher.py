@@ -19,6 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from platoon.config import Config
+from platoon.control.leaders import check_leader
+from platoon.control.registry import resolve as resolve_controller
 from platoon.io.messages import Keys, encode
 from platoon.runtime.paths import RunPaths
 from platoon.runtime.processes import Child, ForkServer, Unit, await_compile, end_all, spawn, warm_kernels
@@ -125,6 +127,9 @@ def launch(
         Called if the solver's kernels are not cached yet, as their compile begins (the first
         run on a machine: seconds more of start-up).
     """
+    # A wrong controller kind or leader path: ConfigError before any process starts.
+    resolve_controller(cfg.controller.kind)
+    check_leader(cfg)
     run = run_id or new_run_id()
     keys = Keys(run)
     paths = RunPaths.of(run, record)

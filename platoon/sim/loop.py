@@ -1,6 +1,7 @@
-"""Single-process closed loop: scripted leader, chained hybrid-MPC followers, Eq. 4 as plant.
+"""Single-process closed loop: scripted leader, chained followers, Eq. 4 as plant.
 
-No camera, no bus: each follower sees the true poses at the control instants.  It is the
+No camera, no bus: each follower's controller (``controller.kind``, the hybrid MPC by default)
+sees the true poses at the control instants, as one frame each of itself and its predecessor.  It is the
 reference the multi-process platoon is checked against, and what ``platoon demo`` runs.
 """
 
@@ -12,9 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from platoon.config import Config
-from platoon.control.controller import from_config as controller_from_config
+from platoon.control.leaders import leader_path
+from platoon.control.protocol import Observation
+from platoon.control.registry import build as build_controller
 from platoon.problem.chain import robot_names
-from platoon.problem.leader import profile
 from platoon.problem.model import exact_step
 
 __all__ = ["SimResult", "robot_names", "simulate"]
@@ -52,6 +54,12 @@ class SimResult:
         return np.hypot(d[..., 0], d[..., 1])
 
 
+def _frame(t: float, pose: np.ndarray) -> dict[str, float]:
+    """A true pose at ``t`` [s] as a camera frame (no noise, no delay)."""
+    x, y, th = pose.tolist()
+    return {"t": t, "x": x, "y": y, "theta": th}
+
+
 def simulate(
     cfg: Config,
     followers: int | None = None,
@@ -67,8 +75,10 @@ def simulate(
     T_end = cfg.sim.duration if duration is None else duration
     params = cfg.mpc_params()
     Ts, r, l = params.Ts, params.r, params.l
-    prof = profile(cfg.leader.profile)
-    ctrls = [controller_from_config(cfg) for _ in range(K)]
+    prof = leader_path(cfg)
+    names = robot_names(K)
+    ctrls = [build_controller(cfg, me) for me in names[1:]]
+    sent: list[list[tuple[float, float, float]]] = [[] for _ in range(K)]
     steps = int(round(T_end / Ts))
     poses = np.empty((steps + 1, K + 1, 3))
     poses[0] = cfg.layout(K)[0]
@@ -82,11 +92,22 @@ def simulate(
         t = n * Ts
         omega[n, 0] = prof.wheels(t, r, l)
         for k, ctrl in enumerate(ctrls):
-            st = ctrl.step(poses[n, k + 1], poses[n, k], now=t)
-            omega[n, k + 1] = st.omega
-            ref[n, k] = st.reference_world
-            feas[n, k] = st.solution.feasible
-            solve_ms[n, k] = st.solution.solve_time * 1e3
+            own, lead = _frame(t, poses[n, k + 1]), _frame(t, poses[n, k])
+            obs = Observation(
+                t,
+                n,
+                names[k + 1],
+                names[k],
+                {names[k + 1]: (own,), names[k]: (lead,)},
+                {names[k + 1]: 1, names[k]: 1},
+                tuple(sent[k][-64:]),
+            )
+            dec = ctrl.decide(obs)
+            omega[n, k + 1] = dec.omega
+            sent[k].append((t, float(dec.omega[0]), float(dec.omega[1])))
+            ref[n, k] = dec.diagnostics.get("reference", (np.nan, np.nan, np.nan))
+            feas[n, k] = dec.diagnostics.get("feasible", True)
+            solve_ms[n, k] = dec.diagnostics.get("solver_ms", 0.0)
         for j in range(K + 1):
             poses[n + 1, j] = exact_step(poses[n, j], omega[n, j], Ts, r, l)
-    return SimResult(robot_names(K), np.arange(steps) * Ts, poses, omega, ref, feas, solve_ms)
+    return SimResult(names, np.arange(steps) * Ts, poses, omega, ref, feas, solve_ms)

@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from platoon.config import ConfigError, apply_overrides, config_hash, load_config
+from platoon.control.leaders import check_leader
+from platoon.control.registry import resolve as resolve_controller
 from platoon.runtime.paths import RunPaths
 
 __all__ = [
@@ -231,6 +233,8 @@ def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
             overrides = [*spec.set, *fixed, *(_override(k, v) for k, v in values.items()), f"sim.seed={seed}"]
             try:
                 cfg = apply_overrides(base, overrides)
+                resolve_controller(cfg.controller.kind)
+                check_leader(cfg)
             except ConfigError as exc:
                 raise ConfigError(
                     f"point {', '.join(f'{k}={json.dumps(v)}' for k, v in values.items())}: {exc}"

@@ -75,7 +75,7 @@ def run_leader(cfg, script):
 
 
 def test_a_final_tick_ahead_ends_a_node_and_one_behind_does_not():
-    from agents.common import in_sequence
+    from platoon.io.wire import in_sequence
 
     Ts = 0.11
     final = {"t": round(22 * Ts, 9), "tick": 22, "final": True}

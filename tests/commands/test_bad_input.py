@@ -44,6 +44,12 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
     folder = tmp / "a_folder"
     folder.mkdir(exist_ok=True)
     rec, out = tmp / "never.mcap", tmp / "never_dir"
+    no_cols = tmp / "no_cols.csv"
+    no_cols.write_text("time,x,y\n0,0.45,0.3\n1,0.5,0.3\n")
+    backwards = tmp / "backwards.csv"
+    backwards.write_text("t,x,y\n0,0.45,0.3\n2,0.5,0.3\n1,0.55,0.3\n")
+    wp = 'leader.profile="waypoints"'
+
     run = ["run", "--run-id", MARK, "--record", str(rec)]
     node = ["node", "controller", "--run", MARK, "--robot", "f1"]
     up = f"tcp/127.0.0.1:{busy}"
@@ -64,6 +70,19 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("run set no =", [*run, "--set", "mpc.horizon"], [rec]),
         ("run set type", [*run, "--set", "mpc.horizon=two"], [rec]),
         ("run leader profile", [*run, "--set", "leader.profile=zigzag"], [rec]),
+        ("run controller kind", [*run, "--set", "controller.kind=zigzag"], [rec]),
+        ("run controller module", [*run, "--set", "controller.kind=nosuch_module:Ctrl"], [rec]),
+        ("run controller no decide", [*run, "--set", "controller.kind=json:JSONDecoder"], [rec]),
+        ("run leader function", [*run, "--set", "leader.profile=nosuch_module:path"], [rec]),
+        ("run waypoints none", [*run, "--set", wp], [rec]),
+        ("run waypoints csv missing", [*run, "--set", wp, "--set", f'leader.path="{tmp / "no.csv"}"'], [rec]),
+        ("run waypoints csv columns", [*run, "--set", wp, "--set", f'leader.path="{no_cols}"'], [rec]),
+        ("run waypoints backwards", [*run, "--set", wp, "--set", f'leader.path="{backwards}"'], [rec]),
+        (
+            "run waypoints inline",
+            [*run, "--set", wp, "--set", "leader.waypoints=[[0, 1, 1], [0, 2, 2]]"],
+            [rec],
+        ),
         ("run margin", [*run, "--set", "mpc.margin=-0.01"], [rec]),
         ("run spacing", [*run, "--set", "platoon.spacing=elastic"], [rec]),
         ("run backend", [*run, "--set", "mpc.backend=gurobi"], [rec]),
@@ -143,6 +162,13 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("demo duration -5", ["demo", "--duration", "-5"], []),
         ("demo followers text", ["demo", "--followers", "x"], []),
         ("demo unknown key", ["demo", "--set", "nosuch.key=1"], []),
+        ("demo controller kind", ["demo", "--set", "controller.kind=zigzag"], []),
+        ("demo waypoints backwards", ["demo", "--set", wp, "--set", f'leader.path="{backwards}"'], []),
+        (
+            "sweep controller kind",
+            ["sweep", "--grid", 'controller.kind=["hybrid_mpc", "x:Y"]', "--out", str(out)],
+            [out],
+        ),
         # bench
         ("bench horizons 0", ["bench", "--horizons", "0"], []),
         ("bench horizons 9", ["bench", "--horizons", "9"], []),

@@ -87,6 +87,10 @@ def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
         "camera/ready": 21,
         "timing/world": 20,
         "world/done": 1,
+        # provenance: every node once, before its first message (the recorder writes its own);
+        # the leader's ``node/leader`` is normalised like the robots' keys above
+        "node": 1,
+        **{f"node/{n}": 1 for n in ("world", "camera", "controller-f1", "controller-f2", "controller-f3")},
     }, per_key
     batches = rec.topic("camera/ready")[-2]["batches"]  # the last before the final tick
     # 20 ticks, frames delivered from the camera's latency on (its first tick or two: none).

@@ -1,0 +1,114 @@
+"""Which follower controllers there are, and building the one a run names (``controller.kind``).
+
+A kind is one of
+
+* a shipped name: ``"hybrid_mpc"`` (the paper's controller, the default) or ``"pure_pursuit"``
+  (the baseline, :mod:`platoon.control.baseline`);
+* a name an installed package registers in the entry-point group ``platoon.controllers``
+  (``[project.entry-points."platoon.controllers"] my_ctrl = "my_pkg.ctrl:MyController"``);
+* ``"package.module:Class"``, a class importable from ``sys.path``.
+
+Each must meet :mod:`platoon.control.protocol`.  :func:`resolve` imports it and checks it, so a
+run can refuse a wrong kind before any process starts.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib import metadata
+from typing import Any
+
+import numpy as np
+
+from platoon.config import Config
+from platoon.control.baseline import PurePursuit
+from platoon.control.controller import HybridMPCPolicy
+from platoon.control.protocol import FollowerPolicy, missing_methods
+from platoon.errors import ConfigError
+from platoon.problem.chain import follower_index
+
+__all__ = ["BUILTIN", "GROUP", "available", "build", "policy_rng", "resolve", "is_shipped"]
+
+#: The controllers shipped with platoon, by kind.
+BUILTIN: dict[str, type] = {"hybrid_mpc": HybridMPCPolicy, "pure_pursuit": PurePursuit}
+
+#: The entry-point group an installed package registers its controllers in.
+GROUP = "platoon.controllers"
+
+
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=GROUP)}
+
+
+def available() -> dict[str, str]:
+    """Every named kind (shipped and registered) and where its class comes from."""
+    out = {name: f"{cls.__module__}:{cls.__qualname__} (shipped)" for name, cls in BUILTIN.items()}
+    for name, ep in sorted(_entry_points().items()):
+        dist = ep.dist.name if ep.dist is not None else "?"
+        out.setdefault(name, f"{ep.value} (entry point of {dist})")
+    return out
+
+
+def is_shipped(kind: str) -> bool:
+    """Whether ``kind`` names a controller shipped with platoon."""
+    return kind in BUILTIN
+
+
+def _load(kind: str) -> Any:
+    """The object ``kind`` names; :class:`ConfigError` (one line) when there is none."""
+    if kind in BUILTIN:
+        return BUILTIN[kind]
+    eps = _entry_points()
+    if kind in eps:
+        try:
+            return eps[kind].load()
+        except Exception as exc:  # a broken plug-in: say which and why, in one line
+            raise ConfigError(
+                f"controller.kind {kind!r}: entry point {eps[kind].value} fails to load: {exc}"
+            ) from None
+    module, sep, name = kind.partition(":")
+    if not sep or not module or not name:
+        known = ", ".join(sorted(set(BUILTIN) | set(eps)))
+        raise ConfigError(
+            f'controller.kind: unknown kind {kind!r}; known: {known}, or "package.module:Class"'
+        )
+    try:
+        mod = importlib.import_module(module)
+    except Exception as exc:
+        raise ConfigError(f"controller.kind {kind!r}: cannot import {module}: {exc}") from None
+    obj: Any = mod
+    for part in name.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise ConfigError(f"controller.kind {kind!r}: {module} has no {name}")
+    return obj
+
+
+def resolve(kind: str) -> type[FollowerPolicy]:
+    """The controller class of ``kind``, checked against the protocol (:class:`ConfigError` else)."""
+    cls = _load(kind)
+    if not isinstance(cls, type):
+        raise ConfigError(f"controller.kind {kind!r} is not a class")
+    missing = missing_methods(cls)
+    if missing:
+        raise ConfigError(
+            f"controller.kind {kind!r}: {cls.__qualname__} does not meet the controller protocol "
+            f"(no {', '.join(missing)} method)"
+        )
+    return cls
+
+
+def policy_rng(cfg: Config, robot: str) -> np.random.Generator:
+    """The random generator of ``robot``'s controller: seeded by the run's seed and the robot."""
+    return np.random.default_rng([cfg.sim.seed, follower_index(robot), 0x7C0])
+
+
+def build(cfg: Config, robot: str, **kwargs: Any) -> FollowerPolicy:
+    """``robot``'s controller of the kind ``cfg.controller.kind`` names.
+
+    ``kwargs`` (e.g. ``time_budget``) go to the hybrid MPC only.
+    """
+    cls = resolve(cfg.controller.kind)
+    if cls is HybridMPCPolicy:
+        return HybridMPCPolicy(cfg, robot, policy_rng(cfg, robot), **kwargs)
+    return cls(cfg, robot, policy_rng(cfg, robot))

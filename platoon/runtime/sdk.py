@@ -1,0 +1,188 @@
+"""The node SDK: a node of your own, in a separate process, in a few lines.
+
+Start a run that leaves a node to you (``platoon run --listen tcp/127.0.0.1:7447 --run-id demo
+--external controller-f1``: it prints the node's credentials file), then::
+
+    from platoon.runtime.sdk import connect
+
+    with connect("controller-f1", run="demo", endpoint="tcp/127.0.0.1:7447", auth=AUTH) as node:
+        p = node.config.mpc_params()
+        for obs in node.observations("f1"):        # one per tick, until the run's last
+            node.command(obs, 1.0, 1.0, d_des=p.d_safe + p.margin + p.eps)
+
+:func:`connect` opens the node's Zenoh session with the run's credentials (and TLS folder for a
+``tls/`` endpoint), fetches the run's config and says what the node is (``kind: "external"``
+in the recording's ``nodes``).  :meth:`Node.observations` declares the node's subscriptions,
+then its liveliness (the world waits for it before the first tick), and yields at each tick an
+:class:`~platoon.control.protocol.Observation` with every frame the camera said it sent (so the
+same frames a platoon controller gets); it ends on the run's final tick.  A leader:
+:meth:`Node.ticks` and :meth:`Node.lead`.  The rules (ticks in sequence, frames counted) are
+the run's own nodes' (:mod:`platoon.io.wire`).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from collections import deque
+from collections.abc import Iterator
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from platoon.config import Config, config_from_dict
+from platoon.control.observation import FrameBuffer
+from platoon.control.protocol import Observation
+from platoon.errors import UsageError
+from platoon.io.auth import read_credential
+from platoon.io.bus import ZenohBus
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.tls import client_tls
+from platoon.io.wire import FrameFeed, config_answer, in_sequence, served_config
+from platoon.problem.chain import predecessor
+
+__all__ = ["Node", "connect"]
+
+
+def _version() -> str:
+    try:
+        return metadata.version("platoon") or "unknown"
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+class Node:
+    """A node of a run, not one of platoon's own (see the module docstring).
+
+    Parameters
+    ----------
+    name : str
+        Its node name: ``controller-f1``, ``leader``, ... (what ``--external`` left out).
+    run : str
+        The run id.
+    endpoint : str
+        The run's router, ``tcp/HOST:PORT`` or ``tls/HOST:PORT``.
+    auth : path, optional
+        Its credentials file (or the run's auth folder), for a run with ``run.secure``.
+    tls_dir : path, optional
+        For a ``tls/`` endpoint: a folder with ``ca.pem``, ``cert.pem``, ``key.pem``.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        run: str,
+        endpoint: str,
+        *,
+        auth: str | Path | None = None,
+        tls_dir: str | Path | None = None,
+    ) -> None:
+        self.name, self.keys = name, Keys(run)
+        cred = read_credential(auth, name) if auth else None
+        tls = None
+        if endpoint.startswith("tls/"):
+            if not tls_dir:
+                raise UsageError("a tls/ endpoint needs tls_dir (ca.pem, cert.pem, key.pem)")
+            tls = client_tls(str(tls_dir))
+        self.bus = ZenohBus(endpoint, name, self.keys, auth=cred, tls=tls)
+        robot = name.removeprefix("controller-")
+        self.bus.announce = encode(
+            {
+                "node": name,
+                "robot": robot,
+                "kind": "external",
+                "version": _version(),
+                "command": shlex.join(sys.argv),
+            }
+        )
+        answer = config_answer(served_config(self.bus, self.keys.config))
+        if answer is None:
+            self.bus.close()
+            raise UsageError(f"the run {run} serves no config (is it running, with this run id?)")
+        #: the run's config, as its launcher serves it
+        self.config: Config = config_from_dict(answer["config"], f"the config of run {run}")
+        self._sent: deque[tuple[float, float, float]] = deque(maxlen=64)
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Leave the run: undeclare everything, close the session."""
+        self.bus.close()
+
+    def observations(self, robot: str) -> Iterator[Observation]:
+        """At each tick, what follower ``robot`` sees; ends on the run's final tick.
+
+        Answer each with :meth:`command` before asking for the next: the world waits for it.
+        """
+        pred = predecessor(robot)
+        field = self.config.layout()[1]
+        buffers = {robot: FrameBuffer(field), pred: FrameBuffer(field)}
+        feed = FrameFeed(self.bus.subscribe(self.keys.camera_poses), {r: [b] for r, b in buffers.items()})
+        ready = self.bus.subscribe(self.keys.camera_ready)
+        self.bus.declare_publisher(self.keys.cmd(robot))
+        self.bus.declare_publisher(self.keys.diagnostics(robot))
+        self.bus.ready()
+        expected = 0
+        while True:
+            msg = parse(ready.recv()[1], "ready")
+            if msg is None or not in_sequence(msg, expected, self.config.mpc.Ts):
+                continue
+            expected = msg["tick"] + 1
+            if msg.get("final"):
+                return
+            feed.take_until(msg)
+            frames = {r: tuple(b.frames) for r, b in buffers.items()}
+            fresh = {r: b.take_fresh() for r, b in buffers.items()}
+            yield Observation(msg["t"], msg["tick"], robot, pred, frames, fresh, tuple(self._sent))
+
+    def command(
+        self,
+        obs: Observation,
+        omega_l: float,
+        omega_r: float,
+        *,
+        d_des: float,
+        diagnostics: dict | None = None,
+    ) -> None:
+        """Send follower ``obs.robot``'s wheel speeds [rad/s] for ``obs``'s tick, and its diagnostics.
+
+        ``d_des`` [m] is the distance it aims for (what the report measures spacing against).
+        """
+        t, tick = obs.t, obs.tick
+        wl, wr = float(omega_l), float(omega_r)
+        self._sent.append((t, wl, wr))
+        self.bus.put(self.keys.cmd(obs.robot), encode({"t": t, "tick": tick, "omega_l": wl, "omega_r": wr}))
+        diag = {"feasible": True, "cost": None, "modes": [], "solve_ms": 0.0, **(diagnostics or {})}
+        diag.update(t=t, tick=tick, d_des=float(d_des))
+        self.bus.put(self.keys.diagnostics(obs.robot), encode(diag))
+
+    def ticks(self) -> Iterator[tuple[int, float]]:
+        """Each clock tick (number, sim time [s]) until the run's final one (a leader's input)."""
+        clock = self.bus.subscribe(self.keys.clock)
+        self.bus.declare_publisher(self.keys.cmd("leader"))
+        self.bus.ready()
+        expected = 0
+        while True:
+            msg = parse(clock.recv()[1], "clock")
+            if msg is None or not in_sequence(msg, expected, self.config.mpc.Ts):
+                continue
+            expected = msg["tick"] + 1
+            if msg.get("final"):
+                return
+            yield msg["tick"], msg["t"]
+
+    def lead(self, tick: int, t: float, omega_l: float, omega_r: float) -> None:
+        """Send the leader's wheel speeds [rad/s] for tick ``tick`` at ``t`` [s]."""
+        payload = {"t": t, "tick": tick, "omega_l": float(omega_l), "omega_r": float(omega_r)}
+        self.bus.put(self.keys.cmd("leader"), encode(payload))
+
+
+def connect(
+    name: str, *, run: str, endpoint: str, auth: str | Path | None = None, tls_dir: str | Path | None = None
+) -> Node:
+    """Join run ``run`` at ``endpoint`` as the node ``name`` (a context manager; see :class:`Node`)."""
+    return Node(name, run, endpoint, auth=auth, tls_dir=tls_dir)

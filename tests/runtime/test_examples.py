@@ -1,0 +1,72 @@
+"""The SDK examples (``examples/``), each joining a real run as its external node."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from platoon.config import load_config
+from platoon.io.recording import read_recording
+
+pytestmark = pytest.mark.slow
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def join(run, node: str, script: str):
+    """Start ``script`` as ``node`` of ``run`` with the run's credential; wait for both."""
+    proc = subprocess.Popen(
+        [sys.executable, str(EXAMPLES / script), "--run", run.run_id, "--connect", run.endpoint,
+         "--auth", str(run.credential(node))],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        res = run.result(timeout=90)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    return res
+
+
+def test_the_external_controller_example_drives_f1_and_replay_skips_it(tmp_path, background_run):
+    over = ["platoon.followers=2", "sim.duration=3.0"]
+    res = join(
+        background_run(over, "exctl", external=("controller-f1",)), "controller-f1", "external_controller.py"
+    )
+    assert res.ok, res
+    rec = read_recording(res.recording)
+    ticks = round(3.0 / load_config(None, over).mpc.Ts)
+    assert len(rec.topic("cmd/f1")) == ticks and any(m["omega_l"] > 0 for m in rec.topic("cmd/f1"))
+    diags = rec.topic("mpc/f1/diagnostics")
+    assert all("d_des" in d for d in diags) and sum("bearing" in d for d in diags) > ticks // 2
+    assert rec.nodes["f1"]["kind"] == "external" and rec.nodes["f2"]["kind"] == "hybrid_mpc"
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.commands.cli", "replay", str(res.recording)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "f1: skipped, its controller was not platoon's own" in " ".join(out.stdout.split())
+    assert "all commands match" in out.stdout and "Traceback" not in out.stdout + out.stderr
+    info = subprocess.run(
+        [sys.executable, "-m", "platoon.commands.cli", "info", str(res.recording)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert "f1: external" in " ".join(info.stdout.split()), info.stdout
+
+
+def test_the_external_leader_example_leads_the_run(tmp_path, background_run):
+    over = ["sim.duration=3.0"]
+    res = join(background_run(over, "exlead", external=("leader",)), "leader", "external_leader.py")
+    assert res.ok, res
+    rec = read_recording(res.recording)
+    cmds = rec.topic("cmd/leader")
+    assert len(cmds) == round(3.0 / load_config(None, over).mpc.Ts)
+    assert cmds[-1]["omega_l"] != cmds[-1]["omega_r"]  # it turns: the slalom, not the paper
+    assert rec.nodes["leader"]["kind"] == "external"
+    assert "external_leader.py" in rec.nodes["leader"]["command"]
