@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -110,3 +111,39 @@ def test_a_sweep_over_controllers_fills_results_csv(tmp_path, user_env):
     assert len(rows) == 9 and all(r["status"] == "0" for r in rows)
     assert sorted(json.loads(r["controller.kind"]) for r in rows) == sorted(kinds * 3)
     assert {r["seed"] for r in rows} == {"0", "1", "2"}
+
+
+def test_figure_eights_from_a_csv_and_shipped_run_and_report_from_their_own_events(tmp_path):
+    """The recording names the leader path that ran; the report measures from its events."""
+    from platoon.analysis.metrics import summary
+    from platoon.config import load_config
+    from platoon.io.recording import read_recording
+    from platoon.runtime.launcher import launch
+    from platoon.shipped import resolve_config
+
+    csv = tmp_path / "eight.csv"
+    rows = ["t,x,y"] + [f"{t},{0.8 - 0.35 + 0.35 * math.cos(0.08 * t / 0.35):.6f},"
+                        f"{0.72 + 0.35 * math.sin(0.08 * t / 0.35):.6f}" for t in range(0, 7)]  # fmt: skip
+    csv.write_text("\n".join(rows) + "\n")
+    runs = {
+        "csv": ['leader.profile="waypoints"', f'leader.path="{csv}"', "sim.duration=6.0"],
+        "shipped": ["sim.duration=57.0"],  # the lap ends (decel_start) at 56.0 s
+    }
+    for name, extra in runs.items():
+        over = ["platoon.followers=1", *extra]
+        cfg = load_config("figure_eight", over)
+        res = launch(cfg, resolve_config("figure_eight"), over, record=tmp_path / f"{name}.mcap")
+        assert res.ok, (name, res)
+        rec = read_recording(res.recording)
+        lead = rec.metadata["leader"]
+        events = json.loads(lead["events"])
+        metrics = summary(rec)
+        assert metrics["leader"]["events"] == events
+        if name == "csv":
+            assert lead["profile"] == "waypoints" and events == [{"t": 6.0, "name": "path_end"}]
+            assert metrics["decel_start"] is None and metrics["followers"]["f1"]["omega_overshoot"] == 0.0
+        else:
+            assert lead["profile"] == "figure_eight"
+            assert [e["name"] for e in events] == ["lap_start", "lobe_change", "decel_start"]
+            assert metrics["decel_start"] == events[-1]["t"] == pytest.approx(1.0 + 4 * math.pi * 0.35 / 0.08)
+            assert metrics["followers"]["f1"]["min_gap_m"] >= cfg.mpc_params().safe_distance
