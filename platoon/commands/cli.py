@@ -97,7 +97,7 @@ def demo(
             ]
         )
     print_tables(
-        f"platoon demo: {cfg.leader.profile}, N={p.horizon}, {res.t[-1] + p.Ts:.1f} s sim in "
+        f"platoon demo: {cfg.leader.profile}, {_controller(cfg)}, {res.t[-1] + p.Ts:.1f} s sim in "
         f"{end - t0:.2f} s wall, {running:.2f} s running",
         columns,
         rows,
@@ -446,6 +446,12 @@ def join_command(
     return shlex.join(words)
 
 
+def _controller(cfg: Config) -> str:
+    """The followers' controller in a title: the MPC's horizon, or the kind."""
+    kind = cfg.controller.kind
+    return f"N={cfg.mpc.horizon}" if kind == "hybrid_mpc" else kind
+
+
 def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     """Print the per-follower figures of a finished run; returns its analysis summary."""
     from platoon.analysis.metrics import summary
@@ -455,7 +461,7 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
-        f"N={cfg.mpc.horizon}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall, "
+        f"{_controller(cfg)}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall, "
         f"{res.running_s:.2f} s running"
     )
     columns = ["robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega| [rad/s]",

@@ -11,10 +11,11 @@ Start a run that leaves a node to you (``platoon run --listen tcp/127.0.0.1:7447
             node.command(obs, 1.0, 1.0, d_des=p.d_safe + p.margin + p.eps)
 
 :func:`connect` opens the node's Zenoh session with the run's credentials (and TLS folder for a
-``tls/`` endpoint), fetches the run's config and says what the node is (``kind: "external"``
-in the recording's ``nodes``).  :meth:`Node.observations` declares the node's subscriptions,
-then its liveliness (the world waits for it before the first tick), and yields at each tick an
-:class:`~platoon.control.protocol.Observation` with every frame the camera said it sent (so the
+``tls/`` endpoint), fetches the run's config (checked against ``expect``, if given) and says
+what the node is (``kind: "external"`` in the recording's ``nodes``).
+:meth:`Node.observations` declares the node's subscriptions, then its liveliness (the world
+waits for it before the first tick), and yields at each tick an
+:class:`~platoon.control.protocol.Observation` with every frame the camera said it sent (the
 same frames a platoon controller gets); it ends on the run's final tick.  A leader:
 :meth:`Node.ticks` and :meth:`Node.lead`.  The rules (ticks in sequence, frames counted) are
 the run's own nodes' (:mod:`platoon.io.wire`).
@@ -30,7 +31,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from platoon.config import Config, config_from_dict
+from platoon.config import Config, config_differences, config_from_dict
 from platoon.control.observation import FrameBuffer
 from platoon.control.protocol import Observation
 from platoon.errors import UsageError
@@ -66,6 +67,9 @@ class Node:
         Its credentials file (or the run's auth folder), for a run with ``run.secure``.
     tls_dir : path, optional
         For a ``tls/`` endpoint: a folder with ``ca.pem``, ``cert.pem``, ``key.pem``.
+    expect : Config, optional
+        The config this node was written for: :class:`UsageError` naming the first keys where
+        the run's differs (without it the node takes the run's as it is).
     """
 
     def __init__(
@@ -76,6 +80,7 @@ class Node:
         *,
         auth: str | Path | None = None,
         tls_dir: str | Path | None = None,
+        expect: Config | None = None,
     ) -> None:
         self.name, self.keys = name, Keys(run)
         cred = read_credential(auth, name) if auth else None
@@ -99,6 +104,12 @@ class Node:
         if answer is None:
             self.bus.close()
             raise UsageError(f"the run {run} serves no config (is it running, with this run id?)")
+        if expect is not None:
+            diff = config_differences(expect.to_dict(), answer["config"])
+            if diff:
+                self.bus.close()
+                shown = "; ".join(f"{k}: node {a!r}, run {b!r}" for k, a, b in diff[:3])
+                raise UsageError(f"config differs from the run's: {shown}")
         #: the run's config, as its launcher serves it
         self.config: Config = config_from_dict(answer["config"], f"the config of run {run}")
         self._sent: deque[tuple[float, float, float]] = deque(maxlen=64)
@@ -182,7 +193,13 @@ class Node:
 
 
 def connect(
-    name: str, *, run: str, endpoint: str, auth: str | Path | None = None, tls_dir: str | Path | None = None
+    name: str,
+    *,
+    run: str,
+    endpoint: str,
+    auth: str | Path | None = None,
+    tls_dir: str | Path | None = None,
+    expect: Config | None = None,
 ) -> Node:
     """Join run ``run`` at ``endpoint`` as the node ``name`` (a context manager; see :class:`Node`)."""
-    return Node(name, run, endpoint, auth=auth, tls_dir=tls_dir)
+    return Node(name, run, endpoint, auth=auth, tls_dir=tls_dir, expect=expect)

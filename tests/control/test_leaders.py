@@ -141,4 +141,11 @@ def test_a_users_leader_function_is_a_leader_path(tmp_path, monkeypatch):
         leader_path(load_config(None, ['leader.profile="userlead:broken"']))
     with pytest.raises(ConfigError, match="has no nothing"):
         leader_path(load_config(None, ['leader.profile="userlead:nothing"']))
+    # An installed package registers it by name (entry point group platoon.leaders).
+    dist = tmp_path / "userlead-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: userlead\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[platoon.leaders]\nslalom = userlead:slalom\n")
+    named = load_config(None, ['leader.profile="slalom"'])  # a registered name passes the config
+    assert leader_path(named).events == ((2.5, "decel_start"),)
     sys.modules.pop("userlead", None)

@@ -61,8 +61,16 @@ def test_the_external_controller_example_drives_f1_and_replay_skips_it(tmp_path,
 
 
 def test_the_external_leader_example_leads_the_run(tmp_path, background_run):
+    from platoon.errors import UsageError
+    from platoon.runtime.sdk import connect
+
     over = ["sim.duration=3.0"]
-    res = join(background_run(over, "exlead", external=("leader",)), "leader", "external_leader.py")
+    run = background_run(over, "exlead", external=("leader",))
+    # A node written for another config is told where it differs, and goes.
+    with pytest.raises(UsageError, match="mpc.horizon: node 3, run 2"):
+        connect("leader", run="exlead", endpoint=run.endpoint, auth=run.credential("leader"),
+                expect=load_config(None, [*over, "mpc.horizon=3"]))  # fmt: skip
+    res = join(run, "leader", "external_leader.py")
     assert res.ok, res
     rec = read_recording(res.recording)
     cmds = rec.topic("cmd/leader")
