@@ -45,7 +45,7 @@ def make_config(
     acl: dict | None = None,
     tls: dict | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config with scouting off and only the given endpoints.
+    """A Zenoh config with scouting off (and no wait for it) and only the given endpoints.
 
     ``auth`` is the ``transport/auth/usrpwd`` section (a client's user and password, or a
     router's with its ``dictionary_file``); ``acl`` the router's ``access_control``
@@ -55,6 +55,9 @@ def make_config(
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
+    # With scouting off there is nothing to wait for: a router's open otherwise waits out the
+    # scouting delay (500 ms by default) before it returns.
+    c.insert_json5("scouting/delay", "0")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if auth is not None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from importlib import metadata
 
 import numpy as np
 
@@ -35,6 +34,8 @@ LEADER_GROUP = "platoon.leaders"
 
 def registered_leaders() -> list[str]:
     """Names of the leader paths installed packages register (entry points ``platoon.leaders``)."""
+    from importlib import metadata  # deferred: asked only for a profile that is no shipped one
+
     return sorted(ep.name for ep in metadata.entry_points(group=LEADER_GROUP))
 
 

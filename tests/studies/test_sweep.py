@@ -153,7 +153,19 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
     # Reaped before the sweep exited (every run of this sweep names its folder).
     assert not command_lines(str(out)), command_lines(str(out))
     # And on again: only the rest runs.
-    res = cli("sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", "6", "--out", str(out))
+    res = cli(
+        "sweep",
+        "--grid",
+        "mpc.horizon=[1,2]",
+        "--seeds",
+        "0-2",
+        "--duration",
+        "6",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+    )
     assert res.returncode == 0, res.stderr
     assert f"{len(rows)} done before, {6 - len(rows)} to run" in res.stdout
     assert len(rows_of(out / "results.csv")) == 6
