@@ -74,6 +74,10 @@ INF = 1e20
 # this many is settled by the phase-1 QP below, which is cheap whether feasible or not, instead
 # of letting ProxSuite grind to max_iter on an infeasible one.
 _QUICK_ITER = 20
+# ... and as many inner iterations each: ProxSuite's max_iter counts outer iterations, whose
+# inner loops may run 1500 each (max_iter_in), so a warm start that went astray ran 9049
+# iterations (52 ms) before it gave up.  Capped, such a QP goes to its phase 1 after about 200.
+_QUICK_ITER_IN = 10
 # Phase-1 verdict: the least worst-case violation [m, rad] a sequence needs to be feasible.
 _PHASE1_TOL = 1e-7
 
@@ -109,6 +113,7 @@ class SequenceQP:
         self._lo = np.full(self._n, params.omega_min, dtype=float)
         self._hi = np.full(self._n, params.omega_max, dtype=float)
         self._shared: Any = None  # the warm-started workspace
+        self._p1: Any = None  # the phase 1's, likewise
         self._new_step = True
         #: Whether the last solve gave up for want of time (its None answer is no verdict).
         self.timed_out = False
@@ -120,19 +125,22 @@ class SequenceQP:
         self.last_farkas: np.ndarray | None = None
 
     def reset(self) -> None:
-        """Forget the warm start."""
+        """Forget the warm starts."""
         self._shared = None
+        self._p1 = None
 
     def begin_step(self) -> None:
         """A new MPC step: its first QP re-equilibrates the workspace (its data differ)."""
         self._new_step = True
 
-    def _new_qp(self, max_iter: int) -> Any:
+    def _new_qp(self, max_iter: int, *, quick: bool = False) -> Any:
         qp = _QP(self._n, 0, self._n_in, True)
         st = qp.settings
         st.eps_abs = self.params.qp_eps_abs
         st.eps_rel = 0.0
         st.max_iter = max_iter
+        if quick:
+            st.max_iter_in = _QUICK_ITER_IN
         st.verbose = False
         return qp
 
@@ -170,7 +178,7 @@ class SequenceQP:
         self.last_farkas = None
         qp = self._shared
         if qp is None or self.exhaustive:
-            qp = self._new_qp(_QUICK_ITER)
+            qp = self._new_qp(_QUICK_ITER, quick=True)
             qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
             if not self.exhaustive:
                 self._shared = qp

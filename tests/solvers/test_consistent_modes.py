@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from platoon.control.mpc import HybridMPC
@@ -83,29 +83,65 @@ def solver(p: MPCParams, backend: str) -> HybridMPC:
     return SOLVERS[key]
 
 
+#: Cases hypothesis found where a peer decides otherwise at its tolerance (see the test).
+PEER_CASES = [
+    (  # DAQP: infeasible; brute force, CPLEX, the enumeration: feasible
+        MPCParams(horizon=3, R=(0.0, 0.0)),
+        [0.0, 0.0, 5.5, 0.0, 0.0],
+        [
+            [-0.00804191848056086, -0.14392262086138125],
+            [-0.00804191848056086, -0.13962574586138124],
+            [-0.00804191848056086, -0.13532887086138126],
+        ],
+    ),
+    (  # CPLEX: 1.3e-5 below the exact optimum, a safety row bent by 5.6e-7
+        MPCParams(horizon=3, R=(0.0, 0.0)),
+        [0.0, 0.0, 2.5, 0.0, 0.0],
+        [
+            [-0.00804191848056086, -0.14306324586138125],
+            [-0.00804191848056086, -0.13790699586138125],
+            [-0.00804191848056086, -0.13275074586138125],
+        ],
+    ),
+]
+
+
 @pytest.mark.slow
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(steps())
+@example(PEER_CASES[0])
+@example(PEER_CASES[1])
 def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
     p, state, lead = case
     backends = ["enumeration", "cplex", "daqp"] + (["brute"] if p.horizon <= 3 else [])
     sols = {b: solver(p, b).solve(np.array(state), np.array(lead)) for b in backends}
     feasible = {b: s.feasible for b, s in sols.items()}
-    assert len(set(feasible.values())) == 1, feasible
+    # The exact verdict is brute force's where it runs; the MIQP peers decide at their 1e-6
+    # tolerance, so on the boundary one of them may say otherwise (DAQP was seen to call a case
+    # infeasible that brute force, CPLEX and the enumeration solve): the enumeration agrees with
+    # brute force, and with at least one other backend.
+    if "brute" in sols:
+        assert feasible["enumeration"] == feasible["brute"], feasible
+    assert sum(v == feasible["enumeration"] for v in feasible.values()) >= 2, feasible
     if not feasible["enumeration"]:
         return
-    # The MIQP solvers hold constraints to 1e-6 only, so their answers may undercut the exact
-    # optimum by that much: every backend is held to the exact ones at its own tolerance, and to
-    # all at the MIQP floor.
-    best_exact = min(s.cost for b, s in sols.items() if b in ("enumeration", "brute"))
-    best = min(s.cost for s in sols.values())
-    for b, sol in sols.items():
-        run = resimulate(p, state, lead, sol.omega)
+    runs = {b: resimulate(p, state, lead, s.omega) for b, s in sols.items() if s.feasible}
+    for b, run in runs.items():
+        sol = sols[b]
         assert run.sequence == sol.sequence, b
         assert run.violation <= (1e-9 if b in ("enumeration", "brute") else 1e-6), (b, run.violation)
         assert abs(run.cost - sol.cost) <= tolerance(b, sol.cost), (b, run.cost, sol.cost)
-        assert sol.cost <= best_exact + tolerance(b, best_exact), (b, sol.cost, best_exact)
-        assert sol.cost <= best + tolerance("cplex", best), (b, sol.cost, best)
+    # Nobody costs more than the exact optimum beyond its own tolerance, and no answer that
+    # meets every constraint exactly (1e-9) beats the exact ones.  An MIQP answer that bends a
+    # constraint within its 1e-6 may cost less (CPLEX was seen 1.3e-5 below, a safety row bent
+    # by 5.6e-7): that is its tolerance, not a better answer.
+    best_exact = min(sols[b].cost for b in ("enumeration", "brute") if b in runs)
+    exactly_feasible = min(sols[b].cost for b, run in runs.items() if run.violation <= 1e-9)
+    for b in runs:
+        assert sols[b].cost <= best_exact + tolerance(b, best_exact), (b, sols[b].cost, best_exact)
+    for b in ("enumeration", "brute"):
+        if b in runs:
+            assert sols[b].cost <= exactly_feasible + tolerance(b, exactly_feasible), (b, sols[b].cost)
 
 
 def test_a_time_budget_returns_the_best_so_far_and_says_so():
