@@ -238,7 +238,7 @@ def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port, comman
                 proc.wait()
         return name, subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
-    with ThreadPoolExecutor(max_workers=4) as pool:
+    with ThreadPoolExecutor(max_workers=8) as pool:
         results = list(pool.map(one, table))
     problems = []
     for (name, _, files), (_, p) in zip(table, results):
