@@ -311,10 +311,12 @@ def report(
 ) -> None:
     """Metrics (metrics.json) and figures (PNG) of a recorded run."""
     from platoon.analysis.metrics import summary
-    from platoon.analysis.plots import write_figures
 
     rec = read_or_fail(recording)
     check_folder("--out", out)
+    # matplotlib takes a second to import: not before the input is known to be good.
+    from platoon.analysis.plots import write_figures
+
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
