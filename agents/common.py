@@ -13,21 +13,12 @@ from platoon.errors import UsageError
 from platoon.io.messages import Keys, encode
 from platoon.io.wire import config_answer, served_config
 from platoon.problem.chain import follower_index, node_names, robot_names
+from platoon.shipped import platoon_version
 
 if TYPE_CHECKING:
     from platoon.io.bus import ZenohBus
 
 log = logging.getLogger("agents")
-
-
-def platoon_version() -> str:
-    """The installed platoon's version ("unknown" for a checkout on ``PYTHONPATH``)."""
-    from importlib import metadata
-
-    try:
-        return metadata.version("platoon") or "unknown"
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 @dataclass

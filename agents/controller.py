@@ -21,8 +21,7 @@ import numpy as np
 
 from agents.common import NodeContext, nice, robots_of
 from platoon.config import Config
-from platoon.control.observation import FrameBuffer
-from platoon.control.protocol import Observation
+from platoon.control.observation import FrameBuffer, observe
 from platoon.control.registry import build as build_controller
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
@@ -61,14 +60,6 @@ class FollowerShell:
         bus.declare_publisher(self.cmd_key)
         bus.declare_publisher(self.diag_key)
 
-    def observation(self, t: float, tick: int) -> Observation:
-        """What the controller is given at this tick (the frames held, the commands sent)."""
-        frames, delivered = {}, {}
-        for robot, buf in self.frames.items():
-            frames[robot] = tuple(buf.frames)
-            delivered[robot] = buf.take_fresh()
-        return Observation(t, tick, self.me, self.pred, frames, delivered, tuple(self.sent))
-
     def step(self, msg: dict, step_start: float) -> None:
         """Answer one ``camera/ready`` (its frames taken): decide, publish."""
         t, tick = msg["t"], msg["tick"]
@@ -81,7 +72,7 @@ class FollowerShell:
             "rejected": own_buf.rejected + pred_buf.rejected,
             "step_start": step_start,
         }
-        decision = self.ctrl.decide(self.observation(t, tick))
+        decision = self.ctrl.decide(observe(t, tick, self.me, self.pred, self.frames, self.sent))
         wl, wr = float(decision.omega[0]), float(decision.omega[1])
         self.sent.append((t, wl, wr))
         diag.update(decision.diagnostics)

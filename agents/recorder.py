@@ -9,7 +9,7 @@ from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext, expected_nodes, nice, platoon_version
+from agents.common import NodeContext, expected_nodes, nice
 from platoon.config import Config
 from platoon.control.leaders import leader_record
 from platoon.io.machine import machine_record
@@ -17,6 +17,7 @@ from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, conforms, decode, pa
 from platoon.io.recording import Recorder
 from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
+from platoon.shipped import platoon_version
 
 
 def versions() -> dict[str, str]:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from platoon.errors import ConfigError
 
-__all__ = ["CONFIG_DIR", "shipped_configs", "resolve_config", "describe"]
+__all__ = ["CONFIG_DIR", "shipped_configs", "resolve_config", "describe", "platoon_version"]
 
 
 def _config_dir() -> Path:
@@ -68,3 +68,13 @@ def describe(path: Path) -> str:
         if stop or text.endswith("."):
             break
     return " ".join(w for w in words if w)
+
+
+def platoon_version() -> str:
+    """The installed platoon's version ("unknown" for a checkout on ``PYTHONPATH``)."""
+    from importlib import metadata  # deferred: only provenance and sweeps ask
+
+    try:
+        return metadata.version("platoon") or "unknown"
+    except metadata.PackageNotFoundError:
+        return "unknown"

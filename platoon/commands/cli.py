@@ -22,8 +22,8 @@ from rich.table import Table
 
 from platoon.commands.common import (
     app,
-    check_controller,
     check_listen_address,
+    check_plugins,
     check_writable,
     console,
     err,
@@ -70,7 +70,7 @@ def demo(
             cfg = cfg.replace("sim.duration", duration, source="--duration")
     except ConfigError as exc:
         fail(str(exc))
-    check_controller(cfg)
+    check_plugins(cfg)
     if json_out is not None:
         check_writable("--json", json_out)
     t0, first = time.monotonic(), []
@@ -237,7 +237,7 @@ def _run_config(
             cfg = cfg.replace(key, value, source=flag)
     except ConfigError as exc:
         fail(str(exc))
-    return check_controller(cfg), overrides
+    return check_plugins(cfg), overrides
 
 
 def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | None) -> None:

@@ -65,18 +65,12 @@ def read_or_fail(path: Path) -> Recording:
     return rec
 
 
-def check_controller(cfg: Config) -> Config:
-    """The run's plug-ins build, or exit 2.
-
-    ``controller.kind`` names a controller that imports and meets the protocol, and
-    ``leader.profile`` a path that builds (its waypoints read and checked).
-    """
-    from platoon.control.leaders import check_leader
-    from platoon.control.registry import resolve
+def check_plugins(cfg: Config) -> Config:
+    """The run's controller kind and leader path build (``control.registry.check_plugins``), or exit 2."""
+    from platoon.control.registry import check_plugins as check
 
     try:
-        resolve(cfg.controller.kind)
-        check_leader(cfg)
+        check(cfg)
     except ConfigError as exc:
         fail(str(exc))
     return cfg

@@ -28,9 +28,9 @@ import math
 import numpy as np
 
 from platoon.config import Config
+from platoon.control.controller import roll
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
-from platoon.problem.model import exact_step
 
 __all__ = ["PurePursuit"]
 
@@ -57,17 +57,9 @@ class PurePursuit:
 
     def _own_pose(self, obs: Observation, frame) -> np.ndarray:
         """The own frame rolled forward to ``obs.t`` by the commands sent since its capture."""
-        p = self.params
         pose = np.array([frame["x"], frame["y"], frame["theta"]], dtype=float)
-        t = frame["t"]
-        cmds = obs.commands
-        for i, (start, wl, wr) in enumerate(cmds):
-            end = cmds[i + 1][0] if i + 1 < len(cmds) else obs.t
-            a, b = max(start, t), min(end, obs.t)
-            if b > a:
-                pose = exact_step(pose, np.array((wl, wr)), b - a, p.r, p.l)
-                t = b
-        return pose
+        sent = [(start, (wl, wr)) for start, wl, wr in obs.commands]
+        return roll(pose, frame["t"], obs.t, sent, self.params.r, self.params.l)
 
     def decide(self, obs: Observation) -> Decision:
         """The wheel command for ``obs.t`` (see the module docstring)."""

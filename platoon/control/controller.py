@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +43,7 @@ __all__ = [
     "to_moving_frame",
     "to_world_frame",
     "predict_leader",
+    "roll",
     "FollowerController",
     "HybridMPCPolicy",
     "Step",
@@ -67,6 +70,31 @@ def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     c, s = math.cos(th), math.sin(th)
     lx, ly, lth = (float(v) for v in local[:3])
     return np.array([x + c * lx - s * ly, y + s * lx + c * ly, th + lth])
+
+
+def roll(
+    pose: np.ndarray, since: float, now: float, sent: Sequence[tuple[float, Any]], r: float, l: float
+) -> np.ndarray:
+    """``pose`` at ``since`` [s] moved to ``now`` [s] by the commands ``sent`` (Eq. 4, exactly).
+
+    ``sent`` is (start time [s], (omega_L, omega_R) [rad/s]) in time order; each holds until the
+    next one starts, the last until ``now``.
+    """
+    if now <= since:
+        return pose
+    t = since
+    # Commands are in time order: skip those that ended before the observation.
+    first = len(sent) - 1
+    while first > 0 and sent[first][0] > since:
+        first -= 1
+    for i in range(max(first, 0), len(sent)):
+        start, cmd = sent[i]
+        end = sent[i + 1][0] if i + 1 < len(sent) else now
+        a, b = max(start, t), min(end, now)
+        if b > a:
+            pose = exact_step(pose, cmd, b - a, r, l)
+            t = b
+    return pose
 
 
 def predict_leader(
@@ -186,23 +214,7 @@ class FollowerController:
 
     def _roll(self, pose: np.ndarray, own_t: float, now: float) -> np.ndarray:
         """``pose`` at ``own_t`` moved to ``now`` by the commands sent in between (Eq. 4)."""
-        if now <= own_t:
-            return pose
-        p = self.params
-        t = own_t
-        sent = list(self._sent)
-        # Commands are in time order: skip those that ended before the observation.
-        first = len(sent) - 1
-        while first > 0 and sent[first][0] > own_t:
-            first -= 1
-        for i in range(max(first, 0), len(sent)):
-            start, cmd = sent[i]
-            end = sent[i + 1][0] if i + 1 < len(sent) else now
-            a, b = max(start, t), min(end, now)
-            if b > a:
-                pose = exact_step(pose, cmd, b - a, p.r, p.l)
-                t = b
-        return pose
+        return roll(pose, own_t, now, list(self._sent), self.params.r, self.params.l)
 
     def warm_up(self) -> None:
         """Solve a few representative steps, then forget them (:meth:`HybridMPC.reset`).

@@ -32,7 +32,7 @@ from platoon.config import Config
 from platoon.errors import ConfigError
 from platoon.problem.leader import LEADER_GROUP, PROFILES, track_waypoints
 
-__all__ = ["leader_path", "read_waypoints", "leader_record", "check_leader"]
+__all__ = ["leader_path", "read_waypoints", "leader_record"]
 
 
 def read_waypoints(path: str | Path) -> np.ndarray:
@@ -113,11 +113,6 @@ def leader_path(cfg: Config) -> Any:
     if missing:
         raise ConfigError(f"leader.profile {kind!r}: its path has no {', '.join(missing)}")
     return path
-
-
-def check_leader(cfg: Config) -> None:
-    """Build the run's leader path once: :class:`ConfigError` (one line) for anything wrong."""
-    leader_path(cfg)
 
 
 def leader_record(cfg: Config) -> dict[str, str]:

@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FrameBuffer", "in_field", "smooth_frames"]
+from platoon.control.protocol import Observation
+
+__all__ = ["FrameBuffer", "in_field", "observe", "smooth_frames"]
 
 Frame = dict[str, Any]
 
@@ -91,3 +93,20 @@ def smooth_frames(frames: Iterable[Mapping[str, Any]], window: float) -> tuple[n
     n = len(used)
     xy = np.array([sum(f["x"] for f in used) / n, sum(f["y"] for f in used) / n])
     return xy, [f["t"] for f in used]
+
+
+def observe(
+    t: float,
+    tick: int,
+    robot: str,
+    pred: str,
+    buffers: Mapping[str, FrameBuffer],
+    sent: Iterable[tuple[float, float, float]],
+) -> Observation:
+    """What ``robot``'s controller is given at ``tick``.
+
+    The frames ``buffers`` hold (and how many came since the last call) and the commands ``sent``.
+    """
+    frames = {r: tuple(b.frames) for r, b in buffers.items()}
+    fresh = {r: b.take_fresh() for r, b in buffers.items()}
+    return Observation(t, tick, robot, pred, frames, fresh, tuple(sent))

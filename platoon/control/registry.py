@@ -23,11 +23,12 @@ import numpy as np
 from platoon.config import Config
 from platoon.control.baseline import PurePursuit
 from platoon.control.controller import HybridMPCPolicy
+from platoon.control.leaders import leader_path
 from platoon.control.protocol import FollowerPolicy, missing_methods
 from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index
 
-__all__ = ["BUILTIN", "GROUP", "available", "build", "policy_rng", "resolve", "is_shipped"]
+__all__ = ["BUILTIN", "GROUP", "available", "build", "check_plugins", "policy_rng", "resolve", "is_shipped"]
 
 #: The controllers shipped with platoon, by kind.
 BUILTIN: dict[str, type] = {"hybrid_mpc": HybridMPCPolicy, "pure_pursuit": PurePursuit}
@@ -96,6 +97,16 @@ def resolve(kind: str) -> type[FollowerPolicy]:
             f"(no {', '.join(missing)} method)"
         )
     return cls
+
+
+def check_plugins(cfg: Config) -> None:
+    """Whether the run's plug-ins build; :class:`ConfigError` (one line) if not.
+
+    ``controller.kind`` resolves to a class that meets the protocol and ``leader.profile`` to a
+    leader path (its waypoints read and checked).
+    """
+    resolve(cfg.controller.kind)
+    leader_path(cfg)
 
 
 def policy_rng(cfg: Config, robot: str) -> np.random.Generator:

@@ -19,8 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from platoon.config import Config
-from platoon.control.leaders import check_leader
-from platoon.control.registry import resolve as resolve_controller
+from platoon.control.registry import check_plugins
 from platoon.io.messages import Keys, encode
 from platoon.runtime.paths import RunPaths
 from platoon.runtime.processes import Child, ForkServer, Unit, await_compile, end_all, spawn, warm_kernels
@@ -128,8 +127,7 @@ def launch(
         run on a machine: seconds more of start-up).
     """
     # A wrong controller kind or leader path: ConfigError before any process starts.
-    resolve_controller(cfg.controller.kind)
-    check_leader(cfg)
+    check_plugins(cfg)
     run = run_id or new_run_id()
     keys = Keys(run)
     paths = RunPaths.of(run, record)

@@ -27,29 +27,23 @@ import shlex
 import sys
 from collections import deque
 from collections.abc import Iterator
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from platoon.config import Config, config_differences, config_from_dict
-from platoon.control.observation import FrameBuffer
+from platoon.control.observation import FrameBuffer, observe
 from platoon.control.protocol import Observation
 from platoon.errors import UsageError
 from platoon.io.auth import read_credential
 from platoon.io.bus import ZenohBus
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.tls import client_tls
+from platoon.io.transport import Subscription
 from platoon.io.wire import FrameFeed, config_answer, in_sequence, served_config
 from platoon.problem.chain import predecessor
+from platoon.shipped import platoon_version
 
 __all__ = ["Node", "connect"]
-
-
-def _version() -> str:
-    try:
-        return metadata.version("platoon") or "unknown"
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 class Node:
@@ -96,7 +90,7 @@ class Node:
                 "node": name,
                 "robot": robot,
                 "kind": "external",
-                "version": _version(),
+                "version": platoon_version(),
                 "command": shlex.join(sys.argv),
             }
         )
@@ -137,18 +131,9 @@ class Node:
         self.bus.declare_publisher(self.keys.cmd(robot))
         self.bus.declare_publisher(self.keys.diagnostics(robot))
         self.bus.ready()
-        expected = 0
-        while True:
-            msg = parse(ready.recv()[1], "ready")
-            if msg is None or not in_sequence(msg, expected, self.config.mpc.Ts):
-                continue
-            expected = msg["tick"] + 1
-            if msg.get("final"):
-                return
+        for msg in self._in_sequence(ready, "ready"):
             feed.take_until(msg)
-            frames = {r: tuple(b.frames) for r, b in buffers.items()}
-            fresh = {r: b.take_fresh() for r, b in buffers.items()}
-            yield Observation(msg["t"], msg["tick"], robot, pred, frames, fresh, tuple(self._sent))
+            yield observe(msg["t"], msg["tick"], robot, pred, buffers, self._sent)
 
     def command(
         self,
@@ -176,15 +161,20 @@ class Node:
         clock = self.bus.subscribe(self.keys.clock)
         self.bus.declare_publisher(self.keys.cmd("leader"))
         self.bus.ready()
+        for msg in self._in_sequence(clock, "clock"):
+            yield msg["tick"], msg["t"]
+
+    def _in_sequence(self, sub: Subscription, schema: str) -> Iterator[dict[str, Any]]:
+        """The messages of ``sub`` that are the next tick, in turn, until the run's final one."""
         expected = 0
         while True:
-            msg = parse(clock.recv()[1], "clock")
+            msg = parse(sub.recv()[1], schema)
             if msg is None or not in_sequence(msg, expected, self.config.mpc.Ts):
                 continue
             expected = msg["tick"] + 1
             if msg.get("final"):
                 return
-            yield msg["tick"], msg["t"]
+            yield msg
 
     def lead(self, tick: int, t: float, omega_l: float, omega_r: float) -> None:
         """Send the leader's wheel speeds [rad/s] for tick ``tick`` at ``t`` [s]."""

@@ -24,14 +24,13 @@ import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from platoon.config import ConfigError, apply_overrides, config_hash, load_config
-from platoon.control.leaders import check_leader
-from platoon.control.registry import resolve as resolve_controller
+from platoon.control.registry import check_plugins
 from platoon.runtime.paths import RunPaths
+from platoon.shipped import platoon_version
 
 __all__ = [
     "SweepSpec",
@@ -190,13 +189,6 @@ def parse_grid(items: list[str]) -> dict[str, list[Any]]:
     return grid
 
 
-def _version() -> str:
-    try:
-        return metadata.version("platoon")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
     """Every run of ``spec`` (grid product x zip axis x seeds), each config checked.
 
@@ -223,7 +215,7 @@ def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
     axes: list[list[dict[str, Any]]] = [[{k: v} for v in values] for k, values in spec.grid.items()]
     if spec.zip:
         axes.append([{k: spec.zip[k][i] for k in spec.zip} for i in range(next(iter(lengths)))])
-    version = _version()
+    version = platoon_version()
     out = []
     for combo in itertools.product(*axes):
         values: dict[str, Any] = {}
@@ -233,8 +225,7 @@ def points(spec: SweepSpec, fixed: list[str] | None = None) -> list[Point]:
             overrides = [*spec.set, *fixed, *(_override(k, v) for k, v in values.items()), f"sim.seed={seed}"]
             try:
                 cfg = apply_overrides(base, overrides)
-                resolve_controller(cfg.controller.kind)
-                check_leader(cfg)
+                check_plugins(cfg)
             except ConfigError as exc:
                 raise ConfigError(
                     f"point {', '.join(f'{k}={json.dumps(v)}' for k, v in values.items())}: {exc}"
