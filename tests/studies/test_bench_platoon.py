@@ -92,7 +92,10 @@ def test_the_messages_a_tick_of_three_followers_costs(tmp_path):
         "node": 1,
         **{f"node/{n}": 1 for n in ("world", "camera", "controller-f1", "controller-f2", "controller-f3")},
     }, per_key
-    batches = rec.topic("camera/ready")[-2]["batches"]  # the last before the final tick
+    # The camera's ready of the last tick; the world's final one carries no count, and the two
+    # come from different nodes, so the recorder may hold them in either order.
+    last = max((m for m in rec.topic("camera/ready") if not m.get("final")), key=lambda m: m["tick"])
+    batches = last["batches"]
     # 20 ticks, frames delivered from the camera's latency on (its first tick or two: none).
     assert 18 <= batches <= 20
     wire = sum(per_key.values()) - per_key["world/<robot>/pose"] - per_key["camera/<robot>/pose"]
