@@ -120,9 +120,11 @@ def run_node(
         )
         if kind == "controller" and not ctx.adopt:
             ctx.check_robots()  # before connecting: a wrong --robot is bad usage, whatever the router does
+            from agents.common import robots_of
             from platoon.control.registry import resolve
 
-            resolve(cfg.controller.kind)  # a kind this host cannot import: one line, exit 2
+            for mine in robots_of(robot):  # a kind this host cannot import: one line, exit 2
+                resolve(cfg.for_robot(mine).controller.kind)
         log.info("%s node of run %s on %s", kind, run, connect)
         if kind == "recorder":
             from agents import recorder

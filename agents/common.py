@@ -85,7 +85,8 @@ class NodeContext:
         """
         info = {"node": name, "kind": name, "version": platoon_version(), "command": self.command}
         if name.startswith("controller-"):
-            info.update(robot=name[len("controller-") :], kind=self.cfg.controller.kind)
+            robot = name[len("controller-") :]
+            info.update(robot=robot, kind=self.cfg.for_robot(robot).controller.kind)
         elif name == "leader":
             info.update(robot="leader", kind=f"leader:{self.cfg.leader.profile}")
         return info

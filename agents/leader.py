@@ -13,6 +13,7 @@ from platoon.io.wire import in_sequence
 def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:
     """Answer every clock tick with the leader's command until the run ends; returns 0."""
     prof = leader_path(cfg)
+    mine = cfg.for_robot("leader").robot  # its own wheels, in a heterogeneous platoon
     clock = bus.subscribe(keys.clock)
     done = bus.subscribe(keys.done)
     cmd_key = keys.cmd("leader")
@@ -31,7 +32,7 @@ def run(cfg: Config, bus: Bus, keys: Keys, *, joining: bool = False) -> int:
         expected = msg["tick"] + 1
         if msg.get("final"):
             return 0
-        wl, wr = prof.wheels(msg["t"], cfg.robot.r, cfg.robot.l)
+        wl, wr = prof.wheels(msg["t"], mine.r, mine.l)
         bus.put(cmd_key, encode({"t": msg["t"], "tick": msg["tick"], "omega_l": wl, "omega_r": wr}))
 
 

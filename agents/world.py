@@ -40,6 +40,8 @@ class WorldNode:
         self.cfg, self.bus, self.keys = cfg, bus, keys
         self.names = robot_names(cfg.platoon.followers)
         self.index = {n: i for i, n in enumerate(self.names)}
+        #: each robot's physical wheel limit [rad/s] (its own, in a heterogeneous platoon)
+        self.limit = {n: cfg.for_robot(n).robot.omega_max for n in self.names}
         self.world = World.from_config(cfg)
         self.Ts = cfg.mpc.Ts
         self.realtime = cfg.run.clock == "realtime"
@@ -120,7 +122,7 @@ class WorldNode:
         if msg["tick"] != tick or robot in self.released:
             return  # a late command of an earlier tick, or of a robot braked for good
         wheels = (msg["omega_l"], msg["omega_r"])
-        clipped = clip_command(wheels, self.cfg.robot.omega_max)
+        clipped = clip_command(wheels, self.limit[robot])
         if clipped != wheels:
             self.saturated[robot] = self.saturated.get(robot, 0) + 1
         self.commands[self.index[robot]] = clipped

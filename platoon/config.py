@@ -32,6 +32,8 @@ __all__ = [
     "load_config",
     "config_from_dict",
     "apply_overrides",
+    "check_robots",
+    "PER_ROBOT",
     "parse_override",
     "config_hash",
     "config_differences",
@@ -234,6 +236,45 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class StartConfig:
+    """One robot's start pose, only in its ``[robots.<name>.start]`` table: x, y [m], theta [rad].
+
+    Unset, the leader starts at ``leader.x, .y, .theta`` and each follower ``platoon.gap``
+    behind the robot ahead (:meth:`Config.layout`).
+    """
+
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+
+#: The keys a ``[robots.<name>.<section>]`` table may set: what one robot may have of its own
+#: (its wheels, size, limits, slip, its controller and MPC tuning, its start pose).
+PER_ROBOT: tuple[str, ...] = (
+    "robot.r",
+    "robot.l",
+    "robot.omega_max",
+    "world.robot_radius",
+    "world.radius_error",
+    "world.slip",
+    "mpc.horizon",
+    "mpc.Q",
+    "mpc.R",
+    "mpc.omega_min",
+    "mpc.omega_max",
+    "controller.kind",
+    "controller.kp",
+    "controller.ki",
+    "start.x",
+    "start.y",
+    "start.theta",
+)
+
+#: Per-robot sections the leader has none of (it drives its path, with no controller).
+_FOLLOWERS_ONLY = ("mpc", "controller")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole run configuration."""
 
@@ -246,6 +287,9 @@ class Config:
     world: WorldConfig = field(default_factory=WorldConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    #: per-robot values, ``(robot, "section.key", value)`` sorted: the ``[robots.<name>.<section>]``
+    #: tables (keys of :data:`PER_ROBOT`); :meth:`for_robot` applies them
+    robots: tuple[tuple[str, str, Any], ...] = ()
 
     def time_budget(self) -> float:
         """The solver's time budget per step [s] (0: none), ``mpc.time_budget`` resolved."""
@@ -255,10 +299,54 @@ class Config:
         return float(budget)
 
     def layout(self, followers: int | None = None) -> tuple[np.ndarray, tuple[float, float]]:
-        """Start poses (K+1, 3) [m, m, rad] of ``followers`` (default: the platoon's), camera field [m]."""
+        """Start poses (K+1, 3) [m, m, rad] of ``followers`` (default: the platoon's), camera field [m].
+
+        A robot's ``[robots.<name>.start]`` pose is kept as given (:func:`check_robots` refuses
+        one outside the field).
+        """
         k = self.platoon.followers if followers is None else followers
-        lead = (self.leader.x, self.leader.y, self.leader.theta)
-        return start_poses(lead, self.platoon.gap, k, (self.camera.field_w, self.camera.field_h))
+        names = ["leader"] + [f"f{i}" for i in range(1, k + 1)]
+        given = {names.index(n): pose for n, pose in self.start_overrides().items() if n in names}
+        lead = given.get(0, (self.leader.x, self.leader.y, self.leader.theta))
+        return start_poses(lead, self.platoon.gap, k, (self.camera.field_w, self.camera.field_h), given)
+
+    def start_overrides(self) -> dict[str, tuple[float, float, float]]:
+        """The start poses that ``[robots.<name>.start]`` tables give, by robot (unset parts 0)."""
+        out: dict[str, dict[str, float]] = {}
+        for robot, dotted, value in self.robots:
+            if dotted.startswith("start."):
+                out.setdefault(robot, {})[dotted[len("start.") :]] = value
+        return {r: (v.get("x", 0.0), v.get("y", 0.0), v.get("theta", 0.0)) for r, v in out.items()}
+
+    def for_robot(self, name: str) -> Config:
+        """The config as robot ``name`` has it: its ``[robots.<name>.*]`` values over the sections.
+
+        The measurement margin is resolved from the whole run (every robot of it) first, so an
+        ``"auto"`` margin guards against the fastest robot of any pair.
+        """
+        own = self._own(name)
+        if own is self:
+            return self
+        return dataclasses.replace(own, mpc=dataclasses.replace(own.mpc, margin=self.margin()))
+
+    def _own(self, name: str) -> Config:
+        """The sections with ``name``'s values applied, nothing resolved."""
+        vals: dict[str, dict[str, Any]] = {}
+        for robot, dotted, value in self.robots:
+            sec, key = dotted.split(".")
+            if robot == name and sec != "start":
+                vals.setdefault(sec, {})[key] = value
+        cfg = self
+        for sec, kv in vals.items():
+            cfg = dataclasses.replace(cfg, **{sec: dataclasses.replace(getattr(cfg, sec), **kv)})
+        return cfg
+
+    def _full_speed(self) -> float:
+        """The fastest any robot of the run may drive by its controller's limit [m/s]."""
+        names = ["leader"] + [f"f{i}" for i in range(1, self.platoon.followers + 1)]
+        speeds = [self.robot.r * self.mpc.omega_max]
+        speeds += [c.robot.r * c.mpc.omega_max for c in (self._own(n) for n in names if self.robots)]
+        return max(speeds)
 
     def sensing_margin(self) -> float:
         """The margin on Eq. 13 [m] that this camera calls for (see ``measurement_margin``)."""
@@ -270,7 +358,7 @@ class Config:
             cam.latency + 1.0 / cam.fps,
             self.mpc.Ts,
             backs_at_full_speed=self.mpc.back_off == "always",
-            full_speed=self.robot.r * self.mpc.omega_max,
+            full_speed=self._full_speed(),
         )
 
     def margin(self) -> float:
@@ -297,12 +385,24 @@ class Config:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (tuples as lists), e.g. for recording metadata."""
-        return _plain(dataclasses.asdict(self))
+        """Plain nested dict (tuples as lists), e.g. for recording metadata.
+
+        Per-robot values go under ``robots`` as TOML nests them (``{"f2": {"robot": {"r": ...}}}``);
+        a run with none has no ``robots`` (its bytes as before there were any).
+        """
+        out = _plain(dataclasses.asdict(self))
+        out.pop("robots")
+        nested: dict[str, dict[str, dict[str, Any]]] = {}
+        for robot, dotted, value in self.robots:
+            sec, key = dotted.split(".")
+            nested.setdefault(robot, {}).setdefault(sec, {})[key] = _plain(value)
+        if nested:
+            out["robots"] = nested
+        return out
 
     def replace(self, dotted: str, value: Any, source: str = "--set") -> Config:
-        """A copy with ``section.key`` set to ``value`` (checked like a file value)."""
-        return _apply(self, {dotted: value}, source)
+        """A copy with ``section.key`` (or ``robots.<name>.section.key``) set to ``value``, checked."""
+        return check_robots(_apply(self, {dotted: value}, source), source)
 
 
 # Ranges checked at load time, beyond the types: (predicate, what was expected).
@@ -441,11 +541,79 @@ def _coerce(tp, value, key: str, source: str):
     raise bad  # pragma: no cover - no other field types
 
 
+def _robot_key(dotted: str, source: str) -> tuple[str, str]:
+    """``robots.f2.robot.r`` (or, where the key names one section, ``robots.f2.r``) -> ("f2", "robot.r")."""
+    parts = dotted.split(".")
+    if len(parts) not in (3, 4):
+        raise ConfigError(f"{source}: unknown key {dotted!r}; per robot: robots.<robot>.<section>.<key>")
+    name = parts[1]
+    if name != "leader" and not (name.startswith("f") and name[1:].isdigit() and int(name[1:]) >= 1):
+        raise ConfigError(f"{source}: {dotted}: {name!r} is not a robot's name (leader, f1, f2, ...)")
+    if len(parts) == 3:
+        hits = [k for k in PER_ROBOT if k.split(".")[1] == parts[2]]
+        if len(hits) != 1:
+            also = f"; say one of {', '.join(f'robots.{name}.{k}' for k in hits)}" if hits else ""
+            raise ConfigError(f"{source}: unknown key {dotted!r}{also or _per_robot_keys()}")
+        return name, hits[0]
+    key = f"{parts[2]}.{parts[3]}"
+    if key not in PER_ROBOT:
+        raise ConfigError(f"{source}: {dotted}: {key} cannot be set per robot{_per_robot_keys()}")
+    if name == "leader" and parts[2] in _FOLLOWERS_ONLY:
+        raise ConfigError(f"{source}: {dotted}: the leader has no controller (it drives its path)")
+    return name, key
+
+
+def _per_robot_keys() -> str:
+    return f"; per robot: {', '.join(PER_ROBOT)}"
+
+
+def _apply_robot(cfg: Config, dotted: str, value: Any, source: str) -> tuple[str, str, Any]:
+    """One per-robot value, checked as the section's own key is: ``(robot, "section.key", value)``."""
+    name, key = _robot_key(dotted, source)
+    sec, field_name = key.split(".")
+    sec_type = StartConfig if sec == "start" else type(getattr(cfg, sec))
+    v = _coerce(typing.get_type_hints(sec_type)[field_name], value, dotted, source)
+    check = _RANGES.get(key)
+    if check is not None and not check[0](v):
+        raise ConfigError(f"{source}: {dotted}: expected {check[1]}, got {value!r}")
+    return name, key, v
+
+
+def check_robots(cfg: Config, source: str) -> Config:
+    """``cfg``, checked as a whole: robots and start poses; else a one-line :class:`ConfigError`.
+
+    Every ``[robots.<name>]`` table names a robot of the run; every given start pose is inside
+    the camera field.
+    """
+    names = ["leader"] + [f"f{i}" for i in range(1, cfg.platoon.followers + 1)]
+    for robot in sorted({r for r, _, _ in cfg.robots} - set(names)):
+        raise ConfigError(
+            f"{source}: robots.{robot}: no such robot in this run (platoon.followers = "
+            f"{cfg.platoon.followers}: {', '.join(names)})"
+        )
+    given = cfg.start_overrides()
+    if given:
+        poses, size = cfg.layout()
+        for robot, (x, y, th) in zip(names, poses.tolist()):
+            if not (0.0 <= x <= size[0] and 0.0 <= y <= size[1]):
+                what = f"robots.{robot}.start" if robot in given else f"{robot}, behind the robot ahead,"
+                raise ConfigError(
+                    f"{source}: {what} ({x:g}, {y:g}, {th:g}) is outside the camera field, "
+                    f"{size[0]:g} x {size[1]:g} m"
+                )
+    return cfg
+
+
 def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
-    sections = {f.name: f for f in dataclasses.fields(Config)}
+    sections = {f.name: f for f in dataclasses.fields(Config) if f.name != "robots"}
     updates: dict[str, dict[str, Any]] = {}
+    robots = {(r, k): v for r, k, v in cfg.robots}
     for dotted, value in flat.items():
         parts = dotted.split(".")
+        if parts[0] == "robots":
+            name, key, v = _apply_robot(cfg, dotted, value, source)
+            robots[(name, key)] = v
+            continue
         if len(parts) != 2 or parts[0] not in sections:
             raise ConfigError(f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}")
         sec_name, key = parts
@@ -460,8 +628,14 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
         updates.setdefault(sec_name, {})[key] = v
     for sec_name, vals in updates.items():
         cfg = dataclasses.replace(cfg, **{sec_name: dataclasses.replace(getattr(cfg, sec_name), **vals)})
+    cfg = dataclasses.replace(cfg, robots=tuple((r, k, v) for (r, k), v in sorted(robots.items())))
     try:
         cfg.mpc_params()
+        for name in sorted({r for r, _, _ in cfg.robots} - {"leader"}):
+            try:
+                cfg.for_robot(name).mpc_params()
+            except ValueError as exc:
+                raise ValueError(f"robots.{name}: {exc}") from None
     except ValueError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return cfg
@@ -472,8 +646,25 @@ def _flatten(data: dict[str, Any], source: str) -> dict[str, Any]:
     for sec, body in data.items():
         if not isinstance(body, dict):
             raise ConfigError(f"{source}: {sec}: expected a [section] table, got {body!r}")
+        if sec == "robots":
+            flat.update(_flatten_robots(body, source))
+            continue
         for key, value in body.items():
             flat[f"{sec}.{key}"] = value
+    return flat
+
+
+def _flatten_robots(body: dict[str, Any], source: str) -> dict[str, Any]:
+    """``{"f2": {"robot": {"r": 0.025}}}`` -> ``{"robots.f2.robot.r": 0.025}``."""
+    flat = {}
+    for robot, sections in body.items():
+        if not isinstance(sections, dict):
+            raise ConfigError(f"{source}: robots.{robot}: expected [robots.{robot}.<section>] tables")
+        for sec, keys in sections.items():
+            if not isinstance(keys, dict):
+                raise ConfigError(f"{source}: robots.{robot}.{sec}: expected a [robots.{robot}.{sec}] table")
+            for key, value in keys.items():
+                flat[f"robots.{robot}.{sec}.{key}"] = value
     return flat
 
 
@@ -500,7 +691,7 @@ def config_from_dict(
     flat = _flatten(data, source)
     for key, value in (defaults or {}).items():
         flat.setdefault(key, value)
-    return _apply(Config(), flat, source)
+    return check_robots(_apply(Config(), flat, source), source)
 
 
 def config_hash(cfg: Config) -> str:
@@ -516,6 +707,10 @@ def config_differences(mine: dict[str, Any], theirs: dict[str, Any]) -> list[tup
 
 def apply_overrides(cfg: Config, overrides: list[str] | None) -> Config:
     """``cfg`` with each ``key=value`` of ``overrides`` applied in turn (as ``--set`` does)."""
+    return check_robots(_overrides(cfg, overrides), "--set")
+
+
+def _overrides(cfg: Config, overrides: list[str] | None) -> Config:
     for item in overrides or []:
         key, value = parse_override(item)
         cfg = _apply(cfg, {key: value}, f"--set {item}")
@@ -539,4 +734,6 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     if "sweep" in data:
         raise ConfigError(f"{path}: a sweep spec, not a run config")
-    return apply_overrides(config_from_dict(data, str(path)), overrides)
+    # Robots are checked against the platoon once the overrides are in (one may add followers).
+    cfg = _apply(Config(), _flatten(data, str(path)), str(path))
+    return check_robots(_overrides(cfg, overrides), f"{path} with --set" if overrides else str(path))

@@ -107,3 +107,65 @@ def test_time_budget_is_a_number_or_auto():
     for bad in ('mpc.time_budget="soon"', "mpc.time_budget=-1", "mpc.time_budget=true"):
         with pytest.raises(ConfigError, match="mpc.time_budget"):
             load_config(None, [bad])
+
+
+def test_per_robot_tables_set_one_robots_values_and_nothing_else(tmp_path):
+    """[robots.<name>.<section>] (issue 26): in a file, dotted in --set, short where unambiguous."""
+    path = tmp_path / "mixed.toml"
+    path.write_text(
+        "[platoon]\nfollowers = 3\n[robots.f2.robot]\nr = 0.025\n[robots.f2.mpc]\nhorizon = 1\n"
+        "[robots.leader.start]\nx = 0.9\ny = 0.6\ntheta = 0.0\n"
+    )
+    cfg = load_config(path, ["robots.f3.l=0.06", "robots.f3.mpc.Q=[2.0, 2.0, 0.2]"])
+    base = load_config(None, ["platoon.followers=3"])
+    f2, f3 = cfg.for_robot("f2"), cfg.for_robot("f3")
+    assert (f2.robot.r, f2.mpc.horizon, f2.robot.l) == (0.025, 1, base.robot.l)
+    assert (f3.robot.l, f3.mpc.Q, f3.robot.r) == (0.06, (2.0, 2.0, 0.2), base.robot.r)
+    assert cfg.for_robot("f1").robot == base.robot and cfg.for_robot("f1").mpc.horizon == base.mpc.horizon
+    # The margin is the run's, resolved once for every robot (the same float for each).
+    assert {cfg.for_robot(n).mpc.margin for n in ("f1", "f2", "f3")} == {cfg.margin()}
+    # Given start poses are kept; the others line up behind the robot ahead.
+    poses, _ = cfg.layout()
+    assert poses[0].tolist() == [0.9, 0.6, 0.0] and poses[1][0] == pytest.approx(0.9 - cfg.platoon.gap)
+    # The recording's config holds them, and reads back to the same config.
+    data = cfg.to_dict()
+    assert data["robots"] == {
+        "f2": {"robot": {"r": 0.025}, "mpc": {"horizon": 1}},
+        "f3": {"robot": {"l": 0.06}, "mpc": {"Q": [2.0, 2.0, 0.2]}},
+        "leader": {"start": {"x": 0.9, "y": 0.6, "theta": 0.0}},
+    }
+    from platoon.config import config_from_dict
+
+    assert config_from_dict(data) == cfg
+    # A run with none writes no robots key: its config's bytes are as before.
+    assert "robots" not in base.to_dict()
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("robots.f4.robot.r=0.02", r"robots\.f4: no such robot in this run .*leader, f1, f2, f3"),
+        ("robots.f1.mpc.d_safe=0.2", r"mpc\.d_safe cannot be set per robot"),
+        ("robots.f1.omega_max=3", r"say one of robots\.f1\.robot\.omega_max, robots\.f1\.mpc\.omega_max"),
+        ("robots.leader.mpc.horizon=1", r"the leader has no controller"),
+        ("robots.x1.robot.r=0.02", r"'x1' is not a robot's name"),
+        ("robots.f1.robot.r=-0.02", r"robots\.f1\.robot\.r: expected a positive number"),
+        ("robots.f1.mpc.omega_min=9", r"robots\.f1: omega_min must be below omega_max"),
+        ("robots.f2.start.x=5.0", r"robots\.f2\.start \(5, 0, 0\) is outside the camera field, 1\.6 x 1\.2"),
+        ("robots.f1.start.x=0.12", r"f2, behind the robot ahead, \(-0\.08, 0, 0\) is outside the camera"),
+        ("robots.f1.robot=1", r"unknown key .robots\.f1\.robot.; per robot: robot\.r, robot\.l"),
+    ],
+)
+def test_bad_per_robot_values_are_one_line(override, match):
+    with pytest.raises(ConfigError, match=match) as err:
+        load_config(None, ["platoon.followers=3", override])
+    assert "\n" not in str(err.value)
+
+
+def test_a_robots_table_may_come_before_the_followers_that_hold_it(tmp_path):
+    """A file's [robots.f5] is checked once its overrides are in: --set may add the follower."""
+    path = tmp_path / "five.toml"
+    path.write_text("[robots.f5.robot]\nr = 0.025\n")
+    assert load_config(path, ["platoon.followers=5"]).for_robot("f5").robot.r == 0.025
+    with pytest.raises(ConfigError, match=r"five\.toml: robots\.f5: no such robot"):
+        load_config(path)

@@ -151,7 +151,7 @@ def _recompute(
     pred = predecessor(me)
     own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
     cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
-    mpc = cfg.controller.kind == "hybrid_mpc"
+    mpc = cfg.for_robot(me).controller.kind == "hybrid_mpc"
     if mpc:
         # The full search, whatever the run had.  Unless asked to re-window, the MPC averages
         # every frame its diagnostics say it used (the run's window already chose them).
@@ -216,13 +216,14 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
     res = ReplayResult()
     nodes = rec.nodes
     for me in rec.robots("mpc"):
-        kind = nodes.get(me, {}).get("kind", cfg.controller.kind)
+        own_kind = cfg.for_robot(me).controller.kind
+        kind = nodes.get(me, {}).get("kind", own_kind)
         if kind == "external":
             res.skipped[me] = "its controller was not platoon's own (an external node)"
             continue
         _recompute(
             rec,
-            cfg if kind == cfg.controller.kind else cfg.replace("controller.kind", kind),
+            cfg if kind == own_kind else cfg.replace(f"robots.{me}.controller.kind", kind),
             me,
             rewindow,
             res,

@@ -106,8 +106,9 @@ def leader_path(cfg: Config) -> Any:
             wp = _checked(np.array(lead.waypoints, dtype=float), "leader.waypoints")
         else:
             raise ConfigError('leader.profile = "waypoints": give leader.waypoints or leader.path')
-        p = cfg.mpc_params()
-        return track_waypoints(wp, (lead.x, lead.y, lead.theta), p.Ts, p.r, p.l, cfg.robot.omega_max)
+        mine = cfg.for_robot("leader").robot  # its own wheels and limit
+        start = cfg.start_overrides().get("leader", (lead.x, lead.y, lead.theta))
+        return track_waypoints(wp, start, cfg.mpc.Ts, mine.r, mine.l, mine.omega_max)
     path = _user(kind)(cfg)
     missing = [a for a in ("wheels", "duration", "events") if not hasattr(path, a)]
     if missing:

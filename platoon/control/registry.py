@@ -26,7 +26,7 @@ from platoon.control.controller import HybridMPCPolicy
 from platoon.control.leaders import leader_path
 from platoon.control.protocol import FollowerPolicy, missing_methods
 from platoon.errors import ConfigError
-from platoon.problem.chain import follower_index
+from platoon.problem.chain import follower_index, robot_names
 
 __all__ = ["BUILTIN", "GROUP", "available", "build", "check_plugins", "policy_rng", "resolve", "is_shipped"]
 
@@ -105,7 +105,8 @@ def check_plugins(cfg: Config) -> None:
     ``controller.kind`` resolves to a class that meets the protocol and ``leader.profile`` to a
     leader path (its waypoints read and checked).
     """
-    resolve(cfg.controller.kind)
+    for kind in sorted({cfg.for_robot(f).controller.kind for f in robot_names(cfg.platoon.followers)[1:]}):
+        resolve(kind)
     leader_path(cfg)
 
 
@@ -119,7 +120,8 @@ def build(cfg: Config, robot: str, **kwargs: Any) -> FollowerPolicy:
 
     ``kwargs`` (e.g. ``time_budget``) go to the hybrid MPC only.
     """
-    cls = resolve(cfg.controller.kind)
+    mine = cfg.for_robot(robot)  # its own wheels, limits, tuning and kind
+    cls = resolve(mine.controller.kind)
     if cls is HybridMPCPolicy:
-        return HybridMPCPolicy(cfg, robot, policy_rng(cfg, robot), **kwargs)
-    return cls(cfg, robot, policy_rng(cfg, robot))
+        return HybridMPCPolicy(mine, robot, policy_rng(cfg, robot), **kwargs)
+    return cls(mine, robot, policy_rng(cfg, robot))

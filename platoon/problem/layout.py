@@ -8,6 +8,7 @@ the controllers all take the same answer from there.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -18,23 +19,46 @@ EDGE = 0.1
 
 
 def start_poses(
-    leader: tuple[float, float, float], gap: float, followers: int, field: tuple[float, float]
+    leader: tuple[float, float, float],
+    gap: float,
+    followers: int,
+    field: tuple[float, float],
+    given: Mapping[int, tuple[float, float, float]] | None = None,
 ) -> tuple[np.ndarray, tuple[float, float]]:
     """Start poses (K+1, 3) [m, m, rad] and the camera field (w, h) [m] that holds them.
 
-    The leader starts at ``leader`` and each follower ``gap`` [m] behind it; a long chain that
-    would start outside the field is shifted in, and the field grows to keep the leader's course
-    in view (the camera's pixel count stays, so each pixel covers more).
+    The leader starts at ``leader`` and each follower ``gap`` [m] behind the robot ahead of it
+    (behind its ``given`` pose, if it has one: robot index -> pose, kept as given).  A chain
+    with no given pose that would start within ``EDGE`` of the field's low side is shifted in,
+    and the field grows by as much to keep the leader's course in view; one that would start
+    past its high side grows the field there (the camera's pixel count stays, so each pixel
+    covers more).  Given poses stay where they are, so nothing is shifted nor grown then (a robot
+    left outside the field is the config's to move).
     """
+    given = dict(given or {})
     x, y, th = leader
-    poses = np.array(
-        [[x - k * gap * math.cos(th), y - k * gap * math.sin(th), th] for k in range(followers + 1)]
-    )
+    rows = []
+    for k in range(followers + 1):
+        if k in given:
+            x, y, th = given[k]
+        elif k > 0:
+            x, y = x - gap * math.cos(th), y - gap * math.sin(th)
+        rows.append([x, y, th])
+    poses = np.array(rows) if given else _in_line(leader, gap, followers)
+    if given:
+        return poses, field
     shift = np.maximum(EDGE - poses[:, :2].min(axis=0), 0.0)
     poses[:, :2] += shift
-    w = max(field[0], field[0] + shift[0])
-    h = max(field[1], field[1] + shift[1])
+    w = max(field[0], field[0] + shift[0], float(poses[:, 0].max()) + EDGE)
+    h = max(field[1], field[1] + shift[1], float(poses[:, 1].max()) + EDGE)
     return poses, (w, h)
+
+
+def _in_line(leader: tuple[float, float, float], gap: float, followers: int) -> np.ndarray:
+    """Every robot ``gap`` behind the one ahead on the leader's heading (the paper's start)."""
+    x, y, th = leader
+    rows = [[x - k * gap * math.cos(th), y - k * gap * math.sin(th), th] for k in range(followers + 1)]
+    return np.array(rows)
 
 
 def measurement_margin(

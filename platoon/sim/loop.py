@@ -73,10 +73,11 @@ def simulate(
     """
     K = cfg.platoon.followers if followers is None else followers
     T_end = cfg.sim.duration if duration is None else duration
-    params = cfg.mpc_params()
-    Ts, r, l = params.Ts, params.r, params.l
+    Ts = cfg.mpc.Ts
     prof = leader_path(cfg)
     names = robot_names(K)
+    # Each robot on its own wheels (radius, track [m]): a heterogeneous platoon's.
+    wheels = [(c.robot.r, c.robot.l) for c in (cfg.for_robot(n) for n in names)]
     ctrls = [build_controller(cfg, me) for me in names[1:]]
     sent: list[list[tuple[float, float, float]]] = [[] for _ in range(K)]
     steps = int(round(T_end / Ts))
@@ -90,7 +91,7 @@ def simulate(
         if on_tick is not None:
             on_tick(n)
         t = n * Ts
-        omega[n, 0] = prof.wheels(t, r, l)
+        omega[n, 0] = prof.wheels(t, *wheels[0])
         for k, ctrl in enumerate(ctrls):
             own, lead = _frame(t, poses[n, k + 1]), _frame(t, poses[n, k])
             obs = Observation(
@@ -109,5 +110,5 @@ def simulate(
             feas[n, k] = dec.diagnostics.get("feasible", True)
             solve_ms[n, k] = dec.diagnostics.get("solver_ms", 0.0)
         for j in range(K + 1):
-            poses[n + 1, j] = exact_step(poses[n, j], omega[n, j], Ts, r, l)
+            poses[n + 1, j] = exact_step(poses[n, j], omega[n, j], Ts, *wheels[j])
     return SimResult(names, np.arange(steps) * Ts, poses, omega, ref, feas, solve_ms)

@@ -8,6 +8,7 @@ a circle per robot and reports overlaps, published by the world node as collisio
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pymunk
@@ -17,6 +18,16 @@ from platoon.problem.chain import robot_names
 from platoon.problem.model import exact_step
 
 __all__ = ["World", "clip_command"]
+
+
+def _each(value: float | Sequence[float], n: int) -> list[float]:
+    """One value per robot: ``value`` for all, or its own ``n`` values."""
+    if isinstance(value, (int, float)):
+        return [float(value)] * n
+    out = [float(v) for v in value]
+    if len(out) != n:
+        raise ValueError(f"expected one value per robot ({n}), got {len(out)}")
+    return out
 
 
 def clip_command(wheels: tuple[float, float], limit: float) -> tuple[float, float]:
@@ -38,16 +49,16 @@ class World:
     names : list of str
     poses : array (n, 3)
         Start poses.
-    r, l : float
-        Nominal wheel radius and track [m].
-    robot_radius : float
-        Collision radius [m].
+    r, l : float or sequence of float
+        Nominal wheel radius and track [m], one for all robots or one per robot.
+    robot_radius : float or sequence of float
+        Collision radius [m], likewise.
     lag : float
         Wheel-speed lag time constant [s] (0: wheels follow commands at once).
-    radius_error : float
-        True wheel radius is ``r * (1 + radius_error)``.
-    slip : float
-        Fraction of wheel speed lost to slip.
+    radius_error : float or sequence of float
+        True wheel radius is ``r * (1 + radius_error)``, likewise.
+    slip : float or sequence of float
+        Fraction of wheel speed lost to slip, likewise.
     """
 
     def __init__(
@@ -55,26 +66,28 @@ class World:
         names,
         poses,
         *,
-        r: float,
-        l: float,
-        robot_radius: float = 0.035,
+        r: float | Sequence[float],
+        l: float | Sequence[float],
+        robot_radius: float | Sequence[float] = 0.035,
         lag: float = 0.0,
-        radius_error: float = 0.0,
-        slip: float = 0.0,
+        radius_error: float | Sequence[float] = 0.0,
+        slip: float | Sequence[float] = 0.0,
     ) -> None:
         self.names = list(names)
+        n = len(self.names)
         self.poses = np.array(poses, dtype=float)
-        self.wheels = np.zeros((len(self.names), 2))
-        self.r_true = r * (1.0 + radius_error) * (1.0 - slip)
-        self.l = l
+        self.wheels = np.zeros((n, 2))
+        rs, errs, slips = _each(r, n), _each(radius_error, n), _each(slip, n)
+        self.r_true = [rs[i] * (1.0 + errs[i]) * (1.0 - slips[i]) for i in range(n)]
+        self.l = _each(l, n)
         self.lag = lag
         self.space = pymunk.Space()
         self.bodies, self.shapes = [], []
-        for i, pose in enumerate(self.poses):
+        for i, (pose, radius) in enumerate(zip(self.poses, _each(robot_radius, n))):
             body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
             body.position = (float(pose[0]), float(pose[1]))
             body.angle = float(pose[2])
-            shape = pymunk.Circle(body, robot_radius)
+            shape = pymunk.Circle(body, radius)
             shape.sensor = True
             shape.robot = i
             self.space.add(body, shape)
@@ -85,17 +98,18 @@ class World:
     @classmethod
     def from_config(cls, cfg: Config) -> World:
         """The world a run's config describes: every robot at its start pose."""
-        w = cfg.world
+        names = robot_names(cfg.platoon.followers)
         poses, _ = cfg.layout()
+        each = [cfg.for_robot(n) for n in names]
         return cls(
-            robot_names(cfg.platoon.followers),
+            names,
             poses,
-            r=cfg.robot.r,
-            l=cfg.robot.l,
-            robot_radius=w.robot_radius,
-            lag=w.lag,
-            radius_error=w.radius_error,
-            slip=w.slip,
+            r=[c.robot.r for c in each],
+            l=[c.robot.l for c in each],
+            robot_radius=[c.world.robot_radius for c in each],
+            lag=cfg.world.lag,
+            radius_error=[c.world.radius_error for c in each],
+            slip=[c.world.slip for c in each],
         )
 
     def advance(self, commands: np.ndarray, dt: float) -> list[tuple[str, str]]:
@@ -109,7 +123,7 @@ class World:
         else:
             self.wheels = np.array(commands, dtype=float)
         for i in range(len(self.names)):
-            self.poses[i] = exact_step(self.poses[i], self.wheels[i], dt, self.r_true, self.l)
+            self.poses[i] = exact_step(self.poses[i], self.wheels[i], dt, self.r_true[i], self.l[i])
             body = self.bodies[i]
             body.position = (float(self.poses[i, 0]), float(self.poses[i, 1]))
             body.angle = float(self.poses[i, 2])
