@@ -23,6 +23,7 @@ import numpy as np
 from platoon.errors import ConfigError
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
+from platoon.problem.obstacles import Obstacle, obstacles_from
 from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, SPACINGS, MPCParams, one_of
 from platoon.shipped import CONFIG_DIR, resolve_config
 
@@ -163,6 +164,10 @@ class WorldConfig:
 
     substeps: int = 4
     robot_radius: float = 0.035
+    #: static obstacles, ``[[world.obstacles]]`` tables: circles (x, y, radius) and boxes (x, y
+    #: the centre, w, h along the box's own axes, theta) [m, rad]; collisions with them count
+    #: as with robots, and every controller knows them (:mod:`platoon.problem.obstacles`)
+    obstacles: tuple[Obstacle, ...] = ()
     lag: float = 0.0
     radius_error: float = 0.0
     slip: float = 0.0
@@ -392,6 +397,9 @@ class Config:
         """
         out = _plain(dataclasses.asdict(self))
         out.pop("robots")
+        out["world"].pop("obstacles")
+        if self.world.obstacles:  # none: no key, the bytes as before there were obstacles
+            out["world"]["obstacles"] = [o.as_dict() for o in self.world.obstacles]
         nested: dict[str, dict[str, dict[str, Any]]] = {}
         for robot, dotted, value in self.robots:
             sec, key = dotted.split(".")
@@ -621,6 +629,9 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
         hints = typing.get_type_hints(sec_type)
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {dotted!r}; {sec_name} has {', '.join(hints)}")
+        if dotted == "world.obstacles":
+            updates.setdefault(sec_name, {})[key] = obstacles_from(value, dotted, source)
+            continue
         v = _coerce(hints[key], value, dotted, source)
         check = _RANGES.get(dotted)
         if check is not None and not check[0](v):

@@ -10,8 +10,9 @@ import numpy as np
 
 from platoon.io.recording import Recording
 from platoon.problem.chain import predecessor
+from platoon.problem.obstacles import clearance, obstacles_from
 
-__all__ = ["follower_metrics", "string_stability", "summary", "FOLLOWER_METRICS"]
+__all__ = ["follower_metrics", "string_stability", "summary", "ground_truth_safety", "FOLLOWER_METRICS"]
 
 #: The keys of each follower's figures in :func:`follower_metrics` (and metrics.json).
 FOLLOWER_METRICS = (
@@ -236,6 +237,7 @@ def summary(rec: Recording) -> dict[str, Any]:
     return {
         "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
         "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=mpc.get("Ts", 0.11)),
+        "ground_truth": ground_truth_safety(rec, truth),
         "run": rec.run,
         "truncated": rec.truncated,
         "decel_start": decel,
@@ -244,3 +246,48 @@ def summary(rec: Recording) -> dict[str, Any]:
             "events": leader_events(rec),
         },
     }
+
+
+def ground_truth_safety(rec: Recording, truth: Truth | None = None) -> dict[str, Any]:
+    """Closest approach in ground truth: of any two robots, and of any robot to any obstacle.
+
+    ``min_robot_distance_m`` is centre to centre (to set against d_safe), with the pair and
+    the time; ``min_obstacle_clearance_m`` is the gap between a robot's body (its
+    ``world.robot_radius``) and an obstacle (< 0: they overlap), None without obstacles.
+    """
+    cfg = rec.config
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
+    series = {}
+    for n in names:
+        times = sorted(truth.get(n, {}))
+        series[n] = (np.array(times), np.array([truth[n][t][:2] for t in times]).reshape(-1, 2))
+    out: dict[str, Any] = {"min_robot_distance_m": None, "closest_robots": None}
+    best = math.inf
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            (ta, pa), (tb, pb) = series[a], series[b]
+            common, ia, ib = np.intersect1d(ta, tb, return_indices=True)
+            if not len(common):
+                continue
+            d = np.hypot(*(pa[ia] - pb[ib]).T)
+            k = int(np.argmin(d))
+            if d[k] < best:
+                best = float(d[k])
+                out.update(min_robot_distance_m=best, closest_robots=[a, b, float(common[k])])
+    obstacles = obstacles_from(cfg.get("world", {}).get("obstacles", []), "world.obstacles", "the recording")
+    out.update(min_obstacle_clearance_m=None, closest_obstacle=None)
+    radius = cfg.get("world", {}).get("robot_radius", 0.035)
+    best = math.inf
+    for n in names:
+        t, p = series[n]
+        own = cfg.get("robots", {}).get(n, {}).get("world", {}).get("robot_radius", radius)
+        for j, ob in enumerate(obstacles):
+            if not len(t):
+                continue
+            c = clearance(ob, p[:, 0], p[:, 1]) - own
+            k = int(np.argmin(c))
+            if c[k] < best:
+                best = float(c[k])
+                out.update(min_obstacle_clearance_m=best, closest_obstacle=[n, f"obstacle{j}", float(t[k])])
+    return out

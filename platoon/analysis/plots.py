@@ -19,8 +19,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
 
 from platoon.io.recording import Recording  # noqa: E402
+from platoon.problem.obstacles import Obstacle  # noqa: E402
 
 __all__ = ["write_figures", "robot_styles"]
 
@@ -96,7 +98,7 @@ def write_figures(
     for f in followers:
         _state_figure(sheet, rec, f, poses[f])
         _input_figure(sheet, rec, f, limits)
-    _plane_figure(sheet, names, poses, style)
+    _plane_figure(sheet, names, poses, style, rec.config.get("world", {}).get("obstacles", []))
     _gap_figure(sheet, names, poses, style, mpc.get("d_safe", 0.15))
     _solve_time_figure(sheet, rec, followers, style)
     if stability and stability.get("errors"):
@@ -138,9 +140,15 @@ def _input_figure(sheet: _Sheet, rec: Recording, f: str, limits: tuple[float, fl
     sheet.save(fig, f"{f}_input.png")
 
 
-def _plane_figure(sheet: _Sheet, names: list[str], poses: dict, style: dict) -> None:
-    """Every robot's path in the plane, start and end marked."""
+def _plane_figure(sheet: _Sheet, names: list[str], poses: dict, style: dict, obstacles: list) -> None:
+    """Every robot's path in the plane, start and end marked; the obstacles in grey."""
     fig, ax = plt.subplots(figsize=(7.5, 5))
+    for o in obstacles:
+        if "radius" in o:
+            ax.add_patch(Circle((o["x"], o["y"]), o["radius"], color="0.6", zorder=0))
+        else:
+            box = Obstacle(o["x"], o["y"], w=o["w"], h=o["h"], theta=o.get("theta", 0.0))
+            ax.add_patch(Polygon(box.corners(), closed=True, color="0.6", zorder=0))
     for n in names:
         _, x, y = poses[n]
         ax.plot(x, y, label=n, color=style[n]["color"], ls=style[n]["ls"], lw=1.2)

@@ -31,8 +31,10 @@ import numpy as np
 from platoon.config import Config
 from platoon.errors import ConfigError
 from platoon.problem.leader import LEADER_GROUP, PROFILES, track_waypoints
+from platoon.problem.model import exact_step
+from platoon.problem.obstacles import clearance
 
-__all__ = ["leader_path", "read_waypoints", "leader_record"]
+__all__ = ["leader_path", "read_waypoints", "leader_record", "check_path_clear"]
 
 
 def read_waypoints(path: str | Path) -> np.ndarray:
@@ -114,6 +116,33 @@ def leader_path(cfg: Config) -> Any:
     if missing:
         raise ConfigError(f"leader.profile {kind!r}: its path has no {', '.join(missing)}")
     return path
+
+
+def check_path_clear(cfg: Config, path: Any) -> None:
+    """:class:`ConfigError` naming the obstacle and the time if the leader's ``path`` runs into one.
+
+    The leader is driven as the world drives it (its own wheels, every physics substep, from
+    its start pose) over the run's duration; its body (``world.robot_radius``) must keep off
+    every obstacle.
+    """
+    if not cfg.world.obstacles:
+        return
+    mine = cfg.for_robot("leader")
+    r = mine.robot.r * (1.0 + mine.world.radius_error) * (1.0 - mine.world.slip)
+    q = np.array(cfg.layout()[0][0], dtype=float)
+    Ts, sub = cfg.mpc.Ts, cfg.world.substeps
+    for n in range(int(round(cfg.sim.duration / Ts))):
+        limit = mine.robot.omega_max
+        wheels = np.clip(path.wheels(n * Ts, mine.robot.r, mine.robot.l), -limit, limit)
+        for s in range(sub):
+            q = exact_step(q, wheels, Ts / sub, r, mine.robot.l)
+            for j, ob in enumerate(cfg.world.obstacles):
+                if clearance(ob, float(q[0]), float(q[1])) < mine.world.robot_radius:
+                    t = n * Ts + (s + 1) * Ts / sub
+                    raise ConfigError(
+                        f"leader.profile {cfg.leader.profile!r}: the leader's path runs into "
+                        f"obstacle{j} ({ob.describe()}) at t = {t:.2f} s"
+                    )
 
 
 def leader_record(cfg: Config) -> dict[str, str]:

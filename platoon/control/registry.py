@@ -23,7 +23,7 @@ import numpy as np
 from platoon.config import Config
 from platoon.control.baseline import PurePursuit
 from platoon.control.controller import HybridMPCPolicy
-from platoon.control.leaders import leader_path
+from platoon.control.leaders import check_path_clear, leader_path
 from platoon.control.protocol import FollowerPolicy, missing_methods
 from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index, robot_names
@@ -107,7 +107,7 @@ def check_plugins(cfg: Config) -> None:
     """
     for kind in sorted({cfg.for_robot(f).controller.kind for f in robot_names(cfg.platoon.followers)[1:]}):
         resolve(kind)
-    leader_path(cfg)
+    check_path_clear(cfg, leader_path(cfg))
 
 
 def policy_rng(cfg: Config, robot: str) -> np.random.Generator:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,6 +38,7 @@ import msgspec
 from foxglove.messages import (
     ArrowPrimitive,
     Color,
+    CubePrimitive,
     CylinderPrimitive,
     FrameTransform,
     FrameTransforms,
@@ -164,10 +166,26 @@ class SceneBuilder:
         Radius of the discs drawn for the robots [m].
     period : float
         Least sim time [s] between two derived transforms or scenes (0: at every pose).
+    obstacles : sequence of mapping
+        The run's ``world.obstacles`` tables (circles ``x, y, radius``; boxes ``x, y, w, h,
+        theta``), drawn in every scene as the entity ``obstacles``.
+    radii : mapping of str to float
+        Robots drawn with a radius [m] of their own (``robots.<name>.world.robot_radius``).
     """
 
-    def __init__(self, *, followers: int, d_safe: float, robot_radius: float, period: float) -> None:
+    def __init__(
+        self,
+        *,
+        followers: int,
+        d_safe: float,
+        robot_radius: float,
+        period: float,
+        obstacles: Sequence[Mapping[str, float]] = (),
+        radii: Mapping[str, float] | None = None,
+    ) -> None:
         self.d_safe, self.radius, self.period = d_safe, robot_radius, period
+        self._radii = dict(radii or {})
+        self._obstacles = [dict(o) for o in obstacles]
         self._order = robot_names(followers)
         self._robots = {name: _Robot() for name in self._order}
         self._last_scene = -math.inf
@@ -199,11 +217,18 @@ class SceneBuilder:
     def for_config(cls, cfg: dict[str, Any]) -> SceneBuilder:
         """The builder for a run's config (the nested dict a recording's metadata holds)."""
         mpc, world = cfg.get("mpc", {}), cfg.get("world", {})
+        radii = {
+            name: float(own["world"]["robot_radius"])
+            for name, own in cfg.get("robots", {}).items()
+            if "robot_radius" in own.get("world", {})
+        }
         return cls(
             followers=int(cfg.get("platoon", {}).get("followers", 1)),
             d_safe=float(mpc.get("d_safe", 0.15)),
             robot_radius=float(world.get("robot_radius", 0.035)),
             period=float(mpc.get("Ts", 0.11)) / 2,
+            obstacles=world.get("obstacles", ()),
+            radii=radii,
         )
 
     def _json_msg(self, topic: str, kind: str, body: dict[str, Any], t: float) -> Derived:
@@ -326,16 +351,35 @@ class SceneBuilder:
             for name in self._order
             if (pose := self._robots[name].pose) is not None
         ]
+        if self._obstacles:
+            entities.append(self._obstacle_entity(stamp))
         msg = SceneUpdate(entities=entities)
         return Derived(SCENE_TOPIC, self._scene_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
+
+    def _obstacle_entity(self, stamp: Timestamp) -> SceneEntity:
+        """The obstacles: circles as cylinders, boxes as cubes, 5 cm tall, grey."""
+        cylinders, cubes, grey = [], [], _color(_GREY, 0.9)
+        for o in self._obstacles:
+            if "radius" in o:
+                at = Pose(position=Vector3(x=o["x"], y=o["y"], z=0.025), orientation=self._level)
+                size = Vector3(x=2 * o["radius"], y=2 * o["radius"], z=0.05)
+                cylinders.append(CylinderPrimitive(pose=at, size=size, color=grey))
+            else:
+                turn = _yaw(o.get("theta", 0.0))
+                at = Pose(position=Vector3(x=o["x"], y=o["y"], z=0.025), orientation=turn)
+                cubes.append(CubePrimitive(pose=at, size=Vector3(x=o["w"], y=o["h"], z=0.05), color=grey))
+        return SceneEntity(
+            timestamp=stamp, frame_id="world", id="obstacles", cylinders=cylinders, cubes=cubes
+        )
 
     def _entity(self, name: str, pose: tuple[float, float, float], stamp: Timestamp) -> SceneEntity:
         robot = self._robots[name]
         x, y, th = pose
         face, solid = self._paint["" if robot.stale or robot.braked else name]
-        r, turn, level = self.radius, _yaw(th), self._level
+        r, turn, level = self._radii.get(name, self.radius), _yaw(th), self._level
+        size = self._disc if name not in self._radii else Vector3(x=2 * r, y=2 * r, z=0.02)
         disc = CylinderPrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=0.01), orientation=turn), size=self._disc, color=face
+            pose=Pose(position=Vector3(x=x, y=y, z=0.01), orientation=turn), size=size, color=face
         )
         arrow = ArrowPrimitive(
             pose=Pose(position=Vector3(x=x, y=y, z=0.03), orientation=turn),

@@ -16,8 +16,21 @@ import pymunk
 from platoon.config import Config
 from platoon.problem.chain import robot_names
 from platoon.problem.model import exact_step
+from platoon.problem.obstacles import Obstacle
 
 __all__ = ["World", "clip_command"]
+
+
+def _static_shape(body: pymunk.Body, ob: Obstacle, index: int) -> pymunk.Shape:
+    """``ob`` as a sensor shape on the space's static body, tagged with its party index."""
+    shape: pymunk.Shape
+    if ob.is_circle:
+        shape = pymunk.Circle(body, ob.radius, (ob.x, ob.y))
+    else:
+        shape = pymunk.Poly(body, ob.corners())
+    shape.sensor = True
+    shape.robot = index  # type: ignore[attr-defined]
+    return shape
 
 
 def _each(value: float | Sequence[float], n: int) -> list[float]:
@@ -59,6 +72,8 @@ class World:
         True wheel radius is ``r * (1 + radius_error)``, likewise.
     slip : float or sequence of float
         Fraction of wheel speed lost to slip, likewise.
+    obstacles : sequence of Obstacle
+        Static obstacles; a robot touching one is a collision with ``obstacle<i>`` (its index).
     """
 
     def __init__(
@@ -72,6 +87,7 @@ class World:
         lag: float = 0.0,
         radius_error: float | Sequence[float] = 0.0,
         slip: float | Sequence[float] = 0.0,
+        obstacles: Sequence[Obstacle] = (),
     ) -> None:
         self.names = list(names)
         n = len(self.names)
@@ -93,6 +109,10 @@ class World:
             self.space.add(body, shape)
             self.bodies.append(body)
             self.shapes.append(shape)
+        for j, ob in enumerate(obstacles):
+            self.space.add(_static_shape(self.space.static_body, ob, len(self.names) + j))
+        #: who a touch is with: the robots, then the obstacles by index
+        self.parties = self.names + [f"obstacle{j}" for j in range(len(obstacles))]
         self._touching: set[tuple[int, int]] = set()
 
     @classmethod
@@ -110,12 +130,14 @@ class World:
             lag=cfg.world.lag,
             radius_error=[c.world.radius_error for c in each],
             slip=[c.world.slip for c in each],
+            obstacles=cfg.world.obstacles,
         )
 
     def advance(self, commands: np.ndarray, dt: float) -> list[tuple[str, str]]:
         """Move every robot over ``dt`` [s] under ``commands`` (n, 2) [rad/s].
 
-        Returns the pairs of robots that started touching during this step.
+        Returns the pairs (of robots, or a robot and an obstacle) that started touching during
+        this step.
         """
         if self.lag > 0:
             a = 1.0 - math.exp(-dt / self.lag)
@@ -137,4 +159,4 @@ class World:
                     touching.add((min(j, shape.robot), max(j, shape.robot)))
         new = sorted(touching - self._touching)
         self._touching = touching
-        return [(self.names[i], self.names[j]) for i, j in new]
+        return [(self.parties[i], self.parties[j]) for i, j in new]

@@ -78,6 +78,8 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("run per-robot robot", [*run, "--set", "robots.f7.robot.r=0.02"], [rec]),
         ("run per-robot kind", [*run, "--set", "robots.f1.controller.kind=zigzag"], [rec]),
         ("run start outside", [*run, "--set", "robots.f1.start.x=3.0"], [rec]),
+        ("run obstacle radius", [*run, "--set", "world.obstacles=[{x=1,y=1,radius=-0.1}]"], [rec]),
+        ("run leader into obstacle", [*run, "--set", "world.obstacles=[{x=0.91,y=0.57,radius=0.02}]"], [rec]),
         ("run waypoints none", [*run, "--set", wp], [rec]),
         ("run waypoints csv missing", [*run, "--set", wp, "--set", f'leader.path="{tmp / "no.csv"}"'], [rec]),
         ("run waypoints csv columns", [*run, "--set", wp, "--set", f'leader.path="{no_cols}"'], [rec]),

@@ -1,0 +1,34 @@
+"""Obstacles in a real run (issue 26): static bodies the world counts collisions with, in the record."""
+
+import pytest
+
+from platoon.analysis.metrics import summary
+from platoon.config import load_config
+from platoon.io.recording import read_recording
+from platoon.io.scene import SCENE_TOPIC
+from platoon.runtime.launcher import launch
+
+pytestmark = pytest.mark.slow
+
+#: Inside the paper path's left turn (K = 3 start), where followers aiming straight at their
+#: predecessor cut the corner, and a box outside it.
+CORNER = "world.obstacles=[{x=1.0,y=0.68,radius=0.04},{x=1.27,y=0.55,w=0.08,h=0.16,theta=0.4}]"
+
+
+def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp_path):
+    """The paper's loop (direct reference, Eq. 13 on the predecessor only) knows no obstacle."""
+    over = ["platoon.followers=3", CORNER]
+    res = launch(load_config(None, over), None, over, record=tmp_path / "corner.mcap")
+    assert res.ok, res.returncodes
+    rec = read_recording(res.recording)
+    hits = [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
+    assert hits and all(e["robots"][1].startswith("obstacle") for e in hits), hits
+    s = summary(rec)
+    gt = s["ground_truth"]
+    assert gt["min_obstacle_clearance_m"] < 0 and gt["closest_obstacle"][1] == "obstacle0"
+    assert sum(f["collisions"] for f in s["followers"].values()) == len(hits)
+    assert gt["min_robot_distance_m"] >= load_config(None).mpc.d_safe  # robots kept apart
+    # The recording's config holds the obstacles; its Foxglove scene, recorded live, draws them.
+    assert len(rec.config["world"]["obstacles"]) == 2
+    scenes = [data for _, data in rec.messages.raw(SCENE_TOPIC)]
+    assert scenes and all(b"obstacles" in data for data in scenes[1:])
