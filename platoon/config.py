@@ -24,7 +24,7 @@ from platoon.errors import ConfigError
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.obstacles import Obstacle, obstacles_from
-from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, SPACINGS, MPCParams, one_of
+from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, REFERENCES, SPACINGS, MPCParams, one_of
 from platoon.shipped import CONFIG_DIR, resolve_config
 
 __all__ = [
@@ -143,6 +143,10 @@ class PlatoonConfig:
     gap: float = 0.2
     spacing: str = "constant"
     headway: float = 0.0
+    #: the follower's reference: "direct" (the paper's: d_des straight behind the predecessor's
+    #: current position) or "trail" (d_des of arc behind it along the path it was seen to drive,
+    #: with that path's heading; "direct" while the trail is shorter), docs/design.md
+    reference: str = "direct"
 
 
 @dataclass(frozen=True)
@@ -429,6 +433,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     ),
     "platoon.spacing": (lambda v: v in SPACINGS, one_of(SPACINGS)),
     "platoon.headway": (lambda v: 0 <= v <= 10, "a number of seconds from 0 to 10"),
+    "platoon.reference": (lambda v: v in REFERENCES, one_of(REFERENCES)),
     "mpc.Q": (
         lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
         "3 non-negative numbers, the first two positive",

@@ -37,7 +37,8 @@ from platoon.control.mpc import HybridMPC, Solution
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
 from platoon.problem.model import exact_step
-from platoon.problem.params import BACK_OFF, PREDICTIONS, MPCParams, one_of
+from platoon.problem.params import BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
+from platoon.problem.trail import Trail
 
 __all__ = [
     "to_moving_frame",
@@ -165,6 +166,10 @@ class FollowerController:
         config says otherwise): apply the optimum as it is.
     time_budget : float
         Seconds each solve may take (0, the default: no limit); see :class:`HybridMPC`.
+    reference : {"direct", "trail"}
+        "direct" (the paper's): the reference is d_des straight behind the predecessor; "trail":
+        d_des of arc behind it along the positions it was seen at (:class:`Trail`), "direct"
+        while that trail is shorter.
     """
 
     def __init__(
@@ -177,6 +182,7 @@ class FollowerController:
         own_filter: float = 1.0,
         back_off: str = "always",
         time_budget: float = 0.0,
+        reference: str = "direct",
     ) -> None:
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be {one_of(PREDICTIONS)}, got {prediction!r}")
@@ -184,6 +190,8 @@ class FollowerController:
             raise ValueError(f"own_filter must be in (0, 1], got {own_filter!r}")
         if back_off not in BACK_OFF:
             raise ValueError(f"back_off must be {one_of(BACK_OFF)}, got {back_off!r}")
+        if reference not in REFERENCES:
+            raise ValueError(f"reference must be {one_of(REFERENCES)}, got {reference!r}")
         self.own_filter = float(own_filter)
         self.back_off = back_off
         self.params = params or MPCParams()
@@ -194,6 +202,9 @@ class FollowerController:
         # (start time, command) of commands sent, for delay compensation.
         self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
         self._lead_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
+        # The predecessor's trail, twice the longest desired distance (at full speed) of it.
+        fastest = np.full(2, self.params.omega_max)
+        self.trail = Trail(2 * self.params.desired_distance(fastest)) if reference == "trail" else None
         # (time, own pose estimate, capture time of the frame last blended in)
         self._estimate: tuple[float, np.ndarray, float] | None = None
 
@@ -203,6 +214,8 @@ class FollowerController:
         self._sent.clear()
         self._estimate = None
         self._lead_hist.clear()
+        if self.trail is not None:
+            self.trail.points.clear()
         self.mpc.reset()
 
     def compensate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
@@ -285,6 +298,8 @@ class FollowerController:
         lead_xy = np.asarray(lead, dtype=float)[:2]
         if not self._lead_hist or lead_t > self._lead_hist[-1][0]:
             self._lead_hist.append((lead_t, lead_xy))
+            if self.trail is not None:
+                self.trail.push(float(lead_xy[0]), float(lead_xy[1]))
         vel = None
         if len(self._lead_hist) == 2:
             (t0, p0), (t1, p1) = self._lead_hist
@@ -292,7 +307,7 @@ class FollowerController:
         lead_world = predict_leader(self.prediction, p.horizon, p.Ts, lead_xy, vel, now - lead_t)
         lead_local = to_moving_frame(pose, lead_world)
         state = np.array([0.0, 0.0, 0.0, self.omega_prev[0], self.omega_prev[1]])
-        sol = self.mpc.solve(state, lead_local)
+        sol = self.mpc.solve(state, lead_local, self._trail_target(pose, lead_xy))
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
         held_back = False
         if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
@@ -318,6 +333,17 @@ class FollowerController:
         self._sent.append((now, omega.copy()))
         return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
 
+    def _trail_target(self, pose: np.ndarray, lead_xy: np.ndarray) -> np.ndarray | None:
+        """The trail's point d_des behind the predecessor, in the moving frame of ``pose`` (or None)."""
+        if self.trail is None:
+            return None
+        d_des = self.params.desired_distance(self.omega_prev)
+        at = self.trail.behind(d_des, (float(lead_xy[0]), float(lead_xy[1])))
+        if at is None:
+            return None  # a trail shorter than d_des: the direct reference
+        xy = to_moving_frame(pose, at[:2])[0]
+        return np.array([xy[0], xy[1], at[2] - float(pose[2])])
+
 
 def from_config(cfg: Config, *, time_budget: float | None = None) -> FollowerController:
     """The follower controller a run's :class:`platoon.config.Config` describes.
@@ -333,6 +359,7 @@ def from_config(cfg: Config, *, time_budget: float | None = None) -> FollowerCon
         own_filter=m.own_filter,
         back_off=m.back_off,
         time_budget=cfg.time_budget() if time_budget is None else time_budget,
+        reference=cfg.platoon.reference,
     )
 
 

@@ -183,7 +183,7 @@ class HybridMPC:
         self._previous = None
         self._solver.reset()
 
-    def solve(self, state: np.ndarray, leader: np.ndarray) -> Solution:
+    def solve(self, state: np.ndarray, leader: np.ndarray, target: np.ndarray | None = None) -> Solution:
         """Solve one step.
 
         Parameters
@@ -192,10 +192,12 @@ class HybridMPC:
             (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]), any frame.
         leader : array_like (N, 2)
             Predicted leader positions [m] for t+1..t+N in the same frame.
+        target : array_like (3,), optional
+            The reference of every step, in the same frame (see :func:`tracking_data`).
         """
         t0 = time.perf_counter()
         p = self.params
-        data = tracking_data(p, state, leader)
+        data = tracking_data(p, state, leader, target)
         deadline = t0 + self.time_budget if self.time_budget > 0 else None
         raw = self._solver.solve(data, self._previous, deadline)
         elapsed = time.perf_counter() - t0

@@ -24,6 +24,9 @@ BACK_OFF = ("safety", "minimal", "always")
 PREDICTIONS = ("hold", "constant_velocity")
 #: Spacing policies (``platoon.spacing``): the paper's constant distance, or a time headway.
 SPACINGS = ("constant", "time_gap")
+#: Where a follower's reference is (``platoon.reference``): straight behind its predecessor's
+#: current position (the paper's), or on the trail the predecessor drove.
+REFERENCES = ("direct", "trail")
 
 
 def one_of(values: tuple[str, ...]) -> str:

@@ -10,8 +10,9 @@ the position rows of M depend on the mode sequence.
 from __future__ import annotations
 
 import functools
+import math
 from types import ModuleType
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -31,6 +32,21 @@ def compiled() -> ModuleType:
     from platoon.problem import compiled as module
 
     return module
+
+
+def _retarget(table: np.ndarray, c: np.ndarray, q0: np.ndarray, target: np.ndarray, sq: Any) -> None:
+    """Put ``target`` as the reference of every step into ``table`` and the cost's ``c``, in place.
+
+    Its heading unwrapped to within pi of the current one, as the table's own are.
+    """
+    if target.shape != (3,) or not np.isfinite(target).all():
+        raise ValueError(f"target must be 3 finite numbers, got {target!r}")
+    tx, ty, th = float(target[0]), float(target[1]), float(target[2])
+    th = float(q0[2]) + (th - float(q0[2]) + math.pi) % (2 * math.pi) - math.pi
+    table[:, 0], table[:, 1], table[:, 2] = tx, ty, th
+    c[0::5] = sq[0] * (tx - q0[0])
+    c[1::5] = sq[1] * (ty - q0[1])
+    c[2::5] = sq[2] * (th - q0[2])
 
 
 class TrackingData(NamedTuple):
@@ -69,7 +85,9 @@ class TrackingData(NamedTuple):
     c: np.ndarray
 
 
-def tracking_data(params: MPCParams, state: np.ndarray, leader: np.ndarray) -> TrackingData:
+def tracking_data(
+    params: MPCParams, state: np.ndarray, leader: np.ndarray, target: np.ndarray | None = None
+) -> TrackingData:
     """Build the sequence-independent data of one step.
 
     Parameters
@@ -79,6 +97,10 @@ def tracking_data(params: MPCParams, state: np.ndarray, leader: np.ndarray) -> T
         (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]) in any frame.
     leader : array (N, 2)
         Predicted leader positions [m] for t+1..t+N in the same frame.
+    target : array (3,), optional
+        A reference (x [m], y [m], theta [rad]) of its own for every step of the horizon (the
+        trail's point, ``platoon.reference = "trail"``) in place of the point d_des straight
+        behind the leader; the safety rows (Eq. 13) stay the leader's.
     """
     q0 = np.ascontiguousarray(state, dtype=float).reshape(5)
     lead = np.ascontiguousarray(leader, dtype=float)
@@ -89,6 +111,8 @@ def tracking_data(params: MPCParams, state: np.ndarray, leader: np.ndarray) -> T
     table, c, finite = compiled().table(q0, lead, params.desired_distance(q0[3:5]), params.safe_distance, sq)
     if not finite:
         raise ValueError("state and leader must be finite")
+    if target is not None:
+        _retarget(table, c, q0, np.asarray(target, dtype=float), sq)
     return TrackingData(
         q0=q0,
         j0=mode_of(float(q0[2]), params.modes),

@@ -3,6 +3,7 @@
 import pytest
 
 from platoon.analysis.metrics import summary
+from platoon.analysis.replay import replay
 from platoon.config import load_config
 from platoon.io.recording import read_recording
 from platoon.io.scene import SCENE_TOPIC
@@ -32,3 +33,18 @@ def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp
     assert len(rec.config["world"]["obstacles"]) == 2
     scenes = [data for _, data in rec.messages.raw(SCENE_TOPIC)]
     assert scenes and all(b"obstacles" in data for data in scenes[1:])
+
+
+def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_path):
+    """platoon.reference = "trail": the same corner, followed along the leader's own path."""
+    over = ["platoon.followers=3", CORNER, "platoon.reference=trail"]
+    res = launch(load_config(None, over), None, over, record=tmp_path / "trail.mcap")
+    assert res.ok, res.returncodes
+    rec = read_recording(res.recording)
+    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
+    gt = summary(rec)["ground_truth"]
+    assert (
+        gt["min_obstacle_clearance_m"] > 0.02 and gt["min_robot_distance_m"] >= load_config(None).mpc.d_safe
+    )
+    out = replay(rec)
+    assert not out.mismatches and all(n > 0 for n in out.compared.values()), out.mismatches[:3]
