@@ -11,15 +11,15 @@ from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
-#: Inside the paper path's left turn (K = 3 start), where followers aiming straight at their
-#: predecessor cut the corner, and a box outside it.
-CORNER = "world.obstacles=[{x=1.0,y=0.68,radius=0.04},{x=1.27,y=0.55,w=0.08,h=0.16,theta=0.4}]"
+#: configs/obstacles.toml: three obstacles along the paper path, one inside its left turn where
+#: followers aiming straight at their predecessor cut the corner; K = 3 on the trail.
+CONFIG = "obstacles"
 
 
 def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp_path):
     """The paper's loop (direct reference, Eq. 13 on the predecessor only) knows no obstacle."""
-    over = ["platoon.followers=3", CORNER]
-    res = launch(load_config(None, over), None, over, record=tmp_path / "corner.mcap")
+    over = ["platoon.reference=direct"]
+    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "corner.mcap")
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     hits = [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
@@ -30,15 +30,15 @@ def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp
     assert sum(f["collisions"] for f in s["followers"].values()) == len(hits)
     assert gt["min_robot_distance_m"] >= load_config(None).mpc.d_safe  # robots kept apart
     # The recording's config holds the obstacles; its Foxglove scene, recorded live, draws them.
-    assert len(rec.config["world"]["obstacles"]) == 2
+    assert len(rec.config["world"]["obstacles"]) == 3
     scenes = [data for _, data in rec.messages.raw(SCENE_TOPIC)]
     assert scenes and all(b"obstacles" in data for data in scenes[1:])
 
 
 def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_path):
-    """platoon.reference = "trail": the same corner, followed along the leader's own path."""
-    over = ["platoon.followers=3", CORNER, "platoon.reference=trail"]
-    res = launch(load_config(None, over), None, over, record=tmp_path / "trail.mcap")
+    """configs/obstacles.toml as shipped (the trail), seed 7 (of 0-9 the closest two robots came)."""
+    over = ["sim.seed=7"]
+    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "trail.mcap")
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
