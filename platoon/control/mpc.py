@@ -104,19 +104,34 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
     away just enough, or as hard as the limits allow.
     """
     ang = float(mode_angle(data.j0, params.modes))
-    # violation(s) = e0 . (B_xy [s, s]) - rhs0 = a * s - rhs0, with s the common wheel speed.
-    ex, ey = data.e[0].tolist()
-    a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
-    rhs = float(data.safety_rhs[0])
     lo, hi = params.omega_min, params.omega_max
-    if rhs >= 0 and lo <= 0 <= hi:
-        s = 0.0
-    elif abs(a) < 1e-15:
-        s = min(max(0.0, lo), hi)
-    else:
-        s = rhs / a  # violation zero
-        if not lo <= s <= hi:
-            s = lo if a > 0 else hi
+    # violation_r(s) = e_r . (B_xy [s, s]) - rhs_r = a_r s - rhs_r for every row of the first
+    # step, s the common wheel speed; the paper's one row (the leader's) first.
+    first = np.flatnonzero(data.rows_step == 0)
+    rows = [(float(data.rows_e[r, 0]), float(data.rows_e[r, 1]), float(data.rows_rhs[r])) for r in first]
+    if len(rows) == 1 or all(rhs >= 0 for _, _, rhs in rows):
+        ex, ey, rhs = rows[0] if len(rows) == 1 else (0.0, 0.0, 0.0)
+        a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
+        if rhs >= 0 and lo <= 0 <= hi:
+            return np.array([0.0, 0.0])
+        if abs(a) < 1e-15:
+            s = min(max(0.0, lo), hi)
+        else:
+            s = rhs / a  # violation zero
+            if not lo <= s <= hi:
+                s = lo if a > 0 else hi
+        return np.array([s, s])
+    # Several rows, some broken at standstill: the speed whose worst violation is least (the
+    # worst of lines a_r s - rhs_r is convex in s: its minimum over [lo, hi] at a breakpoint).
+    slopes = [(params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang)), rhs) for ex, ey, rhs in rows]
+    cands = {lo, hi, min(max(0.0, lo), hi)}
+    for i, (a1, r1) in enumerate(slopes):
+        if abs(a1) > 1e-15:
+            cands.add(min(max(r1 / a1, lo), hi))
+        for a2, r2 in slopes[i + 1 :]:
+            if abs(a1 - a2) > 1e-15:
+                cands.add(min(max((r1 - r2) / (a1 - a2), lo), hi))
+    s = min(sorted(cands), key=lambda v: (max(a * v - r for a, r in slopes), abs(v)))
     return np.array([s, s])
 
 
@@ -183,7 +198,13 @@ class HybridMPC:
         self._previous = None
         self._solver.reset()
 
-    def solve(self, state: np.ndarray, leader: np.ndarray, target: np.ndarray | None = None) -> Solution:
+    def solve(
+        self,
+        state: np.ndarray,
+        leader: np.ndarray,
+        target: np.ndarray | None = None,
+        guards: np.ndarray | None = None,
+    ) -> Solution:
         """Solve one step.
 
         Parameters
@@ -194,10 +215,12 @@ class HybridMPC:
             Predicted leader positions [m] for t+1..t+N in the same frame.
         target : array_like (3,), optional
             The reference of every step, in the same frame (see :func:`tracking_data`).
+        guards : array_like (G, 4), optional
+            More safety rows ``(k, e_x, e_y, rhs)`` in the same frame (see :func:`tracking_data`).
         """
         t0 = time.perf_counter()
         p = self.params
-        data = tracking_data(p, state, leader, target)
+        data = tracking_data(p, state, leader, target, guards)
         deadline = t0 + self.time_budget if self.time_budget > 0 else None
         raw = self._solver.solve(data, self._previous, deadline)
         elapsed = time.perf_counter() - t0

@@ -19,7 +19,7 @@ import numpy as np
 from platoon.problem.model import mode_of
 from platoon.problem.params import MPCParams
 
-__all__ = ["TrackingData", "tracking_data", "compiled"]
+__all__ = ["TrackingData", "tracking_data", "guards_at", "compiled"]
 
 
 @functools.cache
@@ -73,6 +73,10 @@ class TrackingData(NamedTuple):
         ``e_k . (p_c(k) - p(t))``: Eq. 13 reads ``e_k . (p(k+1) - p(t)) <= safety_rhs[k]``.
     c : array (5N,)
         Right-hand side of the least-squares cost (weights applied).
+    rows_e, rows_rhs, rows_step : arrays (R, 2), (R,), (R,) of int
+        Every safety row of Eq. 13's form, ``rows_e[r] . (p(k+1) - p(t)) <= rows_rhs[r]`` with
+        ``k = rows_step[r]``: the leader's N rows (``e``, ``safety_rhs``) first, then any
+        others (``mpc.avoid = "all"``: other robots, obstacles).
     """
 
     q0: np.ndarray
@@ -83,10 +87,17 @@ class TrackingData(NamedTuple):
     lead: np.ndarray
     safety_rhs: np.ndarray
     c: np.ndarray
+    rows_e: np.ndarray
+    rows_rhs: np.ndarray
+    rows_step: np.ndarray
 
 
 def tracking_data(
-    params: MPCParams, state: np.ndarray, leader: np.ndarray, target: np.ndarray | None = None
+    params: MPCParams,
+    state: np.ndarray,
+    leader: np.ndarray,
+    target: np.ndarray | None = None,
+    guards: np.ndarray | None = None,
 ) -> TrackingData:
     """Build the sequence-independent data of one step.
 
@@ -101,6 +112,9 @@ def tracking_data(
         A reference (x [m], y [m], theta [rad]) of its own for every step of the horizon (the
         trail's point, ``platoon.reference = "trail"``) in place of the point d_des straight
         behind the leader; the safety rows (Eq. 13) stay the leader's.
+    guards : array (G, 4), optional
+        More safety rows, each ``(k, e_x, e_y, rhs)``: ``e . (p(k+1) - p(t)) <= rhs`` with e a
+        unit vector, in the same frame (other robots, obstacles: ``mpc.avoid = "all"``).
     """
     q0 = np.ascontiguousarray(state, dtype=float).reshape(5)
     lead = np.ascontiguousarray(leader, dtype=float)
@@ -113,6 +127,7 @@ def tracking_data(
         raise ValueError("state and leader must be finite")
     if target is not None:
         _retarget(table, c, q0, np.asarray(target, dtype=float), sq)
+    rows_e, rows_rhs, rows_step = _rows(table, N, guards)
     return TrackingData(
         q0=q0,
         j0=mode_of(float(q0[2]), params.modes),
@@ -122,4 +137,41 @@ def tracking_data(
         lead=lead,
         safety_rhs=table[:, 7],
         c=c,
+        rows_e=rows_e,
+        rows_rhs=rows_rhs,
+        rows_step=rows_step,
     )
+
+
+def _rows(table: np.ndarray, N: int, guards: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The safety rows (e, rhs, step): the leader's N, then ``guards``' (checked finite)."""
+    e, rhs, step = table[:, 3:5], table[:, 7], _STEPS[N] if N in _STEPS else np.arange(N, dtype=np.int64)
+    if guards is None or len(guards) == 0:
+        return np.ascontiguousarray(e), np.ascontiguousarray(rhs), step
+    g = np.asarray(guards, dtype=float).reshape(-1, 4)
+    if not np.isfinite(g).all() or not ((g[:, 0] >= 0) & (g[:, 0] < N)).all():
+        raise ValueError("guards must be finite rows (k, e_x, e_y, rhs) with 0 <= k < N")
+    return (
+        np.ascontiguousarray(np.vstack([e, g[:, 1:3]])),
+        np.ascontiguousarray(np.concatenate([rhs, g[:, 3]])),
+        np.concatenate([step, g[:, 0].astype(np.int64)]),
+    )
+
+
+def guards_at(data: TrackingData, k: int) -> list[tuple[np.ndarray, float]]:
+    """Step ``k``'s safety rows beyond the leader's, as ``(e, bound)``: ``e . p(k+1) <= bound``.
+
+    In absolute positions of the state's frame (the MIQP formulations' form): the bound is the
+    row's right-hand side plus ``e . p(t)``.
+    """
+    N = len(data.safety_rhs)
+    p0 = data.q0[:2]
+    return [
+        (data.rows_e[r], float(data.rows_rhs[r] + data.rows_e[r] @ p0))
+        for r in range(N, len(data.rows_rhs))
+        if data.rows_step[r] == k
+    ]
+
+
+#: 0..N-1 per horizon, made once (the leader's rows' steps).
+_STEPS = {n: np.arange(n, dtype=np.int64) for n in range(1, 9)}

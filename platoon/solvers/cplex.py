@@ -27,7 +27,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from platoon.problem.model import MLDStep
 from platoon.problem.params import MPCParams
-from platoon.problem.tracking import TrackingData
+from platoon.problem.tracking import TrackingData, guards_at
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 
@@ -186,9 +186,9 @@ def _constraints(cpx: cplex.Cplex, steps: list[MLDStep], data: TrackingData, idx
             _add_terms(terms, idx.z[k], st.E3[row], 1.0)
             _add_terms(terms, idx.u[k], st.E1[row], -1.0)
             lin(terms, "L", st.E5[row] + state_terms(terms, st.E4[row]))
-        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k)
-        e = data.e[k]
-        lin({idx.q[k][0]: e[0], idx.q[k][1]: e[1]}, "L", float(e @ data.pc[k]))
+        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k); then the step's other guards (mpc.avoid = "all")
+        for e, bound in [(data.e[k], float(data.e[k] @ data.pc[k])), *guards_at(data, k)]:
+            lin({idx.q[k][0]: e[0], idx.q[k][1]: e[1]}, "L", bound)
     cpx.linear_constraints.add(lin_expr=rows, senses="".join(senses), rhs=rhs)
 
 

@@ -41,7 +41,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from platoon.problem.model import inner_region
 from platoon.problem.params import MPCParams
-from platoon.problem.tracking import TrackingData
+from platoon.problem.tracking import TrackingData, guards_at
 from platoon.solvers.mld import build_mld_horizon
 from platoon.solvers.result import SequenceResult
 
@@ -136,13 +136,14 @@ def build_problem(params: MPCParams, data: TrackingData) -> MIQPData:
         rlo.append(np.full(len(upper), -_INF))
         rhi.append(upper)
         rsense.append(np.zeros(len(upper), dtype=np.int32))
-        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k)
-        safety = np.zeros((1, n))
-        safety[0, q[:2]] = data.e[k]
-        rows.append(safety)
-        rlo.append(np.array([-_INF]))
-        rhi.append(np.array([float(data.e[k] @ data.pc[k])]))
-        rsense.append(np.zeros(1, dtype=np.int32))
+        # Eq. 13: e_k . p(k+1) <= e_k . p_c(k); then the step's other guards (mpc.avoid = "all")
+        for e, bound in [(data.e[k], float(data.e[k] @ data.pc[k])), *guards_at(data, k)]:
+            safety = np.zeros((1, n))
+            safety[0, q[:2]] = e
+            rows.append(safety)
+            rlo.append(np.array([-_INF]))
+            rhi.append(np.array([bound]))
+            rsense.append(np.zeros(1, dtype=np.int32))
     return MIQPData(
         np.diag(diag),
         f,
@@ -249,10 +250,14 @@ def polish(params: MPCParams, data: TrackingData, sequence: tuple[int, ...]) -> 
         rows.append(J[k - 1, 2])
         lo.append(cell_lo - base[k, 2])
         hi.append(cell_hi - base[k, 2])
-    for k in range(N):  # Eq. 13
+    for k in range(N):  # Eq. 13, then the step's other guards (mpc.avoid = "all")
         rows.append(data.e[k] @ J[k, :2])
         lo.append(-_INF)
         hi.append(float(data.e[k] @ (data.pc[k] - base[k + 1, :2])))
+        for e, bound in guards_at(data, k):
+            rows.append(e @ J[k, :2])
+            lo.append(-_INF)
+            hi.append(bound - float(e @ base[k + 1, :2]))
     A = np.array(rows).reshape(-1, n)
     bu = np.concatenate([np.full(n, params.omega_max), hi])
     bl = np.concatenate([np.full(n, params.omega_min), lo])

@@ -176,7 +176,7 @@ class EnumerationSolver:
         self._phi_lo, self._phi_hi = self._start_intervals(self._offsets)
         self._index = {tuple(row): i for i, row in enumerate(self._offsets.tolist())}
         # screen()'s output arrays per family, overwritten every step (see _Step).
-        self._outputs: dict[int, tuple[np.ndarray, ...]] = {}
+        self._outputs: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}  # (mode, rows)
         warm_up()
         warm_up_dense()
 
@@ -268,9 +268,10 @@ class EnumerationSolver:
         if previous is not None and not self.exhaustive:
             shifted = tuple(j - data.j0 for j in previous[1:]) + (previous[-1] - data.j0,)
             prev = self._index.get(shifted, -1)
-        out = self._outputs.get(data.j0 % p.modes)
+        R = len(data.rows_rhs)
+        out = self._outputs.get((data.j0 % p.modes, R))
         if out is None:
-            out = self._outputs[data.j0 % p.modes] = work_arrays(len(fam.offsets), p.horizon)
+            out = self._outputs[(data.j0 % p.modes, R)] = work_arrays(len(fam.offsets), p.horizon, R)
         best, m, cc = screen(
             fam.G,
             fam.Mt,
@@ -282,8 +283,9 @@ class EnumerationSolver:
             self._th_rows,
             self._th_norm,
             data.c,
-            data.e,
-            data.safety_rhs,
+            data.rows_e,
+            data.rows_rhs,
+            data.rows_step,
             phi,
             p.omega_min,
             p.omega_max,
@@ -399,14 +401,14 @@ class EnumerationSolver:
         return sequence_rows(self._th_rows, st.P[s], st.rhs_n[s], st.th_lo[s], st.th_hi[s], INF)
 
     def _farkas_certified(self, y: np.ndarray, idx: np.ndarray, st: _Step) -> np.ndarray:
-        """Which sequences ``idx`` the row weights ``y`` (2N-1,) prove infeasible (kernels.farkas_dead)."""
+        """Which sequences ``idx`` the row weights ``y`` (N-1+R,) prove infeasible (kernels.farkas_dead)."""
         p = self.params
         return farkas_dead(
             y, idx, st.P, st.rhs_n, st.th_lo, st.th_hi, self._th_rows, p.omega_min, p.omega_max, p.feas_tol
         )
 
     def _dual_bounds(self, nu: np.ndarray, idx: np.ndarray, st: _Step) -> np.ndarray:
-        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (2N-1,)."""
+        """Lagrangian lower bounds of the sequences ``idx`` for row multipliers ``nu`` (N-1+R,)."""
         p = self.params
         lb = np.full(len(st.lb), -np.inf)
         lagrangian_bounds(

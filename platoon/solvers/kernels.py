@@ -163,7 +163,25 @@ def box_min(G, b, lo, hi, x):  # pragma: no cover - compiled
 # per sequence of a step, where a call per stage would cost more than the stage.
 @nb.njit(cache=True, nogil=True)
 def screen(
-    G, Mt, dirs, th_lo0, th_hi0, phi_lo, phi_hi, th_rows, th_norm, c, e, rhs, phi, lo, hi, tol, prev, out
+    G,
+    Mt,
+    dirs,
+    th_lo0,
+    th_hi0,
+    phi_lo,
+    phi_hi,
+    th_rows,
+    th_norm,
+    c,
+    e,
+    rhs,
+    step,
+    phi,
+    lo,
+    hi,
+    tol,
+    prev,
+    out,
 ):  # pragma: no cover - compiled
     """One step's data and box bounds for every sequence of a family, and what is left to solve.
 
@@ -179,8 +197,10 @@ def screen(
         The headings (relative to the mode's centre) from which each sequence is reachable.
     th_rows, th_norm : (N-1, n), (N-1,)
         Unit heading rows and their original norms.
-    c, e, rhs : (5N,), (N, 2), (N,)
-        The step's least-squares right-hand side, unit vectors to the leader, safety bounds.
+    c, e, rhs, step : (5N,), (R, 2), (R,), (R,)
+        The step's least-squares right-hand side and its R safety rows of Eq. 13's form: unit
+        vectors towards what is guarded against, bounds, and the prediction step of each (the
+        paper's R = N rows, one per step, are ``step = 0..N-1``).
     phi : float
         theta(t) minus the centre of its mode [rad].
     lo, hi, tol : float
@@ -206,6 +226,7 @@ def screen(
     b, P, rhs_n, tlo, thi, w, lb, status, order = out
     S, n, _ = G.shape
     N = dirs.shape[1]
+    R = e.shape[0]
     cc = 0.0
     for i in range(c.shape[0]):
         cc += c[i] * c[i]
@@ -223,10 +244,11 @@ def screen(
         for k in range(N - 1):
             tlo[s, k] = th_lo0[s, k] - phi / th_norm[k]
             thi[s, k] = th_hi0[s, k] - phi / th_norm[k]
-        for k in range(N):
+        for k in range(R):
             sq = 0.0
+            ks = step[k]
             for i in range(N):
-                v = dirs[s, k, i, 0] * e[k, 0] + dirs[s, k, i, 1] * e[k, 1]
+                v = dirs[s, ks, i, 0] * e[k, 0] + dirs[s, ks, i, 1] * e[k, 1]
                 P[s, k, i] = v
                 sq += v * v
             norm = max(np.sqrt(2.0 * sq), 1e-300)
@@ -236,7 +258,7 @@ def screen(
         kkt, bound = box_min(G[s], b[s], lo, hi, w[s])
         lb[s] = cc + bound
         exact = kkt
-        for k in range(N):
+        for k in range(R):
             if not exact:
                 break
             acc = 0.0
@@ -272,7 +294,7 @@ def screen(
         if not lb[s] < bar:
             status[s] = PRUNED
             continue
-        for k in range(N):
+        for k in range(R):
             reach = 0.0
             for i in range(N):
                 reach += 2.0 * min(P[s, k, i] * lo, P[s, k, i] * hi)
@@ -314,20 +336,20 @@ def screen(
 def sequence_rows(th_rows, P, rhs_n, tlo, thi, big):  # pragma: no cover - compiled
     """One sequence's constraint rows ``lo <= C w <= hi``: heading rows, then safety rows.
 
-    ``P`` (N, N), ``rhs_n`` (N,), ``tlo``, ``thi`` (N-1,) are that sequence's rows of
+    ``P`` (R, N), ``rhs_n`` (R,), ``tlo``, ``thi`` (N-1,) are that sequence's rows of
     :func:`screen`'s outputs; ``big`` stands for "no bound".
     """
-    N = P.shape[0]
+    R, N = P.shape
     n = 2 * N
-    C = np.zeros((2 * N - 1, n))
-    lo = np.empty(2 * N - 1)
-    hi = np.empty(2 * N - 1)
+    C = np.zeros((N - 1 + R, n))
+    lo = np.empty(N - 1 + R)
+    hi = np.empty(N - 1 + R)
     for k in range(N - 1):
         for i in range(n):
             C[k, i] = th_rows[k, i]
         lo[k] = tlo[k]
         hi[k] = thi[k]
-    for k in range(N):
+    for k in range(R):
         for i in range(N):
             C[N - 1 + k, 2 * i] = P[k, i]
             C[N - 1 + k, 2 * i + 1] = P[k, i]
@@ -340,13 +362,13 @@ def sequence_rows(th_rows, P, rhs_n, tlo, thi, big):  # pragma: no cover - compi
 def lagrangian_bounds(nu, queue, G, b, cc, P, rhs_n, tlo, thi, th_rows, lo, hi, lb):  # pragma: no cover
     """Raise ``lb[queue]`` to each sequence's Lagrangian bound for row multipliers ``nu``.
 
-    ``nu`` (2N-1,) holds the heading rows' multipliers (signed: positive at the upper edge) and
-    the safety rows' (negative parts dropped).  For every sequence ``t`` the Lagrangian
+    ``nu`` (N-1+R,) holds the heading rows' multipliers (signed: positive at the upper edge) and
+    the R safety rows' (negative parts dropped).  For every sequence ``t`` the Lagrangian
     ``J_t(w) + nu'(C_t w - bound)`` minimised over the wheel box is at most ``t``'s QP optimum
     (weak duality, any such multipliers); that minimum is found by :func:`box_min`.
     """
     n = b.shape[1]
-    N = P.shape[1]
+    R, N = P.shape[1], P.shape[2]
     bb = np.empty(n)
     x = np.empty(n)
     for q in range(queue.shape[0]):
@@ -359,7 +381,7 @@ def lagrangian_bounds(nu, queue, G, b, cc, P, rhs_n, tlo, thi, th_rows, lo, hi, 
             for i in range(n):
                 bb[i] -= 0.5 * v * th_rows[k, i]
             const += thi[t, k] * v if v > 0.0 else tlo[t, k] * v
-        for k in range(N):
+        for k in range(R):
             v = max(nu[N - 1 + k], 0.0)
             if v == 0.0:
                 continue
@@ -375,20 +397,20 @@ def lagrangian_bounds(nu, queue, G, b, cc, P, rhs_n, tlo, thi, th_rows, lo, hi, 
 
 @nb.njit(cache=True, nogil=True)
 def farkas_dead(y, queue, P, rhs_n, tlo, thi, th_rows, lo, hi, tol):  # pragma: no cover - compiled
-    """Which sequences ``queue`` the row weights ``y`` (2N-1,) prove infeasible.
+    """Which sequences ``queue`` the row weights ``y`` (N-1+R,) prove infeasible.
 
     With ``v(w) = sum_{y>0} y (C w - upper) + sum_{y<0} |y| (lower - C w)``, a weighted sum of
     violations, ``min over the box of v > tol * |y|_1`` means every wheel speed in the box breaks
     some row by more than the tolerance: a proof, whatever ``y``.  Safety rows have no lower
     bound, so their negative weights are dropped.
     """
-    N = P.shape[1]
+    R, N = P.shape[1], P.shape[2]
     n = 2 * N
     ys = y.copy()
-    for k in range(N - 1, 2 * N - 1):
+    for k in range(N - 1, N - 1 + R):
         ys[k] = max(ys[k], 0.0)
     norm1 = 0.0
-    for k in range(2 * N - 1):
+    for k in range(N - 1 + R):
         norm1 += abs(ys[k])
     coef = np.empty(n)
     dead = np.zeros(queue.shape[0], dtype=np.bool_)
@@ -402,7 +424,7 @@ def farkas_dead(y, queue, P, rhs_n, tlo, thi, th_rows, lo, hi, tol):  # pragma: 
             for i in range(n):
                 coef[i] += v * th_rows[k, i]
             value -= thi[t, k] * v if v > 0.0 else tlo[t, k] * v
-        for k in range(N):
+        for k in range(R):
             v = ys[N - 1 + k]
             for i in range(N):
                 coef[2 * i] += v * P[t, k, i]
@@ -414,13 +436,14 @@ def farkas_dead(y, queue, P, rhs_n, tlo, thi, th_rows, lo, hi, tol):  # pragma: 
     return dead
 
 
-def work_arrays(S: int, N: int) -> tuple[np.ndarray, ...]:
-    """:func:`screen`'s output arrays for S sequences of horizon N (see its ``out``)."""
+def work_arrays(S: int, N: int, R: int | None = None) -> tuple[np.ndarray, ...]:
+    """:func:`screen`'s output arrays for S sequences of horizon N, R safety rows (default N)."""
     n = 2 * N
+    R = N if R is None else R
     return (
         np.zeros((S, n)),
-        np.zeros((S, N, N)),
-        np.zeros((S, N)),
+        np.zeros((S, R, N)),
+        np.zeros((S, R)),
         np.zeros((S, N - 1)),
         np.zeros((S, N - 1)),
         np.zeros((S, n)),
@@ -437,9 +460,9 @@ def warm_up() -> None:
     """Load (or, the first time on a machine, compile) every kernel, once per process.
 
     Called when a solver is built, so the first step of a realtime run does not pay for it.  The
-    arguments have the types and memory layouts of the real calls (``e`` and ``rhs`` are column
-    views of one table, as :func:`platoon.problem.tracking.tracking_data` makes them), since
-    numba compiles one version per layout.
+    arguments have the types and memory layouts of the real calls (the safety rows contiguous,
+    as :func:`platoon.problem.tracking.tracking_data` makes them), since numba compiles one
+    version per layout.
     """
     global _warmed
     if _warmed:
@@ -450,6 +473,7 @@ def warm_up() -> None:
     table[:, 3] = 1.0
     th_rows = np.zeros((N - 1, n))
     out = work_arrays(S, N)
+    e, rhs = np.ascontiguousarray(table[:, 3:5]), np.ascontiguousarray(table[:, 7])
     screen(
         G,
         np.zeros((S, n, 5 * N)),
@@ -461,8 +485,9 @@ def warm_up() -> None:
         th_rows,
         np.ones(N - 1),
         np.zeros(5 * N),
-        table[:, 3:5],
-        table[:, 7],
+        e,
+        rhs,
+        np.arange(N, dtype=np.int64),
         0.0,
         -1.0,
         1.0,

@@ -109,7 +109,7 @@ class SequenceQP:
         self.exhaustive = exhaustive
         N = params.horizon
         self._n = 2 * N
-        self._n_in = 2 * N - 1
+        self._n_in = 2 * N - 1  # the paper's rows; a step guarding against more has more
         self._lo = np.full(self._n, params.omega_min, dtype=float)
         self._hi = np.full(self._n, params.omega_max, dtype=float)
         self._shared: Any = None  # the warm-started workspace
@@ -177,6 +177,8 @@ class SequenceQP:
         self.last_duals = None
         self.last_farkas = None
         qp = self._shared
+        if len(C) != self._n_in:  # another number of safety rows: a workspace of that size
+            self._n_in, qp = len(C), None
         if qp is None or self.exhaustive:
             qp = self._new_qp(_QUICK_ITER, quick=True)
             qp.init(H, g, None, None, C, lo, hi, self._lo, self._hi)
