@@ -26,7 +26,7 @@ from platoon.control.registry import build as build_controller
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
 from platoon.io.wire import FrameFeed, in_sequence
-from platoon.problem.chain import predecessor
+from platoon.problem.chain import predecessor, robot_names
 
 
 class FollowerShell:
@@ -53,7 +53,9 @@ class FollowerShell:
         #: frames dropped before they reached a buffer (a ``camera/ready`` out of sequence)
         self.dropped = 0
         _, field = cfg.layout()
-        self.frames = {me: FrameBuffer(field), self.pred: FrameBuffer(field)}
+        # Its own frames and its predecessor's; with mpc.avoid = "all" every robot's.
+        seen = robot_names(cfg.platoon.followers) if cfg.mpc.avoid == "all" else [me, self.pred]
+        self.frames = {r: FrameBuffer(field) for r in dict.fromkeys([me, self.pred, *seen])}
         #: (start time [s], omega_L, omega_R [rad/s]) of the commands sent, newest last
         self.sent: deque[tuple[float, float, float]] = deque(maxlen=64)
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)

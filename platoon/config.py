@@ -22,7 +22,16 @@ from platoon.errors import ConfigError
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.obstacles import obstacles_from
-from platoon.problem.params import BACK_OFF, BACKENDS, PREDICTIONS, REFERENCES, SPACINGS, MPCParams, one_of
+from platoon.problem.params import (
+    AVOID,
+    BACK_OFF,
+    BACKENDS,
+    PREDICTIONS,
+    REFERENCES,
+    SPACINGS,
+    MPCParams,
+    one_of,
+)
 from platoon.problem.sections import (
     FOLLOWERS_ONLY,
     PER_ROBOT,
@@ -231,6 +240,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
         'a number of seconds >= 0 (0: no limit) or "auto"',
     ),
     "mpc.back_off": (lambda v: v in BACK_OFF, one_of(BACK_OFF)),
+    "mpc.avoid": (lambda v: v in AVOID, one_of(AVOID)),
     "platoon.followers": (lambda v: 1 <= v <= 64, "an integer from 1 to 64"),
     "platoon.gap": (lambda v: v > 0, "a positive number"),
     "sim.duration": (lambda v: v > 0, "a positive number"),

@@ -12,7 +12,14 @@ from platoon.io.recording import Recording
 from platoon.problem.chain import predecessor
 from platoon.problem.obstacles import clearance, obstacles_from
 
-__all__ = ["follower_metrics", "string_stability", "summary", "ground_truth_safety", "FOLLOWER_METRICS"]
+__all__ = [
+    "follower_metrics",
+    "string_stability",
+    "summary",
+    "ground_truth_safety",
+    "path_deviation",
+    "FOLLOWER_METRICS",
+]
 
 #: The keys of each follower's figures in :func:`follower_metrics` (and metrics.json).
 FOLLOWER_METRICS = (
@@ -237,7 +244,7 @@ def summary(rec: Recording) -> dict[str, Any]:
     return {
         "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
         "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=mpc.get("Ts", 0.11)),
-        "ground_truth": ground_truth_safety(rec, truth),
+        "ground_truth": {**ground_truth_safety(rec, truth), "path_rms_m": path_deviation(rec, truth)},
         "run": rec.run,
         "truncated": rec.truncated,
         "decel_start": decel,
@@ -290,4 +297,41 @@ def ground_truth_safety(rec: Recording, truth: Truth | None = None) -> dict[str,
             if c[k] < best:
                 best = float(c[k])
                 out.update(min_obstacle_clearance_m=best, closest_obstacle=[n, f"obstacle{j}", float(t[k])])
+    return out
+
+
+#: Followers start in a line behind the leader's start, off its path: the path's RMS is taken
+#: from this sim time [s] on.
+PATH_FROM = 5.0
+
+
+def path_deviation(rec: Recording, truth: Truth | None = None, from_t: float = PATH_FROM) -> dict[str, float]:
+    """Per follower, the RMS distance [m] of its true position from the leader's driven path.
+
+    The path is the leader's ground-truth positions (every physics substep, a few mm apart),
+    after the line of the robots' start positions (sampled 1 mm apart, the way the followers
+    came); each follower sample from ``from_t`` [s] on counts its distance to the nearest of them.
+    """
+    names = rec.robots("cmd")
+    truth = truth if truth is not None else _chain_truth(rec, names)
+    lead = np.array([truth["leader"][t][:2] for t in sorted(truth.get("leader", {}))]).reshape(-1, 2)
+    starts = [truth[n][min(truth[n])][:2] for n in reversed(names) if truth.get(n)]
+    line = [
+        a + (b - a) * s
+        for a, b in zip(starts, starts[1:])
+        for s in np.linspace(0.0, 1.0, max(2, int(np.hypot(*(b - a)) / 1e-3)), endpoint=False)
+    ]
+    if line:
+        lead = np.vstack([np.array(line), lead])
+    out: dict[str, float] = {}
+    for n in names[1:]:
+        pts = np.array([truth[n][t][:2] for t in sorted(truth.get(n, {})) if t >= from_t]).reshape(-1, 2)
+        if not len(pts) or not len(lead):
+            continue
+        best = np.full(len(pts), np.inf)
+        for i in range(0, len(lead), 512):  # in blocks: a 60 s run has thousands of each
+            block = lead[i : i + 512]
+            d = np.hypot(pts[:, None, 0] - block[None, :, 0], pts[:, None, 1] - block[None, :, 1])
+            best = np.minimum(best, d.min(axis=1))
+        out[n] = float(np.sqrt(np.mean(best**2)))
     return out

@@ -116,11 +116,32 @@ def held_frames(
 
 
 def _observation(
-    tick: int, t: float, me: str, pred: str, frames: tuple[list, list], fresh: tuple[int, int], sent: list
+    tick: int,
+    t: float,
+    me: str,
+    pred: str,
+    frames: tuple[list, list],
+    fresh: tuple[int, int],
+    sent: list,
+    others: dict[str, dict] | None = None,
 ) -> Observation:
     own, lead = frames
     held = {me: tuple(own), pred: tuple(lead)}
-    return Observation(t, tick, me, pred, held, {me: fresh[0], pred: fresh[1]}, tuple(sent[-64:]))
+    counts = {me: fresh[0], pred: fresh[1]}
+    for r, f in (others or {}).items():  # mpc.avoid = "all": the frame of each it guarded against
+        held[r], counts[r] = (f,), 1
+    return Observation(t, tick, me, pred, held, counts, tuple(sent[-64:]))
+
+
+def _guarded(d: dict[str, Any], frames: dict[str, dict]) -> dict[str, dict] | None:
+    """The other robots' frames a step guarded against (its ``others``); None if one is missing."""
+    out = {}
+    for r, t in (d.get("others") or {}).items():
+        f = frames.get(r, {}).get(round(t, 9))
+        if f is None:
+            return None
+        out[r] = f
+    return out
 
 
 def _mpc_frames(d: dict[str, Any], own_frames: dict, pred_frames: dict, held: dict | None) -> tuple | None:
@@ -167,20 +188,22 @@ def _recompute(
     held = held_frames(rec, cfg, pred, fresh[pred]) if rewindow or not mpc else None
     held_own = held_frames(rec, cfg, me, fresh[me]) if not mpc else {}
     sent: list[tuple[float, float, float]] = []
+    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r not in (me, pred)} if mpc else {}
     res.compared[me] = 0
     res.max_error[me] = 0.0
     for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
         tick, t = d["tick"], d["t"]
         if mpc:
             got = _mpc_frames(d, own_frames, pred_frames, held)
-            if got is None:
+            others = _guarded(d, everyone)
+            if got is None or others is None:
                 res.missing_frames += 1
                 continue
             counts = (len(got[0]), len(got[1]))
         else:  # any other controller: the frames it held, rebuilt as ``camera/ready`` counts them
             got = (held_own.get(tick, []), (held or {}).get(tick, []))
             counts = (fresh[me].get(tick, 0), fresh[pred].get(tick, 0))
-        omega = ctrl.decide(_observation(tick, t, me, pred, got, counts, sent)).omega
+        omega = ctrl.decide(_observation(tick, t, me, pred, got, counts, sent, others if mpc else None)).omega
         cmd = cmds.get(tick)
         if cmd is None:
             continue

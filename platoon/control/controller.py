@@ -36,8 +36,10 @@ from platoon.config import Config
 from platoon.control.mpc import HybridMPC, Solution
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
+from platoon.problem.guards import guard_rows
 from platoon.problem.model import exact_step
-from platoon.problem.params import BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
+from platoon.problem.obstacles import Obstacle
+from platoon.problem.params import AVOID, BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
 from platoon.problem.trail import Trail
 
 __all__ = [
@@ -170,6 +172,13 @@ class FollowerController:
         "direct" (the paper's): the reference is d_des straight behind the predecessor; "trail":
         d_des of arc behind it along the positions it was seen at (:class:`Trail`), "direct"
         while that trail is shorter.
+    avoid : {"predecessor", "all"}
+        "predecessor" (the paper's Eq. 13); "all": also every other robot in ``step``'s
+        ``others`` and every one of ``obstacles`` within reach (:mod:`platoon.problem.guards`).
+    obstacles : sequence of Obstacle
+        The floor plan's static obstacles (``world.obstacles``).
+    body : float
+        The robot's collision radius [m] (``world.robot_radius``), kept off the obstacles.
     """
 
     def __init__(
@@ -183,6 +192,9 @@ class FollowerController:
         back_off: str = "always",
         time_budget: float = 0.0,
         reference: str = "direct",
+        avoid: str = "predecessor",
+        obstacles: Sequence[Obstacle] = (),
+        body: float = 0.035,
     ) -> None:
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be {one_of(PREDICTIONS)}, got {prediction!r}")
@@ -192,6 +204,9 @@ class FollowerController:
             raise ValueError(f"back_off must be {one_of(BACK_OFF)}, got {back_off!r}")
         if reference not in REFERENCES:
             raise ValueError(f"reference must be {one_of(REFERENCES)}, got {reference!r}")
+        if avoid not in AVOID:
+            raise ValueError(f"avoid must be {one_of(AVOID)}, got {avoid!r}")
+        self.avoid, self.obstacles, self.body = avoid, tuple(obstacles), float(body)
         self.own_filter = float(own_filter)
         self.back_off = back_off
         self.params = params or MPCParams()
@@ -281,6 +296,7 @@ class FollowerController:
         now: float = 0.0,
         own_t: float | None = None,
         lead_t: float | None = None,
+        others: Sequence[tuple[float, float]] = (),
     ) -> Step:
         """Decide the command for the instant ``now`` [s].
 
@@ -290,6 +306,8 @@ class FollowerController:
             Observed own pose (x, y, theta), captured at ``own_t`` (default ``now``).
         lead : array (2,) or (3,)
             Observed predecessor position, captured at ``lead_t`` (default ``now``).
+        others : sequence of (x, y)
+            With ``avoid = "all"``: the other robots' positions [m] it guards against, held.
         """
         own_t = now if own_t is None else own_t
         lead_t = now if lead_t is None else lead_t
@@ -307,7 +325,10 @@ class FollowerController:
         lead_world = predict_leader(self.prediction, p.horizon, p.Ts, lead_xy, vel, now - lead_t)
         lead_local = to_moving_frame(pose, lead_world)
         state = np.array([0.0, 0.0, 0.0, self.omega_prev[0], self.omega_prev[1]])
-        sol = self.mpc.solve(state, lead_local, self._trail_target(pose, lead_xy))
+        guards = None
+        if self.avoid == "all":
+            guards = guard_rows(p, pose, others, self.obstacles, self.body)
+        sol = self.mpc.solve(state, lead_local, self._trail_target(pose, lead_xy), guards)
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
         held_back = False
         if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
@@ -360,6 +381,9 @@ def from_config(cfg: Config, *, time_budget: float | None = None) -> FollowerCon
         back_off=m.back_off,
         time_budget=cfg.time_budget() if time_budget is None else time_budget,
         reference=cfg.platoon.reference,
+        avoid=m.avoid,
+        obstacles=cfg.world.obstacles,
+        body=cfg.world.robot_radius,
     )
 
 
@@ -400,6 +424,15 @@ class HybridMPCPolicy:
         """The command sent at ``t`` [s] was ``omega`` [rad/s] (for delay compensation)."""
         self.ctrl.record_command(t, omega)
 
+    def _others(self, obs: Observation) -> dict[str, Any]:
+        """The newest frame of every other robot it sees, not older than ``mpc.max_age``, by name."""
+        out = {}
+        for r in sorted(obs.frames):
+            f = obs.latest(r) if r not in (obs.robot, obs.predecessor) else None
+            if f is not None and obs.t - f["t"] <= self.cfg.mpc.max_age:
+                out[r] = f
+        return out
+
     def decide(self, obs: Observation) -> Decision:
         """Brake on a missing or stale view; otherwise solve the MPC (see the class docstring)."""
         ctrl, t = self.ctrl, obs.t
@@ -417,8 +450,14 @@ class HybridMPCPolicy:
             )
             return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
         lead_xy, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
+        seen = self._others(obs) if ctrl.avoid == "all" else {}
         step = ctrl.step(
-            np.array([own["x"], own["y"], own["theta"]]), lead_xy, now=t, own_t=own["t"], lead_t=lead["t"]
+            np.array([own["x"], own["y"], own["theta"]]),
+            lead_xy,
+            now=t,
+            own_t=own["t"],
+            lead_t=lead["t"],
+            others=[(f["x"], f["y"]) for f in seen.values()],
         )
         sol = step.solution
         diag.update(
@@ -436,4 +475,6 @@ class HybridMPCPolicy:
             held_back=step.held_back,
             lead_frames=used,
         )
+        if ctrl.avoid == "all":
+            diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
         return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag)

@@ -27,6 +27,9 @@ SPACINGS = ("constant", "time_gap")
 #: Where a follower's reference is (``platoon.reference``): straight behind its predecessor's
 #: current position (the paper's), or on the trail the predecessor drove.
 REFERENCES = ("direct", "trail")
+#: What Eq. 13 guards against (``mpc.avoid``): the predecessor (the paper's), or every robot
+#: and obstacle in reach.
+AVOID = ("predecessor", "all")
 
 
 def one_of(values: tuple[str, ...]) -> str:

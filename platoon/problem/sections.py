@@ -80,6 +80,9 @@ class MPCConfig:
     #: "minimal": drive backwards only when Eq. 13 demands it, and only as fast as it demands;
     #: "safety": only when Eq. 13 demands it, then as the optimum says; "always": the optimum
     back_off: str = "minimal"
+    #: Eq. 13 against "predecessor" (the paper's) or "all": every other robot (held where last
+    #: seen) and every obstacle within the horizon's reach, a row each per step (docs/design.md)
+    avoid: str = "predecessor"
     #: seconds a step's solver may take, after which it answers with the best found so far
     #: (``Solution.status = "time_limit"``); 0: no limit; "auto": none in lockstep (exact and
     #: deterministic), half the command deadline in realtime (0.5 * run.deadline * Ts)

@@ -78,6 +78,7 @@ def simulate(
     names = robot_names(K)
     # Each robot on its own wheels (radius, track [m]): a heterogeneous platoon's.
     wheels = [(c.robot.r, c.robot.l) for c in (cfg.for_robot(n) for n in names)]
+    every = cfg.mpc.avoid == "all"
     ctrls = [build_controller(cfg, me) for me in names[1:]]
     sent: list[list[tuple[float, float, float]]] = [[] for _ in range(K)]
     steps = int(round(T_end / Ts))
@@ -94,13 +95,16 @@ def simulate(
         omega[n, 0] = prof.wheels(t, *wheels[0])
         for k, ctrl in enumerate(ctrls):
             own, lead = _frame(t, poses[n, k + 1]), _frame(t, poses[n, k])
+            frames = {names[k + 1]: (own,), names[k]: (lead,)}
+            if every:  # mpc.avoid = "all": it sees every robot
+                frames.update({m: (_frame(t, poses[n, j]),) for j, m in enumerate(names) if m not in frames})
             obs = Observation(
                 t,
                 n,
                 names[k + 1],
                 names[k],
-                {names[k + 1]: (own,), names[k]: (lead,)},
-                {names[k + 1]: 1, names[k]: 1},
+                frames,
+                {m: 1 for m in frames},
                 tuple(sent[k][-64:]),
             )
             dec = ctrl.decide(obs)

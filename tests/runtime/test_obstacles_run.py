@@ -48,3 +48,21 @@ def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_p
     )
     out = replay(rec)
     assert not out.mismatches and all(n > 0 for n in out.compared.values()), out.mismatches[:3]
+
+
+def test_guarding_against_everything_keeps_even_the_direct_reference_off_the_obstacle(tmp_path):
+    """mpc.avoid = "all": Eq. 13's row for every obstacle and robot in reach; replay exact."""
+    over = ["platoon.reference=direct", "mpc.avoid=all"]
+    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "all.mcap")
+    assert res.ok, res.returncodes
+    rec = read_recording(res.recording)
+    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
+    gt = summary(rec)["ground_truth"]
+    assert (
+        gt["min_obstacle_clearance_m"] >= 0 and gt["min_robot_distance_m"] >= load_config(CONFIG).mpc.d_safe
+    )
+    # f3 guarded against the robots it saw beside its predecessor f2 (their frames recorded)
+    seen = [d.get("others", {}) for d in rec.topic("mpc/f3/diagnostics")]
+    assert all(set(s) == {"leader", "f1"} for s in seen[5:])
+    out = replay(rec)
+    assert not out.mismatches and all(n > 0 for n in out.compared.values()), out.mismatches[:3]
