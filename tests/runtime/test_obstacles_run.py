@@ -12,13 +12,13 @@ from platoon.runtime.launcher import launch
 pytestmark = pytest.mark.slow
 
 #: configs/obstacles.toml: three obstacles along the paper path, one inside its left turn where
-#: followers aiming straight at their predecessor cut the corner; K = 3 on the trail.
+#: followers aiming straight at their predecessor cut the corner; K = 3 on the trail, avoid all.
 CONFIG = "obstacles"
 
 
 def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp_path):
     """The paper's loop (direct reference, Eq. 13 on the predecessor only) knows no obstacle."""
-    over = ["platoon.reference=direct"]
+    over = ["platoon.reference=direct", "mpc.avoid=predecessor"]
     res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "corner.mcap")
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
@@ -36,8 +36,8 @@ def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp
 
 
 def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_path):
-    """configs/obstacles.toml as shipped (the trail), seed 7 (of 0-9 the closest two robots came)."""
-    over = ["sim.seed=7"]
+    """configs/obstacles.toml as shipped (trail, avoid all), seed 2 (of 0-9 the closest two robots came)."""
+    over = ["sim.seed=2"]
     res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "trail.mcap")
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
@@ -52,7 +52,7 @@ def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_p
 
 def test_guarding_against_everything_keeps_even_the_direct_reference_off_the_obstacle(tmp_path):
     """mpc.avoid = "all": Eq. 13's row for every obstacle and robot in reach; replay exact."""
-    over = ["platoon.reference=direct", "mpc.avoid=all"]
+    over = ["platoon.reference=direct"]  # and the config's avoid = "all"
     res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "all.mcap")
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
