@@ -32,15 +32,22 @@ def bench(
     cases: int = typer.Option(300, min=1, help="Random cases per horizon."),
     seed: int = typer.Option(0, min=0, help="Seed of the case generator."),
     repeats: int = typer.Option(5, min=1, help="Solves per case; its time is their median."),
+    obstacles: int = typer.Option(
+        4, min=0, max=16, help="Obstacles in reach of each case of the extra rows."
+    ),
+    obstacle_horizons: str = typer.Option(
+        "2", help="Horizons of the extra rows with --obstacles in reach (empty: none)."
+    ),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the rows as JSON."),
 ) -> None:
-    """Enumeration (ProxSuite) against the MIQP peers (CPLEX, DAQP), same cases, same run."""
-    try:
-        hs = [int(h) for h in horizons.split(",") if h.strip()]
-    except ValueError:
-        fail(f"--horizons: expected comma-separated integers, got {horizons!r}")
-    if not hs or any(h < 1 or h > 8 for h in hs):
+    """Enumeration (ProxSuite) against the MIQP peers (CPLEX, DAQP), same cases, same run.
+
+    Then the same with obstacles in reach of every case (mpc.avoid = "all"'s rows).
+    """
+    hs = _horizons("--horizons", horizons)
+    if not hs:
         fail(f"--horizons: each horizon must be from 1 to 8, got {horizons!r}")
+    ohs = _horizons("--obstacle-horizons", obstacle_horizons) if obstacles else []
     if json_out is not None:
         check_writable("--json", json_out)
     try:
@@ -54,6 +61,10 @@ def bench(
         for h in hs:
             task = prog.add_task(f"N = {h}", total=cases)
             rows.append(bench_horizon(h, cases, seed, progress=partial(prog.advance, task), repeats=repeats))
+        for h in ohs:
+            task = prog.add_task(f"N = {h}, {obstacles} obstacles", total=cases)
+            advance = partial(prog.advance, task)
+            rows.append(bench_horizon(h, cases, seed, progress=advance, repeats=repeats, obstacles=obstacles))
     title = (
         f"solve time per step, {cases} cases per N ({platform.processor() or platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()})"
@@ -63,7 +74,7 @@ def bench(
                "dishonest"]  # fmt: skip
     table_rows = [
         [
-            str(r.horizon),
+            f"{r.horizon} +{r.obstacles} obst." if r.obstacles else str(r.horizon),
             f"{r.enum_median_ms:.3f}",
             f"{r.enum_p99_ms:.3f}",
             f"{r.cplex_median_ms:.3f}",
@@ -89,6 +100,17 @@ def bench(
             "a backend disagreed beyond its tolerance (see mismatch, max dJ, dishonest)", highlight=False
         )
         raise typer.Exit(1)
+
+
+def _horizons(flag: str, text: str) -> list[int]:
+    """Comma-separated horizons from 1 to 8 (one line, exit 2, otherwise)."""
+    try:
+        hs = [int(h) for h in text.split(",") if h.strip()]
+    except ValueError:
+        fail(f"{flag}: expected comma-separated integers, got {text!r}")
+    if any(h < 1 or h > 8 for h in hs):
+        fail(f"{flag}: each horizon must be from 1 to 8, got {text!r}")
+    return hs
 
 
 @app.command("bench-platoon")

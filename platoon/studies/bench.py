@@ -10,6 +10,7 @@ beforehand; the enumeration's is the whole ``HybridMPC.solve`` call.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,12 +18,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from platoon.control.mpc import HybridMPC, Solution
+from platoon.problem.guards import guard_rows, reach
+from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import MPCParams
 from platoon.problem.tracking import tracking_data
 from platoon.solvers.result import SequenceResult
 from platoon.studies.cases import random_cases
 
-__all__ = ["random_cases", "BenchRow", "bench_horizon"]
+__all__ = ["random_cases", "BenchRow", "bench_horizon", "with_obstacles"]
 
 
 @dataclass
@@ -49,6 +52,8 @@ class BenchRow:
     dishonest: int = 0
     #: the same count per backend
     dishonest_by_backend: dict | None = None
+    #: obstacles in reach of every case (each a row of Eq. 13's form per step; 0: the paper's)
+    obstacles: int = 0
 
     @property
     def ratio(self) -> float:
@@ -61,15 +66,38 @@ class BenchRow:
         return self.daqp_median_ms / self.enum_median_ms
 
 
+def with_obstacles(params: MPCParams, cases: list, count: int, seed: int) -> list:
+    """``cases`` (state, leader) with ``count`` circular obstacles in reach of each: (state, leader, guards).
+
+    Each obstacle (radius 2-6 cm) sits in a random direction where its tangent row is met at
+    standstill but within the horizon's reach (up to ``reach`` away: it can bind); its rows
+    are those ``mpc.avoid = "all"`` adds (:func:`platoon.problem.guards.guard_rows`, in the
+    case's own frame).  (Rows broken at standstill: tests/solvers/test_guards.py; DAQP's branch
+    and bound calls some of those infeasible at N = 1 where the other three solve them.)
+    """
+    rng = np.random.default_rng(seed)
+    body, far = 0.035, reach(params)
+    out = []
+    for state, leader in cases:
+        obs = []
+        for _ in range(count):
+            radius, a = rng.uniform(0.02, 0.06), rng.uniform(-math.pi, math.pi)
+            d = rng.uniform(0.0, far) + radius + body + params.margin
+            obs.append(Obstacle(state[0] + d * math.cos(a), state[1] + d * math.sin(a), radius=radius))
+        guards = guard_rows(params, np.array([state[0], state[1], 0.0]), [], obs, body)
+        out.append((state, leader, guards))
+    return out
+
+
 def _time_cplex(params: MPCParams, block: list, repeats: int) -> tuple[list, list[float]]:
     """CPLEX's answers to ``block`` and the median of ``repeats`` solve times each (a model each)."""
     from platoon.solvers.cplex import build_model  # optional dependency
 
     answers, medians = [], []
-    for state, leader in block:
+    for state, leader, guards in block:
         times = []
         for _ in range(repeats):
-            model = build_model(params, tracking_data(params, state, leader))
+            model = build_model(params, tracking_data(params, state, leader, guards=guards))
             try:
                 raw = model.solve(params)
             finally:
@@ -86,11 +114,11 @@ def _time_daqp(daqp, params: MPCParams, block: list, repeats: int) -> tuple[list
     The polish after it (ours, for exact answers) is left out of both.
     """
     answers, alone, with_build = [], [], []
-    for state, leader in block:
+    for state, leader, guards in block:
         times, solve = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            dq = daqp.solve(tracking_data(params, state, leader))
+            dq = daqp.solve(tracking_data(params, state, leader, guards=guards))
             times.append(time.perf_counter() - t0 - dq.extra.get("polish_time", 0.0))
             solve.append(dq.extra["solve_time"])
         answers.append(dq)
@@ -102,12 +130,12 @@ def _time_daqp(daqp, params: MPCParams, block: list, repeats: int) -> tuple[list
 def _time_enumeration(enum: HybridMPC, block: list, repeats: int) -> tuple[list, list[float]]:
     """The enumeration's answers to ``block`` and its step times (each repeat from a reset)."""
     answers, medians = [], []
-    for state, leader in block:
+    for state, leader, guards in block:
         times = []
         for _ in range(repeats):
             enum.reset()
             t0 = time.perf_counter()
-            sol = enum.solve(state, leader)
+            sol = enum.solve(state, leader, guards=guards)
             times.append(time.perf_counter() - t0)
         answers.append(sol)
         medians.append(float(np.median(times)))
@@ -147,7 +175,7 @@ class _Tally:
 
         if not feasible:
             return
-        state, leader = case
+        state, leader = case[0], case[1]
         true = resimulate(self.params, state, leader, omega).cost
         if abs(true - cost) > tol * max(1.0, abs(cost)):
             self.dishonest[name] += 1
@@ -160,8 +188,11 @@ def bench_horizon(
     progress: Callable[[], None] | None = None,
     chunk: int = 25,
     repeats: int = 5,
+    obstacles: int = 0,
 ) -> BenchRow:
     """Benchmark one horizon on ``count`` seeded cases (``progress()`` called per case).
+
+    ``obstacles`` > 0: that many obstacles in reach of every case (:func:`with_obstacles`).
 
     Each case is timed as the median of ``repeats`` solves; every enumeration repeat starts
     from the same state (``reset``: no repeat learns from another), every CPLEX repeat solves a
@@ -174,7 +205,11 @@ def bench_horizon(
     params = MPCParams(horizon=horizon)
     enum = HybridMPC(params)
     daqp = DAQPSolver(params)
-    cases = random_cases(params, count, seed + 1000 * horizon)
+    plain = random_cases(params, count, seed + 1000 * horizon)
+    if obstacles:
+        cases = with_obstacles(params, plain, obstacles, seed + 1000 * horizon + 7)
+    else:
+        cases = [(state, leader, None) for state, leader in plain]
     t_enum, t_cplex, t_daqp, t_daqp_all = [], [], [], []
     tally = _Tally(params)
     # Chunks of cases alternate between the solvers: the machine drifts, so all see the same
@@ -212,4 +247,5 @@ def bench_horizon(
         feasibility_mismatches=mismatches,
         dishonest=sum(dishonest.values()),
         dishonest_by_backend=dishonest,
+        obstacles=obstacles,
     )

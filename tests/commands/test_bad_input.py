@@ -181,6 +181,7 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
         ("bench horizons text", ["bench", "--horizons", "a,b"], []),
         ("bench cases 0", ["bench", "--cases", "0"], []),
         ("bench repeats 0", ["bench", "--repeats", "0"], []),
+        ("bench obstacle horizons", ["bench", "--obstacle-horizons", "0"], []),
         ("bench json in /proc", ["bench", "--horizons", "1", "--cases", "1", "--json", "/proc/x.json"], []),
         # bench-platoon
         ("bench-platoon ks 0", ["bench-platoon", "--ks", "0", "--out", str(out)], [out]),

@@ -73,3 +73,16 @@ def test_the_fallback_breaks_the_worst_row_least():
     assert (
         s[0] == s[1] and step == pytest.approx(-0.002, abs=1e-12) and worst == pytest.approx(0.003, abs=1e-12)
     )
+
+
+@pytest.mark.slow
+def test_the_benchmark_row_with_obstacles_in_reach_has_every_backend_agree():
+    """platoon bench's extra row: 4 obstacles in reach of each case; the same answers, honestly costed."""
+    from platoon.studies.bench import bench_horizon
+
+    plain = bench_horizon(2, count=40, seed=3, repeats=1)
+    row = bench_horizon(2, count=40, seed=3, repeats=1, obstacles=4)
+    assert row.obstacles == 4 and row.feasibility_mismatches == 0 and row.dishonest == 0
+    assert row.max_cost_diff <= 1e-6
+    # the obstacles bind: more QPs a step than on the same cases without them
+    assert row.qps_per_step > plain.qps_per_step
