@@ -66,3 +66,17 @@ def test_guarding_against_everything_keeps_even_the_direct_reference_off_the_obs
     assert all(set(s) == {"leader", "f1"} for s in seen[5:])
     out = replay(rec)
     assert not out.mismatches and all(n > 0 for n in out.compared.values()), out.mismatches[:3]
+
+
+def test_a_figure_eight_round_two_circles_on_the_trail_guarding_everything_is_safe(tmp_path):
+    """The README's table, last row, seed 0: figure-eight leader, a 0.15 m circle in each lobe."""
+    lobes = "world.obstacles=[{x=0.45,y=0.80,radius=0.15},{x=1.15,y=0.80,radius=0.15}]"
+    over = ["platoon.reference=trail", "mpc.avoid=all", lobes]
+    cfg = load_config("figure_eight", over)
+    res = launch(cfg, "figure_eight", over, record=tmp_path / "eight.mcap")
+    assert res.ok, res.returncodes
+    rec = read_recording(res.recording)
+    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
+    gt = summary(rec)["ground_truth"]
+    assert gt["min_obstacle_clearance_m"] >= 0 and gt["min_robot_distance_m"] >= cfg.mpc.d_safe
+    assert max(gt["path_rms_m"].values()) < 0.08  # on the leader's path, within Eq. 13's chord
