@@ -34,7 +34,8 @@ def test_bench_smoke(tmp_path):
     out = run("bench", "--cases", "6", "--horizons", "1,2", "--json", str(path))
     assert out.returncode == 0, out.stderr
     rows = json.loads(path.read_text())
-    assert [r["horizon"] for r in rows] == [1, 2]
+    # the horizons asked for, then the default row with four obstacles in reach (N = 2)
+    assert [(r["horizon"], r["obstacles"]) for r in rows] == [(1, 0), (2, 0), (2, 4)]
     assert all(r["feasibility_mismatches"] == 0 and r["max_cost_diff"] <= 1e-6 for r in rows)
 
 

@@ -135,7 +135,9 @@ def test_a_chain_of_ten_stays_out_of_d_safe_in_ground_truth(tmp_path):
     cfg, _, rec = run_platoon(tmp_path, over)
     check_platoon(cfg, rec)  # every true gap >= d_safe, no collision, settled at d_des
     worst = min(fm["min_gap_m"] for fm in summary(rec)["followers"].values())
-    _, _, rec_bare = run_platoon(tmp_path, over + ["mpc.margin=0"], name="no_margin")
+    # Without the margin the first true gap inside d_safe comes at about 15 s (f7), when the
+    # leader's stop reaches the middle of the chain: 20 s of it show that.
+    _, _, rec_bare = run_platoon(tmp_path, over + ["mpc.margin=0", "sim.duration=20.0"], name="no_margin")
     worst_bare = min(fm["min_gap_m"] for fm in summary(rec_bare)["followers"].values())
     print(f"FIGURE K=10 worst true gap: margin auto {worst:.4f} m, margin 0 {worst_bare:.4f} m")
     assert worst_bare < cfg.mpc.d_safe <= worst

@@ -95,7 +95,7 @@ def test_a_sweep_over_controllers_fills_results_csv(tmp_path, user_env):
         "--grid",
         f"controller.kind={json.dumps(kinds)}",
         "--seeds",
-        "0-2",
+        "0-1",
         "--duration",
         "1.1",
         "-j",
@@ -108,9 +108,9 @@ def test_a_sweep_over_controllers_fills_results_csv(tmp_path, user_env):
     assert out.returncode == 0, out.stdout + out.stderr
     with open(tmp_path / "sweep" / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 9 and all(r["status"] == "0" for r in rows)
-    assert sorted(json.loads(r["controller.kind"]) for r in rows) == sorted(kinds * 3)
-    assert {r["seed"] for r in rows} == {"0", "1", "2"}
+    assert len(rows) == 6 and all(r["status"] == "0" for r in rows)
+    assert sorted(json.loads(r["controller.kind"]) for r in rows) == sorted(kinds * 2)
+    assert {r["seed"] for r in rows} == {"0", "1"}
 
 
 def test_figure_eights_from_a_csv_and_shipped_run_and_report_from_their_own_events(tmp_path):

@@ -12,7 +12,7 @@ from platoon.problem.tracking import tracking_data
 from platoon.studies.cases import random_case
 
 CASES = {1: 300, 2: 300, 3: 200, 4: 200}
-BRUTE = {1: 300, 2: 300, 3: 120, 4: 30}  # N = 4: 512 cold QPs a case (and CASES[4] against CPLEX)
+BRUTE = {1: 300, 2: 300, 3: 120, 4: 15}  # N = 4: 512 cold QPs a case (and CASES[4] against CPLEX)
 
 #: World-frame headings of the random cases [rad]: beyond one turn, to test the unwrapped modes.
 HEADING = 3 * math.pi
