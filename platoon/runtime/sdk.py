@@ -40,7 +40,7 @@ from platoon.io.messages import Keys, encode, parse
 from platoon.io.tls import client_tls
 from platoon.io.transport import Subscription
 from platoon.io.wire import FrameFeed, config_answer, in_sequence, served_config
-from platoon.problem.chain import predecessor
+from platoon.problem.chain import predecessor, robot_names
 from platoon.shipped import platoon_version
 
 __all__ = ["Node", "connect"]
@@ -118,14 +118,20 @@ class Node:
         """Leave the run: undeclare everything, close the session."""
         self.bus.close()
 
-    def observations(self, robot: str) -> Iterator[Observation]:
+    def observations(self, robot: str, *, everyone: bool | None = None) -> Iterator[Observation]:
         """At each tick, what follower ``robot`` sees; ends on the run's final tick.
 
         Answer each with :meth:`command` before asking for the next: the world waits for it.
+        ``everyone``: the frames of every robot of the run, not only its own and its
+        predecessor's (default: as a platoon controller of this run has them, every robot's
+        when ``mpc.avoid = "all"``).
         """
         pred = predecessor(robot)
         field = self.config.layout()[1]
-        buffers = {robot: FrameBuffer(field), pred: FrameBuffer(field)}
+        if everyone is None:
+            everyone = self.config.mpc.avoid == "all"
+        seen = robot_names(self.config.platoon.followers) if everyone else []
+        buffers = {r: FrameBuffer(field) for r in dict.fromkeys([robot, pred, *seen])}
         feed = FrameFeed(self.bus.subscribe(self.keys.camera_poses), {r: [b] for r, b in buffers.items()})
         ready = self.bus.subscribe(self.keys.camera_ready)
         self.bus.declare_publisher(self.keys.cmd(robot))

@@ -78,3 +78,36 @@ def test_the_external_leader_example_leads_the_run(tmp_path, background_run):
     assert cmds[-1]["omega_l"] != cmds[-1]["omega_r"]  # it turns: the slalom, not the paper
     assert rec.nodes["leader"]["kind"] == "external"
     assert "external_leader.py" in rec.nodes["leader"]["command"]
+
+
+SEES = """
+import sys
+from platoon.runtime.sdk import connect
+
+run, endpoint, auth = sys.argv[1:4]
+seen = set()
+with connect("controller-f2", run=run, endpoint=endpoint, auth=auth) as node:
+    for obs in node.observations("f2"):
+        seen |= {r for r, frames in obs.frames.items() if frames}
+        node.command(obs, 0.0, 0.0, d_des=0.17)
+print(",".join(sorted(seen)))
+"""
+
+
+def test_an_sdk_node_of_a_run_guarding_everything_sees_every_robot(tmp_path, background_run):
+    """mpc.avoid = "all": the SDK gives an external controller every robot's frames, as platoon's."""
+    over = ["platoon.followers=2", "sim.duration=1.5", "mpc.avoid=all"]
+    run = background_run(over, "sees", external=("controller-f2",))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SEES, run.run_id, run.endpoint, str(run.credential("controller-f2"))],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        res = run.result(timeout=90)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert res.ok and proc.returncode == 0, err
+    assert out.strip() == "f1,f2,leader"
