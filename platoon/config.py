@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from platoon.errors import ConfigError
+from platoon.problem.chain import robot_names
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.obstacles import obstacles_from
@@ -98,7 +99,7 @@ class Config:
         one outside the field).
         """
         k = self.platoon.followers if followers is None else followers
-        names = ["leader"] + [f"f{i}" for i in range(1, k + 1)]
+        names = robot_names(k)
         given = {names.index(n): pose for n, pose in self.start_overrides().items() if n in names}
         lead = given.get(0, (self.leader.x, self.leader.y, self.leader.theta))
         return start_poses(lead, self.platoon.gap, k, (self.camera.field_w, self.camera.field_h), given)
@@ -136,7 +137,7 @@ class Config:
 
     def _full_speed(self) -> float:
         """The fastest any robot of the run may drive by its controller's limit [m/s]."""
-        names = ["leader"] + [f"f{i}" for i in range(1, self.platoon.followers + 1)]
+        names = robot_names(self.platoon.followers)
         speeds = [self.robot.r * self.mpc.omega_max]
         speeds += [c.robot.r * c.mpc.omega_max for c in (self._own(n) for n in names if self.robots)]
         return max(speeds)
@@ -332,7 +333,7 @@ def check_robots(cfg: Config, source: str) -> Config:
     Every ``[robots.<name>]`` table names a robot of the run; every given start pose is inside
     the camera field.
     """
-    names = ["leader"] + [f"f{i}" for i in range(1, cfg.platoon.followers + 1)]
+    names = robot_names(cfg.platoon.followers)
     for robot in sorted({r for r, _, _ in cfg.robots} - set(names)):
         raise ConfigError(
             f"{source}: robots.{robot}: no such robot in this run (platoon.followers = "

@@ -1,5 +1,6 @@
 """The radio's link model (issue 27, first part): arrival ticks, loss, bursts, range, seeds."""
 
+import itertools
 import math
 
 import pytest
@@ -35,13 +36,7 @@ def test_a_link_is_seeded_per_pair_and_loses_about_its_share():
 def test_bursts_lose_burst_len_in_a_row_and_range_cuts_the_link():
     s = LinkState(Link(burst=0.05, burst_len=7), 1, 0, 1)
     fate = [s.send(k, 0.1, TS) is None for k in range(4000)]
-    runs, n = [], 0
-    for lost in fate + [False]:
-        if lost:
-            n += 1
-        elif n:
-            runs.append(n)
-            n = 0
+    runs = [len(list(group)) for lost, group in itertools.groupby(fate) if lost]
     # bursts may follow one another at once, so a run is a whole number of bursts
     assert runs and all(r % 7 == 0 for r in runs)
     far = LinkState(Link(range=0.5), 1, 0, 1)

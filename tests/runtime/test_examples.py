@@ -18,11 +18,23 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 def join(run, node: str, script: str):
     """Start ``script`` as ``node`` of ``run`` with the run's credential; wait for both."""
+    argv = [
+        str(EXAMPLES / script),
+        "--run",
+        run.run_id,
+        "--connect",
+        run.endpoint,
+        "--auth",
+        str(run.credential(node)),
+    ]
+    return attend(run, argv)[0]
+
+
+def attend(run, argv: list[str]):
+    """Start ``python argv`` beside ``run``; wait for both: (the run's result, the process's stdout)."""
     proc = subprocess.Popen(
-        [sys.executable, str(EXAMPLES / script), "--run", run.run_id, "--connect", run.endpoint,
-         "--auth", str(run.credential(node))],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         res = run.result(timeout=90)
         out, err = proc.communicate(timeout=30)
@@ -31,7 +43,7 @@ def join(run, node: str, script: str):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0 and "Traceback" not in err, err
-    return res
+    return res, out
 
 
 def test_the_external_controller_example_drives_f1_and_replay_skips_it(tmp_path, background_run):
@@ -98,16 +110,5 @@ def test_an_sdk_node_of_a_run_guarding_everything_sees_every_robot(tmp_path, bac
     """mpc.avoid = "all": the SDK gives an external controller every robot's frames, as platoon's."""
     over = ["platoon.followers=2", "sim.duration=1.5", "mpc.avoid=all"]
     run = background_run(over, "sees", external=("controller-f2",))
-    proc = subprocess.Popen(
-        [sys.executable, "-c", SEES, run.run_id, run.endpoint, str(run.credential("controller-f2"))],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        res = run.result(timeout=90)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert res.ok and proc.returncode == 0, err
-    assert out.strip() == "f1,f2,leader"
+    res, out = attend(run, ["-c", SEES, run.run_id, run.endpoint, str(run.credential("controller-f2"))])
+    assert res.ok and out.strip() == "f1,f2,leader"

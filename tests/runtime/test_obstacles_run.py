@@ -16,6 +16,15 @@ pytestmark = pytest.mark.slow
 CONFIG = "obstacles"
 
 
+def safe_run(tmp_path, config, over, name):
+    """A real run of ``config`` with ``over`` that ends well, nothing colliding: (recording, ground truth)."""
+    res = launch(load_config(config, over), config, over, record=tmp_path / f"{name}.mcap")
+    assert res.ok, res.returncodes
+    rec = read_recording(res.recording)
+    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
+    return rec, summary(rec)["ground_truth"]
+
+
 def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp_path):
     """The paper's loop (direct reference, Eq. 13 on the predecessor only) knows no obstacle."""
     over = ["platoon.reference=direct", "mpc.avoid=predecessor"]
@@ -37,12 +46,7 @@ def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp
 
 def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_path):
     """configs/obstacles.toml as shipped (trail, avoid all), seed 2 (of 0-9 the closest two robots came)."""
-    over = ["sim.seed=2"]
-    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "trail.mcap")
-    assert res.ok, res.returncodes
-    rec = read_recording(res.recording)
-    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
-    gt = summary(rec)["ground_truth"]
+    rec, gt = safe_run(tmp_path, CONFIG, ["sim.seed=2"], "trail")
     assert (
         gt["min_obstacle_clearance_m"] > 0.02 and gt["min_robot_distance_m"] >= load_config(None).mpc.d_safe
     )
@@ -52,12 +56,7 @@ def test_on_the_trail_the_followers_keep_off_the_corner_and_replay_exactly(tmp_p
 
 def test_guarding_against_everything_keeps_even_the_direct_reference_off_the_obstacle(tmp_path):
     """mpc.avoid = "all": Eq. 13's row for every obstacle and robot in reach; replay exact."""
-    over = ["platoon.reference=direct"]  # and the config's avoid = "all"
-    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "all.mcap")
-    assert res.ok, res.returncodes
-    rec = read_recording(res.recording)
-    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
-    gt = summary(rec)["ground_truth"]
+    rec, gt = safe_run(tmp_path, CONFIG, ["platoon.reference=direct"], "all")  # the config's avoid = "all"
     assert (
         gt["min_obstacle_clearance_m"] >= 0 and gt["min_robot_distance_m"] >= load_config(CONFIG).mpc.d_safe
     )
@@ -73,10 +72,6 @@ def test_a_figure_eight_round_two_circles_on_the_trail_guarding_everything_is_sa
     lobes = "world.obstacles=[{x=0.45,y=0.80,radius=0.15},{x=1.15,y=0.80,radius=0.15}]"
     over = ["platoon.reference=trail", "mpc.avoid=all", lobes]
     cfg = load_config("figure_eight", over)
-    res = launch(cfg, "figure_eight", over, record=tmp_path / "eight.mcap")
-    assert res.ok, res.returncodes
-    rec = read_recording(res.recording)
-    assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
-    gt = summary(rec)["ground_truth"]
+    _, gt = safe_run(tmp_path, "figure_eight", over, "eight")
     assert gt["min_obstacle_clearance_m"] >= 0 and gt["min_robot_distance_m"] >= cfg.mpc.d_safe
     assert max(gt["path_rms_m"].values()) < 0.08  # on the leader's path, within Eq. 13's chord
