@@ -40,6 +40,7 @@ from platoon.problem.guards import guard_rows
 from platoon.problem.model import exact_step
 from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import AVOID, BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
+from platoon.problem.tracking import plan_reference
 from platoon.problem.trail import Trail
 
 __all__ = [
@@ -297,6 +298,7 @@ class FollowerController:
         own_t: float | None = None,
         lead_t: float | None = None,
         others: Sequence[tuple[float, float]] = (),
+        lead_plan: np.ndarray | None = None,
     ) -> Step:
         """Decide the command for the instant ``now`` [s].
 
@@ -308,6 +310,11 @@ class FollowerController:
             Observed predecessor position, captured at ``lead_t`` (default ``now``).
         others : sequence of (x, y)
             With ``avoid = "all"``: the other robots' positions [m] it guards against, held.
+        lead_plan : array (N, 2), optional
+            The predecessor's own plan [m] for ``now + Ts .. now + N Ts`` (issue 27's radio,
+            :func:`platoon.problem.radio.align_plan`): the reference is taken behind it instead
+            of behind ``mpc.prediction``'s; Eq. 13 keeps to the observed position, so a wrong
+            plan moves the reference only (a trail reference, if any, still comes first).
         """
         own_t = now if own_t is None else own_t
         lead_t = now if lead_t is None else lead_t
@@ -328,7 +335,10 @@ class FollowerController:
         guards = None
         if self.avoid == "all":
             guards = guard_rows(p, pose, others, self.obstacles, self.body)
-        sol = self.mpc.solve(state, lead_local, self._trail_target(pose, lead_xy), guards)
+        target = self._trail_target(pose, lead_xy)
+        if target is None and lead_plan is not None:
+            target = plan_reference(p, state, to_moving_frame(pose, lead_plan))
+        sol = self.mpc.solve(state, lead_local, target, guards)
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
         held_back = False
         if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:

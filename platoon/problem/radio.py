@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Link", "LinkState", "arrival_tick"]
+__all__ = ["Link", "LinkState", "arrival_tick", "align_plan"]
 
 
 @dataclass(frozen=True)
@@ -89,3 +89,19 @@ class LinkState:
         if u_loss < link.loss or distance > link.range:
             return None
         return arrival_tick(made, link.latency, Ts)
+
+
+def align_plan(plan: np.ndarray, made: float, now: float, Ts: float, N: int) -> np.ndarray:
+    """A plan's positions (N, 2) for ``now + Ts .. now + N Ts`` [s]; held at its last beyond its end.
+
+    ``plan`` (M, 2) holds the sender's positions [m] for ``made + Ts .. made + M Ts``, ``made``
+    the sim time it was made at [s] (at least one period before ``now``: :func:`arrival_tick`).
+    """
+    pts = np.asarray(plan, dtype=float).reshape(-1, 2)
+    if not len(pts):
+        raise ValueError("a plan needs at least one position")
+    shift = int(round((now - made) / Ts))
+    if shift < 1:
+        raise ValueError(f"a plan made at {made} s is used at {now} s, not a period later")
+    idx = np.minimum(shift + np.arange(N), len(pts) - 1)  # pts[j] is for made + (j + 1) Ts
+    return pts[idx]

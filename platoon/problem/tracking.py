@@ -19,7 +19,7 @@ import numpy as np
 from platoon.problem.model import mode_of
 from platoon.problem.params import MPCParams
 
-__all__ = ["TrackingData", "tracking_data", "guards_at", "compiled"]
+__all__ = ["TrackingData", "tracking_data", "plan_reference", "guards_at", "compiled"]
 
 
 @functools.cache
@@ -35,18 +35,40 @@ def compiled() -> ModuleType:
 
 
 def _retarget(table: np.ndarray, c: np.ndarray, q0: np.ndarray, target: np.ndarray, sq: Any) -> None:
-    """Put ``target`` as the reference of every step into ``table`` and the cost's ``c``, in place.
+    """Put ``target`` as the reference of every step (or of each) into ``table`` and ``c``, in place.
 
-    Its heading unwrapped to within pi of the current one, as the table's own are.
+    Headings unwrapped to within pi of the current one, as the table's own are.
     """
-    if target.shape != (3,) or not np.isfinite(target).all():
-        raise ValueError(f"target must be 3 finite numbers, got {target!r}")
-    tx, ty, th = float(target[0]), float(target[1]), float(target[2])
-    th = float(q0[2]) + (th - float(q0[2]) + math.pi) % (2 * math.pi) - math.pi
-    table[:, 0], table[:, 1], table[:, 2] = tx, ty, th
-    c[0::5] = sq[0] * (tx - q0[0])
-    c[1::5] = sq[1] * (ty - q0[1])
-    c[2::5] = sq[2] * (th - q0[2])
+    N = table.shape[0]
+    if target.shape not in ((3,), (N, 3)) or not np.isfinite(target).all():
+        raise ValueError(f"target must be 3 finite numbers or ({N}, 3) of them, got {target!r}")
+    rows = np.broadcast_to(target, (N, 3))
+    for k in range(N):
+        tx, ty, th = float(rows[k, 0]), float(rows[k, 1]), float(rows[k, 2])
+        th = float(q0[2]) + (th - float(q0[2]) + math.pi) % (2 * math.pi) - math.pi
+        table[k, 0], table[k, 1], table[k, 2] = tx, ty, th
+        c[5 * k] = sq[0] * (tx - q0[0])
+        c[5 * k + 1] = sq[1] * (ty - q0[1])
+        c[5 * k + 2] = sq[2] * (th - q0[2])
+
+
+def plan_reference(params: MPCParams, state: np.ndarray, plan: np.ndarray) -> np.ndarray:
+    """The references (N, 3) that predicted leader positions ``plan`` (N, 2) give, the table's way.
+
+    Each is d_des straight behind the plan's position of its step, heading towards it (the
+    same kernel as the table's own references): with a predecessor's plan as its prediction,
+    the follower aims behind where the predecessor said it would be, while Eq. 13 keeps to
+    where it was seen.
+    """
+    q0 = np.ascontiguousarray(state, dtype=float).reshape(5)
+    lead = np.ascontiguousarray(plan, dtype=float)
+    if lead.shape != (params.horizon, 2):
+        raise ValueError(f"plan must have shape ({params.horizon}, 2), got {lead.shape}")
+    d_des, sq = params.desired_distance(q0[3:5]), params.weights_sqrt
+    table, _, finite = compiled().table(q0, lead, d_des, params.safe_distance, sq)
+    if not finite:
+        raise ValueError("state and plan must be finite")
+    return table[:, 0:3].copy()
 
 
 class TrackingData(NamedTuple):
@@ -108,9 +130,10 @@ def tracking_data(
         (x [m], y [m], theta [rad], omega_L(t-1), omega_R(t-1) [rad/s]) in any frame.
     leader : array (N, 2)
         Predicted leader positions [m] for t+1..t+N in the same frame.
-    target : array (3,), optional
+    target : array (3,) or (N, 3), optional
         A reference (x [m], y [m], theta [rad]) of its own for every step of the horizon (the
-        trail's point, ``platoon.reference = "trail"``) in place of the point d_des straight
+        trail's point, ``platoon.reference = "trail"``), or one per step (the references a
+        predecessor's plan gives, :func:`plan_reference`), in place of the point d_des straight
         behind the leader; the safety rows (Eq. 13) stay the leader's.
     guards : array (G, 4), optional
         More safety rows, each ``(k, e_x, e_y, rhs)``: ``e . (p(k+1) - p(t)) <= rhs`` with e a
