@@ -288,10 +288,10 @@ def ground_truth_safety(rec: Recording, truth: Truth | None = None) -> dict[str,
     best = math.inf
     for n in names:
         t, p = series[n]
+        if not len(t):
+            continue
         own = cfg.get("robots", {}).get(n, {}).get("world", {}).get("robot_radius", radius)
         for j, ob in enumerate(obstacles):
-            if not len(t):
-                continue
             c = clearance(ob, p[:, 0], p[:, 1]) - own
             k = int(np.argmin(c))
             if c[k] < best:

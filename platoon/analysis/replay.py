@@ -188,7 +188,9 @@ def _recompute(
     held = held_frames(rec, cfg, pred, fresh[pred]) if rewindow or not mpc else None
     held_own = held_frames(rec, cfg, me, fresh[me]) if not mpc else {}
     sent: list[tuple[float, float, float]] = []
-    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r not in (me, pred)} if mpc else {}
+    # The frames of the robots it guarded against beside its predecessor: with avoid = "all" only.
+    guarding = mpc and cfg.for_robot(me).mpc.avoid == "all"
+    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r not in (me, pred)} if guarding else {}
     res.compared[me] = 0
     res.max_error[me] = 0.0
     for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):

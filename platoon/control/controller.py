@@ -231,7 +231,7 @@ class FollowerController:
         self._estimate = None
         self._lead_hist.clear()
         if self.trail is not None:
-            self.trail.points.clear()
+            self.trail.clear()
         self.mpc.reset()
 
     def compensate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:

@@ -106,14 +106,21 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
     ang = float(mode_angle(data.j0, params.modes))
     lo, hi = params.omega_min, params.omega_max
     # violation_r(s) = e_r . (B_xy [s, s]) - rhs_r = a_r s - rhs_r for every row of the first
-    # step, s the common wheel speed; the paper's one row (the leader's) first.
-    first = np.flatnonzero(data.rows_step == 0)
-    rows = [(float(data.rows_e[r, 0]), float(data.rows_e[r, 1]), float(data.rows_rhs[r])) for r in first]
-    if len(rows) == 1 or all(rhs >= 0 for _, _, rhs in rows):
-        ex, ey, rhs = rows[0] if len(rows) == 1 else (0.0, 0.0, 0.0)
-        a = params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang))
-        if rhs >= 0 and lo <= 0 <= hi:
-            return np.array([0.0, 0.0])
+    # step, s the common wheel speed; the paper's one row (the leader's) first, alone without guards.
+    first = [0] if len(data.rows_rhs) == params.horizon else np.flatnonzero(data.rows_step == 0).tolist()
+    c, s_ = math.cos(ang), math.sin(ang)
+    slopes = [
+        (
+            params.r * params.Ts * (float(data.rows_e[r, 0]) * c + float(data.rows_e[r, 1]) * s_),
+            float(data.rows_rhs[r]),
+        )
+        for r in first
+    ]
+    standstill = lo <= 0 <= hi
+    if all(rhs >= 0 for _, rhs in slopes) and standstill:
+        return np.array([0.0, 0.0])
+    if len(slopes) == 1 or all(rhs >= 0 for _, rhs in slopes):
+        a, rhs = slopes[0] if len(slopes) == 1 else (0.0, 0.0)
         if abs(a) < 1e-15:
             s = min(max(0.0, lo), hi)
         else:
@@ -123,7 +130,6 @@ def fallback_command(params: MPCParams, data: TrackingData) -> np.ndarray:
         return np.array([s, s])
     # Several rows, some broken at standstill: the speed whose worst violation is least (the
     # worst of lines a_r s - rhs_r is convex in s: its minimum over [lo, hi] at a breakpoint).
-    slopes = [(params.r * params.Ts * (ex * math.cos(ang) + ey * math.sin(ang)), rhs) for ex, ey, rhs in rows]
     cands = {lo, hi, min(max(0.0, lo), hi)}
     for i, (a1, r1) in enumerate(slopes):
         if abs(a1) > 1e-15:

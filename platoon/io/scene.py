@@ -185,7 +185,6 @@ class SceneBuilder:
     ) -> None:
         self.d_safe, self.radius, self.period = d_safe, robot_radius, period
         self._radii = dict(radii or {})
-        self._obstacles = [dict(o) for o in obstacles]
         self._order = robot_names(followers)
         self._robots = {name: _Robot() for name in self._order}
         self._last_scene = -math.inf
@@ -208,6 +207,8 @@ class SceneBuilder:
         self._white, self._red = _color((1.0, 1.0, 1.0)), _color((0.9, 0.2, 0.2), 0.7)
         self._level = _yaw(0.0)
         self._disc = Vector3(x=2 * robot_radius, y=2 * robot_radius, z=0.02)
+        self._discs = {n: Vector3(x=2 * r, y=2 * r, z=0.02) for n, r in self._radii.items()}
+        self._obstacles = self._obstacle_shapes(obstacles)
         self._dot = Vector3(x=0.015, y=0.015, z=0.015)
         # Sorted keys and compact, as json.dumps(sort_keys=True) gave them, a tenth of its cost;
         # Foxglove reads the numbers alike (a non-finite one is null, which it reads, not NaN).
@@ -351,15 +352,22 @@ class SceneBuilder:
             for name in self._order
             if (pose := self._robots[name].pose) is not None
         ]
-        if self._obstacles:
-            entities.append(self._obstacle_entity(stamp))
+        if self._obstacles is not None:
+            cylinders, cubes = self._obstacles
+            entities.append(
+                SceneEntity(
+                    timestamp=stamp, frame_id="world", id="obstacles", cylinders=cylinders, cubes=cubes
+                )
+            )
         msg = SceneUpdate(entities=entities)
         return Derived(SCENE_TOPIC, self._scene_schema, "protobuf", msg.encode(), int(round(t * 1e9)))
 
-    def _obstacle_entity(self, stamp: Timestamp) -> SceneEntity:
-        """The obstacles: circles as cylinders, boxes as cubes, 5 cm tall, grey."""
+    def _obstacle_shapes(self, obstacles: Sequence[Mapping[str, float]]) -> tuple[list, list] | None:
+        """The obstacles' primitives, made once: circles as cylinders, boxes as cubes, 5 cm tall, grey."""
+        if not obstacles:
+            return None
         cylinders, cubes, grey = [], [], _color(_GREY, 0.9)
-        for o in self._obstacles:
+        for o in obstacles:
             if "radius" in o:
                 at = Pose(position=Vector3(x=o["x"], y=o["y"], z=0.025), orientation=self._level)
                 size = Vector3(x=2 * o["radius"], y=2 * o["radius"], z=0.05)
@@ -368,16 +376,14 @@ class SceneBuilder:
                 turn = _yaw(o.get("theta", 0.0))
                 at = Pose(position=Vector3(x=o["x"], y=o["y"], z=0.025), orientation=turn)
                 cubes.append(CubePrimitive(pose=at, size=Vector3(x=o["w"], y=o["h"], z=0.05), color=grey))
-        return SceneEntity(
-            timestamp=stamp, frame_id="world", id="obstacles", cylinders=cylinders, cubes=cubes
-        )
+        return cylinders, cubes
 
     def _entity(self, name: str, pose: tuple[float, float, float], stamp: Timestamp) -> SceneEntity:
         robot = self._robots[name]
         x, y, th = pose
         face, solid = self._paint["" if robot.stale or robot.braked else name]
         r, turn, level = self._radii.get(name, self.radius), _yaw(th), self._level
-        size = self._disc if name not in self._radii else Vector3(x=2 * r, y=2 * r, z=0.02)
+        size = self._discs.get(name, self._disc)
         disc = CylinderPrimitive(
             pose=Pose(position=Vector3(x=x, y=y, z=0.01), orientation=turn), size=size, color=face
         )

@@ -167,18 +167,21 @@ def tracking_data(
 
 
 def _rows(table: np.ndarray, N: int, guards: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The safety rows (e, rhs, step): the leader's N, then ``guards``' (checked finite)."""
-    e, rhs, step = table[:, 3:5], table[:, 7], _STEPS[N] if N in _STEPS else np.arange(N, dtype=np.int64)
+    """The safety rows (e, rhs, step): the leader's N, then ``guards``' (checked finite).
+
+    Column views either way (of the table, or of one block holding the guards too), so the
+    compiled screen sees one memory layout and the paper's rows are not copied every step.
+    """
+    step = _STEPS[N] if N in _STEPS else np.arange(N, dtype=np.int64)
     if guards is None or len(guards) == 0:
-        return np.ascontiguousarray(e), np.ascontiguousarray(rhs), step
+        return table[:, 3:5], table[:, 7], step
     g = np.asarray(guards, dtype=float).reshape(-1, 4)
     if not np.isfinite(g).all() or not ((g[:, 0] >= 0) & (g[:, 0] < N)).all():
         raise ValueError("guards must be finite rows (k, e_x, e_y, rhs) with 0 <= k < N")
-    return (
-        np.ascontiguousarray(np.vstack([e, g[:, 1:3]])),
-        np.ascontiguousarray(np.concatenate([rhs, g[:, 3]])),
-        np.concatenate([step, g[:, 0].astype(np.int64)]),
-    )
+    block = np.empty((N + len(g), 3))
+    block[:N, 0:2], block[:N, 2] = table[:, 3:5], table[:, 7]
+    block[N:, 0:2], block[N:, 2] = g[:, 1:3], g[:, 3]
+    return block[:, 0:2], block[:, 2], np.concatenate([step, g[:, 0].astype(np.int64)])
 
 
 def guards_at(data: TrackingData, k: int) -> list[tuple[np.ndarray, float]]:

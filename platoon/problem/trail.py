@@ -34,6 +34,10 @@ class Trail:
         self.keep = keep
         self.points: list[tuple[float, float]] = []
 
+    def clear(self) -> None:
+        """Forget every position."""
+        self.points.clear()
+
     def push(self, x: float, y: float) -> None:
         """Add a position [m] if it is ``STEP`` from the newest; drop what is beyond ``keep``."""
         if self.points:

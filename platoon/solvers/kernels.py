@@ -460,9 +460,9 @@ def warm_up() -> None:
     """Load (or, the first time on a machine, compile) every kernel, once per process.
 
     Called when a solver is built, so the first step of a realtime run does not pay for it.  The
-    arguments have the types and memory layouts of the real calls (the safety rows contiguous,
-    as :func:`platoon.problem.tracking.tracking_data` makes them), since numba compiles one
-    version per layout.
+    arguments have the types and memory layouts of the real calls (the safety rows column views
+    of one table, as :func:`platoon.problem.tracking.tracking_data` makes them), since numba
+    compiles one version per layout.
     """
     global _warmed
     if _warmed:
@@ -473,7 +473,7 @@ def warm_up() -> None:
     table[:, 3] = 1.0
     th_rows = np.zeros((N - 1, n))
     out = work_arrays(S, N)
-    e, rhs = np.ascontiguousarray(table[:, 3:5]), np.ascontiguousarray(table[:, 7])
+    e, rhs = table[:, 3:5], table[:, 7]
     screen(
         G,
         np.zeros((S, n, 5 * N)),

@@ -112,23 +112,11 @@ def test_the_same_sweep_again_runs_nothing(local):
 
 def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_lines):
     out = tmp_path / "stopped"
+    # The same sweep both times (the second resumes the first).
+    sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", "4", "--jobs", "2"]
+    sweep += ["--out", str(out)]
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "platoon.commands.cli",
-            "sweep",
-            "--grid",
-            "mpc.horizon=[1,2]",
-            "--seeds",
-            "0-2",
-            "--duration",
-            "4",
-            "--jobs",
-            "2",
-            "--out",
-            str(out),
-        ],
+        [sys.executable, "-m", "platoon.commands.cli", *sweep],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -153,19 +141,7 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
     # Reaped before the sweep exited (every run of this sweep names its folder).
     assert not command_lines(str(out)), command_lines(str(out))
     # And on again: only the rest runs.
-    res = cli(
-        "sweep",
-        "--grid",
-        "mpc.horizon=[1,2]",
-        "--seeds",
-        "0-2",
-        "--duration",
-        "4",
-        "--jobs",
-        "2",
-        "--out",
-        str(out),
-    )
+    res = cli(*sweep)
     assert res.returncode == 0, res.stderr
     assert f"{len(rows)} done before, {6 - len(rows)} to run" in res.stdout
     assert len(rows_of(out / "results.csv")) == 6
