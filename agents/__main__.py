@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 
-KINDS = ("world", "camera", "controller", "leader", "recorder", "viewer")
+KINDS = ("world", "camera", "radio", "controller", "leader", "recorder", "viewer")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: Environment variable in which the launcher passes its PID to the nodes it starts.
 LAUNCHER_PID = "PLATOON_LAUNCHER_PID"

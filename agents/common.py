@@ -164,6 +164,6 @@ def nice(increment: int) -> None:
         log.debug("nice(%d) refused: %s", increment, exc)
 
 
-def expected_nodes(followers: int) -> list[str]:
+def expected_nodes(cfg: Config) -> list[str]:
     """Liveliness names of the nodes the world waits for before the first tick."""
-    return node_names(followers)
+    return node_names(cfg.platoon.followers, radio=bool(cfg.listening()))

@@ -14,6 +14,7 @@ on the same ``camera/ready``.  On two cores this saves a process wake-up per fol
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections import deque
 
@@ -27,6 +28,7 @@ from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
 from platoon.io.wire import FrameFeed, in_sequence
 from platoon.problem.chain import predecessor, robot_names
+from platoon.problem.radio import PlanBook, parse_plan, senders
 
 
 class FollowerShell:
@@ -61,6 +63,13 @@ class FollowerShell:
         self.cmd_key, self.diag_key = keys.cmd(me), keys.diagnostics(me)
         bus.declare_publisher(self.cmd_key)
         bus.declare_publisher(self.diag_key)
+        hears = cfg.listening()
+        #: the plans it holds of the robots it hears over the radio (None: it hears no one)
+        self.plans = PlanBook() if me in hears else None
+        #: where it sends its plan each tick (None: no one hears it)
+        self.plan_key = keys.plan(me) if me in senders(hears, robot_names(cfg.platoon.followers)) else None
+        if self.plan_key is not None:
+            bus.declare_publisher(self.plan_key)
 
     def step(self, msg: dict, step_start: float) -> None:
         """Answer one ``camera/ready`` (its frames taken): decide, publish."""
@@ -74,8 +83,14 @@ class FollowerShell:
             "rejected": own_buf.rejected + pred_buf.rejected,
             "step_start": step_start,
         }
-        decision = self.ctrl.decide(observe(t, tick, self.me, self.pred, self.frames, self.sent))
+        obs = observe(t, tick, self.me, self.pred, self.frames, self.sent)
+        if self.plans is not None:
+            obs = dataclasses.replace(obs, extra={"plans": self.plans.held()})
+        decision = self.ctrl.decide(obs)
         wl, wr = float(decision.omega[0]), float(decision.omega[1])
+        if self.plan_key is not None:  # before the command: the radio waits for the commanded's plans
+            plan = None if decision.plan is None else np.asarray(decision.plan, dtype=float).tolist()
+            self.bus.put(self.plan_key, encode({"t": t, "tick": tick, "robot": self.me, "plan": plan}))
         self.sent.append((t, wl, wr))
         diag.update(decision.diagnostics)
         diag["d_des"] = float(decision.d_des)
@@ -89,6 +104,52 @@ class FollowerShell:
         diag["solve_ms"] = (time.perf_counter() - t0) * 1e3
         diag["stale_steps"] = self.stale
         self.bus.put(self.diag_key, encode(diag))
+
+
+class RadioFeed:
+    """The radio's ``radio/ready`` messages, each plan into the book of the follower it is for.
+
+    Lockstep: a follower's tick waits for the radio's ready of that tick (its plans are all that
+    arrive then, so a plan that came early is not used before its tick).  Realtime, or once the
+    radio is gone (``on_failure = "brake"``): what has come, without waiting.
+    """
+
+    def __init__(self, bus: Bus, keys: Keys, shells: list[FollowerShell], wait: bool) -> None:
+        self.keys, self.wait = keys, wait
+        self.books = {shell.me: shell.plans for shell in shells}
+        # The world's final camera/ready ends a wait on a radio that is no more.
+        self.inbox = bus.inbox(keys.radio_ready, keys.camera_ready)
+        self.tick = -1  # the newest tick whose plans are taken
+        self.dropped = 0
+
+    def take_until(self, tick: int) -> bool:
+        """Take the radio's readies up to ``tick``; False when the run ended meanwhile."""
+        while self.tick < tick:
+            item = self.inbox.get(1.0) if self.wait else self.inbox.try_get()
+            if item is None:
+                if self.wait:
+                    continue
+                return True
+            key, payload = item
+            if key == self.keys.camera_ready:
+                msg = parse(payload, "ready")
+                if msg is not None and msg.get("final"):
+                    return False
+                continue
+            msg = parse(payload, "radio_ready")
+            if msg is None or not isinstance(msg["tick"], int):
+                self.dropped += 1
+                continue
+            if msg.get("final"):
+                return False
+            if msg.get("gone"):  # the radio was given up: no more waiting
+                self.wait = False
+            self.tick = max(self.tick, msg["tick"])
+            for me, plans in msg["plans"].items():
+                book = self.books.get(me)
+                if book is not None and isinstance(plans, list):
+                    book.take([p for p in plans if parse_plan(p)])
+        return True
 
 
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
@@ -109,6 +170,10 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
 
     frames = FrameFeed(first.bus.subscribe(keys.camera_poses), users, unreadable)
     ready = first.bus.subscribe(keys.camera_ready)
+    hearing = [shell for shell in shells if shell.plans is not None]
+    radio = (
+        RadioFeed(first.bus, keys, hearing, cfg.run.clock == "lockstep" and not joining) if hearing else None
+    )
     for shell in shells:
         shell.bus.ready()
     expected = 0 if not joining else None
@@ -131,6 +196,8 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
         if msg.get("final"):
             return 0
         frames.take_until(msg)
+        if radio is not None and not radio.take_until(msg["tick"]):
+            return 0  # the run ended while it waited for the radio
         for shell in shells:
             shell.step(msg, time.monotonic())
 

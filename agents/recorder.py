@@ -49,7 +49,7 @@ class Provenance:
     def __init__(self, cfg: Config, keys: Keys, metadata: dict[str, dict[str, str]]) -> None:
         self.prefix = keys.node("")
         version = metadata.get("versions", {}).get("platoon", "unknown")
-        self.expected = {name: _entry_name(name) for name in expected_nodes(cfg.platoon.followers)}
+        self.expected = {name: _entry_name(name) for name in expected_nodes(cfg)}
         self.seen: dict[str, dict] = {"recorder": {"kind": "recorder", "version": version, "command": ""}}
 
     def take(self, msg: dict | None) -> None:

@@ -236,7 +236,7 @@ class WorldNode:
         """Run the clock and the world to the end; returns 0, or 1 when the run failed or stopped."""
         cfg, Ts = self.cfg, self.Ts
         ticks = int(round(cfg.sim.duration / Ts))
-        expected = expected_nodes(cfg.platoon.followers)
+        expected = expected_nodes(cfg)
         missing = self.bus.wait_alive(
             expected, cfg.run.startup_timeout, until=lambda: self.stop_requested(0.0)
         )

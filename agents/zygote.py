@@ -50,7 +50,7 @@ REPARENT_TIMEOUT = 5.0
 
 def preload_nodes() -> None:
     """Import every node's modules (the solver's compiled kernels are loaded later)."""
-    from agents import camera, controller, leader, recorder, viewer, world  # noqa: F401  (to be inherited)
+    from agents import camera, controller, leader, radio, recorder, viewer, world  # noqa: F401  (to be inherited)
 
 
 def preload_solver(argv: list[str]) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from platoon.problem.params import (
     MPCParams,
     one_of,
 )
+from platoon.problem.radio import TOPOLOGIES, Link, listening
 from platoon.problem.sections import (
     FOLLOWERS_ONLY,
     PER_ROBOT,
@@ -41,6 +43,7 @@ from platoon.problem.sections import (
     LeaderConfig,
     MPCConfig,
     PlatoonConfig,
+    RadioConfig,
     RobotConfig,
     RunConfig,
     SimConfig,
@@ -81,6 +84,7 @@ class Config:
     world: WorldConfig = field(default_factory=WorldConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
     #: per-robot values, ``(robot, "section.key", value)`` sorted: the ``[robots.<name>.<section>]``
     #: tables (keys of :data:`PER_ROBOT`); :meth:`for_robot` applies them
     robots: tuple[tuple[str, str, Any], ...] = ()
@@ -122,6 +126,24 @@ class Config:
         if own is self:
             return self
         return dataclasses.replace(own, mpc=dataclasses.replace(own.mpc, margin=self.margin()))
+
+    def listening(self) -> dict[str, tuple[str, ...]]:
+        """Whom each follower hears over the radio (its ``radio.listen``, else ``platoon.topology``'s).
+
+        Only followers that hear someone; empty: no radio in the run.
+        """
+        names = robot_names(self.platoon.followers)
+        given = {r: self.for_robot(r).radio.listen for r in names[1:]} if self.robots else {}
+        return listening(self.platoon.topology, names, given)
+
+    def links(self) -> dict[tuple[str, str], Link]:
+        """Every radio link, (sender, receiver) -> its model (the receiver's ``radio`` values)."""
+        out = {}
+        for receiver, heard in self.listening().items():
+            own = self.for_robot(receiver).radio
+            link = Link(own.latency, own.loss, own.burst, own.burst_len, own.range or math.inf)
+            out.update({(s, receiver): link for s in heard})
+        return out
 
     def _own(self, name: str) -> Config:
         """The sections with ``name``'s values applied, nothing resolved."""
@@ -278,6 +300,17 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.max_restarts": (lambda v: 0 <= v <= 100, "an integer from 0 to 100"),
     "run.restart_backoff": (lambda v: 0 <= v <= 60, "a number of seconds from 0 to 60"),
     "run.stall_timeout": (lambda v: v > 0, "a positive number"),
+    "platoon.topology": (lambda v: v in TOPOLOGIES, one_of(TOPOLOGIES)),
+    "radio.latency": (lambda v: 0 <= v <= 5, "a number of seconds from 0 to 5"),
+    "radio.loss": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "radio.burst": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
+    "radio.burst_len": (lambda v: v >= 1, "an integer >= 1"),
+    "radio.range": (lambda v: v >= 0, "a number of metres >= 0 (0: no limit)"),
+    "radio.max_age": (lambda v: v > 0, "a positive number of seconds"),
+    "radio.listen": (
+        lambda v: all(r == "leader" or (r[:1] == "f" and r[1:].isdigit() and int(r[1:]) >= 1) for r in v),
+        "a list of robots' names (leader, f1, f2, ...)",
+    ),
 }
 
 

@@ -26,6 +26,7 @@ from platoon.control.registry import build as build_controller
 from platoon.io.messages import SCHEMAS, conforms
 from platoon.io.recording import Recording
 from platoon.problem.chain import predecessor
+from platoon.problem.radio import PlanBook, parse_plan
 
 __all__ = ["Mismatch", "ReplayResult", "recorded_config", "replay"]
 
@@ -124,13 +125,28 @@ def _observation(
     fresh: tuple[int, int],
     sent: list,
     others: dict[str, dict] | None = None,
+    plans: dict[str, dict] | None = None,
 ) -> Observation:
     own, lead = frames
     held = {me: tuple(own), pred: tuple(lead)}
     counts = {me: fresh[0], pred: fresh[1]}
     for r, f in (others or {}).items():  # mpc.avoid = "all": the frame of each it guarded against
         held[r], counts[r] = (f,), 1
-    return Observation(t, tick, me, pred, held, counts, tuple(sent[-64:]))
+    extra = {"plans": plans} if plans is not None else {}
+    return Observation(t, tick, me, pred, held, counts, tuple(sent[-64:]), extra)
+
+
+def held_plans(rec: Recording, me: str) -> dict[int, dict[str, dict]]:
+    """The plans ``me`` held at each tick, as the radio's ``radio/ready`` messages delivered them."""
+    book, out = PlanBook(), {}
+    for ready in sorted(rec.topic("radio/ready"), key=lambda m: m.get("tick", -1)):
+        if not isinstance(ready.get("tick"), int) or ready.get("final"):
+            continue
+        mine = (ready.get("plans") or {}).get(me)
+        if isinstance(mine, list):
+            book.take([p for p in mine if parse_plan(p)])
+        out[ready["tick"]] = book.held()
+    return out
 
 
 def _guarded(d: dict[str, Any], frames: dict[str, dict]) -> dict[str, dict] | None:
@@ -191,6 +207,7 @@ def _recompute(
     # The frames of the robots it guarded against beside its predecessor: with avoid = "all" only.
     guarding = mpc and cfg.for_robot(me).mpc.avoid == "all"
     everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r not in (me, pred)} if guarding else {}
+    plans = held_plans(rec, me) if me in cfg.listening() else None
     res.compared[me] = 0
     res.max_error[me] = 0.0
     for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
@@ -205,7 +222,9 @@ def _recompute(
         else:  # any other controller: the frames it held, rebuilt as ``camera/ready`` counts them
             got = (held_own.get(tick, []), (held or {}).get(tick, []))
             counts = (fresh[me].get(tick, 0), fresh[pred].get(tick, 0))
-        omega = ctrl.decide(_observation(tick, t, me, pred, got, counts, sent, others if mpc else None)).omega
+        got_plans = None if plans is None else plans.get(tick, {})
+        obs = _observation(tick, t, me, pred, got, counts, sent, others if mpc else None, got_plans)
+        omega = ctrl.decide(obs).omega
         cmd = cmds.get(tick)
         if cmd is None:
             continue

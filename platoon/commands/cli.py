@@ -271,7 +271,7 @@ def _check_external(cfg: Config, external: list[str]) -> None:
     """Every ``--external`` a node of this run, or exit 2."""
     from platoon.problem.chain import node_names
 
-    known = node_names(cfg.platoon.followers)
+    known = node_names(cfg.platoon.followers, radio=bool(cfg.listening()))
     for name in external:
         if name not in known:
             fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
@@ -516,7 +516,7 @@ def controllers() -> None:
 
 @app.command()
 def node(
-    kind: str = typer.Argument(..., help="world, camera, controller, leader, recorder or viewer."),
+    kind: str = typer.Argument(..., help="world, camera, radio, controller, leader, recorder or viewer."),
     run_id: str = typer.Option(..., "--run", help="Run id: keys live under platoon/<run>/."),
     config: Path | None = typer.Option(None, "--config", help="TOML config: a file or a shipped name."),
     robot: str | None = typer.Option(None, "--robot", help="Follower name for a controller."),

@@ -40,6 +40,7 @@ from platoon.problem.guards import guard_rows
 from platoon.problem.model import exact_step
 from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import AVOID, BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
+from platoon.problem.radio import align_plan
 from platoon.problem.tracking import plan_reference
 from platoon.problem.trail import Trail
 
@@ -139,7 +140,11 @@ class Step:
 
     def predicted_world(self) -> np.ndarray:
         """The predicted positions (x, y) [m] over the horizon, (N, 2), in the world frame."""
-        return np.array([to_world_frame(self.own_pose, s)[:2] for s in self.solution.states[1:]])
+        return self.predicted_poses()[:, :2]
+
+    def predicted_poses(self) -> np.ndarray:
+        """The predicted poses (x, y [m], theta [rad]) over the horizon, (N, 3), world frame: its plan."""
+        return np.array([to_world_frame(self.own_pose, s[:3]) for s in self.solution.states[1:]])
 
     @property
     def reference_world(self) -> np.ndarray:
@@ -425,6 +430,11 @@ class HybridMPCPolicy:
     ) -> None:
         self.cfg, self.robot = cfg, robot
         self.ctrl = from_config(cfg, time_budget=time_budget)
+        hears = cfg.listening()
+        #: whether it hears anyone over the radio (then it counts its predecessor's plans)
+        self.hears = robot in hears
+        #: whether anyone hears it (then its decisions carry their plan)
+        self.sends = any(robot in v for v in hears.values())
 
     def warm_up(self) -> None:
         """Build the solver's caches now, not in the first ticks (:meth:`FollowerController.warm_up`)."""
@@ -443,11 +453,31 @@ class HybridMPCPolicy:
                 out[r] = f
         return out
 
+    def _lead_plan(self, obs: Observation) -> tuple[np.ndarray | None, dict[str, Any]]:
+        """The predecessor's plan over this step's horizon, if one no older than ``radio.max_age`` is held.
+
+        Else None (the fallback: ``mpc.prediction``).  The diagnostics say its age [s] (None: no
+        plan held) and whether the step falls back.
+        """
+        held = obs.extra.get("plans", {}).get(obs.predecessor)
+        if held is None:
+            return None, {"plan_age": None, "fallback": True}
+        age = round(obs.t - held["t"], 9)
+        if age > self.cfg.radio.max_age or age < self.cfg.mpc.Ts - 1e-9:
+            return None, {"plan_age": age, "fallback": True}
+        p = self.ctrl.params
+        pts = align_plan(np.asarray(held["plan"], dtype=float)[:, :2], held["t"], obs.t, p.Ts, p.horizon)
+        return pts, {"plan_age": age, "fallback": False, "plan_tick": held["tick"]}
+
     def decide(self, obs: Observation) -> Decision:
         """Brake on a missing or stale view; otherwise solve the MPC (see the class docstring)."""
         ctrl, t = self.ctrl, obs.t
         # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
         diag: dict = {"margin": ctrl.params.margin}
+        lead_plan = None
+        if self.hears:
+            lead_plan, said = self._lead_plan(obs)
+            diag.update(said)
         d_des = ctrl.params.desired_distance(ctrl.omega_prev)
         own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
         if own is None or lead is None:
@@ -468,6 +498,7 @@ class HybridMPCPolicy:
             own_t=own["t"],
             lead_t=lead["t"],
             others=[(f["x"], f["y"]) for f in seen.values()],
+            lead_plan=lead_plan,
         )
         sol = step.solution
         diag.update(
@@ -487,4 +518,5 @@ class HybridMPCPolicy:
         )
         if ctrl.avoid == "all":
             diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
-        return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag)
+        plan = step.predicted_poses() if self.hears or self.sends else None
+        return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag, plan)

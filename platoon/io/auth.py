@@ -9,7 +9,8 @@ run, which node is which user and what each may do:
   ``platoon/<run>/**``) and receive anything of it;
 * each may *write* only its own keys: a controller ``cmd/<robot>`` and
   ``mpc/<robot>/diagnostics``, the world ``world/**``, ``clock``, ``camera/ready`` (its last
-  tick), ``timing/world``, the camera ``camera/**``, the leader ``cmd/leader``, the viewer
+  tick), ``timing/world``, the camera ``camera/**``, the leader ``cmd/leader``, the radio
+  ``radio/ready`` (senders their own ``radio/plan/<robot>``), the viewer
   ``viewer``; each declares only its own liveliness token; the recorder writes nothing.
 
 The launcher's own session is the router's (local, not subject to the rules), which is how
@@ -54,14 +55,15 @@ def writes_of(keys: Keys, node: str) -> tuple[list[str], list[str]]:
     """
     if node.startswith("controller-"):
         robot = node[len("controller-") :]
-        return [keys.cmd(robot), keys.diagnostics(robot), keys.node(node)], []
+        return [keys.cmd(robot), keys.diagnostics(robot), keys.plan(robot), keys.node(node)], []
     table: dict[str, tuple[list[str], list[str]]] = {
         "world": (
             [f"{keys.root}/world/**", keys.clock, keys.camera_ready, keys.timing],
             [keys.clock],
         ),
         "camera": ([f"{keys.root}/camera/**"], [keys.camera_ready]),
-        "leader": ([keys.cmd("leader")], []),
+        "leader": ([keys.cmd("leader"), keys.plan("leader")], []),
+        "radio": ([keys.radio_ready], [keys.radio_ready]),
         "viewer": ([keys.viewer], [keys.viewer]),
         "recorder": ([], []),
     }

@@ -115,6 +115,15 @@ class Keys:
         """The camera's end of a tick."""
         return f"{self.root}/camera/ready"
 
+    def plan(self, robot: str) -> str:
+        """The plan ``robot`` sends over the radio each tick (issue 27)."""
+        return f"{self.root}/radio/plan/{robot}"
+
+    @property
+    def radio_ready(self) -> str:
+        """The radio's end of a tick: the plans it delivers then, per receiver."""
+        return f"{self.root}/radio/ready"
+
     @property
     def events(self) -> str:
         """Collisions, watchdog brakes, stops."""
@@ -234,6 +243,23 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["t", "tick", "frames"],
         "properties": {"t": _NUM, "tick": _INT, "frames": {"type": "object"}},
     },
+    "plan": {
+        "title": "platoon.Plan",
+        "type": "object",
+        "required": ["t", "tick", "robot", "plan"],
+        "properties": {
+            "t": _NUM,
+            "tick": _INT,
+            "robot": {"type": "string"},
+            "plan": {"type": ["array", "null"]},
+        },
+    },
+    "radio_ready": {
+        "title": "platoon.RadioReady",
+        "type": "object",
+        "required": ["t", "tick", "plans"],
+        "properties": {"t": _NUM, "tick": _INT, "plans": {"type": "object"}},
+    },
     "event": {
         "title": "platoon.Event",
         "type": "object",
@@ -324,11 +350,14 @@ def schema_for_key(key: str) -> str | None:
         return "diagnostics"
     if rest[0] == "node" and len(rest) == 2:
         return "node"
+    if rest[:2] == ["radio", "plan"] and len(rest) == 3:
+        return "plan"
     return {
         ("clock",): "clock",
         ("world", "poses"): "poses",
         ("camera", "poses"): "poses",
         ("camera", "ready"): "ready",
+        ("radio", "ready"): "radio_ready",
         ("world", "events"): "event",
         ("world", "done"): "done",
         ("control", "stop"): "stop",

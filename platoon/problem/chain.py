@@ -23,6 +23,10 @@ def predecessor(robot: str) -> str:
     return "leader" if k == 1 else f"f{k - 1}"
 
 
-def node_names(followers: int) -> list[str]:
-    """Liveliness names of the nodes a run needs before its first tick (the viewer is extra)."""
-    return ["recorder", "camera", "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]
+def node_names(followers: int, *, radio: bool = False) -> list[str]:
+    """Liveliness names of the nodes a run needs before its first tick (the viewer is extra).
+
+    ``radio``: the run has a radio (someone hears someone, issue 27).
+    """
+    extra = ["radio"] if radio else []
+    return ["recorder", "camera", *extra, "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]

@@ -1,6 +1,7 @@
-"""The radio's link model (issue 27): when a plan sent over one link arrives, or that it is lost.
+"""The radio (issue 27): who hears whom, when a plan sent over a link arrives, which plans a robot holds.
 
-Pure and seeded.  A link from a sender to a receiver has a latency [s], a loss probability, bursts
+Pure and seeded: the radio node (``agents.radio``) and the replay use the same code.  A link
+from a sender to a receiver has a latency [s], a loss probability, bursts
 of lost messages (as the camera's: the probability that a burst of ``burst_len`` starts at a
 message) and a range [m] beyond which nothing arrives.  In lockstep a message made at tick k
 arrives at the first tick at or after ``k + latency / Ts`` and never at tick k itself, so every
@@ -12,12 +13,56 @@ adding a listener never changes what another link delivers.
 
 from __future__ import annotations
 
+import heapq
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["Link", "LinkState", "arrival_tick", "align_plan"]
+__all__ = [
+    "TOPOLOGIES",
+    "Link",
+    "LinkState",
+    "Radio",
+    "PlanBook",
+    "arrival_tick",
+    "align_plan",
+    "listening",
+    "parse_plan",
+    "senders",
+]
+
+#: ``platoon.topology``: "camera" (no radio, the paper's), "predecessor" (each follower hears
+#: its predecessor), "predecessor_leader" (and the leader)
+TOPOLOGIES = ("camera", "predecessor", "predecessor_leader")
+
+
+def listening(
+    topology: str, names: Sequence[str], given: Mapping[str, Sequence[str]]
+) -> dict[str, tuple[str, ...]]:
+    """Whom each follower hears: its ``given`` list, else the topology's; only those who hear someone.
+
+    ``names`` is the chain in order, leader first; a follower never hears itself.
+    """
+    out: dict[str, tuple[str, ...]] = {}
+    for i, me in enumerate(names[1:], start=1):
+        hears: tuple[str, ...] = tuple(given.get(me, ()))
+        if not hears and topology != "camera":
+            hears = (names[i - 1],)
+            if topology == "predecessor_leader" and i > 1:
+                hears += (names[0],)
+        hears = tuple(r for r in dict.fromkeys(hears) if r != me)
+        if hears:
+            out[me] = hears
+    return out
+
+
+def senders(hears: Mapping[str, Sequence[str]], names: Sequence[str]) -> list[str]:
+    """The robots someone hears, in the chain's order: the ones that send their plans."""
+    heard = {s for v in hears.values() for s in v}
+    return [n for n in names if n in heard]
 
 
 @dataclass(frozen=True)
@@ -91,7 +136,7 @@ class LinkState:
         return arrival_tick(made, link.latency, Ts)
 
 
-def align_plan(plan: np.ndarray, made: float, now: float, Ts: float, N: int) -> np.ndarray:
+def align_plan(plan: Any, made: float, now: float, Ts: float, N: int) -> np.ndarray:
     """A plan's positions (N, 2) for ``now + Ts .. now + N Ts`` [s]; held at its last beyond its end.
 
     ``plan`` (M, 2) holds the sender's positions [m] for ``made + Ts .. made + M Ts``, ``made``
@@ -105,3 +150,93 @@ def align_plan(plan: np.ndarray, made: float, now: float, Ts: float, N: int) -> 
         raise ValueError(f"a plan made at {made} s is used at {now} s, not a period later")
     idx = np.minimum(shift + np.arange(N), len(pts) - 1)  # pts[j] is for made + (j + 1) Ts
     return pts[idx]
+
+
+def parse_plan(msg: Any) -> bool:
+    """Whether ``msg`` is a plan one can use: a robot, a tick, a time, and finite (x, y[, theta]) rows."""
+    if not isinstance(msg, Mapping) or not isinstance(msg.get("robot"), str):
+        return False
+    tick, t, plan = msg.get("tick"), msg.get("t"), msg.get("plan")
+    if not isinstance(tick, int) or isinstance(tick, bool) or not isinstance(t, (int, float)):
+        return False
+    if not isinstance(plan, list) or not plan:
+        return False
+    for row in plan:
+        if not isinstance(row, list) or len(row) not in (2, 3):
+            return False
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in row):
+            return False
+    return math.isfinite(t)
+
+
+class Radio:
+    """The plans in the air: sent at one tick, each link's draws decide when (or whether) they arrive.
+
+    Parameters
+    ----------
+    links : mapping (sender, receiver) -> Link
+    names : sequence of str
+        The chain, leader first (a robot's index seeds its links).
+    seed : int
+    Ts : float
+        The control period [s].
+    """
+
+    def __init__(
+        self, links: Mapping[tuple[str, str], Link], names: Sequence[str], seed: int, Ts: float
+    ) -> None:
+        index = {n: i for i, n in enumerate(names)}
+        # Sorted by (sender, receiver) in the chain's order: the order draws are made in.
+        pairs = sorted(links, key=lambda p: (index[p[0]], index[p[1]]))
+        self.links = {p: LinkState(links[p], seed, index[p[0]], index[p[1]]) for p in pairs}
+        self.Ts = Ts
+        self.in_air: list[tuple[int, int, str, dict[str, Any]]] = []  # (arrival tick, order, to, plan)
+        self.order = 0
+        self.sent = 0
+        self.lost = 0
+
+    def send(self, plan: Mapping[str, Any], where: Mapping[str, Sequence[float]] | None = None) -> None:
+        """Send ``plan`` (``robot``, ``tick``, ``t``, ``plan``) to everyone who hears its robot.
+
+        ``where`` gives the robots' positions [m] for the links' range (None: all in range).
+        """
+        sender = plan["robot"]
+        for (s, r), state in self.links.items():
+            if s != sender:
+                continue
+            dist = 0.0
+            if where is not None and s in where and r in where:
+                dist = math.hypot(where[s][0] - where[r][0], where[s][1] - where[r][1])
+            at = state.send(int(plan["tick"]), dist, self.Ts)
+            self.sent += 1
+            if at is None:
+                self.lost += 1
+                continue
+            heapq.heappush(self.in_air, (at, self.order, r, dict(plan)))
+            self.order += 1
+
+    def deliver(self, tick: int) -> dict[str, list[dict[str, Any]]]:
+        """The plans that arrive by ``tick``, per receiver, in the order they were sent."""
+        out: dict[str, list[dict[str, Any]]] = {}
+        while self.in_air and self.in_air[0][0] <= tick:
+            _, _, r, plan = heapq.heappop(self.in_air)
+            out.setdefault(r, []).append(plan)
+        return out
+
+
+class PlanBook:
+    """The newest plan a receiver holds of each sender (a late, older plan does not replace it)."""
+
+    def __init__(self) -> None:
+        self.newest: dict[str, dict[str, Any]] = {}
+
+    def take(self, plans: Sequence[Mapping[str, Any]]) -> None:
+        """Keep each of ``plans`` that is newer than what is held of its sender."""
+        for p in plans:
+            held = self.newest.get(p["robot"])
+            if held is None or p["tick"] > held["tick"]:
+                self.newest[p["robot"]] = dict(p)
+
+    def held(self) -> dict[str, dict[str, Any]]:
+        """A copy of what is held, by sender."""
+        return dict(self.newest)

@@ -25,6 +25,7 @@ __all__ = [
     "WorldConfig",
     "CameraConfig",
     "RunConfig",
+    "RadioConfig",
     "StartConfig",
     "PER_ROBOT",
     "FOLLOWERS_ONLY",
@@ -138,6 +139,10 @@ class PlatoonConfig:
     #: current position) or "trail" (d_des of arc behind it along the path it was seen to drive,
     #: with that path's heading; "direct" while the trail is shorter), docs/design.md
     reference: str = "direct"
+    #: who hears whom over the radio (issue 27): "camera" (the paper's: no radio),
+    #: "predecessor" (each follower its predecessor's plan), "predecessor_leader" (and the
+    #: leader's); a follower's own ``[robots.<name>.radio] listen`` list comes first
+    topology: str = "camera"
 
 
 @dataclass(frozen=True)
@@ -236,6 +241,27 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class RadioConfig:
+    """The radio emulator's links (issue 27, :mod:`platoon.problem.radio`): every link the same.
+
+    latency [s] from sending to delivery (at least one control period in lockstep); loss:
+    probability that a plan is lost; burst, burst_len: probability that a burst of
+    ``burst_len`` lost plans starts at a plan; range [m] beyond which nothing arrives (0: no
+    limit); max_age [s]: a plan older than this is not used (the follower falls back to
+    ``mpc.prediction``); listen: per robot only, the robots whose plans it hears (empty: the
+    topology's).
+    """
+
+    latency: float = 0.0
+    loss: float = 0.0
+    burst: float = 0.0
+    burst_len: int = 10
+    range: float = 0.0
+    max_age: float = 0.3
+    listen: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class StartConfig:
     """One robot's start pose, only in its ``[robots.<name>.start]`` table: x, y [m], theta [rad].
 
@@ -265,6 +291,10 @@ PER_ROBOT: tuple[str, ...] = (
     "controller.kind",
     "controller.kp",
     "controller.ki",
+    "radio.listen",
+    "radio.latency",
+    "radio.loss",
+    "radio.range",
     "start.x",
     "start.y",
     "start.theta",

@@ -49,7 +49,7 @@ def new_run_id() -> str:
 def plan(
     cfg: Config, common: list[str], paths: RunPaths, foxglove: str | None, external: tuple[str, ...]
 ) -> list[Unit]:
-    """The processes of a run in start order: recorder, camera, leader, viewer, controllers, world.
+    """The processes of a run in start order: recorder, camera, radio, leader, viewer, controllers, world.
 
     Controllers go ``run.controllers_per_process`` to a process (0: one process per core); nodes
     in ``external`` are started by someone else and have none.
@@ -59,6 +59,8 @@ def plan(
         Unit("camera", ("camera",), ("camera", *common)),
         Unit("leader", ("leader",), ("leader", *common)),
     ]
+    if cfg.listening():  # someone hears someone: the radio (issue 27)
+        units.insert(2, Unit("radio", ("radio",), ("radio", *common)))
     if foxglove is not None:
         units.append(Unit("viewer", ("viewer",), ("viewer", *common, "--foxglove", foxglove)))
     units = [u for u in units if u.label not in external or u.label == "world"]

@@ -98,7 +98,7 @@ class RunRouter:
         if cfg.run.secure:
             from platoon.problem.chain import node_names
 
-            nodes = [*node_names(cfg.platoon.followers), "world", "viewer"]
+            nodes = [*node_names(cfg.platoon.followers, radio=bool(cfg.listening())), "world", "viewer"]
             self.auth = RunAuth(auth_folder, nodes)
             secure = {"auth": self.auth.router_auth(), "acl": access_control(self.keys, nodes)}
         #: where the run's own nodes connect, if not the listen endpoint (loopback beside TLS)

@@ -79,7 +79,7 @@ class LaunchResult:
 
 
 #: Nodes a run can start again (``on_failure = "restart"``) or do without (``"brake"``).
-SPARE = ("leader", "controller-", "controllers-", "viewer")
+SPARE = ("leader", "controller-", "controllers-", "viewer", "radio")
 
 
 def node_of(robot: str) -> str:
@@ -164,7 +164,11 @@ class Supervisor:
                 break
             self._messages()
             if self.on_waiting is not None and result.ticks == 0:
-                missing = [n for n in node_names(self.cfg.platoon.followers) if n not in up]
+                missing = [
+                    n
+                    for n in node_names(self.cfg.platoon.followers, radio=bool(self.cfg.listening()))
+                    if n not in up
+                ]
                 if missing != waiting_for:
                     waiting_for = missing
                     self.on_waiting(missing)
@@ -190,6 +194,7 @@ class Supervisor:
         final = {"t": round(tick * self.cfg.mpc.Ts, 9), "tick": tick, "final": True}
         self.router.put(self.keys.clock, encode(final))
         self.router.put(self.keys.camera_ready, encode({**final, "frames": {}}))
+        self.router.put(self.keys.radio_ready, encode({**final, "plans": {}}))
         done = {"t": final["t"], "tick": tick, "reason": reason, "failed": ["world"]}
         self.router.put(self.keys.done, encode(done))
         self.result.done, self.result.failed, self.result.reason = done, ["world"], reason
@@ -313,8 +318,11 @@ class Supervisor:
         robots = (
             unit.robots
             if unit is not None
-            else [n.removeprefix("controller-") for n in names if n != "viewer"]
+            else [n.removeprefix("controller-") for n in names if n not in ("viewer", "radio")]
         )
+        if label == "radio":  # its listeners stop waiting for it and fall back (mpc.prediction)
+            gone = {"t": round(self.tick * self.cfg.mpc.Ts, 9), "tick": self.tick, "plans": {}, "gone": True}
+            self.router.put(self.keys.radio_ready, encode(gone))
         if robots:
             self.router.put(self.keys.brake, encode({"robots": robots, "reason": f"node {label} died"}))
 

@@ -150,7 +150,7 @@ class Commander:
 
 def run_world(cfg, wheels, junk=0, camera=True):
     router = MemoryRouter(on_idle=Commander(cfg, wheels, junk, camera))
-    router.alive.update(expected_nodes(cfg.platoon.followers))
+    router.alive.update(expected_nodes(cfg))
     code = world.run(cfg, router.bus("world"), KEYS)
     return code, router
 
@@ -229,7 +229,7 @@ def test_a_brake_request_releases_a_robot_and_the_world_goes_on():
         return commander(router)
 
     router = MemoryRouter(on_idle=brake_then_command)
-    router.alive.update(expected_nodes(cfg.platoon.followers))
+    router.alive.update(expected_nodes(cfg))
     assert world.run(cfg, router.bus("world"), KEYS) == 0
     (done,) = decoded(router, KEYS.done)
     assert done["reason"] == "duration"

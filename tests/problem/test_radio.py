@@ -57,3 +57,64 @@ def test_bursts_lose_burst_len_in_a_row_and_range_cuts_the_link():
 def test_bad_link_values_are_refused(kwargs):
     with pytest.raises(ValueError):
         Link(**kwargs)
+
+
+def test_topologies_say_who_hears_whom_and_a_robots_own_list_comes_first():
+    from platoon.problem.radio import listening, senders
+
+    names = ["leader", "f1", "f2", "f3"]
+    assert listening("camera", names, {}) == {}
+    assert listening("predecessor", names, {}) == {"f1": ("leader",), "f2": ("f1",), "f3": ("f2",)}
+    plf = listening("predecessor_leader", names, {})
+    assert plf == {"f1": ("leader",), "f2": ("f1", "leader"), "f3": ("f2", "leader")}
+    own = listening("camera", names, {"f3": ("f1", "leader", "f3")})
+    assert own == {"f3": ("f1", "leader")}  # never itself; no one else hears anyone
+    assert senders(own, names) == ["leader", "f1"]
+
+
+def _plan(robot, tick):
+    return {"robot": robot, "tick": tick, "t": round(tick * TS, 9), "plan": [[float(tick), 0.0, 0.0]]}
+
+
+def test_the_radio_delivers_a_tick_later_at_the_earliest_and_a_listener_more_changes_no_other_link():
+    from platoon.problem.radio import Radio
+
+    names = ["leader", "f1", "f2"]
+    links = {("leader", "f1"): Link(loss=0.3), ("f1", "f2"): Link(latency=0.2)}
+
+    def run(links):
+        radio, got = Radio(links, names, 3, TS), []
+        for k in range(200):
+            got.append(radio.deliver(k))
+            for s in ("leader", "f1"):
+                radio.send(_plan(s, k))
+        return got
+
+    got = run(links)
+    f2 = [[p["tick"] for p in d.get("f2", [])] for d in got]
+    assert f2[:4] == [[], [], [0], [1]]  # 0.2 s: two ticks of 0.11 s
+    f1 = [d.get("f1", []) for d in got]
+    share = sum(not d for d in f1[1:]) / 199
+    assert 0.2 < share < 0.4  # about the link's loss
+    assert all(p["tick"] == k - 1 for k, d in enumerate(f1) for p in d)  # latency 0: the next tick
+    more = run({**links, ("leader", "f2"): Link(loss=0.5)})
+    assert [d.get("f1", []) for d in more] == f1  # the leader's link to f1 draws as before
+
+
+def test_a_plan_book_keeps_the_newest_of_each_sender_and_bad_plans_are_refused():
+    from platoon.problem.radio import PlanBook, parse_plan
+
+    book = PlanBook()
+    book.take([_plan("f1", 5), _plan("leader", 3)])
+    book.take([_plan("f1", 4)])  # late and older: not taken
+    assert {r: p["tick"] for r, p in book.held().items()} == {"f1": 5, "leader": 3}
+    assert parse_plan(_plan("f1", 1))
+    for bad in (
+        {**_plan("f1", 1), "plan": [[math.nan, 0.0]]},
+        {**_plan("f1", 1), "plan": []},
+        {**_plan("f1", 1), "plan": [[1.0]]},
+        {**_plan("f1", 1), "tick": True},
+        {"robot": "f1"},
+        None,
+    ):
+        assert not parse_plan(bad)
