@@ -307,6 +307,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "radio.burst_len": (lambda v: v >= 1, "an integer >= 1"),
     "radio.range": (lambda v: v >= 0, "a number of metres >= 0 (0: no limit)"),
     "radio.max_age": (lambda v: v > 0, "a positive number of seconds"),
+    "radio.leader_weight": (lambda v: 0 <= v <= 1, "a number from 0 to 1"),
     "radio.listen": (
         lambda v: all(r == "leader" or (r[:1] == "f" and r[1:].isdigit() and int(r[1:]) >= 1) for r in v),
         "a list of robots' names (leader, f1, f2, ...)",
@@ -372,6 +373,13 @@ def check_robots(cfg: Config, source: str) -> Config:
             f"{source}: robots.{robot}: no such robot in this run (platoon.followers = "
             f"{cfg.platoon.followers}: {', '.join(names)})"
         )
+    for robot, heard in cfg.listening().items():
+        stray = [r for r in heard if r not in names]
+        if stray:
+            raise ConfigError(
+                f"{source}: robots.{robot}.radio.listen: {', '.join(stray)} not a robot of this run "
+                f"({', '.join(names)})"
+            )
     given = cfg.start_overrides()
     if given:
         poses, size = cfg.layout()

@@ -38,6 +38,7 @@ FOLLOWER_METRICS = (
     "solve_ms_median",
     "solve_ms_p99",
     "margin_m",
+    "fallback_share",
     "spacing_error_rms_m",
     "spacing_error_peak_m",
     "collisions",
@@ -169,6 +170,9 @@ def follower_metrics(
             ),
             "saturated_commands": int(saturated.get(n, 0)) if isinstance(saturated, dict) else 0,
         }
+        heard = [bool(d["fallback"]) for d in diags.values() if "fallback" in d]
+        if heard:  # it heard someone over the radio (issue 27): the share of its ticks without a plan
+            out[n]["fallback_share"] = sum(heard) / len(heard)
     return out
 
 

@@ -479,6 +479,10 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
         ]
         for name, m in metrics.items()
     ]
+    if any("fallback_share" in m for m in metrics.values()):  # a radio run: the share without a plan
+        columns.append("fallback")
+        for row, m in zip(rows, metrics.values()):
+            row.append(f"{m['fallback_share']:.1%}" if "fallback_share" in m else "-")
     print_tables(title, columns, rows)
     done = res.done or {}
     extra = f", deadline misses: {done.get('deadline_misses', 0)}" if cfg.run.clock == "realtime" else ""

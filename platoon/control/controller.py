@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from platoon.config import Config
+from platoon.control.cooperative import PlanUse
 from platoon.control.mpc import HybridMPC, Solution
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
@@ -40,7 +41,6 @@ from platoon.problem.guards import guard_rows
 from platoon.problem.model import exact_step
 from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import AVOID, BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
-from platoon.problem.radio import align_plan
 from platoon.problem.tracking import plan_reference
 from platoon.problem.trail import Trail
 
@@ -431,8 +431,8 @@ class HybridMPCPolicy:
         self.cfg, self.robot = cfg, robot
         self.ctrl = from_config(cfg, time_budget=time_budget)
         hears = cfg.listening()
-        #: whether it hears anyone over the radio (then it counts its predecessor's plans)
-        self.hears = robot in hears
+        #: what it makes of the plans it hears (None: it hears no one)
+        self.plans = PlanUse(cfg, robot) if robot in hears else None
         #: whether anyone hears it (then its decisions carry their plan)
         self.sends = any(robot in v for v in hears.values())
 
@@ -453,32 +453,16 @@ class HybridMPCPolicy:
                 out[r] = f
         return out
 
-    def _lead_plan(self, obs: Observation) -> tuple[np.ndarray | None, dict[str, Any]]:
-        """The predecessor's plan over this step's horizon, if one no older than ``radio.max_age`` is held.
-
-        Else None (the fallback: ``mpc.prediction``).  The diagnostics say its age [s] (None: no
-        plan held) and whether the step falls back.
-        """
-        held = obs.extra.get("plans", {}).get(obs.predecessor)
-        if held is None:
-            return None, {"plan_age": None, "fallback": True}
-        age = round(obs.t - held["t"], 9)
-        if age > self.cfg.radio.max_age or age < self.cfg.mpc.Ts - 1e-9:
-            return None, {"plan_age": age, "fallback": True}
-        p = self.ctrl.params
-        pts = align_plan(np.asarray(held["plan"], dtype=float)[:, :2], held["t"], obs.t, p.Ts, p.horizon)
-        return pts, {"plan_age": age, "fallback": False, "plan_tick": held["tick"]}
-
     def decide(self, obs: Observation) -> Decision:
         """Brake on a missing or stale view; otherwise solve the MPC (see the class docstring)."""
         ctrl, t = self.ctrl, obs.t
         # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
         diag: dict = {"margin": ctrl.params.margin}
-        lead_plan = None
-        if self.hears:
-            lead_plan, said = self._lead_plan(obs)
-            diag.update(said)
         d_des = ctrl.params.desired_distance(ctrl.omega_prev)
+        lead_plan = None
+        if self.plans is not None:
+            lead_plan, said = self.plans.prediction(obs, d_des)
+            diag.update(said)
         own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
         if own is None or lead is None:
             diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
@@ -518,5 +502,5 @@ class HybridMPCPolicy:
         )
         if ctrl.avoid == "all":
             diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
-        plan = step.predicted_poses() if self.hears or self.sends else None
+        plan = step.predicted_poses() if self.sends else None
         return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag, plan)

@@ -258,6 +258,9 @@ class RadioConfig:
     burst_len: int = 10
     range: float = 0.0
     max_age: float = 0.3
+    #: predecessor_leader: how far a follower's prediction of its predecessor moves from the
+    #: predecessor's plan towards where the leader's plan says it should be (0: not at all)
+    leader_weight: float = 0.5
     listen: tuple[str, ...] = ()
 
 
