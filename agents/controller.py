@@ -114,8 +114,10 @@ class RadioFeed:
     radio is gone (``on_failure = "brake"``): what has come, without waiting.
     """
 
-    def __init__(self, bus: Bus, keys: Keys, shells: list[FollowerShell], wait: bool) -> None:
+    def __init__(self, bus: Bus, keys: Keys, shells: list[FollowerShell], wait: bool, joining: bool) -> None:
         self.keys, self.wait = keys, wait
+        #: a restarted controller: the first tick's ready may have gone out before it came
+        self.joining = joining
         self.books = {shell.me: shell.plans for shell in shells}
         # The world's final camera/ready ends a wait on a radio that is no more.
         self.inbox = bus.inbox(keys.radio_ready, keys.camera_ready)
@@ -124,10 +126,11 @@ class RadioFeed:
 
     def take_until(self, tick: int) -> bool:
         """Take the radio's readies up to ``tick``; False when the run ended meanwhile."""
+        wait, self.joining = self.wait and not self.joining, False
         while self.tick < tick:
-            item = self.inbox.get(1.0) if self.wait else self.inbox.try_get()
+            item = self.inbox.get(1.0) if wait else self.inbox.try_get()
             if item is None:
-                if self.wait:
+                if wait:
                     continue
                 return True
             key, payload = item
@@ -143,7 +146,7 @@ class RadioFeed:
             if msg.get("final"):
                 return False
             if msg.get("gone"):  # the radio was given up: no more waiting
-                self.wait = False
+                self.wait = wait = False
             self.tick = max(self.tick, msg["tick"])
             for me, plans in msg["plans"].items():
                 book = self.books.get(me)
@@ -171,9 +174,7 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
     frames = FrameFeed(first.bus.subscribe(keys.camera_poses), users, unreadable)
     ready = first.bus.subscribe(keys.camera_ready)
     hearing = [shell for shell in shells if shell.plans is not None]
-    radio = (
-        RadioFeed(first.bus, keys, hearing, cfg.run.clock == "lockstep" and not joining) if hearing else None
-    )
+    radio = RadioFeed(first.bus, keys, hearing, cfg.run.clock == "lockstep", joining) if hearing else None
     for shell in shells:
         shell.bus.ready()
     expected = 0 if not joining else None

@@ -13,6 +13,7 @@ those and never for a sender that died.  Realtime: the radio sends what has come
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -23,6 +24,8 @@ from platoon.io.transport import Bus
 from platoon.io.wire import in_sequence
 from platoon.problem.chain import robot_names
 from platoon.problem.radio import Radio, senders
+
+log = logging.getLogger("agents.radio")
 
 
 class RadioNode:
@@ -53,6 +56,7 @@ class RadioNode:
         self.truth = bus.subscribe(keys.world_poses) if ranged else None
         self.where: dict[str, tuple[float, float]] = {}
         self.where_t = -1.0
+        self.joined_at = -1  # the tick a restarted radio joined at
         self.put_ready = bus.serve_latest(keys.radio_ready)
         bus.ready()
 
@@ -101,7 +105,8 @@ class RadioNode:
 
     def tick(self, n: int, t: float, sent_up_to: int) -> None:
         """Send the plans made before tick ``n`` (in tick, then chain order) and deliver tick n's."""
-        if self.lockstep and n > 0 and sent_up_to == n - 2:
+        # A radio that joined at tick j may have missed plans of j (sent before it came).
+        if self.lockstep and n - 1 > self.joined_at and sent_up_to == n - 2:
             self.gather(n - 1, sent_up_to)
         else:
             while (item := self.inbox.try_get()) is not None:
@@ -122,13 +127,17 @@ class RadioNode:
         """Answer every clock tick until the run ends; returns 0."""
         expected = None if joining else 0
         sent_up_to = -1  # the newest tick whose plans are sent
+        # Restarted: the tick the controllers wait on was announced before it came.
+        missed = self.bus.fetch(self.keys.clock) if joining else None
         while True:
-            msg = parse(self.clock.recv()[1], "clock")
+            payload, missed = (missed, None) if missed is not None else (self.clock.recv()[1], None)
+            msg = parse(payload, "clock")
             if msg is None or not in_sequence(msg, expected, self.cfg.mpc.Ts):
                 self.dropped += 1
                 continue
             if expected is None:  # joined a run under way: its plans from here on
-                sent_up_to = msg["tick"] - 1
+                sent_up_to, self.joined_at = msg["tick"] - 1, msg["tick"]
+                log.info("joined the run at tick %d", msg["tick"])
             expected = msg["tick"] + 1
             if msg.get("final"):
                 self.put_ready(encode({"t": msg["t"], "tick": msg["tick"], "plans": {}, "final": True}))

@@ -170,10 +170,14 @@ def follower_metrics(
             ),
             "saturated_commands": int(saturated.get(n, 0)) if isinstance(saturated, dict) else 0,
         }
-        heard = [bool(d["fallback"]) for d in diags.values() if "fallback" in d]
-        if heard:  # it heard someone over the radio (issue 27): the share of its ticks without a plan
-            out[n]["fallback_share"] = sum(heard) / len(heard)
+        out[n].update(_radio(diags))
     return out
+
+
+def _radio(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
+    """A follower that heard someone over the radio (issue 27): the share of its ticks without a plan."""
+    heard = [bool(d["fallback"]) for d in diags.values() if "fallback" in d]
+    return {"fallback_share": sum(heard) / len(heard)} if heard else {}
 
 
 def string_stability(

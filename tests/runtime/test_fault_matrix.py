@@ -34,11 +34,17 @@ WAYS = {"kill": signal.SIGKILL, "exit1": signal.SIGUSR1, "exit0": signal.SIGUSR2
 POLICIES = ("stop", "brake", "restart")
 CLOCKS = ("lockstep", "realtime")
 #: Nodes a run can restart or go on without (the rest stop it whatever run.on_failure says).
-SPARE = ("leader", "viewer", "controller", "group")
+SPARE = ("leader", "viewer", "controller", "group", "radio")
 
 CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
+#: The radio's cells (issue 27): run with platoon.topology = "predecessor", so that it exists.
+RADIO_CELLS = list(itertools.product(("radio",), WAYS, POLICIES, CLOCKS))
 SEED = 22
-CHOSEN = CELLS if os.environ.get("PLATOON_FAULT_MATRIX") == "all" else random.Random(SEED).sample(CELLS, 3)
+CHOSEN = (
+    CELLS + RADIO_CELLS
+    if os.environ.get("PLATOON_FAULT_MATRIX") == "all"
+    else random.Random(SEED).sample(CELLS, 3) + random.Random(SEED).sample(RADIO_CELLS, 1)
+)
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,7 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
         "sim.duration=6.0",
         "run.stall_timeout=2.0",
         "run.restart_backoff=0.2",
+        *(["platoon.topology=predecessor"] if kind == "radio" else []),
     ]
     cfg = load_config(None, over)
     tick = rng.randint(8, 20)
@@ -104,7 +111,13 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
     for name in want.names:
         assert name in line, line
     if want.restarted:
-        assert res.restarted and set(res.restarted) <= {"leader", "viewer", "controller-f1", "controller-f2"}
+        assert res.restarted and set(res.restarted) <= {
+            "leader",
+            "viewer",
+            "controller-f1",
+            "controller-f2",
+            "radio",
+        }
     if want.to_the_end:
         assert res.done is not None and res.done["reason"] == "duration", res.done
     assert not command_lines(run_id)
