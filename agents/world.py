@@ -63,6 +63,9 @@ class WorldNode:
         self.inbox = bus.inbox(keys.cmd("*"), keys.stop, keys.brake)
         # camera/ready, to tell a camera that sent nothing from controllers that did not answer.
         self.ready_sub = bus.subscribe(keys.camera_ready)
+        # radio/ready, likewise, to tell a radio that sent nothing (issue 27; a run with one)
+        self.radio_sub = bus.subscribe(keys.radio_ready) if cfg.listening() else None
+        self.radio_tick = -1
         bus.declare_publisher(keys.world_poses)
         self.put_clock = bus.serve_latest(keys.clock)
         bus.ready()
@@ -110,6 +113,16 @@ class WorldNode:
             if msg is not None:
                 self.ready_tick = max(self.ready_tick, msg["tick"])
         return self.ready_tick >= tick
+
+    def radio_sent(self, tick: int) -> bool:
+        """Whether the radio's ready for ``tick`` has come (true in a run without a radio)."""
+        if self.radio_sub is None:
+            return True
+        while (s := self.radio_sub.try_recv()) is not None:
+            msg = parse(s[1], "radio_ready")
+            if msg is not None and isinstance(msg["tick"], int):
+                self.radio_tick = max(self.radio_tick, msg["tick"])
+        return self.radio_tick >= tick
 
     def take_command(self, item: Sample, tick: int, have: set[str], arrivals: dict[str, float]) -> None:
         """One command: checked, for this tick, clipped to the wheel limit, counted."""
@@ -169,7 +182,11 @@ class WorldNode:
                     self.bus.put(self.keys.events, encode(waiting))
                 continue
             failed = late if self.camera_sent(tick) else ["camera"]
-            what = "no frames from the camera" if failed == ["camera"] else f"no command from {late}"
+            if failed == late and not self.radio_sent(tick):
+                failed = ["radio"]  # the followers that hear someone wait for it
+            what = {"camera": "no frames from the camera", "radio": "no plans from the radio"}.get(
+                failed[0], f"no command from {late}"
+            )
             self.finish(t, tick, what, failed=failed)
             return 1
         return None
@@ -263,6 +280,7 @@ class WorldNode:
                 timing["saturated"] = dict(self.saturated)  # per robot, commands clipped so far
             self.bus.put(self.keys.timing, encode(timing))
             self.camera_sent(tick)  # drained every tick: the queue holds one message a tick
+            self.radio_sent(tick)
             if self.realtime:
                 self.watchdog(tick, t)
             if self.stop_reason is not None:

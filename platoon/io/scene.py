@@ -12,7 +12,9 @@ topic                      schema (encoding)           what
                            (protobuf)
 ``foxglove/scene``         ``foxglove.SceneUpdate``    robots as discs with a heading arrow, a
                            (protobuf)                  d_safe circle around each predecessor, each
-                                                       follower's reference point and predicted path;
+                                                       follower's reference point and predicted path
+                                                       (and, thin and white, the plan its predecessor
+                                                       sent it over the radio);
                                                        a braked or stale robot in grey
 ``foxglove/<robot>/gap``   ``platoon.Gap`` (JSON)      a follower's ground-truth gap and d_safe [m]
 ``foxglove/<robot>/wheels`` ``platoon.Wheels`` (JSON)  a robot's commanded wheel speeds [rad/s]
@@ -149,6 +151,8 @@ class _Robot:
     t: float = -math.inf
     reference: list[float] | None = None
     predicted: list[list[float]] = field(default_factory=list)
+    #: the newest plan of its predecessor it received over the radio (issue 27)
+    received: list[list[float]] = field(default_factory=list)
     stale: bool = False
     braked: bool = False
 
@@ -266,11 +270,25 @@ class SceneBuilder:
             robot.stale = msg.get("status") in ("stale", "no_observation")
             body = {"t": t, **{k: msg[k] for k in _STATUS_FIELDS if k in msg}}
             return [self._json_msg(robot_topic(parts[3], "status"), "status", body, t)]
+        if kind == "radio" and parts[-1] == "ready" and len(parts) == 4:
+            self._received(msg)
+            return []
         if kind == "world" and parts[-1] == "events":
             for name in msg.get("robots", []) if msg.get("kind") in ("watchdog_brake", "stop") else []:
                 if name in self._robots:
                     self._robots[name].braked = True
         return []
+
+    def _received(self, msg: dict[str, Any]) -> None:
+        """The radio's deliveries of a tick: each follower's newest plan of its predecessor."""
+        plans = msg.get("plans")
+        for name, got in (plans if isinstance(plans, dict) else {}).items():
+            if name not in self._robots or name == self._order[0] or not isinstance(got, list):
+                continue
+            ahead = self._order[self._order.index(name) - 1]
+            mine = [p for p in got if isinstance(p, dict) and p.get("robot") == ahead]
+            if mine and isinstance(mine[-1].get("plan"), list):
+                self._robots[name].received = mine[-1]["plan"]
 
     def _pose(self, name: str, msg: dict[str, Any], t: float) -> list[Derived]:
         try:
@@ -425,6 +443,18 @@ class SceneBuilder:
             lines.append(
                 LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.003, points=path, color=solid)
             )
+        if robot.received:  # beside its own: the plan its predecessor sent it, thin and white
+            path = [
+                Point3(x=float(p[0]), y=float(p[1]), z=0.012)
+                for p in robot.received
+                if isinstance(p, list) and len(p) >= 2 and all(isinstance(v, (int, float)) for v in p[:2])
+            ]
+            if len(path) >= 1:
+                lines.append(
+                    LinePrimitive(
+                        type=LinePrimitiveLineType.LineStrip, thickness=0.0015, points=path, color=self._white
+                    )
+                )
         return SceneEntity(
             timestamp=stamp,
             frame_id="world",

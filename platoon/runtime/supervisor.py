@@ -416,5 +416,5 @@ def take_done(done: zenoh.Subscriber, result: LaunchResult) -> bool:
     if result.done is not None and not result.failed:
         failed = result.done.get("failed")
         if isinstance(failed, list) and all(isinstance(n, str) for n in failed):
-            result.failed = [n if n in ("camera", "world") else node_of(n) for n in failed]
+            result.failed = [n if n in ("camera", "world", "radio") else node_of(n) for n in failed]
     return result.done is not None

@@ -83,3 +83,17 @@ def test_stale_and_braked_robots_turn_grey_and_back(decode_proto):
     (ref,) = f1.spheres
     assert math.isclose(ref.pose.position.x, 0.9) and [len(line.points) for line in f1.lines] == [3]
     assert SceneUpdate.get_schema().name == "foxglove.SceneUpdate"
+
+
+def test_a_follower_shows_the_plan_its_predecessor_sent_it_over_the_radio(decode_proto):
+    """Beside its own predicted path: the newest plan of its predecessor in the radio's ready (issue 27)."""
+    b = SceneBuilder(followers=2, d_safe=0.15, robot_radius=0.035, period=0.055)
+    plan = {"robot": "f1", "tick": 0, "t": 0.0, "plan": [[0.81, 0.0, 0.0], [0.82, 0.0, 0.0]]}
+    not_its = {"robot": "leader", "tick": 0, "t": 0.0, "plan": [[9.0, 9.0, 0.0]]}
+    ready = {"t": 0.11, "tick": 1, "plans": {"f2": [not_its, plan], "f7": [plan], "f1": "junk"}}
+    assert b.feed(f"{RUN}/radio/ready", ready) == []
+    scene = scene_of(feed_tick(b, 0.11, {"leader": 1.0, "f1": 0.8, "f2": 0.55}), decode_proto)
+    ents = {e.id: e for e in scene.entities}
+    received = [ln for ln in ents["f2"].lines if len(ln.points) == 2 and ln.points[0].x == 0.81]
+    assert len(received) == 1 and [p.x for p in received[0].points] == [0.81, 0.82]
+    assert not any(p.x == 0.81 for ln in ents["f1"].lines for p in ln.points)  # f1 got none
