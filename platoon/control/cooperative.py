@@ -27,7 +27,11 @@ from platoon.problem.chain import follower_index
 from platoon.problem.radio import align_plan
 from platoon.problem.trail import Trail
 
-__all__ = ["PlanUse"]
+__all__ = ["PlanUse", "SPAN"]
+
+#: The most arc [m] one robot of the chain takes on the leader's path: d_des with a time gap of
+#: a few seconds at full speed, and more than any robot of the shipped configs.
+SPAN = 0.6
 
 
 class PlanUse:
@@ -48,8 +52,8 @@ class PlanUse:
         # The leader's path matters only to a follower with robots between it and the leader.
         self.with_leader = "leader" in hears and self.place > 1 and cfg.radio.leader_weight > 0
         self.weight = cfg.radio.leader_weight if self.with_leader else 0.0
-        keep = (self.place + 1) * (cfg.mpc.d_safe + 2 * cfg.margin() + cfg.mpc.eps + 0.5)
-        self.leader_path = Trail(keep)
+        # (k - 1) desired distances of arc, each at most SPAN, and some to spare.
+        self.leader_path = Trail((self.place - 1) * SPAN + 0.3)
         self.leader_tick = -1
 
     def _leader(self, held: dict[str, Any]) -> None:
@@ -58,10 +62,8 @@ class PlanUse:
             return
         x, y, *rest = held["plan"][0]
         if self.leader_tick < 0:  # the chain starts in a line behind the leader (Config.layout)
-            th = float(rest[0]) if rest else 0.0
-            keep = self.leader_path.keep
-            for s in np.linspace(keep, 0.0, int(keep / 0.01) + 1)[:-1]:
-                self.leader_path.push(x - s * math.cos(th), y - s * math.sin(th))
+            th, keep = (float(rest[0]) if rest else 0.0), self.leader_path.keep
+            self.leader_path.push(x - keep * math.cos(th), y - keep * math.sin(th))
         self.leader_path.push(float(x), float(y))
         self.leader_tick = held["tick"]
 
