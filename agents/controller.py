@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import time
 from collections import deque
+from typing import Any
 
 import numpy as np
 
@@ -55,8 +56,12 @@ class FollowerShell:
         #: frames dropped before they reached a buffer (a ``camera/ready`` out of sequence)
         self.dropped = 0
         _, field = cfg.layout()
-        # Its own frames and its predecessor's; with mpc.avoid = "all" every robot's.
-        seen = robot_names(cfg.platoon.followers) if cfg.mpc.avoid == "all" else [me, self.pred]
+        #: maneuvers (issue 27): who it follows changes with the chain in force
+        self.schedule = cfg.schedule() if cfg.events else None
+        # Its own frames and its predecessor's; with mpc.avoid = "all" or maneuvers every robot's
+        # (so it holds a new predecessor's frames before it switches to it).
+        every = cfg.mpc.avoid == "all" or self.schedule is not None
+        seen = robot_names(cfg.platoon.followers) if every else [me, self.pred]
         self.frames = {r: FrameBuffer(field) for r in dict.fromkeys([me, self.pred, *seen])}
         #: (start time [s], omega_L, omega_R [rad/s]) of the commands sent, newest last
         self.sent: deque[tuple[float, float, float]] = deque(maxlen=64)
@@ -71,11 +76,18 @@ class FollowerShell:
         if self.plan_key is not None:
             bus.declare_publisher(self.plan_key)
 
-    def step(self, msg: dict, step_start: float) -> None:
-        """Answer one ``camera/ready`` (its frames taken): decide, publish."""
+    def step(self, msg: dict, step_start: float, chain: tuple[str, ...] | None = None) -> None:
+        """Answer one ``camera/ready`` (its frames taken): decide, publish.
+
+        ``chain``: the chain in force (maneuvers), from the world's ``topology`` key.
+        """
         t, tick = msg["t"], msg["tick"]
         t0 = time.perf_counter()
-        own_buf, pred_buf = self.frames[self.me], self.frames[self.pred]
+        pred = self.pred
+        extra: dict[str, Any] = {}
+        if self.schedule is not None:
+            pred, extra = self.schedule.situation(self.me, tick, chain)
+        own_buf, pred_buf = self.frames[self.me], self.frames[pred]
         diag = {
             "t": t,
             "tick": tick,
@@ -83,9 +95,11 @@ class FollowerShell:
             "rejected": own_buf.rejected + pred_buf.rejected,
             "step_start": step_start,
         }
-        obs = observe(t, tick, self.me, self.pred, self.frames, self.sent)
+        obs = observe(t, tick, self.me, pred, self.frames, self.sent)
         if self.plans is not None:
-            obs = dataclasses.replace(obs, extra={"plans": self.plans.held()})
+            extra["plans"] = self.plans.held()
+        if extra:
+            obs = dataclasses.replace(obs, extra=extra)
         decision = self.ctrl.decide(obs)
         wl, wr = float(decision.omega[0]), float(decision.omega[1])
         if self.plan_key is not None:  # before the command: the radio waits for the commanded's plans
@@ -155,6 +169,45 @@ class RadioFeed:
         return True
 
 
+class ChainFeed:
+    """The chain in force (maneuvers), from the world's ``topology`` messages.
+
+    At a tick where the config's schedule changes the chain, a follower waits for the world's
+    message of that tick (put before the tick's clock): it learns its new predecessor from it.
+    """
+
+    def __init__(self, bus: Bus, keys: Keys, cfg: Config, joining: bool) -> None:
+        self.keys = keys
+        self.changes = set(cfg.schedule().changes())
+        self.inbox = bus.inbox(keys.topology, keys.camera_ready)
+        self.chain: tuple[str, ...] | None = None
+        self.tick = -1
+        if joining:  # the chain in force was announced before it came
+            self._take(bus.fetch(keys.topology))
+
+    def _take(self, payload: bytes | None) -> None:
+        msg = parse(payload, "topology") if payload is not None else None
+        if msg is not None and msg["tick"] > self.tick:
+            self.chain, self.tick = tuple(msg["chain"]), msg["tick"]
+
+    def take_until(self, tick: int) -> bool:
+        """The chain in force at ``tick``, waited for at a change; False when the run ended meanwhile."""
+        while True:
+            due = tick in self.changes and self.tick < tick
+            item = self.inbox.get(1.0) if due else self.inbox.try_get()
+            if item is None:
+                if due:
+                    continue
+                return True
+            key, payload = item
+            if key == self.keys.camera_ready:
+                ready = parse(payload, "ready")
+                if ready is not None and ready.get("final"):
+                    return False
+                continue
+            self._take(payload)
+
+
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
     """Step every follower of ``buses`` (name -> its own bus) on each ``camera/ready``; returns 0.
 
@@ -175,6 +228,7 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
     ready = first.bus.subscribe(keys.camera_ready)
     hearing = [shell for shell in shells if shell.plans is not None]
     radio = RadioFeed(first.bus, keys, hearing, cfg.run.clock == "lockstep", joining) if hearing else None
+    chains = ChainFeed(first.bus, keys, cfg, joining) if cfg.events else None
     for shell in shells:
         shell.bus.ready()
     expected = 0 if not joining else None
@@ -199,8 +253,10 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
         frames.take_until(msg)
         if radio is not None and not radio.take_until(msg["tick"]):
             return 0  # the run ended while it waited for the radio
+        if chains is not None and not chains.take_until(msg["tick"]):
+            return 0
         for shell in shells:
-            shell.step(msg, time.monotonic())
+            shell.step(msg, time.monotonic(), chains.chain if chains is not None else None)
 
 
 def main(ctx: NodeContext) -> int:

@@ -68,6 +68,9 @@ class WorldNode:
         self.radio_tick = -1
         bus.declare_publisher(keys.world_poses)
         self.put_clock = bus.serve_latest(keys.clock)
+        #: maneuvers: the chain in force, published at the start and at each change (issue 27)
+        self.schedule = cfg.schedule() if cfg.events else None
+        self.put_topology = bus.serve_latest(keys.topology) if self.schedule is not None else None
         bus.ready()
 
     # ------------------------------------------------------------------ what comes in
@@ -270,6 +273,10 @@ class WorldNode:
             t = round(tick * Ts, 9)
             if self.stop_requested(t):
                 return self.stopped(t, tick)
+            if self.schedule is not None and self.put_topology and tick in self.schedule.changes():
+                # Before the tick's clock: the followers wait for it at a change.
+                chain = list(self.schedule.chain(tick))
+                self.put_topology(encode({"t": t, "tick": tick, "chain": chain}))
             self.put_clock(encode({"t": t, "tick": tick}))
             sent = time.monotonic()
             arrivals: dict[str, float] = {}

@@ -23,6 +23,7 @@ from platoon.errors import ConfigError
 from platoon.problem.chain import robot_names
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
+from platoon.problem.maneuvers import Event, Schedule, events_from, joiners
 from platoon.problem.obstacles import obstacles_from
 from platoon.problem.params import (
     AVOID,
@@ -85,6 +86,8 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     run: RunConfig = field(default_factory=RunConfig)
     radio: RadioConfig = field(default_factory=RadioConfig)
+    #: maneuvers, the ``[[events]]`` tables in time order (:mod:`platoon.problem.maneuvers`)
+    events: tuple[Event, ...] = ()
     #: per-robot values, ``(robot, "section.key", value)`` sorted: the ``[robots.<name>.<section>]``
     #: tables (keys of :data:`PER_ROBOT`); :meth:`for_robot` applies them
     robots: tuple[tuple[str, str, Any], ...] = ()
@@ -135,6 +138,10 @@ class Config:
         names = robot_names(self.platoon.followers)
         given = {r: self.for_robot(r).radio.listen for r in names[1:]} if self.robots else {}
         return listening(self.platoon.topology, names, given)
+
+    def schedule(self) -> Schedule:
+        """Who follows whom at every tick, and each robot's role (the ``[[events]]``' maneuvers)."""
+        return Schedule(robot_names(self.platoon.followers), self.events, self.mpc.Ts)
 
     def links(self) -> dict[tuple[str, str], Link]:
         """Every radio link, (sender, receiver) -> its model (the receiver's ``radio`` values)."""
@@ -208,6 +215,9 @@ class Config:
         """
         out = _plain(dataclasses.asdict(self))
         out.pop("robots")
+        out.pop("events")
+        if self.events:  # none: no key, the bytes as before there were maneuvers
+            out["events"] = [e.as_dict() for e in self.events]
         out["world"].pop("obstacles")
         if self.world.obstacles:  # none: no key, the bytes as before there were obstacles
             out["world"]["obstacles"] = [o.as_dict() for o in self.world.obstacles]
@@ -373,6 +383,7 @@ def check_robots(cfg: Config, source: str) -> Config:
             f"{source}: robots.{robot}: no such robot in this run (platoon.followers = "
             f"{cfg.platoon.followers}: {', '.join(names)})"
         )
+    _check_events(cfg, names, source)
     for robot, heard in cfg.listening().items():
         stray = [r for r in heard if r not in names]
         if stray:
@@ -393,6 +404,33 @@ def check_robots(cfg: Config, source: str) -> Config:
     return cfg
 
 
+def _check_events(cfg: Config, names: list[str], source: str) -> None:
+    """Each event names robots of the run that are where it needs them (one-line ConfigError)."""
+    if not cfg.events:
+        return
+    if cfg.listening():
+        raise ConfigError(
+            f"{source}: events: maneuvers with a radio are not supported yet (platoon.topology = camera)"
+        )
+    chain = [n for n in names if n not in joiners(cfg.events)]
+    for i, e in enumerate(cfg.events):
+        where = f"{source}: events[{i}] ({e.kind} {e.robot} at {e.at:g} s)"
+        if e.robot not in names[1:]:
+            raise ConfigError(f"{where}: {e.robot!r} is not a follower of this run ({', '.join(names[1:])})")
+        if e.kind == "leave":
+            if e.robot not in chain:
+                raise ConfigError(f"{where}: {e.robot} is not in the chain then ({', '.join(chain)})")
+            chain.remove(e.robot)
+            continue
+        if e.robot in chain:
+            raise ConfigError(f"{where}: {e.robot} is in the chain already ({', '.join(chain)})")
+        if e.after and e.after not in chain:
+            raise ConfigError(f"{where}: after: {e.after!r} is not in the chain then ({', '.join(chain)})")
+        chain.insert(chain.index(e.after) + 1 if e.after else len(chain), e.robot)
+    if len([n for n in chain]) < 2:
+        raise ConfigError(f"{source}: events: the chain must keep a follower")
+
+
 def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
     sections = {f.name: f for f in dataclasses.fields(Config) if f.name != "robots"}
     updates: dict[str, dict[str, Any]] = {}
@@ -402,6 +440,9 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
         if parts[0] == "robots":
             name, key, v = _apply_robot(cfg, dotted, value, source)
             robots[(name, key)] = v
+            continue
+        if dotted == "events":
+            cfg = dataclasses.replace(cfg, events=events_from(value, source))
             continue
         if len(parts) != 2 or parts[0] not in sections:
             raise ConfigError(f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}")
@@ -436,10 +477,13 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
 def _flatten(data: dict[str, Any], source: str) -> dict[str, Any]:
     flat = {}
     for sec, body in data.items():
-        if not isinstance(body, dict):
+        if not isinstance(body, dict) and sec != "events":
             raise ConfigError(f"{source}: {sec}: expected a [section] table, got {body!r}")
         if sec == "robots":
             flat.update(_flatten_robots(body, source))
+            continue
+        if sec == "events":  # [[events]]: a list of tables, checked as a whole
+            flat["events"] = body
             continue
         for key, value in body.items():
             flat[f"{sec}.{key}"] = value

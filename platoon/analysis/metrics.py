@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from typing import Any
@@ -74,6 +75,25 @@ def _d_des_in_force(diags: dict[int, dict[str, Any]], Ts: float, default: float)
     return at
 
 
+def predecessor_in_force(rec: Recording, robot: str):
+    """``t -> whom robot follows at t`` (None: out of the chain then), from the recorded ``topology``.
+
+    A run without maneuvers records none: its predecessor by name, always.
+    """
+    chains = sorted((m["t"], m["chain"]) for m in rec.topic("topology") if isinstance(m.get("chain"), list))
+    if not chains:
+        fixed = predecessor(robot)
+        return lambda t: fixed
+    times = [t for t, _ in chains]
+    ahead = [c[c.index(robot) - 1] if robot in c and c.index(robot) > 0 else None for _, c in chains]
+
+    def at(t: float) -> str | None:
+        i = bisect.bisect_right(times, t + 1e-9) - 1
+        return ahead[max(i, 0)]
+
+    return at
+
+
 def _chain_truth(rec: Recording, names: list[str]) -> Truth:
     return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
 
@@ -101,20 +121,21 @@ def follower_metrics(
     for n in names:
         if n == "leader":
             continue
-        pred = predecessor(n)
+        pred_at = predecessor_in_force(rec, n)
+        none: dict[float, np.ndarray] = {}
         cmds = _by_tick(rec.topic(f"cmd/{n}"))
         diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
         d_des = _d_des_in_force(diags, Ts, d_safe + eps)
         gaps, errs, spacing = [], [], []
         for t, pose in truth[n].items():
-            lead = truth[pred].get(t)
+            lead = truth.get(pred_at(t) or "", none).get(t)
             if lead is not None:
                 gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
                 if t >= 2.0 - 1e-9:  # after the start-up transient, as string_stability
                     spacing.append(gaps[-1] - d_des(t))
         for tick in sorted(cmds):
             t = round(tick * Ts, 6)
-            own, ahead = truth[n].get(t), truth[pred].get(t)
+            own, ahead = truth[n].get(t), truth.get(pred_at(t) or "", none).get(t)
             if own is None or ahead is None:
                 continue
             d = ahead[:2] - own[:2]
@@ -128,7 +149,7 @@ def follower_metrics(
             else np.zeros((0, 2))
         )
         t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
-        gap_t = np.array([t for t in truth[n] if truth[pred].get(t) is not None])
+        gap_t = np.array([t for t in truth[n] if truth.get(pred_at(t) or "", none).get(t) is not None])
         omega_over, gap_over = 0.0, 0.0
         if decel_start is not None and len(om):
             after = t_cmd >= decel_start

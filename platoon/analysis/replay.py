@@ -126,13 +126,17 @@ def _observation(
     sent: list,
     others: dict[str, dict] | None = None,
     plans: dict[str, dict] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Observation:
     own, lead = frames
-    held = {me: tuple(own), pred: tuple(lead)}
-    counts = {me: fresh[0], pred: fresh[1]}
+    held, counts = {me: tuple(own)}, {me: fresh[0]}
+    if pred != me:  # (a robot out of the chain, in a maneuver, has itself for predecessor)
+        held[pred], counts[pred] = tuple(lead), fresh[1]
     for r, f in (others or {}).items():  # mpc.avoid = "all": the frame of each it guarded against
         held[r], counts[r] = (f,), 1
-    extra = {"plans": plans} if plans is not None else {}
+    extra = dict(extra or {})
+    if plans is not None:
+        extra["plans"] = plans
     return Observation(t, tick, me, pred, held, counts, tuple(sent[-64:]), extra)
 
 
@@ -147,6 +151,28 @@ def held_plans(rec: Recording, me: str) -> dict[int, dict[str, dict]]:
             book.take([p for p in mine if parse_plan(p)])
         out[ready["tick"]] = book.held()
     return out
+
+
+def situations(rec: Recording, cfg: Config, me: str):
+    """Maneuvers: ``tick -> (predecessor, extra)`` of ``me``, from the recorded chains (None: no events)."""
+    if not cfg.events:
+        return None
+    schedule = cfg.schedule()
+    chains = sorted((m["tick"], tuple(m["chain"])) for m in rec.topic("topology"))
+
+    def at(tick: int) -> tuple[str, dict[str, Any]]:
+        chain = next((c for k, c in reversed(chains) if k <= tick), None)
+        return schedule.situation(me, tick, chain)
+
+    return at
+
+
+def _role_frames(d: dict[str, Any], own_frames: dict) -> tuple | None:
+    """A maneuver's step out of the chain: the own frame a leaving robot used (none when parked)."""
+    if d.get("status") in ("parked", "no_observation"):
+        return [], []
+    own = own_frames.get(round(d["own_t"], 9)) if isinstance(d.get("own_t"), (int, float)) else None
+    return ([own], []) if own is not None else None
 
 
 def _guarded(d: dict[str, Any], frames: dict[str, dict]) -> dict[str, dict] | None:
@@ -206,14 +232,20 @@ def _recompute(
     sent: list[tuple[float, float, float]] = []
     # The frames of the robots it guarded against beside its predecessor: with avoid = "all" only.
     guarding = mpc and cfg.for_robot(me).mpc.avoid == "all"
-    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r not in (me, pred)} if guarding else {}
+    where = situations(rec, cfg, me)
+    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r != me} if guarding or where else {}
     plans = held_plans(rec, me) if me in cfg.listening() else None
     res.compared[me] = 0
     res.max_error[me] = 0.0
     for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
         tick, t = d["tick"], d["t"]
+        extra: dict[str, Any] = {}
+        if where is not None:
+            pred, extra = where(tick)
+            pred_frames = everyone.get(pred, own_frames)
         if mpc:
-            got = _mpc_frames(d, own_frames, pred_frames, held)
+            role = "role" in extra
+            got = _role_frames(d, own_frames) if role else _mpc_frames(d, own_frames, pred_frames, held)
             others = _guarded(d, everyone)
             if got is None or others is None:
                 res.missing_frames += 1
@@ -223,7 +255,7 @@ def _recompute(
             got = (held_own.get(tick, []), (held or {}).get(tick, []))
             counts = (fresh[me].get(tick, 0), fresh[pred].get(tick, 0))
         got_plans = None if plans is None else plans.get(tick, {})
-        obs = _observation(tick, t, me, pred, got, counts, sent, others if mpc else None, got_plans)
+        obs = _observation(tick, t, me, pred, got, counts, sent, others if mpc else None, got_plans, extra)
         omega = ctrl.decide(obs).omega
         cmd = cmds.get(tick)
         if cmd is None:

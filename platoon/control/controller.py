@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from platoon.config import Config
-from platoon.control.cooperative import PlanUse
+from platoon.control.cooperative import PlanUse, leave_point, widen
 from platoon.control.mpc import HybridMPC, Solution
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
@@ -304,6 +304,7 @@ class FollowerController:
         lead_t: float | None = None,
         others: Sequence[tuple[float, float]] = (),
         lead_plan: np.ndarray | None = None,
+        extra_gap: float = 0.0,
     ) -> Step:
         """Decide the command for the instant ``now`` [s].
 
@@ -320,6 +321,9 @@ class FollowerController:
             :func:`platoon.problem.radio.align_plan`): the reference is taken behind it instead
             of behind ``mpc.prediction``'s; Eq. 13 keeps to the observed position, so a wrong
             plan moves the reference only (a trail reference, if any, still comes first).
+        extra_gap : float
+            [m] more than d_des behind the predecessor's prediction (a gap opened for a joiner,
+            issue 27); Eq. 13 is unchanged.
         """
         own_t = now if own_t is None else own_t
         lead_t = now if lead_t is None else lead_t
@@ -341,8 +345,11 @@ class FollowerController:
         if self.avoid == "all":
             guards = guard_rows(p, pose, others, self.obstacles, self.body)
         target = self._trail_target(pose, lead_xy)
-        if target is None and lead_plan is not None:
-            target = plan_reference(p, state, to_moving_frame(pose, lead_plan))
+        if target is None and (lead_plan is not None or extra_gap > 0):
+            ahead = lead_plan if lead_plan is not None else lead_world
+            if extra_gap > 0:  # the points it aims d_des behind, moved extra_gap towards it
+                ahead = widen(ahead, pose, extra_gap)
+            target = plan_reference(p, state, to_moving_frame(pose, ahead))
         sol = self.mpc.solve(state, lead_local, target, guards)
         omega = np.clip(sol.command, p.omega_min, p.omega_max)
         held_back = False
@@ -463,7 +470,14 @@ class HybridMPCPolicy:
         if self.plans is not None:
             lead_plan, said = self.plans.prediction(obs, d_des)
             diag.update(said)
+        role = obs.extra.get("role")
         own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
+        if role is not None:  # a maneuver (issue 27): out of the chain, to a parking point or parked
+            lead = leave_point(own, obs.extra.get("park"), d_des, t) if role == "leaving" else None
+            if lead is None:
+                diag.update(feasible=True, cost=None, modes=[], qps=0, status="parked")
+                return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
+        extra_gap = float(obs.extra.get("opening", 0.0)) * (d_des + 2 * self.cfg.world.robot_radius)
         if own is None or lead is None:
             diag.update(feasible=False, cost=None, modes=[], qps=0, status="no_observation")
             return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
@@ -473,7 +487,10 @@ class HybridMPCPolicy:
                 feasible=False, cost=None, modes=[], qps=0, status="stale", own_t=own["t"], lead_t=lead["t"]
             )
             return Decision(tuple(ctrl.brake(t).tolist()), d_des, diag)
-        lead_xy, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
+        if role is None:
+            lead_xy, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
+        else:
+            lead_xy, used = np.array([lead["x"], lead["y"]]), []
         seen = self._others(obs) if ctrl.avoid == "all" else {}
         step = ctrl.step(
             np.array([own["x"], own["y"], own["theta"]]),
@@ -483,6 +500,7 @@ class HybridMPCPolicy:
             lead_t=lead["t"],
             others=[(f["x"], f["y"]) for f in seen.values()],
             lead_plan=lead_plan,
+            extra_gap=extra_gap,
         )
         sol = step.solution
         diag.update(
@@ -503,4 +521,4 @@ class HybridMPCPolicy:
         if ctrl.avoid == "all":
             diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
         plan = step.predicted_poses() if self.sends else None
-        return Decision((float(step.omega[0]), float(step.omega[1])), d_des, diag, plan)
+        return Decision((float(step.omega[0]), float(step.omega[1])), d_des + extra_gap, diag, plan)

@@ -17,6 +17,7 @@ keeps to the predecessor's observed position whatever the plans say.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,10 @@ from platoon.problem.chain import follower_index
 from platoon.problem.radio import align_plan
 from platoon.problem.trail import Trail
 
-__all__ = ["PlanUse", "SPAN"]
+__all__ = ["PlanUse", "SPAN", "leave_point", "widen"]
+
+#: [m] from its parking point at which a leaving robot parks (stops for good)
+PARKED = 0.01
 
 #: The most arc [m] one robot of the chain takes on the leader's path: d_des with a time gap of
 #: a few seconds at full speed, and more than any robot of the shipped configs.
@@ -108,3 +112,26 @@ class PlanUse:
                 return None
             out.append(at[:2])
         return np.array(out)
+
+
+def leave_point(own: Mapping[str, float] | None, park: Any, d_des: float, t: float) -> dict[str, Any] | None:
+    """A leaving robot's virtual predecessor: d_des beyond its parking point, seen at ``t``.
+
+    Following it the robot drives to the point (Eq. 13 keeps it d_safe from the virtual one,
+    eps short of the point); None once it is within ``PARKED`` of it (or has no view of itself).
+    """
+    if own is None or park is None:
+        return None
+    dx, dy = float(park[0]) - own["x"], float(park[1]) - own["y"]
+    dist = math.hypot(dx, dy)
+    if dist < PARKED:
+        return None
+    return {"t": t, "x": float(park[0]) + d_des * dx / dist, "y": float(park[1]) + d_des * dy / dist}
+
+
+def widen(points: np.ndarray, pose: np.ndarray, extra: float) -> np.ndarray:
+    """``points`` (N, 2) moved ``extra`` [m] towards ``pose``: the reference d_des behind them opens a gap."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    d = pts - np.asarray(pose, dtype=float)[:2]
+    norm = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    return pts - extra * d / norm

@@ -58,8 +58,8 @@ def writes_of(keys: Keys, node: str) -> tuple[list[str], list[str]]:
         return [keys.cmd(robot), keys.diagnostics(robot), keys.plan(robot), keys.node(node)], []
     table: dict[str, tuple[list[str], list[str]]] = {
         "world": (
-            [f"{keys.root}/world/**", keys.clock, keys.camera_ready, keys.timing],
-            [keys.clock],
+            [f"{keys.root}/world/**", keys.clock, keys.camera_ready, keys.timing, keys.topology],
+            [keys.clock, keys.topology],
         ),
         "camera": ([f"{keys.root}/camera/**"], [keys.camera_ready]),
         "leader": ([keys.cmd("leader"), keys.plan("leader")], []),

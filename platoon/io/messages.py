@@ -125,6 +125,11 @@ class Keys:
         return f"{self.root}/radio/ready"
 
     @property
+    def topology(self) -> str:
+        """Who follows whom (issue 27's maneuvers): the chain in force from a tick on."""
+        return f"{self.root}/topology"
+
+    @property
     def events(self) -> str:
         """Collisions, watchdog brakes, stops."""
         return f"{self.root}/world/events"
@@ -260,6 +265,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["t", "tick", "plans"],
         "properties": {"t": _NUM, "tick": _INT, "plans": {"type": "object"}},
     },
+    "topology": {
+        "title": "platoon.Topology",
+        "type": "object",
+        "required": ["t", "tick", "chain"],
+        "properties": {"t": _NUM, "tick": _INT, "chain": {"type": "array", "items": {"type": "string"}}},
+    },
     "event": {
         "title": "platoon.Event",
         "type": "object",
@@ -358,6 +369,7 @@ def schema_for_key(key: str) -> str | None:
         ("camera", "poses"): "poses",
         ("camera", "ready"): "ready",
         ("radio", "ready"): "radio_ready",
+        ("topology",): "topology",
         ("world", "events"): "event",
         ("world", "done"): "done",
         ("control", "stop"): "stop",

@@ -57,7 +57,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from platoon.problem.chain import predecessor, robot_names
+from platoon.problem.chain import robot_names
 
 __all__ = ["Derived", "SceneBuilder", "DERIVED_JSON_SCHEMAS", "TF_TOPIC", "SCENE_TOPIC", "robot_topic"]
 
@@ -191,6 +191,8 @@ class SceneBuilder:
         self._radii = dict(radii or {})
         self._order = robot_names(followers)
         self._robots = {name: _Robot() for name in self._order}
+        #: who follows whom (issue 27's maneuvers change it on the ``topology`` key), leader first
+        self._chain: tuple[str, ...] = tuple(self._order)
         self._last_scene = -math.inf
         self._tf_schema = FrameTransforms.get_schema()
         self._scene_schema = SceneUpdate.get_schema()
@@ -244,7 +246,7 @@ class SceneBuilder:
         if msg is None or not isinstance(msg.get("t"), (int, float)) or not math.isfinite(msg["t"]):
             return []
         parts = key.split("/")
-        if len(parts) < 4 or parts[0] != "platoon" or (len(parts) == 5 and parts[3] not in self._robots):
+        if len(parts) < 3 or parts[0] != "platoon" or (len(parts) == 5 and parts[3] not in self._robots):
             return []
         kind, t = parts[2], float(msg["t"])
         if kind == "world" and parts[-1] == "poses" and len(parts) == 4:
@@ -270,6 +272,11 @@ class SceneBuilder:
             robot.stale = msg.get("status") in ("stale", "no_observation")
             body = {"t": t, **{k: msg[k] for k in _STATUS_FIELDS if k in msg}}
             return [self._json_msg(robot_topic(parts[3], "status"), "status", body, t)]
+        if kind == "topology" and len(parts) == 3:
+            chain = msg.get("chain")
+            if isinstance(chain, list) and all(n in self._robots for n in chain):
+                self._chain = tuple(chain)
+            return []
         if kind == "radio" and parts[-1] == "ready" and len(parts) == 4:
             self._received(msg)
             return []
@@ -285,7 +292,7 @@ class SceneBuilder:
         for name, got in (plans if isinstance(plans, dict) else {}).items():
             if name not in self._robots or name == self._order[0] or not isinstance(got, list):
                 continue
-            ahead = self._order[self._order.index(name) - 1]
+            ahead = self._chain[self._chain.index(name) - 1] if name in self._chain else ""
             mine = [p for p in got if isinstance(p, dict) and p.get("robot") == ahead]
             if mine and isinstance(mine[-1].get("plan"), list):
                 self._robots[name].received = mine[-1]["plan"]
@@ -351,8 +358,8 @@ class SceneBuilder:
 
     def _gaps(self, t: float) -> list[Derived]:
         out = []
-        for name in self._order[1:]:
-            me, ahead = self._robots[name].pose, self._robots[predecessor(name)].pose
+        for ahead_name, name in zip(self._chain, self._chain[1:]):  # to the predecessor in force
+            me, ahead = self._robots[name].pose, self._robots[ahead_name].pose
             if me is None or ahead is None:
                 continue
             gap = math.hypot(me[0] - ahead[0], me[1] - ahead[1])
@@ -422,7 +429,7 @@ class SceneBuilder:
             text=name,
         )
         lines, spheres = [], []
-        if name != self._order[-1]:  # every robot but the last is someone's predecessor
+        if name in self._chain[:-1]:  # someone's predecessor: its d_safe circle
             lines.append(
                 LinePrimitive(
                     type=LinePrimitiveLineType.LineLoop,
