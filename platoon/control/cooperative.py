@@ -5,11 +5,11 @@ positions it says for the horizon (:func:`platoon.problem.radio.align_plan`) as 
 prediction instead of ``mpc.prediction``'s; without one it falls back to ``mpc.prediction`` for
 that tick, and says so in its diagnostics (``plan_age``, ``fallback``).
 
-A follower that also hears the leader (``predecessor_leader``) moves that prediction towards
-where its predecessor *should* be: on the leader's path (the first pose of each leader plan it
-received), (k - 1) desired distances of arc behind where the leader plans to be, k its place in
-the chain.  The point it aims d_des behind is ``(1 - w)`` the predecessor's planned position plus
-``w`` that ideal one (``w = radio.leader_weight``).  An error of a robot ahead then reaches the
+A follower that also hears the leader (``predecessor_leader``, constant spacing) moves that
+prediction towards where its predecessor *should* be: on the leader's path (the first pose of
+each leader plan it received), (k - 1) desired distances of arc behind where the leader plans to
+be, k its place in the chain.  The point it aims d_des behind is ``(1 - w)`` the predecessor's
+planned position plus ``w`` that ideal one (``w = radio.leader_weight``).  An error of a robot ahead then reaches the
 robots behind weakened by ``1 - w`` at each link, instead of whole (docs/design.md).  Eq. 13
 keeps to the predecessor's observed position whatever the plans say.
 """
@@ -53,8 +53,17 @@ class PlanUse:
         self.cfg, self.robot = cfg, robot
         hears = cfg.listening().get(robot, ())
         self.place = follower_index(robot)
-        # The leader's path matters only to a follower with robots between it and the leader.
-        self.with_leader = "leader" in hears and self.place > 1 and cfg.radio.leader_weight > 0
+        # The leader's path matters only to a follower with robots between it and the leader, and
+        # only with constant spacing: with a time gap each robot's d_des follows its own speed, so
+        # no point of the leader's path says where a predecessor should be (tried: the chain's
+        # spacing errors grew eight- to thirteen-fold along K = 10, the leader's own speed or the
+        # follower's); the predecessor's plan alone is used then.
+        self.with_leader = (
+            "leader" in hears
+            and self.place > 1
+            and cfg.radio.leader_weight > 0
+            and cfg.platoon.spacing == "constant"
+        )
         self.weight = cfg.radio.leader_weight if self.with_leader else 0.0
         # (k - 1) desired distances of arc, each at most SPAN, and some to spare.
         self.leader_path = Trail((self.place - 1) * SPAN + 0.3)
