@@ -7,11 +7,12 @@ that tick, and says so in its diagnostics (``plan_age``, ``fallback``).
 
 A follower that also hears the leader (``predecessor_leader``, constant spacing) moves that
 prediction towards where its predecessor *should* be: on the leader's path (the first pose of
-each leader plan it received), (k - 1) desired distances of arc behind where the leader plans to
-be, k its place in the chain.  The point it aims d_des behind is ``(1 - w)`` the predecessor's
-planned position plus ``w`` that ideal one (``w = radio.leader_weight``).  An error of a robot ahead then reaches the
-robots behind weakened by ``1 - w`` at each link, instead of whole (docs/design.md).  Eq. 13
-keeps to the predecessor's observed position whatever the plans say.
+each leader plan it received), (k - 1) desired distances of arc behind where the leader plans
+to be, k its place in the chain.  The point it aims d_des behind is ``(1 - w)`` the
+predecessor's planned position plus ``w`` that ideal one (``w = radio.leader_weight``).  An
+error of a robot ahead then reaches the robots behind weakened by ``1 - w`` at each link,
+instead of whole (docs/design.md).  Eq. 13 keeps to the predecessor's observed position
+whatever the plans say.
 """
 
 from __future__ import annotations
