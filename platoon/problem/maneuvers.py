@@ -128,16 +128,12 @@ class Schedule:
         #: (first tick, chain) of every chain in force, the first at tick 0
         self.chains: list[tuple[int, tuple[str, ...]]] = [(0, tuple(chain))]
         self.leaving: dict[str, tuple[int, tuple[float, float]]] = {}
-        self.joining: dict[str, int] = {}  # joiner -> the tick it starts to move
         self.openings: list[Opening] = []
         steps = []  # (tick, order, what to do)
         for i, e in enumerate(events):
             if e.kind == "leave":
                 self.leaving[e.robot] = (self._tick(e.at), (e.x, e.y))
-                steps.append((self._tick(e.at), i, e))
-            else:
-                self.joining[e.robot] = self._tick(e.at) if not e.after else self._tick(e.at + e.open)
-                steps.append((self._tick(e.at + (e.open if e.after else 0.0)), i, e))
+            steps.append((self._tick(e.at + (e.open if e.kind == "join" and e.after else 0.0)), i, e))
         for tick, _, e in sorted(steps, key=lambda s: (s[0], s[1])):
             chain = list(self.chains[-1][1])
             if e.kind == "leave":

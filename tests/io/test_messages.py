@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, conforms, encode, parse
+from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, conforms, encode, parse, schema_for_key
 
 POSE = {"t": 1.5, "x": 0.25, "y": -0.5, "theta": 3.0, "robot": "f1"}
 
@@ -136,3 +136,18 @@ def test_poses_reads_what_split_then_parse_read():
         assert poses(payload) == [(r, parse(p, "pose")) for r, _, p in split(payload)], batch
     assert [m is None for _, m in poses(poses_payload(0.1, [nan, good, wrong]))] == [True, False, True]
     assert poses(b"\x00garbage") is None and split(b"\x00garbage") is None
+
+
+def test_the_radio_may_put_its_ready_only_and_each_sender_its_own_plan():
+    """Issue 27's keys in the access rules: written by their own nodes and no other."""
+    from platoon.io.auth import writes_of
+
+    k = Keys("r")
+    puts, served = writes_of(k, "radio")
+    assert puts == [k.radio_ready, k.node("radio")] and served == [k.radio_ready]
+    f2 = writes_of(k, "controller-f2")[0]
+    assert k.plan("f2") in f2 and k.plan("f1") not in f2 and k.radio_ready not in f2
+    assert k.plan("leader") in writes_of(k, "leader")[0]
+    assert k.topology in writes_of(k, "world")[0] and k.topology in writes_of(k, "world")[1]
+    assert schema_for_key(k.plan("f3")) == "plan" and schema_for_key(k.radio_ready) == "radio_ready"
+    assert schema_for_key(k.topology) == "topology"
