@@ -26,7 +26,7 @@ from platoon.config import Config
 from platoon.control.observation import FrameBuffer, observe
 from platoon.control.registry import build as build_controller
 from platoon.io.messages import Keys, encode, parse
-from platoon.io.transport import Bus
+from platoon.io.transport import Bus, Inbox
 from platoon.io.wire import FrameFeed, in_sequence
 from platoon.problem.chain import predecessor, robot_names
 from platoon.problem.radio import PlanBook, parse_plan, senders
@@ -120,6 +120,29 @@ class FollowerShell:
         self.bus.put(self.diag_key, encode(diag))
 
 
+#: what :func:`next_message` returns once the run's final ``camera/ready`` came
+END = ("", b"")
+
+
+def next_message(inbox: Inbox, keys: Keys, wait: bool) -> tuple[str, bytes] | None:
+    """The next message of ``inbox`` that is not a ``camera/ready``: waited for, or None when none.
+
+    :data:`END` when the world's final ``camera/ready`` comes first: it ends a wait on a node
+    that is no more.
+    """
+    while True:
+        item = inbox.get(1.0) if wait else inbox.try_get()
+        if item is None:
+            if wait:
+                continue
+            return None
+        if item[0] != keys.camera_ready:
+            return item
+        msg = parse(item[1], "ready")
+        if msg is not None and msg.get("final"):
+            return END
+
+
 class RadioFeed:
     """The radio's ``radio/ready`` messages, each plan into the book of the follower it is for.
 
@@ -142,18 +165,10 @@ class RadioFeed:
         """Take the radio's readies up to ``tick``; False when the run ended meanwhile."""
         wait, self.joining = self.wait and not self.joining, False
         while self.tick < tick:
-            item = self.inbox.get(1.0) if wait else self.inbox.try_get()
-            if item is None:
-                if wait:
-                    continue
-                return True
-            key, payload = item
-            if key == self.keys.camera_ready:
-                msg = parse(payload, "ready")
-                if msg is not None and msg.get("final"):
-                    return False
-                continue
-            msg = parse(payload, "radio_ready")
+            item = next_message(self.inbox, self.keys, wait)
+            if item is None or item is END:
+                return item is None
+            msg = parse(item[1], "radio_ready")
             if msg is None or not isinstance(msg["tick"], int):
                 self.dropped += 1
                 continue
@@ -193,19 +208,10 @@ class ChainFeed:
     def take_until(self, tick: int) -> bool:
         """The chain in force at ``tick``, waited for at a change; False when the run ended meanwhile."""
         while True:
-            due = tick in self.changes and self.tick < tick
-            item = self.inbox.get(1.0) if due else self.inbox.try_get()
-            if item is None:
-                if due:
-                    continue
-                return True
-            key, payload = item
-            if key == self.keys.camera_ready:
-                ready = parse(payload, "ready")
-                if ready is not None and ready.get("final"):
-                    return False
-                continue
-            self._take(payload)
+            item = next_message(self.inbox, self.keys, tick in self.changes and self.tick < tick)
+            if item is None or item is END:
+                return item is None
+            self._take(item[1])
 
 
 def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
