@@ -70,6 +70,11 @@ def demo(
             cfg = cfg.replace("sim.duration", duration, source="--duration")
     except ConfigError as exc:
         fail(str(exc))
+    if cfg.events or cfg.listening():
+        # The one-process loop has neither: it would run a plain chain of every robot, silently.
+        radio = f"a radio (platoon.topology = {cfg.platoon.topology})"
+        what = "maneuvers ([[events]])" if cfg.events else radio
+        fail(f"platoon demo has no radio and no maneuvers; the config has {what}: use platoon run")
     check_plugins(cfg)
     if json_out is not None:
         check_writable("--json", json_out)

@@ -177,6 +177,13 @@ def test_demo_checks_its_flags_like_run(args):
     assert out.returncode == 2 and len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
 
 
+@pytest.mark.parametrize("args", [("maneuvers",), ("--set", "platoon.topology=predecessor")])
+def test_demo_refuses_what_its_loop_has_not_a_radio_or_maneuvers(args):
+    out = run("demo", *args)
+    errors = [line for line in out.stderr.splitlines() if line.strip()]
+    assert out.returncode == 2 and len(errors) == 1 and "use platoon run" in errors[0], out.stderr
+
+
 def test_a_used_run_id_is_not_overwritten_without_asking(tmp_path):
     path = tmp_path / "same.mcap"
     first = run("run", "--duration", "1", "--record", str(path))
