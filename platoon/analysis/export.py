@@ -21,6 +21,12 @@ library; ``dataframes(rec)`` the same as pandas DataFrames (the ``platoon[analys
     One row per ``world/events`` message: t_s, kind, robots (space-separated), tick.
 ``leader_events``
     The leader path's events from the recording's metadata: t_s, name.
+``plans``
+    Issue 27's radio: one row per plan delivered (``radio/ready``): tick, t_s (its arrival),
+    receiver, sender, made_tick, made_t_s, age_s.  Empty without a radio.
+``topology``
+    Issue 27's maneuvers: one row per chain in force (``topology``): tick, t_s, chain
+    (space-separated, leader first).  Empty without events.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from platoon.io.recording import Recording
 __all__ = ["FORMATS", "TABLES", "tables", "dataframes", "write_tables"]
 
 #: The tables, in the order they are written.
-TABLES = ("poses", "commands", "frames", "diagnostics", "events", "leader_events")
+TABLES = ("poses", "commands", "frames", "diagnostics", "events", "leader_events", "plans", "topology")
 FORMATS = ("csv", "parquet")
 
 #: Diagnostics keys and the unit suffix of their column.
@@ -50,6 +56,8 @@ _UNITS = {
     "margin": "margin_m",
     "solve_ms": "solve_ms",
     "solver_ms": "solver_ms",
+    "plan_age": "plan_age_s",
+    "leader_plan_age": "leader_plan_age_s",
 }
 
 
@@ -146,6 +154,30 @@ def _events(rec: Recording) -> dict[str, list[Any]]:
     return _columns(rows, ["t_s", "kind", "robots", "tick"])
 
 
+def _plans(rec: Recording) -> dict[str, list[Any]]:
+    rows = []
+    for ready in rec.topic("radio/ready"):
+        plans, now = ready.get("plans"), ready.get("t")
+        if not isinstance(plans, dict) or not isinstance(now, (int, float)):
+            continue
+        for receiver, got in plans.items():
+            for p in got if isinstance(got, list) else []:
+                if not isinstance(p, dict) or not isinstance(p.get("t"), (int, float)):
+                    continue
+                row = {"tick": ready.get("tick"), "t_s": now, "receiver": receiver, "sender": p.get("robot")}
+                row.update(made_tick=p.get("tick"), made_t_s=p["t"], age_s=round(now - p["t"], 9))
+                rows.append(row)
+    return _columns(rows, ["tick", "t_s", "receiver", "sender", "made_tick", "made_t_s", "age_s"])
+
+
+def _topology(rec: Recording) -> dict[str, list[Any]]:
+    rows = [
+        {"tick": m.get("tick"), "t_s": m.get("t"), "chain": " ".join(map(str, m.get("chain") or []))}
+        for m in rec.topic("topology")
+    ]
+    return _columns(rows, ["tick", "t_s", "chain"])
+
+
 def tables(rec: Recording) -> dict[str, dict[str, list[Any]]]:
     """Every table of :data:`TABLES` as columns (name -> values), rows in recording order."""
     lead = [{"t_s": e["t"], "name": e["name"]} for e in leader_events(rec)]
@@ -156,6 +188,8 @@ def tables(rec: Recording) -> dict[str, dict[str, list[Any]]]:
         "diagnostics": _diagnostics(rec),
         "events": _events(rec),
         "leader_events": _columns(lead, ["t_s", "name"]),
+        "plans": _plans(rec),
+        "topology": _topology(rec),
     }
 
 

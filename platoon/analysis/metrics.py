@@ -94,6 +94,11 @@ def predecessor_in_force(rec: Recording, robot: str):
     return at
 
 
+def _ahead(truth: Truth, pred_at):
+    """``t -> the true pose of the predecessor in force at t`` (None: none then, or no pose)."""
+    return lambda t: truth.get(pred_at(t) or "", {}).get(t)
+
+
 def _chain_truth(rec: Recording, names: list[str]) -> Truth:
     return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
 
@@ -121,21 +126,20 @@ def follower_metrics(
     for n in names:
         if n == "leader":
             continue
-        pred_at = predecessor_in_force(rec, n)
-        none: dict[float, np.ndarray] = {}
+        ahead_at = _ahead(truth, predecessor_in_force(rec, n))
         cmds = _by_tick(rec.topic(f"cmd/{n}"))
         diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
         d_des = _d_des_in_force(diags, Ts, d_safe + eps)
         gaps, errs, spacing = [], [], []
         for t, pose in truth[n].items():
-            lead = truth.get(pred_at(t) or "", none).get(t)
+            lead = ahead_at(t)
             if lead is not None:
                 gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
                 if t >= 2.0 - 1e-9:  # after the start-up transient, as string_stability
                     spacing.append(gaps[-1] - d_des(t))
         for tick in sorted(cmds):
             t = round(tick * Ts, 6)
-            own, ahead = truth[n].get(t), truth.get(pred_at(t) or "", none).get(t)
+            own, ahead = truth[n].get(t), ahead_at(t)
             if own is None or ahead is None:
                 continue
             d = ahead[:2] - own[:2]
@@ -149,7 +153,7 @@ def follower_metrics(
             else np.zeros((0, 2))
         )
         t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
-        gap_t = np.array([t for t in truth[n] if truth.get(pred_at(t) or "", none).get(t) is not None])
+        gap_t = np.array([t for t in truth[n] if ahead_at(t) is not None])
         omega_over, gap_over = 0.0, 0.0
         if decel_start is not None and len(om):
             after = t_cmd >= decel_start

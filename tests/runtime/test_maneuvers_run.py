@@ -4,6 +4,7 @@ import math
 
 import pytest
 
+from platoon.analysis.export import tables
 from platoon.analysis.metrics import summary
 from platoon.analysis.replay import replay
 from platoon.config import load_config
@@ -24,6 +25,7 @@ def test_a_robot_leaves_one_joins_at_the_tail_one_cuts_in_and_the_run_replays_ex
     topo = sorted(rec.topic("topology"), key=lambda m: m["tick"])
     assert [(m["tick"], tuple(m["chain"])) for m in topo] == cfg.schedule().chains
     assert topo[-1]["chain"] == ["leader", "f1", "f7", "f2", "f4", "f5", "f6"]
+    assert tables(rec)["topology"]["chain"][-1] == "leader f1 f7 f2 f4 f5 f6"
     assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
     s = summary(rec)
     assert s["ground_truth"]["min_robot_distance_m"] >= cfg.mpc.d_safe  # any two robots, always

@@ -2,6 +2,7 @@
 
 import pytest
 
+from platoon.analysis.export import tables
 from platoon.analysis.metrics import summary
 from platoon.analysis.replay import replay
 from platoon.config import load_config
@@ -60,6 +61,10 @@ def test_lossy_late_plans_arrive_as_each_links_draws_say_and_the_emergency_stop_
             r: [(p["robot"], p["tick"]) for p in v] for r, v in want.items()
         }, n
         assert all(p["tick"] <= n - 2 for v in got.values() for p in v)  # 0.2 s: two ticks at least
+    # As a table: one row per plan delivered, each at least the 0.2 s of latency old.
+    plans = tables(rec)["plans"]
+    assert len(plans["age_s"]) == sum(len(v) for r in readies for v in r["plans"].values())
+    assert min(plans["age_s"]) >= 0.2 and set(plans["receiver"]) == {"f1", "f2", "f3"}
     lost = readies[-1]["lost"] / readies[-1]["sent"]
     assert 0.2 < lost < 0.4, lost
     s = summary(rec)
