@@ -133,11 +133,18 @@ class Config:
     def listening(self) -> dict[str, tuple[str, ...]]:
         """Whom each follower hears over the radio (its ``radio.listen``, else ``platoon.topology``'s).
 
-        Only followers that hear someone; empty: no radio in the run.
+        Only followers that hear someone; empty: no radio in the run.  With maneuvers, whom it
+        hears in any chain in force (a follower uses the plan of its predecessor of the moment).
         """
         names = robot_names(self.platoon.followers)
         given = {r: self.for_robot(r).radio.listen for r in names[1:]} if self.robots else {}
-        return listening(self.platoon.topology, names, given)
+        if not self.events:
+            return listening(self.platoon.topology, names, given)
+        out: dict[str, tuple[str, ...]] = {}
+        for _, chain in self.schedule().chains:
+            for robot, heard in listening(self.platoon.topology, chain, given).items():
+                out[robot] = tuple(dict.fromkeys((*out.get(robot, ()), *heard)))
+        return {r: out[r] for r in names if r in out}
 
     def schedule(self) -> Schedule:
         """Who follows whom at every tick, and each robot's role (the ``[[events]]``' maneuvers)."""
@@ -408,10 +415,6 @@ def _check_events(cfg: Config, names: list[str], source: str) -> None:
     """Each event names robots of the run that are where it needs them (one-line ConfigError)."""
     if not cfg.events:
         return
-    if cfg.listening():
-        raise ConfigError(
-            f"{source}: events: maneuvers with a radio are not supported yet (platoon.topology = camera)"
-        )
     chain = [n for n in names if n not in joiners(cfg.events)]
     for i, e in enumerate(cfg.events):
         where = f"{source}: events[{i}] ({e.kind} {e.robot} at {e.at:g} s)"

@@ -466,11 +466,10 @@ class HybridMPCPolicy:
         # The distances of this step [m]: Eq. 13's margin, and the desired one (spacing policy).
         diag: dict = {"margin": ctrl.params.margin}
         d_des = ctrl.params.desired_distance(ctrl.omega_prev)
-        lead_plan = None
-        if self.plans is not None:
+        lead_plan, role = None, obs.extra.get("role")
+        if self.plans is not None and role is None:  # (out of the chain: no predecessor to predict)
             lead_plan, said = self.plans.prediction(obs, d_des)
             diag.update(said)
-        role = obs.extra.get("role")
         own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
         if role is not None:  # a maneuver (issue 27): out of the chain, to a parking point or parked
             lead = leave_point(own, obs.extra.get("park"), d_des, t) if role == "leaving" else None

@@ -53,7 +53,7 @@ class PlanUse:
     def __init__(self, cfg: Config, robot: str) -> None:
         self.cfg, self.robot = cfg, robot
         hears = cfg.listening().get(robot, ())
-        self.place = follower_index(robot)
+        self.place = follower_index(robot)  # its place in the chain, unless a maneuver's says
         # The leader's path matters only to a follower with robots between it and the leader, and
         # only with constant spacing: with a time gap each robot's d_des follows its own speed, so
         # no point of the leader's path says where a predecessor should be (tried: the chain's
@@ -61,13 +61,15 @@ class PlanUse:
         # follower's); the predecessor's plan alone is used then.
         self.with_leader = (
             "leader" in hears
-            and self.place > 1
+            and (self.place > 1 or bool(cfg.events))
             and cfg.radio.leader_weight > 0
             and cfg.platoon.spacing == "constant"
         )
         self.weight = cfg.radio.leader_weight if self.with_leader else 0.0
         # (k - 1) desired distances of arc, each at most SPAN, and some to spare.
-        self.leader_path = Trail((self.place - 1) * SPAN + 0.3)
+        # With maneuvers its place may grow, up to every follower of the run.
+        most = cfg.platoon.followers if cfg.events else self.place
+        self.leader_path = Trail((most - 1) * SPAN + 0.3)
         self.leader_tick = -1
 
     def _leader(self, held: dict[str, Any]) -> None:
@@ -101,12 +103,13 @@ class PlanUse:
             return None, {"plan_age": age, "fallback": True}
         pts = align_plan(np.asarray(held["plan"], dtype=float)[:, :2], held["t"], obs.t, Ts, N)
         said: dict[str, Any] = {"plan_age": age, "fallback": False, "plan_tick": held["tick"]}
-        if self.with_leader:
+        place = int(obs.extra.get("place", self.place))
+        if self.with_leader and place > 1:
             lead, lead_age = self._fresh(obs, "leader")
             if lead is not None:
                 self._leader(lead)
                 ahead = align_plan(np.asarray(lead["plan"], dtype=float)[:, :2], lead["t"], obs.t, Ts, N)
-                ideal = self._ideal(ahead, (self.place - 1) * d_des)
+                ideal = self._ideal(ahead, (place - 1) * d_des)
                 if ideal is not None:
                     pts = (1.0 - self.weight) * pts + self.weight * ideal
                     said["leader_tick"] = lead["tick"]

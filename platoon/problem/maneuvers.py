@@ -182,12 +182,13 @@ class Schedule:
 
         ``chain`` is the chain in force (the ``topology`` key's; default the schedule's).  In the
         chain: its predecessor, and ``opening`` (0..1) while it opens a gap for a joiner.  Out of
-        it: itself, and ``role`` "leaving" with the ``park`` point, or "parked".
+        it: itself, and ``role`` "leaving" with the ``park`` point, or "parked".  ``place``: its
+        place in the chain (1 behind the leader), for a follower that hears the leader.
         """
         chain = tuple(chain) if chain is not None else self.chain(tick)
         if robot in chain and chain.index(robot) > 0:
-            s = self.opening(robot, tick)
-            return chain[chain.index(robot) - 1], ({"opening": s} if s > 0 else {})
+            s, place = self.opening(robot, tick), chain.index(robot)
+            return chain[place - 1], ({"opening": s, "place": place} if s > 0 else {"place": place})
         if robot in self.leaving and tick >= self.leaving[robot][0]:
             return robot, {"role": "leaving", "park": list(self.park(robot))}
         return robot, {"role": "parked"}

@@ -28,11 +28,11 @@ def test_the_schedule_takes_a_leaver_out_puts_joiners_in_and_opens_a_gap_first()
     # f2 opens the gap from 20 s (tick 182), ramped over three quarters of the 4 s, until f7 is in.
     ramp = [s.opening("f2", k) for k in (181, 182, 200, 209, 218, 219)]
     assert ramp[0] == 0 and 0 < ramp[1] < ramp[2] < 1 and ramp[3] == ramp[4] == 1 and ramp[5] == 0
-    assert s.situation("f2", 200) == ("f1", {"opening": ramp[2]})
+    assert s.situation("f2", 200) == ("f1", {"opening": ramp[2], "place": 2})
     assert s.situation("f3", 100) == ("f3", {"role": "leaving", "park": [1.6, 0.95]})
     assert s.situation("f7", 0) == ("f7", {"role": "parked"})
     # The chain the world announced is the one a follower takes, whatever its own schedule says.
-    assert s.situation("f4", 80, ("leader", "f4")) == ("leader", {})
+    assert s.situation("f4", 80, ("leader", "f4")) == ("leader", {"place": 1})
 
 
 def test_events_round_trip_through_the_recorded_config_and_a_run_without_any_has_no_key():
@@ -81,6 +81,10 @@ def test_a_robot_that_left_may_join_again():
     assert s.chain(50) == ("leader", "f1", "f3", "f2")
 
 
-def test_maneuvers_with_a_radio_are_refused_for_now():
-    with pytest.raises(ConfigError, match="not supported yet"):
-        load_config("maneuvers", ["platoon.topology=predecessor"])
+def test_with_maneuvers_a_follower_hears_whom_it_follows_in_any_chain_in_force():
+    cfg = load_config("maneuvers", ["platoon.topology=predecessor"])
+    hears = cfg.listening()
+    assert hears["f4"] == ("f3", "f2") and hears["f2"] == ("f1", "f7") and hears["f7"] == ("f1",)
+    assert hears["f6"] == ("f5",) and "f3" in hears  # f3 heard f2 while it was in the chain
+    s = cfg.schedule()
+    assert s.situation("f2", 300) == ("f7", {"place": 3}) and s.situation("f4", 80) == ("f2", {"place": 3})

@@ -14,9 +14,13 @@ from platoon.runtime.launcher import launch
 pytestmark = pytest.mark.slow
 
 
-def test_a_robot_leaves_one_joins_at_the_tail_one_cuts_in_and_the_run_replays_exactly(tmp_path):
-    """f3 leaves at 8 s, f6 joins at the tail at 14 s, f7 after f1 at 20 s (re-formed at 24 s); 28 s of it."""
-    over = ["sim.duration=28.0"]
+@pytest.mark.parametrize("topology", ["camera", "predecessor_leader"])
+def test_a_robot_leaves_one_joins_at_the_tail_one_cuts_in_and_the_run_replays_exactly(tmp_path, topology):
+    """f3 leaves at 8 s, f6 joins at the tail at 14 s, f7 after f1 at 20 s (re-formed at 24 s); 28 s of it.
+
+    With the radio too: each follower uses the plan of its predecessor in force.
+    """
+    over = ["sim.duration=28.0", f"platoon.topology={topology}"]
     cfg = load_config("maneuvers", over)
     res = launch(cfg, "maneuvers", over, record=tmp_path / "m.mcap")
     assert res.ok, res.returncodes
@@ -41,6 +45,12 @@ def test_a_robot_leaves_one_joins_at_the_tail_one_cuts_in_and_the_run_replays_ex
     opened = max(d["d_des"] for d in rec.topic("mpc/f2/diagnostics"))
     assert abs(opened - (2 * d_des + 2 * cfg.world.robot_radius)) < 0.01
     assert rec.topic("mpc/f6/diagnostics")[0]["status"] == "parked"  # until it joined
+    if topology != "camera":  # f2 took f7's plans once f7 was its predecessor, and f1's before
+        used = {d["tick"]: d.get("plan_tick") for d in rec.topic("mpc/f2/diagnostics")}
+        assert used[240] == 239 and s["followers"]["f2"]["fallback_share"] < 0.05
+        got = tables(rec)["plans"]
+        pairs = set(zip(got["sender"], got["receiver"]))
+        assert {("f1", "f2"), ("f7", "f2"), ("f2", "f4"), ("f3", "f4")} <= pairs
     out = replay(rec)
     assert not out.mismatches and not out.missing_frames, out.mismatches[:3]
     assert all(n > 0 for n in out.compared.values())
