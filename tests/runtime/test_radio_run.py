@@ -92,3 +92,29 @@ def test_a_robot_of_its_own_list_hears_only_whom_it_names(tmp_path):
     f2 = rec.topic("mpc/f2/diagnostics")
     assert f2 and all(d["fallback"] for d in f2)  # its predecessor's plan: never heard
     assert not any("fallback" in d for d in rec.topic("mpc/f1/diagnostics"))
+
+
+def test_a_sender_that_dies_never_holds_up_a_lockstep_tick(tmp_path, faults):
+    """predecessor topology, brake: f1's controller killed at tick 10; the radio goes on, f2 falls back."""
+    import signal
+
+    over = ["platoon.followers=3", "platoon.topology=predecessor", "run.on_failure=brake", "sim.duration=4.0"]
+    over.append("run.controllers_per_process=1")  # f1 alone in its process
+    cfg = load_config(None, over)
+    fault = faults.At("controller-f1", signal.SIGKILL, 10, cfg.mpc.Ts)
+    res = launch(cfg, None, over, record=tmp_path / "dead.mcap", on_spawn=fault.spawn, on_tick=fault.tick)
+    assert fault.sent is not None and res.failed == ["controller-f1"]
+    assert res.done is not None and res.done["reason"] == "duration"  # every tick, to the end
+    rec = read_recording(res.recording)
+    readies = [r for r in rec.topic("radio/ready") if not r.get("final")]
+    assert sorted(r["tick"] for r in readies) == list(range(len(readies))) and readies[-1]["missing"] == 0
+    last = max(p["tick"] for p in rec.topic("radio/plan/f1"))
+    f2 = {d["tick"]: d for d in rec.topic("mpc/f2/diagnostics")}
+    # f1's plans age past radio.max_age: f2 falls back from then on, and keeps deciding.
+    stale = last + 1 + int(cfg.radio.max_age / cfg.mpc.Ts + 1e-9)
+    assert all(f2[k]["fallback"] for k in f2 if k > stale) and max(f2) == ticks(cfg) - 1
+    assert summary(rec)["ground_truth"]["min_robot_distance_m"] >= cfg.mpc.d_safe
+
+
+def ticks(cfg):
+    return int(round(cfg.sim.duration / cfg.mpc.Ts))
