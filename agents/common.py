@@ -12,7 +12,7 @@ from platoon.config import Config
 from platoon.errors import UsageError
 from platoon.io.messages import Keys, encode
 from platoon.io.wire import config_answer, served_config
-from platoon.problem.chain import follower_index, node_names, robot_names
+from platoon.problem.chain import follower_index, robot_names
 from platoon.shipped import platoon_version
 
 if TYPE_CHECKING:
@@ -166,4 +166,4 @@ def nice(increment: int) -> None:
 
 def expected_nodes(cfg: Config) -> list[str]:
     """Liveliness names of the nodes the world waits for before the first tick."""
-    return node_names(cfg.platoon.followers, radio=bool(cfg.listening()))
+    return cfg.node_names()

@@ -159,7 +159,6 @@ class RadioFeed:
         # The world's final camera/ready ends a wait on a radio that is no more.
         self.inbox = bus.inbox(keys.radio_ready, keys.camera_ready)
         self.tick = -1  # the newest tick whose plans are taken
-        self.dropped = 0
 
     def take_until(self, tick: int) -> bool:
         """Take the radio's readies up to ``tick``; False when the run ended meanwhile."""
@@ -170,8 +169,7 @@ class RadioFeed:
                 return item is None
             msg = parse(item[1], "radio_ready")
             if msg is None or not isinstance(msg["tick"], int):
-                self.dropped += 1
-                continue
+                continue  # unreadable: not the ready waited for
             if msg.get("final"):
                 return False
             if msg.get("gone"):  # the radio was given up: no more waiting

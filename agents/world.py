@@ -70,6 +70,7 @@ class WorldNode:
         self.put_clock = bus.serve_latest(keys.clock)
         #: maneuvers: the chain in force, published at the start and at each change (issue 27)
         self.schedule = cfg.schedule() if cfg.events else None
+        self.changes = set(self.schedule.changes()) if self.schedule is not None else set()
         self.put_topology = bus.serve_latest(keys.topology) if self.schedule is not None else None
         bus.ready()
 
@@ -273,7 +274,7 @@ class WorldNode:
             t = round(tick * Ts, 9)
             if self.stop_requested(t):
                 return self.stopped(t, tick)
-            if self.schedule is not None and self.put_topology and tick in self.schedule.changes():
+            if tick in self.changes and self.schedule is not None and self.put_topology is not None:
                 # Before the tick's clock: the followers wait for it at a change.
                 chain = list(self.schedule.chain(tick))
                 self.put_topology(encode({"t": t, "tick": tick, "chain": chain}))

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from platoon.errors import ConfigError
-from platoon.problem.chain import robot_names
+from platoon.problem.chain import node_names, robot_names
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.maneuvers import Event, Schedule, events_from, joiners
@@ -145,6 +145,10 @@ class Config:
             for robot, heard in listening(self.platoon.topology, chain, given).items():
                 out[robot] = tuple(dict.fromkeys((*out.get(robot, ()), *heard)))
         return {r: out[r] for r in names if r in out}
+
+    def node_names(self) -> list[str]:
+        """Liveliness names of the nodes this run needs before its first tick (the radio's if any)."""
+        return node_names(self.platoon.followers, radio=bool(self.listening()))
 
     def schedule(self) -> Schedule:
         """Who follows whom at every tick, and each robot's role (the ``[[events]]``' maneuvers)."""

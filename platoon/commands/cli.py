@@ -274,9 +274,7 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
 
 def _check_external(cfg: Config, external: list[str]) -> None:
     """Every ``--external`` a node of this run, or exit 2."""
-    from platoon.problem.chain import node_names
-
-    known = node_names(cfg.platoon.followers, radio=bool(cfg.listening()))
+    known = cfg.node_names()
     for name in external:
         if name not in known:
             fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")

@@ -189,6 +189,10 @@ class Radio:
         # Sorted by (sender, receiver) in the chain's order: the order draws are made in.
         pairs = sorted(links, key=lambda p: (index[p[0]], index[p[1]]))
         self.links = {p: LinkState(links[p], seed, index[p[0]], index[p[1]]) for p in pairs}
+        #: sender -> its links, (receiver, state), in the order draws are made in
+        self.outgoing: dict[str, list[tuple[str, LinkState]]] = {}
+        for (s, r), state in self.links.items():
+            self.outgoing.setdefault(s, []).append((r, state))
         self.Ts = Ts
         self.in_air: list[tuple[int, int, str, dict[str, Any]]] = []  # (arrival tick, order, to, plan)
         self.order = 0
@@ -200,10 +204,8 @@ class Radio:
 
         ``where`` gives the robots' positions [m] for the links' range (None: all in range).
         """
-        sender = plan["robot"]
-        for (s, r), state in self.links.items():
-            if s != sender:
-                continue
+        s = plan["robot"]
+        for r, state in self.outgoing.get(s, ()):
             dist = 0.0
             if where is not None and s in where and r in where:
                 dist = math.hypot(where[s][0] - where[r][0], where[s][1] - where[r][1])

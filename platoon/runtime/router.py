@@ -96,9 +96,7 @@ class RunRouter:
         """Credentials (``run.secure``), certificates (``tls/``), then the session itself."""
         secure: dict[str, Any] = {}
         if cfg.run.secure:
-            from platoon.problem.chain import node_names
-
-            nodes = [*node_names(cfg.platoon.followers, radio=bool(cfg.listening())), "world", "viewer"]
+            nodes = [*cfg.node_names(), "world", "viewer"]
             self.auth = RunAuth(auth_folder, nodes)
             secure = {"auth": self.auth.router_auth(), "acl": access_control(self.keys, nodes)}
         #: where the run's own nodes connect, if not the listen endpoint (loopback beside TLS)

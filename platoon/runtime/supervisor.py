@@ -14,7 +14,6 @@ import zenoh
 
 from platoon.config import Config
 from platoon.io.messages import Keys, encode, parse
-from platoon.problem.chain import node_names
 from platoon.runtime.processes import Child, Unit, process_state
 from platoon.runtime.router import fifo
 
@@ -146,6 +145,7 @@ class Supervisor:
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
         up = self.up
+        needed = self.cfg.node_names()  # the nodes the first tick waits for, once
         waiting_for: list[str] | None = None
         gone_since: dict[str, float] = {}
         self.progress = time.monotonic()
@@ -164,11 +164,7 @@ class Supervisor:
                 break
             self._messages()
             if self.on_waiting is not None and result.ticks == 0:
-                missing = [
-                    n
-                    for n in node_names(self.cfg.platoon.followers, radio=bool(self.cfg.listening()))
-                    if n not in up
-                ]
+                missing = [n for n in needed if n not in up]
                 if missing != waiting_for:
                     waiting_for = missing
                     self.on_waiting(missing)
