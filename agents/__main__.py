@@ -13,7 +13,8 @@ import os
 import signal
 import sys
 
-KINDS = ("world", "camera", "radio", "controller", "leader", "recorder", "viewer")
+from agents.nodes import KINDS
+
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: Environment variable in which the launcher passes its PID to the nodes it starts.
 LAUNCHER_PID = "PLATOON_LAUNCHER_PID"
@@ -100,6 +101,7 @@ def run_node(
     from platoon.config import load_config
     from platoon.errors import PlatoonError, UsageError
     from platoon.io.messages import Keys
+    from platoon.runtime.paths import RunPaths
 
     try:
         cfg = load_config(config, overrides)
@@ -117,6 +119,8 @@ def run_node(
             tls_dir=tls_dir,
             adopt=config is None and not overrides,
             command=command_line(kind, run, config, robot, connect, overrides),
+            record=RunPaths.of(run, record).recording if kind == "recorder" else None,
+            foxglove=foxglove,
         )
         if kind == "controller" and not ctx.adopt:
             ctx.check_robots()  # before connecting: a wrong --robot is bad usage, whatever the router does
@@ -125,37 +129,22 @@ def run_node(
 
             for mine in robots_of(robot):  # a kind this host cannot import: one line, exit 2
                 resolve(cfg.for_robot(mine).controller.kind)
-        log.info("%s node of run %s on %s", kind, run, connect)
-        if kind == "recorder":
-            from agents import recorder
-            from platoon.runtime.paths import RunPaths
-
-            return recorder.main(ctx, RunPaths.of(run, record).recording)
         if kind == "viewer":
-            from agents import viewer
+            from platoon.io.transport import parse_address
 
             try:
-                viewer.parse_address(foxglove)
+                parse_address(foxglove)
             except ValueError as exc:
                 raise UsageError(f"--foxglove: {exc}") from None
-            return viewer.main(ctx, foxglove)
-        module = __import__(f"agents.{kind}", fromlist=["main"])
-        code: int = module.main(ctx)
-        log.info("%s node done (exit %d)", kind, code)
-        return code
-    except KeyboardInterrupt:
-        log.info("%s node interrupted", kind)
-        return 130
     except PlatoonError as exc:
-        if exc.exit_code == 0:  # nothing wrong (a restarted node that came after the end)
-            log.info("%s node: %s", kind, exc)
-            return 0
         print(f"error: {kind}: {exc}", file=sys.stderr)
         return exc.exit_code
-    except Exception:
-        # A bug, not bad usage: the traceback goes to the node's log and the launcher sees exit 1.
-        log.exception("%s node crashed", kind)
-        return 1
+    log.info("%s node of run %s on %s", kind, run, connect)
+    from agents.common import nice
+    from agents.nodes import NICE, serve
+
+    nice(NICE.get(kind, 0))
+    return serve(kind, ctx)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,13 +9,12 @@ delivered, the frames sent per robot and the ``camera/poses`` messages sent so f
 from __future__ import annotations
 
 import heapq
-import json
 
 import numpy as np
 
 from agents.common import NodeContext
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, parse, poses, poses_payload
+from platoon.io.messages import Keys, encode, encode_frame, parse, poses, poses_payload
 from platoon.io.transport import Bus, Sample
 from platoon.io.wire import in_sequence
 from platoon.problem.chain import robot_names
@@ -83,8 +82,7 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
                 obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))
                 if obs is not None:
                     delay = obs.pop("delay")
-                    # A broken camera sends broken numbers: NaN goes out as JSON's NaN token.
-                    payload = json.dumps(obs, separators=(",", ":"), sort_keys=True).encode()
+                    payload = encode_frame(obs)  # a broken camera's NaN goes out as NaN
                     heapq.heappush(pending, (tf + delay, order, n, tf, payload))
                     order += 1
         out = []

@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 import logging
 import os
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
 from platoon.errors import UsageError
@@ -16,9 +19,21 @@ from platoon.problem.chain import follower_index, robot_names
 from platoon.shipped import platoon_version
 
 if TYPE_CHECKING:
-    from platoon.io.bus import ZenohBus
+    from platoon.io.transport import Bus
 
 log = logging.getLogger("agents")
+
+
+@dataclass(frozen=True)
+class Waits:
+    """How a node that polls (the recorder) waits: on the processes engine, by the wall clock.
+
+    ``sleep(seconds)`` when it has nothing to do; ``settled(since)`` whether the run is quiet
+    enough to end, the world's done having come at ``since`` (time.monotonic()).
+    """
+
+    sleep: Callable[[float], None] = time.sleep
+    settled: Callable[[float], bool] = lambda since: time.monotonic() - since > 0.15
 
 
 @dataclass
@@ -41,6 +56,18 @@ class NodeContext:
     agreed: bool = False
     #: the command line it was started with (provenance), e.g. ``python -m agents camera --run ID``
     command: str = ""
+    #: the recorder's output (None: the run's default, recordings/<run>.mcap)
+    record: Path | None = None
+    #: the viewer's Foxglove server address, HOST:PORT
+    foxglove: str = "127.0.0.1:8765"
+    #: the one-process engine: a node's bus by its name (None: a Zenoh session of its own)
+    open_bus: Callable[[str], Bus] | None = None
+    #: how a polling node waits (the one-process engine waits on its scheduler)
+    waits: Waits = field(default_factory=Waits)
+    #: the one-process engine: a recording the recorder fills as it writes (what the run holds)
+    keep: Any = None
+    #: the one-process engine: followers whose controller is given, not built from the config
+    controllers: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def keys(self) -> Keys:
@@ -52,8 +79,15 @@ class NodeContext:
         """Every robot of the run, leader first."""
         return robot_names(self.cfg.platoon.followers)
 
-    def bus(self, name: str) -> ZenohBus:
-        """A Zenoh session for the node called ``name`` (its liveliness name); a context manager."""
+    def bus(self, name: str) -> Bus:
+        """The bus of the node called ``name`` (its liveliness name); a context manager.
+
+        A Zenoh session of its own, or (the one-process engine) the engine's bus for it.
+        """
+        if self.open_bus is not None:
+            bus = self.open_bus(name)
+            bus.announce = encode(self.provenance(name))  # type: ignore[attr-defined]
+            return bus
         from platoon.io.auth import read_credential
         from platoon.io.bus import ZenohBus
 
@@ -119,7 +153,7 @@ class NodeContext:
             more = f" (and {len(diff) - 3} more)" if len(diff) > 3 else ""
             raise UsageError(f"config differs from the run's: {shown}{more}")
 
-    def _over_already(self, bus: ZenohBus) -> None:
+    def _over_already(self, bus: Bus) -> None:
         """A restarted node, subscribed and declared: if the world's done is out, end now.
 
         Its subscriptions went first, so a done after this is received as usual; one before it
@@ -162,8 +196,3 @@ def nice(increment: int) -> None:
         os.nice(increment)
     except OSError as exc:
         log.debug("nice(%d) refused: %s", increment, exc)
-
-
-def expected_nodes(cfg: Config) -> list[str]:
-    """Liveliness names of the nodes the world waits for before the first tick."""
-    return cfg.node_names()

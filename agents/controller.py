@@ -17,15 +17,17 @@ import contextlib
 import dataclasses
 import time
 from collections import deque
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from agents.common import NodeContext, nice, robots_of
+from agents.common import NodeContext, robots_of
 from platoon.config import Config
 from platoon.control.observation import FrameBuffer, observe
+from platoon.control.protocol import FollowerPolicy
 from platoon.control.registry import build as build_controller
-from platoon.io.messages import Keys, encode, parse
+from platoon.io.messages import Keys, encode, finite, parse
 from platoon.io.transport import Bus, Inbox
 from platoon.io.wire import FrameFeed, in_sequence
 from platoon.problem.chain import predecessor, robot_names
@@ -43,11 +45,15 @@ class FollowerShell:
     keys : Keys
     me : str
         The follower, ``f1``, ``f2``, ...
+    ctrl : FollowerPolicy, optional
+        Its controller (default: built from the config, ``controller.kind``).
     """
 
-    def __init__(self, cfg: Config, bus: Bus, keys: Keys, me: str) -> None:
+    def __init__(
+        self, cfg: Config, bus: Bus, keys: Keys, me: str, ctrl: FollowerPolicy | None = None
+    ) -> None:
         self.cfg, self.me, self.pred = cfg, me, predecessor(me)
-        self.ctrl = build_controller(cfg, me)
+        self.ctrl = ctrl if ctrl is not None else build_controller(cfg, me)
         warm_up = getattr(self.ctrl, "warm_up", None)
         if callable(warm_up):
             warm_up()  # build the solver's caches now, not in the first ticks
@@ -102,6 +108,10 @@ class FollowerShell:
             obs = dataclasses.replace(obs, extra=extra)
         decision = self.ctrl.decide(obs)
         wl, wr = float(decision.omega[0]), float(decision.omega[1])
+        if not finite(wl, wr):
+            raise ValueError(
+                f"{self.me}'s controller gave wheel speeds {(wl, wr)} at tick {tick}: not finite"
+            )
         if self.plan_key is not None:  # before the command: the radio waits for the commanded's plans
             plan = None if decision.plan is None else np.asarray(decision.plan, dtype=float).tolist()
             self.bus.put(self.plan_key, encode({"t": t, "tick": tick, "robot": self.me, "plan": plan}))
@@ -212,12 +222,21 @@ class ChainFeed:
             self._take(item[1])
 
 
-def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False) -> int:
+def run(
+    cfg: Config,
+    buses: dict[str, Bus],
+    keys: Keys,
+    *,
+    joining: bool = False,
+    controllers: Mapping[str, FollowerPolicy] | None = None,
+) -> int:
     """Step every follower of ``buses`` (name -> its own bus) on each ``camera/ready``; returns 0.
 
     The followers share the first one's subscription to ``camera/ready`` and step in turn.
+    ``controllers``: a follower's controller given (driven from outside), not built from the config.
     """
-    shells = [FollowerShell(cfg, bus, keys, me) for me, bus in buses.items()]
+    given = controllers or {}
+    shells = [FollowerShell(cfg, bus, keys, me, given.get(me)) for me, bus in buses.items()]
     first = shells[0]
     users: dict[str, list[FrameBuffer]] = {}
     for shell in shells:
@@ -264,11 +283,8 @@ def run(cfg: Config, buses: dict[str, Bus], keys: Keys, *, joining: bool = False
 
 
 def main(ctx: NodeContext) -> int:
-    """The controller process: :func:`run` on one Zenoh session per follower."""
-    # The world and the camera are short steps that every controller waits on: a controller
-    # yields the core to them (nice +3; the recorder, off the critical path, runs at +10).
-    nice(3)
+    """The controller node: :func:`run` on one bus per follower (its own Zenoh session each)."""
     robots = robots_of(ctx.robot)
     with contextlib.ExitStack() as stack:
         buses: dict[str, Bus] = {me: stack.enter_context(ctx.bus(f"controller-{me}")) for me in robots}
-        return run(ctx.cfg, buses, ctx.keys, joining=ctx.joining)
+        return run(ctx.cfg, buses, ctx.keys, joining=ctx.joining, controllers=ctx.controllers)

@@ -9,14 +9,16 @@ from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext, expected_nodes, nice
+from agents.common import NodeContext, Waits
 from platoon.config import Config
 from platoon.control.leaders import leader_record
+from platoon.io.graph import run_graph
 from platoon.io.machine import machine_record
 from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, conforms, decode, parse
-from platoon.io.recording import Recorder
+from platoon.io.recording import Recorder, Recording
 from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
+from platoon.runtime.paths import RunPaths
 from platoon.shipped import platoon_version
 
 
@@ -31,6 +33,8 @@ def versions() -> dict[str, str]:
             out[pkg] = "unknown"
     return out
 
+
+_WALL = Waits()
 
 #: How long the recorder sleeps when its queue is empty [s].  Draining in batches instead of
 #: blocking on every message spares a thread wake-up per message (about 100 a tick at K = 10;
@@ -49,7 +53,7 @@ class Provenance:
     def __init__(self, cfg: Config, keys: Keys, metadata: dict[str, dict[str, str]]) -> None:
         self.prefix = keys.node("")
         version = metadata.get("versions", {}).get("platoon", "unknown")
-        self.expected = {name: _entry_name(name) for name in expected_nodes(cfg)}
+        self.expected = {name: _entry_name(name) for name in run_graph(cfg, keys).needed()}
         self.seen: dict[str, dict] = {"recorder": {"kind": "recorder", "version": version, "command": ""}}
 
     def take(self, msg: dict | None) -> None:
@@ -76,14 +80,19 @@ def run(
     cfg: Config,
     bus: Bus,
     keys: Keys,
-    path: Path,
+    path: Path | None,
     metadata: dict[str, dict[str, str]],
     *,
     sleep: Callable[[float], None] = time.sleep,
+    settled: Callable[[float], bool] = _WALL.settled,
+    keep: Recording | None = None,
 ) -> int:
     """Record every message under the run's keys into ``path`` until the world says done.
 
-    ``sleep`` is how the recorder waits when its queue is empty (a test passes its own).
+    ``sleep`` is how the recorder waits when its queue is empty, ``settled(since)`` whether the
+    run is quiet enough to end, the done having come at ``since`` (:class:`agents.common.Waits`).
+    ``keep``, if given, gets every message as written (what the run holds, for its summary);
+    ``path`` None writes no file.
     """
     # Foxglove's channels at half the control period (18 Hz): smooth in a 3D panel, and a
     # quarter of the records the recorder would write for every physics substep.
@@ -91,7 +100,11 @@ def run(
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
     rec = Recorder(
-        path, metadata, scene=SceneBuilder.for_config(cfg.to_dict()), chunk_size=min(256, 10 * robots) * 1024
+        path,
+        metadata,
+        scene=SceneBuilder.for_config(cfg.to_dict()) if path is not None else None,
+        chunk_size=min(256, 10 * robots) * 1024,
+        keep=keep,
     )
     nodes = Provenance(cfg, keys, metadata)
     try:
@@ -102,7 +115,7 @@ def run(
             sample = sub.try_recv()  # the queue holds seconds of a long chain: poll, in batches
             if sample is None:
                 # After the world says done, stop once the bus has been quiet for a moment.
-                if done_at is not None and time.monotonic() - done_at > 0.15:
+                if done_at is not None and settled(done_at):
                     return 0
                 sleep(POLL)
                 continue
@@ -125,11 +138,13 @@ def run(
         rec.finish()
 
 
-def main(ctx: NodeContext, path: Path) -> int:
-    """The recorder process: :func:`run` on Zenoh, at low priority."""
-    # Off the critical path of a tick: let the world, camera and controllers have the cores
-    # first; the recorder catches up in the gaps (its queue holds a second of a long chain).
-    nice(10)
+def main(ctx: NodeContext) -> int:
+    """The recorder: :func:`run` on the node's bus, into ``ctx.record``.
+
+    With neither a file nor a recording to keep the run in, the run's default file; with only the
+    latter (the one-process engine's run without a file), no file.
+    """
+    path = ctx.record if ctx.record is not None or ctx.keep is not None else RunPaths.of(ctx.run).recording
     meta = {
         "config": {"toml_json": json.dumps(ctx.cfg.to_dict()), "run": ctx.run},
         "versions": versions(),
@@ -137,4 +152,5 @@ def main(ctx: NodeContext, path: Path) -> int:
         "leader": leader_record(ctx.cfg),
     }
     with ctx.bus("recorder") as bus:
-        return run(ctx.cfg, bus, ctx.keys, path, meta)
+        return run(ctx.cfg, bus, ctx.keys, path, meta, sleep=ctx.waits.sleep, settled=ctx.waits.settled,
+                   keep=ctx.keep)  # fmt: skip

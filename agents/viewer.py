@@ -55,9 +55,9 @@ def serve(cfg: Config, bus: Bus, keys: Keys, server: LiveServer) -> int:
             return 0
 
 
-def main(ctx: NodeContext, address: str) -> int:
-    """The viewer process: a Foxglove server on ``address`` (HOST:PORT), fed from Zenoh."""
-    host, port = parse_address(address)
+def main(ctx: NodeContext) -> int:
+    """The viewer: a Foxglove server on ``ctx.foxglove`` (HOST:PORT), fed from the node's bus."""
+    host, port = parse_address(ctx.foxglove)
     server = LiveServer(host, port, f"platoon run {ctx.run}")
     log.info("Foxglove server on %s", server.url)
     try:

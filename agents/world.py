@@ -15,9 +15,10 @@ import time
 
 import numpy as np
 
-from agents.common import NodeContext, expected_nodes
+from agents.common import NodeContext
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, parse, poses_payload
+from platoon.io.graph import run_graph
+from platoon.io.messages import Keys, encode, finite, parse, poses_payload
 from platoon.io.transport import Bus, Sample
 from platoon.problem.chain import robot_names
 from platoon.sim.world import World, clip_command
@@ -198,10 +199,11 @@ class WorldNode:
     # ------------------------------------------------------------------ what goes out
     def publish_poses(self, t: float) -> None:
         """Ground truth of every robot at ``t``, in one message (recorded per robot)."""
-        poses = [
-            encode({"t": t, "x": x, "y": y, "theta": th, "robot": n})
-            for n, (x, y, th) in zip(self.names, self.world.poses.tolist())
-        ]
+        poses = []
+        for n, (x, y, th) in zip(self.names, self.world.poses.tolist()):
+            if not finite(x, y, th):  # the physics blew up: a bug, not a message to send
+                raise ValueError(f"the pose of {n} at t = {t} s is not finite: {(x, y, th)}")
+            poses.append(encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
         self.bus.put(self.keys.world_poses, poses_payload(t, poses))
 
     def watchdog(self, tick: int, t: float) -> None:
@@ -257,7 +259,7 @@ class WorldNode:
         """Run the clock and the world to the end; returns 0, or 1 when the run failed or stopped."""
         cfg, Ts = self.cfg, self.Ts
         ticks = int(round(cfg.sim.duration / Ts))
-        expected = expected_nodes(cfg)
+        expected = run_graph(cfg, self.keys).needed()
         missing = self.bus.wait_alive(
             expected, cfg.run.startup_timeout, until=lambda: self.stop_requested(0.0)
         )

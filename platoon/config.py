@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from platoon.errors import ConfigError
-from platoon.problem.chain import node_names, robot_names
+from platoon.problem.chain import robot_names
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.maneuvers import Event, Schedule, events_from, joiners
@@ -37,6 +37,7 @@ from platoon.problem.params import (
 )
 from platoon.problem.radio import TOPOLOGIES, Link, listening
 from platoon.problem.sections import (
+    ENGINES,
     FOLLOWERS_ONLY,
     PER_ROBOT,
     CameraConfig,
@@ -145,10 +146,6 @@ class Config:
             for robot, heard in listening(self.platoon.topology, chain, given).items():
                 out[robot] = tuple(dict.fromkeys((*out.get(robot, ()), *heard)))
         return {r: out[r] for r in names if r in out}
-
-    def node_names(self) -> list[str]:
-        """Liveliness names of the nodes this run needs before its first tick (the radio's if any)."""
-        return node_names(self.platoon.followers, radio=bool(self.listening()))
 
     def schedule(self) -> Schedule:
         """Who follows whom at every tick, and each robot's role (the ``[[events]]``' maneuvers)."""
@@ -312,6 +309,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "mpc.own_filter": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "mpc.lead_window": (lambda v: 0 <= v <= 1, "a number from 0 to 1"),
     "run.clock": (lambda v: v in ("lockstep", "realtime"), 'one of "lockstep", "realtime"'),
+    "run.engine": (lambda v: v in ENGINES, one_of(ENGINES)),
     "run.deadline": (lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "run.startup_timeout": (lambda v: v > 0, "a positive number"),
     "run.cmd_timeout": (lambda v: v > 0, "a positive number"),
@@ -538,8 +536,14 @@ def config_from_dict(
 
 
 def config_hash(cfg: Config) -> str:
-    """The sha256 of the resolved config's canonical JSON: what a run's nodes and a sweep compare."""
-    return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
+    """The sha256 of the resolved config's canonical JSON: what a run's nodes and a sweep compare.
+
+    ``run.engine`` is left out: both engines run the same run (a sweep's row is one run's, on
+    either).
+    """
+    plain = cfg.to_dict()
+    plain["run"].pop("engine", None)
+    return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
 
 
 def config_differences(mine: dict[str, Any], theirs: dict[str, Any]) -> list[tuple[str, Any, Any]]:

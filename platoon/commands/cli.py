@@ -182,8 +182,14 @@ def run(
         metavar="HOST:PORT",
         help="Serve the run live to Foxglove at ws://HOST:PORT (8765 is its usual port; 0: any free one).",
     ),
+    engine: str | None = typer.Option(
+        None,
+        "--engine",
+        help="processes (a process per node, over Zenoh) or local (every node in this process, the same "
+        "bytes; lockstep) [default: the config's, processes].",
+    ),
 ) -> None:
-    """Run the platoon as separate processes over Zenoh and record it to MCAP."""
+    """Run the platoon (separate processes over Zenoh, or all in this process) and record it to MCAP."""
     from platoon.runtime.launcher import new_run_id
     from platoon.runtime.paths import RunPaths
 
@@ -194,10 +200,13 @@ def run(
         "--seed": ("sim.seed", seed),
         "--controllers-per-process": ("run.controllers_per_process", controllers_per_process),
         "--clock": ("run.clock", clock),
+        "--engine": ("run.engine", engine),
     }
     cfg, overrides = _run_config(config, list(set_), flags)
     _check_endpoints(listen, tls_dir, foxglove)
     _check_external(cfg, external)
+    if cfg.run.engine == "local":
+        _check_local(cfg, listen=listen, tls_dir=tls_dir, external=external)
     run_id = run_id or new_run_id()
     paths = RunPaths.of(run_id, record)
     if paths.recording.exists() and not overwrite:
@@ -208,6 +217,16 @@ def run(
     check_writable("--record", paths.recording)
     if json_out is not None:
         check_writable("--json", json_out)
+    if cfg.run.engine == "local":
+        res = _local_with_progress(
+            cfg,
+            run_id=run_id,
+            record=paths.recording,
+            foxglove=foxglove,
+            log_level="DEBUG" if verbose else "INFO",
+        )
+        _end_run(cfg, res, json_out)
+        return
     joining = _Joining(cfg, run_id, config, overrides, paths, tuple(external), listen, tls_dir)
     res = _launch_with_progress(
         cfg,
@@ -272,9 +291,25 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
         check_listen_address("--foxglove", foxglove)
 
 
+def _check_local(cfg: Config, *, listen: str | None, tls_dir: Path | None, external: list[str]) -> None:
+    """What cannot exist in one process: exit 2 with one line naming the flag or key."""
+    from agents.local import check_local
+
+    for flag, given in (("--external", external), ("--listen", listen), ("--tls-dir", tls_dir)):
+        if given:
+            fail(f"{flag} needs --engine processes: the local engine runs every node in this process")
+    try:
+        check_local(cfg)
+    except PlatoonError as exc:
+        fail(str(exc))
+
+
 def _check_external(cfg: Config, external: list[str]) -> None:
     """Every ``--external`` a node of this run, or exit 2."""
-    known = cfg.node_names()
+    from platoon.io.graph import run_graph
+    from platoon.io.messages import Keys
+
+    known = run_graph(cfg, Keys("check")).needed()
     for name in external:
         if name not in known:
             fail(f"--external: {name!r} is not a node of this run (nodes: {', '.join(known)})")
@@ -351,6 +386,23 @@ def _launch_with_progress(cfg: Config, config: Path | None, overrides: list[str]
                 on_compile=lambda: prog.update(task, description="compiling the solver (first run here)"),
                 **kwargs,
             )
+        except PlatoonError as exc:
+            fail(str(exc), code=exc.exit_code)
+
+
+def _local_with_progress(cfg: Config, **kwargs) -> LaunchResult:
+    """:class:`~agents.local.LocalEngine`'s run with a progress bar; a usage error exits 2."""
+    from agents.local import LocalEngine
+
+    with Progress(console=console, transient=True) as prog:
+        task = prog.add_task("starting", total=cfg.sim.duration)
+        try:
+            return LocalEngine(
+                cfg,
+                on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
+                on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+                **kwargs,
+            ).run()
         except PlatoonError as exc:
             fail(str(exc), code=exc.exit_code)
 
@@ -460,7 +512,7 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     from platoon.analysis.metrics import summary
     from platoon.io.recording import read_recording
 
-    full = summary(read_recording(res.recording))
+    full = summary(res.kept if res.kept is not None else read_recording(res.recording))
     metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "

@@ -7,11 +7,9 @@ run, which node is which user and what each may do:
 
 * every node may *read* the run (subscribe, query, liveliness queries and subscriptions on
   ``platoon/<run>/**``) and receive anything of it;
-* each may *write* only its own keys: a controller ``cmd/<robot>`` and
-  ``mpc/<robot>/diagnostics``, the world ``world/**``, ``clock``, ``camera/ready`` (its last
-  tick), ``timing/world``, the camera ``camera/**``, the leader ``cmd/leader``, the radio
-  ``radio/ready`` (senders their own ``radio/plan/<robot>``), the viewer
-  ``viewer``; each declares only its own liveliness token; the recorder writes nothing.
+* each may *write* only the keys its node of the run's graph declares (:mod:`platoon.io.graph`:
+  a controller ``cmd/<robot>``, ``mpc/<robot>/diagnostics`` and, if someone hears it, its
+  ``radio/plan/<robot>``; the recorder nothing); each declares only its own liveliness token.
 
 The launcher's own session is the router's (local, not subject to the rules), which is how
 ``control/stop`` goes out.  Credentials are files (``{"user", "password"}``, mode 0600) in a
@@ -28,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from platoon.errors import UsageError
-from platoon.io.messages import Keys
+from platoon.io.graph import RunGraph
 
-__all__ = ["RunAuth", "access_control", "credential_file", "read_credential", "writes_of"]
+__all__ = ["RunAuth", "access_control", "credential_file", "read_credential"]
 
 #: Messages a node sends to read (all nodes, on the whole run).
 _READ = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
@@ -48,33 +46,13 @@ _DELIVER = [
 ]
 
 
-def writes_of(keys: Keys, node: str) -> tuple[list[str], list[str]]:
-    """(keys ``node`` may put on, keys it may serve to queries) for a node name of the run.
+def access_control(graph: RunGraph) -> dict[str, Any]:
+    """The router's ``access_control`` config for the run's nodes (user = node name).
 
-    Every node may put its own ``node/<node>`` (provenance) besides what the table says.
+    Each node may put what its :class:`~platoon.io.graph.NodeSpec` declares, serve what it
+    serves and declare its own liveliness token.
     """
-    if node.startswith("controller-"):
-        robot = node[len("controller-") :]
-        return [keys.cmd(robot), keys.diagnostics(robot), keys.plan(robot), keys.node(node)], []
-    table: dict[str, tuple[list[str], list[str]]] = {
-        "world": (
-            [f"{keys.root}/world/**", keys.clock, keys.camera_ready, keys.timing, keys.topology],
-            [keys.clock, keys.topology],
-        ),
-        "camera": ([f"{keys.root}/camera/**"], [keys.camera_ready]),
-        "leader": ([keys.cmd("leader"), keys.plan("leader")], []),
-        "radio": ([keys.radio_ready], [keys.radio_ready]),
-        "viewer": ([keys.viewer], [keys.viewer]),
-        "recorder": ([], []),
-    }
-    if node not in table:
-        raise ValueError(f"no such node kind: {node!r}")
-    puts, served = table[node]
-    return [*puts, keys.node(node)], served
-
-
-def access_control(keys: Keys, nodes: list[str]) -> dict[str, Any]:
-    """The router's ``access_control`` config for the run's ``nodes`` (user = node name)."""
+    keys = graph.keys
     rules: list[dict[str, Any]] = [
         {
             "id": "read the run",
@@ -91,10 +69,10 @@ def access_control(keys: Keys, nodes: list[str]) -> dict[str, Any]:
             "key_exprs": [keys.all],
         },
     ]
-    subjects: list[dict[str, Any]] = [{"id": "nodes", "usernames": list(nodes)}]
+    subjects: list[dict[str, Any]] = [{"id": "nodes", "usernames": graph.names}]
     policies: list[dict[str, Any]] = [{"rules": ["read the run", "receive the run"], "subjects": ["nodes"]}]
-    for node in nodes:
-        puts, served = writes_of(keys, node)
+    for spec in graph.nodes:
+        node, puts, served = spec.name, list(spec.puts), list(spec.serves)
         own: list[str] = []
         if puts:
             rules.append(

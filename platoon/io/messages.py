@@ -53,6 +53,8 @@ __all__ = [
     "Keys",
     "SCHEMAS",
     "encode",
+    "encode_frame",
+    "finite",
     "decode",
     "schema_for_key",
     "robot_names",
@@ -322,9 +324,41 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-def encode(msg: dict[str, Any]) -> bytes:
-    """Compact, key-sorted JSON: equal messages are equal bytes."""
-    return json.dumps(msg, separators=(",", ":"), sort_keys=True, allow_nan=False).encode()
+def _plain(obj: Any) -> Any:
+    """A numpy scalar as the Python number it holds (what ``json`` took as a float)."""
+    item = getattr(obj, "item", None)
+    if callable(item) and getattr(obj, "shape", None) == ():
+        return item()
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+_ENCODER = msgspec.json.Encoder(order="sorted", enc_hook=_plain)
+
+
+def encode(msg: Any) -> bytes:
+    """Compact, key-sorted JSON: equal messages are equal bytes.
+
+    msgspec's encoder (a tenth of a microsecond per key): numbers as their shortest round trip
+    (``1e-6``), text as UTF-8.  A number that is not finite goes out as ``null``, which every
+    schema refuses where a number is required: whoever computes a number that must be finite (a
+    command, a pose) checks it first (:func:`finite`).
+    """
+    return _ENCODER.encode(msg)
+
+
+def finite(*values: float) -> bool:
+    """Whether every value is a finite number."""
+    return all(v - v == 0.0 for v in values)
+
+
+def encode_frame(frame: dict[str, Any]) -> bytes:
+    """:func:`encode`, but a frame with a number that is not finite keeps it as JSON's ``NaN`` token.
+
+    A broken camera sends broken numbers (``camera.bad``): the readers must see and drop them.
+    """
+    if all(_is_number(v) for v in frame.values() if isinstance(v, float)):
+        return _ENCODER.encode(frame)
+    return json.dumps(frame, separators=(",", ":"), sort_keys=True).encode()
 
 
 #: msgspec's decoder of any JSON: the same Python values as ``json.loads``, a few times faster.
@@ -456,7 +490,7 @@ def poses_payload(t: float, poses: list[bytes]) -> bytes:
     Joined as bytes, so each object's bytes in the list are the bytes it has on its own: the
     recorder splits them back unchanged (:func:`split`).
     """
-    return b'{"poses":[' + b",".join(poses) + b'],"t":' + json.dumps(t).encode() + b"}"
+    return b'{"poses":[' + b",".join(poses) + b'],"t":' + _ENCODER.encode(t) + b"}"
 
 
 class _Poses(msgspec.Struct):
@@ -488,12 +522,26 @@ def _named(payload: bytes) -> list[dict[str, Any]] | None:
     ]
 
 
+#: The last payload :func:`poses` read, and what it read: the one-process engine hands the same
+#: bytes object to every follower of a tick, which then reads it once (its poses are not changed
+#: by anyone who reads them).
+_LAST_POSES: list[Any] = [None, None]
+
+
 def poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
     """A ``poses`` message as (robot, the pose or None if not of the ``pose`` schema) per pose.
 
     What a node that uses the poses reads (one decode of the whole message); the same poses,
     and the same verdicts, as :func:`split` followed by :func:`parse` of each.  None if unreadable.
     """
+    if payload is _LAST_POSES[0]:
+        return _LAST_POSES[1]
+    out = _poses(payload)
+    _LAST_POSES[:] = [payload, out]
+    return out
+
+
+def _poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
     if len(payload) > MAX_PAYLOAD:
         return None
     named = _named(payload)
@@ -508,11 +556,8 @@ def _split_slowly(payload: bytes) -> list[tuple[str, float, bytes]] | None:
     named = _named(payload)
     if named is None:
         return None
-    # Written by json.dumps with these settings: written again, the bytes are the same.
-    return [
-        (p["robot"], float(p["t"]), json.dumps(p, separators=(",", ":"), sort_keys=True).encode())
-        for p in named
-    ]
+    # Written by encode_frame: written again, the bytes are the same.
+    return [(p["robot"], float(p["t"]), encode_frame(p)) for p in named]
 
 
 def split(payload: bytes) -> list[tuple[str, float, bytes]] | None:

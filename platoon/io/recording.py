@@ -49,33 +49,44 @@ class Recorder:
         Derives the Foxglove channels from the messages written (none without it).
     chunk_size : int
         Bytes of messages per MCAP chunk; a hard kill loses at most the chunk being filled.
+    keep : Recording, optional
+        Also gets every message written (topic, log time, payload) and the metadata: the run as
+        its recording will read back, without reading it back.
     """
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | None,
         metadata: dict[str, dict[str, str]] | None = None,
         scene: SceneBuilder | None = None,
         chunk_size: int = 32 * 1024,
+        keep: Recording | None = None,
     ) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        # Small chunks: a hard kill loses at most the chunk being written.
-        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="platoon")
+        self.path = Path(path) if path is not None else None
+        self.keep = keep
+        if keep is not None:
+            keep.writer = self
+        self._file = None
+        self._w: Writer | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")
+            # Small chunks: a hard kill loses at most the chunk being written.
+            self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            self._w.start(profile="", library="platoon")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq = 0
         self._t = 0.0
         self._scene = scene
         for name, data in (metadata or {}).items():
-            self._w.add_metadata(name, data)
+            self.add_metadata(name, data)
         self.count = 0
 
     def _schema(self, name: str, encoding: str, data: bytes) -> int:
         sid = self._schemas.get(name)
         if sid is None:
+            assert self._w is not None
             sid = self._w.register_schema(name=name, encoding=encoding, data=data)
             self._schemas[name] = sid
         return sid
@@ -85,6 +96,7 @@ class Recorder:
         if cid is None:
             schema = SCHEMAS.get(schema_for_key(topic) or "", _GENERIC)
             sid = self._schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            assert self._w is not None
             cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = cid
         return cid
@@ -93,6 +105,7 @@ class Recorder:
         cid = self._channels.get(d.topic)
         if cid is None:
             sid = self._schema(d.schema.name, d.schema.encoding, bytes(d.schema.data))
+            assert self._w is not None
             cid = self._w.register_channel(topic=d.topic, message_encoding=d.encoding, schema_id=sid)
             self._channels[d.topic] = cid
         return cid
@@ -113,10 +126,11 @@ class Recorder:
                 self._add(topic, at, data, wall_ns)
         else:
             self._add(key, msg.get("t") if msg is not None else None, payload, wall_ns)
-        # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
-        # being filled.
-        self._file.flush()
-        if self._scene is not None:
+        if self._file is not None:
+            # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
+            # being filled.
+            self._file.flush()
+        if self._scene is not None and self._w is not None:
             for d in self._scene.feed(key, msg):
                 self._w.add_message(self._derived_channel(d), d.log_ns, d.payload, wall_ns, self._seq)
                 self._seq += 1
@@ -124,18 +138,26 @@ class Recorder:
     def _add(self, topic: str, t: Any, payload: bytes, wall_ns: int) -> None:
         if isinstance(t, (int, float)) and math.isfinite(t):
             self._t = float(t)
-        self._w.add_message(self._channel(topic), int(round(self._t * 1e9)), payload, wall_ns, self._seq)
+        log_ns = int(round(self._t * 1e9))
+        if self._w is not None:
+            self._w.add_message(self._channel(topic), log_ns, payload, wall_ns, self._seq)
+        if self.keep is not None:
+            self.keep.messages.add(topic, log_ns, payload)
         self._seq += 1
         self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """One more metadata record (before :meth:`finish`), e.g. what only the run's end knows."""
-        self._w.add_metadata(name, data)
+        if self._w is not None:
+            self._w.add_metadata(name, data)
+        if self.keep is not None:
+            self.keep.metadata[name] = dict(data)
 
     def finish(self) -> None:
         """Write the summary and footer and close the file."""
-        self._w.finish()
-        self._file.close()
+        if self._w is not None and self._file is not None:
+            self._w.finish()
+            self._file.close()
 
 
 @dataclass(frozen=True)
@@ -200,6 +222,8 @@ class Recording:
     truncated: bool = False
     #: topic -> its encoding and schema, as recorded
     channels: dict[str, ChannelInfo] = field(default_factory=dict)
+    #: a recording held in memory as it is written: its writer (None once read back from a file)
+    writer: Recorder | None = None
 
     def topic(self, suffix: str) -> list[dict[str, Any]]:
         """Decoded messages of the topic ``platoon/<run>/<suffix>``."""

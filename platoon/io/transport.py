@@ -122,6 +122,14 @@ class Bus(Protocol):
         """Undeclare everything and close the session."""
         ...
 
+    def __enter__(self) -> Bus:
+        """The bus itself (closed by ``__exit__``)."""
+        ...
+
+    def __exit__(self, *exc: object) -> None:
+        """:meth:`close`."""
+        ...
+
 
 def key_matches(expr: str, key: str) -> bool:
     """Whether the concrete ``key`` matches the key expression ``expr`` (``*``, ``**``)."""
@@ -280,6 +288,12 @@ class MemoryBus:
     def close(self) -> None:
         """See :meth:`Bus.close`."""
         self.closed = True
+
+    def __enter__(self) -> MemoryBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def parse_address(text: str) -> tuple[str, int]:

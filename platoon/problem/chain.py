@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["robot_names", "predecessor", "follower_index", "node_names"]
+__all__ = ["robot_names", "predecessor", "follower_index"]
 
 
 def robot_names(followers: int) -> list[str]:
@@ -21,12 +21,3 @@ def predecessor(robot: str) -> str:
     """The robot that ``robot`` follows: ``f1`` follows ``leader``, ``fk`` follows ``f(k-1)``."""
     k = follower_index(robot)
     return "leader" if k == 1 else f"f{k - 1}"
-
-
-def node_names(followers: int, *, radio: bool = False) -> list[str]:
-    """Liveliness names of the nodes a run needs before its first tick (the viewer is extra).
-
-    ``radio``: the run has a radio (someone hears someone, issue 27).
-    """
-    extra = ["radio"] if radio else []
-    return ["recorder", "camera", *extra, "leader"] + [f"controller-f{k}" for k in range(1, followers + 1)]

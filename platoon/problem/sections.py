@@ -16,6 +16,7 @@ from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import MPCParams
 
 __all__ = [
+    "ENGINES",
     "RobotConfig",
     "MPCConfig",
     "ControllerConfig",
@@ -200,6 +201,10 @@ class CameraConfig:
     bad: float = 0.0
 
 
+#: The engines a run can have (``run.engine``).
+ENGINES = ("processes", "local")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """How a multi-process run is paced.
@@ -210,6 +215,9 @@ class RunConfig:
     """
 
     clock: str = "lockstep"
+    #: how the run's nodes run (README, "Two engines"): "processes" (an OS process each, over
+    #: Zenoh) or "local" (every node in one process, the same bytes; lockstep only)
+    engine: str = "processes"
     deadline: float = 0.5
     startup_timeout: float = 30.0
     #: lockstep: wall seconds the world waits for a tick's commands before the run fails

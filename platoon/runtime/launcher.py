@@ -20,25 +20,20 @@ from pathlib import Path
 
 from platoon.config import Config
 from platoon.control.registry import check_plugins
+from platoon.io.graph import RunGraph, Unit, run_graph
 from platoon.io.messages import Keys, encode
 from platoon.runtime.paths import RunPaths
-from platoon.runtime.processes import Child, ForkServer, Unit, await_compile, end_all, spawn, warm_kernels
+from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
 from platoon.runtime.supervisor import LaunchResult, Supervisor
 from platoon.shipped import resolve_config
 
-__all__ = ["LaunchResult", "auto_grouping", "finish", "launch", "new_run_id", "plan", "start"]
+__all__ = ["LaunchResult", "finish", "launch", "new_run_id", "plan", "start"]
 
 log = logging.getLogger(__name__)
 
 #: The logger of every runtime module: the launcher's log file takes what all of them say.
 _RUNTIME_LOG = logging.getLogger("platoon.runtime")
-
-
-def auto_grouping(followers: int, cores: int | None = None) -> int:
-    """Controllers per process that give one controller process per CPU core."""
-    cores = cores or os.cpu_count() or 1
-    return max(1, -(-followers // cores))
 
 
 def new_run_id() -> str:
@@ -47,33 +42,20 @@ def new_run_id() -> str:
 
 
 def plan(
-    cfg: Config, common: list[str], paths: RunPaths, foxglove: str | None, external: tuple[str, ...]
+    graph: RunGraph,
+    cfg: Config,
+    common: list[str],
+    paths: RunPaths,
+    foxglove: str | None,
+    external: tuple[str, ...],
 ) -> list[Unit]:
-    """The processes of a run in start order: recorder, camera, radio, leader, viewer, controllers, world.
+    """The processes of a run in start order (:meth:`~platoon.io.graph.RunGraph.units`).
 
     Controllers go ``run.controllers_per_process`` to a process (0: one process per core); nodes
     in ``external`` are started by someone else and have none.
     """
-    units = [
-        Unit("recorder", ("recorder",), ("recorder", *common, "--record", str(paths.recording))),
-        Unit("camera", ("camera",), ("camera", *common)),
-        Unit("leader", ("leader",), ("leader", *common)),
-    ]
-    if cfg.listening():  # someone hears someone: the radio (issue 27)
-        units.insert(2, Unit("radio", ("radio",), ("radio", *common)))
-    if foxglove is not None:
-        units.append(Unit("viewer", ("viewer",), ("viewer", *common, "--foxglove", foxglove)))
-    units = [u for u in units if u.label not in external or u.label == "world"]
-    followers = [k for k in range(1, cfg.platoon.followers + 1) if f"controller-f{k}" not in external]
-    per = cfg.run.controllers_per_process or auto_grouping(cfg.platoon.followers)
-    for i in range(0, len(followers), per):
-        group = followers[i : i + per]
-        names = tuple(f"controller-f{k}" for k in group)
-        label = names[0] if len(group) == 1 else f"controllers-f{group[0]}-f{group[-1]}"
-        robots = ",".join(f"f{k}" for k in group)
-        units.append(Unit(label, names, ("controller", *common, "--robot", robots)))
-    units.append(Unit("world", ("world",), ("world", *common)))  # the clock: always here
-    return units
+    extra = {"recorder": ("--record", str(paths.recording)), "viewer": ("--foxglove", str(foxglove))}
+    return graph.units(cfg.run.controllers_per_process, external, tuple(common), extra)
 
 
 def launch(
@@ -132,6 +114,7 @@ def launch(
     check_plugins(cfg)
     run = run_id or new_run_id()
     keys = Keys(run)
+    graph = run_graph(cfg, keys, viewer=foxglove is not None)
     paths = RunPaths.of(run, record)
     paths.logs.mkdir(parents=True, exist_ok=True)
     handler = _log_to(paths.logs / "launcher.log", log_level)
@@ -150,7 +133,13 @@ def launch(
             )
         # Credentials, one per node, in <recording stem>.auth/ (0700), gone when the run ends.
         router = RunRouter(
-            cfg, keys, paths.auth, listen=listen, tls_dir=tls_dir, external=external, done=lambda: result.done
+            cfg,
+            graph,
+            paths.auth,
+            listen=listen,
+            tls_dir=tls_dir,
+            external=external,
+            done=lambda: result.done,
         )
         result.endpoint = router.endpoint
         log.info("run %s: router on %s", run, router.endpoint)
@@ -158,13 +147,14 @@ def launch(
             on_router(router.endpoint)
         env = _node_env(router)
         common = _node_args(run, config_path, overrides, router.connect, log_level)
-        units = plan(cfg, common, paths, foxglove, external)
+        units = plan(graph, cfg, common, paths, foxglove, external)
         start(cfg, units, procs, env, paths.logs, server, on_compile)
         if on_spawn is not None:
             on_spawn(dict(procs))
         assert router.session is not None
         Supervisor(
             cfg,
+            graph,
             procs,
             {u.label: u for u in units},
             router.session,
@@ -193,7 +183,8 @@ def launch(
         finish(result, procs, grace, router)
         if server is not None:
             server.close()
-        result.wall_time = time.monotonic() - t0
+        result.ended_at = time.monotonic()
+        result.wall_time = result.ended_at - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
         _stop_logging(handler)
     return result

@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias
 
@@ -23,7 +22,6 @@ __all__ = [
     "Child",
     "ForkServer",
     "Forked",
-    "Unit",
     "await_compile",
     "cache_folder",
     "end_all",
@@ -35,26 +33,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Unit:
-    """One process of a run: its label (log file, how a group is reported), its nodes, its command.
-
-    ``names`` are the liveliness names of the nodes it runs (a controller group runs several);
-    ``args`` its command line after ``python -m agents``.
-    """
-
-    label: str
-    names: tuple[str, ...]
-    args: tuple[str, ...]
-
-    @property
-    def robots(self) -> list[str]:
-        """The robots whose commands this process sends (none for the world, camera, ...)."""
-        return [
-            n.removeprefix("controller-") for n in self.names if n == "leader" or n.startswith("controller-")
-        ]
 
 
 class Forked:

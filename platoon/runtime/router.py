@@ -16,7 +16,8 @@ from platoon.config import Config, config_hash
 from platoon.errors import UsageError
 from platoon.io.auth import RunAuth, access_control
 from platoon.io.bus import free_port, open_router
-from platoon.io.messages import Keys, encode
+from platoon.io.graph import RunGraph
+from platoon.io.messages import encode
 from platoon.io.transport import endpoint_host
 
 __all__ = ["RunRouter", "answer_done", "fifo", "open_listening"]
@@ -56,8 +57,8 @@ class RunRouter:
     ----------
     cfg : Config
         The run's config (served to every node that asks; ``run.secure`` makes credentials).
-    keys : Keys
-        The run's keys.
+    graph : RunGraph
+        The run's nodes: one credential each, and the access rules (``run.secure``).
     auth_folder : Path
         Where the run's credentials (and made certificates) go.
     listen : str, optional
@@ -73,7 +74,7 @@ class RunRouter:
     def __init__(
         self,
         cfg: Config,
-        keys: Keys,
+        graph: RunGraph,
         auth_folder: Any,
         *,
         listen: str | None,
@@ -81,24 +82,31 @@ class RunRouter:
         external: tuple[str, ...],
         done: Any,
     ) -> None:
-        self.keys = keys
+        self.keys = graph.keys
         self.auth: RunAuth | None = None
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
         try:
-            self._open(cfg, auth_folder, listen, tls_dir, external)
+            self._open(cfg, graph, auth_folder, listen, tls_dir, external)
             self._declare(cfg, done)
         except BaseException:
             self.close()
             raise
 
-    def _open(self, cfg: Config, auth_folder: Any, listen: str | None, tls_dir: Any, external: tuple) -> None:
+    def _open(
+        self,
+        cfg: Config,
+        graph: RunGraph,
+        auth_folder: Any,
+        listen: str | None,
+        tls_dir: Any,
+        external: tuple,
+    ) -> None:
         """Credentials (``run.secure``), certificates (``tls/``), then the session itself."""
         secure: dict[str, Any] = {}
         if cfg.run.secure:
-            nodes = [*cfg.node_names(), "world", "viewer"]
-            self.auth = RunAuth(auth_folder, nodes)
-            secure = {"auth": self.auth.router_auth(), "acl": access_control(self.keys, nodes)}
+            self.auth = RunAuth(auth_folder, graph.names)
+            secure = {"auth": self.auth.router_auth(), "acl": access_control(graph)}
         #: where the run's own nodes connect, if not the listen endpoint (loopback beside TLS)
         self.local: str | None = None
         if listen is not None and listen.startswith("tls/"):

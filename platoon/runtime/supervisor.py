@@ -13,8 +13,10 @@ from pathlib import Path
 import zenoh
 
 from platoon.config import Config
+from platoon.io.graph import RunGraph, Unit
 from platoon.io.messages import Keys, encode, parse
-from platoon.runtime.processes import Child, Unit, process_state
+from platoon.io.recording import Recording
+from platoon.runtime.processes import Child, process_state
 from platoon.runtime.router import fifo
 
 __all__ = ["LaunchResult", "Supervisor", "take_done"]
@@ -48,6 +50,12 @@ class LaunchResult:
     started: float = field(default_factory=time.monotonic)
     first_tick_at: float | None = None
     done_at: float | None = None
+    #: when every node had ended (the recorder's file finished), time.monotonic()
+    ended_at: float | None = None
+    #: "processes" or "local" (``run.engine``)
+    engine: str = "processes"
+    #: the one-process engine: the run as its recording reads back, held in memory (None: read it)
+    kept: Recording | None = None
 
     @property
     def startup_s(self) -> float:
@@ -60,6 +68,13 @@ class LaunchResult:
         if self.first_tick_at is None or self.done_at is None:
             return math.nan
         return self.done_at - self.first_tick_at
+
+    @property
+    def recording_s(self) -> float:
+        """Seconds from the world's done to every node's end: the recording finished (nan if none)."""
+        if self.done_at is None or self.ended_at is None:
+            return math.nan
+        return self.ended_at - self.done_at
 
     @property
     def missing(self) -> list[str]:
@@ -77,15 +92,6 @@ class LaunchResult:
         )
 
 
-#: Nodes a run can start again (``on_failure = "restart"``) or do without (``"brake"``).
-SPARE = ("leader", "controller-", "controllers-", "viewer", "radio")
-
-
-def node_of(robot: str) -> str:
-    """The liveliness name of the node that commands ``robot`` (``leader``, ``controller-f2``)."""
-    return robot if robot == "leader" else f"controller-{robot}"
-
-
 @dataclass
 class Supervisor:
     """Watches a run until the world says done, or it fails, acting on ``run.on_failure``.
@@ -98,6 +104,7 @@ class Supervisor:
     """
 
     cfg: Config
+    graph: RunGraph
     procs: dict[str, Child]
     units: dict[str, Unit]
     router: zenoh.Session
@@ -145,7 +152,7 @@ class Supervisor:
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
         up = self.up
-        needed = self.cfg.node_names()  # the nodes the first tick waits for, once
+        needed = self.graph.needed()  # the nodes the first tick waits for, once
         waiting_for: list[str] | None = None
         gone_since: dict[str, float] = {}
         self.progress = time.monotonic()
@@ -159,7 +166,7 @@ class Supervisor:
                 else:
                     up.add(name)
                     gone_since.pop(name, None)
-            if take_done(self.done, result):
+            if take_done(self.done, result, self.graph):
                 self._clock()  # the last ticks' clocks may be waiting behind the done: counted too
                 break
             self._messages()
@@ -174,7 +181,7 @@ class Supervisor:
             gone = [n for n, t in gone_since.items() if now - t > 0.5 and n not in self.handled]
             if self._act(self._failed() + gone) or self._stalled() or world.poll() is not None:
                 time.sleep(0.2)  # a done message may still be in flight
-                if not take_done(self.done, result) and world.poll() is not None:
+                if not take_done(self.done, result, self.graph) and world.poll() is not None:
                     self._end_for_the_world(world.poll() or 0)
                 break
             time.sleep(0.005)
@@ -277,7 +284,7 @@ class Supervisor:
                 if name not in result.seen_failing:
                     log.warning("node %s failed (on_failure = %s)", name, cfg.run.on_failure)
                     result.seen_failing[name] = now
-            spare = label.startswith(SPARE)
+            spare = all(self.graph.node(n).spare for n in names if n in self.graph.names)
             if cfg.run.on_failure == "restart" and unit is not None and spare:
                 n = self.restarts.get(label, 0)
                 if n < cfg.run.max_restarts:
@@ -311,11 +318,7 @@ class Supervisor:
         self.result.failed += [n for n in names if n not in self.result.failed]
         if unit is not None and self.procs[unit.names[0]].poll() is None:
             self.procs[unit.names[0]].kill()  # hung: it cannot command anything any more
-        robots = (
-            unit.robots
-            if unit is not None
-            else [n.removeprefix("controller-") for n in names if n not in ("viewer", "radio")]
-        )
+        robots = [r for n in names for r in self.graph.node(n).robots]
         if label == "radio":  # its listeners stop waiting for it and fall back (mpc.prediction)
             gone = {"t": round(self.tick * self.cfg.mpc.Ts, 9), "tick": self.tick, "plans": {}, "gone": True}
             self.router.put(self.keys.radio_ready, encode(gone))
@@ -377,7 +380,7 @@ class Supervisor:
         if self.ready_tick < self.tick:
             return ["camera"]
         if self.waiting is not None and self.waiting.get("tick") == self.tick:
-            return [node_of(r) for r in self.waiting.get("robots", [])]
+            return [self.graph.of_robot(r) for r in self.waiting.get("robots", [])]
         return ["world"]
 
     def _stop(self, names: list[str], reason: str) -> None:
@@ -400,7 +403,7 @@ class Supervisor:
             log.warning("the world did not end within 10 s of the stop request: ending it")
 
 
-def take_done(done: zenoh.Subscriber, result: LaunchResult) -> bool:
+def take_done(done: zenoh.Subscriber, result: LaunchResult, graph: RunGraph) -> bool:
     """Take the world's done message if it has come; anything else on the key is skipped.
 
     The nodes a done names as failed (the world's command timeout) are the run's failed ones.
@@ -412,5 +415,6 @@ def take_done(done: zenoh.Subscriber, result: LaunchResult) -> bool:
     if result.done is not None and not result.failed:
         failed = result.done.get("failed")
         if isinstance(failed, list) and all(isinstance(n, str) for n in failed):
-            result.failed = [n if n in ("camera", "world", "radio") else node_of(n) for n in failed]
+            robots = {r for n in graph.nodes for r in n.robots}
+            result.failed = [graph.of_robot(n) if n in robots else n for n in failed]
     return result.done is not None

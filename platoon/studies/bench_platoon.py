@@ -35,8 +35,9 @@ import numpy as np
 
 from platoon.analysis.metrics import summary
 from platoon.config import load_config
+from platoon.io.graph import auto_grouping
 from platoon.io.recording import Recording, RecordingError, read_recording
-from platoon.runtime.launcher import auto_grouping, launch
+from platoon.runtime.launcher import launch
 from platoon.runtime.processes import Child
 
 __all__ = [

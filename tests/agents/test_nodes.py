@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from agents import camera, controller, leader, recorder, world
-from agents.common import expected_nodes
 from platoon.config import load_config
 from platoon.control.controller import from_config
 from platoon.control.observation import smooth_frames
+from platoon.io.graph import run_graph
 from platoon.io.messages import Keys, decode, encode, parse, per_robot, poses_payload
 from platoon.io.recording import read_recording
 from platoon.io.transport import Drained, MemoryRouter, key_matches
@@ -150,7 +150,7 @@ class Commander:
 
 def run_world(cfg, wheels, junk=0, camera=True):
     router = MemoryRouter(on_idle=Commander(cfg, wheels, junk, camera))
-    router.alive.update(expected_nodes(cfg))
+    router.alive.update(run_graph(cfg, KEYS).needed())
     code = world.run(cfg, router.bus("world"), KEYS)
     return code, router
 
@@ -229,7 +229,7 @@ def test_a_brake_request_releases_a_robot_and_the_world_goes_on():
         return commander(router)
 
     router = MemoryRouter(on_idle=brake_then_command)
-    router.alive.update(expected_nodes(cfg))
+    router.alive.update(run_graph(cfg, KEYS).needed())
     assert world.run(cfg, router.bus("world"), KEYS) == 0
     (done,) = decoded(router, KEYS.done)
     assert done["reason"] == "duration"

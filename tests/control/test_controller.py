@@ -169,10 +169,3 @@ def test_controller_node_robot_lists():
     for bad in (None, "", "leader", "f0", "f1,f1", "g2"):
         with pytest.raises(ValueError):
             robots_of(bad)
-
-
-def test_auto_grouping_gives_one_controller_process_per_core():
-    from platoon.runtime.launcher import auto_grouping
-
-    assert [auto_grouping(k, cores=2) for k in (1, 2, 5, 10, 20)] == [1, 1, 3, 5, 10]
-    assert auto_grouping(7, cores=4) == 2 and auto_grouping(3, cores=1) == 3

@@ -138,16 +138,7 @@ def test_poses_reads_what_split_then_parse_read():
     assert poses(b"\x00garbage") is None and split(b"\x00garbage") is None
 
 
-def test_the_radio_may_put_its_ready_only_and_each_sender_its_own_plan():
-    """Issue 27's keys in the access rules: written by their own nodes and no other."""
-    from platoon.io.auth import writes_of
-
+def test_the_radio_and_plan_keys_have_their_schemas():
     k = Keys("r")
-    puts, served = writes_of(k, "radio")
-    assert puts == [k.radio_ready, k.node("radio")] and served == [k.radio_ready]
-    f2 = writes_of(k, "controller-f2")[0]
-    assert k.plan("f2") in f2 and k.plan("f1") not in f2 and k.radio_ready not in f2
-    assert k.plan("leader") in writes_of(k, "leader")[0]
-    assert k.topology in writes_of(k, "world")[0] and k.topology in writes_of(k, "world")[1]
     assert schema_for_key(k.plan("f3")) == "plan" and schema_for_key(k.radio_ready) == "radio_ready"
     assert schema_for_key(k.topology) == "topology"

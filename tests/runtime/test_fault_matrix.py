@@ -23,6 +23,8 @@ import pytest
 
 from platoon.commands.cli import outcome
 from platoon.config import load_config
+from platoon.io.graph import run_graph
+from platoon.io.messages import Keys
 from platoon.io.recording import read_recording
 from platoon.problem.chain import robot_names
 from platoon.runtime.launcher import launch
@@ -33,8 +35,6 @@ KINDS = ("world", "camera", "leader", "recorder", "viewer", "controller", "group
 WAYS = {"kill": signal.SIGKILL, "exit1": signal.SIGUSR1, "exit0": signal.SIGUSR2, "hang": signal.SIGSTOP}
 POLICIES = ("stop", "brake", "restart")
 CLOCKS = ("lockstep", "realtime")
-#: Nodes a run can restart or go on without (the rest stop it whatever run.on_failure says).
-SPARE = ("leader", "viewer", "controller", "group", "radio")
 
 CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
 #: The radio's cells (issue 27): run with platoon.topology = "predecessor", so that it exists.
@@ -64,11 +64,17 @@ def expected(kind: str, way: str, policy: str, clock: str) -> Expected:
         # Nothing waits for the viewer: a lockstep run ends before its hang is seen, and the
         # stopped viewer is ended with the run ("did not end with the run").
         return Expected(1, names)
-    if kind not in SPARE or policy == "stop":
+    if not _spare(kind) or policy == "stop":
         return Expected(1, names)
     if policy == "brake":
         return Expected(1, names, to_the_end=True)
     return Expected(0, (), restarted=True, to_the_end=True)
+
+
+def _spare(kind: str) -> bool:
+    """Whether the run's node graph says the run can restart, or go on without, that node."""
+    cfg = load_config(None, ["platoon.followers=2", "platoon.topology=predecessor"])
+    return run_graph(cfg, Keys("fm")).node(_node(kind)).spare
 
 
 def _node(kind: str) -> str:

@@ -1,0 +1,445 @@
+"""The one-process engine: every node of a run's graph as a task of this process, on an in-process bus.
+
+``run.engine = "local"`` (``platoon run --engine local``) runs the same nodes as the processes
+engine, with the same code (:func:`agents.nodes.serve` of each kind), in one process: each node
+a task of a deterministic scheduler (:class:`platoon.runtime.local.Hub`), its bus an in-process
+one that refuses any key its node of the graph does not declare.  For a config and a seed it
+records the same bytes, channel by channel, as the processes engine, but for what is machine time.
+
+Driven tick by tick (:meth:`LocalEngine.reset`, :meth:`LocalEngine.step`), one follower's
+decision comes from the caller: the run stops at each of its decisions and hands over the
+:class:`~platoon.control.protocol.Observation` its controller node would give its controller.
+
+Faults, as the processes engine's (README, "Faults and shutdown"): a node that raises, returns
+before the run's end, or returns non-zero fails; ``run.on_failure`` then stops the run, brakes
+the node's robots, or builds the node again (it joins the tick the world waits on), at most
+``run.max_restarts`` times.  A node whose call has not returned for ``run.stall_timeout`` is
+interrupted by a watchdog and has failed the same way.  Ctrl-C and SIGTERM stop the run as on the
+processes engine (the robots braked, the recording finished, exit 130).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import greenlet
+
+from agents.common import NodeContext, Waits
+from agents.nodes import serve
+from platoon.config import Config
+from platoon.control.protocol import Decision, Observation
+from platoon.control.registry import build as build_controller
+from platoon.control.registry import check_plugins
+from platoon.errors import UsageError
+from platoon.io.graph import NodeSpec, run_graph
+from platoon.io.messages import Keys, encode, parse
+from platoon.io.recording import Recording
+from platoon.runtime.launcher import new_run_id
+from platoon.runtime.local import Hub, LocalBus, LocalRouter, NodeHung, Task, Watchdog
+from platoon.runtime.paths import RunPaths
+from platoon.runtime.supervisor import LaunchResult
+
+__all__ = ["LocalEngine", "check_local", "run_local"]
+
+log = logging.getLogger("agents.local")
+
+
+def check_local(cfg: Config) -> None:
+    """What the one-process engine cannot run: :class:`UsageError`, one line naming the key."""
+    if cfg.run.clock != "lockstep":
+        raise UsageError(
+            f'run.clock = "{cfg.run.clock}" needs run.engine = "processes" (--engine processes): '
+            "the local engine is lockstep only"
+        )
+
+
+class _Driven:
+    """The controller of the follower the caller decides for: each ``decide`` asks the driver."""
+
+    def __init__(self, hub: Hub) -> None:
+        self.hub = hub
+
+    def decide(self, obs: Observation) -> Decision:
+        answer = self.hub.ask(obs)
+        if not isinstance(answer, Decision):
+            raise TypeError(f"step() needs a Decision, got {type(answer).__name__}")
+        return answer
+
+
+class LocalEngine:
+    """One run of ``cfg`` with every node in this process (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : Config
+    run_id : str, optional
+        The run's id (default: a new one per run).
+    record : Path, None or False
+        The MCAP file (None: ``recordings/<run>.mcap``; False: no file, the run kept in memory).
+    foxglove : str, optional
+        ``HOST:PORT``: a viewer node serving the run to Foxglove there (port 0: any free one).
+    drive : str, optional
+        The follower whose decisions the caller makes (:meth:`reset`, :meth:`step`).
+    on_tick, on_viewer : callable, optional
+        Called with each clock tick's sim time; with the viewer's ``ws://`` address.
+    log_level : str
+        Threshold of the run's log, ``<run>.logs/local.log`` beside its recording (no log
+        without a recording file).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        run_id: str | None = None,
+        record: Path | None | bool = None,
+        foxglove: str | None = None,
+        drive: str | None = None,
+        on_tick: Callable[[float], None] | None = None,
+        on_viewer: Callable[[str], None] | None = None,
+        log_level: str = "INFO",
+    ) -> None:
+        check_plugins(cfg)
+        check_local(cfg)
+        self.log_level = log_level
+        self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
+        self.drive, self.on_tick, self.on_viewer = drive, on_tick, on_viewer
+        if drive is not None and drive not in [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]:
+            raise ValueError(f"drive: {drive!r} is not a follower of this run")
+        self.result: LaunchResult | None = None
+        #: the run as its recording reads back, held in memory (for its summary)
+        self.kept: Recording | None = None
+        self._state: tuple[str, Any, Any] | None = None
+        self._interrupted = False
+
+    # ------------------------------------------------------------------ building a run
+    def _build(self, seed: int | None) -> None:
+        cfg = self.cfg if seed is None else self.cfg.replace("sim.seed", seed, source="seed")
+        run = self.run_id or new_run_id()
+        self.keys = keys = Keys(run)
+        self.graph = graph = run_graph(cfg, keys, viewer=self.foxglove is not None)
+        self.run_cfg = cfg
+        self.hub = hub = Hub()
+        self.router = LocalRouter(hub, graph, log=self._saw)
+        self.launcher = self.router.bus("launcher")
+        self.buses: dict[str, LocalBus] = {}
+        given = self.record if isinstance(self.record, Path) else None
+        file = None if self.record is False else RunPaths.of(run, given).recording
+        self.kept = Recording(file or Path(f"{run}.mcap"))
+        self.result = LaunchResult(run, file or Path(""), engine="local", kept=self.kept)
+        self.restarts: dict[str, int] = {}
+        self.tick, self.final, self.handled = -1, False, set[str]()
+        self.driven = _Driven(hub) if self.drive is not None else None
+        hub.on_end, hub.between = self._ended, self._between
+        self._file = file
+        _preload(cfg)  # the solver's kernels loaded once, before any node's first step
+        for spec in graph.nodes:
+            self._spawn(spec, joining=False)
+
+    def _context(self, spec: NodeSpec, joining: bool) -> NodeContext:
+        hub = self.hub
+        driven: dict[str, Any] = {}
+        if self.driven is not None and self.drive is not None and self.drive in spec.robots:
+            driven[self.drive] = self.driven
+        ctx = NodeContext(
+            self.run_cfg,
+            self.keys.run,
+            "local",
+            spec.robots[0] if spec.kind == "controller" else None,
+            joining=joining,
+            agreed=True,
+            command=f"platoon run --engine local ({spec.name})",
+            record=self._file,
+            foxglove=self.foxglove or "127.0.0.1:0",
+            open_bus=self._bus,
+            waits=Waits(sleep=lambda s: hub.idle(), settled=lambda since: hub.stalled),
+            keep=self.kept,
+            controllers=driven,
+        )
+        return ctx
+
+    def _bus(self, name: str) -> LocalBus:
+        bus = self.buses[name] = self.router.bus(name)
+        return bus
+
+    def _spawn(self, spec: NodeSpec, joining: bool) -> Task:
+        ctx = self._context(spec, joining)
+        return self.hub.spawn(spec.name, lambda: serve(spec.kind, ctx))
+
+    # ------------------------------------------------------------------ what the run says
+    def _saw(self, key: str, payload: bytes, by: str) -> None:
+        """Every put: the clock (progress), the world's done, the viewer's address."""
+        keys, res = self.keys, self.result
+        assert res is not None
+        if key == keys.clock:
+            msg = parse(payload, "clock")
+            if msg is None:
+                return
+            if msg.get("final"):
+                self.final = True
+                return
+            if res.first_tick_at is None:
+                res.first_tick_at = time.monotonic()
+            res.ticks += 1
+            self.tick = max(self.tick, msg["tick"])
+            if self.on_tick is not None:
+                self.on_tick(msg["t"])
+        elif key == keys.done and res.done is None:
+            res.done = parse(payload, "done")
+            res.done_at = time.monotonic()
+            failed = (res.done or {}).get("failed")
+            if isinstance(failed, list) and not res.failed:
+                robots = {r for n in self.graph.nodes for r in n.robots}
+                res.failed = [self.graph.of_robot(n) if n in robots else n for n in failed]
+        elif key == keys.viewer and self.on_viewer is not None:
+            msg = parse(payload, "viewer")
+            if msg is not None:
+                self.on_viewer(msg["url"])
+
+    def _between(self) -> None:
+        """Between two tasks: a signal asks the run to stop (once)."""
+        if self._interrupted and self.result is not None and not self.result.interrupted:
+            self.result.interrupted = True
+            self._request_stop("interrupted")
+
+    # ------------------------------------------------------------------ faults
+    def _ended(self, task: Task) -> None:
+        """A task ended: its code, and ``run.on_failure`` if it failed."""
+        res = self.result
+        assert res is not None
+        code = task.code if isinstance(task.code, int) else 1
+        if isinstance(task.error, KeyboardInterrupt):
+            self._interrupted = True
+            code = 130
+        elif task.error is not None:
+            log.error("node %s failed: %r", task.name, task.error)
+            code = 1
+        res.returncodes[task.name] = code
+        if task.name == "world" or res.done is not None or task.name in self.handled:
+            return
+        if code == 0 and self.final:
+            return  # ended with the run, as it should
+        why = "hung" if isinstance(task.error, NodeHung) else ("exited 0" if code == 0 else f"exited {code}")
+        self._failed(task.name, why)
+
+    def _failed(self, name: str, why: str) -> None:
+        cfg, res = self.cfg.run, self.result
+        assert res is not None
+        log.warning("node %s failed (%s; on_failure = %s)", name, why, cfg.on_failure)
+        res.seen_failing.setdefault(name, time.monotonic())
+        spec = self.graph.node(name)
+        if cfg.on_failure == "restart" and spec.spare:
+            n = self.restarts.get(name, 0)
+            if n < cfg.max_restarts:
+                self.restarts[name] = n + 1
+                res.restarted.append(name)
+                log.info("restarting %s (restart %d of %d)", name, n + 1, cfg.max_restarts)
+                self._spawn(spec, joining=True)
+                return
+            why += f"; restarted {n} times"
+        if cfg.on_failure == "brake" and spec.spare:
+            self.handled.add(name)
+            res.failed.append(name)
+            if spec.kind == "radio":  # its listeners stop waiting for it and fall back
+                t = round(max(self.tick, 0) * self.cfg.mpc.Ts, 9)
+                gone = {"t": t, "tick": max(self.tick, 0), "plans": {}, "gone": True}
+                self.launcher.put(self.keys.radio_ready, encode(gone))
+            if spec.robots:
+                reason = f"node {name} died"
+                self.launcher.put(self.keys.brake, encode({"robots": list(spec.robots), "reason": reason}))
+            return
+        res.failed = [name]
+        res.reason = f"node {name} {'hung' if why == 'hung' else 'died'}"
+        self._request_stop(res.reason)
+
+    def _request_stop(self, reason: str) -> None:
+        """Ask the world to brake every robot and end the run (or end it in its place)."""
+        world = next((t for t in self.hub.tasks if t.name == "world"), None)
+        if world is not None and not world.done:
+            self.launcher.put(self.keys.stop, encode({"reason": reason}))
+        elif self.result is not None and self.result.done is None:
+            self._end_for_the_world(reason)
+
+    def _end_for_the_world(self, reason: str) -> None:
+        """The world is gone without its done: a final tick and a done, as its ``finish`` would."""
+        tick = self.tick + 1
+        final = {"t": round(tick * self.cfg.mpc.Ts, 9), "tick": tick, "final": True}
+        self.launcher.put(self.keys.clock, encode(final))
+        self.launcher.put(self.keys.camera_ready, encode({**final, "frames": {}}))
+        if self.cfg.listening():
+            self.launcher.put(self.keys.radio_ready, encode({**final, "plans": {}}))
+        done = {"t": final["t"], "tick": tick, "reason": reason, "failed": ["world"]}
+        self.launcher.put(self.keys.done, encode(done))
+
+    def _abandon(self, name: str) -> None:
+        """From the watchdog's thread: a task stuck where nothing reaches it; finish and end here.
+
+        The run's thread is stuck in that task, so nothing else of the run moves: the recording
+        gets what the recorder had not taken yet and the run's end, and is finished from here.
+        """
+        import os
+        import sys
+
+        line = f"node {name} hung (no return for {self.cfg.run.stall_timeout:g} s): run ended"
+        try:
+            self._end_for_the_world(f"node {name} hung")
+            writer = self.kept.writer if self.kept is not None else None
+            recorder = self.buses.get("recorder")
+            if writer is not None and recorder is not None:
+                for sub in recorder.subscriptions:
+                    while (sample := sub.try_recv()) is not None:
+                        writer.write(sample[0], sample[1], parse(sample[1], "done"))
+                writer.finish()
+        finally:
+            print(f"error: {line}", file=sys.stderr, flush=True)
+            os._exit(1)
+
+    # ------------------------------------------------------------------ running
+    def _go(self, state: tuple[str, Any, Any]) -> Observation | None:
+        """Run until the driven follower decides (its observation) or the run is over (None)."""
+        res = self.result
+        assert res is not None
+        for stop in (self._request_stop, self._end_for_the_world, None):
+            while state[0] == "asked":
+                self._state = state
+                return state[2]
+            if res.done is not None or not self.hub.alive() or stop is None:
+                break
+            # Nothing can go on, and the world has not ended: a stall.  Ended as the world would
+            # end it, else in its place.
+            stuck = [t.name for t in self.hub.alive()]
+            log.error("no node can go on: %s", ", ".join(stuck))
+            if not res.failed:
+                res.failed, res.reason = stuck, f"stalled: waiting for {', '.join(stuck)}"
+            stop(res.reason)
+            state = self.hub.run()
+        self._finish()
+        return None
+
+    def _finish(self) -> None:
+        """The run is over: nodes that did not end with it are ended (hung), the result filled."""
+        res = self.result
+        assert res is not None
+        left = self.hub.alive()
+        here = greenlet.getcurrent()
+        for task in left:  # unwound here (their buses closed, the recorder's file finished)
+            task.glet.parent = here
+            task.glet.throw()
+        if left and res.done is not None and not res.interrupted and not res.failed:
+            res.hung = [t.name for t in left]
+            res.failed = list(res.hung)
+        res.ended_at = time.monotonic()
+        res.wall_time = res.ended_at - res.started
+        self._state = None
+
+    def run(self) -> LaunchResult:
+        """Run to the end (no follower driven); returns how it went."""
+        if self.drive is not None:
+            raise ValueError("a driven run goes with reset() and step()")
+        self._build(None)
+        with self._logging(), self._signals(), self._watchdog():
+            self._go(self.hub.run())
+        assert self.result is not None
+        return self.result
+
+    def _logging(self):
+        """The run's log (``<run>.logs/local.log``) for as long as it runs (none without a file)."""
+        import contextlib
+
+        if self._file is None:
+            return contextlib.nullcontext()
+        return _LogTo(RunPaths(self._file).logs / "local.log", self.log_level)
+
+    def reset(self, seed: int | None = None) -> Observation | None:
+        """A new run (with ``seed``, else the config's): the driven follower's first observation."""
+        if self._state is not None:
+            self.close()
+        self._build(seed)
+        with self._watchdog():
+            return self._go(self.hub.run())
+
+    def step(self, decision: Decision) -> Observation | None:
+        """The driven follower's ``decision`` for the last observation; its next one (None: the end)."""
+        if self._state is None:
+            raise RuntimeError("step() before reset(), or after the run's end")
+        _, task, _ = self._state
+        with self._watchdog():
+            return self._go(self.hub.answer(task, decision))
+
+    def close(self) -> None:
+        """End a run under way: every node stopped where it is, the recording finished."""
+        if self._state is not None:
+            self._finish()
+
+    # ------------------------------------------------------------------ signals and hangs
+    def _signals(self):
+        import contextlib
+
+        if threading.current_thread() is not threading.main_thread():
+            return contextlib.nullcontext()
+        return _Signals(self)
+
+    def _watchdog(self) -> Watchdog:
+        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon)
+
+
+class _LogTo:
+    """The nodes' and the engine's log lines into ``path`` (the node's name in each line)."""
+
+    def __init__(self, path: Path, level: str) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.handler = logging.FileHandler(path)
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
+        self.handler.setLevel(level)
+        self.loggers = [logging.getLogger(n) for n in ("agents", "platoon")]
+        self.level = level
+
+    def __enter__(self) -> _LogTo:
+        self.old = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.addHandler(self.handler)
+            lg.setLevel(self.level)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for lg, level in zip(self.loggers, self.old):
+            lg.removeHandler(self.handler)
+            lg.setLevel(level)
+        self.handler.close()
+
+
+class _Signals:
+    """Ctrl-C and SIGTERM ask the run to stop, once; a second one is ignored (as on processes)."""
+
+    def __init__(self, engine: LocalEngine) -> None:
+        self.engine = engine
+
+    def __enter__(self) -> _Signals:
+        self.old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.engine._interrupted = True
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+
+def _preload(cfg: Config) -> None:
+    """Build one follower's controller once: the solver's kernels are then loaded for every node."""
+    if cfg.platoon.followers > 0:
+        warm_up = getattr(build_controller(cfg, "f1"), "warm_up", None)
+        if callable(warm_up):
+            warm_up()
+
+
+def run_local(cfg: Config, **kwargs: Any) -> LaunchResult:
+    """:meth:`LocalEngine.run` of a new engine (keyword arguments: :class:`LocalEngine`'s)."""
+    return LocalEngine(cfg, **kwargs).run()

@@ -1,0 +1,215 @@
+"""A run's node graph, declared once: every node, the keys it puts, serves and takes, and its role.
+
+Built from the config alone (:func:`run_graph`), it is what everything else derives from: the
+router's access rules (:func:`platoon.io.auth.access_control`), the processes engine's plan of
+processes (:meth:`RunGraph.units`), the nodes the world waits for before its first tick
+(:meth:`RunGraph.needed`), the supervisor's policy (:attr:`NodeSpec.spare`), the recorder's
+provenance, the SDK's nodes and the one-process engine, whose bus refuses a put outside the
+putting node's declared keys.  Nothing else lists nodes or keys.
+
+=============  =========================================================================  =====
+node           puts (besides ``node/<name>``)                                             spare
+=============  =========================================================================  =====
+world          ``world/poses``, ``world/events``, ``world/done``, ``clock``,              no
+               ``camera/ready`` (the final tick), ``timing/world``, ``topology``
+camera         ``camera/poses``, ``camera/ready``                                         no
+radio          ``radio/ready``                                                            yes
+leader         ``cmd/leader``, ``radio/plan/leader``                                      yes
+controller-fK  ``cmd/fK``, ``mpc/fK/diagnostics``, ``radio/plan/fK``                      yes
+recorder       (nothing)                                                                  no
+viewer         ``viewer``                                                                 yes
+=============  =========================================================================  =====
+
+A key appears only in a run that uses it (``topology`` with ``[[events]]``, a plan key for a robot
+someone hears, the radio with a radio).  The launcher is not a node but puts too: ``control/stop``,
+``control/brake``, a ``gone`` ``radio/ready``, and the world's end in its place (:attr:`RunGraph.launcher`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from platoon.config import Config
+from platoon.io.messages import Keys
+from platoon.io.transport import key_matches
+from platoon.problem.chain import robot_names
+from platoon.problem.radio import senders
+
+__all__ = ["NodeSpec", "RunGraph", "Unit", "auto_grouping", "cores", "run_graph"]
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of a run.
+
+    Attributes
+    ----------
+    name : str
+        Its name: liveliness token ``alive/<name>``, credential, log file (``controller-f2``).
+    kind : str
+        What runs it: ``world``, ``camera``, ``radio``, ``leader``, ``controller``, ``recorder``,
+        ``viewer`` (``python -m agents KIND``).
+    robots : tuple of str
+        The robots whose commands it sends (the leader's, a follower's; none for the rest).
+    puts, serves, takes : tuple of str
+        Key expressions it may put on, answers queries on, and subscribes to.
+    spare : bool
+        Whether the run can restart it or go on without it (``run.on_failure``); the rest stop
+        the run whatever the policy.
+    needed : bool
+        Whether the world waits for its liveliness token before the first tick.
+    """
+
+    name: str
+    kind: str
+    robots: tuple[str, ...] = ()
+    puts: tuple[str, ...] = ()
+    serves: tuple[str, ...] = ()
+    takes: tuple[str, ...] = ()
+    spare: bool = False
+    needed: bool = True
+
+    def may_put(self, key: str) -> bool:
+        """Whether ``key`` is one of this node's (its declared puts, or its ``node/<name>``)."""
+        return any(key_matches(p, key) for p in self.puts)
+
+    def may_take(self, expr: str) -> bool:
+        """Whether the subscription ``expr`` is one this node declared."""
+        return expr in self.takes
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One process of the processes engine: its label, the nodes it runs, its command line after ``--``.
+
+    ``names`` are the liveliness names of its nodes (a controller group runs several); ``args``
+    its command line after ``python -m agents``.
+    """
+
+    label: str
+    names: tuple[str, ...]
+    args: tuple[str, ...]
+    robots: tuple[str, ...] = ()
+
+
+def cores() -> int:
+    """The CPUs this process may run on (its affinity, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def auto_grouping(followers: int, cpus: int | None = None) -> int:
+    """Controllers per process that give one controller process per CPU core."""
+    cpus = cpus or cores()
+    return max(1, -(-followers // cpus))
+
+
+@dataclass(frozen=True)
+class RunGraph:
+    """Every node of one run (:func:`run_graph`), in the processes engine's start order."""
+
+    keys: Keys
+    nodes: tuple[NodeSpec, ...]
+    #: what the launcher puts (it is the router's session: not a node, outside the access rules)
+    launcher: tuple[str, ...]
+
+    @property
+    def names(self) -> list[str]:
+        """Every node's name."""
+        return [n.name for n in self.nodes]
+
+    def node(self, name: str) -> NodeSpec:
+        """The node called ``name`` (KeyError if the run has none)."""
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        raise KeyError(name)
+
+    def needed(self) -> list[str]:
+        """The nodes the first tick waits for (every node but the world and the viewer)."""
+        return [n.name for n in self.nodes if n.needed]
+
+    def of_robot(self, robot: str) -> str:
+        """The node that commands ``robot``."""
+        return next(n.name for n in self.nodes if robot in n.robots)
+
+    def putter(self, key: str) -> list[str]:
+        """The nodes (and ``launcher``) that may put ``key``."""
+        out = [n.name for n in self.nodes if n.may_put(key)]
+        return out + (["launcher"] if any(key_matches(p, key) for p in self.launcher) else [])
+
+    def units(
+        self,
+        per: int,
+        skip: tuple[str, ...] = (),
+        common: tuple[str, ...] = (),
+        extra: Mapping[str, tuple[str, ...]] | None = None,
+    ) -> list[Unit]:
+        """The processes of the processes engine, in start order (the world last: it is the clock).
+
+        Followers' controllers go ``per`` to a process (0: one controller process per core);
+        nodes in ``skip`` (external: started by someone else) have none, but for the world.
+        ``common`` are the arguments every node gets after its kind, ``extra`` a kind's own.
+        """
+        more = dict(extra or {})
+        alone = [n for n in self.nodes if n.kind not in ("controller", "world") and n.name not in skip]
+        units = [Unit(n.name, (n.name,), (n.kind, *common, *more.get(n.kind, ())), n.robots) for n in alone]
+        ctrls = [n for n in self.nodes if n.kind == "controller" and n.name not in skip]
+        per = per or auto_grouping(sum(1 for n in self.nodes if n.kind == "controller"))
+        for i in range(0, len(ctrls), per):
+            group = ctrls[i : i + per]
+            robots = tuple(r for n in group for r in n.robots)
+            label = group[0].name if len(group) == 1 else f"controllers-{robots[0]}-{robots[-1]}"
+            args = ("controller", *common, "--robot", ",".join(robots))
+            units.append(Unit(label, tuple(n.name for n in group), args, robots))
+        units.append(Unit("world", ("world",), ("world", *common)))
+        return units
+
+
+def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
+    """The node graph of the run ``cfg`` describes (``viewer``: with a viewer node)."""
+    names = robot_names(cfg.platoon.followers)
+    hears = cfg.listening()
+    heard = set(senders(hears, names))
+    events = bool(cfg.events)
+    ranged = any(math.isfinite(link.range) for link in cfg.links().values())
+    k = keys
+
+    def own(name: str, *puts: str) -> tuple[str, ...]:
+        return (*puts, k.node(name))
+
+    nodes = [NodeSpec("recorder", "recorder", takes=(k.all,))]
+    nodes.append(
+        NodeSpec("camera", "camera", puts=own("camera", k.camera_poses, k.camera_ready),
+                 serves=(k.camera_ready,), takes=(k.world_poses, k.clock))
+    )  # fmt: skip
+    if hears:
+        takes = (k.plan("*"), k.timing, k.clock, *((k.world_poses,) if ranged else ()))
+        nodes.append(NodeSpec("radio", "radio", puts=own("radio", k.radio_ready),
+                              serves=(k.radio_ready,), takes=takes, spare=True))  # fmt: skip
+    lead_puts = own("leader", k.cmd("leader"), *((k.plan("leader"),) if "leader" in heard else ()))
+    lead_takes = (k.clock, k.done, *((k.world_poses,) if "leader" in heard else ()))
+    nodes.append(NodeSpec("leader", "leader", ("leader",), lead_puts, takes=lead_takes, spare=True))
+    if viewer:
+        nodes.append(NodeSpec("viewer", "viewer", puts=own("viewer", k.viewer), serves=(k.viewer,),
+                              takes=(k.all,), spare=True, needed=False))  # fmt: skip
+    for me in names[1:]:
+        name = f"controller-{me}"
+        puts = own(name, k.cmd(me), k.diagnostics(me), *((k.plan(me),) if me in heard else ()))
+        takes = (k.camera_poses, k.camera_ready)
+        takes += (k.radio_ready,) if me in hears else ()
+        takes += (k.topology,) if events else ()
+        nodes.append(NodeSpec(name, "controller", (me,), puts, takes=takes, spare=True))
+    world_puts: tuple[str, ...] = (k.world_poses, k.events, k.done, k.clock, k.camera_ready, k.timing)
+    world_puts += (k.topology,) if events else ()
+    world_takes = (k.cmd("*"), k.stop, k.brake, k.camera_ready, *((k.radio_ready,) if hears else ()))
+    serves = (k.clock, *((k.topology,) if events else ()))
+    nodes.append(NodeSpec("world", "world", puts=own("world", *world_puts), serves=serves,
+                          takes=world_takes, needed=False))  # fmt: skip
+    launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()))
+    return RunGraph(keys, tuple(nodes), launcher)
