@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import bisect
 import json
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,60 +47,103 @@ FOLLOWER_METRICS = (
 )
 
 
-#: Ground truth of a chain: robot -> sim time t [s] (rounded to 1 us) -> pose (x, y, theta).
-Truth = dict[str, dict[float, np.ndarray]]
+@dataclass(frozen=True)
+class Track:
+    """One robot's ground truth: sim times ``t`` [s] (rounded to 1 us, sorted, unique), ``pose`` (n, 3)."""
+
+    t: np.ndarray
+    pose: np.ndarray
+
+    @classmethod
+    def of(cls, msgs: list[dict[str, Any]]) -> Track:
+        """From ``pose`` messages in any order; of two at one time, the later one."""
+        if not msgs:
+            return cls(np.zeros(0), np.zeros((0, 3)))
+        t = np.round(np.array([m["t"] for m in msgs], dtype=float), 6)
+        pose = np.array([(m["x"], m["y"], m["theta"]) for m in msgs], dtype=float)
+        order = np.argsort(t, kind="stable")[::-1]  # the latest of equal times first
+        t_u, first = np.unique(t[order], return_index=True)
+        return cls(t_u, pose[order][first])
+
+    def at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(whether there is a pose at each of ``times``, the poses there: nan where none)."""
+        out = np.full((len(times), 3), np.nan)
+        if not len(self.t):
+            return np.zeros(len(times), dtype=bool), out
+        i = np.minimum(np.searchsorted(self.t, times), len(self.t) - 1)
+        found = self.t[i] == times
+        out[found] = self.pose[i[found]]
+        return found, out
+
+
+#: The order of a follower's figures (as they always came; FOLLOWER_METRICS lists them by topic).
+_ORDER = (
+    *FOLLOWER_METRICS[: FOLLOWER_METRICS.index("fallback_share")],
+    *FOLLOWER_METRICS[FOLLOWER_METRICS.index("fallback_share") + 1 :],
+    "fallback_share",
+)
+
+#: Ground truth of a chain: robot -> its :class:`Track`.
+Truth = dict[str, Track]
 
 
 def _by_tick(msgs: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
     return {m["tick"]: m for m in msgs if "tick" in m}
 
 
-def _truth_at(msgs: list[dict[str, Any]]) -> dict[float, np.ndarray]:
-    return {round(m["t"], 6): np.array([m["x"], m["y"], m["theta"]]) for m in msgs}
-
-
 def _d_des_in_force(diags: dict[int, dict[str, Any]], Ts: float, default: float):
-    """d_des [m] at any time: that of the latest tick at or before it (the command in force).
+    """d_des [m] at any times (an array): that of the latest tick at or before each (the command in force).
 
     Recordings from before the spacing policy carry no ``d_des``: ``default`` (d_safe + eps).
     """
     ticks = sorted(t for t, d in diags.items() if d.get("d_des") is not None)
     times = np.array([t * Ts for t in ticks])
-    values = np.array([diags[t]["d_des"] for t in ticks])
+    values = np.array([diags[t]["d_des"] for t in ticks], dtype=float)
 
-    def at(t: float) -> float:
-        i = int(np.searchsorted(times, t + 1e-9, side="right")) - 1
-        return float(values[max(i, 0)]) if len(values) else default
+    def at(t: np.ndarray) -> np.ndarray:
+        if not len(values):
+            return np.full(len(t), default)
+        i = np.searchsorted(times, np.asarray(t) + 1e-9, side="right") - 1
+        return values[np.maximum(i, 0)]
 
     return at
 
 
 def predecessor_in_force(rec: Recording, robot: str):
-    """``t -> whom robot follows at t`` (None: out of the chain then), from the recorded ``topology``.
+    """``times -> whom robot follows at each`` (None: out of the chain then), from the recorded ``topology``.
 
     A run without maneuvers records none: its predecessor by name, always.
     """
     chains = sorted((m["t"], m["chain"]) for m in rec.topic("topology") if isinstance(m.get("chain"), list))
     if not chains:
         fixed = predecessor(robot)
-        return lambda t: fixed
-    times = [t for t, _ in chains]
-    ahead = [c[c.index(robot) - 1] if robot in c and c.index(robot) > 0 else None for _, c in chains]
+        return lambda t: np.full(len(t), fixed, dtype=object)
+    times = np.array([t for t, _ in chains])
+    ahead = np.array([c[c.index(robot) - 1] if robot in c[1:] else None for _, c in chains], dtype=object)
 
-    def at(t: float) -> str | None:
-        i = bisect.bisect_right(times, t + 1e-9) - 1
-        return ahead[max(i, 0)]
+    def at(t: np.ndarray) -> np.ndarray:
+        i = np.searchsorted(times, np.asarray(t) + 1e-9, side="right") - 1
+        return ahead[np.maximum(i, 0)]
 
     return at
 
 
-def _ahead(truth: Truth, pred_at):
-    """``t -> the true pose of the predecessor in force at t`` (None: none then, or no pose)."""
-    return lambda t: truth.get(pred_at(t) or "", {}).get(t)
+def _ahead(truth: Truth, pred_at, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(found, pose) of the predecessor in force at each of ``times`` (not found: none then, or no pose)."""
+    found = np.zeros(len(times), dtype=bool)
+    out = np.full((len(times), 3), np.nan)
+    whom = pred_at(times)
+    for name in {w for w in whom if w is not None}:
+        mine = whom == name
+        got, poses = truth[name].at(times[mine]) if name in truth else (np.zeros(int(mine.sum()), bool), None)
+        idx = np.flatnonzero(mine)[got]
+        found[idx] = True
+        out[idx] = poses[got] if poses is not None else np.nan
+    return found, out
 
 
 def _chain_truth(rec: Recording, names: list[str]) -> Truth:
-    return {n: _truth_at(rec.topic(f"world/{n}/pose")) for n in names}
+    return {n: Track.of(rec.topic(f"world/{n}/pose")) for n in names}
 
 
 def follower_metrics(
@@ -122,81 +165,93 @@ def follower_metrics(
     timing = rec.topic("timing/world")
     # The world's count of each robot's commands clipped to the wheel limit, as of its last tick.
     saturated = timing[-1].get("saturated", {}) if timing else {}
+    saturated = saturated if isinstance(saturated, dict) else {}
+    events = [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
     out: dict[str, dict[str, float]] = {}
-    for n in names:
-        if n == "leader":
-            continue
-        ahead_at = _ahead(truth, predecessor_in_force(rec, n))
+    for n in (m for m in names if m != "leader"):
+        pred_at = predecessor_in_force(rec, n)
         cmds = _by_tick(rec.topic(f"cmd/{n}"))
         diags = _by_tick(rec.topic(f"mpc/{n}/diagnostics"))
         d_des = _d_des_in_force(diags, Ts, d_safe + eps)
-        gaps, errs, spacing = [], [], []
-        for t, pose in truth[n].items():
-            lead = ahead_at(t)
-            if lead is not None:
-                gaps.append(float(np.hypot(*(pose[:2] - lead[:2]))))
-                if t >= 2.0 - 1e-9:  # after the start-up transient, as string_stability
-                    spacing.append(gaps[-1] - d_des(t))
-        for tick in sorted(cmds):
-            t = round(tick * Ts, 6)
-            own, ahead = truth[n].get(t), ahead_at(t)
-            if own is None or ahead is None:
-                continue
-            d = ahead[:2] - own[:2]
-            dist = float(np.hypot(*d))
-            e = d / dist if dist > 1e-9 else np.array([math.cos(own[2]), math.sin(own[2])])
-            pe = ahead[:2] - d_des(t) * e
-            errs.append(float(np.hypot(*(own[:2] - pe))))
-        om = (
-            np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())])
-            if cmds
-            else np.zeros((0, 2))
-        )
-        t_cmd = np.array([c["t"] for _, c in sorted(cmds.items())]) if cmds else np.zeros(0)
-        gap_t = np.array([t for t in truth[n] if ahead_at(t) is not None])
-        omega_over, gap_over = 0.0, 0.0
-        if decel_start is not None and len(om):
-            after = t_cmd >= decel_start
-            settle = om[t_cmd >= t_cmd[-1] - 1.0].mean(axis=0)  # the last second
-            if after.any():
-                omega_over = float(max(0.0, (settle - om[after].min(axis=0)).max()))
-            g_after = np.array(gaps)[gap_t >= decel_start] if len(gaps) else np.zeros(0)
-            if len(g_after):
-                gap_over = float(max(0.0, d_safe + eps - g_after.min()))
-        solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
-        margins = [d["margin"] for d in diags.values() if d.get("margin") is not None]
-        sp = np.array(spacing)
         out[n] = {
-            "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
-            "min_gap_m": min(gaps) if gaps else float("nan"),
-            "final_gap_m": gaps[-1] if gaps else float("nan"),
-            "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
-            "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
-            "infeasible_steps": int(
-                sum(1 for d in diags.values() if not d.get("feasible", False) and "status" not in d)
-            ),
-            "stale_steps": int(sum(1 for d in diags.values() if d.get("status") == "stale")),
-            "held_back_steps": int(sum(1 for d in diags.values() if d.get("held_back"))),
-            "suboptimal_steps": int(sum(1 for d in diags.values() if d.get("optimal") is False)),
-            "unobserved_steps": int(sum(1 for d in diags.values() if d.get("status") == "no_observation")),
-            "omega_overshoot": omega_over,
-            "gap_overshoot_m": gap_over,
-            "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
-            "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
-            "margin_m": float(margins[-1]) if margins else 0.0,
-            "spacing_error_rms_m": float(np.sqrt(np.mean(sp * sp))) if len(sp) else float("nan"),
-            "spacing_error_peak_m": float(np.abs(sp).max()) if len(sp) else float("nan"),
-            "collisions": int(
-                sum(
-                    1
-                    for e in rec.topic("world/events")
-                    if e.get("kind") == "collision" and n in e.get("robots", [])
-                )
-            ),
-            "saturated_commands": int(saturated.get(n, 0)) if isinstance(saturated, dict) else 0,
+            **_gaps_and_errors(truth, n, pred_at, cmds, d_des, Ts, d_safe + eps, decel_start),
+            **_from_diagnostics(diags),
+            "collisions": sum(1 for e in events if n in e.get("robots", [])),
+            "saturated_commands": int(saturated.get(n, 0)),
         }
         out[n].update(_radio(diags))
-    return out
+    return {n: {k: out[n][k] for k in _ORDER if k in out[n]} for n in out}
+
+
+def _gaps_and_errors(
+    truth: Truth,
+    n: str,
+    pred_at,
+    cmds: dict[int, dict[str, Any]],
+    d_des,
+    Ts: float,
+    target: float,
+    decel_start: float | None,
+) -> dict[str, float]:
+    """A follower's figures from its ground truth and its commands (see :func:`follower_metrics`)."""
+    own = truth.get(n, Track.of([]))
+    found, lead = _ahead(truth, pred_at, own.t)
+    gap_t, gaps = own.t[found], np.hypot(*(own.pose[found, :2] - lead[found, :2]).T)
+    late = gap_t >= 2.0 - 1e-9  # after the start-up transient, as string_stability
+    spacing = gaps[late] - d_des(gap_t[late])
+    ticks = np.array(sorted(cmds), dtype=int)
+    om = np.array([[cmds[k]["omega_l"], cmds[k]["omega_r"]] for k in ticks]).reshape(-1, 2)
+    t_cmd = np.array([cmds[k]["t"] for k in ticks], dtype=float)
+    t_tick = np.round(ticks * Ts, 6)
+    here, me = own.at(t_tick)
+    there, ahead = _ahead(truth, pred_at, t_tick)
+    both = here & there
+    d = ahead[both, :2] - me[both, :2]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    heading = np.column_stack([np.cos(me[both, 2]), np.sin(me[both, 2])])
+    e = np.where((dist > 1e-9)[:, None], d / np.where(dist > 1e-9, dist, 1.0)[:, None], heading)
+    pe = ahead[both, :2] - d_des(t_tick[both])[:, None] * e
+    errs = np.hypot(*(me[both, :2] - pe).T)
+    omega_over, gap_over = 0.0, 0.0
+    if decel_start is not None and len(om):
+        after = t_cmd >= decel_start
+        settle = om[t_cmd >= t_cmd[-1] - 1.0].mean(axis=0)  # the last second
+        if after.any():
+            omega_over = float(max(0.0, (settle - om[after].min(axis=0)).max()))
+        g_after = gaps[gap_t >= decel_start]
+        if len(g_after):
+            gap_over = float(max(0.0, target - g_after.min()))
+    nan = float("nan")
+    return {
+        "rms_tracking_error_m": float(np.sqrt(np.mean(np.square(errs)))) if len(errs) else nan,
+        "min_gap_m": float(gaps.min()) if len(gaps) else nan,
+        "final_gap_m": float(gaps[-1]) if len(gaps) else nan,
+        "max_abs_omega": float(np.abs(om).max()) if len(om) else 0.0,
+        "max_abs_domega": float(np.abs(np.diff(om, axis=0)).max()) if len(om) > 1 else 0.0,
+        "omega_overshoot": omega_over,
+        "gap_overshoot_m": gap_over,
+        "spacing_error_rms_m": float(np.sqrt(np.mean(spacing * spacing))) if len(spacing) else nan,
+        "spacing_error_peak_m": float(np.abs(spacing).max()) if len(spacing) else nan,
+    }
+
+
+def _from_diagnostics(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
+    """A follower's counts of kinds of steps and its solve times, from its diagnostics."""
+    solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
+    margins = [d["margin"] for d in diags.values() if d.get("margin") is not None]
+    status = [d.get("status") for d in diags.values()]
+    return {
+        "infeasible_steps": sum(
+            1 for d in diags.values() if not d.get("feasible", False) and "status" not in d
+        ),
+        "stale_steps": status.count("stale"),
+        "held_back_steps": sum(1 for d in diags.values() if d.get("held_back")),
+        "suboptimal_steps": sum(1 for d in diags.values() if d.get("optimal") is False),
+        "unobserved_steps": status.count("no_observation"),
+        "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
+        "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
+        "margin_m": float(margins[-1]) if margins else 0.0,
+    }
 
 
 def _radio(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
@@ -228,13 +283,11 @@ def string_stability(
     errors: dict[str, dict[str, float]] = {}
     for a, b in zip(names, names[1:]):
         d_des = _d_des_in_force(_by_tick(rec.topic(f"mpc/{b}/diagnostics")), Ts, d_safe + eps)
-        e = np.array(
-            [
-                np.hypot(*(pose[:2] - truth[a][t][:2])) - d_des(t)
-                for t, pose in truth[b].items()
-                if t >= from_t - 1e-9 and t in truth[a]
-            ]
-        )
+        back = truth[b]
+        late = back.t >= from_t - 1e-9
+        found, ahead = truth[a].at(back.t[late])
+        pose, t = back.pose[late][found], back.t[late][found]
+        e = np.hypot(*(pose[:, :2] - ahead[found, :2]).T) - d_des(t)
         if len(e):
             errors[b] = {"peak_m": float(np.abs(e).max()), "rms_m": float(np.sqrt(np.mean(e * e)))}
     peak_ratio, rms_ratio = {}, {}
@@ -298,10 +351,8 @@ def ground_truth_safety(rec: Recording, truth: Truth | None = None) -> dict[str,
     cfg = rec.config
     names = rec.robots("cmd")
     truth = truth if truth is not None else _chain_truth(rec, names)
-    series = {}
-    for n in names:
-        times = sorted(truth.get(n, {}))
-        series[n] = (np.array(times), np.array([truth[n][t][:2] for t in times]).reshape(-1, 2))
+    empty = Track.of([])
+    series = {n: (truth.get(n, empty).t, truth.get(n, empty).pose[:, :2]) for n in names}
     out: dict[str, Any] = {"min_robot_distance_m": None, "closest_robots": None}
     best = math.inf
     for i, a in enumerate(names):
@@ -347,8 +398,8 @@ def path_deviation(rec: Recording, truth: Truth | None = None, from_t: float = P
     """
     names = rec.robots("cmd")
     truth = truth if truth is not None else _chain_truth(rec, names)
-    lead = np.array([truth["leader"][t][:2] for t in sorted(truth.get("leader", {}))]).reshape(-1, 2)
-    starts = [truth[n][min(truth[n])][:2] for n in reversed(names) if truth.get(n)]
+    lead = truth["leader"].pose[:, :2] if "leader" in truth else np.zeros((0, 2))
+    starts = [truth[n].pose[0, :2] for n in reversed(names) if n in truth and len(truth[n].t)]
     line = [
         a + (b - a) * s
         for a, b in zip(starts, starts[1:])
@@ -356,15 +407,47 @@ def path_deviation(rec: Recording, truth: Truth | None = None, from_t: float = P
     ]
     if line:
         lead = np.vstack([np.array(line), lead])
-    out: dict[str, float] = {}
-    for n in names[1:]:
-        pts = np.array([truth[n][t][:2] for t in sorted(truth.get(n, {})) if t >= from_t]).reshape(-1, 2)
-        if not len(pts) or not len(lead):
-            continue
-        best = np.full(len(pts), np.inf)
-        for i in range(0, len(lead), 512):  # in blocks: a 60 s run has thousands of each
-            block = lead[i : i + 512]
-            d = np.hypot(pts[:, None, 0] - block[None, :, 0], pts[:, None, 1] - block[None, :, 1])
-            best = np.minimum(best, d.min(axis=1))
-        out[n] = float(np.sqrt(np.mean(best**2)))
-    return out
+    followers = [n for n in names[1:] if n in truth]
+    pts = [truth[n].pose[truth[n].t >= from_t, :2] for n in followers]
+    if not len(lead) or not sum(len(p) for p in pts):
+        return {}
+    # Every follower at once (a bound across two followers' samples is still a bound).
+    best = np.split(nearest(np.vstack(pts), lead), np.cumsum([len(p) for p in pts])[:-1])
+    return {n: float(np.sqrt(np.mean(b**2))) for n, b in zip(followers, best) if len(b)}
+
+
+def nearest(pts: np.ndarray, path: np.ndarray, every: int = 32) -> np.ndarray:
+    """The distance [m] of each of ``pts`` (P, 2) to the nearest of ``path``'s points (L, 2), exactly.
+
+    ``pts`` is a trajectory: every ``every``-th point's distance is measured to every path point;
+    for the points between, the two measured neighbours bound it from above (the triangle
+    inequality), and only path points within that bound in x can be nearer: only those are
+    measured.
+    """
+    anchors = pts[::every]
+    exact = _nearest_all(anchors, path)
+    k = np.arange(len(pts)) // every
+    bound = exact[k] + np.hypot(*(pts - anchors[k]).T)
+    k1 = np.minimum(k + 1, len(anchors) - 1)
+    bound = np.minimum(bound, exact[k1] + np.hypot(*(pts - anchors[k1]).T))
+    bound = bound * (1 + 1e-6) + 1e-9  # rounding never leaves the nearest point outside
+    order = np.argsort(path[:, 0], kind="stable")
+    px, py = path[order, 0], path[order, 1]
+    lo = np.searchsorted(px, pts[:, 0] - bound, side="left")
+    hi = np.searchsorted(px, pts[:, 0] + bound, side="right")
+    lens = np.maximum(hi - lo, 1)
+    starts = np.cumsum(lens) - lens
+    idx = np.minimum(np.repeat(lo - starts, lens) + np.arange(int(lens.sum())), len(px) - 1)
+    owner = np.repeat(np.arange(len(pts)), lens)
+    return np.minimum.reduceat(np.hypot(px[idx] - pts[owner, 0], py[idx] - pts[owner, 1]), starts)
+
+
+def _nearest_all(pts: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """The distance [m] of each of ``pts`` to the nearest of every point of ``path``, by brute force."""
+    best = np.full(len(pts), np.inf)
+    for i in range(0, len(path), 1024):  # in blocks: a 60 s run has thousands of each
+        block = path[i : i + 1024]
+        dx = pts[:, None, 0] - block[None, :, 0]
+        dy = pts[:, None, 1] - block[None, :, 1]
+        best = np.minimum(best, (dx * dx + dy * dy).min(axis=1))
+    return np.sqrt(best)

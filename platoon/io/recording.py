@@ -17,11 +17,14 @@ import logging
 import math
 import struct
 import time
+from collections import defaultdict
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 
 from platoon.errors import RecordingError
@@ -186,6 +189,10 @@ class _Messages(Mapping):
     def add(self, topic: str, log_time: int, data: bytes) -> None:
         self._raw.setdefault(topic, []).append((log_time, data))
 
+    def raw_list(self, topic: str) -> list[tuple[int, bytes]]:
+        """The list ``topic``'s messages go to (made, empty, if it has none yet)."""
+        return self._raw.setdefault(topic, [])
+
     def raw(self, topic: str) -> list[tuple[int, bytes]]:
         """Every message of ``topic`` as (log_time, payload), whatever its encoding."""
         return self._raw[topic]
@@ -273,20 +280,74 @@ class Recording:
         return json.loads(raw) if raw else {}
 
 
+#: A record's opcode and length; a Message record's header (channel, sequence, log and publish time).
+_RECORD = struct.Struct("<BQ")
+_MESSAGE = struct.Struct("<HIQQ")
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
+
+
+_CHUNK = struct.Struct("<QQQII")  # start and end time, uncompressed size and crc, compression length
+#: Records read by the mcap library's own classes (the rest are skipped: indexes, statistics).
+_LIBRARY_READS = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA, Opcode.DATA_END, Opcode.FOOTER)
+
+
+def _records(data: bytes, start: int, end: int, take: Any, lists: dict[int, list]) -> None:
+    """The records of ``data[start:end]`` in order, a chunk's records in turn.
+
+    A Message goes to the list of its channel in ``lists`` (as (log time, payload)), a record of
+    :data:`_LIBRARY_READS` (read by the mcap library) to ``take``.  A record that runs past
+    ``end`` raises ``struct.error`` (a file cut short).
+    """
+    from io import BytesIO
+
+    import zstandard
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, DataEnd, Footer, Metadata, Schema
+
+    readers: dict[int, Any] = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata,
+               Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer}  # fmt: skip
+    head, message, chunk = _RECORD.unpack_from, _MESSAGE.unpack_from, _CHUNK.unpack_from
+    i = start
+    while i < end:
+        op, length = head(data, i)
+        body = i + 9
+        i = body + length
+        if i > end:
+            raise struct.error("a record runs past the end")
+        if op == Opcode.MESSAGE:
+            cid, _, log_time, _ = message(data, body)
+            lists[cid].append((log_time, data[body + 22 : i]))
+        elif op == Opcode.CHUNK:
+            _, _, size, _, n = chunk(data, body)
+            compression = data[body + 32 : body + 32 + n].decode()
+            (length,) = struct.unpack_from("<Q", data, body + 32 + n)
+            inner = data[body + 40 + n : body + 40 + n + length]
+            if compression == "zstd":
+                inner = zstandard.decompress(inner, size)
+            elif compression:
+                raise McapError(f"chunks compressed with {compression!r} are not read here")
+            _records(inner, 0, len(inner), take, lists)
+        elif op in _LIBRARY_READS:
+            take(readers[op].read(ReadDataStream(BytesIO(data[body:i]))))
+            if op == Opcode.FOOTER:
+                return
+
+
 def read_recording(path: str | Path) -> Recording:
     """Read every message and metadata record of an MCAP file, in file order.
 
     Records are streamed, so a file cut short (a killed recorder: no summary, no footer, maybe
     half a record) is read as far as it goes and marked ``truncated``.  A missing file or one
-    that is not MCAP raises :class:`RecordingError`.
+    that is not MCAP raises :class:`RecordingError`.  Records are found, and Messages and
+    chunks read, from the file's bytes here (a run holds a hundred thousand messages and tens of
+    thousands of index records: the mcap library's reader takes a second over them); schemas,
+    channels, metadata and the end by the library's own record classes.
     """
-    from mcap.exceptions import McapError
     from mcap.records import Channel, DataEnd, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import CRCValidationError, StreamReader
     from zstandard import ZstdError
 
     # What a file cut short or damaged raises; anything else is a bug of ours and goes up.
-    damaged = (McapError, CRCValidationError, ZstdError, struct.error)
+    damaged = (McapError, ZstdError, struct.error, UnicodeDecodeError)
 
     path = Path(path)
     rec = Recording(path)
@@ -294,35 +355,39 @@ def read_recording(path: str | Path) -> Recording:
         f = open(path, "rb")
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    channels: dict[int, str] = {}
+    # Each channel's list of messages (a message of a channel never declared: under "").
+    lists: dict[int, list] = defaultdict(lambda: rec.messages.raw_list(""))
     schemas: dict[int, Schema] = {}
-    ended = False
+    state = {"ended": False}
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            lists[record.id] = rec.messages.raw_list(record.topic)
+            sch = schemas.get(record.schema_id)
+            rec.channels[record.topic] = ChannelInfo(
+                record.message_encoding,
+                sch.name if sch else "",
+                sch.encoding if sch else "",
+                bytes(sch.data) if sch else b"",
+            )
+            rec.messages.encodings[record.topic] = record.message_encoding
+        elif isinstance(record, Message):
+            lists[record.channel_id].append((record.log_time, bytes(record.data)))
+        elif isinstance(record, Metadata):
+            rec.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, (DataEnd, Footer)):
+            state["ended"] = True
+
     with f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise RecordingError(f"{path}: not an MCAP file")
-        f.seek(0)
-        try:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                    sch = schemas.get(record.schema_id)
-                    rec.channels[record.topic] = ChannelInfo(
-                        record.message_encoding,
-                        sch.name if sch else "",
-                        sch.encoding if sch else "",
-                        bytes(sch.data) if sch else b"",
-                    )
-                    rec.messages.encodings[record.topic] = record.message_encoding
-                elif isinstance(record, Message):
-                    rec.messages.add(channels.get(record.channel_id, ""), record.log_time, bytes(record.data))
-                elif isinstance(record, Metadata):
-                    rec.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, (DataEnd, Footer)):
-                    ended = True
-        except damaged as exc:  # a cut-off or damaged record ends the readable part
-            log.debug("%s: readable up to a %s", path, type(exc).__name__)
-            ended = False
-    rec.truncated = not ended
+        data = f.read()
+    if data[:8] != b"\x89MCAP0\r\n":
+        raise RecordingError(f"{path}: not an MCAP file")
+    try:
+        _records(data, 8, len(data), take, lists)
+    except damaged as exc:  # a cut-off or damaged record ends the readable part
+        log.debug("%s: readable up to a %s", path, type(exc).__name__)
+        state["ended"] = False
+    rec.truncated = not state["ended"]
     return rec

@@ -298,10 +298,10 @@ def test_a_reader_bug_is_not_called_a_truncated_file(monkeypatch):
     # The reader's own error surfaces; only a file cut short or damaged reads as truncated.
     from platoon.io import recording
 
-    def broken(self, topic, log_time, payload):
+    def broken(self, topic):
         raise KeyError("own_t")
 
-    monkeypatch.setattr(recording._Messages, "add", broken)
+    monkeypatch.setattr(recording._Messages, "raw_list", broken)
     with pytest.raises(KeyError, match="own_t"):
         read_recording(GOLDEN[0])
 

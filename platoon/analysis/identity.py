@@ -1,0 +1,58 @@
+"""Two recordings of one run compared channel by channel: the same bytes, but for machine time.
+
+A run's recording is a function of its config and seed on either engine (processes or local), but
+for what the machine's clock puts in: the world's ``timing/world`` stamps, the ``command`` line
+of each ``node/*`` message, the diagnostics' ``solve_ms``, ``solver_ms`` and ``step_start``, the
+channels derived for Foxglove (``foxglove/*``, made from messages in the order they arrived), and
+MCAP's ``publish_time``.  :func:`run_channels` gives every other channel as its sequence of (log
+time, payload); :func:`differences` says, a line per channel, where two recordings part.
+"""
+
+from __future__ import annotations
+
+from platoon.io.messages import decode, encode
+from platoon.io.recording import Recording
+
+__all__ = ["MACHINE_CHANNELS", "MACHINE_FIELDS", "differences", "run_channels"]
+
+#: Channels (after ``platoon/<run>/``) that are machine time through and through.
+MACHINE_CHANNELS = ("timing/world",)
+#: Per kind of channel, the fields that are machine time (the rest of the message is compared).
+MACHINE_FIELDS = {"node": ("command",), "mpc": ("solve_ms", "solver_ms", "step_start")}
+
+
+def run_channels(rec: Recording) -> dict[str, list[tuple[int, bytes]]]:
+    """Every channel of the run but machine time: ``key after platoon/<run>/ -> [(log_ns, payload)]``."""
+    out: dict[str, list[tuple[int, bytes]]] = {}
+    for topic in rec.messages:
+        parts = topic.split("/", 2)
+        if parts[0] != "platoon" or len(parts) < 3 or parts[2] in MACHINE_CHANNELS:
+            continue  # foxglove/* and anything not of the run
+        strip = MACHINE_FIELDS.get(parts[2].split("/", 1)[0], ())
+        out[parts[2]] = [(lt, _without(data, strip)) for lt, data in rec.messages.raw(topic)]
+    return out
+
+
+def _without(payload: bytes, fields: tuple[str, ...]) -> bytes:
+    if not fields:
+        return payload
+    try:
+        msg = decode(payload)
+    except ValueError:
+        return payload
+    return encode({k: v for k, v in msg.items() if k not in fields})
+
+
+def differences(a: Recording, b: Recording) -> list[str]:
+    """One line per channel on which ``a`` and ``b`` differ (empty: the same run, byte for byte)."""
+    ca, cb = run_channels(a), run_channels(b)
+    out = []
+    for key in sorted(set(ca) | set(cb)):
+        x, y = ca.get(key, []), cb.get(key, [])
+        if x == y:
+            continue
+        i = next((i for i, (p, q) in enumerate(zip(x, y)) if p != q), min(len(x), len(y)))
+        first = x[i] if i < len(x) else None
+        other = y[i] if i < len(y) else None
+        out.append(f"{key}: {len(x)} and {len(y)} messages, the first to differ is #{i}: {first} / {other}")
+    return out
