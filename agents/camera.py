@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import heapq
 
-import numpy as np
-
 from agents.common import NodeContext
 from platoon.config import Config
 from platoon.io.messages import Keys, encode, encode_frame, parse, poses, poses_payload
@@ -25,7 +23,8 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
     """Make and deliver the frames of every tick until the run ends; returns 0."""
     names = robot_names(cfg.platoon.followers)
     cam = CameraModel.from_config(cfg)
-    history: dict[str, list[tuple[float, np.ndarray]]] = {n: [] for n in names}
+    # Python floats, not numpy arrays: the same arithmetic, bit for bit, at a fraction of its cost.
+    history: dict[str, list[tuple[float, tuple[float, float, float]]]] = {n: [] for n in names}
     # (delivery t, order, robot, capture t, payload)
     pending: list[tuple[float, int, str, float, bytes]] = []
     delivered: dict[str, float] = {}
@@ -50,7 +49,7 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             if msg is None or hist is None:
                 dropped += 1
             elif not hist or msg["t"] > hist[-1][0]:
-                hist.append((msg["t"], np.array([msg["x"], msg["y"], msg["theta"]])))
+                hist.append((msg["t"], (float(msg["x"]), float(msg["y"]), float(msg["theta"]))))
                 if len(hist) > 256:
                     del hist[:128]
 

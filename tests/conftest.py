@@ -269,3 +269,17 @@ def background_run(tmp_path):
             return self.out["res"]
 
     return Background
+
+
+@pytest.fixture
+def run_local():
+    """``run(cfg) -> (LaunchResult, summary)``: ``cfg`` on the one-process engine, its file kept in memory."""
+    from agents.local import LocalEngine
+    from platoon.analysis.metrics import summary
+
+    def run(cfg):
+        res = LocalEngine(cfg, record=False).run()
+        assert res.ok, (res.done, res.failed, res.returncodes)
+        return res, summary(res.kept)
+
+    return run

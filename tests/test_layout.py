@@ -19,7 +19,6 @@ PURE = {
     "platoon.problem.model": set(),
     "platoon.problem.tracking": set(),
     "platoon.sim.camera": set(),
-    "platoon.sim.loop": set(),
     "platoon.solvers.enumeration": {"proxsuite"},
     "platoon.studies.cases": set(),
     "platoon.io.transport": set(),

@@ -129,7 +129,7 @@ def bench_platoon(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="K = 1, 10, 20, 60 s lockstep, defaults: the runtime's cost against the in-process loop.",
+        help="K = 1, 10, 20, 60 s lockstep, defaults: the processes engine against the local engine.",
     ),
     overrides: list[str] = typer.Option(
         [],
@@ -140,7 +140,8 @@ def bench_platoon(
     """Whole platoons of K followers: speed in lockstep, deadline misses and latency in realtime.
 
     Each lockstep run's running phase (first tick to the world's done) is set against the same
-    controllers in one process (``platoon demo``), run here too: the ratio is the runtime's cost.
+    run on the one-process engine (``platoon run --engine local``: the same nodes, the same
+    bytes), run here too: the ratio is the cost of the processes and Zenoh.
     """
     from platoon.studies.bench_platoon import auto_grouping, in_process_running, measure_run
 
@@ -183,7 +184,10 @@ def bench_platoon(
                     )
                     prog.remove_task(task)
                     if clock == "lockstep":
-                        fig.in_process_running_s = in_process_running(k, dur, out_dir / f"k{k}_demo.json")
+                        local = out_dir / f"k{k}_local.json"
+                        fig.in_process_running_s, fig.in_process_total_s = in_process_running(
+                            k, dur, local, overrides
+                        )
                     figures.append(fig)
                     if not fig.ok:
                         err.print(f"[red]K={k} {clock} {per}/process: the run failed[/]")
@@ -203,7 +207,7 @@ def _print_platoon_tables(figures: list) -> None:
     columns = ["K", "clock", "ctrl/proc", "first tick [s]", "running [s]", "total [s]", "sim-s / wall-s",
                "misses", "missed ticks in stalls", "longest stall [ms]", "latency med [ms]",
                "latency p99 [ms]", "round trip p99 [ms]", "CPU [s] (top nodes)", "peak [MiB]",
-               "min gap [m]", "in one process [s]", "ratio", "msgs / tick"]  # fmt: skip
+               "min gap [m]", "local engine [s]", "local total [s]", "ratio", "msgs / tick"]  # fmt: skip
     table_rows = []
     for f in figures:
         top = sorted(f.nodes.items(), key=lambda kv: -kv[1][0])
@@ -228,6 +232,7 @@ def _print_platoon_tables(figures: list) -> None:
                 f"{peak:.0f}",
                 f"{f.min_gap_m:.4f}",
                 f"{f.in_process_running_s:.2f}",
+                f"{f.in_process_total_s:.2f}",
                 f"{f.ratio:.1f}",
                 f"{f.messages_per_tick:.1f}",
             ]

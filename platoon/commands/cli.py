@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 import typer
 from rich.progress import Progress
 from rich.table import Table
@@ -52,73 +51,64 @@ def demo(
         None, help="Sim time [s] [default: the config's, 18 in paper.toml]."
     ),
     set_: list[str] = typer.Option([], "--set", help="Override a config key: section.key=value."),
+    record: Path | None = typer.Option(None, "--record", help="MCAP path (default recordings/<run>.mcap)."),
     json_out: Path | None = typer.Option(
         None, "--json", help="Also write the run's figures (wall and running time [s], gaps) as JSON."
     ),
 ) -> None:
-    """Single-process closed loop: the paper's scenario with Eq. 4 as the plant."""
-    import time
+    """The platoon in this one process (the local engine: camera, radio, maneuvers and all), recorded.
 
-    from platoon.sim.loop import simulate
-
-    # The flags are config keys like any other, checked the same way (--followers 0: exit 2).
-    try:
-        cfg = load_config(config, list(set_))
-        if followers is not None:
-            cfg = cfg.replace("platoon.followers", followers, source="--followers")
-        if duration is not None:
-            cfg = cfg.replace("sim.duration", duration, source="--duration")
-    except ConfigError as exc:
-        fail(str(exc))
-    if cfg.events or cfg.listening():
-        # The one-process loop has neither: it would run a plain chain of every robot, silently.
-        radio = f"a radio (platoon.topology = {cfg.platoon.topology})"
-        what = "maneuvers ([[events]])" if cfg.events else radio
-        fail(f"platoon demo has no radio and no maneuvers; the config has {what}: use platoon run")
-    check_plugins(cfg)
+    The same run, byte for byte, as `platoon run --engine processes`; exit 1 when a follower
+    came more than 5 mm closer than d_safe to its predecessor in ground truth.
+    """
+    flags = {"--followers": ("platoon.followers", followers), "--duration": ("sim.duration", duration)}
+    cfg, _ = _run_config(config, list(set_), flags)
+    _check_local(cfg, listen=None, tls_dir=None, external=[])
+    if record is not None:
+        check_writable("--record", record)
     if json_out is not None:
         check_writable("--json", json_out)
-    t0, first = time.monotonic(), []
-    res = simulate(cfg, on_tick=lambda n: first.append(time.monotonic()) if n == 0 else None)
-    end = time.monotonic()
-    running = end - first[0] if first else float("nan")
+    res = _local_with_progress(cfg, record=record)
+    if res.done is None or res.ticks == 0 or res.failed:
+        fail(outcome(cfg, res)[1], code=1)
+    full = _summary(res)
     p = cfg.mpc_params()
-    gaps = res.gaps()
     columns = ["robot", "min gap [m]", "final gap [m]", "target [m]", "max |omega| [rad/s]",
                "infeasible steps", "solve median [ms]", "solve p99 [ms]"]  # fmt: skip
-    rows = []
-    for k, name in enumerate(res.names[1:]):
-        sm = res.solve_ms[:, k]
-        rows.append(
-            [
-                name,
-                f"{gaps[:, k].min():.4f}",
-                f"{gaps[-1, k]:.4f}",
-                f"{p.desired_distance((0.0, 0.0)):.4f}",
-                f"{np.abs(res.omega[:, k + 1]).max():.3f}",
-                str(int((~res.feasible[:, k]).sum())),
-                f"{np.median(sm):.3f}",
-                f"{np.percentile(sm, 99):.3f}",
-            ]
-        )
+    rows = [
+        [
+            name,
+            f"{m['min_gap_m']:.4f}",
+            f"{m['final_gap_m']:.4f}",
+            f"{p.desired_distance((0.0, 0.0)):.4f}",
+            f"{m['max_abs_omega']:.3f}",
+            str(m["infeasible_steps"]),
+            f"{m['solve_ms_median']:.3f}",
+            f"{m['solve_ms_p99']:.3f}",
+        ]  # fmt: skip
+        for name, m in full["followers"].items()
+    ]
     print_tables(
-        f"platoon demo: {cfg.leader.profile}, {_controller(cfg)}, {res.t[-1] + p.Ts:.1f} s sim in "
-        f"{end - t0:.2f} s wall, {running:.2f} s running",
+        f"platoon demo: {cfg.leader.profile}, {_controller(cfg)}, {cfg.sim.duration:g} s sim in "
+        f"{res.wall_time:.2f} s wall, {res.running_s:.2f} s running",
         columns,
         rows,
     )
-    closest = float(gaps.min())
+    closest = min((m["min_gap_m"] for m in full["followers"].values()), default=float("nan"))
     if json_out is not None:
         figures = {
             "followers": cfg.platoon.followers,
-            "ticks": len(res.t),
+            "ticks": res.ticks,
             "sim_duration_s": cfg.sim.duration,
-            "wall_time_s": end - t0,
-            "startup_s": first[0] - t0 if first else float("nan"),
-            "running_s": running,
+            "wall_time_s": res.wall_time,
+            "startup_s": res.startup_s,
+            "running_s": res.running_s,
+            "recording_s": res.recording_s,
             "min_gap_m": closest,
+            "recording": str(res.recording),
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+    console.print(f"recording: {res.recording}", soft_wrap=True)
     if closest >= p.d_safe:
         console.print("[green]never closer than d_safe[/]")
     elif closest >= p.d_safe - 0.005:
@@ -128,6 +118,14 @@ def demo(
     else:
         console.print(f"[red]came {p.d_safe - closest:.4f} m closer than d_safe[/]")
         raise typer.Exit(1)
+
+
+def _summary(res: LaunchResult) -> dict:
+    """The run's analysis summary: from what the run holds (local engine), else its recording."""
+    from platoon.analysis.metrics import summary
+    from platoon.io.recording import read_recording
+
+    return summary(res.kept if res.kept is not None else read_recording(res.recording))
 
 
 @app.command()
@@ -391,7 +389,10 @@ def _launch_with_progress(cfg: Config, config: Path | None, overrides: list[str]
 
 
 def _local_with_progress(cfg: Config, **kwargs) -> LaunchResult:
-    """:class:`~agents.local.LocalEngine`'s run with a progress bar; a usage error exits 2."""
+    """:class:`~agents.local.LocalEngine`'s run with a progress bar; a usage error exits 2.
+
+    Ctrl-C and SIGTERM stop the run (the robots braked, the recording finished), exit 130.
+    """
     from agents.local import LocalEngine
 
     with Progress(console=console, transient=True) as prog:
@@ -509,10 +510,7 @@ def _controller(cfg: Config) -> str:
 
 def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     """Print the per-follower figures of a finished run; returns its analysis summary."""
-    from platoon.analysis.metrics import summary
-    from platoon.io.recording import read_recording
-
-    full = summary(res.kept if res.kept is not None else read_recording(res.recording))
+    full = _summary(res)
     metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "

@@ -356,8 +356,9 @@ def encode_frame(frame: dict[str, Any]) -> bytes:
 
     A broken camera sends broken numbers (``camera.bad``): the readers must see and drop them.
     """
-    if all(_is_number(v) for v in frame.values() if isinstance(v, float)):
-        return _ENCODER.encode(frame)
+    out = _ENCODER.encode(frame)
+    if b"null" not in out:  # a frame has no null of its own: a null here was a NaN or infinity
+        return out
     return json.dumps(frame, separators=(",", ":"), sort_keys=True).encode()
 
 
@@ -547,8 +548,19 @@ def _poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
     named = _named(payload)
     if named is None:
         return None
-    schema = SCHEMAS["pose"]
-    return [(p["robot"], p if conforms(p, schema) else None) for p in named]
+    return [(p["robot"], p if _is_pose(p) else None) for p in named]
+
+
+def _is_pose(p: dict[str, Any]) -> bool:
+    """``conforms(p, SCHEMAS["pose"])`` for a pose that names its robot, as JSON decodes it (fast)."""
+    for key in ("t", "x", "y", "theta"):
+        v = p.get(key)
+        if type(v) is float:
+            if v - v != 0.0:  # NaN or infinite
+                return False
+        elif type(v) is not int:
+            return conforms(p, SCHEMAS["pose"])  # None, a bool, a number of another type: as ever
+    return True
 
 
 def _split_slowly(payload: bytes) -> list[tuple[str, float, bytes]] | None:

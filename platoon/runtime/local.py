@@ -75,6 +75,8 @@ class Hub:
         #: whether the last time nothing could run was also with no deadline left (idle tasks told)
         self.stalled = False
         self.switches = 0
+        #: task name -> seconds it ran (wall time between being switched to and giving control back)
+        self.spent: dict[str, float] = {}
         self._loop = greenlet.greenlet(self._main)
         self._driver: Any = None
         #: called between switches (the engine's checks: a signal, a task that ended)
@@ -172,6 +174,7 @@ class Hub:
             self.switches += 1
             task.glet.switch()
             self.current = None
+            self.spent[task.name] = self.spent.get(task.name, 0.0) + time.monotonic() - self.since
             if task.done:
                 self.on_end(task)
             self.between()
@@ -319,11 +322,16 @@ class LocalBus:
         self.closed = False
         #: what this node is (a ``node`` message), put once on ``node/<name>`` before its first put
         self.announce: bytes | None = None
+        self._allowed: set[str] = set()  # the keys of its puts so far, all declared
 
     def _may_put(self, key: str) -> bool:
-        if self.spec is None:
-            return any(key_matches(p, key) for p in self.router.graph.launcher)
-        return self.spec.may_put(key)
+        if key in self._allowed:
+            return True
+        declared = self.router.graph.launcher if self.spec is None else self.spec.puts
+        ok = any(key_matches(p, key) for p in declared)
+        if ok:
+            self._allowed.add(key)
+        return ok
 
     def declare_publisher(self, key: str) -> None:
         """See :meth:`platoon.io.transport.Bus.declare_publisher` (checked against the graph)."""

@@ -1,20 +1,6 @@
-"""The simulated lab: layout, camera model, pymunk world and the single-process loop.
+"""The simulated lab: the camera model and the pymunk world.
 
 Importing this package loads nothing heavy: ``platoon.sim.world`` (pymunk) is imported only by
-whoever needs the world.  ``from platoon.sim import simulate`` still works (the old module path
-``platoon.sim``): those names are looked up on first use.
+whoever needs the world.  The one-process loop that was here is gone: ``platoon demo`` and the
+one-process engine (``agents.local``) run the real nodes, camera and all.
 """
-
-from __future__ import annotations
-
-from typing import Any
-
-__all__ = ["SimResult", "robot_names", "simulate"]
-
-
-def __getattr__(name: str) -> Any:
-    if name in __all__:
-        from platoon.sim import loop
-
-        return getattr(loop, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -10,6 +10,7 @@ the robot's index, so a run's frames depend only on its seed and config.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -103,7 +104,7 @@ class CameraModel:
             self.next_frame += 1
         return out
 
-    def observe(self, name: str, t: float, pose: np.ndarray) -> dict | None:
+    def observe(self, name: str, t: float, pose: Sequence[float]) -> dict | None:
         """The observed pose of robot ``name`` at capture ``t``, or None if the frame is lost.
 
         The generator draws the same numbers whether or not the frame is kept, so a drop does
@@ -123,7 +124,7 @@ class CameraModel:
         if u_drop < self.drop:
             return None
         delay = self.latency + (self.spike_latency if u_spike < self.spike else 0.0)
-        px, py, pth = pose.tolist()
+        px, py, pth = (float(v) for v in pose)
         x = (math.floor(px / self.px[0]) + 0.5) * self.px[0] + self.noise_pos * n[0]
         y = (math.floor(py / self.px[1]) + 0.5) * self.px[1] + self.noise_pos * n[1]
         th = pth + self.noise_theta * n[2]
@@ -133,10 +134,14 @@ class CameraModel:
         return {"t": round(t, 9), "x": x, "y": y, "theta": th, "robot": name, "delay": delay}
 
 
-def interpolate(t: float, t0: float, p0: np.ndarray, t1: float, p1: np.ndarray) -> np.ndarray:
-    """Pose at ``t`` between two poses (heading unwrapped along the shorter turn)."""
+def interpolate(
+    t: float, t0: float, p0: Sequence[float], t1: float, p1: Sequence[float]
+) -> tuple[float, float, float]:
+    """Pose (x, y, theta) at ``t`` between two poses (heading unwrapped along the shorter turn)."""
+    x0, y0, th0 = (float(v) for v in p0)
+    x1, y1, th1 = (float(v) for v in p1)
     if t1 <= t0:
-        return np.array(p1, dtype=float)
+        return x1, y1, th1
     a = (t - t0) / (t1 - t0)
-    dth = (p1[2] - p0[2] + math.pi) % (2 * math.pi) - math.pi
-    return np.array([p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth])
+    dth = (th1 - th0 + math.pi) % (2 * math.pi) - math.pi
+    return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth

@@ -86,12 +86,15 @@ class RunFigures:
     #: key of the run but the recorder's derived Foxglove channels)
     ticks: int = 0
     messages_per_tick: float = math.nan
-    #: the same controllers in one process (``platoon demo``), its running phase [s], if measured
+    #: the same run on the one-process engine (the same bytes), its running phase [s], if measured
+    #: (before the two engines: the old one-process loop of ``platoon demo``, no camera, no recorder)
     in_process_running_s: float = math.nan
+    #: the same run on the one-process engine, launch to exit [s] (``platoon run --engine local``)
+    in_process_total_s: float = math.nan
 
     @property
     def ratio(self) -> float:
-        """The running phase over the in-process loop's (nan unless both were measured)."""
+        """The running phase over the one-process engine's (nan unless both were measured)."""
         return self.running_s / self.in_process_running_s
 
     def cpu_ms_per_tick(self) -> dict[str, float]:
@@ -133,14 +136,25 @@ def messages_per_tick(rec: Recording) -> float:
     return sent / ticks if ticks else math.nan
 
 
-def in_process_running(followers: int, duration: float, out: Path) -> float:
-    """The running phase [s] of the same controllers in one process: ``platoon demo --json``."""
-    cmd = [sys.executable, "-m", "platoon.commands.cli", "demo", "--followers", str(followers)]
-    cmd += ["--duration", f"{duration:g}", "--json", str(out)]
+def in_process_running(
+    followers: int, duration: float, out: Path, extra: list[str] | None = None
+) -> tuple[float, float]:
+    """The same run on the one-process engine: (running phase, launch to exit) [s].
+
+    ``platoon run --engine local --json`` in a process of its own (start-up included, as the
+    processes engine's), its recording beside ``out``.
+    """
+    cmd = [sys.executable, "-m", "platoon.commands.cli", "run", "--engine", "local"]
+    cmd += ["--followers", str(followers), "--duration", f"{duration:g}", "--json", str(out)]
+    cmd += ["--record", str(out.with_suffix(".mcap")), "--overwrite"]
+    for item in extra or []:
+        cmd += ["--set", item]
+    t0 = time.monotonic()
     done = subprocess.run(cmd, capture_output=True, text=True)
+    total = time.monotonic() - t0
     if done.returncode != 0 or not out.exists():
-        return math.nan
-    return float(json.loads(out.read_text()).get("running_s") or math.nan)
+        return math.nan, math.nan
+    return float(json.loads(out.read_text()).get("running_s") or math.nan), total
 
 
 def latency_figures(rec: Recording) -> tuple[np.ndarray, np.ndarray]:

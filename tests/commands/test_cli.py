@@ -21,12 +21,13 @@ def run(*args, timeout=120):
 
 def test_demo_runs_and_reports(tmp_path):
     figures = tmp_path / "demo.json"
-    out = run("demo", "--json", str(figures))
+    out = run("demo", "--json", str(figures), "--record", str(tmp_path / "d.mcap"))
     assert out.returncode == 0, out.stderr
     assert "never closer than d_safe" in out.stdout and "f1" in out.stdout
     data = json.loads(figures.read_text())
     assert data["ticks"] == round(data["sim_duration_s"] / 0.11) and data["min_gap_m"] > 0.15
     assert 0 < data["running_s"] < data["wall_time_s"] and data["startup_s"] > 0
+    assert data["recording"] == str(tmp_path / "d.mcap") and (tmp_path / "d.mcap").exists()
 
 
 def test_bench_smoke(tmp_path):
@@ -177,11 +178,24 @@ def test_demo_checks_its_flags_like_run(args):
     assert out.returncode == 2 and len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
 
 
-@pytest.mark.parametrize("args", [("maneuvers",), ("--set", "platoon.topology=predecessor")])
-def test_demo_refuses_what_its_loop_has_not_a_radio_or_maneuvers(args):
-    out = run("demo", *args)
-    errors = [line for line in out.stderr.splitlines() if line.strip()]
-    assert out.returncode == 2 and len(errors) == 1 and "use platoon run" in errors[0], out.stderr
+@pytest.mark.parametrize(
+    ("args", "channel"),
+    [
+        (("maneuvers", "--duration", "15"), "topology"),
+        (("--set", "platoon.topology=predecessor", "--followers", "2", "--duration", "4"), "radio/ready"),
+    ],
+)
+def test_demo_runs_maneuvers_and_a_radio_and_records_them(tmp_path, args, channel):
+    """The demo is the local engine on the real scenario: whatever a run has, it has."""
+    from platoon.io.recording import read_recording
+
+    out = run("demo", *args, "--record", str(tmp_path / "d.mcap"))
+    assert out.returncode == 0, out.stderr
+    rec = read_recording(tmp_path / "d.mcap")
+    assert not rec.truncated and rec.topic(channel) and rec.topic("camera/ready")
+    if channel == "topology":  # f3 left at 8 s and f6 joined at the tail at 14 s
+        chains = [m["chain"] for m in rec.topic("topology")]
+        assert "f3" not in chains[-1] and chains[-1][-1] == "f6", chains
 
 
 def test_a_used_run_id_is_not_overwritten_without_asking(tmp_path):

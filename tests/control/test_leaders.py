@@ -14,7 +14,6 @@ from platoon.config import ConfigError, load_config
 from platoon.control.leaders import leader_path, leader_record, read_waypoints
 from platoon.problem.leader import PROFILES
 from platoon.problem.model import exact_step
-from platoon.sim.loop import simulate
 
 
 def drive(path, cfg, T):
@@ -45,7 +44,8 @@ def eight_csv(path, cfg, step=1.0):
     return path
 
 
-def test_the_figure_eight_has_lobes_followers_can_trail_and_fits_a_k3_field():
+@pytest.mark.slow
+def test_the_figure_eight_has_lobes_followers_can_trail_and_fits_a_k3_field(run_local):
     cfg = load_config("figure_eight", [])
     prof = PROFILES["figure_eight"]
     p = cfg.mpc_params()
@@ -56,14 +56,16 @@ def test_the_figure_eight_has_lobes_followers_can_trail_and_fits_a_k3_field():
     poses = drive(prof, cfg, events["decel_start"])
     lap = poses[int(round(events["lap_start"] / p.Ts))]
     assert np.hypot(*(poses[-1, :2] - lap[:2])) < 0.01  # one lap: back where it began
-    res = simulate(cfg)
+    res, summary = run_local(cfg)
     w_field, h_field = cfg.layout()[1]
     rr = cfg.world.robot_radius
     assert (w_field, h_field) == (cfg.camera.field_w, cfg.camera.field_h)  # the default field
-    xy = res.poses[..., :2]
-    assert xy[..., 0].min() >= rr and xy[..., 0].max() <= w_field - rr
-    assert xy[..., 1].min() >= rr and xy[..., 1].max() <= h_field - rr
-    assert res.gaps().min() >= p.safe_distance - 1e-9
+    xy = np.array(
+        [(m["x"], m["y"]) for n in res.kept.robots("cmd") for m in res.kept.topic(f"world/{n}/pose")]
+    )
+    assert xy[:, 0].min() >= rr and xy[:, 0].max() <= w_field - rr
+    assert xy[:, 1].min() >= rr and xy[:, 1].max() <= h_field - rr
+    assert min(m["min_gap_m"] for m in summary["followers"].values()) >= p.d_safe
 
 
 def test_the_lane_change_shifts_a_lane_and_goes_on_straight():

@@ -16,7 +16,6 @@ from platoon.control.controller import HybridMPCPolicy, from_config
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
 from platoon.control.registry import available, build, policy_rng, resolve
-from platoon.sim.loop import simulate
 
 
 def _obs(t, tick, own, lead, sent=()):
@@ -126,15 +125,19 @@ def test_pure_pursuit_steers_towards_its_predecessor_and_keeps_its_limits():
 
 
 @pytest.mark.parametrize("leader", ["paper", "emergency_stop", "curve"])
-def test_pure_pursuit_keeps_eq13_in_ground_truth(leader):
-    """Its own rule: never closer than d_safe + margin to the predecessor where it was seen."""
-    cfg = load_config(None, ["controller.kind=pure_pursuit", f"leader.profile={leader!r}".replace("'", '"')])
-    res = simulate(cfg, followers=3)
-    p = cfg.mpc_params()
-    assert res.gaps().min() >= p.safe_distance - 1e-9
-    assert np.abs(res.omega).max() <= p.omega_max + 1e-12
+def test_pure_pursuit_keeps_eq13_in_ground_truth(leader, run_local):
+    """Its own rule keeps it d_safe + margin from its predecessor as seen: d_safe in ground truth."""
+    over = [
+        "controller.kind=pure_pursuit",
+        f"leader.profile={leader!r}".replace("'", '"'),
+        "platoon.followers=3",
+    ]
+    _, summary = run_local(load_config(None, over))
+    p, followers = load_config(None, over).mpc_params(), summary["followers"].values()
+    assert min(m["min_gap_m"] for m in followers) >= p.d_safe
+    assert max(m["max_abs_omega"] for m in followers) <= p.omega_max + 1e-12
     # and it follows: the chain ends near its desired spacing, not parked far behind
-    assert res.gaps()[-1].max() < p.d_safe + p.margin + p.eps + 0.05
+    assert max(m["final_gap_m"] for m in followers) < p.d_safe + p.margin + p.eps + 0.05
 
 
 def test_a_decision_needs_d_des():

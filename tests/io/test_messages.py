@@ -142,3 +142,18 @@ def test_the_radio_and_plan_keys_have_their_schemas():
     k = Keys("r")
     assert schema_for_key(k.plan("f3")) == "plan" and schema_for_key(k.radio_ready) == "radio_ready"
     assert schema_for_key(k.topology) == "topology"
+
+
+def test_the_fast_pose_check_agrees_with_the_schema():
+    """poses() checks a pose without walking the schema; it says what conforms() says, value by value."""
+    import itertools
+
+    from platoon.io.messages import SCHEMAS, _is_pose, conforms
+
+    values = [0.5, 1, 0, -3, True, False, None, "1", math.nan, math.inf, -math.inf, 1e308, [1], {}]
+    for value, extra in itertools.product(values, repeat=2):
+        for key in ("t", "x", "y", "theta"):
+            p = {"t": 0.1, "x": 0.2, "y": 0.3, "theta": 0.4, "robot": "f1", key: value, "other": extra}
+            assert _is_pose(p) == conforms(p, SCHEMAS["pose"]), p
+    missing = {"t": 0.1, "x": 0.2, "y": 0.3, "robot": "f1"}
+    assert not _is_pose(missing) and not conforms(missing, SCHEMAS["pose"])

@@ -1,41 +1,44 @@
 import numpy as np
+import pytest
 
+from platoon.analysis.identity import run_channels
 from platoon.config import load_config
 from platoon.control.controller import FollowerController, predict_leader, to_moving_frame
 from platoon.problem.leader import PROFILES
 from platoon.problem.params import MPCParams
-from platoon.sim.loop import simulate
 
 
-def test_paper_scenario_follower_settles_behind_leader():
+def test_paper_scenario_follower_settles_behind_leader(run_local):
     cfg = load_config()
-    res = simulate(cfg)
-    p = cfg.mpc_params()
-    gaps = res.gaps()
-    assert gaps.min() >= p.d_safe  # never closer than d_safe (ground truth, exact plant)
-    assert abs(gaps[-1, 0] - (p.d_safe + p.eps)) < 0.02
-    assert np.abs(res.omega).max() <= p.omega_max + 1e-12
-    assert res.feasible.all()
+    res, summary = run_local(cfg)
+    p, m = cfg.mpc_params(), summary["followers"]["f1"]
+    assert m["min_gap_m"] >= p.d_safe  # never closer than d_safe, in ground truth
+    assert abs(m["final_gap_m"] - p.desired_distance((0.0, 0.0))) < 0.02
+    assert m["max_abs_omega"] <= p.omega_max + 1e-12 and m["infeasible_steps"] == 0
     # The leader moved about a metre and the follower came along.
-    assert np.linalg.norm(res.poses[-1, 1, :2] - res.poses[0, 1, :2]) > 0.8
+    f1 = res.kept.topic("world/f1/pose")
+    assert np.hypot(f1[-1]["x"] - f1[0]["x"], f1[-1]["y"] - f1[0]["y"]) > 0.8
 
 
-def test_three_followers_chain_and_keep_their_gaps():
+@pytest.mark.slow
+def test_three_followers_chain_and_keep_their_gaps(run_local):
     cfg = load_config(overrides=["platoon.followers=3", "leader.profile=stop_and_go"])
-    res = simulate(cfg)
+    res, summary = run_local(cfg)
     p = cfg.mpc_params()
-    assert res.names == ["leader", "f1", "f2", "f3"]
+    assert res.kept.robots("cmd") == ["leader", "f1", "f2", "f3"]
     # Each controller holds its predecessor's last position, which backs up now and then in
     # stop-and-go, and the PWA model is off the exact plant by millimetres: the 5 mm allowance
     # of the platoon tests.
-    assert res.gaps().min() >= p.d_safe - 0.005
-    np.testing.assert_allclose(res.gaps()[-1], p.d_safe + p.eps, atol=0.02)
+    gaps = [m["min_gap_m"] for m in summary["followers"].values()]
+    assert min(gaps) >= p.d_safe - 0.005
+    final = [m["final_gap_m"] for m in summary["followers"].values()]
+    np.testing.assert_allclose(final, p.desired_distance((0.0, 0.0)), atol=0.02)
 
 
-def test_simulation_is_deterministic():
-    cfg = load_config(overrides=["sim.duration=5.0"])
-    a, b = simulate(cfg), simulate(cfg)
-    assert np.array_equal(a.omega, b.omega) and np.array_equal(a.poses, b.poses)
+def test_a_run_is_deterministic(run_local):
+    cfg = load_config(overrides=["sim.duration=5.0", "platoon.followers=2"])
+    (a, _), (b, _) = run_local(cfg), run_local(cfg)
+    assert run_channels(a.kept) == run_channels(b.kept)
 
 
 def test_leader_profiles_stay_within_wheel_limits():
