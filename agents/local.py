@@ -91,6 +91,8 @@ class LocalEngine:
     log_level : str
         Threshold of the run's log, ``<run>.logs/local.log`` beside its recording (no log
         without a recording file).
+    timeout : float, optional
+        Wall seconds after which the run is stopped (as Ctrl-C stops it): ``timed_out``.
     """
 
     def __init__(
@@ -104,10 +106,11 @@ class LocalEngine:
         on_tick: Callable[[float], None] | None = None,
         on_viewer: Callable[[str], None] | None = None,
         log_level: str = "INFO",
+        timeout: float | None = None,
     ) -> None:
         check_plugins(cfg)
         check_local(cfg)
-        self.log_level = log_level
+        self.log_level, self.timeout = log_level, timeout
         self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
         self.drive, self.on_tick, self.on_viewer = drive, on_tick, on_viewer
         if drive is not None and drive not in [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]:
@@ -203,10 +206,16 @@ class LocalEngine:
                 self.on_viewer(msg["url"])
 
     def _between(self) -> None:
-        """Between two tasks: a signal asks the run to stop (once)."""
-        if self._interrupted and self.result is not None and not self.result.interrupted:
-            self.result.interrupted = True
+        """Between two tasks: a signal, or the run's time limit, asks the run to stop (once)."""
+        res = self.result
+        if res is None or res.interrupted or res.timed_out:
+            return
+        if self._interrupted:
+            res.interrupted = True
             self._request_stop("interrupted")
+        elif self.timeout is not None and time.monotonic() - res.started > self.timeout:
+            res.timed_out, res.reason = True, f"no result within {self.timeout:g} s"
+            self._request_stop(res.reason)
 
     # ------------------------------------------------------------------ faults
     def _ended(self, task: Task) -> None:

@@ -28,12 +28,13 @@ from platoon.commands.common import (
     err,
     fail,
     interrupt,
-    json_safe,
     print_tables,
 )
 from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
+from platoon.io.messages import json_safe
 from platoon.runtime.paths import RunPaths
+from platoon.runtime.supervisor import outcome
 
 if TYPE_CHECKING:
     from platoon.runtime.launcher import LaunchResult
@@ -418,63 +419,11 @@ def _end_run(cfg: Config, res: LaunchResult, json_out: Path | None) -> None:
         fail(line, code=code)
     metrics = print_run_table(cfg, res)
     if json_out is not None:
-        done = res.done or {}
-        figures = {
-            "run": res.run,
-            "recording": str(res.recording),
-            "ok": res.ok,
-            "ticks": res.ticks,
-            "wall_time_s": res.wall_time,
-            "startup_s": res.startup_s,
-            "running_s": res.running_s,
-            "collisions": done.get("collisions", 0),
-            "deadline_misses": done.get("deadline_misses", 0),
-            "sim_duration_s": cfg.sim.duration,
-            "followers": metrics["followers"],
-            "string_stability": {
-                k: v
-                for k, v in metrics["string_stability"].items()
-                if k in ("max_peak_ratio", "max_rms_ratio")
-            },
-        }
-        json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
+        json_out.write_text(json.dumps(json_safe(res.figures(cfg, metrics)), indent=2, allow_nan=False))
     if line:
         err.print(line, style="red", highlight=False, soft_wrap=True)
     if code:
         raise typer.Exit(code)
-
-
-def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
-    """A run's exit code and its last line (empty when it went well): what ``platoon run`` says.
-
-    0 done; 1 a node failed, was missing or hung, or the run never ticked; 130 interrupted.
-    The line names the nodes and the reason (the world's done, the restarts, the stall).
-    """
-    logs = RunPaths(res.recording).logs
-    if res.interrupted:
-        return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
-    if res.missing:
-        return 1, (
-            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
-            f"(router at {res.endpoint}); logs in {logs}"
-        )
-    if res.done is None and res.failed:
-        return 1, f"node {', '.join(res.failed)} died ({res.reason}); logs in {logs}"
-    if res.done is None:
-        world = res.returncodes.get("world")
-        if world is not None:  # no done: the world ended without one
-            return 1, f"run {res.run} failed: the world exited {world} before the run's end; logs in {logs}"
-        bad = {n: c for n, c in res.returncodes.items() if c}
-        return 1, f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}"
-    if res.ticks == 0:
-        return 1, f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}"
-    if res.hung:
-        return 1, f"node {', '.join(res.hung)} did not end with the run: ended; logs in {logs}"
-    if res.failed and res.done.get("reason") == "duration":  # on_failure = "brake"
-        return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
-    if res.failed:
-        return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
-    return (0, "") if res.ok else (1, f"run {res.run} failed ({res.done.get('reason')}); logs in {logs}")
 
 
 def join_command(

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
 import socket
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import typer
 from rich.console import Console
@@ -138,17 +137,6 @@ def print_tables(title: str, columns: list[str], rows: list[list[str]], *, keys:
     """Print :func:`fitted_tables` on the console."""
     for table in fitted_tables(title, columns, rows, keys=keys):
         console.print(table)
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
 
 
 def check_folder(flag: str, path: Path) -> None:

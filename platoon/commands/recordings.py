@@ -19,11 +19,11 @@ from platoon.commands.common import (
     err,
     fail,
     interrupt,
-    json_safe,
     print_tables,
     read_or_fail,
 )
 from platoon.io.machine import differences, machine_record
+from platoon.io.messages import json_safe
 
 
 @app.command()

@@ -47,7 +47,9 @@ def sweep(
     ),
     horizon: int | None = typer.Option(None, "--horizon", "-N", help="MPC horizon N of every run."),
     duration: float | None = typer.Option(None, "--duration", help="Sim time of every run [s]."),
-    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Runs at once (each is six or more processes)."),
+    jobs: int = typer.Option(
+        1, "--jobs", "-j", min=1, help="Runs at once (workers of the local engine, or runs of processes)."
+    ),
     out: Path = typer.Option(..., "--out", help="Folder of results.csv, summary.md, figures and logs."),
     metrics: str | None = typer.Option(
         None,
@@ -66,6 +68,12 @@ def sweep(
     run_timeout: float = typer.Option(
         3600.0, "--run-timeout", min=0.001, help="A run not over after this [s] is ended: status 124."
     ),
+    engine: str = typer.Option(
+        "local",
+        "--engine",
+        help="local (each of --jobs workers runs points in one process, importing once) or processes "
+        "(each point a platoon run of its own processes over Zenoh); the same rows.",
+    ),
 ) -> None:
     """Run a grid of settings times seeds, one real platoon run each; a row per run in results.csv."""
     from platoon.studies import sweep as sw
@@ -79,6 +87,10 @@ def sweep(
         if value is not None:
             fixed.append(f"{key}={value}")
     spec, pts = _spec_and_points(target, grid, seeds, metrics, fixed)
+    if engine not in ("local", "processes"):
+        fail(f'--engine: expected "local" or "processes", got {engine!r}')
+    if engine == "local":
+        _check_local_points(pts)
     if scheduler is not None and not scheduler.startswith("tcp://"):
         fail(f"--scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
     check_folder("--out", out)
@@ -102,7 +114,7 @@ def sweep(
         soft_wrap=True,
     )
     t0 = time.monotonic()
-    stopped = _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout)
+    stopped = _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout, engine)
     mine = [r for r in rows if r.get("hash") in wanted]
     summary = sw.summarise(mine, varied, spec.metrics)
     _report(out, summary, varied, spec.metrics, redraw=bool(todo))
@@ -151,7 +163,20 @@ def _spec_and_points(
     return spec, pts
 
 
-def _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout) -> bool:
+def _check_local_points(pts) -> None:
+    """Every point can run on the one-process engine (lockstep), or exit 2 naming it."""
+    from agents.local import check_local
+    from platoon.config import load_config
+    from platoon.errors import PlatoonError
+
+    for point in pts:
+        try:
+            check_local(load_config(point.config, point.overrides))
+        except PlatoonError as exc:
+            fail(f"point {point.label}: {exc} (or sweep with --engine processes)")
+
+
+def _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout, engine) -> bool:
     """Run the points ``todo``, the rows written whatever happens; whether the sweep was stopped.
 
     Ctrl-C and SIGTERM stop the sweep, even if it was started with them ignored (a shell's
@@ -164,7 +189,7 @@ def _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_
     stopped = False
     try:
         if todo:
-            finished = _run_all(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout)
+            finished = _run_all(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout, engine)
             stopped = finished < len(todo)
     except KeyboardInterrupt:
         stopped = True
@@ -188,7 +213,16 @@ def _row(point, fut) -> dict[str, Any]:
 
 
 def _run_all(
-    todo, out: Path, keep: str | None, jobs: int, scheduler: str | None, rows, results, varied, timeout
+    todo,
+    out: Path,
+    keep: str | None,
+    jobs: int,
+    scheduler: str | None,
+    rows,
+    results,
+    varied,
+    timeout,
+    engine,
 ) -> int:
     """Run the points, appending each finished row (and rewriting results.csv); returns how many."""
     from platoon.studies import sweep as sw
@@ -215,7 +249,12 @@ def _run_all(
             )
 
         if scheduler is not None:
-            _on_dask(scheduler, todo, str(out.resolve()), keep, finish, timeout)
+            _on_dask(scheduler, todo, str(out.resolve()), keep, finish, timeout, engine)
+            return count
+        if engine == "local":
+            from platoon.studies.pool import LocalPool
+
+            LocalPool(jobs, str(out), keep, timeout).run(todo, finish)
             return count
         with ThreadPoolExecutor(max_workers=jobs) as pool:
             futures: dict[Future, Any] = {}
@@ -239,23 +278,27 @@ def _run_all(
     return count
 
 
-def _on_dask(address: str, todo, workdir: str, keep: str | None, finish, timeout: float) -> None:
-    """Submit every point to the Dask scheduler at ``address``; ``finish`` each row as it comes."""
+def _on_dask(address: str, todo, workdir: str, keep: str | None, finish, timeout: float, engine: str) -> None:
+    """Submit every point to the Dask scheduler at ``address``; ``finish`` each row as it comes.
+
+    On the local engine each point runs in its worker's process (imported once per worker); on
+    processes, as a ``platoon run`` subprocess of the worker.
+    """
     try:
         from distributed import Client, as_completed
     except ImportError:
         fail("--scheduler needs dask.distributed: pip install 'platoon[cluster]'")
     from platoon.studies import sweep as sw
+    from platoon.studies.pool import run_point
 
+    runner = run_point if engine == "local" else sw.execute
     try:
         client = Client(address, timeout=10)
     except OSError as exc:
         fail(f"--scheduler: cannot reach {address}: {exc}")
     try:
         futures = {
-            client.submit(
-                sw.execute, p, workdir, keep, True, timeout, key=f"platoon-{p.run_id}", pure=False
-            ): p
+            client.submit(runner, p, workdir, keep, True, timeout, key=f"platoon-{p.run_id}", pure=False): p
             for p in todo
         }
         try:

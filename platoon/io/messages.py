@@ -55,6 +55,7 @@ __all__ = [
     "encode",
     "encode_frame",
     "finite",
+    "json_safe",
     "decode",
     "schema_for_key",
     "robot_names",
@@ -344,6 +345,17 @@ def encode(msg: Any) -> bytes:
     command, a pose) checks it first (:func:`finite`).
     """
     return _ENCODER.encode(msg)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
 
 
 def finite(*values: float) -> bool:

@@ -16,10 +16,11 @@ from platoon.config import Config
 from platoon.io.graph import RunGraph, Unit
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.recording import Recording
+from platoon.runtime.paths import RunPaths
 from platoon.runtime.processes import Child, process_state
 from platoon.runtime.router import fifo
 
-__all__ = ["LaunchResult", "Supervisor", "take_done"]
+__all__ = ["LaunchResult", "Supervisor", "outcome", "take_done"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +57,8 @@ class LaunchResult:
     engine: str = "processes"
     #: the one-process engine: the run as its recording reads back, held in memory (None: read it)
     kept: Recording | None = None
+    #: the run was ended for taking longer than its time limit (the one-process engine's ``timeout``)
+    timed_out: bool = False
 
     @property
     def startup_s(self) -> float:
@@ -80,6 +83,30 @@ class LaunchResult:
     def missing(self) -> list[str]:
         """Nodes that had not joined when the world gave up waiting (``run.startup_timeout``)."""
         return list(self.done.get("missing", [])) if self.done is not None else []
+
+    def figures(self, cfg: Config, metrics: dict) -> dict:
+        """The run's figures as ``platoon run --json`` writes them (``metrics``: its summary)."""
+        done = self.done or {}
+        return {
+            "run": self.run,
+            "engine": self.engine,
+            "recording": str(self.recording),
+            "ok": self.ok,
+            "ticks": self.ticks,
+            "wall_time_s": self.wall_time,
+            "startup_s": self.startup_s,
+            "running_s": self.running_s,
+            "recording_s": self.recording_s,
+            "collisions": done.get("collisions", 0),
+            "deadline_misses": done.get("deadline_misses", 0),
+            "sim_duration_s": cfg.sim.duration,
+            "followers": metrics["followers"],
+            "string_stability": {
+                k: v
+                for k, v in metrics["string_stability"].items()
+                if k in ("max_peak_ratio", "max_rms_ratio")
+            },
+        }
 
     @property
     def ok(self) -> bool:
@@ -418,3 +445,39 @@ def take_done(done: zenoh.Subscriber, result: LaunchResult, graph: RunGraph) -> 
             robots = {r for n in graph.nodes for r in n.robots}
             result.failed = [graph.of_robot(n) if n in robots else n for n in failed]
     return result.done is not None
+
+
+def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
+    """A run's exit code and its last line (empty when it went well): what ``platoon run`` says.
+
+    0 done; 1 a node failed, was missing or hung, or the run never ticked; 124 ended for taking
+    longer than its time limit (a sweep's ``--run-timeout``); 130 interrupted.  The line names
+    the nodes and the reason (the world's done, the restarts, the stall).
+    """
+    logs = RunPaths(res.recording).logs
+    if res.timed_out:
+        return 124, f"run {res.run}: {res.reason}; robots braked, recording {res.recording} finished"
+    if res.interrupted:
+        return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
+    if res.missing:
+        return 1, (
+            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
+            f"(router at {res.endpoint}); logs in {logs}"
+        )
+    if res.done is None and res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.reason}); logs in {logs}"
+    if res.done is None:
+        world = res.returncodes.get("world")
+        if world is not None:  # no done: the world ended without one
+            return 1, f"run {res.run} failed: the world exited {world} before the run's end; logs in {logs}"
+        bad = {n: c for n, c in res.returncodes.items() if c}
+        return 1, f"run {res.run} failed: nodes exited {bad or res.returncodes}; logs in {logs}"
+    if res.ticks == 0:
+        return 1, f"run {res.run}: no tick ran ({res.done.get('reason')}); logs in {logs}"
+    if res.hung:
+        return 1, f"node {', '.join(res.hung)} did not end with the run: ended; logs in {logs}"
+    if res.failed and res.done.get("reason") == "duration":  # on_failure = "brake"
+        return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
+    if res.failed:
+        return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
+    return (0, "") if res.ok else (1, f"run {res.run} failed ({res.done.get('reason')}); logs in {logs}")

@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 #: The columns every results.csv starts with; grid keys, metrics, log and recording follow.
-FIXED_COLUMNS = ["run_id", "seed", "status", "wall_s", "speed", "hash"]
+FIXED_COLUMNS = ["run_id", "seed", "status", "engine", "wall_s", "speed", "hash"]
 #: Metrics the summary shows when ``--metrics`` does not say.
 DEFAULT_METRICS = [
     "min_gap_m_min",
@@ -326,6 +326,7 @@ def execute(
     host = socket.gethostname()
     where = (lambda p: f"{host}:{p}") if remote else str
     row = row_of(point, proc.returncode if status is None else status, wall, data)
+    row["engine"] = "processes"
     row["log"] = where(logs)
     row["recording"] = where(rec) if keep and rec.exists() else ""
     if row["status"] != 0 and err.strip():
