@@ -93,6 +93,8 @@ class LocalEngine:
         without a recording file).
     timeout : float, optional
         Wall seconds after which the run is stopped (as Ctrl-C stops it): ``timed_out``.
+    logs : Path, optional
+        The run's log folder (default: beside its recording; none without one).
     """
 
     def __init__(
@@ -107,10 +109,11 @@ class LocalEngine:
         on_viewer: Callable[[str], None] | None = None,
         log_level: str = "INFO",
         timeout: float | None = None,
+        logs: Path | None = None,
     ) -> None:
         check_plugins(cfg)
         check_local(cfg)
-        self.log_level, self.timeout = log_level, timeout
+        self.log_level, self.timeout, self.logs = log_level, timeout, logs
         self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
         self.drive, self.on_tick, self.on_viewer = drive, on_tick, on_viewer
         if drive is not None and drive not in [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]:
@@ -358,12 +361,13 @@ class LocalEngine:
         return self.result
 
     def _logging(self):
-        """The run's log (``<run>.logs/local.log``) for as long as it runs (none without a file)."""
+        """The run's log (``<run>.logs/local.log``) for as long as it runs (none without a folder)."""
         import contextlib
 
-        if self._file is None:
+        folder = self.logs if self.logs is not None else RunPaths(self._file).logs if self._file else None
+        if folder is None:
             return contextlib.nullcontext()
-        return _LogTo(RunPaths(self._file).logs / "local.log", self.log_level)
+        return _LogTo(folder / "local.log", self.log_level)
 
     def reset(self, seed: int | None = None) -> Observation | None:
         """A new run (with ``seed``, else the config's): the driven follower's first observation."""

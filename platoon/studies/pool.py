@@ -51,17 +51,21 @@ def run_point(
 
     The row is :func:`execute`'s for the same point (the same run, the same figures) but for
     ``wall_s``, ``speed``, ``log``, ``recording`` and ``engine``.  Without ``keep`` the run
-    writes no file (its summary comes from what it holds) and logs nothing; with it, its
-    recording and its log (``<run>.logs/local.log``) go to ``keep``.
+    writes no file (its summary comes from what it holds), with it its recording goes to
+    ``keep``; its log (``<run>.logs/local.log``) goes to ``workdir``/runs, as a processes run's.
     """
     t0 = time.monotonic()
     rec = RunPaths.of(point.run_id, folder=Path(keep)).recording if keep else None
+    logs = RunPaths.of(point.run_id, folder=Path(workdir) / "runs").logs
     data: dict[str, Any] | None = None
     try:
         cfg = load_config(point.config, point.overrides)
         check_plugins(cfg)
-        res = LocalEngine(cfg, run_id=point.run_id, record=rec or False, timeout=timeout).run()
+        engine = LocalEngine(cfg, run_id=point.run_id, record=rec or False, timeout=timeout, logs=logs)
+        res = engine.run()
         status, line = outcome(cfg, res)
+        if res.timed_out:
+            line = f"no result within --run-timeout {timeout:g} s"
         if res.done is not None and res.ticks and not res.missing and res.kept is not None:
             # Through JSON, as a run's --json comes to execute(): the same numbers, NaN as None.
             data = json.loads(json.dumps(json_safe(res.figures(cfg, summary(res.kept)))))
@@ -71,15 +75,21 @@ def run_point(
     where = (lambda p: f"{host}:{p}") if remote else str
     row = row_of(point, status, time.monotonic() - t0, data)
     row["engine"] = "local"
-    row["log"] = where(RunPaths(rec).logs) if rec is not None else ""
+    row["log"] = where(logs)
     row["recording"] = where(rec) if rec is not None and rec.exists() else ""
     if status != 0 and line:
         row["error"] = line.splitlines()[-1][:300]
     return row
 
 
-def _serve(conn: Connection) -> None:
-    """A worker: run the points it is sent, one at a time, until it is sent None."""
+def _serve(conn: Connection, workdir: str) -> None:
+    """A worker: run the points it is sent, one at a time, until it is sent None.
+
+    Its process title names the sweep's folder, as the command lines of a processes run do.
+    """
+    import setproctitle
+
+    setproctitle.setproctitle(f"platoon sweep worker {workdir}")
     while True:
         try:
             job = conn.recv()
@@ -94,7 +104,8 @@ def _serve(conn: Connection) -> None:
             return
         except Exception as exc:  # noqa: BLE001 - a bug of one point is that point's row
             row = row_of(point, 1, math.nan, None)
-            row.update(engine="local", log="", recording="", error=f"{type(exc).__name__}: {exc}"[:300])
+            row.update(engine="local", recording="", error=f"{type(exc).__name__}: {exc}"[:300])
+            row["log"] = str(RunPaths.of(point.run_id, folder=Path(workdir) / "runs").logs)
         conn.send(row)
 
 
@@ -116,7 +127,7 @@ class LocalPool:
 
     def _start(self) -> _Worker:
         mine, theirs = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_serve, args=(theirs,), daemon=True)
+        proc = self._ctx.Process(target=_serve, args=(theirs, self.workdir), daemon=True)
         proc.start()
         theirs.close()
         worker = _Worker(proc, mine)
@@ -168,7 +179,8 @@ class LocalPool:
         code = 124 if late else (w.proc.exitcode if w.proc.exitcode is not None else 1)
         row = row_of(w.point, code, time.monotonic() - w.started, None)
         why = f"no result within {self.timeout:g} s" if late else f"its worker died (exit {w.proc.exitcode})"
-        row.update(engine="local", log="", recording="", error=why)
+        row.update(engine="local", recording="", error=why)
+        row["log"] = str(RunPaths.of(w.point.run_id, folder=Path(self.workdir) / "runs").logs)
         self.workers.remove(w)
         w.conn.close()
         finish(w.point, row)

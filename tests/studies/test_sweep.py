@@ -1,4 +1,8 @@
-"""``platoon sweep``: real runs per point, rows equal to their reports, reruns, stops and Dask."""
+"""``platoon sweep``: real runs per point, rows equal to their reports, reruns, stops and Dask.
+
+On both engines: the local engine's worker processes (the default) and a ``platoon run`` of
+processes per point; their rows are the same but for what is machine time.
+"""
 
 from __future__ import annotations
 
@@ -61,17 +65,40 @@ def test_seeds_and_points_expand_as_written():
     )
 
 
+ENGINES = ("local", "processes")
+#: Columns that are the machine's, not the run's: they differ between any two runs.
+MACHINE = {"run_id", "wall_s", "speed", "log", "recording", "engine"}
+#: The log each engine's run writes.
+LOG = {"local": "local.log", "processes": "launcher.log"}
+
+
+def machine(column: str) -> bool:
+    return column in MACHINE or column.startswith("solve_ms_")
+
+
 @pytest.fixture(scope="module")
-def local(tmp_path_factory):
-    """The 2 x 2 sweep, two at a time, recordings kept; and its time."""
-    out = tmp_path_factory.mktemp("sweep") / "local"
-    t0 = time.monotonic()
-    res = cli("sweep", *SWEEP, "--jobs", "2", "--keep-recordings", "--out", str(out))
-    return out, res, time.monotonic() - t0
+def sweeps(tmp_path_factory):
+    """The 2 x 2 sweep on each engine, two at a time, recordings kept: engine -> (out, result, time)."""
+    out = {}
+    for engine in ENGINES:
+        folder = tmp_path_factory.mktemp("sweep") / engine
+        t0 = time.monotonic()
+        res = cli(
+            "sweep", *SWEEP, "--jobs", "2", "--keep-recordings", "--out", str(folder), "--engine", engine
+        )
+        out[engine] = (folder, res, time.monotonic() - t0)
+    return out
+
+
+@pytest.fixture(params=ENGINES)
+def local(request, sweeps):
+    """One engine's sweep (see :func:`sweeps`)."""
+    return sweeps[request.param]
 
 
 def test_a_sweep_is_real_runs_whose_rows_are_their_reports(local):
     out, res, _ = local
+    engine = out.name
     assert res.returncode == 0, res.stdout + res.stderr
     rows = rows_of(out / "results.csv")
     assert len(rows) == 4
@@ -83,7 +110,8 @@ def test_a_sweep_is_real_runs_whose_rows_are_their_reports(local):
     ]
     for r in rows:
         assert r["status"] == "0" and float(r["wall_s"]) > 0 and float(r["speed"]) > 0
-        assert Path(r["log"]).is_dir() and (Path(r["log"]) / "launcher.log").exists()
+        assert r["engine"] == engine
+        assert Path(r["log"]).is_dir() and (Path(r["log"]) / LOG[engine]).exists()
         # The oracle: `platoon report`'s analysis of the kept recording.
         m = summary(read_recording(r["recording"]))
         f1 = m["followers"]["f1"]
@@ -101,7 +129,9 @@ def test_the_same_sweep_again_runs_nothing(local):
     before = (out / "results.csv").read_text()
     figs = {p: p.stat().st_mtime_ns for p in (out / "figures").glob("*.png")}
     t0 = time.monotonic()
-    res = cli("sweep", *SWEEP, "--jobs", "2", "--keep-recordings", "--out", str(out))
+    # On the other engine: a row is a run's, whichever engine ran it.
+    other = next(e for e in ENGINES if e != out.name)
+    res = cli("sweep", *SWEEP, "--jobs", "2", "--keep-recordings", "--out", str(out), "--engine", other)
     took = time.monotonic() - t0
     assert res.returncode == 0, res.stderr
     assert "0 to run" in res.stdout
@@ -110,11 +140,23 @@ def test_the_same_sweep_again_runs_nothing(local):
     assert {p: p.stat().st_mtime_ns for p in (out / "figures").glob("*.png")} == figs  # not redrawn
 
 
-def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_lines):
+def test_both_engines_give_the_same_rows_but_machine_time(sweeps):
+    a, b = ({r["hash"]: r for r in rows_of(sweeps[e][0] / "results.csv")} for e in ENGINES)
+    assert set(a) == set(b) and len(a) == 4
+    for h, row in a.items():
+        assert list(row) == list(b[h])  # the same columns, in the same order
+        differ = {k for k in row if row[k] != b[h][k] and not machine(k)}
+        assert not differ, {k: (row[k], b[h][k]) for k in differ}
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_lines, engine):
     out = tmp_path / "stopped"
     # The same sweep both times (the second resumes the first).
-    sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", "4", "--jobs", "2"]
-    sweep += ["--out", str(out)]
+    # Long enough that runs are under way when the stop comes (the local engine is ~20x faster).
+    duration = "60" if engine == "local" else "4"
+    sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", duration, "--jobs", "2"]
+    sweep += ["--out", str(out), "--engine", engine]
     proc = subprocess.Popen(
         [sys.executable, "-m", "platoon.commands.cli", *sweep],
         stdout=subprocess.PIPE,
@@ -184,10 +226,10 @@ def test_the_paper_claims_spec_loads_as_shipped():
     }  # fmt: skip
 
 
-def test_a_dask_scheduler_gives_the_same_rows(local, tmp_path):
+def test_a_dask_scheduler_gives_the_same_rows(sweeps, tmp_path):
     import distributed  # a test extra, like the rest of the sweep's cluster path
 
-    out, _, _ = local
+    out, _, _ = sweeps["processes"]
     cluster = distributed.LocalCluster(
         host="127.0.0.1", n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
     )
@@ -199,27 +241,83 @@ def test_a_dask_scheduler_gives_the_same_rows(local, tmp_path):
     here = {r["hash"]: r for r in rows_of(out / "results.csv")}
     there = rows_of(tmp_path / "dask" / "results.csv")
     assert len(there) == 4
-    skip = {"run_id", "wall_s", "speed", "log", "recording"}
     for r in there:
         mine = here[r["hash"]]
         for k, v in r.items():
-            if k in skip or k.startswith("solve_ms_"):
-                continue
-            assert v == mine[k], (k, v, mine[k])
+            if not machine(k):
+                assert v == mine[k], (k, v, mine[k])
         assert ":" in r["log"]  # host:path, a worker's filesystem
 
 
-def test_a_run_that_hangs_is_a_row_of_its_own_and_the_sweep_goes_on(tmp_path, command_lines):
-    # The 400 s run cannot end within the run timeout: it stands for a run that hangs.
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_run_that_hangs_is_a_row_of_its_own_and_the_sweep_goes_on(tmp_path, command_lines, engine):
+    # The 3600 s run cannot end within the run timeout: it stands for a run that hangs.
     out = tmp_path / "hung"
     res = cli(
-        "sweep", "--grid", "sim.duration=[2,400]", "--seeds", "0", "--run-timeout", "6", "--out", str(out)
-    )
+        "sweep", "--grid", "sim.duration=[2,3600]", "--seeds", "0", "--run-timeout", "6", "--out", str(out),
+        "--engine", engine,
+    )  # fmt: skip
     assert res.returncode == 1, res.stdout + res.stderr
     rows = {r["sim.duration"]: r for r in rows_of(out / "results.csv")}
-    assert set(rows) == {"2", "400"}
+    assert set(rows) == {"2", "3600"}
     assert rows["2"]["status"] == "0" and math.isfinite(float(rows["2"]["min_gap_m_min"]))
-    hung = rows["400"]
-    assert hung["status"] == "124" and "run-timeout" in hung["error"]
-    assert Path(hung["log"]).is_dir() and (Path(hung["log"]) / "world.log").exists()
+    hung = rows["3600"]
+    assert hung["status"] == "124" and "run-timeout" in hung["error"], hung
+    assert Path(hung["log"]).is_dir() and (Path(hung["log"]) / ("world.log" if engine == "processes" else
+                                                                 "local.log")).exists()  # fmt: skip
     assert not command_lines(str(out)), command_lines(str(out))
+
+
+CRASHER = """
+import os
+from platoon.control.protocol import Decision
+
+
+class Crash:
+    def __init__(self, cfg, robot, rng):
+        self.seed = cfg.sim.seed
+
+    def decide(self, obs):
+        if self.seed == 1 and obs.tick == 5:
+            os._exit(3)  # the whole worker goes, as a segfault in a C library would take it
+        return Decision((1.0, 1.0), 0.2)
+"""
+
+
+def test_a_worker_that_dies_gives_its_point_a_row_and_the_others_go_on(tmp_path, command_lines):
+    (tmp_path / "crasher.py").write_text(CRASHER)
+    out = tmp_path / "crash"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    res = cli(
+        "sweep", "--seeds", "0-3", "--duration", "2", "--set", "controller.kind=crasher:Crash",
+        "--jobs", "2", "--out", str(out), env=env,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stdout + res.stderr
+    rows = {r["seed"]: r for r in rows_of(out / "results.csv")}
+    assert sorted(rows) == ["0", "1", "2", "3"]
+    assert rows["1"]["status"] == "3" and "worker died" in rows["1"]["error"], rows["1"]
+    assert all(rows[s]["status"] == "0" for s in ("0", "2", "3"))
+    assert not command_lines(str(out)), command_lines(str(out))
+
+
+def test_a_point_run_after_others_in_one_worker_is_the_point_alone(tmp_path):
+    """Nothing of one point reaches the next: the third point of a worker, byte for byte, alone."""
+    from platoon.analysis.identity import differences
+    from platoon.studies.pool import run_point
+
+    spec = SweepSpec(config=None, grid={"platoon.followers": [2, 1, 3]}, seeds=[4])
+    pts = points(spec, ["sim.duration=3", 'platoon.topology="predecessor"'])
+    keep = tmp_path / "one"
+    for p in pts:  # one after the other, in this process
+        assert run_point(p, str(tmp_path), str(keep))["status"] == 0
+    code = (
+        "import sys; from platoon.studies.pool import run_point; "
+        "from platoon.studies.sweep import SweepSpec, points; "
+        "p = points(SweepSpec(config=None, grid={'platoon.followers': [3]}, seeds=[4]), "
+        "['sim.duration=3', 'platoon.topology=\"predecessor\"'])[0]; "
+        f"sys.exit(run_point(p, {str(tmp_path)!r}, {str(tmp_path / 'alone')!r})['status'])"
+    )
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+    name = f"{pts[-1].run_id}.mcap"
+    assert pts[-1].run_id in name and (tmp_path / "alone" / name).exists()
+    assert not differences(read_recording(keep / name), read_recording(tmp_path / "alone" / name))
