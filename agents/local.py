@@ -49,6 +49,9 @@ __all__ = ["LocalEngine", "check_local", "run_local"]
 
 log = logging.getLogger("agents.local")
 
+#: Messages the recorder may leave waiting before it is run (about 20 MB of a run's messages).
+BACKLOG = 200_000
+
 
 def check_local(cfg: Config) -> None:
     """What the one-process engine cannot run: :class:`UsageError`, one line naming the key."""
@@ -209,8 +212,15 @@ class LocalEngine:
                 self.on_viewer(msg["url"])
 
     def _between(self) -> None:
-        """Between two tasks: a signal, or the run's time limit, asks the run to stop (once)."""
+        """Between two tasks: a signal, or the run's time limit, asks the run to stop (once).
+
+        The recorder runs when nothing else can (in a lockstep run: at the end): it is woken
+        sooner when what it has not taken yet reaches :data:`BACKLOG` messages.
+        """
         res = self.result
+        recorder = self.buses.get("recorder")
+        if recorder is not None and len(recorder.subscriptions[0].samples) > BACKLOG:
+            self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
         if res is None or res.interrupted or res.timed_out:
             return
         if self._interrupted:
@@ -246,6 +256,7 @@ class LocalEngine:
         log.warning("node %s failed (%s; on_failure = %s)", name, why, cfg.on_failure)
         res.seen_failing.setdefault(name, time.monotonic())
         spec = self.graph.node(name)
+        restarted = ""
         if cfg.on_failure == "restart" and spec.spare:
             n = self.restarts.get(name, 0)
             if n < cfg.max_restarts:
@@ -254,7 +265,7 @@ class LocalEngine:
                 log.info("restarting %s (restart %d of %d)", name, n + 1, cfg.max_restarts)
                 self._spawn(spec, joining=True)
                 return
-            why += f"; restarted {n} times"
+            restarted = f" (restarted {n} times)"
         if cfg.on_failure == "brake" and spec.spare:
             self.handled.add(name)
             res.failed.append(name)
@@ -267,7 +278,7 @@ class LocalEngine:
                 self.launcher.put(self.keys.brake, encode({"robots": list(spec.robots), "reason": reason}))
             return
         res.failed = [name]
-        res.reason = f"node {name} {'hung' if why == 'hung' else 'died'}"
+        res.reason = f"node {name} {'hung' if why == 'hung' else 'died'}{restarted}"
         self._request_stop(res.reason)
 
     def _request_stop(self, reason: str) -> None:
@@ -399,7 +410,13 @@ class LocalEngine:
         return _Signals(self)
 
     def _watchdog(self) -> Watchdog:
-        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon)
+        handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, _Handler)), None)
+        dump = handler.stream if handler is not None else None
+        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump)
+
+
+class _Handler(logging.FileHandler):
+    """The run's log file (the watchdog's last resort writes the threads' stacks there too)."""
 
 
 class _LogTo:
@@ -407,7 +424,7 @@ class _LogTo:
 
     def __init__(self, path: Path, level: str) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.handler = logging.FileHandler(path)
+        self.handler = _Handler(path)
         self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
         self.handler.setLevel(level)
         self.loggers = [logging.getLogger(n) for n in ("agents", "platoon")]

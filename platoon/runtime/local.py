@@ -439,16 +439,28 @@ class Watchdog:
     When the hub's running task has not given control back for ``stall_timeout`` [s], it raises
     :class:`NodeHung` in that task (a pending exception of the hub's thread, and, on the main
     thread, a signal that interrupts a sleep), and the engine applies ``run.on_failure``.  If the
-    task is still running ``grace`` [s] later (stuck in C code), ``abandon(name)`` is called from
-    this thread: the engine finishes the recording and ends the process.
+    task is still running ``grace`` [s] later (a call in C that has let go of the interpreter),
+    ``abandon(name)`` is called from this thread: the engine finishes the recording and ends the
+    process.  A call in C that never lets go of the interpreter stops this thread too: then
+    ``faulthandler``'s own thread (no interpreter needed), re-armed here as long as this thread
+    runs, writes every thread's stack to ``dump`` and ends the process with exit 1.
     """
 
     def __init__(
-        self, hub: Hub, stall_timeout: float, abandon: Callable[[str], None], grace: float = 5.0
+        self,
+        hub: Hub,
+        stall_timeout: float,
+        abandon: Callable[[str], None],
+        grace: float = 5.0,
+        dump: Any = None,
     ) -> None:
+        import sys
         import threading
 
         self.hub, self.stall_timeout, self.abandon, self.grace = hub, stall_timeout, abandon, grace
+        self.dump = dump if dump is not None else sys.stderr
+        #: seconds after which faulthandler ends a process whose interpreter is held in C
+        self.last_resort = stall_timeout + 2 * grace
         self.thread_id = threading.get_ident()
         self.main = threading.current_thread() is threading.main_thread()
         self.hung: Task | None = None
@@ -460,14 +472,25 @@ class Watchdog:
 
         if self.main:
             self._old = signal.signal(signal.SIGALRM, self._raise)
+        self._arm()
         self._thread.start()
         return self
 
+    def _arm(self) -> None:
+        import faulthandler
+
+        try:
+            faulthandler.dump_traceback_later(self.last_resort, exit=True, file=self.dump)
+        except (ValueError, OSError, AttributeError):  # no file descriptor to write to
+            pass
+
     def __exit__(self, *exc: object) -> None:
+        import faulthandler
         import signal
 
         self._stop.set()
         self._thread.join()
+        faulthandler.cancel_dump_traceback_later()
         if self.main:
             signal.signal(signal.SIGALRM, self._old)
 
@@ -482,6 +505,7 @@ class Watchdog:
         while not self._stop.wait(0.1):
             task, since = self.hub.current, self.hub.since
             if task is None or time.monotonic() - since < self.stall_timeout:
+                self._arm()  # the run goes on: the last resort starts again
                 continue
             self.hung = task
             ctypes.pythonapi.PyThreadState_SetAsyncExc(
