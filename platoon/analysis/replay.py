@@ -21,12 +21,11 @@ import numpy as np
 
 from platoon.config import Config, apply_overrides, config_from_dict
 from platoon.control.observation import FrameBuffer
-from platoon.control.protocol import Observation
 from platoon.control.registry import build as build_controller
+from platoon.io.follower import Follower
+from platoon.io.follower import take as take_plans
 from platoon.io.messages import SCHEMAS, conforms
 from platoon.io.recording import Recording
-from platoon.problem.chain import predecessor
-from platoon.problem.radio import PlanBook, parse_plan
 
 __all__ = ["Mismatch", "ReplayResult", "recorded_config", "replay"]
 
@@ -116,55 +115,13 @@ def held_frames(
     return out
 
 
-def _observation(
-    tick: int,
-    t: float,
-    me: str,
-    pred: str,
-    frames: tuple[list, list],
-    fresh: tuple[int, int],
-    sent: list,
-    others: dict[str, dict] | None = None,
-    plans: dict[str, dict] | None = None,
-    extra: dict[str, Any] | None = None,
-) -> Observation:
-    own, lead = frames
-    held, counts = {me: tuple(own)}, {me: fresh[0]}
-    if pred != me:  # (a robot out of the chain, in a maneuver, has itself for predecessor)
-        held[pred], counts[pred] = tuple(lead), fresh[1]
-    for r, f in (others or {}).items():  # mpc.avoid = "all": the frame of each it guarded against
-        held[r], counts[r] = (f,), 1
-    extra = dict(extra or {})
-    if plans is not None:
-        extra["plans"] = plans
-    return Observation(t, tick, me, pred, held, counts, tuple(sent[-64:]), extra)
+def recorded_chains(rec: Recording) -> list[tuple[int, tuple[str, ...]]]:
+    """The chains in force as the world announced them (maneuvers): (from tick, chain), in order."""
+    return sorted((m["tick"], tuple(m["chain"])) for m in rec.topic("topology"))
 
 
-def held_plans(rec: Recording, me: str) -> dict[int, dict[str, dict]]:
-    """The plans ``me`` held at each tick, as the radio's ``radio/ready`` messages delivered them."""
-    book, out = PlanBook(), {}
-    for ready in sorted(rec.topic("radio/ready"), key=lambda m: m.get("tick", -1)):
-        if not isinstance(ready.get("tick"), int) or ready.get("final"):
-            continue
-        mine = (ready.get("plans") or {}).get(me)
-        if isinstance(mine, list):
-            book.take([p for p in mine if parse_plan(p)])
-        out[ready["tick"]] = book.held()
-    return out
-
-
-def situations(rec: Recording, cfg: Config, me: str):
-    """Maneuvers: ``tick -> (predecessor, extra)`` of ``me``, from the recorded chains (None: no events)."""
-    if not cfg.events:
-        return None
-    schedule = cfg.schedule()
-    chains = sorted((m["tick"], tuple(m["chain"])) for m in rec.topic("topology"))
-
-    def at(tick: int) -> tuple[str, dict[str, Any]]:
-        chain = next((c for k, c in reversed(chains) if k <= tick), None)
-        return schedule.situation(me, tick, chain)
-
-    return at
+def _chain_at(chains: list[tuple[int, tuple[str, ...]]], tick: int) -> tuple[str, ...] | None:
+    return next((c for k, c in reversed(chains) if k <= tick), None)
 
 
 def _role_frames(d: dict[str, Any], own_frames: dict) -> tuple | None:
@@ -210,8 +167,14 @@ def _mpc_frames(d: dict[str, Any], own_frames: dict, pred_frames: dict, held: di
 def _recompute(
     rec: Recording, cfg: Config, me: str, rewindow: bool, res: ReplayResult, tolerance: float
 ) -> None:
-    """Recompute ``me``'s commands and compare them with the recorded ones (into ``res``)."""
-    pred = predecessor(me)
+    """Recompute ``me``'s commands and compare them with the recorded ones (into ``res``).
+
+    Each tick, its :class:`~platoon.io.follower.Follower` holds the frames the controller held
+    (rebuilt from the recording), the plans the radio had delivered to it by then and the chain
+    in force, and builds the observation the node built.
+    """
+    follower = Follower(cfg, me)
+    pred = follower.pred
     own_frames, pred_frames = _frames(rec, me), _frames(rec, pred)
     cmds = {m["tick"]: m for m in rec.topic(f"cmd/{me}")}
     mpc = cfg.for_robot(me).controller.kind == "hybrid_mpc"
@@ -229,23 +192,30 @@ def _recompute(
     fresh: dict[str, dict[int, int]] = {me: {}, pred: {}}
     held = held_frames(rec, cfg, pred, fresh[pred]) if rewindow or not mpc else None
     held_own = held_frames(rec, cfg, me, fresh[me]) if not mpc else {}
-    sent: list[tuple[float, float, float]] = []
     # The frames of the robots it guarded against beside its predecessor: with avoid = "all" only.
     guarding = mpc and cfg.for_robot(me).mpc.avoid == "all"
-    where = situations(rec, cfg, me)
-    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r != me} if guarding or where else {}
-    plans = held_plans(rec, me) if me in cfg.listening() else None
+    chains = recorded_chains(rec) if cfg.events else []
+    everyone = {r: _frames(rec, r) for r in rec.robots("cmd") if r != me} if guarding or cfg.events else {}
+    readies = sorted(
+        (m for m in rec.topic("radio/ready") if isinstance(m.get("tick"), int) and not m.get("final")),
+        key=lambda m: m["tick"],
+    )
+    _, field_size = cfg.layout()
     res.compared[me] = 0
     res.max_error[me] = 0.0
     for d in sorted(rec.topic(f"mpc/{me}/diagnostics"), key=lambda m: m["tick"]):
         tick, t = d["tick"], d["t"]
-        extra: dict[str, Any] = {}
-        if where is not None:
-            pred, extra = where(tick)
+        chain = _chain_at(chains, tick)
+        pred, extra = follower.situation(tick, chain)
+        if cfg.events:
             pred_frames = everyone.get(pred, own_frames)
+        others: dict[str, dict] | None = {}
         if mpc:
-            role = "role" in extra
-            got = _role_frames(d, own_frames) if role else _mpc_frames(d, own_frames, pred_frames, held)
+            got = (
+                _role_frames(d, own_frames)
+                if "role" in extra
+                else _mpc_frames(d, own_frames, pred_frames, held)
+            )
             others = _guarded(d, everyone)
             if got is None or others is None:
                 res.missing_frames += 1
@@ -254,30 +224,41 @@ def _recompute(
         else:  # any other controller: the frames it held, rebuilt as ``camera/ready`` counts them
             got = (held_own.get(tick, []), (held or {}).get(tick, []))
             counts = (fresh[me].get(tick, 0), fresh[pred].get(tick, 0))
-        got_plans = None if plans is None else plans.get(tick, {})
-        obs = _observation(tick, t, me, pred, got, counts, sent, others if mpc else None, got_plans, extra)
-        omega = ctrl.decide(obs).omega
+        buffers = {me: FrameBuffer(field_size).hold(got[0], counts[0])}
+        if pred != me:  # (a robot out of the chain, in a maneuver, has itself for predecessor)
+            buffers[pred] = FrameBuffer(field_size).hold(got[1], counts[1])
+        for r, f in (others or {}).items():  # avoid = "all": the frame of each it guarded against
+            buffers[r] = FrameBuffer(field_size).hold([f], 1)
+        follower.frames = buffers
+        while follower.plans is not None and readies and readies[0]["tick"] <= tick:
+            take_plans({me: follower.plans}, readies.pop(0))
+        omega = ctrl.decide(follower.observe(t, tick, chain)).omega
         cmd = cmds.get(tick)
         if cmd is None:
             continue
         rec_w = (float(cmd["omega_l"]), float(cmd["omega_r"]))
         new_w = (float(omega[0]), float(omega[1]))
-        sent.append((t, *rec_w))
-        err = max(abs(a - b) for a, b in zip(rec_w, new_w))
-        differs = err > tolerance or not all(math.isfinite(v) for v in new_w)
-        if d.get("optimal") is False:
-            # The run's time budget ran out at this tick: the full search may well differ.
-            # The controller goes on from what the run sent, as the run's did.
-            if differs:
-                res.suboptimal.append(Mismatch(me, tick, t, rec_w, new_w))
-                record = getattr(ctrl, "record_command", None)
-                if callable(record):
-                    record(t, np.array(rec_w))
-            continue
-        res.compared[me] += 1
-        res.max_error[me] = max(res.max_error[me], err)
+        follower.sent.append((t, *rec_w))
+        _compare(res, me, tick, t, rec_w, new_w, d, ctrl, tolerance)
+
+
+def _compare(res, me, tick, t, rec_w, new_w, d, ctrl, tolerance) -> None:
+    """One replayed command against the recorded one (into ``res``)."""
+    err = max(abs(a - b) for a, b in zip(rec_w, new_w))
+    differs = err > tolerance or not all(math.isfinite(v) for v in new_w)
+    if d.get("optimal") is False:
+        # The run's time budget ran out at this tick: the full search may well differ.
+        # The controller goes on from what the run sent, as the run's did.
         if differs:
-            res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
+            res.suboptimal.append(Mismatch(me, tick, t, rec_w, new_w))
+            record = getattr(ctrl, "record_command", None)
+            if callable(record):
+                record(t, np.array(rec_w))
+        return
+    res.compared[me] += 1
+    res.max_error[me] = max(res.max_error[me], err)
+    if differs:
+        res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
 
 
 def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float = 0.0) -> ReplayResult:

@@ -75,6 +75,12 @@ class FrameBuffer:
         n, self.fresh = min(self.fresh, len(self.frames)), 0
         return n
 
+    def hold(self, frames: Iterable[Frame], fresh: int) -> FrameBuffer:
+        """Hold exactly ``frames`` (oldest first), ``fresh`` of them new: what ``replay`` rebuilds."""
+        self.frames = deque(frames, maxlen=self.frames.maxlen)
+        self.fresh = fresh
+        return self
+
 
 def smooth_frames(frames: Iterable[Mapping[str, Any]], window: float) -> tuple[np.ndarray, list[float]]:
     """Mean position [m] of the frames captured within ``window`` [s] of the newest one.

@@ -25,22 +25,20 @@ from __future__ import annotations
 
 import shlex
 import sys
-from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from platoon.config import Config, config_differences, config_from_dict
-from platoon.control.observation import FrameBuffer, observe
-from platoon.control.protocol import Observation
+from platoon.control.protocol import Decision, Observation
 from platoon.errors import UsageError
 from platoon.io.auth import read_credential
 from platoon.io.bus import ZenohBus
+from platoon.io.follower import ChainFeed, Follower, RadioFeed
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.tls import client_tls
 from platoon.io.transport import Subscription
 from platoon.io.wire import FrameFeed, config_answer, in_sequence, served_config
-from platoon.problem.chain import predecessor, robot_names
 from platoon.shipped import platoon_version
 
 __all__ = ["Node", "connect"]
@@ -106,7 +104,7 @@ class Node:
                 raise UsageError(f"config differs from the run's: {shown}")
         #: the run's config, as its launcher serves it
         self.config: Config = config_from_dict(answer["config"], f"the config of run {run}")
-        self._sent: deque[tuple[float, float, float]] = deque(maxlen=64)
+        self._followers: dict[str, Follower] = {}
 
     def __enter__(self) -> Node:
         return self
@@ -123,23 +121,34 @@ class Node:
 
         Answer each with :meth:`command` before asking for the next: the world waits for it.
         ``everyone``: the frames of every robot of the run, not only its own and its
-        predecessor's (default: as a platoon controller of this run has them, every robot's
-        when ``mpc.avoid = "all"``).
+        predecessor's (default: as a platoon controller of this run has them: every robot's
+        with ``mpc.avoid = "all"`` or maneuvers).  It is a platoon follower in every way but its
+        controller (:class:`~platoon.io.follower.Follower`): it hears the radio and follows the
+        chain in force as the run's own followers do.
         """
-        pred = predecessor(robot)
-        field = self.config.layout()[1]
-        if everyone is None:
-            everyone = self.config.mpc.avoid == "all"
-        seen = robot_names(self.config.platoon.followers) if everyone else []
-        buffers = {r: FrameBuffer(field) for r in dict.fromkeys([robot, pred, *seen])}
-        feed = FrameFeed(self.bus.subscribe(self.keys.camera_poses), {r: [b] for r, b in buffers.items()})
+        follower = self._followers[robot] = Follower(self.config, robot, everyone=everyone)
+
+        def unreadable() -> None:
+            follower.dropped += 1
+
+        buffers = {r: [b] for r, b in follower.frames.items()}
+        feed = FrameFeed(self.bus.subscribe(self.keys.camera_poses), buffers, unreadable)
         ready = self.bus.subscribe(self.keys.camera_ready)
-        self.bus.declare_publisher(self.keys.cmd(robot))
-        self.bus.declare_publisher(self.keys.diagnostics(robot))
+        lockstep = self.config.run.clock == "lockstep"
+        radio = RadioFeed(self.bus, self.keys, [follower], lockstep, False) if follower.plans else None
+        chains = ChainFeed(self.bus, self.keys, self.config, False) if self.config.events else None
+        for key in (self.keys.cmd(robot), self.keys.diagnostics(robot)):
+            self.bus.declare_publisher(key)
+        if follower.sends_plan:
+            self.bus.declare_publisher(self.keys.plan(robot))
         self.bus.ready()
         for msg in self._in_sequence(ready, "ready"):
             feed.take_until(msg)
-            yield observe(msg["t"], msg["tick"], robot, pred, buffers, self._sent)
+            if radio is not None and not radio.take_until(msg["tick"]):
+                return
+            if chains is not None and not chains.take_until(msg["tick"]):
+                return
+            yield follower.observe(msg["t"], msg["tick"], chains.chain if chains is not None else None)
 
     def command(
         self,
@@ -149,17 +158,23 @@ class Node:
         *,
         d_des: float,
         diagnostics: dict | None = None,
+        plan: Any = None,
     ) -> None:
         """Send follower ``obs.robot``'s wheel speeds [rad/s] for ``obs``'s tick, and its diagnostics.
 
-        ``d_des`` [m] is the distance it aims for (what the report measures spacing against).
+        ``d_des`` [m] is the distance it aims for (what the report measures spacing against);
+        ``plan`` its predicted positions (N, 2) or poses (N, 3) over a horizon, world frame: sent
+        over the radio, before the command, when someone hears it (a follower that sends none
+        is heard as having no plan).
         """
-        t, tick = obs.t, obs.tick
-        wl, wr = float(omega_l), float(omega_r)
-        self._sent.append((t, wl, wr))
-        self.bus.put(self.keys.cmd(obs.robot), encode({"t": t, "tick": tick, "omega_l": wl, "omega_r": wr}))
-        diag = {"feasible": True, "cost": None, "modes": [], "solve_ms": 0.0, **(diagnostics or {})}
-        diag.update(t=t, tick=tick, d_des=float(d_des))
+        follower = self._followers.get(obs.robot)
+        if follower is None:  # commanding without observations(): a follower of its own
+            follower = self._followers[obs.robot] = Follower(self.config, obs.robot)
+        diag = {"solve_ms": 0.0, **(diagnostics or {})}
+        sent, cmd, diag = follower.answer(obs, Decision((omega_l, omega_r), d_des, diag, plan))
+        if sent is not None:
+            self.bus.put(self.keys.plan(obs.robot), encode(sent))
+        self.bus.put(self.keys.cmd(obs.robot), encode(cmd))
         self.bus.put(self.keys.diagnostics(obs.robot), encode(diag))
 
     def ticks(self) -> Iterator[tuple[int, float]]:

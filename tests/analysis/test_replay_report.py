@@ -10,6 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from agents.local import LocalEngine
 from platoon.analysis.replay import held_frames, recorded_config, replay
 from platoon.config import load_config
 from platoon.control.observation import smooth_frames
@@ -38,8 +39,7 @@ FRESH = ["platoon.followers=2", "sim.duration=5.0", "sim.seed=11"]
 def fresh(tmp_path_factory):
     """A lockstep run of two followers, recorded once for the tests of this module."""
     out = tmp_path_factory.mktemp("fresh") / "run.mcap"
-    over = FRESH
-    res = launch(load_config(None, over), None, over, record=out)
+    res = LocalEngine(load_config(None, FRESH), record=out).run()
     assert res.ok
     return out
 
@@ -179,7 +179,7 @@ def faulty(tmp_path_factory):
         "camera.bad=0.05",
         "camera.burst=0.02",
     ]
-    res = launch(load_config(None, over), None, over, record=out)
+    res = LocalEngine(load_config(None, over), record=out).run()
     assert res.ok
     return out
 
@@ -313,7 +313,7 @@ def test_paper_claims_hold(tmp_path):
     m = {}
     for name in ("fig6_7", "fig8_9", "fig10_11"):
         cfg_path = ROOT / "configs" / f"paper_{name}.toml"
-        res = launch(load_config(cfg_path), cfg_path, [], record=tmp_path / f"{name}.mcap")
+        res = LocalEngine(load_config(cfg_path), record=tmp_path / f"{name}.mcap").run()
         assert res.ok
         from platoon.analysis.metrics import summary
 
@@ -457,7 +457,7 @@ def test_time_limited_steps_are_counted_and_replayed_apart(tmp_path):
     from platoon.analysis.metrics import summary
 
     over = ["mpc.horizon=5", "sim.duration=3.0", "platoon.followers=2", "mpc.time_budget=1e-5"]
-    res = launch(load_config(None, over), None, over, record=tmp_path / "rushed.mcap")
+    res = LocalEngine(load_config(None, over), record=tmp_path / "rushed.mcap").run()
     assert res.ok
     rec = read_recording(res.recording)
     diags = rec.topic("mpc/f1/diagnostics")

@@ -4,12 +4,12 @@ import math
 
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.export import tables
 from platoon.analysis.metrics import summary
 from platoon.analysis.replay import replay
 from platoon.config import load_config
 from platoon.io.recording import read_recording
-from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +22,7 @@ def test_a_robot_leaves_one_joins_at_the_tail_one_cuts_in_and_the_run_replays_ex
     """
     over = ["sim.duration=28.0", f"platoon.topology={topology}"]
     cfg = load_config("maneuvers", over)
-    res = launch(cfg, "maneuvers", over, record=tmp_path / "m.mcap")
+    res = LocalEngine(cfg, record=tmp_path / "m.mcap").run()
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     # Every change of the chain, announced by the world at its tick, in the config's order.

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.replay import replay
 from platoon.config import load_config
 from platoon.io.recording import read_recording
 from platoon.problem.chain import robot_names
 from platoon.problem.model import exact_step
-from platoon.runtime.launcher import launch
 from platoon.sim.world import clip_command
 
 pytestmark = pytest.mark.slow
@@ -20,7 +20,7 @@ def test_a_mixed_platoon_drives_each_robot_on_its_own_wheels_and_replays_exactly
     """configs/mixed.toml, with slip on f2: ground truth, limits and replay per robot."""
     over = ["sim.duration=6.0", "robots.f2.world.slip=0.1"]
     cfg = load_config("mixed", over)
-    res = launch(cfg, "mixed", over, record=tmp_path / "mixed.mcap")
+    res = LocalEngine(cfg, record=tmp_path / "mixed.mcap").run()
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     # The recording's config holds every robot's own values.

@@ -2,12 +2,12 @@
 
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.metrics import summary
 from platoon.analysis.replay import replay
 from platoon.config import load_config
 from platoon.io.recording import read_recording
 from platoon.io.scene import SCENE_TOPIC
-from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
@@ -18,7 +18,7 @@ CONFIG = "obstacles"
 
 def safe_run(tmp_path, config, over, name):
     """A real run of ``config`` with ``over`` that ends well, nothing colliding: (recording, ground truth)."""
-    res = launch(load_config(config, over), config, over, record=tmp_path / f"{name}.mcap")
+    res = LocalEngine(load_config(config, over), record=tmp_path / f"{name}.mcap").run()
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     assert not [e for e in rec.topic("world/events") if e.get("kind") == "collision"]
@@ -28,7 +28,7 @@ def safe_run(tmp_path, config, over, name):
 def test_a_follower_cutting_the_corner_hits_the_obstacle_and_the_run_says_so(tmp_path):
     """The paper's loop (direct reference, Eq. 13 on the predecessor only) knows no obstacle."""
     over = ["platoon.reference=direct", "mpc.avoid=predecessor"]
-    res = launch(load_config(CONFIG, over), CONFIG, over, record=tmp_path / "corner.mcap")
+    res = LocalEngine(load_config(CONFIG, over), record=tmp_path / "corner.mcap").run()
     assert res.ok, res.returncodes
     rec = read_recording(res.recording)
     hits = [e for e in rec.topic("world/events") if e.get("kind") == "collision"]

@@ -1,4 +1,10 @@
-"""The real platoon: a Zenoh router on loopback, one OS process per node, a real MCAP file."""
+"""The real platoon: a Zenoh router on loopback, one OS process per node, a real MCAP file.
+
+What a run does (safety in ground truth, the chain settling, the camera's faults survived) is
+the same on both engines (tests/runtime/test_engines.py): those tests run on the one-process
+engine (``engine="local"``); what only processes do (grouping, the realtime clock, nodes by
+hand, garbage on the bus, kills, signals) runs them.
+"""
 
 import json
 import math
@@ -9,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.metrics import summary
 from platoon.config import load_config
 from platoon.io.recording import read_recording
@@ -24,11 +31,15 @@ def ticks_of(cfg) -> int:
     return round(cfg.sim.duration / cfg.mpc.Ts)
 
 
-def run_platoon(tmp_path, overrides, name="run"):
+def run_platoon(tmp_path, overrides, name="run", engine="processes", record=True):
+    """A run of ``overrides`` on ``engine``; (config, result, recording: the file's, or what it held)."""
     cfg = load_config(None, overrides)
-    res = launch(cfg, None, overrides, record=tmp_path / f"{name}.mcap")
+    if engine == "local":
+        res = LocalEngine(cfg, record=tmp_path / f"{name}.mcap" if record else False).run()
+    else:
+        res = launch(cfg, None, overrides, record=tmp_path / f"{name}.mcap")
     assert res.ok, f"run failed: {res.returncodes}, logs in {tmp_path}"
-    return cfg, res, read_recording(res.recording)
+    return cfg, res, read_recording(res.recording) if record else res.kept
 
 
 def check_platoon(cfg, rec):
@@ -55,7 +66,7 @@ def check_platoon(cfg, rec):
 
 
 def test_one_follower_paper_scenario(tmp_path):
-    cfg, res, rec = run_platoon(tmp_path, [])
+    cfg, res, rec = run_platoon(tmp_path, [], engine="local")
     check_platoon(cfg, rec)
     # Channels of the contract, with the contract's fields.
     run = res.run
@@ -97,7 +108,7 @@ def test_one_follower_paper_scenario(tmp_path):
 
 
 def test_three_followers_chain(tmp_path):
-    cfg, res, rec = run_platoon(tmp_path, ["platoon.followers=3"])
+    cfg, res, rec = run_platoon(tmp_path, ["platoon.followers=3"], engine="local", record=False)
     check_platoon(cfg, rec)
     # The controllers used delayed frames: own frames at least one latency old.
     d = rec.topic("mpc/f3/diagnostics")[50]
@@ -107,7 +118,7 @@ def test_three_followers_chain(tmp_path):
 def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
     """Issue 5, part 6: the leader stops dead from full speed; default camera and controller."""
     over = ["platoon.followers=5", 'leader.profile="emergency_stop"', "sim.duration=9.0"]
-    cfg, _, rec = run_platoon(tmp_path, over)
+    cfg, _, rec = run_platoon(tmp_path, over, engine="local", record=False)
     m = summary(rec)["followers"]
     gaps = {n: fm["min_gap_m"] for n, fm in m.items()}
     print("FIGURE emergency stop min gaps:", {n: round(g, 4) for n, g in gaps.items()})
@@ -123,7 +134,7 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
                 assert cmds[d["tick"]]["omega_l"] == cmds[d["tick"]]["omega_r"], (n, d["tick"])
     # The paper's loop (frames as they are, backing up to win eps back, no margin) closes in further.
     paper = ["mpc.own_filter=1.0", "mpc.lead_window=0.0", 'mpc.back_off="always"', "mpc.margin=0"]
-    _, _, rec_paper = run_platoon(tmp_path, over + paper, name="paper_loop")
+    _, _, rec_paper = run_platoon(tmp_path, over + paper, name="paper_loop", engine="local", record=False)
     worst_paper = min(fm["min_gap_m"] for fm in summary(rec_paper)["followers"].values())
     assert worst_paper < min(gaps.values())
 
@@ -131,13 +142,14 @@ def test_leader_emergency_stop_keeps_a_chain_of_five_apart(tmp_path):
 def test_a_chain_of_ten_stays_out_of_d_safe_in_ground_truth(tmp_path):
     """Issue 14: K = 10, paper scenario, seed 0, default camera.  With the measurement margin on
     Eq. 13 ("auto") no true gap goes inside d_safe; without it (the estimate alone) one does."""
-    over = ["platoon.followers=10", "sim.duration=60.0", "sim.seed=0", "run.controllers_per_process=0"]
-    cfg, _, rec = run_platoon(tmp_path, over)
+    over = ["platoon.followers=10", "sim.duration=60.0", "sim.seed=0"]
+    cfg, _, rec = run_platoon(tmp_path, over, engine="local", record=False)
     check_platoon(cfg, rec)  # every true gap >= d_safe, no collision, settled at d_des
     worst = min(fm["min_gap_m"] for fm in summary(rec)["followers"].values())
     # Without the margin the first true gap inside d_safe comes at about 15 s (f7), when the
     # leader's stop reaches the middle of the chain: 20 s of it show that.
-    _, _, rec_bare = run_platoon(tmp_path, over + ["mpc.margin=0", "sim.duration=20.0"], name="no_margin")
+    bare = over + ["mpc.margin=0", "sim.duration=20.0"]
+    _, _, rec_bare = run_platoon(tmp_path, bare, name="no_margin", engine="local", record=False)
     worst_bare = min(fm["min_gap_m"] for fm in summary(rec_bare)["followers"].values())
     print(f"FIGURE K=10 worst true gap: margin auto {worst:.4f} m, margin 0 {worst_bare:.4f} m")
     assert worst_bare < cfg.mpc.d_safe <= worst
@@ -183,7 +195,7 @@ def test_lockstep_runs_are_reproducible(tmp_path):
         pb = [data for _, _, data in rb.messages[f"platoon/{b.run}/cmd/{robot}"]]
         assert len(pa) == len(pb) == ticks_of(load_config(None, over)) and pa == pb, robot
     # A different seed changes the camera noise, and so the commands.
-    _, c, rc = run_platoon(tmp_path, ["platoon.followers=2", "sim.duration=6.0", "sim.seed=8"], "c")
+    _, c, rc = run_platoon(tmp_path, ["platoon.followers=2", "sim.duration=6.0", "sim.seed=8"], "c", "local")
     pc = [data for _, _, data in rc.messages[f"platoon/{c.run}/cmd/f1"]]
     assert pc != [data for _, _, data in ra.messages[f"platoon/{a.run}/cmd/f1"]]
 
@@ -191,7 +203,7 @@ def test_lockstep_runs_are_reproducible(tmp_path):
 def test_mcap_library_reads_recording_summary(tmp_path):
     from mcap.reader import make_reader
 
-    _, res, _ = run_platoon(tmp_path, ["sim.duration=2.0"])
+    _, res, _ = run_platoon(tmp_path, ["sim.duration=2.0"], engine="local")
     with open(res.recording, "rb") as f:
         reader = make_reader(f)
         summ = reader.get_summary()
@@ -551,7 +563,7 @@ def test_camera_faults_are_survived_and_counted(tmp_path):
         "camera.spike=0.05",
         "camera.bad=0.05",
     ]
-    cfg, res, rec = run_platoon(tmp_path, over, "faults")
+    cfg, res, rec = run_platoon(tmp_path, over, "faults", engine="local", record=False)
     m = summary(rec)["followers"]
     for name in ("f1", "f2"):
         d = rec.topic(f"mpc/{name}/diagnostics")[-1]

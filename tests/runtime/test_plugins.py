@@ -115,11 +115,10 @@ def test_a_sweep_over_controllers_fills_results_csv(tmp_path, user_env):
 
 def test_figure_eights_from_a_csv_and_shipped_run_and_report_from_their_own_events(tmp_path):
     """The recording names the leader path that ran; the report measures from its events."""
+    from agents.local import LocalEngine
     from platoon.analysis.metrics import summary
     from platoon.config import load_config
     from platoon.io.recording import read_recording
-    from platoon.runtime.launcher import launch
-    from platoon.shipped import resolve_config
 
     csv = tmp_path / "eight.csv"
     rows = ["t,x,y"] + [f"{t},{0.8 - 0.35 + 0.35 * math.cos(0.08 * t / 0.35):.6f},"
@@ -132,7 +131,7 @@ def test_figure_eights_from_a_csv_and_shipped_run_and_report_from_their_own_even
     for name, extra in runs.items():
         over = ["platoon.followers=1", *extra]
         cfg = load_config("figure_eight", over)
-        res = launch(cfg, resolve_config("figure_eight"), over, record=tmp_path / f"{name}.mcap")
+        res = LocalEngine(cfg, record=tmp_path / f"{name}.mcap").run()
         assert res.ok, (name, res)
         rec = read_recording(res.recording)
         lead = rec.metadata["leader"]

@@ -2,6 +2,7 @@
 
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.export import tables
 from platoon.analysis.metrics import summary
 from platoon.analysis.replay import replay
@@ -17,7 +18,7 @@ pytestmark = pytest.mark.slow
 def run(tmp_path, over, name):
     """A real lockstep run with ``over`` that ends well: (config, recording)."""
     cfg = load_config(None, over)
-    res = launch(cfg, None, over, record=tmp_path / f"{name}.mcap")
+    res = LocalEngine(cfg, record=tmp_path / f"{name}.mcap").run()
     assert res.ok, res.returncodes
     return cfg, read_recording(res.recording)
 
