@@ -34,7 +34,6 @@ from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
 from platoon.io.messages import json_safe
 from platoon.runtime.paths import RunPaths
-from platoon.runtime.supervisor import outcome
 
 if TYPE_CHECKING:
     from platoon.runtime.launcher import LaunchResult
@@ -407,6 +406,13 @@ def _local_with_progress(cfg: Config, **kwargs) -> LaunchResult:
             ).run()
         except PlatoonError as exc:
             fail(str(exc), code=exc.exit_code)
+
+
+def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
+    """A run's exit code and its last line (:func:`platoon.runtime.supervisor.outcome`)."""
+    from platoon.runtime.supervisor import outcome as said
+
+    return said(cfg, res)
 
 
 def _end_run(cfg: Config, res: LaunchResult, json_out: Path | None) -> None:

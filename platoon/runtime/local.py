@@ -451,12 +451,14 @@ class Watchdog:
         hub: Hub,
         stall_timeout: float,
         abandon: Callable[[str], None],
-        grace: float = 5.0,
+        grace: float | None = None,
         dump: Any = None,
     ) -> None:
         import sys
         import threading
 
+        # The same patience again, 1 to 5 s: a call that ignored the exception will not return.
+        grace = min(5.0, max(1.0, stall_timeout)) if grace is None else grace
         self.hub, self.stall_timeout, self.abandon, self.grace = hub, stall_timeout, abandon, grace
         self.dump = dump if dump is not None else sys.stderr
         #: seconds after which faulthandler ends a process whose interpreter is held in C
