@@ -40,9 +40,8 @@ from platoon.errors import UsageError
 from platoon.io.graph import NodeSpec, run_graph
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.recording import Recording
-from platoon.runtime.launcher import new_run_id
 from platoon.runtime.local import Hub, LocalBus, LocalRouter, NodeHung, Task, Watchdog
-from platoon.runtime.paths import RunPaths
+from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.supervisor import LaunchResult
 
 __all__ = ["LocalEngine", "check_local", "run_local"]

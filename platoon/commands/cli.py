@@ -188,8 +188,7 @@ def run(
     ),
 ) -> None:
     """Run the platoon (separate processes over Zenoh, or all in this process) and record it to MCAP."""
-    from platoon.runtime.launcher import new_run_id
-    from platoon.runtime.paths import RunPaths
+    from platoon.runtime.paths import RunPaths, new_run_id
 
     flags = {
         "--followers": ("platoon.followers", followers),

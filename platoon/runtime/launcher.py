@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import os
-import secrets
 import signal
 import subprocess
 import sys
@@ -22,7 +21,7 @@ from platoon.config import Config
 from platoon.control.registry import check_plugins
 from platoon.io.graph import RunGraph, Unit, run_graph
 from platoon.io.messages import Keys, encode
-from platoon.runtime.paths import RunPaths
+from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
 from platoon.runtime.supervisor import LaunchResult, Supervisor
@@ -34,11 +33,6 @@ log = logging.getLogger(__name__)
 
 #: The logger of every runtime module: the launcher's log file takes what all of them say.
 _RUNTIME_LOG = logging.getLogger("platoon.runtime")
-
-
-def new_run_id() -> str:
-    """A run id that sorts by time and never repeats."""
-    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
 
 
 def plan(

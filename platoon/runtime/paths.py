@@ -7,10 +7,12 @@ of the run is named after the recording's stem, next to it.
 
 from __future__ import annotations
 
+import secrets
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["RECORDINGS", "RunPaths"]
+__all__ = ["RECORDINGS", "RunPaths", "new_run_id"]
 
 #: The folder of recordings, relative to where a run is started.
 RECORDINGS = Path("recordings")
@@ -56,3 +58,8 @@ class RunPaths:
     def metrics(self) -> Path:
         """The run's figures as ``platoon run --json`` writes them for a sweep, ``<stem>.json``."""
         return self.beside(".json")
+
+
+def new_run_id() -> str:
+    """A run id that sorts by time and never repeats."""
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)

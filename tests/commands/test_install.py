@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shlex
 import subprocess
 import sys
@@ -56,8 +57,11 @@ def installed(tmp_path_factory):
 
 
 def _run(argv: list[str], cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
-    """``argv`` run in ``cwd``, its output captured as text."""
-    return subprocess.run([str(a) for a in argv], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    """``argv`` run in ``cwd``, its output captured as text (a wide terminal: paths are not cut)."""
+    env = {**os.environ, "COLUMNS": "400"}
+    return subprocess.run(
+        [str(a) for a in argv], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):

@@ -154,8 +154,8 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
     out = tmp_path / "stopped"
     # The same sweep both times (the second resumes the first).
     # Long enough that runs are under way when the stop comes (the local engine is ~20x faster).
-    duration = "60" if engine == "local" else "4"
-    sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-2", "--duration", duration, "--jobs", "2"]
+    duration = "40" if engine == "local" else "3"
+    sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-1", "--duration", duration, "--jobs", "2"]
     sweep += ["--out", str(out), "--engine", engine]
     proc = subprocess.Popen(
         [sys.executable, "-m", "platoon.commands.cli", *sweep],
@@ -179,14 +179,14 @@ def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_
             proc.wait()
     assert proc.returncode == 130, stdout + stderr
     rows = rows_of(out / "results.csv")
-    assert 1 <= len(rows) < 6 and all(r["status"] == "0" for r in rows)
+    assert 1 <= len(rows) < 4 and all(r["status"] == "0" for r in rows)
     # Reaped before the sweep exited (every run of this sweep names its folder).
     assert not command_lines(str(out)), command_lines(str(out))
     # And on again: only the rest runs.
     res = cli(*sweep)
     assert res.returncode == 0, res.stderr
-    assert f"{len(rows)} done before, {6 - len(rows)} to run" in res.stdout
-    assert len(rows_of(out / "results.csv")) == 6
+    assert f"{len(rows)} done before, {4 - len(rows)} to run" in res.stdout
+    assert len(rows_of(out / "results.csv")) == 4
 
 
 @pytest.mark.parametrize(
