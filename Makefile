@@ -21,8 +21,9 @@ $(STAMP_TEST): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(VENV)/bin/platoon run
 
+# Two workers (pytest-xdist), the machine's two cores: most tests wait on processes they start.
 test: $(STAMP_TEST)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
 # The tests that start no process and brute-force no solver: under a minute.
 test-fast: $(STAMP_TEST)

@@ -283,3 +283,23 @@ def run_local():
         return res, summary(res.kept)
 
     return run
+
+
+def pytest_configure(config):
+    """Compile the solver's kernels once, here, before the test workers start (pytest-xdist).
+
+    On a fresh clone every worker's first solve would compile them at once, each; in this
+    process they compile once (two processes side by side, as a run does) and the workers load
+    them from the cache.  A worker (``workerinput``) has nothing to do.
+    """
+    if hasattr(config, "workerinput"):
+        return
+    import subprocess
+    import sys
+
+    from platoon.runtime.processes import COMPILE, kernels_cached
+
+    if not kernels_cached():
+        warms = [subprocess.Popen([sys.executable, "-c", code]) for code in COMPILE]
+        for w in warms:
+            w.wait()

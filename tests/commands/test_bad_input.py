@@ -9,8 +9,8 @@ the files the case names may exist.
 
 from __future__ import annotations
 
+import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -24,6 +24,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "recordings" / "golden" / "lockstep_k2.mcap"
 MARK = "badinput"
+LANES = 4
 
 
 @pytest.fixture(scope="module")
@@ -220,33 +221,51 @@ def cases(tmp: Path, busy: int) -> list[tuple[str, list[str], list[Path]]]:
 
 def test_every_command_refuses_bad_input_in_one_line(tmp_path, busy_port, command_lines):
     table = cases(tmp_path, busy_port)
-
-    def one(case):
-        name, argv, _ = case
-        env = dict(os.environ, COLUMNS="80")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "platoon.commands.cli", *argv],
+    # Four lanes (two cores; some cases only wait for a timeout), each a fork server that
+    # imported the command line once (tests/commands/cli_forks.py): every case is still a
+    # process of its own, running the real console entry point, its title the command it runs.
+    assert len({name for name, _, _ in table}) == len(table)
+    env = dict(os.environ, COLUMNS="80")
+    lanes = [
+        subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("cli_forks.py"))],
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
             text=True,
             cwd=tmp_path,
             env=env,
-            start_new_session=True,  # its own process group, to end whatever it started
-        )
-        try:
-            out, err = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            out, err = proc.communicate()
-            err = "TIMEOUT (killed after 60 s)\n" + err
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        return name, subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+        )  # fmt: skip
+        for _ in range(LANES)
+    ]
 
-    with ThreadPoolExecutor(max_workers=8) as pool:
-        results = list(pool.map(one, table))
+    def one(lane, case):
+        name, argv, _ = case
+        out, err = tmp_path / f"case{id(case)}.out", tmp_path / f"case{id(case)}.err"
+        lane.stdin.write(
+            json.dumps({"argv": argv, "cwd": str(tmp_path), "out": str(out), "err": str(err)}) + "\n"
+        )
+        lane.stdin.flush()
+        code = json.loads(lane.stdout.readline())["code"]
+        text = err.read_text()
+        if code == -9:
+            text = "TIMEOUT (killed after 60 s)\n" + text
+        result = subprocess.CompletedProcess(argv, code, out.read_text(), text)
+        out.unlink()
+        err.unlink()
+        return name, result
+
+    def lane_of(i):
+        return [one(lanes[i], case) for case in table[i::LANES]]
+
+    try:
+        with ThreadPoolExecutor(max_workers=LANES) as pool:
+            halves = list(pool.map(lane_of, range(LANES)))
+    finally:
+        for lane in lanes:
+            lane.stdin.close()
+            lane.wait(timeout=30)
+    by_name = {name: res for half in halves for name, res in half}
+    results = [(name, by_name[name]) for name, _, _ in table]
     problems = []
     for (name, _, files), (_, p) in zip(table, results):
         lines = [line for line in p.stderr.splitlines() if line.strip()]

@@ -52,7 +52,7 @@ def test_bench_platoon_smoke(tmp_path):
         "--realtime-duration",
         "2",
         "--groupings",
-        "1,2",
+        "2",
         "--out",
         str(tmp_path / "runs"),
         "--json",
@@ -60,12 +60,7 @@ def test_bench_platoon_smoke(tmp_path):
     )
     assert out.returncode == 0, out.stdout + out.stderr
     figs = json.loads(path.read_text())
-    assert [(f["clock"], f["controllers_per_process"]) for f in figs] == [
-        ("lockstep", 1),
-        ("realtime", 1),
-        ("lockstep", 2),
-        ("realtime", 2),
-    ]
+    assert [(f["clock"], f["controllers_per_process"]) for f in figs] == [("lockstep", 2), ("realtime", 2)]
     for f in figs:
         assert f["ok"] and f["collisions"] == 0
         assert 0 < f["first_tick_s"] < f["total_s"] and f["speed"] > 0

@@ -37,7 +37,8 @@ EXTRA = {
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, name):
-    over = ["sim.duration=3.3", "sim.seed=0"]
+    seconds = 2.2 if name == "long_chain" else 3.3  # twenty followers: fewer ticks
+    over = [f"sim.duration={seconds}", "sim.seed=0"]
     cfg = load_config(name, over)
     res = launch(cfg, shipped_configs()[name], over, record=tmp_path / "p.mcap")
     assert res.ok, (res.done, res.failed, res.returncodes)
@@ -46,7 +47,7 @@ def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, n
     a, b = read_recording(tmp_path / "p.mcap"), read_recording(tmp_path / "l.mcap")
     assert not differences(a, b), differences(a, b)[:3]
     # Not empty, and not trivially so: every robot's command of every tick is there.
-    ticks = round(3.3 / cfg.mpc.Ts)
+    ticks = round(seconds / cfg.mpc.Ts)
     for robot in a.robots("cmd"):
         assert len(run_channels(b)[f"cmd/{robot}"]) == ticks
     # What the run held in memory is what its file reads back.

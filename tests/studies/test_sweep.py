@@ -254,7 +254,7 @@ def test_a_run_that_hangs_is_a_row_of_its_own_and_the_sweep_goes_on(tmp_path, co
     # The 3600 s run cannot end within the run timeout: it stands for a run that hangs.
     out = tmp_path / "hung"
     res = cli(
-        "sweep", "--grid", "sim.duration=[2,3600]", "--seeds", "0", "--run-timeout", "3", "--out", str(out),
+        "sweep", "--grid", "sim.duration=[2,3600]", "--seeds", "0", "--run-timeout", "6", "--out", str(out),
         "--engine", engine,
     )  # fmt: skip
     assert res.returncode == 1, res.stdout + res.stderr
