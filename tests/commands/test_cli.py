@@ -80,7 +80,7 @@ def test_bench_platoon_smoke(tmp_path):
             )
             assert 0 <= f["missed_ticks_in_stalls"] <= f["missed_ticks"] <= f["deadline_misses"]
     # Two followers in one process: one controller process, named by both robots.
-    assert "controller f1,f2" in figs[2]["nodes"]
+    assert "controller f1,f2" in figs[0]["nodes"]
 
 
 @pytest.mark.parametrize(
@@ -195,13 +195,13 @@ def test_demo_runs_maneuvers_and_a_radio_and_records_them(tmp_path, args, channe
 
 def test_a_used_run_id_is_not_overwritten_without_asking(tmp_path):
     path = tmp_path / "same.mcap"
-    first = run("run", "--duration", "1", "--record", str(path))
+    first = run("run", "--duration", "1", "--record", str(path))  # processes
     assert first.returncode == 0, first.stderr
     size = path.stat().st_size
-    again = run("run", "--duration", "1", "--record", str(path))
+    again = run("run", "--engine", "local", "--duration", "1", "--record", str(path))
     assert again.returncode == 2 and "--overwrite" in again.stderr and path.stat().st_size == size
     assert len([line for line in again.stderr.splitlines() if line.strip()]) == 1
-    forced = run("run", "--duration", "1", "--record", str(path), "--overwrite")
+    forced = run("run", "--engine", "local", "--duration", "1", "--record", str(path), "--overwrite")
     assert forced.returncode == 0, forced.stderr
 
 
@@ -265,9 +265,10 @@ def test_help_shows_its_units_at_80_columns(command, units):
 def test_tables_fit_80_columns_with_their_units(tmp_path):
     rec = tmp_path / "t.mcap"
     figures = tmp_path / "run.json"
-    out = at_80_columns(
-        "run", "--followers", "2", "--duration", "2", "--record", str(rec), "--json", str(figures)
-    )
+    out = at_80_columns(  # the table is the command's, whichever engine ran the run
+        "run", "--engine", "local", "--followers", "2", "--duration", "2", "--record", str(rec),
+        "--json", str(figures),
+    )  # fmt: skip
     assert out.returncode == 0, out.stderr
     table = [line for line in out.stdout.splitlines() if line[:1] in "┏┃┡│└"]
     assert len(table) >= 6 and max(len(line) for line in table) <= 80 and "…" not in out.stdout
