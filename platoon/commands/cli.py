@@ -13,7 +13,7 @@ import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 import typer
 from rich.progress import Progress
@@ -585,13 +585,13 @@ def main() -> None:
     try:
         code = app(standalone_mode=False)
     except (KeyboardInterrupt, typer.Abort):
-        sys.exit(130)
+        _exit(130)
     except typer.Exit as exc:
-        sys.exit(exc.exit_code)
+        _exit(exc.exit_code)
     except TyperException as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as always
             exc.show()  # type: ignore[attr-defined]
-            sys.exit(exc.exit_code)
+            _exit(exc.exit_code)
         # click's way is usage, a hint and the error on three lines; one is enough, with the hint.
         ctx = getattr(exc, "ctx", None)
         where = ctx.command_path if ctx is not None else "platoon"
@@ -601,8 +601,27 @@ def main() -> None:
             highlight=False,
             soft_wrap=True,
         )
-        sys.exit(exc.exit_code)
-    sys.exit(code if isinstance(code, int) else 0)
+        _exit(exc.exit_code)
+    _exit(code if isinstance(code, int) else 0)
+
+
+def _exit(code: int) -> NoReturn:
+    """End the process with ``code`` once everything it wrote is out.
+
+    The command's files are closed and its output flushed here; the interpreter's own shutdown
+    (freeing a run's worth of objects: most of a second after a long one-process run) is not
+    waited for.
+    """
+    import logging
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    logging.shutdown()
+    os._exit(code)
 
 
 if __name__ == "__main__":
