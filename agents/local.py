@@ -40,9 +40,10 @@ from platoon.errors import UsageError
 from platoon.io.graph import NodeSpec, run_graph
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.recording import Recording
-from platoon.runtime.local import Hub, LocalBus, LocalRouter, NodeHung, Task, Watchdog
+from platoon.runtime.local import Hub, LocalBus, LocalRouter, Task
 from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.supervisor import LaunchResult
+from platoon.runtime.watchdog import NodeHung, Watchdog
 
 __all__ = ["LocalEngine", "check_local", "run_local"]
 
@@ -146,6 +147,9 @@ class LocalEngine:
         self.driven = _Driven(hub) if self.drive is not None else None
         hub.on_end, hub.between = self._ended, self._between
         self._file = file
+        # Compared with every key put (tens of thousands a run): made once.
+        self._watched = {keys.clock: self._clock, keys.done: self._done, keys.viewer: self._viewer}
+        self._backlog: Any = None  # the recorder's subscription, once it has one
         _preload(cfg)  # the solver's kernels loaded once, before any node's first step
         for spec in graph.nodes:
             self._spawn(spec, joining=False)
@@ -183,32 +187,39 @@ class LocalEngine:
     # ------------------------------------------------------------------ what the run says
     def _saw(self, key: str, payload: bytes, by: str) -> None:
         """Every put: the clock (progress), the world's done, the viewer's address."""
-        keys, res = self.keys, self.result
-        assert res is not None
-        if key == keys.clock:
-            msg = parse(payload, "clock")
-            if msg is None:
-                return
-            if msg.get("final"):
-                self.final = True
-                return
-            if res.first_tick_at is None:
-                res.first_tick_at = time.monotonic()
-            res.ticks += 1
-            self.tick = max(self.tick, msg["tick"])
-            if self.on_tick is not None:
-                self.on_tick(msg["t"])
-        elif key == keys.done and res.done is None:
-            res.done = parse(payload, "done")
-            res.done_at = time.monotonic()
-            failed = (res.done or {}).get("failed")
-            if isinstance(failed, list) and not res.failed:
-                robots = {r for n in self.graph.nodes for r in n.robots}
-                res.failed = [self.graph.of_robot(n) if n in robots else n for n in failed]
-        elif key == keys.viewer and self.on_viewer is not None:
-            msg = parse(payload, "viewer")
-            if msg is not None:
-                self.on_viewer(msg["url"])
+        watch = self._watched.get(key)
+        if watch is not None:
+            watch(payload)
+
+    def _clock(self, payload: bytes) -> None:
+        res, msg = self.result, parse(payload, "clock")
+        if res is None or msg is None:
+            return
+        if msg.get("final"):
+            self.final = True
+            return
+        if res.first_tick_at is None:
+            res.first_tick_at = time.monotonic()
+        res.ticks += 1
+        self.tick = max(self.tick, msg["tick"])
+        if self.on_tick is not None:
+            self.on_tick(msg["t"])
+
+    def _done(self, payload: bytes) -> None:
+        res = self.result
+        if res is None or res.done is not None:
+            return
+        res.done = parse(payload, "done")
+        res.done_at = time.monotonic()
+        failed = (res.done or {}).get("failed")
+        if isinstance(failed, list) and not res.failed:
+            robots = {r for n in self.graph.nodes for r in n.robots}
+            res.failed = [self.graph.of_robot(n) if n in robots else n for n in failed]
+
+    def _viewer(self, payload: bytes) -> None:
+        msg = parse(payload, "viewer")
+        if msg is not None and self.on_viewer is not None:
+            self.on_viewer(msg["url"])
 
     def _between(self) -> None:
         """Between two tasks: a signal, or the run's time limit, asks the run to stop (once).
@@ -217,8 +228,9 @@ class LocalEngine:
         sooner when what it has not taken yet reaches :data:`BACKLOG` messages.
         """
         res = self.result
-        recorder = self.buses.get("recorder")
-        if recorder is not None and len(recorder.subscriptions[0].samples) > BACKLOG:
+        if self._backlog is None and "recorder" in self.buses and self.buses["recorder"].subscriptions:
+            self._backlog = self.buses["recorder"].subscriptions[0]
+        if self._backlog is not None and len(self._backlog.samples) > BACKLOG:
             self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
         if res is None or res.interrupted or res.timed_out:
             return
