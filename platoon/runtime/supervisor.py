@@ -37,6 +37,8 @@ class LaunchResult:
     failed: list[str] = field(default_factory=list)
     interrupted: bool = False
     restarted: list[str] = field(default_factory=list)
+    #: nodes whose restart was still due when the run ended (not started again: not needed)
+    pending: list[str] = field(default_factory=list)
     #: when (time.monotonic()) the launcher saw each failed node go
     seen_failing: dict[str, float] = field(default_factory=dict)
     #: the router's endpoint, where nodes connect
@@ -115,7 +117,7 @@ class LaunchResult:
             self.done is not None
             and self.done.get("reason") == "duration"
             and not self.failed
-            and all(c == 0 for c in self.returncodes.values())
+            and all(c == 0 for n, c in self.returncodes.items() if n not in self.pending)
         )
 
 
@@ -175,6 +177,7 @@ class Supervisor:
             # names only the robot whose command was missing).
             names = [n for label in map(self._label_of, self.result.failed) for n in self._names_of(label)]
             self.result.failed = list(dict.fromkeys(names))
+            self._moot()
 
     def _loop(self, alive: zenoh.Subscriber) -> None:
         prefix, result, world = self.keys.alive(""), self.result, self.procs["world"]
@@ -212,6 +215,17 @@ class Supervisor:
                     self._end_for_the_world(world.poll() or 0)
                 break
             time.sleep(0.005)
+
+    def _moot(self) -> None:
+        """The restarts still due when the run went to its end: not made, the run needs them no more.
+
+        Nothing waits for a viewer: a lockstep run can outpace its restart's backoff.
+        """
+        if self.result.done is None or self.result.done.get("reason") != "duration":
+            return
+        for label in self.due:
+            log.info("the run ended before %s's restart was due: not started again", label)
+            self.result.pending += list(self.units[label].names)
 
     def _end_for_the_world(self, code: int, reason: str = "") -> None:
         """The world died without its done: end the run in its place, as its ``finish`` would.

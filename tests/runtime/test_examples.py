@@ -112,3 +112,36 @@ def test_an_sdk_node_of_a_run_guarding_everything_sees_every_robot(tmp_path, bac
     run = background_run(over, "sees", external=("controller-f2",))
     res, out = attend(run, ["-c", SEES, run.run_id, run.endpoint, str(run.credential("controller-f2"))])
     assert res.ok and out.strip() == "f1,f2,leader"
+
+
+RADIO = """
+import sys
+from platoon.runtime.sdk import connect
+
+run, endpoint, auth = sys.argv[1:4]
+heard = 0
+with connect("controller-f2", run=run, endpoint=endpoint, auth=auth) as node:
+    for obs in node.observations("f2"):
+        heard += "f1" in obs.extra.get("plans", {})
+        me = obs.latest("f2")
+        plan = None if me is None else [[me["x"], me["y"]]] * 5  # it stands still, and says so
+        node.command(obs, 0.0, 0.0, d_des=0.17, plan=plan)
+print(heard)
+"""
+
+
+def test_an_sdk_follower_hears_the_radio_and_its_plans_reach_whom_hears_it(tmp_path, background_run):
+    """predecessor topology, K = 3, f2 external: it holds f1's plans; f3 uses the plans f2 sends."""
+    over = ["platoon.followers=3", "platoon.topology=predecessor", "sim.duration=2.0"]
+    run = background_run(over, "sdkradio", external=("controller-f2",))
+    res, out = attend(run, ["-c", RADIO, run.run_id, run.endpoint, str(run.credential("controller-f2"))])
+    assert res.ok, res
+    rec = read_recording(res.recording)
+    ticks = round(2.0 / load_config(None, over).mpc.Ts)
+    assert int(out.strip()) >= ticks - 3  # f1's plans, from the first ticks' latency on
+    sent = rec.topic("radio/plan/f2")
+    assert len(sent) == ticks and all(p["plan"] is not None for p in sent[1:])
+    f3 = rec.topic("mpc/f3/diagnostics")
+    assert len(f3) == ticks and sum(d["fallback"] is False for d in f3) >= ticks - 3
+    readies = [r for r in rec.topic("radio/ready") if not r.get("final")]
+    assert len(readies) == ticks and readies[-1]["missing"] == 0

@@ -116,7 +116,10 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
     assert code == want.code, (line, res.done, res.returncodes)
     for name in want.names:
         assert name in line, line
-    if want.restarted:
+    if want.restarted and not res.restarted:
+        # Nothing waits for a viewer: a lockstep run may end before its restart is due.
+        assert kind == "viewer" and clock == "lockstep" and res.pending == ["viewer"], res
+    elif want.restarted:
         assert res.restarted and set(res.restarted) <= {
             "leader",
             "viewer",
