@@ -23,7 +23,7 @@ from platoon.errors import ConfigError
 from platoon.problem.chain import robot_names
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
-from platoon.problem.maneuvers import Event, Schedule, events_from, joiners
+from platoon.problem.maneuvers import Event, Schedule, events_from
 from platoon.problem.obstacles import obstacles_from
 from platoon.problem.params import (
     AVOID,
@@ -414,26 +414,14 @@ def check_robots(cfg: Config, source: str) -> Config:
 
 
 def _check_events(cfg: Config, names: list[str], source: str) -> None:
-    """Each event names robots of the run that are where it needs them (one-line ConfigError)."""
+    """Each event names robots of the run that are where it needs them when it takes effect
+    (:class:`~platoon.problem.maneuvers.Schedule` says; a one-line ConfigError)."""
     if not cfg.events:
         return
-    chain = [n for n in names if n not in joiners(cfg.events)]
-    for i, e in enumerate(cfg.events):
-        where = f"{source}: events[{i}] ({e.kind} {e.robot} at {e.at:g} s)"
-        if e.robot not in names[1:]:
-            raise ConfigError(f"{where}: {e.robot!r} is not a follower of this run ({', '.join(names[1:])})")
-        if e.kind == "leave":
-            if e.robot not in chain:
-                raise ConfigError(f"{where}: {e.robot} is not in the chain then ({', '.join(chain)})")
-            chain.remove(e.robot)
-            continue
-        if e.robot in chain:
-            raise ConfigError(f"{where}: {e.robot} is in the chain already ({', '.join(chain)})")
-        if e.after and e.after not in chain:
-            raise ConfigError(f"{where}: after: {e.after!r} is not in the chain then ({', '.join(chain)})")
-        chain.insert(chain.index(e.after) + 1 if e.after else len(chain), e.robot)
-    if len([n for n in chain]) < 2:
-        raise ConfigError(f"{source}: events: the chain must keep a follower")
+    try:
+        Schedule(names, cfg.events, cfg.mpc.Ts)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
 
 
 def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:

@@ -93,6 +93,35 @@ def events_from(value: Any, source: str) -> tuple[Event, ...]:
     return tuple(sorted(out, key=lambda e: e.at))
 
 
+def _where(e: Event, i: int) -> str:
+    return f"events[{i}] ({e.kind} {e.robot} at {e.at:g} s)"
+
+
+def _check_step(e: Event, i: int, chain: list[str], names: Sequence[str]) -> None:
+    """Event ``i`` can happen to ``chain``, the chain in force when it takes effect (else ConfigError)."""
+    where = _where(e, i)
+    if e.robot not in names[1:]:
+        raise ConfigError(f"{where}: {e.robot!r} is not a follower of this run ({', '.join(names[1:])})")
+    when = f"then ({', '.join(chain)})"
+    if e.kind == "leave" and e.robot not in chain:
+        raise ConfigError(f"{where}: {e.robot} is not in the chain {when}")
+    if e.kind == "join" and e.robot in chain:
+        raise ConfigError(f"{where}: {e.robot} is in the chain already {when}")
+    if e.kind == "join" and e.after and e.after not in chain:
+        raise ConfigError(
+            f"{where}: after: {e.after!r} is not in the chain at {e.at + e.open:g} s, when the join "
+            f"takes effect ({', '.join(chain)})"
+        )
+
+
+def _behind(chain: Sequence[str], robot: str) -> str | None:
+    """The robot behind ``robot`` in ``chain`` (None: it is the last, or not in it)."""
+    if robot not in chain:
+        return None
+    at = list(chain).index(robot) + 1
+    return chain[at] if at < len(chain) else None
+
+
 def joiners(events: Sequence[Event]) -> list[str]:
     """The robots whose first event is a join: parked, out of the chain, until then."""
     first: dict[str, str] = {}
@@ -127,28 +156,42 @@ class Schedule:
         chain = [n for n in names if n not in joiners(events)]
         #: (first tick, chain) of every chain in force, the first at tick 0
         self.chains: list[tuple[int, tuple[str, ...]]] = [(0, tuple(chain))]
-        self.leaving: dict[str, tuple[int, tuple[float, float]]] = {}
+        #: robot -> every leave of it, (tick, parking point), in time order
+        self.leaves: dict[str, list[tuple[int, tuple[float, float]]]] = {}
         self.openings: list[Opening] = []
         steps = []  # (tick, order, what to do)
         for i, e in enumerate(events):
             if e.kind == "leave":
-                self.leaving[e.robot] = (self._tick(e.at), (e.x, e.y))
+                self.leaves.setdefault(e.robot, []).append((self._tick(e.at), (e.x, e.y)))
             steps.append((self._tick(e.at + (e.open if e.kind == "join" and e.after else 0.0)), i, e))
-        for tick, _, e in sorted(steps, key=lambda s: (s[0], s[1])):
+        for tick, i, e in sorted(steps, key=lambda s: (s[0], s[1])):
             chain = list(self.chains[-1][1])
+            _check_step(e, i, chain, names)
             if e.kind == "leave":
                 chain.remove(e.robot)
             elif not e.after:
                 chain.append(e.robot)
             else:
                 at = chain.index(e.after) + 1
-                if at < len(chain):
-                    self.openings.append(Opening(chain[at], self._tick(e.at), tick))
+                follower = chain[at] if at < len(chain) else None
+                start = self._tick(e.at)
+                before = list(self.chain(start)) if start < tick else chain
+                opener = _behind(before, e.after)
+                if follower != opener:
+                    raise ConfigError(
+                        f"{_where(e, i)}: the chain behind {e.after} changes while the gap opens "
+                        f"({opener or 'none'} behind it at {e.at:g} s, {follower or 'none'} at "
+                        f"{e.at + e.open:g} s)"
+                    )
+                if follower is not None:
+                    self.openings.append(Opening(follower, self._tick(e.at), tick))
                 chain.insert(at, e.robot)
             if self.chains[-1][0] == tick:
                 self.chains[-1] = (tick, tuple(chain))
             else:
                 self.chains.append((tick, tuple(chain)))
+        if len(self.chains[-1][1]) < 2 or any(len(c) < 2 for _, c in self.chains):
+            raise ConfigError("events: the chain must keep a follower")
 
     def _tick(self, t: float) -> int:
         return math.ceil(t / self.Ts - 1e-9)
@@ -171,9 +214,15 @@ class Schedule:
         """``"chain"``, ``"leaving"`` (out, to its parking point) or ``"parked"`` (a joiner, until then)."""
         if robot in self.chain(tick):
             return "chain"
-        if robot in self.leaving and tick >= self.leaving[robot][0]:
-            return "leaving"
-        return "parked"
+        return "leaving" if self._leave(robot, tick) is not None else "parked"
+
+    def _leave(self, robot: str, tick: int) -> tuple[float, float] | None:
+        """Where ``robot`` parks after its last leave at or before ``tick`` (None: none yet)."""
+        park = None
+        for at, point in self.leaves.get(robot, ()):
+            if at <= tick:
+                park = point
+        return park
 
     def situation(
         self, robot: str, tick: int, chain: Sequence[str] | None = None
@@ -182,20 +231,25 @@ class Schedule:
 
         ``chain`` is the chain in force (the ``topology`` key's; default the schedule's).  In the
         chain: its predecessor, and ``opening`` (0..1) while it opens a gap for a joiner.  Out of
-        it: itself, and ``role`` "leaving" with the ``park`` point, or "parked".  ``place``: its
-        place in the chain (1 behind the leader), for a follower that hears the leader.
+        it: itself, and ``role`` "leaving" with the ``park`` point (of its last leave), or
+        "parked".  ``place``: its place in the chain (1 behind the leader), for a follower that
+        hears the leader.
         """
         chain = tuple(chain) if chain is not None else self.chain(tick)
         if robot in chain and chain.index(robot) > 0:
             s, place = self.opening(robot, tick), chain.index(robot)
             return chain[place - 1], ({"opening": s, "place": place} if s > 0 else {"place": place})
-        if robot in self.leaving and tick >= self.leaving[robot][0]:
-            return robot, {"role": "leaving", "park": list(self.park(robot))}
+        park = self._leave(robot, tick)
+        if park is not None:
+            return robot, {"role": "leaving", "park": list(park)}
         return robot, {"role": "parked"}
 
-    def park(self, robot: str) -> tuple[float, float]:
-        """Where a leaving robot parks [m]."""
-        return self.leaving[robot][1]
+    def park(self, robot: str, tick: int | None = None) -> tuple[float, float]:
+        """Where a leaving robot parks [m] (after its last leave at or before ``tick``; default its last)."""
+        park = self._leave(robot, tick if tick is not None else math.inf)  # type: ignore[arg-type]
+        if park is None:
+            raise KeyError(robot)
+        return park
 
     def opening(self, robot: str, tick: int) -> float:
         """How far open ``robot``'s gap for a joiner is at ``tick``: 0 (none) to 1 (fully open)."""

@@ -1,5 +1,9 @@
 """Maneuvers (issue 27): the schedule of who follows whom, and the [[events]] a config may hold."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from platoon.config import ConfigError, config_from_dict, load_config
@@ -53,7 +57,7 @@ def test_events_round_trip_through_the_recorded_config_and_a_run_without_any_has
             '[{kind="join",robot="f3",at=1.0},{kind="join",robot="f3",at=2.0}]',
             "f3 is in the chain already",
         ),
-        ('[{kind="join",robot="f4",at=1.0,after="f9"}]', "after: 'f9' is not in the chain then"),
+        ('[{kind="join",robot="f4",at=1.0,after="f9"}]', "after: 'f9' is not in the chain at 5 s"),
         (
             '[{kind="leave",robot="f1",at=1.0,x=0,y=0},{kind="leave",robot="f1",at=2.0,x=0,y=0}]',
             "f1 is not in the chain then",
@@ -79,6 +83,73 @@ def test_a_robot_that_left_may_join_again():
     s = cfg.schedule()
     assert s.chain(0) == ("leader", "f1", "f2", "f3") and s.chain(20)[-1] == "f3"
     assert s.chain(50) == ("leader", "f1", "f3", "f2")
+
+
+def test_a_join_behind_a_robot_that_leaves_before_the_join_takes_effect_is_refused_in_one_line(tmp_path):
+    # Issue 35, item 1: f7 joins after f1 at 10 s (in at 14 s), f1 leaves at 12 s.  It was a
+    # ValueError ("'f1' is not in list") with a traceback from Schedule; now one line naming the event.
+    events = (
+        'events=[{kind="join",robot="f7",at=10.0,after="f1",open=4.0},'
+        '{kind="leave",robot="f1",at=12.0,x=1.0,y=0.1}]'
+    )
+    with pytest.raises(ConfigError) as err:
+        load_config("maneuvers", [events])
+    assert "events[0] (join f7 at 10 s): after: 'f1' is not in the chain at 14 s" in str(err.value)
+    assert "\n" not in str(err.value)
+    # And from the command line: exit 2, that one line, no traceback.
+    out = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("platoon")),
+            "run",
+            "maneuvers",
+            "--set",
+            events,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert (
+        "after: 'f1' is not in the chain at 14 s" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    )
+
+
+def test_the_robot_behind_a_joiners_place_may_not_change_while_it_opens_the_gap():
+    events = (
+        'events=[{kind="join",robot="f7",at=10.0,after="f1",open=4.0},'
+        '{kind="leave",robot="f2",at=12.0,x=1.0,y=0.1}]'
+    )
+    with pytest.raises(ConfigError, match="the chain behind f1 changes while the gap opens"):
+        load_config("maneuvers", [events])
+
+
+def test_a_robot_that_leaves_rejoins_and_leaves_again_drives_out_after_each_leave():
+    # Issue 35, item 2: the schedule kept only the last leave, so between the first leave and
+    # the rejoin the robot was "parked", standing in the lane where it had left the chain.
+    cfg = load_config(
+        None,
+        [
+            "platoon.followers=3",
+            'events=[{kind="leave",robot="f2",at=1.1,x=0.1,y=0.1},{kind="join",robot="f2",at=5.5},'
+            '{kind="leave",robot="f2",at=11.0,x=0.2,y=0.9}]',
+        ],
+    )
+    s = cfg.schedule()
+    assert [s.role("f2", k) for k in (9, 10, 30, 49, 50, 99, 100, 150)] == [
+        "chain",
+        "leaving",
+        "leaving",
+        "leaving",
+        "chain",
+        "chain",
+        "leaving",
+        "leaving",
+    ]
+    assert s.situation("f2", 30) == ("f2", {"role": "leaving", "park": [0.1, 0.1]})
+    assert s.situation("f2", 120) == ("f2", {"role": "leaving", "park": [0.2, 0.9]})
+    assert s.predecessor("f3", 30) == "f1" and s.predecessor("f2", 60) == "f3"
 
 
 def test_with_maneuvers_a_follower_hears_whom_it_follows_in_any_chain_in_force():
