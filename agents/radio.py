@@ -96,12 +96,15 @@ class RadioNode:
         if self.truth is None:
             return None
         while self.where_t < t - 1e-9:
-            batch = poses(self.truth.recv()[1])
-            for robot, msg in batch or []:
-                if msg is not None and robot in self.names:
-                    self.where[robot] = (msg["x"], msg["y"])
-                    self.where_t = max(self.where_t, msg["t"])
+            self.take_truth(self.truth.recv()[1])
         return self.where
+
+    def take_truth(self, payload: bytes) -> None:
+        """One ground-truth message (``world/poses``) into the positions the radio knows."""
+        for robot, msg in poses(payload) or []:
+            if msg is not None and robot in self.names:
+                self.where[robot] = (msg["x"], msg["y"])
+                self.where_t = max(self.where_t, msg["t"])
 
     def tick(self, n: int, t: float, sent_up_to: int) -> None:
         """Send the plans made before tick ``n`` (in tick, then chain order) and deliver tick n's."""
@@ -129,6 +132,11 @@ class RadioNode:
         sent_up_to = -1  # the newest tick whose plans are sent
         # Restarted: the tick the controllers wait on was announced before it came.
         missed = self.bus.fetch(self.keys.clock) if joining else None
+        if joining and self.truth is not None:
+            # ... and so were the poses of that tick (the world serves them for a ranged radio)
+            truth = self.bus.fetch(self.keys.world_poses)
+            if truth is not None:
+                self.take_truth(truth)
         while True:
             payload, missed = (missed, None) if missed is not None else (self.clock.recv()[1], None)
             msg = parse(payload, "clock")

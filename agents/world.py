@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+from functools import partial
 
 import numpy as np
 
@@ -68,6 +69,8 @@ class WorldNode:
         self.radio_sub = bus.subscribe(keys.radio_ready) if cfg.listening() else None
         self.radio_tick = -1
         bus.declare_publisher(keys.world_poses)
+        served = keys.world_poses in run_graph(cfg, keys, viewer=False).node("world").serves
+        self.put_poses = bus.serve_latest(keys.world_poses) if served else partial(bus.put, keys.world_poses)
         self.put_clock = bus.serve_latest(keys.clock)
         #: maneuvers: the chain in force, published at the start and at each change (issue 27)
         self.schedule = cfg.schedule() if cfg.events else None
@@ -204,7 +207,7 @@ class WorldNode:
             if not finite(x, y, th):  # the physics blew up: a bug, not a message to send
                 raise ValueError(f"the pose of {n} at t = {t} s is not finite: {(x, y, th)}")
             poses.append(encode({"t": t, "x": x, "y": y, "theta": th, "robot": n}))
-        self.bus.put(self.keys.world_poses, poses_payload(t, poses))
+        self.put_poses(poses_payload(t, poses))
 
     def watchdog(self, tick: int, t: float) -> None:
         """Realtime: a robot whose newest command is too old (or whose node is gone) is braked."""

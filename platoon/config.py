@@ -414,8 +414,7 @@ def check_robots(cfg: Config, source: str) -> Config:
 
 
 def _check_events(cfg: Config, names: list[str], source: str) -> None:
-    """Each event names robots of the run that are where it needs them when it takes effect
-    (:class:`~platoon.problem.maneuvers.Schedule` says; a one-line ConfigError)."""
+    """Each event can happen when it takes effect (the schedule says; a one-line ConfigError)."""
     if not cfg.events:
         return
     try:

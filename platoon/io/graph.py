@@ -208,7 +208,9 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
     world_puts: tuple[str, ...] = (k.world_poses, k.events, k.done, k.clock, k.camera_ready, k.timing)
     world_puts += (k.topology,) if events else ()
     world_takes = (k.cmd("*"), k.stop, k.brake, k.camera_ready, *((k.radio_ready,) if hears else ()))
-    serves = (k.clock, *((k.topology,) if events else ()))
+    # Ground truth served too where a ranged radio reads it: a restarted radio takes the poses
+    # of the tick under way from there (they were put before it came).
+    serves = (k.clock, *((k.topology,) if events else ()), *((k.world_poses,) if hears and ranged else ()))
     nodes.append(NodeSpec("world", "world", puts=own("world", *world_puts), serves=serves,
                           takes=world_takes, needed=False))  # fmt: skip
     launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()))

@@ -39,6 +39,8 @@ CLOCKS = ("lockstep", "realtime")
 CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
 #: The radio's cells (issue 27): run with platoon.topology = "predecessor", so that it exists.
 RADIO_CELLS = list(itertools.product(("radio",), WAYS, POLICIES, CLOCKS))
+#: A radio with a range (it reads ground truth), restarted (issue 35, item 3: it deadlocked).
+RADIO_CELLS += list(itertools.product(("ranged_radio",), WAYS, ("restart",), CLOCKS))
 SEED = 22
 CHOSEN = (
     CELLS + RADIO_CELLS
@@ -78,7 +80,7 @@ def _spare(kind: str) -> bool:
 
 
 def _node(kind: str) -> str:
-    return {"controller": "controller-f1", "group": "controller-f1"}.get(kind, kind)
+    return {"controller": "controller-f1", "group": "controller-f1", "ranged_radio": "radio"}.get(kind, kind)
 
 
 @pytest.mark.parametrize("cell", CHOSEN, ids=lambda c: "-".join(c))
@@ -93,7 +95,8 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
         "sim.duration=6.0",
         "run.stall_timeout=2.0",
         "run.restart_backoff=0.2",
-        *(["platoon.topology=predecessor"] if kind == "radio" else []),
+        *(["platoon.topology=predecessor"] if kind in ("radio", "ranged_radio") else []),
+        *(["radio.range=5.0"] if kind == "ranged_radio" else []),
     ]
     cfg = load_config(None, over)
     tick = rng.randint(8, 20)
@@ -113,6 +116,7 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
     want = expected(kind, way, policy, clock)
     code, line = outcome(cfg, res)
     print(f"FIGURE cell {run_id}: exit {code}, {line or 'ok'}")
+    print(f"FIGURE cell {run_id}: restarted {res.restarted}, {res.wall_time:.1f} s wall")
     assert code == want.code, (line, res.done, res.returncodes)
     for name in want.names:
         assert name in line, line
@@ -120,13 +124,10 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
         # Nothing waits for a viewer: a lockstep run may end before its restart is due.
         assert kind == "viewer" and clock == "lockstep" and res.pending == ["viewer"], res
     elif want.restarted:
-        assert res.restarted and set(res.restarted) <= {
-            "leader",
-            "viewer",
-            "controller-f1",
-            "controller-f2",
-            "radio",
-        }
+        # Only the failed node: no innocent one blamed (a restarted ranged radio once stalled
+        # the run until the stall check restarted both controllers).
+        faulted = {"group": {"controller-f1", "controller-f2"}}.get(kind, {_node(kind)})
+        assert set(res.restarted) == faulted, res.restarted
     if want.to_the_end:
         assert res.done is not None and res.done["reason"] == "duration", res.done
     assert not command_lines(run_id)
