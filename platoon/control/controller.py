@@ -234,10 +234,14 @@ class FollowerController:
         self.omega_prev = np.zeros(2)
         self._sent.clear()
         self._estimate = None
+        self.forget_predecessor()
+        self.mpc.reset()
+
+    def forget_predecessor(self) -> None:
+        """Forget the predecessor's history (its velocity, its trail): it is another robot now."""
         self._lead_hist.clear()
         if self.trail is not None:
             self.trail.clear()
-        self.mpc.reset()
 
     def compensate(self, own: np.ndarray, own_t: float, now: float) -> np.ndarray:
         """Own pose at ``now`` from an observation at ``own_t``, by the commands sent since."""
@@ -442,6 +446,8 @@ class HybridMPCPolicy:
         self.plans = PlanUse(cfg, robot) if robot in hears else None
         #: whether anyone hears it (then its decisions carry their plan)
         self.sends = any(robot in v for v in hears.values())
+        #: whom it follows: the predecessor, or its parking point out of the chain
+        self._following: Any = None
 
     def warm_up(self) -> None:
         """Build the solver's caches now, not in the first ticks (:meth:`FollowerController.warm_up`)."""
@@ -471,6 +477,12 @@ class HybridMPCPolicy:
             lead_plan, said = self.plans.prediction(obs, d_des)
             diag.update(said)
         own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
+        following = obs.predecessor if role is None else (role, tuple(obs.extra.get("park") or ()))
+        if following != self._following:
+            # A chain change (issue 27): the old predecessor's positions say nothing of the new
+            # one's velocity, and its trail is not the new one's path.
+            ctrl.forget_predecessor()
+            self._following = following
         if role is not None:  # a maneuver (issue 27): out of the chain, to a parking point or parked
             lead = leave_point(own, obs.extra.get("park"), d_des, t) if role == "leaving" else None
             if lead is None:

@@ -144,3 +144,23 @@ def test_a_decision_needs_d_des():
     with pytest.raises(TypeError):
         Decision((0.0, 0.0))  # type: ignore[call-arg]
     assert math.isfinite(Decision((0.0, 0.0), 0.2).d_des)
+
+
+def test_a_chain_change_forgets_the_old_predecessors_velocity():
+    # Issue 35, item 6: after a switch from f1 to f2 the first velocity was (f2 - f1) / dt, about
+    # 1.6 m/s here, and the prediction (hence the reference) ran away along it.
+    cfg = load_config(None, ["platoon.followers=3", 'mpc.prediction="constant_velocity"'])
+    ctrl = build(cfg, "f3")
+    Ts = cfg.mpc.Ts
+    own = [_frame(k * Ts, 0.30, 0.30) for k in range(3)]
+
+    def obs(tick, pred, at):
+        lead = [_frame(k * Ts, *at) for k in range(tick - 1, tick + 1)]
+        return Observation(tick * Ts, tick, "f3", pred, {"f3": tuple(own[-2:]), pred: tuple(lead)}, {}, ())
+
+    ctrl.decide(obs(1, "f1", (0.70, 0.30)))
+    ctrl.decide(obs(2, "f1", (0.70, 0.30)))
+    dec = ctrl.decide(obs(3, "f2", (0.52, 0.30)))
+    ref = dec.diagnostics["reference"]
+    # f2 stands still: the reference is d_des straight behind it (it was 0.18 m further back).
+    assert abs(ref[0] - (0.52 - dec.d_des)) < 1e-6 and abs(ref[1] - 0.30) < 1e-6, (ref, dec.d_des)
