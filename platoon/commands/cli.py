@@ -32,6 +32,7 @@ from platoon.commands.common import (
 )
 from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
+from platoon.io.graph import check_sizes
 from platoon.io.messages import json_safe
 from platoon.runtime.paths import RunPaths
 
@@ -256,6 +257,7 @@ def _run_config(
         cfg = load_config(config, set_)
         for flag, key, value in given:
             cfg = cfg.replace(key, value, source=flag)
+        check_sizes(cfg)  # a config is valid only if its messages can be built
     except ConfigError as exc:
         fail(str(exc))
     return check_plugins(cfg), overrides

@@ -33,12 +33,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from platoon.config import Config
-from platoon.io.messages import Keys
+from platoon.errors import ConfigError
+from platoon.io.messages import MAX_PAYLOAD, Keys, encode
 from platoon.io.transport import key_matches
 from platoon.problem.chain import robot_names
 from platoon.problem.radio import senders
 
-__all__ = ["NodeSpec", "RunGraph", "Unit", "auto_grouping", "cores", "run_graph"]
+__all__ = ["NodeSpec", "RunGraph", "Unit", "auto_grouping", "check_sizes", "cores", "ready_size", "run_graph"]
 
 
 @dataclass(frozen=True)
@@ -171,8 +172,58 @@ class RunGraph:
         return units
 
 
+#: a number as wide as a pose's or a time's can be as JSON: a sign, 17 digits (metres, radians
+#: and seconds of a run are under 1000 and over 0.001 in magnitude, or exactly 0)
+_WIDEST = -123.45678901234567
+
+
+def ready_size(cfg: Config) -> int:
+    """Bytes of the largest ``radio/ready`` the run can send (0: no radio).
+
+    Every plan of a tick to everyone who hears its sender, each ``mpc.horizon`` poses of the
+    widest numbers.
+    """
+    hears = cfg.listening()
+    if not hears:
+        return 0
+    plan = [[_WIDEST] * 3] * cfg.mpc.horizon
+
+    def sent(robot: str) -> dict:
+        return {"t": _WIDEST, "tick": big, "robot": robot, "plan": plan}
+
+    big = 10**9
+    plans = {r: [sent(s) for s in heard] for r, heard in hears.items()}
+    ready = {
+        "t": _WIDEST,
+        "tick": big,
+        "plans": plans,
+        "sent": big,
+        "lost": big,
+        "dropped": big,
+        "missing": big,
+    }
+    return len(encode(ready))
+
+
+def check_sizes(cfg: Config) -> None:
+    """Every message the run can send fits the limit of one (else a one-line ConfigError naming the keys)."""
+    size = ready_size(cfg)
+    if size > MAX_PAYLOAD:
+        links = sum(len(v) for v in cfg.listening().values())
+        raise ConfigError(
+            f"radio: a tick's radio/ready can hold {links} plans of mpc.horizon = {cfg.mpc.horizon} poses, "
+            f"{size} bytes, over the {MAX_PAYLOAD}-byte limit of a message: fewer followers "
+            f"(platoon.followers = {cfg.platoon.followers}), a shorter horizon, or fewer links "
+            f"(platoon.topology, radio.listen)"
+        )
+
+
 def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
-    """The node graph of the run ``cfg`` describes (``viewer``: with a viewer node)."""
+    """The node graph of the run ``cfg`` describes (``viewer``: with a viewer node).
+
+    A config whose messages cannot be built is refused here (:func:`check_sizes`).
+    """
+    check_sizes(cfg)
     names = robot_names(cfg.platoon.followers)
     hears = cfg.listening()
     heard = set(senders(hears, names))

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
-from platoon.config import load_config
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agents.local import LocalEngine
+from platoon.config import ConfigError, load_config
 from platoon.io.auth import access_control
-from platoon.io.graph import auto_grouping, run_graph
+from platoon.io.graph import auto_grouping, ready_size, run_graph
 from platoon.io.messages import Keys
 
 K = Keys("r")
@@ -70,3 +77,32 @@ def test_processes_group_controllers_one_process_per_core():
         "f1",
         "f2",
     )
+
+
+def test_a_radio_ready_over_the_message_limit_is_refused_at_load_in_one_line(tmp_path):
+    # Issue 35, item 7: at K = 64, N = 8, predecessor_leader radio/ready was 66,656 bytes, over
+    # the 64 KiB limit: unreadable, every listener waited, and the world blamed the radio.
+    over = ["platoon.followers=64", "mpc.horizon=8", 'platoon.topology="predecessor_leader"']
+    with pytest.raises(ConfigError, match="over the 65536-byte limit of a message") as err:
+        run_graph(load_config("long_chain", over), K)
+    assert "\n" not in str(err.value)
+    exe = str(Path(sys.executable).with_name("platoon"))
+    args = [exe, "run", "long_chain", *(a for o in over for a in ("--set", o))]
+    out = subprocess.run(args, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert "radio/ready" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert not list(tmp_path.rglob("*.mcap"))  # refused before anything ran
+    run_graph(load_config("long_chain", ["platoon.followers=64", 'platoon.topology="predecessor"']), K)
+
+
+def test_the_bound_on_radio_ready_holds_what_a_run_sends():
+    """An independent reading: the largest radio/ready of a real run is within the bound."""
+    cfg = load_config(None, ["platoon.followers=4", "mpc.horizon=4", 'platoon.topology="predecessor_leader"'])
+    cfg = cfg.replace("sim.duration", 3.0, source="test")
+    res = LocalEngine(cfg, record=False).run()
+    assert res.ok, res
+    sizes = [
+        len(p)
+        for t, p in res.kept.messages.raw(next(t for t in res.kept.messages if t.endswith("radio/ready")))
+    ]
+    assert sizes and max(sizes) <= ready_size(cfg) <= 1.6 * max(sizes), (max(sizes), ready_size(cfg))
