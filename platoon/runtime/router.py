@@ -8,6 +8,8 @@ it) and, once there is one, the world's done.
 from __future__ import annotations
 
 import logging
+import shutil
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -86,6 +88,8 @@ class RunRouter:
         self.auth: RunAuth | None = None
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
+        #: a folder of certificates made for this run (removed with it, as the credentials are)
+        self._made: Path | None = None
         try:
             self._open(cfg, graph, auth_folder, listen, tls_dir, external)
             self._declare(cfg, done)
@@ -113,6 +117,7 @@ class RunRouter:
             from platoon.io.tls import make_run_pki, router_tls
 
             if tls_dir is None:
+                self._made = Path(auth_folder)
                 tls_dir = make_run_pki(auth_folder, endpoint_host(listen), list(external))["router"]
             secure["tls"] = router_tls(tls_dir)
             self.local = f"tcp/127.0.0.1:{free_port()}"
@@ -147,15 +152,25 @@ class RunRouter:
         return self.local or self.endpoint
 
     def close(self) -> None:
-        """Undeclare everything, close the session and remove the run's credentials."""
-        for decl in self._decls:
-            decl.undeclare()
-        self._decls = []
-        if self.session is not None:
-            self.session.close()
-            self.session = None
-        if self.auth is not None:
-            self.auth.remove()
+        """Undeclare everything, close the session and remove the run's credentials.
+
+        The credentials and the certificates made for the run go whatever else fails.
+        """
+        try:
+            for decl in self._decls:
+                try:
+                    decl.undeclare()
+                except Exception as exc:  # noqa: BLE001 - a session already closed: nothing to undo
+                    log.debug("undeclaring %r: %s", decl, exc)
+            self._decls = []
+            if self.session is not None:
+                session, self.session = self.session, None
+                session.close()
+        finally:
+            if self.auth is not None:
+                self.auth.remove()
+            if self._made is not None:
+                shutil.rmtree(self._made, ignore_errors=True)
 
 
 def answer_done(done: dict | None, key: str, query: zenoh.Query) -> None:

@@ -187,3 +187,35 @@ def test_no_credentials_left_after_a_failed_run(tmp_path):
     )
     assert not res.ok and "controller-f1" in res.missing
     assert not (tmp_path / "fail.auth").exists()
+
+
+def test_the_certificates_made_for_a_tls_run_go_with_it_without_access_control_too(tmp_path):
+    # Issue 35, item 8: with --listen tls/... and run.secure = false the run's CA and keys stayed
+    # in <run>.auth/ (only the credentials' removal removed the folder).
+    over = ["sim.duration=1.0", "run.secure=false"]
+    res = launch(
+        load_config(None, over),
+        None,
+        over,
+        record=tmp_path / "tls.mcap",
+        listen=f"tls/127.0.0.1:{free_port()}",
+    )
+    assert res.ok, res
+    assert not (tmp_path / "tls.auth").exists(), list((tmp_path / "tls.auth").rglob("*"))
+
+
+def test_the_routers_credentials_go_even_when_undeclaring_fails(tmp_path):
+    from platoon.io.graph import run_graph
+    from platoon.io.messages import Keys
+    from platoon.runtime.router import RunRouter
+
+    cfg = load_config(None)
+    graph = run_graph(cfg, Keys("sec"))
+    router = RunRouter(
+        cfg, graph, tmp_path / "r.auth", listen=f"tls/127.0.0.1:{free_port()}", tls_dir=None, external=(),
+        done=lambda: None,
+    )  # fmt: skip
+    assert (tmp_path / "r.auth").exists() and list((tmp_path / "r.auth").rglob("key.pem"))
+    router.session.close()  # undeclaring on a closed session raises
+    router.close()
+    assert not (tmp_path / "r.auth").exists()
