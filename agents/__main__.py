@@ -140,10 +140,11 @@ def run_node(
         print(f"error: {kind}: {exc}", file=sys.stderr)
         return exc.exit_code
     log.info("%s node of run %s on %s", kind, run, connect)
-    from agents.common import nice
+    from agents.common import nice, on_sigterm
     from agents.nodes import NICE, serve
 
     nice(NICE.get(kind, 0))
+    on_sigterm(kind)
     return serve(kind, ctx)
 
 

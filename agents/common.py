@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -196,3 +197,28 @@ def nice(increment: int) -> None:
         os.nice(increment)
     except OSError as exc:
         log.debug("nice(%d) refused: %s", increment, exc)
+
+
+#: when (time.monotonic()) this node process was sent SIGTERM, if it was (see :func:`on_sigterm`)
+TERMINATED: list[float] = []
+
+#: [s] a recorder sent SIGTERM records what has come for this long at most, then finishes its file
+TERM_DRAIN = 1.5
+
+
+def on_sigterm(kind: str) -> None:
+    """How this node process takes SIGTERM (a service manager or a container ending every process).
+
+    The recorder notes the time (:data:`TERMINATED`): it records what is still coming for up to
+    :data:`TERM_DRAIN` seconds and then finishes its file, summary and all.  Every other node
+    ends as on any exit (``SystemExit(143)``: its bus closed, its ``finally`` blocks run).
+    """
+
+    def terminate(signum: int, frame: object) -> None:
+        if kind == "recorder":
+            if not TERMINATED:
+                TERMINATED.append(time.monotonic())
+            return
+        raise SystemExit(128 + signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, terminate)

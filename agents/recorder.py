@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import logging
 import platform
 import time
 from collections.abc import Callable
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from agents.common import NodeContext, Waits
+from agents.common import TERM_DRAIN, TERMINATED, NodeContext, Waits
 from platoon.config import Config
 from platoon.control.leaders import leader_record
 from platoon.io.graph import run_graph
@@ -20,6 +21,8 @@ from platoon.io.scene import SceneBuilder
 from platoon.io.transport import Bus
 from platoon.runtime.paths import RunPaths
 from platoon.shipped import platoon_version
+
+log = logging.getLogger("agents.recorder")
 
 
 def versions() -> dict[str, str]:
@@ -113,6 +116,9 @@ def run(
         done_at = None
         while True:
             sample = sub.try_recv()  # the queue holds seconds of a long chain: poll, in batches
+            if TERMINATED and (sample is None or time.monotonic() - TERMINATED[0] > TERM_DRAIN):
+                log.info("SIGTERM: the recording finished with what had come")
+                return 0
             if sample is None:
                 # After the world says done, stop once the bus has been quiet for a moment.
                 if done_at is not None and settled(done_at):

@@ -442,6 +442,14 @@ class Supervisor:
             world.wait(timeout=10)
         except subprocess.TimeoutExpired:
             log.warning("the world did not end within 10 s of the stop request: ending it")
+            world.terminate()
+            try:
+                code = world.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                world.kill()
+                code = world.wait()
+            self._end_for_the_world(code, f"did not stop: {reason}")
+            self.result.failed = list(names)
 
 
 def take_done(done: zenoh.Subscriber, result: LaunchResult, graph: RunGraph) -> bool:

@@ -437,8 +437,11 @@ def _run_processes(run: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGTERM-all"])
 def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
+    """Ctrl-C or SIGTERM to ``platoon run``; or SIGTERM to every process of the run at once
+    (systemd's KillMode=control-group, a container's stop; issue 35, item 5: the recorder died
+    with its file unfinished)."""
     import os
     import signal
 
@@ -465,6 +468,8 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
             "60",
             "--run-id",
             f"sig{sig}",
+            "--followers",
+            "5" if sig == "SIGTERM-all" else "1",
             "--record",
             str(rec_path),
         ],
@@ -486,7 +491,13 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
                 t = json.loads(s.payload.to_bytes()).get("t", 0.0)
         assert t >= 1.0, "the run never ticked"
         t0 = time.monotonic()
-        p.send_signal(getattr(signal, sig))
+        if sig == "SIGTERM-all":
+            every = [p.pid, *_run_processes(f"sig{sig}")]
+            assert len(every) >= 8, every  # the launcher, world, camera, leader, recorder, controllers
+            for pid in every:
+                os.kill(pid, signal.SIGTERM)
+        else:
+            p.send_signal(getattr(signal, sig))
         out, errs = p.communicate(timeout=10)
         took = time.monotonic() - t0
     finally:
@@ -504,8 +515,9 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
     assert _run_processes(f"sig{sig}") == []  # the launcher reaped every node before it exited
     rec = read_recording(rec_path)
     assert not rec.truncated  # summary and footer written
-    assert any(e["kind"] == "stop" for e in rec.topic("world/events"))
-    assert rec.topic("cmd/f1")
+    if sig != "SIGTERM-all":  # (there the world ends with the rest, before any stop)
+        assert any(e["kind"] == "stop" for e in rec.topic("world/events"))
+    assert rec.topic("cmd/f1") and "nodes" in rec.metadata
 
 
 def test_recording_survives_a_hard_kill(tmp_path):
