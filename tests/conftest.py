@@ -294,6 +294,12 @@ def pytest_configure(config):
     """
     if hasattr(config, "workerinput"):
         return
+    import os
+    import random
+
+    # The fault matrix's cells of this session (tests/runtime/test_fault_matrix.py): drawn afresh,
+    # the same in every worker (they inherit this environment), printed in the header.
+    os.environ.setdefault("PLATOON_FAULT_SEED", str(random.SystemRandom().randrange(1_000_000)))
     import subprocess
     import sys
 
@@ -303,3 +309,10 @@ def pytest_configure(config):
         warms = [subprocess.Popen([sys.executable, "-c", code]) for code in COMPILE]
         for w in warms:
             w.wait()
+
+
+def pytest_report_header(config):
+    """The fault matrix's seed: ``PLATOON_FAULT_SEED=N make test`` draws the same cells again."""
+    import os
+
+    return f"fault matrix: PLATOON_FAULT_SEED={os.environ.get('PLATOON_FAULT_SEED', '22')}"

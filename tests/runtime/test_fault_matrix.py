@@ -41,11 +41,16 @@ CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
 RADIO_CELLS = list(itertools.product(("radio",), WAYS, POLICIES, CLOCKS))
 #: A radio with a range (it reads ground truth), restarted (issue 35, item 3: it deadlocked).
 RADIO_CELLS += list(itertools.product(("ranged_radio",), WAYS, ("restart",), CLOCKS))
-SEED = 22
+#: controller-f2 of configs/maneuvers.toml, 16 s (issue 35): a fault while the chain changes.
+MANEUVER_CELLS = list(itertools.product(("maneuver",), WAYS, POLICIES, ("lockstep",)))
+#: The cells ``make test`` runs are drawn afresh each run (tests/conftest.py sets the seed for
+#: every xdist worker alike and prints it; PLATOON_FAULT_SEED=N repeats a draw).
+SEED = int(os.environ.get("PLATOON_FAULT_SEED", "22"))
+_draw = random.Random(SEED)
 CHOSEN = (
-    CELLS + RADIO_CELLS
+    CELLS + RADIO_CELLS + MANEUVER_CELLS
     if os.environ.get("PLATOON_FAULT_MATRIX") == "all"
-    else random.Random(SEED).sample(CELLS, 3) + random.Random(SEED).sample(RADIO_CELLS, 1)
+    else _draw.sample(CELLS, 3) + _draw.sample(RADIO_CELLS, 1) + _draw.sample(MANEUVER_CELLS, 1)
 )
 
 
@@ -61,7 +66,7 @@ class Expected:
 
 def expected(kind: str, way: str, policy: str, clock: str) -> Expected:
     """The README's fault table, as code."""
-    names = {"group": ("controller-f1", "controller-f2"), "controller": ("controller-f1",)}.get(kind, (kind,))
+    names = {"group": ("controller-f1", "controller-f2")}.get(kind, (_node(kind),))
     if kind == "viewer" and way == "hang" and clock == "lockstep":
         # Nothing waits for the viewer: a lockstep run ends before its hang is seen, and the
         # stopped viewer is ended with the run ("did not end with the run").
@@ -75,36 +80,48 @@ def expected(kind: str, way: str, policy: str, clock: str) -> Expected:
 
 def _spare(kind: str) -> bool:
     """Whether the run's node graph says the run can restart, or go on without, that node."""
-    cfg = load_config(None, ["platoon.followers=2", "platoon.topology=predecessor"])
+    over = ["platoon.topology=predecessor"] + ([] if kind == "maneuver" else ["platoon.followers=2"])
+    cfg = load_config("maneuvers" if kind == "maneuver" else None, over)
     return run_graph(cfg, Keys("fm")).node(_node(kind)).spare
 
 
 def _node(kind: str) -> str:
-    return {"controller": "controller-f1", "group": "controller-f1", "ranged_radio": "radio"}.get(kind, kind)
+    names = {"controller": "controller-f1", "group": "controller-f1", "ranged_radio": "radio"}
+    return {**names, "maneuver": "controller-f2"}.get(kind, kind)
+
+
+def _overrides(kind: str, policy: str, clock: str) -> tuple[str | None, list[str]]:
+    """The cell's config (None: paper.toml) and overrides."""
+    over = [
+        f'run.clock="{clock}"',
+        f'run.on_failure="{policy}"',
+        "run.stall_timeout=2.0",
+        "run.restart_backoff=0.2",
+    ]
+    if kind == "maneuver":
+        return "maneuvers", [*over, "sim.duration=16.0"]
+    over += [
+        "platoon.followers=2",
+        f"run.controllers_per_process={2 if kind == 'group' else 1}",
+        "sim.duration=6.0",
+    ]
+    over += ["platoon.topology=predecessor"] if kind in ("radio", "ranged_radio") else []
+    return None, over + (["radio.range=5.0"] if kind == "ranged_radio" else [])
 
 
 @pytest.mark.parametrize("cell", CHOSEN, ids=lambda c: "-".join(c))
 def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lines, cell):
     kind, way, policy, clock = cell
     rng = random.Random(f"{SEED}-{'-'.join(cell)}")
-    over = [
-        f'run.clock="{clock}"',
-        f'run.on_failure="{policy}"',
-        "platoon.followers=2",
-        f"run.controllers_per_process={2 if kind == 'group' else 1}",
-        "sim.duration=6.0",
-        "run.stall_timeout=2.0",
-        "run.restart_backoff=0.2",
-        *(["platoon.topology=predecessor"] if kind in ("radio", "ranged_radio") else []),
-        *(["radio.range=5.0"] if kind == "ranged_radio" else []),
-    ]
-    cfg = load_config(None, over)
-    tick = rng.randint(8, 20)
+    base, over = _overrides(kind, policy, clock)
+    cfg = load_config(base, over)
+    # (maneuvers: around f3's leave at 8 s, f6's join at 14 s, or between)
+    tick = rng.randint(60, 130) if kind == "maneuver" else rng.randint(8, 20)
     fault = faults.At(_node(kind), WAYS[way], tick, cfg.mpc.Ts)
     run_id = f"fm-{'-'.join(cell)}"
     res = launch(
         cfg,
-        None,
+        base,
         over,
         record=tmp_path / "m.mcap",
         run_id=run_id,
@@ -143,13 +160,20 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
 
 
 def closest_after(rec, cfg, t0: float) -> float:
-    """The smallest ground-truth distance of a robot to the one ahead of it from ``t0`` on [m]."""
+    """The smallest ground-truth distance of a robot to the one ahead of it in the chain in
+    force (maneuvers: the schedule's) from ``t0`` on [m]."""
     names = robot_names(cfg.platoon.followers)
     truth = {n: {round(p["t"], 9): p for p in rec.topic(f"world/{n}/pose")} for n in names}
-    gaps = [
-        math.dist((a["x"], a["y"]), (truth[back][t]["x"], truth[back][t]["y"]))
-        for ahead, back in zip(names, names[1:])
-        for t, a in truth[ahead].items()
-        if t >= t0 and t in truth[back]
-    ]
+    schedule = cfg.schedule() if cfg.events else None
+    gaps = []
+    for t, poses in _instants(truth, names, t0):
+        chain = schedule.chain(math.floor(t / cfg.mpc.Ts + 1e-9)) if schedule is not None else names
+        gaps += [math.dist(poses[a], poses[b]) for a, b in zip(chain, chain[1:])]
     return min(gaps, default=math.inf)
+
+
+def _instants(truth, names, t0):
+    """(t, robot -> (x, y)) at every instant from ``t0`` on that has every robot's pose."""
+    for t in sorted(truth[names[0]]):
+        if t >= t0 and all(t in truth[n] for n in names):
+            yield t, {n: (truth[n][t]["x"], truth[n][t]["y"]) for n in names}
