@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 
-.PHONY: demo test test-fast test-faults lint bench paper paper-sweep clean
+.PHONY: demo test test-fast test-faults test-fuzz lint bench paper paper-sweep clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -33,6 +33,10 @@ test-fast: $(STAMP_TEST)
 # (make test runs three cells drawn from a seed).
 test-faults: $(STAMP_TEST)
 	PLATOON_FAULT_MATRIX=all $(PY) -m pytest -q tests/runtime/test_fault_matrix.py
+
+# 500 configs drawn one step off the shipped ones (tests/runtime/test_fuzz.py; make test draws 30).
+test-fuzz: $(STAMP_TEST)
+	PLATOON_FUZZ=500 $(PY) -m pytest -q -s tests/runtime/test_fuzz.py
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check platoon agents tests examples

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
-from platoon.errors import UsageError
+from platoon.errors import Stalled, UsageError
 from platoon.io.messages import Keys, encode
 from platoon.io.wire import config_answer, served_config
 from platoon.problem.chain import follower_index, robot_names
@@ -222,3 +224,29 @@ def on_sigterm(kind: str) -> None:
         raise SystemExit(128 + signal.SIGTERM)
 
     signal.signal(signal.SIGTERM, terminate)
+
+
+@contextlib.contextmanager
+def step_timer(seconds: float) -> Iterator[None]:
+    """Raise :class:`~platoon.errors.Stalled` in the block after ``seconds`` [s] of wall time.
+
+    By SIGALRM, so only on the main thread of a node process (in the one-process engine, whose
+    watchdog owns SIGALRM, and in a thread it does nothing).  A call in C that holds the
+    interpreter is not interrupted: ``run.stall_timeout`` catches that.
+    """
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not math.isfinite(seconds):
+        yield
+        return
+
+    def expired(signum: int, frame: object) -> None:
+        raise Stalled(f"controller.step_timeout = {seconds:g} s")
+
+    old = signal.signal(signal.SIGALRM, expired)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, seconds)
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)

@@ -14,18 +14,23 @@ on the same ``camera/ready``.  On two cores this saves a process wake-up per fol
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
-from agents.common import NodeContext, robots_of
+from agents.common import NodeContext, robots_of, step_timer
 from platoon.config import Config
+from platoon.control.checks import decide_checked
 from platoon.control.observation import FrameBuffer
 from platoon.control.protocol import FollowerPolicy
 from platoon.control.registry import build as build_controller
+from platoon.errors import ControllerError
 from platoon.io.follower import ChainFeed, Follower, RadioFeed
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.transport import Bus
 from platoon.io.wire import FrameFeed, in_sequence
+
+log = logging.getLogger("agents.controller")
 
 
 class FollowerShell:
@@ -44,9 +49,19 @@ class FollowerShell:
     """
 
     def __init__(
-        self, cfg: Config, bus: Bus, keys: Keys, me: str, ctrl: FollowerPolicy | None = None
+        self,
+        cfg: Config,
+        bus: Bus,
+        keys: Keys,
+        me: str,
+        ctrl: FollowerPolicy | None = None,
+        timer: Callable[[float], contextlib.AbstractContextManager[None]] | None = None,
     ) -> None:
         self.me, self.follower = me, Follower(cfg, me)
+        mine = cfg.for_robot(me)
+        self.horizon, self.step_timeout = mine.mpc.horizon, mine.controller.step_timeout
+        #: how a decide is given its time (a node process: SIGALRM; the one-process engine: its watchdog)
+        self.timer = timer or (lambda seconds: contextlib.nullcontext())
         self.ctrl = ctrl if ctrl is not None else build_controller(cfg, me)
         warm_up = getattr(self.ctrl, "warm_up", None)
         if callable(warm_up):
@@ -67,7 +82,9 @@ class FollowerShell:
         """
         t0 = time.perf_counter()
         obs = self.follower.observe(msg["t"], msg["tick"], chain)
-        plan, cmd, diag = self.follower.answer(obs, self.ctrl.decide(obs))
+        with self.timer(self.step_timeout):
+            decision = decide_checked(self.ctrl, obs, self.horizon)
+        plan, cmd, diag = self.follower.answer(obs, decision)
         if plan is not None:  # before the command: the radio waits for the commanded's plans
             self.bus.put(self.plan_key or "", encode(plan))
         self.bus.put(self.cmd_key, encode(cmd))
@@ -82,6 +99,7 @@ def run(
     *,
     joining: bool = False,
     controllers: Mapping[str, FollowerPolicy] | None = None,
+    timer: Callable[[float], contextlib.AbstractContextManager[None]] | None = None,
 ) -> int:
     """Step every follower of ``buses`` (name -> its own bus) on each ``camera/ready``; returns 0.
 
@@ -89,7 +107,7 @@ def run(
     ``controllers``: a follower's controller given (driven from outside), not built from the config.
     """
     given = controllers or {}
-    shells = [FollowerShell(cfg, bus, keys, me, given.get(me)) for me, bus in buses.items()]
+    shells = [FollowerShell(cfg, bus, keys, me, given.get(me), timer) for me, bus in buses.items()]
     followers = [shell.follower for shell in shells]
     first = shells[0]
     users: dict[str, list[FrameBuffer]] = {}
@@ -139,6 +157,19 @@ def run(
 def main(ctx: NodeContext) -> int:
     """The controller node: :func:`run` on one bus per follower (its own Zenoh session each)."""
     robots = robots_of(ctx.robot)
+    # A node process gives each decide its controller.step_timeout by SIGALRM; in the one-process
+    # engine its watchdog does (it owns SIGALRM there).
+    timer = step_timer if ctx.open_bus is None else None
     with contextlib.ExitStack() as stack:
         buses: dict[str, Bus] = {me: stack.enter_context(ctx.bus(f"controller-{me}")) for me in robots}
-        return run(ctx.cfg, buses, ctx.keys, joining=ctx.joining, controllers=ctx.controllers)
+        try:
+            return run(
+                ctx.cfg, buses, ctx.keys, joining=ctx.joining, controllers=ctx.controllers, timer=timer
+            )
+        except ControllerError as exc:
+            # Said on the node's own key before it exits, so the run's last line says what was wrong.
+            me = exc.robot if exc.robot in buses else robots[0]
+            name, bus = f"controller-{me}", buses[me]
+            bus.put(ctx.keys.node(name), encode({**ctx.provenance(name), "error": str(exc)}))
+            log.error("%s", exc)
+            return 1

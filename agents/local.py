@@ -21,7 +21,6 @@ processes engine (the robots braked, the recording finished, exit 130).
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from typing import Any
 import greenlet
 
 from agents.common import NodeContext, Waits
+from agents.local_process import LogTo, RunLog, Signals
 from agents.nodes import serve
 from platoon.config import Config
 from platoon.control.protocol import Decision, Observation
@@ -42,7 +42,7 @@ from platoon.io.messages import Keys, encode, parse
 from platoon.io.recording import Recording
 from platoon.runtime.local import Hub, LocalBus, LocalRouter, Task
 from platoon.runtime.paths import RunPaths, new_run_id
-from platoon.runtime.supervisor import LaunchResult
+from platoon.runtime.supervisor import LaunchResult, stall_allowance
 from platoon.runtime.watchdog import NodeHung, Watchdog
 
 __all__ = ["LocalEngine", "check_local", "run_local"]
@@ -149,6 +149,11 @@ class LocalEngine:
         self._file = file
         # Compared with every key put (tens of thousands a run): made once.
         self._watched = {keys.clock: self._clock, keys.done: self._done, keys.viewer: self._viewer}
+        self._watched[keys.events] = self._event
+        for spec in graph.nodes:  # a node that fails on purpose says why on its own key
+            self._watched[keys.node(spec.name)] = self._said
+        self._progress, self._waiting = time.monotonic(), dict[str, Any]()
+        self._allowance = stall_allowance(cfg)
         self._backlog: Any = None  # the recorder's subscription, once it has one
         _preload(cfg)  # the solver's kernels loaded once, before any node's first step
         for spec in graph.nodes:
@@ -198,8 +203,9 @@ class LocalEngine:
         if msg.get("final"):
             self.final = True
             return
+        self._progress = time.monotonic()
         if res.first_tick_at is None:
-            res.first_tick_at = time.monotonic()
+            res.first_tick_at = self._progress
         res.ticks += 1
         self.tick = max(self.tick, msg["tick"])
         if self.on_tick is not None:
@@ -215,6 +221,28 @@ class LocalEngine:
         if isinstance(failed, list) and not res.failed:
             robots = {r for n in self.graph.nodes for r in n.robots}
             res.failed = [self.graph.of_robot(n) if n in robots else n for n in failed]
+
+    def _said(self, payload: bytes) -> None:
+        msg = parse(payload, "node")
+        if msg is not None and isinstance(msg.get("error"), str) and self.result is not None:
+            self.result.errors[msg["node"]] = msg["error"]
+
+    def _event(self, payload: bytes) -> None:
+        msg = parse(payload, "event")
+        if msg is not None and msg["kind"] == "waiting":
+            self._waiting = msg
+
+    def _stalled(self) -> None:
+        """No tick for the stall allowance while every node lives: whom the world waits for failed."""
+        res = self.result
+        if res is None or res.first_tick_at is None or res.done is not None or self.final:
+            return
+        if time.monotonic() - self._progress <= self._allowance:
+            return
+        self._progress = time.monotonic()
+        robots: list[str] = self._waiting.get("robots", []) if self._waiting.get("tick") == self.tick else []
+        for name in dict.fromkeys(self.graph.of_robot(r) for r in robots) if robots else ["world"]:
+            self._failed(name, "hung")
 
     def _viewer(self, payload: bytes) -> None:
         msg = parse(payload, "viewer")
@@ -234,6 +262,7 @@ class LocalEngine:
             self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
         if res is None or res.interrupted or res.timed_out:
             return
+        self._stalled()
         if self._interrupted:
             res.interrupted = True
             self._request_stop("interrupted")
@@ -389,7 +418,7 @@ class LocalEngine:
         folder = self.logs if self.logs is not None else RunPaths(self._file).logs if self._file else None
         if folder is None:
             return contextlib.nullcontext()
-        return _LogTo(folder / "local.log", self.log_level)
+        return LogTo(folder / "local.log", self.log_level)
 
     def reset(self, seed: int | None = None) -> Observation | None:
         """A new run (with ``seed``, else the config's): the driven follower's first observation."""
@@ -418,59 +447,17 @@ class LocalEngine:
 
         if threading.current_thread() is not threading.main_thread():
             return contextlib.nullcontext()
-        return _Signals(self)
+        return Signals(self)
 
     def _watchdog(self) -> Watchdog:
-        handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, _Handler)), None)
+        handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, RunLog)), None)
         dump = handler.stream if handler is not None else None
-        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump)
-
-
-class _Handler(logging.FileHandler):
-    """The run's log file (the watchdog's last resort writes the threads' stacks there too)."""
-
-
-class _LogTo:
-    """The nodes' and the engine's log lines into ``path`` (the node's name in each line)."""
-
-    def __init__(self, path: Path, level: str) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.handler = _Handler(path)
-        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
-        self.handler.setLevel(level)
-        self.loggers = [logging.getLogger(n) for n in ("agents", "platoon")]
-        self.level = level
-
-    def __enter__(self) -> _LogTo:
-        self.old = [lg.level for lg in self.loggers]
-        for lg in self.loggers:
-            lg.addHandler(self.handler)
-            lg.setLevel(self.level)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for lg, level in zip(self.loggers, self.old):
-            lg.removeHandler(self.handler)
-            lg.setLevel(level)
-        self.handler.close()
-
-
-class _Signals:
-    """Ctrl-C and SIGTERM ask the run to stop, once; a second one is ignored (as on processes)."""
-
-    def __init__(self, engine: LocalEngine) -> None:
-        self.engine = engine
-
-    def __enter__(self) -> _Signals:
-        self.old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def _handle(self, signum: int, frame: object) -> None:
-        self.engine._interrupted = True
-
-    def __exit__(self, *exc: object) -> None:
-        for s, h in self.old.items():
-            signal.signal(s, h)
+        steps = {
+            n.name: self.cfg.for_robot(n.robots[0]).controller.step_timeout
+            for n in self.graph.nodes
+            if n.kind == "controller"
+        }
+        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump, steps=steps)
 
 
 def _preload(cfg: Config) -> None:

@@ -151,24 +151,20 @@ class WorldNode:
         have.add(robot)
         self.last_tick[robot] = tick
 
-    def collect(self, tick: int, t: float, arrivals: dict[str, float]) -> int | None:
-        """Wait for tick ``tick``'s commands; 1 when the run fails for want of them (lockstep).
-
-        None when they are in, or missed (realtime), or a stop came.
-        """
+    def collect(self, tick: int, t: float, arrivals: dict[str, float]) -> None:
+        """Wait for tick ``tick``'s commands: until they are in, missed (realtime) or a stop came."""
         cfg = self.cfg
         have: set[str] = set()
         # The deadline runs from when the tick actually went out: a world that woke late is not a
-        # controller's miss.  A node being restarted gets the start-up allowance, not the tick's,
-        # and with "brake" the launcher decides (a hung node is released by its stall check).
+        # controller's miss.  Lockstep waits for as long as it takes: a slow machine is not a
+        # fault (the bytes must not depend on its load).  After run.cmd_timeout it says whom it
+        # waits for (a "waiting" event); a node that is gone or hung is the launcher's to find
+        # (its liveliness, its process, run.stall_timeout), and it stops or brakes the run.
         deadline = max(self.wall0 + tick * self.Ts, time.monotonic()) + cfg.run.deadline * self.Ts
-        spare = cfg.run.on_failure in ("restart", "brake")
-        allowance = cfg.run.startup_timeout if spare else cfg.run.cmd_timeout
-        patience = time.monotonic() + allowance
         waited = False
+        # Lockstep waits in slices of cmd_timeout; realtime to the deadline.
+        until = deadline if self.realtime else time.monotonic() + cfg.run.cmd_timeout
         while len(have | self.released) < len(self.names):
-            # Lockstep waits in slices of cmd_timeout up to its allowance; realtime to the deadline.
-            until = deadline if self.realtime else min(patience, time.monotonic() + cfg.run.cmd_timeout)
             item = self.next_command(until - time.monotonic(), t)
             if item is not None:
                 self.take_command(item, tick, have, arrivals)
@@ -183,20 +179,11 @@ class WorldNode:
                 self.misses += len(late)
                 self.missed.append([tick, late])
                 return None
-            if now < patience:
-                if not waited:  # say whom it waits for (the launcher's stall check names them)
-                    waited = True
-                    waiting = {"t": t, "kind": "waiting", "tick": tick, "robots": late}
-                    self.bus.put(self.keys.events, encode(waiting))
-                continue
-            failed = late if self.camera_sent(tick) else ["camera"]
-            if failed == late and not self.radio_sent(tick):
-                failed = ["radio"]  # the followers that hear someone wait for it
-            what = {"camera": "no frames from the camera", "radio": "no plans from the radio"}.get(
-                failed[0], f"no command from {late}"
-            )
-            self.finish(t, tick, what, failed=failed)
-            return 1
+            if not waited:  # say whom it waits for (the launcher's stall check names them)
+                waited = True
+                waiting = {"t": t, "kind": "waiting", "tick": tick, "robots": late}
+                self.bus.put(self.keys.events, encode(waiting))
+            until = now + cfg.run.cmd_timeout
         return None
 
     # ------------------------------------------------------------------ what goes out
@@ -286,8 +273,7 @@ class WorldNode:
             self.put_clock(encode({"t": t, "tick": tick}))
             sent = time.monotonic()
             arrivals: dict[str, float] = {}
-            if self.collect(tick, t, arrivals) is not None:
-                return 1
+            self.collect(tick, t, arrivals)
             timing = {"t": t, "tick": tick, "sent": sent, "arrivals": arrivals}
             if self.saturated:
                 timing["saturated"] = dict(self.saturated)  # per robot, commands clipped so far

@@ -270,6 +270,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
         'a controller name (e.g. "hybrid_mpc", "pure_pursuit") or "package.module:Class"',
     ),
     "controller.kp": (lambda v: v >= 0, "a non-negative number"),
+    "controller.step_timeout": (lambda v: v > 0, "a positive number of seconds"),
     "controller.ki": (lambda v: v >= 0, "a non-negative number"),
     "leader.profile": (
         lambda v: v in PROFILES or v == "waypoints" or v.count(":") == 1 or v in registered_leaders(),

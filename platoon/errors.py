@@ -11,12 +11,15 @@ class                     exit code  meaning
 :class:`RecordingError`   2          a file is not a readable MCAP recording
 :class:`UsageError`       2          a command's arguments are wrong (an unknown robot, run id)
 :class:`NodeError`        1          a node or a run failed while running
+:class:`ControllerError`  1          a follower's controller raised, or answered wrong
 ========================  =========  ==========================================================
 """
 
 from __future__ import annotations
 
-__all__ = ["PlatoonError", "ConfigError", "RecordingError", "UsageError", "NodeError"]
+__all__ = [
+    "PlatoonError", "ConfigError", "RecordingError", "UsageError", "NodeError", "ControllerError", "Stalled",
+]  # fmt: skip
 
 
 class PlatoonError(Exception):
@@ -47,6 +50,27 @@ class NodeError(PlatoonError):
     """A node, or the run it belongs to, failed while running."""
 
     exit_code = 1
+
+
+class ControllerError(NodeError):
+    """A follower's controller raised, answered what is not a good decision, or never returned.
+
+    Its one line names the robot, the tick and what was wrong (:mod:`platoon.control.checks`);
+    ``robot`` and ``tick`` say them apart.
+    """
+
+    def __init__(self, message: str, robot: str = "", tick: int = -1) -> None:
+        super().__init__(message)
+        self.robot, self.tick = robot, tick
+
+
+class Stalled(BaseException):
+    """A call that did not return in its time, raised inside it.
+
+    The time is a controller's ``controller.step_timeout`` or a node's ``run.stall_timeout``.  A
+    BaseException, as KeyboardInterrupt is: the stalled code's own ``except Exception`` does
+    not swallow it.  Its text says which limit it was.
+    """
 
 
 class RunOver(PlatoonError):

@@ -3,9 +3,11 @@
 A run's recording is a function of its config and seed on either engine (processes or local), but
 for what the machine's clock puts in: the world's ``timing/world`` stamps, the ``command`` line
 of each ``node/*`` message, the diagnostics' ``solve_ms``, ``solver_ms`` and ``step_start``, the
-channels derived for Foxglove (``foxglove/*``, made from messages in the order they arrived), and
-MCAP's ``publish_time``.  :func:`run_channels` gives every other channel as its sequence of (log
-time, payload); :func:`differences` says, a line per channel, where two recordings part.
+world's ``waiting`` events (a lockstep tick whose commands took longer than ``run.cmd_timeout``
+of wall time to come), the channels derived for Foxglove (``foxglove/*``, made from messages in
+the order they arrived), and MCAP's ``publish_time``.  :func:`run_channels` gives every other
+channel as its sequence of (log time, payload); :func:`differences` says, a line per channel,
+where two recordings part.
 """
 
 from __future__ import annotations
@@ -13,12 +15,14 @@ from __future__ import annotations
 from platoon.io.messages import decode, encode
 from platoon.io.recording import Recording
 
-__all__ = ["MACHINE_CHANNELS", "MACHINE_FIELDS", "differences", "run_channels"]
+__all__ = ["MACHINE_CHANNELS", "MACHINE_EVENTS", "MACHINE_FIELDS", "differences", "run_channels"]
 
 #: Channels (after ``platoon/<run>/``) that are machine time through and through.
 MACHINE_CHANNELS = ("timing/world",)
 #: Per kind of channel, the fields that are machine time (the rest of the message is compared).
 MACHINE_FIELDS = {"node": ("command",), "mpc": ("solve_ms", "solver_ms", "step_start")}
+#: Kinds of ``world/events`` that are machine time (left out of the comparison).
+MACHINE_EVENTS = ("waiting",)
 
 
 def run_channels(rec: Recording) -> dict[str, list[tuple[int, bytes]]]:
@@ -29,8 +33,19 @@ def run_channels(rec: Recording) -> dict[str, list[tuple[int, bytes]]]:
         if parts[0] != "platoon" or len(parts) < 3 or parts[2] in MACHINE_CHANNELS:
             continue  # foxglove/* and anything not of the run
         strip = MACHINE_FIELDS.get(parts[2].split("/", 1)[0], ())
-        out[parts[2]] = [(lt, _without(data, strip)) for lt, data in rec.messages.raw(topic)]
+        kept = rec.messages.raw(topic)
+        if parts[2] == "world/events":
+            kept = [(lt, data) for lt, data in kept if not _machine_event(data)]
+        out[parts[2]] = [(lt, _without(data, strip)) for lt, data in kept]
     return out
+
+
+def _machine_event(payload: bytes) -> bool:
+    try:
+        msg = decode(payload)
+    except ValueError:
+        return False
+    return isinstance(msg, dict) and msg.get("kind") in MACHINE_EVENTS
 
 
 def _without(payload: bytes, fields: tuple[str, ...]) -> bytes:

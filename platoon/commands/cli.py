@@ -577,7 +577,7 @@ def node(
 
 
 # The benchmark and recording commands add themselves to app after run and node (--help's order).
-from platoon.commands import bench, recordings, sweep  # noqa: E402, F401
+from platoon.commands import bench, check, recordings, sweep  # noqa: E402, F401
 
 
 def main() -> None:

@@ -314,6 +314,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "kind": {"type": "string"},
             "version": {"type": "string"},
             "command": {"type": "string"},
+            "error": {"type": "string"},
         },
     },
     "done": {

@@ -98,11 +98,14 @@ class ControllerConfig:
     kind: "hybrid_mpc" (the paper's, configured by ``[mpc]``), "pure_pursuit" (the baseline),
     a name registered in the entry-point group ``platoon.controllers``, or "package.module:Class".
     kp [1/s], ki [1/s^2]: the pure-pursuit baseline's PI gains on the spacing error.
+    step_timeout [s]: wall seconds a ``decide`` may take; one that takes longer fails its
+    follower's node, naming the robot and the tick (:mod:`platoon.control.checks`).
     """
 
     kind: str = "hybrid_mpc"
     kp: float = 1.0
     ki: float = 0.2
+    step_timeout: float = 10.0
 
 
 @dataclass(frozen=True)

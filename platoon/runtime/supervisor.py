@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -61,6 +62,8 @@ class LaunchResult:
     kept: Recording | None = None
     #: the run was ended for taking longer than its time limit (the one-process engine's ``timeout``)
     timed_out: bool = False
+    #: node -> what it said was wrong as it failed (a controller's fault, :mod:`platoon.control.checks`)
+    errors: dict[str, str] = field(default_factory=dict)
 
     @property
     def startup_s(self) -> float:
@@ -165,14 +168,20 @@ class Supervisor:
     checked: float = 0.0  # when the processes' states were last read
     final: bool = False  # whether the world's final tick has gone out
     up: set[str] = field(default_factory=set)  # nodes holding their liveliness token
+    _nodes: Any = None  # the nodes' own keys (what a failing node says of itself)
+    _allowance: float = 0.0  # wall seconds without a tick before the run counts as stalled
 
     def watch(self) -> None:
         """Supervise until the run is over."""
         alive = self.router.liveliness().declare_subscriber(self.keys.alive("*"), fifo(), history=True)
+        self._nodes = self.router.declare_subscriber(self.keys.node("*"), fifo())
+        self._allowance = stall_allowance(self.cfg)
         try:
             self._loop(alive)
         finally:
             alive.undeclare()
+            self._said()
+            self._nodes.undeclare()
             # The process failed, not one robot of it: a group's every node is named (the world
             # names only the robot whose command was missing).
             names = [n for label in map(self._label_of, self.result.failed) for n in self._names_of(label)]
@@ -260,9 +269,17 @@ class Supervisor:
                 if self.on_tick is not None:
                     self.on_tick(msg["t"])
 
+    def _said(self) -> None:
+        """What nodes said of themselves: a node that failed on purpose says why (``error``)."""
+        while (s := self._nodes.try_recv()) is not None:
+            msg = parse(s.payload.to_bytes(), "node")
+            if msg is not None and isinstance(msg.get("error"), str):
+                self.result.errors[msg["node"]] = msg["error"]
+
     def _messages(self) -> None:
         """Take the clock (progress), the viewer's address, the world's events and camera/ready."""
         self._clock()
+        self._said()
         while (s := self.viewer.try_recv()) is not None:
             msg = parse(s.payload.to_bytes(), "viewer")
             if msg is not None and self.on_viewer is not None:
@@ -388,7 +405,7 @@ class Supervisor:
         cfg, now = self.cfg, time.monotonic()
         if self.due:
             self.progress = now  # a restart under way: the world waits for it
-        allowed = cfg.run.stall_timeout + (cfg.run.startup_timeout if self.tick < 0 else 0.0)
+        allowed = self._allowance + (cfg.run.startup_timeout if self.tick < 0 else 0.0)
         if now - self.progress <= allowed:
             return False
         suspects = self._suspects()
@@ -396,9 +413,7 @@ class Supervisor:
         # The nodes it waits for have failed: on_failure decides (a hung controller restarted).
         labels = list(dict.fromkeys(self._label_of(n) for n in suspects))
         self.progress = now
-        return self._act(
-            labels, f"no tick for {cfg.run.stall_timeout:g} s: waiting for {', '.join(suspects)}"
-        )
+        return self._act(labels, f"no tick for {self._allowance:g} s: waiting for {', '.join(suspects)}")
 
     def _names_of(self, label: str) -> tuple[str, ...]:
         """The node names the unit ``label`` runs (the label itself for an external node)."""
@@ -469,6 +484,17 @@ def take_done(done: zenoh.Subscriber, result: LaunchResult, graph: RunGraph) -> 
     return result.done is not None
 
 
+def stall_allowance(cfg: Config) -> float:
+    """Wall seconds without a tick before a run counts as stalled.
+
+    ``run.stall_timeout``, or a controller's ``controller.step_timeout`` and 2 s if longer: its
+    own limit comes first and names what was wrong.
+    """
+    robots = [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]
+    step = max((cfg.for_robot(r).controller.step_timeout for r in robots), default=0.0)
+    return max(cfg.run.stall_timeout, step + 2.0)
+
+
 def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
     """A run's exit code and its last line (empty when it went well): what ``platoon run`` says.
 
@@ -477,6 +503,16 @@ def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
     the nodes and the reason (the world's done, the restarts, the stall).
     """
     logs = RunPaths(res.recording).logs
+    said = [res.errors[n] for n in res.failed if n in res.errors]
+    if said and not res.interrupted and not res.timed_out:
+        how = (
+            "the run went on without it to its end"
+            if (res.done or {}).get("reason") == "duration"
+            else "run stopped"
+        )
+        again = sum(res.restarted.count(n) for n in res.failed)
+        how += f" (restarted {again} times)" if again else ""
+        return 1, f"node {', '.join(res.failed)} failed: {'; '.join(said)}; {how}; logs in {logs}"
     if res.timed_out:
         return 124, f"run {res.run}: {res.reason}; robots braked, recording {res.recording} finished"
     if res.interrupted:

@@ -6,16 +6,29 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from platoon.errors import Stalled
 from platoon.runtime.local import Hub, Task
 
-__all__ = ["NodeHung", "Watchdog"]
+__all__ = ["NodeHung", "StepHung", "Watchdog"]
 
 
-class NodeHung(BaseException):
+class NodeHung(Stalled):
     """Raised in a task whose call has not returned for the run's ``stall_timeout`` (the watchdog's).
 
     A BaseException, as KeyboardInterrupt is: a node's own ``except Exception`` does not swallow it.
+    Its text is the limit it passed (``run.stall_timeout = 10 s``).
     """
+
+    limit = "run.stall_timeout"
+
+    def __str__(self) -> str:
+        return self.limit
+
+
+class StepHung(NodeHung):
+    """Raised in a controller's task whose ``decide`` has not returned for ``controller.step_timeout``."""
+
+    limit = "controller.step_timeout"
 
 
 class Watchdog:
@@ -38,6 +51,7 @@ class Watchdog:
         abandon: Callable[[str], None],
         grace: float | None = None,
         dump: Any = None,
+        steps: dict[str, float] | None = None,
     ) -> None:
         import sys
         import threading
@@ -45,9 +59,13 @@ class Watchdog:
         # The same patience again, 1 to 5 s: a call that ignored the exception will not return.
         grace = min(5.0, max(1.0, stall_timeout)) if grace is None else grace
         self.hub, self.stall_timeout, self.abandon, self.grace = hub, stall_timeout, abandon, grace
+        #: controllers' tasks -> their ``controller.step_timeout`` [s] (as in a node process, whose
+        #: own timer ends a decide past it, and whose run counts as stalled only later)
+        self.steps = dict(steps or {})
+        self._hung: type[NodeHung] = NodeHung
         self.dump = dump if dump is not None else sys.stderr
         #: seconds after which faulthandler ends a process whose interpreter is held in C
-        self.last_resort = stall_timeout + 2 * grace
+        self.last_resort = max(stall_timeout, *(steps or {}).values()) + 2 * grace
         self.thread_id = threading.get_ident()
         self.main = threading.current_thread() is threading.main_thread()
         self.hung: Task | None = None
@@ -83,7 +101,7 @@ class Watchdog:
 
     def _raise(self, signum: int, frame: object) -> None:
         if self.hung is not None and self.hub.current is self.hung:
-            raise NodeHung(self.hung.name)
+            raise self._hung(self.hung.name)
 
     def _watch(self) -> None:
         import ctypes
@@ -91,12 +109,18 @@ class Watchdog:
 
         while not self._stop.wait(0.1):
             task, since = self.hub.current, self.hub.since
-            if task is None or time.monotonic() - since < self.stall_timeout:
+            limit = self.steps.get(task.name, self.stall_timeout) if task is not None else 0.0
+            if task is None or time.monotonic() - since < limit:
                 self._arm()  # the run goes on: the last resort starts again
                 continue
             self.hung = task
+            if task.name in self.steps:  # a decide past its time: the controller's own fault
+                text = f"controller.step_timeout = {limit:g} s"
+                self._hung = type("StepHung", (StepHung,), {"limit": text})
+            else:
+                self._hung = type("NodeHung", (NodeHung,), {"limit": f"run.stall_timeout = {limit:g} s"})
             ctypes.pythonapi.PyThreadState_SetAsyncExc(
-                ctypes.c_ulong(self.thread_id), ctypes.py_object(NodeHung)
+                ctypes.c_ulong(self.thread_id), ctypes.py_object(self._hung)
             )
             if self.main:
                 signal.pthread_kill(self.thread_id, signal.SIGALRM)

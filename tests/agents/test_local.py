@@ -140,11 +140,12 @@ def _run(cfg, tmp_path, **kwargs):
 @pytest.mark.parametrize("what", ["raise", "sleep"])
 def test_a_failing_controller_stops_the_run_naming_it(plugins, tmp_path, what):
     over = ["platoon.followers=2", "sim.duration=3", f"controller.kind={faulty(plugins, what)}",
-            "run.stall_timeout=1"]  # fmt: skip
+            "run.stall_timeout=1", "controller.step_timeout=1"]  # fmt: skip
     t0 = time.monotonic()
     res, rec = _run(load_config(None, over), tmp_path)
     code, line = outcome(load_config(None, over), res)
-    assert code == 1 and "controller-f2" in line and ("hung" in line) == (what == "sleep"), line
+    hung = "did not return within controller.step_timeout = 1 s" in line
+    assert code == 1 and "f2's controller at tick 5" in line and hung == (what == "sleep"), line
     assert time.monotonic() - t0 < 10
     assert not rec.truncated and rec.topic("world/done")[0]["reason"].startswith(
         "stopped: node controller-f2"
@@ -169,7 +170,7 @@ def test_brake_stands_the_failed_robot_and_the_run_goes_on(plugins, tmp_path):
 @pytest.mark.parametrize("what", ["raise", "sleep"])
 def test_restart_builds_the_node_again_and_the_run_completes(plugins, tmp_path, what):
     over = ["platoon.followers=2", "sim.duration=2.2", f"controller.kind={faulty(plugins, what)}",
-            'run.on_failure="restart"', "run.stall_timeout=1"]  # fmt: skip
+            'run.on_failure="restart"', "run.stall_timeout=1", "controller.step_timeout=1"]  # fmt: skip
     res, rec = _run(load_config(None, over), tmp_path)
     assert outcome(load_config(None, over), res) == (0, "") and res.restarted == ["controller-f2"]
     ticks = sorted(c["tick"] for c in rec.topic("cmd/f2"))
@@ -196,7 +197,8 @@ def _stuck(plugins, tmp_path, what):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(plugins), os.environ.get("PYTHONPATH", "")])}
     kind = faulty(plugins, what)
     args = ["--followers", "2", "--duration", "5", "--record", str(tmp_path / "c.mcap"),
-            "--set", f"controller.kind={kind}", "--set", "run.stall_timeout=1"]  # fmt: skip
+            "--set", f"controller.kind={kind}", "--set", "run.stall_timeout=1",
+            "--set", "controller.step_timeout=1"]  # fmt: skip
     t0 = time.monotonic()
     proc = _cli(args, env)
     try:

@@ -184,23 +184,59 @@ def test_world_moves_robots_by_their_commands_and_counts_bad_ones():
     assert [(k, p) for k, p in again.log if k != KEYS.timing] == no_wall
 
 
-def test_world_fails_the_run_when_a_command_never_comes():
-    cfg = load_config(None, ["sim.duration=1.1"])
-    code, router = run_world(cfg, {"leader": (1.0, 1.0)})  # f1's controller never answers
-    assert code == 1
+def test_in_lockstep_the_world_waits_for_a_late_command_and_says_whom_it_waits_for():
+    # Issue 35, item 9: a lockstep run must not depend on the machine's load.  The world used to
+    # fail the run after run.cmd_timeout; it now says whom it waits for, once per tick, and waits.
+    cfg = load_config(None, ["sim.duration=0.55", "run.cmd_timeout=0.01"])
+    on_time = run_world(cfg, {"leader": (1.0, 1.0), "f1": (0.5, 0.5)})[1]
+    commander = Commander(cfg, {"leader": (1.0, 1.0)})
+
+    def late(router: MemoryRouter) -> bool:
+        if commander(router):
+            return True
+        tick = commander.answered
+        said = [e for e in decoded(router, KEYS.events) if e["kind"] == "waiting" and e["tick"] == tick]
+        if said and not any(c["tick"] == tick for c in decoded(router, KEYS.cmd("f1"))):
+            router.put(
+                KEYS.cmd("f1"), encode({"t": said[0]["t"], "tick": tick, "omega_l": 0.5, "omega_r": 0.5})
+            )
+            return True
+        return False
+
+    router = MemoryRouter(on_idle=late)
+    router.alive.update(run_graph(cfg, KEYS).needed())
+    assert world.run(cfg, router.bus("world"), KEYS) == 0
     (done,) = decoded(router, KEYS.done)
-    assert done["tick"] == 0 and done["failed"] == ["f1"] and done["reason"] == "no command from ['f1']"
-    # The final tick goes out with the done, so every other node ends at once.
-    assert decoded(router, KEYS.clock)[-1] == {"t": 0.0, "tick": 0, "final": True}
-    assert decoded(router, KEYS.camera_ready)[-1]["final"]
+    assert done["reason"] == "duration"
+    waiting = [e for e in decoded(router, KEYS.events) if e["kind"] == "waiting"]
+    assert [(e["tick"], e["robots"]) for e in waiting] == [(k, ["f1"]) for k in range(5)]
+    # Apart from the waiting events (machine time) and timing/world, the same bytes as on time.
+    machine = (KEYS.timing, KEYS.events, KEYS.cmd("f1"))
+    assert [kp for kp in router.log if kp[0] not in machine] == [
+        kp for kp in on_time.log if kp[0] not in machine
+    ]
 
 
-def test_world_names_the_camera_when_its_frames_never_come():
-    cfg = load_config(None, ["sim.duration=1.1"])
-    code, router = run_world(cfg, {"leader": (1.0, 1.0)}, camera=False)  # nothing from the camera
-    assert code == 1
+def test_a_world_waiting_for_frames_that_never_come_ends_on_the_launchers_stop():
+    cfg = load_config(None, ["sim.duration=1.1", "run.cmd_timeout=0.01"])
+
+    def stop_once_waiting(router: MemoryRouter) -> bool:
+        if any(e["kind"] == "waiting" for e in decoded(router, KEYS.events)) and not router.published(
+            KEYS.stop
+        ):
+            router.put(KEYS.stop, encode({"reason": "no tick for 10 s: waiting for camera"}))
+            return True
+        return False
+
+    router = MemoryRouter(on_idle=stop_once_waiting)
+    router.alive.update(run_graph(cfg, KEYS).needed())
+    assert world.run(cfg, router.bus("world"), KEYS) == 1
     (done,) = decoded(router, KEYS.done)
-    assert done["failed"] == ["camera"] and done["reason"] == "no frames from the camera"
+    # (a stop is handled at the next tick's start)
+    assert done["tick"] == 1 and done["reason"] == "stopped: no tick for 10 s: waiting for camera"
+    assert decoded(router, KEYS.clock)[-1]["final"]  # every other node ends with it
+    waiting = [e for e in decoded(router, KEYS.events) if e["kind"] == "waiting"]
+    assert waiting == [{"kind": "waiting", "robots": ["f1", "leader"], "t": 0.0, "tick": 0}]
 
 
 def test_world_clips_commands_to_the_wheel_limit_and_counts_them():
