@@ -248,14 +248,18 @@ def kernels_cached() -> bool:
     """Whether the solver's compiled kernels are in numba's cache.
 
     Looked up without importing numba (slow to import): the cache index files of the modules in
-    :data:`COMPILED`, in the folder numba would use (:func:`cache_folder`).
+    :data:`COMPILED` for this Python (numba names them ``<module>.<function>-<line>.py311.nbi``),
+    in the folder numba would use (:func:`cache_folder`).  A cache of another Python does not
+    count.  One of another CPU does (an index holds every CPU's entries; telling them apart needs
+    numba): then the controllers compile for themselves, slower at start-up, the same answers.
     """
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}"
     for module in COMPILED:
         spec = importlib.util.find_spec(module)
         if spec is None or spec.origin is None:
             return False
         source = Path(spec.origin)
-        if not any(cache_folder(source).glob(f"{source.stem}.*.nbi")):
+        if not any(cache_folder(source).glob(f"{source.stem}.*.{tag}.nbi")):
             return False
     return True
 

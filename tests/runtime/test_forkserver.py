@@ -140,3 +140,23 @@ time.sleep(60)
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_a_kernel_cache_of_another_python_is_not_warm(tmp_path, monkeypatch):
+    # Issue 35, item 9: any cache index file counted as warm, whatever Python wrote it.
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from platoon.runtime.processes import COMPILED, cache_folder, kernels_cached
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    assert not kernels_cached()
+    here = f"py{sys.version_info.major}{sys.version_info.minor}"
+    for tag in ("py39", here):
+        for module in COMPILED:
+            source = Path(importlib.util.find_spec(module).origin)
+            folder = cache_folder(source)
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / f"{source.stem}.kernel-1.{tag}.nbi").write_bytes(b"")
+        assert kernels_cached() == (tag == here), tag
