@@ -143,8 +143,13 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
     elif want.restarted:
         # Only the failed node: no innocent one blamed (a restarted ranged radio once stalled
         # the run until the stall check restarted both controllers).
-        faulted = {"group": {"controller-f1", "controller-f2"}}.get(kind, {_node(kind)})
-        assert set(res.restarted) == faulted, res.restarted
+        # (a controller's process may run others: they restart with it, as one group)
+        unit = next(
+            u
+            for u in run_graph(cfg, Keys(run_id)).units(cfg.run.controllers_per_process)
+            if _node(kind) in u.names
+        )
+        assert set(res.restarted) == set(unit.names), res.restarted
     if want.to_the_end:
         assert res.done is not None and res.done["reason"] == "duration", res.done
     assert not command_lines(run_id)
