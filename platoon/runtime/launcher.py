@@ -235,12 +235,29 @@ def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], 
             pass
 
 
+def _writing(recording: Path) -> Callable[[str], bool]:
+    """Whether the recorder is still writing the recording (it grew since last asked)."""
+    size = {"last": -1}
+
+    def busy(name: str) -> bool:
+        if name != "recorder":
+            return False
+        try:
+            now = recording.stat().st_size
+        except OSError:
+            return False
+        grew, size["last"] = now > size["last"], now
+        return grew
+
+    return busy
+
+
 def finish(result: LaunchResult, procs: dict[str, Child], grace: float, router: RunRouter | None) -> None:
     """End every node still running (``grace`` [s] first), note their exits, close the router.
 
     Nodes that had to be ended after the world's done (hung) fail the run with them.
     """
-    ended = end_all(procs, grace=grace)
+    ended = end_all(procs, grace=grace, busy=_writing(result.recording) if not result.interrupted else None)
     result.returncodes = {n: p.wait() for n, p in procs.items()}  # every one has ended
     if result.done is not None and not result.interrupted and not result.failed:
         result.hung = [n for n in ended if not n.startswith("compile-")]

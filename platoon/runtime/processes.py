@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeAlias
 
@@ -317,11 +318,18 @@ def await_compile(warms: list[subprocess.Popen], procs: dict[str, Child], timeou
             log.warning("compiling the kernels failed (exit %s): see compile-*.log", w.returncode)
 
 
-def end_all(procs: dict[str, Child], grace: float) -> list[str]:
+#: [s] at most, past the grace, that a node still making progress (:func:`end_all`) is waited for
+BUSY_LIMIT = 300.0
+
+
+def end_all(procs: dict[str, Child], grace: float, busy: Callable[[str], bool] | None = None) -> list[str]:
     """End every node: ``grace`` seconds to finish on its own, then SIGTERM, then SIGKILL.
 
-    A stopped node (SIGSTOP) can do nothing with the time given: it is killed at once.  Returns
-    the names of the nodes that did not end by themselves.
+    A node for which ``busy(name)`` says it is still making progress (the recorder writing a
+    backlog a loaded machine left it) is waited for past the grace, as long as it goes on (up to
+    :data:`BUSY_LIMIT`): what it writes is the run's.  A stopped node (SIGSTOP) can do nothing
+    with the time given: it is killed at once.  Returns the names of the nodes that did not end
+    by themselves.
     """
     ended: list[Child] = []
     for p in procs.values():
@@ -330,12 +338,18 @@ def end_all(procs: dict[str, Child], grace: float) -> list[str]:
             p.kill()
             ended.append(p)
     deadline = time.monotonic() + grace
-    for p in procs.values():
-        left = deadline - time.monotonic()
-        try:
-            p.wait(timeout=max(left, 0.01))
-        except subprocess.TimeoutExpired:
-            pass
+    limit = deadline + BUSY_LIMIT
+    for name, p in procs.items():
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                p.wait(timeout=max(left, 0.01))
+                break
+            except subprocess.TimeoutExpired:
+                if busy is None or time.monotonic() > limit or not busy(name):
+                    break
+                log.info("%s is still at work after the run's end: waited for", name)
+                deadline = time.monotonic() + 0.5
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)

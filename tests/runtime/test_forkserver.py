@@ -160,3 +160,24 @@ def test_a_kernel_cache_of_another_python_is_not_warm(tmp_path, monkeypatch):
             folder.mkdir(parents=True, exist_ok=True)
             (folder / f"{source.stem}.kernel-1.{tag}.nbi").write_bytes(b"")
         assert kernels_cached() == (tag == here), tag
+
+
+def test_a_recorder_still_writing_after_the_run_is_waited_for_not_ended(tmp_path):
+    # Issue 35, item 11: on a loaded machine the recorder (nice 10) can lag the run by more than
+    # the launcher's grace; it was then ended (SIGTERM, SIGKILL) with its backlog unwritten.
+    import subprocess
+    import sys
+
+    from platoon.runtime.launcher import _writing
+    from platoon.runtime.processes import end_all
+
+    out = tmp_path / "r.mcap"
+    writes = "import time\nf = open(%r, 'ab')\nfor _ in range(25):\n"
+    writes += "    f.write(b'x'); f.flush(); time.sleep(0.1)\n"
+    recorder = subprocess.Popen([sys.executable, "-c", writes % str(out)])
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    t0 = time.monotonic()
+    ended = end_all({"recorder": recorder, "viewer": idle}, grace=0.5, busy=_writing(out))
+    took = time.monotonic() - t0
+    assert recorder.returncode == 0 and out.stat().st_size == 25  # it wrote to its end, by itself
+    assert ended == ["viewer"] and idle.returncode != 0 and 2.0 < took < 6.0, (ended, took)
