@@ -12,7 +12,7 @@ import heapq
 
 from agents.common import NodeContext
 from platoon.config import Config
-from platoon.io.messages import Keys, encode, encode_frame, parse, poses, poses_payload
+from platoon.io.messages import MAX_PAYLOAD, Keys, encode, encode_frame, parse, poses, poses_payload
 from platoon.io.transport import Bus, Sample
 from platoon.io.wire import in_sequence
 from platoon.problem.chain import robot_names
@@ -90,11 +90,27 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             out.append(payload)
             delivered[n] = max(delivered.get(n, -1.0), round(captured, 9))
             sent[n] = sent.get(n, 0) + 1
-        if out:
-            bus.put(keys.camera_poses, poses_payload(t, out))
+        for batch in fitted(t, out):  # one message a tick, or more where one cannot hold them
+            bus.put(keys.camera_poses, batch)
             batches += 1
         ready = {"t": t, "tick": tick["tick"], "frames": delivered, "sent": sent, "dropped": dropped}
         put_ready(encode({**ready, "batches": batches}))
+
+
+def fitted(t: float, frames: list[bytes]) -> list[bytes]:
+    """``camera/poses`` messages of ``frames`` at ``t``, each within :data:`MAX_PAYLOAD` (none if no frame).
+
+    A high ``camera.fps`` for a long chain (or a spike's held-back frames) can make one tick's
+    frames more than a message may hold: they go in halves, as many as it takes (the ready's
+    ``batches`` counts them all, so readers wait for every one).
+    """
+    if not frames:
+        return []
+    payload = poses_payload(t, frames)
+    if len(payload) <= MAX_PAYLOAD or len(frames) == 1:
+        return [payload]
+    half = len(frames) // 2
+    return fitted(t, frames[:half]) + fitted(t, frames[half:])
 
 
 def main(ctx: NodeContext) -> int:

@@ -296,3 +296,24 @@ def test_an_answer_that_is_not_a_decision_fails_the_driven_node(tmp_path):
     assert engine.reset() is not None
     assert engine.step(encode({"omega": [0, 0]})) is None  # not a Decision: f1's node failed
     assert engine.result.failed == ["controller-f1"] and not engine.result.ok
+
+
+def test_a_tick_of_frames_over_the_message_limit_goes_in_several_messages(tmp_path):
+    # Issue 35 (validation by construction): K = 20 at camera.fps = 300 makes a tick's camera/poses
+    # about 80 KB, over the 64 KiB limit: it was dropped as unreadable by every reader, so the
+    # controllers saw no frame and the recording had none.  The camera now splits it.
+    from agents.camera import fitted
+    from platoon.io.messages import MAX_PAYLOAD, poses_payload
+
+    frames = [b'{"robot":"f1","t":0.1,"theta":0.0,"x":0.1,"y":0.2}'] * 3000
+    parts = fitted(0.11, frames)
+    assert len(parts) > 1 and all(len(p) <= MAX_PAYLOAD for p in parts)
+    assert fitted(0.11, frames[:10]) == [poses_payload(0.11, frames[:10])] and fitted(0.11, []) == []
+    over = ["platoon.followers=20", "camera.fps=300", "sim.duration=2.2"]
+    res = LocalEngine(load_config("long_chain", over), record=tmp_path / "fps.mcap").run()
+    assert res.ok, res
+    rec = read_recording(tmp_path / "fps.mcap")
+    last = [r for r in rec.topic("camera/ready") if not r.get("final")][-1]
+    assert sum(len(rec.topic(f"camera/{n}/pose")) for n in last["sent"]) == sum(last["sent"].values())
+    stale = [d for d in rec.topic("mpc/f20/diagnostics") if d.get("status") in ("stale", "no_observation")]
+    assert len(stale) <= 1, stale  # (before its first frames)
