@@ -2,7 +2,7 @@
 one line, or runs to its end on the one-process engine with exit 0, finite ground truth, and a
 recording that replays exactly.
 
-``make test`` draws 30 (``PLATOON_FUZZ`` draws, set by ``make test-fuzz`` to 500); a failing draw
+``make test`` draws the same 30 each run; ``make test-fuzz`` 500 afresh (``PLATOON_FUZZ``); a failing draw
 prints the ``--set`` lines that reproduce it (``platoon run --engine local --set ...``).  The
 share of draws refused per reason is printed as ``FIGURE`` lines.
 """
@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from agents.local import LocalEngine
 from platoon.analysis.replay import replay
 from platoon.config import ConfigError, load_config
+from platoon.control.registry import check_plugins
 from platoon.io.graph import check_sizes
 from platoon.problem.leader import PROFILES
 from platoon.problem.radio import TOPOLOGIES
@@ -28,6 +29,9 @@ from platoon.problem.radio import TOPOLOGIES
 pytestmark = pytest.mark.slow
 
 DRAWS = int(os.environ.get("PLATOON_FUZZ", "30"))
+#: make test's 30 draws are the same each run (a landing must not hang on a new draw);
+#: make test-fuzz draws afresh
+FIXED = "PLATOON_FUZZ" not in os.environ
 REFUSED: collections.Counter[str] = collections.Counter()
 RAN: list[float] = []
 
@@ -100,9 +104,10 @@ def _reason(message: str) -> str:
 def check(over: list[str]) -> None:
     """One draw: refused in one line (its reason counted), or run, finite, and replayed exactly."""
     again = "platoon run --engine local " + " ".join(f"--set '{o}'" for o in over)
-    try:
+    try:  # what platoon run checks before it starts anything (exit 2, one line)
         cfg = load_config(None, over)
         check_sizes(cfg)
+        check_plugins(cfg)
     except ConfigError as exc:
         assert "\n" not in str(exc), str(exc)
         REFUSED[_reason(str(exc))] += 1
@@ -121,7 +126,7 @@ def check(over: list[str]) -> None:
 
 
 def test_drawn_configs_are_refused_in_one_line_or_run_and_replay_exactly():
-    @settings(max_examples=DRAWS, deadline=None, database=None, print_blob=True,
+    @settings(max_examples=DRAWS, deadline=None, database=None, print_blob=True, derandomize=FIXED,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])  # fmt: skip
     @given(overrides())
     def draw(over: list[str]) -> None:
