@@ -9,7 +9,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -226,27 +226,39 @@ def on_sigterm(kind: str) -> None:
     signal.signal(signal.SIGTERM, terminate)
 
 
-@contextlib.contextmanager
-def step_timer(seconds: float) -> Iterator[None]:
-    """Raise :class:`~platoon.errors.Stalled` in the block after ``seconds`` [s] of wall time.
+class StepTimer:
+    """``timer(seconds)``: a block that raises :class:`~platoon.errors.Stalled` past ``seconds`` of wall time.
 
-    By SIGALRM, so only on the main thread of a node process (in the one-process engine, whose
-    watchdog owns SIGALRM, and in a thread it does nothing).  A call in C that holds the
-    interpreter is not interrupted: ``run.stall_timeout`` catches that.
+    By SIGALRM, on the main thread of a node process: the handler is installed once, here, and
+    each block only arms and disarms the timer (two system calls a decision on the control
+    loop).  A call in C that holds the interpreter is not interrupted: ``run.stall_timeout``
+    catches that.
     """
+
+    def __init__(self) -> None:
+        self.seconds = math.inf
+        signal.signal(signal.SIGALRM, self._expired)
+
+    def _expired(self, signum: int, frame: object) -> None:
+        raise Stalled(f"controller.step_timeout = {self.seconds:g} s")
+
+    def __call__(self, seconds: float) -> StepTimer:
+        """The block's limit [s]: ``with timer(seconds): ...``."""
+        self.seconds = seconds
+        return self
+
+    def __enter__(self) -> None:
+        if math.isfinite(self.seconds):
+            signal.setitimer(signal.ITIMER_REAL, self.seconds)
+
+    def __exit__(self, *exc: object) -> None:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+
+
+def step_timer() -> Callable[[float], contextlib.AbstractContextManager[None]]:
+    """A :class:`StepTimer` for this process; off the main thread (no signals there) one that does nothing."""
     import threading
 
-    if threading.current_thread() is not threading.main_thread() or not math.isfinite(seconds):
-        yield
-        return
-
-    def expired(signum: int, frame: object) -> None:
-        raise Stalled(f"controller.step_timeout = {seconds:g} s")
-
-    old = signal.signal(signal.SIGALRM, expired)
-    try:
-        signal.setitimer(signal.ITIMER_REAL, seconds)
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+    if threading.current_thread() is not threading.main_thread():
+        return lambda seconds: contextlib.nullcontext()
+    return StepTimer()

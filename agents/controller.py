@@ -159,7 +159,7 @@ def main(ctx: NodeContext) -> int:
     robots = robots_of(ctx.robot)
     # A node process gives each decide its controller.step_timeout by SIGALRM; in the one-process
     # engine its watchdog does (it owns SIGALRM there).
-    timer = step_timer if ctx.open_bus is None else None
+    timer = step_timer() if ctx.open_bus is None else None
     with contextlib.ExitStack() as stack:
         buses: dict[str, Bus] = {me: stack.enter_context(ctx.bus(f"controller-{me}")) for me in robots}
         try:

@@ -154,6 +154,12 @@ class LocalEngine:
             self._watched[keys.node(spec.name)] = self._said
         self._progress, self._waiting = time.monotonic(), dict[str, Any]()
         self._allowance = stall_allowance(cfg)
+        # Each controller's decide has its controller.step_timeout (the watchdog's, made per step)
+        self._steps = {
+            n.name: cfg.for_robot(n.robots[0]).controller.step_timeout
+            for n in graph.nodes
+            if n.kind == "controller"
+        }
         self._backlog: Any = None  # the recorder's subscription, once it has one
         _preload(cfg)  # the solver's kernels loaded once, before any node's first step
         for spec in graph.nodes:
@@ -452,12 +458,7 @@ class LocalEngine:
     def _watchdog(self) -> Watchdog:
         handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, RunLog)), None)
         dump = handler.stream if handler is not None else None
-        steps = {
-            n.name: self.cfg.for_robot(n.robots[0]).controller.step_timeout
-            for n in self.graph.nodes
-            if n.kind == "controller"
-        }
-        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump, steps=steps)
+        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump, steps=self._steps)
 
 
 def _preload(cfg: Config) -> None:

@@ -59,15 +59,9 @@ class WorldNode:
         self.saturated: dict[str, int] = {}  # per robot: commands clipped to the wheel limit
         self.stop_reason: str | None = None
         self.pending: list[Sample] = []  # commands seen while looking for a stop
-        self.ready_tick = -1  # the newest tick the camera said it had sent the frames of
         self.wall0 = 0.0
         # Commands and control requests in one queue: the world blocks on it, never spins.
         self.inbox = bus.inbox(keys.cmd("*"), keys.stop, keys.brake)
-        # camera/ready, to tell a camera that sent nothing from controllers that did not answer.
-        self.ready_sub = bus.subscribe(keys.camera_ready)
-        # radio/ready, likewise, to tell a radio that sent nothing (issue 27; a run with one)
-        self.radio_sub = bus.subscribe(keys.radio_ready) if cfg.listening() else None
-        self.radio_tick = -1
         bus.declare_publisher(keys.world_poses)
         served = keys.world_poses in run_graph(cfg, keys, viewer=False).node("world").serves
         self.put_poses = bus.serve_latest(keys.world_poses) if served else partial(bus.put, keys.world_poses)
@@ -113,24 +107,6 @@ class WorldNode:
             return item
         self.take_control(item[0], item[1], t)
         return None  # the caller looks again at what it still waits for
-
-    def camera_sent(self, tick: int) -> bool:
-        """Whether the camera's ready for ``tick`` has come (its frames of the tick are out)."""
-        while (s := self.ready_sub.try_recv()) is not None:
-            msg = parse(s[1], "ready")
-            if msg is not None:
-                self.ready_tick = max(self.ready_tick, msg["tick"])
-        return self.ready_tick >= tick
-
-    def radio_sent(self, tick: int) -> bool:
-        """Whether the radio's ready for ``tick`` has come (true in a run without a radio)."""
-        if self.radio_sub is None:
-            return True
-        while (s := self.radio_sub.try_recv()) is not None:
-            msg = parse(s[1], "radio_ready")
-            if msg is not None and isinstance(msg["tick"], int):
-                self.radio_tick = max(self.radio_tick, msg["tick"])
-        return self.radio_tick >= tick
 
     def take_command(self, item: Sample, tick: int, have: set[str], arrivals: dict[str, float]) -> None:
         """One command: checked, for this tick, clipped to the wheel limit, counted."""
@@ -278,8 +254,6 @@ class WorldNode:
             if self.saturated:
                 timing["saturated"] = dict(self.saturated)  # per robot, commands clipped so far
             self.bus.put(self.keys.timing, encode(timing))
-            self.camera_sent(tick)  # drained every tick: the queue holds one message a tick
-            self.radio_sent(tick)
             if self.realtime:
                 self.watchdog(tick, t)
             if self.stop_reason is not None:

@@ -49,11 +49,11 @@ def check_controller(
     table = Table(title=f"{kind} as {me} ({mine.controller.step_timeout:g} s a decide at most)")
     for col in ("observation", "answer", "ms"):
         table.add_column(col, justify="right" if col == "ms" else "left")
-    wrong = 0
-    for what, obs in synthetic(cfg, me):
+    wrong, cases, timer = 0, synthetic(cfg, me), step_timer()
+    for what, obs in cases:
         t0 = time.perf_counter()
         try:
-            with step_timer(mine.controller.step_timeout):
+            with timer(mine.controller.step_timeout):
                 d = decide_checked(ctrl, obs, mine.mpc.horizon)
             said = f"ok: omega ({d.omega[0]:.3f}, {d.omega[1]:.3f}) rad/s, d_des {float(d.d_des):.3f} m"
         except ControllerError as exc:
@@ -62,5 +62,5 @@ def check_controller(
         table.add_row(what, said, f"{(time.perf_counter() - t0) * 1e3:.1f}")
     console.print(table)
     if wrong:
-        console.print(f"{wrong} of {len(synthetic(cfg, me))} answers wrong: a run would stop there")
+        console.print(f"{wrong} of {len(cases)} answers wrong: a run would stop there")
         raise typer.Exit(1)

@@ -4,8 +4,9 @@ A controller is a user's code: it may raise, return NaN, a plan of the wrong sha
 distance that means nothing, or never return.  :func:`decide_checked` calls ``decide`` and
 turns each of those into a :class:`~platoon.errors.ControllerError` whose one line names the
 robot, the tick and what was wrong; :func:`problem` says what is wrong with a decision (None:
-nothing).  The controller node (either engine), the SDK, replay and ``platoon check-controller``
-all go through them.
+nothing).  The controller node (either engine) and ``platoon check-controller`` go through them;
+an SDK node's commands keep :class:`~platoon.io.follower.Follower`'s own check (finite wheel
+speeds), and replay recomputes decisions a run already checked.
 
 A decision is good when:
 

@@ -188,10 +188,11 @@ def ready_size(cfg: Config) -> int:
         return 0
     plan = [[_WIDEST] * 3] * cfg.mpc.horizon
 
+    big = 10**9
+
     def sent(robot: str) -> dict:
         return {"t": _WIDEST, "tick": big, "robot": robot, "plan": plan}
 
-    big = 10**9
     plans = {r: [sent(s) for s in heard] for r, heard in hears.items()}
     ready = {
         "t": _WIDEST,
@@ -258,7 +259,7 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
         nodes.append(NodeSpec(name, "controller", (me,), puts, takes=takes, spare=True))
     world_puts: tuple[str, ...] = (k.world_poses, k.events, k.done, k.clock, k.camera_ready, k.timing)
     world_puts += (k.topology,) if events else ()
-    world_takes = (k.cmd("*"), k.stop, k.brake, k.camera_ready, *((k.radio_ready,) if hears else ()))
+    world_takes = (k.cmd("*"), k.stop, k.brake)
     # Ground truth served too where a ranged radio reads it: a restarted radio takes the poses
     # of the tick under way from there (they were put before it came).
     serves = (k.clock, *((k.topology,) if events else ()), *((k.world_poses,) if hears and ranged else ()))

@@ -118,7 +118,7 @@ def _behind(chain: Sequence[str], robot: str) -> str | None:
     """The robot behind ``robot`` in ``chain`` (None: it is the last, or not in it)."""
     if robot not in chain:
         return None
-    at = list(chain).index(robot) + 1
+    at = chain.index(robot) + 1
     return chain[at] if at < len(chain) else None
 
 
@@ -172,11 +172,8 @@ class Schedule:
             elif not e.after:
                 chain.append(e.robot)
             else:
-                at = chain.index(e.after) + 1
-                follower = chain[at] if at < len(chain) else None
-                start = self._tick(e.at)
-                before = list(self.chain(start)) if start < tick else chain
-                opener = _behind(before, e.after)
+                follower, start = _behind(chain, e.after), self._tick(e.at)
+                opener = _behind(self.chain(start), e.after) if start < tick else follower
                 if follower != opener:
                     raise ConfigError(
                         f"{_where(e, i)}: the chain behind {e.after} changes while the gap opens "
@@ -184,13 +181,13 @@ class Schedule:
                         f"{e.at + e.open:g} s)"
                     )
                 if follower is not None:
-                    self.openings.append(Opening(follower, self._tick(e.at), tick))
-                chain.insert(at, e.robot)
+                    self.openings.append(Opening(follower, start, tick))
+                chain.insert(chain.index(e.after) + 1, e.robot)
             if self.chains[-1][0] == tick:
                 self.chains[-1] = (tick, tuple(chain))
             else:
                 self.chains.append((tick, tuple(chain)))
-        if len(self.chains[-1][1]) < 2 or any(len(c) < 2 for _, c in self.chains):
+        if any(len(c) < 2 for _, c in self.chains):
             raise ConfigError("events: the chain must keep a follower")
 
     def _tick(self, t: float) -> int:
@@ -243,13 +240,6 @@ class Schedule:
         if park is not None:
             return robot, {"role": "leaving", "park": list(park)}
         return robot, {"role": "parked"}
-
-    def park(self, robot: str, tick: int | None = None) -> tuple[float, float]:
-        """Where a leaving robot parks [m] (after its last leave at or before ``tick``; default its last)."""
-        park = self._leave(robot, tick if tick is not None else math.inf)  # type: ignore[arg-type]
-        if park is None:
-            raise KeyError(robot)
-        return park
 
     def opening(self, robot: str, tick: int) -> float:
         """How far open ``robot``'s gap for a joiner is at ``tick``: 0 (none) to 1 (fully open)."""

@@ -237,16 +237,17 @@ def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], 
 
 def _writing(recording: Path) -> Callable[[str], bool]:
     """Whether the recorder is still writing the recording (it grew since last asked)."""
-    size = {"last": -1}
+    last = -1
 
     def busy(name: str) -> bool:
+        nonlocal last
         if name != "recorder":
             return False
         try:
             now = recording.stat().st_size
         except OSError:
             return False
-        grew, size["last"] = now > size["last"], now
+        grew, last = now > last, now
         return grew
 
     return busy
