@@ -23,6 +23,9 @@ from platoon.runtime.router import fifo
 
 __all__ = ["LaunchResult", "Supervisor", "outcome", "take_done"]
 
+#: wall seconds a done may lag behind the world's exit (a loaded machine's delivery)
+DONE_GRACE = 2.0
+
 log = logging.getLogger(__name__)
 
 
@@ -219,11 +222,38 @@ class Supervisor:
             now = time.monotonic()
             gone = [n for n, t in gone_since.items() if now - t > 0.5 and n not in self.handled]
             if self._act(self._failed() + gone) or self._stalled() or world.poll() is not None:
-                time.sleep(0.2)  # a done message may still be in flight
-                if not take_done(self.done, result, self.graph) and world.poll() is not None:
-                    self._end_for_the_world(world.poll() or 0)
+                self._last_word(world)
                 break
             time.sleep(0.005)
+
+    def _last_word(self, world: Child) -> None:
+        """The run is over or stopped: take the world's done, or end the run in its place.
+
+        The world puts its done before it exits, but on a loaded machine the done can reach the
+        router a while after the process is gone: it is waited for (``DONE_GRACE``) before the
+        run counts as ended without it.  A world that exited as it was asked to stop keeps the
+        stop's names and reason: the node that failed is the one to name, not the world.
+        """
+        result = self.result
+        start = time.monotonic()
+        while not take_done(self.done, result, self.graph):
+            code, waited = world.poll(), time.monotonic() - start
+            # A world ended by a signal said nothing: no done to wait for.
+            exited = code is not None and code >= 0
+            if waited > 0.2 and not (exited and waited < 0.2 + DONE_GRACE):
+                break
+            time.sleep(0.01)
+        else:
+            return
+        code = world.poll()
+        if code is None:
+            return  # still running: a stop's wait ended it, or it goes on (brake)
+        if result.reason and result.failed:
+            names, reason = list(result.failed), result.reason
+            self._end_for_the_world(code, f"stopped: {reason}")
+            result.failed = names
+        else:
+            self._end_for_the_world(code)
 
     def _moot(self) -> None:
         """The restarts still due when the run went to its end: not made, the run needs them no more.
