@@ -10,6 +10,8 @@ import importlib.util
 import json
 import logging
 import os
+import pickle
+import pickletools
 import selectors
 import signal
 import subprocess
@@ -18,6 +20,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeAlias
+
+from platoon.io.graph import cores
 
 __all__ = [
     "Child",
@@ -236,8 +240,8 @@ def spawn(
 #: The modules whose numba kernels are cached (``cache=True``).
 COMPILED = ("platoon.solvers.kernels", "platoon.solvers.dense", "platoon.problem.compiled")
 
-#: What compiles the kernels on a fresh install: two processes (the machine's two cores), each
-#: a disjoint part (numba writes one cache file per kernel), about the same work each.
+#: What compiles the kernels on a fresh install: disjoint parts (numba writes one cache file per
+#: kernel) of about the same work each, side by side on as many CPUs as this process may use.
 COMPILE = (
     "from platoon.solvers.kernels import warm_up; warm_up()",
     "from platoon.solvers.dense import warm_up; warm_up()\n"
@@ -245,24 +249,112 @@ COMPILE = (
 )
 
 
+def compile_parts(cpus: int) -> list[str]:
+    """:data:`COMPILE` in at most ``cpus`` programs: parts beyond the CPUs run one after another.
+
+    Two compilers on one CPU would only share it, and each pays numba's import.
+    """
+    n = max(1, min(cpus, len(COMPILE)))
+    return ["\n".join(COMPILE[i::n]) for i in range(n)]
+
+
 def kernels_cached() -> bool:
-    """Whether the solver's compiled kernels are in numba's cache.
+    """Whether the solver's compiled kernels are in numba's cache, for this Python and this CPU.
 
     Looked up without importing numba (slow to import): the cache index files of the modules in
     :data:`COMPILED` for this Python (numba names them ``<module>.<function>-<line>.py311.nbi``),
-    in the folder numba would use (:func:`cache_folder`).  A cache of another Python does not
-    count.  One of another CPU does (an index holds every CPU's entries; telling them apart needs
-    numba): then the controllers compile for themselves, slower at start-up, the same answers.
+    in the folder numba would use (:func:`cache_folder`), each holding an entry compiled for the
+    CPU numba targets here (:func:`cpu_target`; a cache shared by machines holds every CPU's).
     """
     tag = f"py{sys.version_info.major}{sys.version_info.minor}"
+    target: tuple[str, ...] | None = None
     for module in COMPILED:
         spec = importlib.util.find_spec(module)
         if spec is None or spec.origin is None:
             return False
         source = Path(spec.origin)
-        if not any(cache_folder(source).glob(f"{source.stem}.*.{tag}.nbi")):
+        indexes = list(cache_folder(source).glob(f"{source.stem}.*.{tag}.nbi"))
+        if not indexes:
+            return False
+        target = target or cpu_target()
+        if not all(target in index_targets(index) for index in indexes):
             return False
     return True
+
+
+#: CPUs numba compiles without AVX for by default (``numba.core.config``'s ``avx_default``)
+_SLOW_AVX = frozenset({"corei7-avx", "core-avx-i", "sandybridge", "ivybridge", "nocona"})
+
+
+def cpu_target() -> tuple[str, str, str]:
+    """The target triple, CPU name and features numba compiles for here (``magic_tuple``).
+
+    As numba reads them: ``NUMBA_CPU_NAME``, ``NUMBA_CPU_FEATURES`` (empty for ``generic``) and
+    ``NUMBA_ENABLE_AVX``, else the host's as LLVM sees it (llvmlite: a fraction of numba's import).
+    """
+    import llvmlite.binding as ll  # only when there is a cache to check
+
+    name = os.environ.get("NUMBA_CPU_NAME") or ll.get_host_cpu_name()
+    features = os.environ.get("NUMBA_CPU_FEATURES")
+    if features is None and name.lower() == "generic":
+        features = ""
+    if features is None:
+        host = ll.get_host_cpu_features()
+        avx = os.environ.get("NUMBA_ENABLE_AVX")
+        # numba's default: no AVX on the CPUs where LLVM's AVX code is known to be slow
+        if avx == "0" or (
+            avx is None and name in {"corei7-avx", "core-avx-i", "sandybridge", "ivybridge", "nocona"}
+        ):
+            for k in host:
+                if k.startswith("avx"):
+                    host[k] = False
+        features = host.flatten()
+    return ll.get_process_triple(), name, features
+
+
+def index_targets(index: Path) -> set[tuple[str, ...]]:
+    """The (triple, CPU name, features) a numba cache index holds entries for.
+
+    Read from the index's pickle opcodes, never unpickled (that would import numba): an entry's
+    key ends with its codegen's three strings, then the source's sha256 stamps.
+    """
+    try:
+        with open(index, "rb") as f:
+            pickle.load(f)  # numba's version, a plain string
+            texts = _pickled_strings(f.read())
+    except (OSError, pickle.UnpicklingError, ValueError, EOFError):
+        return set()
+    return {
+        tuple(texts[i - 3 : i])
+        for i in range(3, len(texts))
+        if _sha256(texts[i]) and not _sha256(texts[i - 1])
+    }
+
+
+def _pickled_strings(data: bytes) -> list[str]:
+    """The strings a pickle pushes, in order, a memo's reuse of one included (as :mod:`pickletools` reads)."""
+    memo: dict[int, str | None] = {}
+    texts: list[str] = []
+    last: str | None = None
+    for op, arg, _ in pickletools.genops(data):
+        if op.name == "MEMOIZE":
+            memo[len(memo)] = last
+        elif op.name in ("PUT", "BINPUT", "LONG_BINPUT"):
+            memo[int(arg)] = last
+        elif op.name in ("GET", "BINGET", "LONG_BINGET"):
+            last = memo.get(int(arg))
+            if last is not None:
+                texts.append(last)
+        elif isinstance(arg, str) and "UNICODE" in op.name:
+            last = arg
+            texts.append(arg)
+        elif op.stack_after:
+            last = None  # anything else pushed: not a string to remember
+    return texts
+
+
+def _sha256(text: str) -> bool:
+    return len(text) == 64 and all(c in "0123456789abcdef" for c in text)
 
 
 def cache_folder(source: Path) -> Path:
@@ -292,8 +384,9 @@ def warm_kernels(env: dict[str, str], log_dir: Path) -> list[subprocess.Popen]:
     """
     if kernels_cached():
         return []
-    logs = [log_dir / f"compile-{i}.log" for i in range(1, len(COMPILE) + 1)]
-    return [popen([sys.executable, "-c", code], out, env) for code, out in zip(COMPILE, logs)]
+    parts = compile_parts(cores())
+    logs = [log_dir / f"compile-{i}.log" for i in range(1, len(parts) + 1)]
+    return [popen([sys.executable, "-c", code], out, env) for code, out in zip(parts, logs)]
 
 
 def await_compile(warms: list[subprocess.Popen], procs: dict[str, Child], timeout: float) -> None:

@@ -142,24 +142,59 @@ time.sleep(60)
                 pass
 
 
-def test_a_kernel_cache_of_another_python_is_not_warm(tmp_path, monkeypatch):
-    # Issue 35, item 9: any cache index file counted as warm, whatever Python wrote it.
+def test_a_kernel_cache_of_another_python_or_cpu_is_not_warm(tmp_path, monkeypatch):
+    # Issue 35, item 9: any cache index file counted as warm, whatever Python or CPU wrote it.
+    # The real indexes of this checkout (compiled as the session began), copied under each tag.
     import importlib.util
+    import shutil
     import sys
     from pathlib import Path
 
-    from platoon.runtime.processes import COMPILED, cache_folder, kernels_cached
+    from platoon.runtime.processes import COMPILED, cache_folder, cpu_target, index_targets, kernels_cached
 
+    here = f"py{sys.version_info.major}{sys.version_info.minor}"
+    sources = [Path(importlib.util.find_spec(m).origin) for m in COMPILED]
+    real = {s: list(cache_folder(s).glob(f"{s.stem}.*.{here}.nbi")) for s in sources}
+    assert all(real.values()) and kernels_cached()
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     assert not kernels_cached()
-    here = f"py{sys.version_info.major}{sys.version_info.minor}"
     for tag in ("py39", here):
-        for module in COMPILED:
-            source = Path(importlib.util.find_spec(module).origin)
+        for source, indexes in real.items():
             folder = cache_folder(source)
             folder.mkdir(parents=True, exist_ok=True)
-            (folder / f"{source.stem}.kernel-1.{tag}.nbi").write_bytes(b"")
+            for index in indexes:
+                shutil.copy(index, folder / index.name.replace(here, tag))
         assert kernels_cached() == (tag == here), tag
+    held = {t[1] for ix in real.values() for i in ix for t in index_targets(i)}
+    assert cpu_target()[1] in held
+    other = next(c for c in ("nehalem", "haswell", "skylake-avx512", "znver3") if c not in held)
+    monkeypatch.setenv("NUMBA_CPU_NAME", other)
+    assert not kernels_cached(), other  # compiled for other CPUs only: the controllers would compile
+
+
+def test_a_cache_index_is_read_as_numba_reads_it(tmp_path):
+    # The oracle: numba's own unpickling of the index (its entries' codegen magic tuples), for a
+    # kernel compiled for two CPUs in two processes.
+    import ast
+    import sys
+
+    from platoon.runtime.processes import index_targets
+
+    (tmp_path / "k.py").write_text("import numba\n@numba.njit(cache=True)\ndef f(x):\n    return x + 1\n")
+    for cpu in ("generic", "haswell"):
+        env = {**os.environ, "NUMBA_CPU_NAME": cpu, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+        subprocess.run(
+            [sys.executable, "-c", "import k; k.f(1); k.f(1.5)"], cwd=tmp_path, env=env, check=True
+        )
+    (index,) = (tmp_path / "cache").rglob("*.nbi")
+    reader = "import numba, pickle, sys\nf = open(sys.argv[1], 'rb'); pickle.load(f)\n"
+    reader += "print(repr(sorted({k[1] for k in pickle.loads(f.read())[1]})))"
+    out = subprocess.run(
+        [sys.executable, "-c", reader, str(index)], capture_output=True, text=True, check=True
+    )
+    want = set(ast.literal_eval(out.stdout))
+    assert {t[1] for t in want} == {"generic", "haswell"}
+    assert index_targets(index) == want
 
 
 def test_a_recorder_still_writing_after_the_run_is_waited_for_not_ended(tmp_path):
@@ -181,3 +216,20 @@ def test_a_recorder_still_writing_after_the_run_is_waited_for_not_ended(tmp_path
     took = time.monotonic() - t0
     assert recorder.returncode == 0 and out.stat().st_size == 25  # it wrote to its end, by itself
     assert ended == ["viewer"] and idle.returncode != 0 and 2.0 < took < 6.0, (ended, took)
+
+
+def test_the_kernels_compile_in_as_many_processes_as_there_are_cpus_to_use(tmp_path):
+    # Issue 35, item 9: the compile was split in two whatever the CPUs this process may use.
+    import sys
+
+    from platoon.runtime.processes import COMPILE, compile_parts
+
+    assert compile_parts(2) == list(COMPILE) == compile_parts(64)
+    (one,) = compile_parts(1)
+    assert all(part in one for part in COMPILE)  # every part, one after another
+    # Under an affinity of one CPU (as `taskset -c 0` or a container's cpuset gives it):
+    probe = "import os; os.sched_setaffinity(0, {0})\n"
+    probe += "from platoon.runtime.processes import compile_parts, cores\n"
+    probe += "print(cores(), len(compile_parts(cores())))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1"]
