@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -25,6 +26,12 @@ if TYPE_CHECKING:
     from platoon.io.transport import Bus
 
 log = logging.getLogger("agents")
+
+
+def _to_log(line: str) -> None:
+    """Write ``line`` to this node's log (its stderr), whatever the log level."""
+    sys.stderr.write(line)
+    sys.stderr.flush()
 
 
 @dataclass(frozen=True)
@@ -104,6 +111,7 @@ class NodeContext:
             tls = client_tls(self.tls_dir)
         bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
         bus.announce = encode(self.provenance(name))
+        bus.report = _to_log  # the launcher checks the recording against what each node sent
         if self.joining:
             bus.after_ready = self._over_already
         if not self.agreed:

@@ -110,6 +110,7 @@ def run(
         keep=keep,
     )
     nodes = Provenance(cfg, keys, metadata)
+    received: dict[str, int] = {}  # per key, what was written: checked against what was sent
     try:
         sub = bus.subscribe(keys.all, size=1 << 20)
         bus.ready()
@@ -128,6 +129,7 @@ def run(
             key, payload = sample
             if len(payload) > MAX_PAYLOAD:
                 continue  # oversized: not recorded
+            received[key] = received.get(key, 0) + 1
             try:
                 msg = decode(payload)
             except ValueError:
@@ -141,6 +143,7 @@ def run(
                 done_at = time.monotonic()
     finally:
         rec.add_metadata("nodes", nodes.record())
+        rec.add_metadata("received", {k: str(n) for k, n in sorted(received.items())})
         rec.finish()
 
 

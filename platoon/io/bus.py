@@ -21,7 +21,9 @@ from platoon.errors import UsageError
 from platoon.io.messages import Keys
 from platoon.io.transport import Inbox, Sample
 
-__all__ = ["free_port", "make_config", "open_router", "open_client", "Inbox", "ZenohBus"]
+__all__ = [
+    "free_port", "make_config", "open_router", "open_client", "Inbox", "ZenohBus", "read_sent", "sent_line",
+]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +154,10 @@ class ZenohBus:
         self.after_ready: Callable[[ZenohBus], None] | None = None
         #: what this node is (a ``node`` message), sent once before its first put; None: nothing
         self.announce: bytes | None = None
+        #: messages put, per key (what the recording must hold: :func:`sent_line`)
+        self.sent: dict[str, int] = {}
+        #: where the counts go as the bus closes (a launched node's log); None: nowhere
+        self.report: Callable[[str], object] | None = None
 
     def ready(self) -> None:
         """Declare the liveliness token: call it once every subscriber is declared.
@@ -191,7 +197,9 @@ class ZenohBus:
         if self.announce is not None:
             note, self.announce = self.announce, None
             self._publisher(self.keys.node(self.name)).put(note)
+            self.sent[self.keys.node(self.name)] = 1
         self._publisher(key).put(payload)
+        self.sent[key] = self.sent.get(key, 0) + 1
 
     def serve_latest(self, key: str) -> Callable[[bytes], None]:
         """Answer queries on ``key`` with the newest payload put there by this node.
@@ -281,4 +289,28 @@ class ZenohBus:
                 thing.undeclare()
             except zenoh.ZError as exc:  # already gone with a session that broke
                 log.debug("undeclare on closing: %s", exc)
-        self.session.close()
+        self.session.close()  # what was put is delivered (or the router is gone) by now
+        if self.report is not None:
+            self.report(sent_line(self.name, self.sent))
+
+
+#: How a node's log line of its sent counts begins (:func:`sent_line`, :func:`read_sent`).
+SENT_MARK = "platoon-sent "
+
+
+def sent_line(name: str, sent: dict[str, int]) -> str:
+    """The line a launched node ends its log with: the messages it put, per key."""
+    return SENT_MARK + json.dumps({"node": name, "sent": sent}, separators=(",", ":")) + "\n"
+
+
+def read_sent(log_text: str) -> dict[str, dict[str, int]]:
+    """Node -> its sent counts, from a log's :func:`sent_line` lines (the newest per node wins)."""
+    out: dict[str, dict[str, int]] = {}
+    for line in log_text.splitlines():
+        if line.startswith(SENT_MARK):
+            try:
+                msg = json.loads(line[len(SENT_MARK) :])
+                out[str(msg["node"])] = {str(k): int(v) for k, v in msg["sent"].items()}
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue  # a line cut short by a kill: no counts from it
+    return out

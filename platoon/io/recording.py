@@ -33,7 +33,7 @@ from platoon.io.messages import SCHEMAS, loads, per_robot, schema_for_key
 if TYPE_CHECKING:
     from platoon.io.scene import Derived, SceneBuilder
 
-__all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "ChannelInfo"]
+__all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "recorded_counts", "ChannelInfo"]
 
 log = logging.getLogger(__name__)
 
@@ -391,3 +391,22 @@ def read_recording(path: str | Path) -> Recording:
         state["ended"] = False
     rec.truncated = not state["ended"]
     return rec
+
+
+def recorded_counts(path: str | Path) -> dict[str, int] | None:
+    """The messages the recorder wrote, per key (its ``received`` record); None if it has none.
+
+    Read from the file's summary (the library's metadata index), not its messages: a finished
+    file answers in milliseconds.  A file cut short, or one recorded before the record was
+    kept, has none.
+    """
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            for meta in make_reader(f).iter_metadata():
+                if meta.name == "received":
+                    return {k: int(v) for k, v in meta.metadata.items()}
+    except (OSError, McapError, ValueError, struct.error):
+        return None
+    return None

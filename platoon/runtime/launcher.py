@@ -19,8 +19,10 @@ from pathlib import Path
 
 from platoon.config import Config
 from platoon.control.registry import check_plugins
+from platoon.io.bus import read_sent
 from platoon.io.graph import RunGraph, Unit, run_graph
 from platoon.io.messages import Keys, encode
+from platoon.io.recording import recorded_counts
 from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
@@ -177,6 +179,8 @@ def launch(
         finish(result, procs, grace, router)
         if server is not None:
             server.close()
+        if not result.interrupted and "recorder" not in result.restarted:
+            result.unrecorded = unrecorded(paths.logs, result.recording)
         result.ended_at = time.monotonic()
         result.wall_time = result.ended_at - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
@@ -233,6 +237,28 @@ def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], 
             procs["world"].wait(timeout=1.5)
         except subprocess.TimeoutExpired:
             pass
+
+
+def unrecorded(logs: Path, recording: Path) -> dict[str, int]:
+    """Messages the run's nodes say they sent that its recording does not hold, per key.
+
+    Each node ends its log with its counts (:func:`platoon.io.bus.sent_line`), the recorder's
+    file with what it wrote (:func:`platoon.io.recording.recorded_counts`).  A node killed
+    said nothing (nothing to check); a file with no counts (cut short: reported as such) none.
+    """
+    written = recorded_counts(recording)
+    if written is None:
+        return {}
+    sent: dict[str, int] = {}
+    for path in sorted(logs.glob("*.log")):
+        try:
+            text = path.read_text(errors="replace")
+        except OSError:
+            continue
+        for counts in read_sent(text).values():
+            for key, n in counts.items():
+                sent[key] = sent.get(key, 0) + n
+    return {k: n - written.get(k, 0) for k, n in sorted(sent.items()) if n > written.get(k, 0)}
 
 
 def _writing(recording: Path) -> Callable[[str], bool]:

@@ -65,6 +65,8 @@ class LaunchResult:
     kept: Recording | None = None
     #: the run was ended for taking longer than its time limit (the one-process engine's ``timeout``)
     timed_out: bool = False
+    #: key -> messages its nodes said they sent that the recording does not hold (none: {})
+    unrecorded: dict[str, int] = field(default_factory=dict)
     #: node -> what it said was wrong as it failed (a controller's fault, :mod:`platoon.control.checks`)
     errors: dict[str, str] = field(default_factory=dict)
 
@@ -568,4 +570,8 @@ def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
         return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
     if res.failed:
         return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
+    if res.unrecorded:
+        lost = ", ".join(f"{k.removeprefix(f'platoon/{res.run}/')} {n}" for k, n in res.unrecorded.items())
+        n = sum(res.unrecorded.values())
+        return 1, f"run {res.run}: the recording lacks {n} messages its nodes sent ({lost}); logs in {logs}"
     return (0, "") if res.ok else (1, f"run {res.run} failed ({res.done.get('reason')}); logs in {logs}")
