@@ -30,8 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from platoon.config import Config, config_differences, config_from_dict
+from platoon.control.checks import problem
 from platoon.control.protocol import Decision, Observation
-from platoon.errors import UsageError
+from platoon.errors import ControllerError, UsageError
 from platoon.io.auth import read_credential
 from platoon.io.bus import ZenohBus
 from platoon.io.follower import ChainFeed, Follower, RadioFeed
@@ -165,13 +166,22 @@ class Node:
         ``d_des`` [m] is the distance it aims for (what the report measures spacing against);
         ``plan`` its predicted positions (N, 2) or poses (N, 3) over a horizon, world frame: sent
         over the radio, before the command, when someone hears it (a follower that sends none
-        is heard as having no plan).
+        is heard as having no plan).  What a launched controller's decision is checked for
+        (:func:`platoon.control.checks.problem`: finite wheel speeds, ``d_des > 0``, a plan's
+        shape) is checked here: a :class:`~platoon.errors.ControllerError` naming the robot and
+        tick, and nothing sent.
         """
         follower = self._followers.get(obs.robot)
         if follower is None:  # commanding without observations(): a follower of its own
             follower = self._followers[obs.robot] = Follower(self.config, obs.robot)
-        diag = {"solve_ms": 0.0, **(diagnostics or {})}
-        sent, cmd, diag = follower.answer(obs, Decision((omega_l, omega_r), d_des, diag, plan))
+        decision = Decision((omega_l, omega_r), d_des, diagnostics if diagnostics is not None else {}, plan)
+        # The checks a launched controller's decisions get (nothing sent if one fails).
+        wrong = problem(decision, self.config.for_robot(obs.robot).mpc.horizon)
+        if wrong is not None:
+            where = f"{obs.robot}'s command at tick {obs.tick} (t = {obs.t:g} s)"
+            raise ControllerError(f"{where}: {wrong.replace('returned ', '', 1)}", obs.robot, obs.tick)
+        diag = {"solve_ms": 0.0, **decision.diagnostics}
+        sent, cmd, diag = follower.answer(obs, Decision(decision.omega, d_des, diag, plan))
         if sent is not None:
             self.bus.put(self.keys.plan(obs.robot), encode(sent))
         self.bus.put(self.keys.cmd(obs.robot), encode(cmd))

@@ -124,7 +124,9 @@ with connect("controller-f2", run=run, endpoint=endpoint, auth=auth) as node:
     for obs in node.observations("f2"):
         heard += "f1" in obs.extra.get("plans", {})
         me = obs.latest("f2")
-        plan = None if me is None else [[me["x"], me["y"]]] * 5  # it stands still, and says so
+        # It stands still, and says so, over its horizon (longer plans are refused, as a
+        # launched controller's are: radio/ready's size is bounded by it).
+        plan = None if me is None else [[me["x"], me["y"]]] * node.config.mpc.horizon
         node.command(obs, 0.0, 0.0, d_des=0.17, plan=plan)
 print(heard)
 """
@@ -145,3 +147,34 @@ def test_an_sdk_follower_hears_the_radio_and_its_plans_reach_whom_hears_it(tmp_p
     assert len(f3) == ticks and sum(d["fallback"] is False for d in f3) >= ticks - 3
     readies = [r for r in rec.topic("radio/ready") if not r.get("final")]
     assert len(readies) == ticks and readies[-1]["missing"] == 0
+
+
+CHECKED = """
+import sys
+from platoon.errors import ControllerError
+from platoon.runtime.sdk import connect
+
+run, endpoint, auth = sys.argv[1:4]
+with connect("controller-f1", run=run, endpoint=endpoint, auth=auth) as node:
+    for obs in node.observations("f1"):
+        if obs.tick == 3:
+            for bad in (dict(d_des=-1.0), dict(d_des=0.17, plan=[[0.0, 0.0, 0.0, 0.0]])):
+                try:
+                    node.command(obs, 0.0, 0.0, **bad)
+                except ControllerError as exc:
+                    print(exc, exc.robot, exc.tick)
+        node.command(obs, 0.0, 0.0, d_des=0.17)
+"""
+
+
+def test_an_sdk_command_is_checked_as_a_launched_controllers_decision(tmp_path, background_run):
+    # Issue 35: the SDK checked only that the wheel speeds were finite.
+    over = ["platoon.followers=1", "sim.duration=1.0"]
+    run = background_run(over, "sdkcheck", external=("controller-f1",))
+    res, out = attend(run, ["-c", CHECKED, run.run_id, run.endpoint, str(run.credential("controller-f1"))])
+    assert res.ok, res
+    lines = out.strip().splitlines()
+    assert len(lines) == 2 and all(line.startswith("f1's command at tick 3") for line in lines), lines
+    assert "d_des = -1.0" in lines[0] and "plan of shape (1, 4)" in lines[1] and lines[1].endswith("f1 3")
+    cmds = read_recording(res.recording).topic("cmd/f1")  # nothing sent by the refused ones
+    assert [c["tick"] for c in cmds] == list(range(round(1.0 / load_config(None, over).mpc.Ts)))
