@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -15,14 +16,35 @@ from platoon.problem.obstacles import clearance, obstacles_from
 
 __all__ = [
     "follower_metrics",
+    "common_metrics",
+    "yardstick",
     "string_stability",
     "summary",
     "ground_truth_safety",
     "path_deviation",
     "FOLLOWER_METRICS",
+    "COMMON_METRICS",
 ]
 
-#: The keys of each follower's figures in :func:`follower_metrics` (and metrics.json).
+#: The figures every follower is judged by alike, whatever its controller declares
+#: (:func:`common_metrics`): the run's spacing policy, the leader's path, smoothness, spread.
+COMMON_METRICS = (
+    "common_spacing_error_rms_m",
+    "common_spacing_error_peak_m",
+    "common_tracking_error_rms_m",
+    "common_gap_std_m",
+    "common_path_rms_m",
+    "common_domega_rms",
+    "common_domega_max",
+    "common_wheel_accel_rms",
+)
+
+#: The figures measured against each controller's own declared d_des (not comparable across kinds).
+OWN_D_DES = ("rms_tracking_error_m", "spacing_error_rms_m", "spacing_error_peak_m")
+
+#: The keys of each follower's figures in :func:`follower_metrics` and :func:`summary` (and
+#: metrics.json).  ``rms_tracking_error_m`` and ``spacing_error_*`` are measured against the
+#: controller's own declared ``d_des``; the ``common_*`` ones against one yardstick for all.
 FOLLOWER_METRICS = (
     "rms_tracking_error_m",
     "min_gap_m",
@@ -44,6 +66,7 @@ FOLLOWER_METRICS = (
     "spacing_error_peak_m",
     "collisions",
     "saturated_commands",
+    *COMMON_METRICS,
 )
 
 
@@ -203,15 +226,7 @@ def _gaps_and_errors(
     om = np.array([[cmds[k]["omega_l"], cmds[k]["omega_r"]] for k in ticks]).reshape(-1, 2)
     t_cmd = np.array([cmds[k]["t"] for k in ticks], dtype=float)
     t_tick = np.round(ticks * Ts, 6)
-    here, me = own.at(t_tick)
-    there, ahead = _ahead(truth, pred_at, t_tick)
-    both = here & there
-    d = ahead[both, :2] - me[both, :2]
-    dist = np.hypot(d[:, 0], d[:, 1])
-    heading = np.column_stack([np.cos(me[both, 2]), np.sin(me[both, 2])])
-    e = np.where((dist > 1e-9)[:, None], d / np.where(dist > 1e-9, dist, 1.0)[:, None], heading)
-    pe = ahead[both, :2] - d_des(t_tick[both])[:, None] * e
-    errs = np.hypot(*(me[both, :2] - pe).T)
+    errs = _tracking(own, truth, pred_at, t_tick, d_des)
     omega_over, gap_over = 0.0, 0.0
     if decel_start is not None and len(om):
         after = t_cmd >= decel_start
@@ -306,6 +321,99 @@ def string_stability(
     }
 
 
+def yardstick(rec: Recording) -> dict[str, tuple[float, float]]:
+    """Per follower, the run's spacing policy: (d_safe + margin + eps [m], headway [s]).
+
+    The common desired distance is ``base + headway * v``, v the follower's true speed: what the
+    run's config asks of every follower, not what its controller declares.  The margin is the
+    config's (``Config.margin()``, per robot); a recorded config that no longer loads gives
+    none (0 m).
+    """
+    from platoon.config import config_from_dict
+    from platoon.errors import ConfigError
+
+    raw, names = rec.config, [n for n in rec.robots("cmd") if n != "leader"]
+    plat, mpc = raw.get("platoon", {}), raw.get("mpc", {})
+    headway = float(plat.get("headway", 0.0)) if plat.get("spacing") == "time_gap" else 0.0
+    try:
+        cfg = config_from_dict(raw, "the recorded config")
+    except (ConfigError, ValueError, TypeError, KeyError):
+        base = float(mpc.get("d_safe", 0.15)) + float(mpc.get("eps", 0.006))
+        return {n: (base, headway) for n in names}
+    out = {}
+    for n in names:
+        mine = cfg.for_robot(n)
+        out[n] = (mine.mpc.d_safe + mine.margin() + mine.mpc.eps, headway)
+    return out
+
+
+def common_metrics(
+    rec: Recording, truth: Truth, Ts: float, path: dict[str, float] | None = None
+) -> dict[str, dict[str, float]]:
+    """Per follower, the :data:`COMMON_METRICS`: one yardstick for every controller.
+
+    Spacing and tracking against the run's spacing policy (:func:`yardstick`, v from ground
+    truth), the gap's spread (std of the ground-truth gap to the predecessor in force), the RMS
+    distance from the leader's path (:func:`path_deviation`), and the wheel commands'
+    smoothness: RMS and max change per step [rad/s], RMS wheel acceleration [rad/s^2].  Gaps and
+    spreads from t >= 2 s on (after the start-up transient, as :func:`string_stability`).
+    """
+    path = path if path is not None else path_deviation(rec, truth)
+    nan = float("nan")
+    out: dict[str, dict[str, float]] = {}
+    for n, (base, headway) in yardstick(rec).items():
+        own = truth.get(n, Track.of([]))
+        pred_at = predecessor_in_force(rec, n)
+        found, lead = _ahead(truth, pred_at, own.t)
+        v = _speed(own)
+        gap_t, gaps = own.t[found], np.hypot(*(own.pose[found, :2] - lead[found, :2]).T)
+        late = gap_t >= 2.0 - 1e-9
+        spacing = gaps[late] - (base + headway * v[found][late])
+        cmds = _by_tick(rec.topic(f"cmd/{n}"))
+        om = np.array([[c["omega_l"], c["omega_r"]] for _, c in sorted(cmds.items())]).reshape(-1, 2)
+        dom = np.diff(om, axis=0)
+        t_tick = np.round(np.array(sorted(cmds), dtype=float) * Ts, 6)
+        errs = _tracking(own, truth, pred_at, t_tick, partial(_policy, base, headway, own.t, v))
+        out[n] = {
+            "common_spacing_error_rms_m": float(np.sqrt(np.mean(spacing**2))) if len(spacing) else nan,
+            "common_spacing_error_peak_m": float(np.abs(spacing).max()) if len(spacing) else nan,
+            "common_tracking_error_rms_m": float(np.sqrt(np.mean(errs**2))) if len(errs) else nan,
+            "common_gap_std_m": float(np.std(gaps[late])) if late.any() else nan,
+            "common_path_rms_m": float(path.get(n, nan)),
+            "common_domega_rms": float(np.sqrt(np.mean(dom**2))) if len(dom) else 0.0,
+            "common_domega_max": float(np.abs(dom).max()) if len(dom) else 0.0,
+            "common_wheel_accel_rms": float(np.sqrt(np.mean((dom / Ts) ** 2))) if len(dom) else 0.0,
+        }
+    return out
+
+
+def _policy(base: float, headway: float, t_true: np.ndarray, v: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The run's desired distance [m] at times ``t``: ``base + headway * v``, v the true speed."""
+    return base + headway * (np.interp(t, t_true, v) if len(t_true) else np.zeros(len(t)))
+
+
+def _speed(track: Track) -> np.ndarray:
+    """A robot's true forward speed [m/s] at each of its samples, never below 0 (as d_des takes it)."""
+    if len(track.t) < 2:
+        return np.zeros(len(track.t))
+    vx, vy = (np.gradient(track.pose[:, i], track.t) for i in (0, 1))
+    th = track.pose[:, 2]
+    return np.maximum(0.0, vx * np.cos(th) + vy * np.sin(th))
+
+
+def _tracking(own: Track, truth: Truth, pred_at, t_tick: np.ndarray, d_at) -> np.ndarray:
+    """The distance [m] at each tick from a follower to the point ``d_at(t)`` behind its predecessor."""
+    here, me = own.at(t_tick)
+    there, ahead = _ahead(truth, pred_at, t_tick)
+    both = here & there
+    d = ahead[both, :2] - me[both, :2]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    heading = np.column_stack([np.cos(me[both, 2]), np.sin(me[both, 2])])
+    e = np.where((dist > 1e-9)[:, None], d / np.where(dist > 1e-9, dist, 1.0)[:, None], heading)
+    pe = ahead[both, :2] - np.asarray(d_at(t_tick[both]))[:, None] * e
+    return np.hypot(*(me[both, :2] - pe).T)
+
+
 def leader_events(rec: Recording) -> list[dict[str, Any]]:
     """The leader path's events (``{"t", "name"}``) as the recording holds them.
 
@@ -327,10 +435,17 @@ def summary(rec: Recording) -> dict[str, Any]:
     decel = next((e["t"] for e in leader_events(rec) if e["name"] == "decel_start"), None)
     truth = _chain_truth(rec, rec.robots("cmd"))  # every world pose, decoded once for both
     d_safe, eps = mpc.get("d_safe", 0.15), mpc.get("eps", 0.006)
+    Ts = mpc.get("Ts", 0.11)
+    followers = follower_metrics(rec, d_safe, eps, Ts, decel, truth=truth)
+    path = path_deviation(rec, truth)
+    common = common_metrics(rec, truth, Ts, path)
     return {
-        "followers": follower_metrics(rec, d_safe, eps, mpc.get("Ts", 0.11), decel, truth=truth),
-        "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=mpc.get("Ts", 0.11)),
-        "ground_truth": {**ground_truth_safety(rec, truth), "path_rms_m": path_deviation(rec, truth)},
+        "followers": {n: {**m, **common.get(n, {})} for n, m in followers.items()},
+        "string_stability": string_stability(rec, d_safe, eps, truth=truth, Ts=Ts),
+        "yardstick": {n: {"base_m": b, "headway_s": h} for n, (b, h) in yardstick(rec).items()},
+        # Which figures are measured against what (the report's and the tables' "own"/"common").
+        "measured_against": {"own_d_des": list(OWN_D_DES), "common": list(COMMON_METRICS)},
+        "ground_truth": {**ground_truth_safety(rec, truth), "path_rms_m": path},
         "run": rec.run,
         "truncated": rec.truncated,
         "decel_start": decel,

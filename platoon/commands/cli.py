@@ -473,12 +473,14 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
         f"{_controller(cfg)}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall, "
         f"{res.running_s:.2f} s running"
     )
-    columns = ["robot", "RMS err [m]", "min gap [m]", "final gap [m]", "max |omega| [rad/s]",
-               "infeasible steps", "solve med [ms]", "solve p99 [ms]"]  # fmt: skip
+    # "own": against the controller's declared d_des; "common": the run's yardstick, alike for all.
+    columns = ["robot", "RMS err, own [m]", "spacing RMS, common [m]", "min gap [m]", "final gap [m]",
+               "max |omega| [rad/s]", "infeasible steps", "solve med [ms]", "solve p99 [ms]"]  # fmt: skip
     rows = [
         [
             name,
             f"{m['rms_tracking_error_m']:.4f}",
+            f"{m['common_spacing_error_rms_m']:.4f}",
             f"{m['min_gap_m']:.4f}",
             f"{m['final_gap_m']:.4f}",
             f"{m['max_abs_omega']:.3f}",

@@ -315,6 +315,7 @@ def _report(
     out: Path, summary: list[dict[str, Any]], varied: list[str], metrics: list[str], redraw: bool
 ) -> None:
     """The summary table (printed and summary.md) and, when rows changed, one figure per metric."""
+    from platoon.studies.sweep import LEGEND
 
     def fmt(v: float) -> str:
         return "NaN" if not math.isfinite(v) else f"{v:.4g}"
@@ -331,7 +332,7 @@ def _report(
     print_tables("sweep summary (successful runs; std with ddof = 1)", head, table)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in table]
-    (out / "summary.md").write_text("# Sweep summary\n\n" + "\n".join(lines) + "\n")
+    (out / "summary.md").write_text("# Sweep summary\n\n" + "\n".join(lines) + "\n\n" + LEGEND + "\n")
     if not redraw and (out / "figures").exists():
         return
     import matplotlib

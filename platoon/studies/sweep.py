@@ -45,18 +45,29 @@ __all__ = [
     "summarise",
     "FIXED_COLUMNS",
     "DEFAULT_METRICS",
+    "LEGEND",
 ]
 
 #: The columns every results.csv starts with; grid keys, metrics, log and recording follow.
 FIXED_COLUMNS = ["run_id", "seed", "status", "engine", "wall_s", "speed", "hash"]
-#: Metrics the summary shows when ``--metrics`` does not say.
+#: Metrics the summary shows when ``--metrics`` does not say: the common yardstick's
+#: (``common_*``, :data:`platoon.analysis.metrics.COMMON_METRICS`), so that kinds of controller
+#: compare alike, the worst true gap and the string's growth.
 DEFAULT_METRICS = [
     "min_gap_m_min",
-    "rms_tracking_error_m_mean",
-    "max_abs_domega_max",
-    "omega_overshoot_max",
+    "common_spacing_error_rms_m_mean",
+    "common_gap_std_m_mean",
+    "common_path_rms_m_mean",
+    "common_domega_rms_mean",
     "max_peak_ratio",
 ]
+#: What a summary says of which metric measures what (summary.md's legend).
+LEGEND = (
+    "`common_*`: every follower against one yardstick, whatever its controller declares (the run's "
+    "spacing policy d_safe + margin + eps + h·v with v the true speed, the leader's path, the "
+    "gap's std, the wheel commands' steps). `rms_tracking_error_m`, `spacing_error_*`: against "
+    "each controller's own declared d_des (not comparable across kinds)."
+)
 STABILITY = ["max_peak_ratio", "max_rms_ratio"]
 
 

@@ -19,7 +19,7 @@ import pytest
 
 from platoon.analysis.metrics import summary
 from platoon.io.recording import read_recording
-from platoon.studies.sweep import SweepSpec, parse_seeds, points
+from platoon.studies.sweep import DEFAULT_METRICS, SweepSpec, parse_seeds, points
 
 pytestmark = pytest.mark.slow
 
@@ -120,8 +120,11 @@ def test_a_sweep_is_real_runs_whose_rows_are_their_reports(local):
                 assert close(r[f"{key}_{agg}"], float(value)), (key, agg, r[f"{key}_{agg}"], value)
         assert r["max_peak_ratio"] == "NaN"  # one follower: no ratio along a chain
         assert read_recording(r["recording"]).config["mpc"]["horizon"] == int(r["mpc.horizon"])
-    assert (out / "summary.md").read_text().count("mpc.horizon=") == 2
-    assert len(list((out / "figures").glob("*.png"))) == 5
+    md = (out / "summary.md").read_text()
+    assert md.count("mpc.horizon=") == 2
+    # Kinds compare on the common yardstick by default, and the summary says which is which.
+    assert "common_spacing_error_rms_m_mean mean" in md and "own declared d_des" in md
+    assert len(list((out / "figures").glob("*.png"))) == len(DEFAULT_METRICS)
 
 
 def test_the_same_sweep_again_runs_nothing(local):
