@@ -570,5 +570,48 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if "sweep" in data:
         raise ConfigError(f"{path}: a sweep spec, not a run config")
     # Robots are checked against the platoon once the overrides are in (one may add followers).
-    cfg = _apply(Config(), _flatten(data, str(path)), str(path))
-    return check_robots(_overrides(cfg, overrides), f"{path} with --set" if overrides else str(path))
+    flat = _flatten(data, str(path))
+    cfg = _apply(Config(), flat, str(path))
+    source = f"{path} with --set" if overrides else str(path)
+    given = set(flat) | {parse_override(o)[0] for o in overrides or []}
+    return wheel_limits(check_robots(_overrides(cfg, overrides), source), given, source)
+
+
+def wheel_limits(cfg: Config, given: set[str], source: str) -> Config:
+    """Each controller's wheel limits within its robot's: unset ones follow ``robot.omega_max``.
+
+    ``mpc.omega_min``/``omega_max`` not given default to ∓ ``robot.omega_max``; a robot's own
+    ``[robots.<name>.robot] omega_max`` tightens the limits it inherits unless its own
+    ``[robots.<name>.mpc]`` gives them.  A limit given looser than its robot's wheels is refused
+    (the world would clip what the controller plans).  Applied as a config is loaded, not to a
+    recorded one: a recording replays with the limits it recorded.
+    """
+    w = cfg.robot.omega_max
+    mpc = {k: v for k, v in (("omega_max", w), ("omega_min", -w)) if f"mpc.{k}" not in given}
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, **mpc))
+    _looser(cfg.mpc.omega_min, cfg.mpc.omega_max, w, "mpc", "robot.omega_max", source)
+    robots = {(r, k): v for r, k, v in cfg.robots}
+    for n in robot_names(cfg.platoon.followers):
+        own = cfg._own(n)
+        wn = own.robot.omega_max
+        if (n, "mpc.omega_max") not in robots and own.mpc.omega_max > wn:
+            robots[(n, "mpc.omega_max")] = wn
+        if (n, "mpc.omega_min") not in robots and own.mpc.omega_min < -wn:
+            robots[(n, "mpc.omega_min")] = -wn
+        lo, hi = (
+            robots.get((n, "mpc.omega_min"), own.mpc.omega_min),
+            robots.get((n, "mpc.omega_max"), own.mpc.omega_max),
+        )
+        _looser(lo, hi, wn, f"robots.{n}.mpc", f"{n}'s robot.omega_max", source)
+    return dataclasses.replace(cfg, robots=tuple((r, k, v) for (r, k), v in sorted(robots.items())))
+
+
+def _looser(lo: float, hi: float, wheels: float, where: str, what: str, source: str) -> None:
+    if hi > wheels + 1e-12:
+        raise ConfigError(
+            f"{source}: {where}.omega_max: {hi:g} is looser than {what} = {wheels:g} (give at most it)"
+        )
+    if lo < -wheels - 1e-12:
+        raise ConfigError(
+            f"{source}: {where}.omega_min: {lo:g} is looser than -{what} = {-wheels:g} (give at least it)"
+        )

@@ -1,8 +1,10 @@
+import math
+import re
 import tomllib
 
 import pytest
 
-from platoon.config import DEFAULT_CONFIG, ConfigError, load_config, parse_override
+from platoon.config import DEFAULT_CONFIG, ConfigError, config_from_dict, load_config, parse_override
 
 
 def test_default_config_is_table1():
@@ -169,3 +171,35 @@ def test_a_robots_table_may_come_before_the_followers_that_hold_it(tmp_path):
     assert load_config(path, ["platoon.followers=5"]).for_robot("f5").robot.r == 0.025
     with pytest.raises(ConfigError, match=r"five\.toml: robots\.f5: no such robot"):
         load_config(path)
+
+
+def test_a_robots_controller_keeps_within_its_own_wheels_unless_told_looser():
+    # Issue 36, item 6: robots.f2.robot.omega_max = 4 left f2's MPC at paper.toml's ±2 pi.
+    cfg = load_config(None, ["platoon.followers=3", "robots.f2.robot.omega_max=4"])
+    f2, f1 = cfg.for_robot("f2"), cfg.for_robot("f1")
+    assert (f2.mpc.omega_min, f2.mpc.omega_max) == (-4.0, 4.0)
+    assert (f1.mpc.omega_min, f1.mpc.omega_max) == (-2 * math.pi, 2 * math.pi)
+    tighter = load_config(
+        None, ["platoon.followers=3", "robots.f2.robot.omega_max=4", "robots.f2.mpc.omega_max=3"]
+    )
+    assert tighter.for_robot("f2").mpc.omega_max == 3.0 and tighter.for_robot("f2").mpc.omega_min == -4.0
+    for over, key in (
+        (
+            ["robots.f2.robot.omega_max=4", "robots.f2.mpc.omega_max=5"],
+            "robots.f2.mpc.omega_max: 5 is looser",
+        ),
+        (
+            ["robots.f2.robot.omega_max=4", "robots.f2.mpc.omega_min=-4.5"],
+            "robots.f2.mpc.omega_min: -4.5 is looser",
+        ),
+        (["robot.omega_max=3"], "mpc.omega_max: 6.28319 is looser than robot.omega_max = 3"),
+        (["mpc.omega_max=7"], "mpc.omega_max: 7 is looser"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(key)):
+            load_config(None, ["platoon.followers=3", *over])
+    # Unset limits follow the wheels (a config that gives none).
+    assert load_config(None, ["robot.omega_max=3", "mpc.omega_max=3", "mpc.omega_min=-3"]).mpc.omega_max == 3
+    # A recorded config is taken as it was recorded (older recordings replay with their limits).
+    old = load_config(None, ["platoon.followers=3"]).to_dict()
+    old["robots"] = {"f2": {"robot": {"omega_max": 4.0}}}
+    assert config_from_dict(old).for_robot("f2").mpc.omega_max == 2 * math.pi

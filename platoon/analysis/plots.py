@@ -83,6 +83,14 @@ class _Sheet:
         self.paths.append(p)
 
 
+def wheel_limits(config: dict, robot: str) -> tuple[float, float]:
+    """``robot``'s controller's wheel limits [rad/s] in a recorded config: its own, else the run's."""
+    mpc = config.get("mpc", {})
+    own = config.get("robots", {}).get(robot, {}).get("mpc", {})
+    lo, hi = mpc.get("omega_min", -2 * math.pi), mpc.get("omega_max", 2 * math.pi)
+    return float(own.get("omega_min", lo)), float(own.get("omega_max", hi))
+
+
 def write_figures(
     rec: Recording, out: Path, decel_start: float | None, stability: dict | None = None
 ) -> list[Path]:
@@ -94,10 +102,9 @@ def write_figures(
     poses = {n: _series(rec.topic(f"world/{n}/pose"), "t", "x", "y") for n in names}
     t_end = max((float(p[0][-1]) for p in poses.values() if len(p[0])), default=0.0)
     sheet = _Sheet(out, t_end, mpc.get("Ts", 0.11), decel_start)
-    limits = (mpc.get("omega_min", -2 * math.pi), mpc.get("omega_max", 2 * math.pi))
     for f in followers:
         _state_figure(sheet, rec, f, poses[f])
-        _input_figure(sheet, rec, f, limits)
+        _input_figure(sheet, rec, f, wheel_limits(rec.config, f))
     _plane_figure(sheet, names, poses, style, rec.config.get("world", {}).get("obstacles", []))
     _gap_figure(sheet, names, poses, style, mpc.get("d_safe", 0.15))
     _solve_time_figure(sheet, rec, followers, style)

@@ -240,7 +240,8 @@ def test_a_world_waiting_for_frames_that_never_come_ends_on_the_launchers_stop()
 
 
 def test_world_clips_commands_to_the_wheel_limit_and_counts_them():
-    cfg = load_config(None, ["sim.duration=0.55", "robot.omega_max=3.0"])
+    limits = ["robot.omega_max=3.0", "mpc.omega_max=3.0", "mpc.omega_min=-3.0"]  # paper.toml gives 2 pi
+    cfg = load_config(None, ["sim.duration=0.55", *limits])
     code, router = run_world(cfg, {"leader": (1.0, 1.0), "f1": (3.0 + 1e-10, 9.0)})
     assert code == 0
     timing = decoded(router, KEYS.timing)

@@ -1,5 +1,7 @@
 """Figures a reader can tell apart: one look per robot, the same in every figure of a report."""
 
+import math
+
 import pytest
 
 from platoon.analysis.plots import robot_styles
@@ -56,3 +58,32 @@ def test_a_robot_has_the_same_look_in_every_figure_of_a_report(tmp_path, monkeyp
     assert all(len(colours) == 1 for colours in looks.values()), looks
     assert looks["leader"] == {to_rgba("black")}
     assert len({next(iter(c)) for c in looks.values()}) == 3  # and no two alike
+
+
+def test_a_robot_with_slower_wheels_plans_within_them_and_its_figure_says_so(tmp_path, monkeypatch):
+    """Issue 36, item 6: robots.f2.robot.omega_max = 4: its MPC planned at ±2 pi, the world clipped."""
+    from agents.local import LocalEngine
+    from platoon.analysis import plots
+    from platoon.analysis.metrics import summary
+    from platoon.config import load_config
+
+    over = ["platoon.followers=3", "robots.f2.robot.omega_max=4", "sim.duration=12", "sim.seed=2"]
+    res = LocalEngine(load_config(None, over), record=False).run()
+    m = summary(res.kept)["followers"]
+    assert m["f2"]["saturated_commands"] == 0 and m["f2"]["max_abs_omega"] <= 4.0 + 1e-9
+    assert m["f1"]["max_abs_omega"] > 4.0  # the others drive on their own wheels, faster
+    figures = {}
+
+    def keep(sheet, fig, name):
+        figures[name] = fig
+        sheet.paths.append(sheet.out / name)
+
+    monkeypatch.setattr(plots._Sheet, "save", keep)
+    plots.write_figures(res.kept, tmp_path, decel_start=None)
+
+    def limit_lines(name):
+        ax = figures[name].axes[0]
+        return sorted(line.get_ydata()[0] for line in ax.get_lines() if line.get_linestyle() == "--")
+
+    assert limit_lines("f2_input.png") == [-4.0, 4.0]
+    assert limit_lines("f1_input.png") == pytest.approx([-2 * math.pi, 2 * math.pi])
