@@ -497,9 +497,10 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     print_tables(title, columns, rows)
     done = res.done or {}
     extra = f", deadline misses: {done.get('deadline_misses', 0)}" if cfg.run.clock == "realtime" else ""
-    console.print(
-        f"recording: {res.recording} (collisions: {done.get('collisions', 0)}{extra})", soft_wrap=True
-    )
+    hits = done.get("collisions", 0)
+    # Robots that collided: said where the eye lands, in the warning colour, not only in the table.
+    said = f"[yellow]{hits} collision{'s' if hits != 1 else ''}[/yellow]" if hits else "collisions: 0"
+    console.print(f"recording: {res.recording} ({said}{extra})", soft_wrap=True)
     return full
 
 

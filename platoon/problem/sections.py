@@ -249,6 +249,8 @@ class RunConfig:
     #: start the run's nodes by forking them from one process that imported their code once
     #: (``agents.zygote``); false: each is a fresh ``python -m agents`` (same code, same bits)
     fork_server: bool = True
+    #: a run in which robots collided (the world's collision events) exits 1 instead of 0
+    fail_on_collision: bool = False
 
 
 @dataclass(frozen=True)

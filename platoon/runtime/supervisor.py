@@ -570,6 +570,10 @@ def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
         return 1, f"node {', '.join(res.failed)} died; the run went on without it to its end; logs in {logs}"
     if res.failed:
         return 1, f"node {', '.join(res.failed)} died ({res.done.get('reason')}); logs in {logs}"
+    hits = int((res.done or {}).get("collisions", 0) or 0)
+    if res.ok and hits and cfg.run.fail_on_collision:
+        plural = "s" if hits != 1 else ""
+        return 1, f"run {res.run}: {hits} collision{plural} (run.fail_on_collision); logs in {logs}"
     if res.unrecorded:
         lost = ", ".join(f"{k.removeprefix(f'platoon/{res.run}/')} {n}" for k, n in res.unrecorded.items())
         n = sum(res.unrecorded.values())

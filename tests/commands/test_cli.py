@@ -1,5 +1,7 @@
 import json
 import math
+import os
+import re
 import subprocess
 import sys
 import time
@@ -297,3 +299,35 @@ def test_tables_fit_80_columns_with_their_units(tmp_path):
     assert out.returncode == 0, out.stderr
     info = json.loads((tmp_path / "info.json").read_text())
     assert info["run"] == data["run"] and any(t.endswith("/cmd/f1") for t in info["channels"])
+
+
+RAMMER = """
+from platoon.control.protocol import Decision
+
+
+class Rammer:
+    def __init__(self, cfg, robot, rng):
+        self.w = cfg.mpc.omega_max
+
+    def decide(self, obs):
+        return Decision((self.w, self.w), 0.17, {})
+"""
+
+
+def test_collisions_are_said_on_the_last_line_and_can_fail_the_run(tmp_path):
+    # Issue 36, item 7: a run with collisions exited 0 with the count at the end of the table only.
+    (tmp_path / "rammer.py").write_text(RAMMER)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    base = ["run", "--engine", "local", "--set", "platoon.followers=1", "--set", "sim.duration=4",
+            "--set", 'controller.kind="rammer:Rammer"', "--record", str(tmp_path / "r.mcap")]  # fmt: skip
+    cli = [sys.executable, "-m", "platoon.commands.cli"]
+    out = subprocess.run([*cli, *base], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stdout + out.stderr
+    last = out.stdout.strip().splitlines()[-1]
+    hits = int(re.search(r"\((\d+) collisions?", last).group(1))
+    assert hits > 0 and "collisions: 0" not in last, last
+    fail = [*base, "--set", "run.fail_on_collision=true", "--overwrite"]
+    out = subprocess.run([*cli, *fail], capture_output=True, text=True, timeout=120, env=env)
+    said = out.stderr.strip().splitlines()
+    assert out.returncode == 1 and len(said) == 1, out.stdout + out.stderr
+    assert f"{hits} collision" in said[0] and "run.fail_on_collision" in said[0]
