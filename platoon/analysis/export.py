@@ -5,7 +5,9 @@ library; ``dataframes(rec)`` the same as pandas DataFrames (the ``platoon[analys
 ``write_tables`` writes them as CSV or Parquet (pyarrow).  The tables:
 
 ``poses``
-    Ground truth, one row per ``world/<robot>/pose`` message: robot, t_s, x_m, y_m, theta_rad.
+    Ground truth, one row per ``world/<robot>/pose`` message: robot, tick, substep (integers to
+    match on: the physics substeps since the start, as tick and substep; a tick's start is its
+    substep 0), t_s, x_m, y_m, theta_rad.
 ``commands``
     One row per ``cmd/<robot>`` message: robot, tick, t_s, omega_l_rad_s, omega_r_rad_s,
     ``applied`` (the world took it for its tick: in lockstep always, in realtime unless it came
@@ -77,12 +79,18 @@ def _columns(rows: list[dict[str, Any]], order: list[str]) -> dict[str, list[Any
 
 
 def _poses(rec: Recording) -> dict[str, list[Any]]:
+    # Integers to match on (t_s is a float): the physics substeps since the start, as tick and
+    # substep of it; a pose at a tick's start is that tick's substep 0.
+    substeps = int(rec.config.get("world", {}).get("substeps", 4))
+    dt = float(rec.config.get("mpc", {}).get("Ts", 0.11)) / substeps
     rows = []
     for robot, suffix in _robots(rec, "world", "pose").items():
         for m in rec.topic(suffix):
-            rows.append({"robot": robot, "t_s": m.get("t"), "x_m": m.get("x"), "y_m": m.get("y"),
-                         "theta_rad": m.get("theta")})  # fmt: skip
-    return _columns(rows, ["robot", "t_s", "x_m", "y_m", "theta_rad"])
+            n = round(m["t"] / dt) if isinstance(m.get("t"), (int, float)) else None
+            tick, sub = (n // substeps, n % substeps) if n is not None else (None, None)
+            rows.append({"robot": robot, "tick": tick, "substep": sub, "t_s": m.get("t"), "x_m": m.get("x"),
+                         "y_m": m.get("y"), "theta_rad": m.get("theta")})  # fmt: skip
+    return _columns(rows, ["robot", "tick", "substep", "t_s", "x_m", "y_m", "theta_rad"])
 
 
 def _commands(rec: Recording) -> dict[str, list[Any]]:

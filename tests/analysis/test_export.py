@@ -78,6 +78,17 @@ def test_the_tables_have_a_row_per_message_and_rebuild_the_min_gap(recording, tm
     report = summary(rec)["followers"]
     for f, gap in gaps.items():
         assert gap == pytest.approx(report[f]["min_gap_m"], abs=1e-12)
+    # Poses carry integers to match on (issue 36, item 7): t_s = (tick * substeps + substep) * dt.
+    cfg = rec.config
+    substeps, Ts = cfg["world"]["substeps"], cfg["mpc"]["Ts"]
+    for r in rows["poses"]:
+        tick, sub = int(r["tick"]), int(r["substep"])
+        assert 0 <= sub < substeps and float(r["t_s"]) == round((tick * substeps + sub) * Ts / substeps, 9)
+    commands = {(r["robot"], r["tick"]) for r in rows["commands"]}
+    starts = {
+        (r["robot"], r["tick"]) for r in rows["poses"] if r["substep"] == "0" and r["robot"] != "leader"
+    }
+    assert {c for c in commands if c[0] != "leader"} <= starts  # a command's tick has its pose at the start
 
 
 def test_parquet_and_dataframes_hold_the_same_tables(recording, tmp_path):
