@@ -40,6 +40,7 @@ from platoon.problem.sections import (
     ENGINES,
     FOLLOWERS_ONLY,
     PER_ROBOT,
+    UNITS,
     CameraConfig,
     ControllerConfig,
     LeaderConfig,
@@ -66,6 +67,7 @@ __all__ = [
     "parse_override",
     "config_hash",
     "config_differences",
+    "config_keys",
     "DEFAULT_CONFIG",
 ]
 
@@ -615,3 +617,31 @@ def _looser(lo: float, hi: float, wheels: float, where: str, what: str, source: 
         raise ConfigError(
             f"{source}: {where}.omega_min: {lo:g} is looser than -{what} = {-wheels:g} (give at least it)"
         )
+
+
+def config_keys() -> list[dict[str, str]]:
+    """Every config key as ``platoon configs --keys`` lists it: key, type, default, unit, range.
+
+    Units from :data:`platoon.problem.sections.UNITS`, ranges from the checks :func:`load_config`
+    makes (their one-line messages), per robot from :data:`PER_ROBOT`.
+    """
+    out = []
+    for sec in (f for f in dataclasses.fields(Config) if f.name not in ("robots", "events")):
+        cls = typing.get_type_hints(Config)[sec.name]
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            key = f"{sec.name}.{f.name}"
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            out.append({
+                "key": key,
+                "type": _type_name(hints[f.name]),
+                "default": json.dumps(_plain(default)) if not isinstance(default, str) else repr(default),
+                "unit": UNITS.get(key, ""),
+                "range": _RANGES[key][1] if key in _RANGES else "",
+                "per_robot": "yes" if key in PER_ROBOT else "",
+            })  # fmt: skip
+    return out
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")

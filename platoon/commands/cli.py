@@ -505,9 +505,26 @@ def print_run_table(cfg: Config, res: LaunchResult) -> dict:
 
 
 @app.command()
-def configs() -> None:
+def configs(
+    keys: bool = typer.Option(False, "--keys", help="List every config key: type, default, unit, range."),
+) -> None:
     """The configs that ship with platoon: give a name to `platoon run` instead of a path."""
     from platoon.shipped import CONFIG_DIR, describe, shipped_configs
+
+    if keys:
+        # One table, the long ranges wrapped: a key's row reads across (not split into panels).
+        from rich.markup import escape
+
+        from platoon.config import config_keys
+
+        table = Table(title=escape("config keys (--set key=value; per robot: [robots.<name>.<section>])"))
+        for col in ("key", "type", "default", "unit", "range", "per robot"):
+            table.add_column(col, no_wrap=col in ("key", "type"), overflow="fold")
+        for k in config_keys():
+            cells = (k["key"], k["type"], k["default"], k["unit"], k["range"], k["per_robot"])
+            table.add_row(*map(escape, cells))
+        console.print(table)
+        return
 
     table = Table(title=f"shipped configs ({CONFIG_DIR})")
     table.add_column("name")

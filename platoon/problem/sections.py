@@ -316,6 +316,24 @@ PER_ROBOT: tuple[str, ...] = (
     "start.theta",
 )
 
+#: The unit of each config key that has one (``platoon configs --keys``); "Ts": in control periods.
+UNITS: dict[str, str] = {
+    "robot.r": "m", "robot.l": "m", "robot.omega_max": "rad/s",
+    "mpc.Ts": "s", "mpc.d_safe": "m", "mpc.eps": "m", "mpc.margin": "m",
+    "mpc.Q": "1/m², 1/m², 1/rad²", "mpc.R": "s²/rad²", "mpc.omega_min": "rad/s", "mpc.omega_max": "rad/s",
+    "mpc.max_age": "s", "mpc.lead_window": "s", "mpc.time_budget": "s",
+    "controller.kp": "1/s", "controller.ki": "1/s²", "controller.step_timeout": "s (wall)",
+    "leader.x": "m", "leader.y": "m", "leader.theta": "rad", "leader.waypoints": "[s, m, m] rows",
+    "platoon.gap": "m", "platoon.headway": "s", "sim.duration": "s",
+    "world.robot_radius": "m", "world.obstacles": "m, rad", "world.lag": "s",
+    "camera.fps": "1/s", "camera.width_px": "px", "camera.height_px": "px", "camera.field_w": "m",
+    "camera.field_h": "m", "camera.noise_pos": "m", "camera.noise_theta": "rad", "camera.latency": "s",
+    "camera.spike_latency": "s",
+    "run.deadline": "Ts", "run.startup_timeout": "s (wall)", "run.cmd_timeout": "s (wall)",
+    "run.watchdog_periods": "Ts", "run.restart_backoff": "s (wall)", "run.stall_timeout": "s (wall)",
+    "radio.latency": "s", "radio.range": "m", "radio.max_age": "s",
+}  # fmt: skip
+
 #: Per-robot sections the leader has none of (it drives its path, with no controller).
 FOLLOWERS_ONLY = ("mpc", "controller")
 

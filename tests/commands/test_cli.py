@@ -331,3 +331,29 @@ def test_collisions_are_said_on_the_last_line_and_can_fail_the_run(tmp_path):
     said = out.stderr.strip().splitlines()
     assert out.returncode == 1 and len(said) == 1, out.stdout + out.stderr
     assert f"{hits} collision" in said[0] and "run.fail_on_collision" in said[0]
+
+
+def test_configs_keys_lists_every_key_a_config_takes():
+    # Issue 36, item 7: the config keys were listed nowhere but platoon/config.py.
+    from platoon.config import DEFAULT_CONFIG, config_keys, load_config
+
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.commands.cli", "configs", "--keys"],
+        capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    keys = {k["key"]: k for k in config_keys()}
+    shown = {line.split("│")[1].strip() for line in out.stdout.splitlines() if line.startswith("│")}
+    assert set(keys) <= shown and "robot.omega_max" in keys and keys["robot.omega_max"]["unit"] == "rad/s"
+    # Every key of the shipped paper.toml is one of them, and each listed default is the loader's.
+    import tomllib
+
+    given = {f"{s}.{k}" for s, body in tomllib.loads(DEFAULT_CONFIG.read_text()).items() for k in body}
+    assert given <= set(keys)
+    plain = load_config(None, []).to_dict()
+    assert keys["sim.duration"]["default"] == "18.0" and "[robots.<name>.<section>]" in out.stdout
+    for key in ("mpc.horizon", "platoon.followers"):
+        sec, name = key.split(".")
+        with pytest.raises(Exception, match=re.escape(keys[key]["range"])):
+            load_config(None, [f"{key}=-3"])
+        assert sec in plain and name in plain[sec]
