@@ -203,6 +203,7 @@ def run(
     cfg, overrides = _run_config(config, list(set_), flags)
     _check_endpoints(listen, tls_dir, foxglove)
     _check_external(cfg, external)
+    _warn_plans(cfg)
     if cfg.run.engine == "local":
         _check_local(cfg, listen=listen, tls_dir=tls_dir, external=external)
     run_id = run_id or new_run_id()
@@ -288,6 +289,18 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
             )
     if foxglove is not None:
         check_listen_address("--foxglove", foxglove)
+
+
+def _warn_plans(cfg: Config) -> None:
+    """In the run's header: a kind that hears plans over the radio but does not use them."""
+    from platoon.control.registry import plan_warnings
+
+    try:
+        lines = plan_warnings(cfg)
+    except PlatoonError:
+        return  # a kind that does not resolve: the launch refuses it in its own one line
+    for line in lines:
+        err.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
 
 
 def _check_local(cfg: Config, *, listen: str | None, tls_dir: Path | None, external: list[str]) -> None:

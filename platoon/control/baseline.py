@@ -18,7 +18,15 @@
 5. the wheels (v -+ kappa v l / 2) / r, both scaled down together (the same arc, slower) until
    each is within [omega_min, omega_max].
 
-It draws no random numbers; it plans nothing (no ``plan``).
+With a radio (``platoon.topology`` or ``radio.listen``), a fresh plan of the predecessor
+(no older than ``radio.max_age``, as the MPC takes one: :class:`platoon.control.cooperative.PlanUse`)
+stands in for its frames in 2 and 3: the predecessor where its plan puts it one period ahead.
+The safety bound of 4 keeps to the frames (where it was last seen).  Diagnostics say
+``fallback`` and ``plan_age`` as the MPC's do.
+
+When someone hears it, it sends as its ``plan`` where its command takes it over the horizon
+(the arc of this period's wheel speeds, held: Eq. 4 exactly), so a chain of them cooperates.
+It draws no random numbers.
 """
 
 from __future__ import annotations
@@ -29,8 +37,10 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.control.controller import roll
+from platoon.control.cooperative import PlanUse
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
+from platoon.problem.model import exact_step
 
 __all__ = ["PurePursuit"]
 
@@ -48,8 +58,16 @@ class PurePursuit:
         Unused.
     """
 
+    #: it steers by the plans it hears over the radio (the run's header says so of kinds that do not)
+    uses_plans = True
+
     def __init__(self, cfg: Config, robot: str, rng: np.random.Generator | None = None) -> None:
         self.cfg, self.robot = cfg, robot
+        #: what it makes of the plans it hears (None: it hears no one)
+        hears = cfg.listening()
+        self.plans = PlanUse(cfg, robot) if robot in hears else None
+        #: whether anyone hears it: then each decision carries its plan
+        self.sends = any(robot in v for v in hears.values())
         self.params = cfg.mpc_params()
         self.kp, self.ki = cfg.controller.kp, cfg.controller.ki
         self.integral = 0.0  # of the spacing error [m s]
@@ -71,15 +89,16 @@ class PurePursuit:
             status = "no_observation" if own is None or lead is None else "stale"
             return Decision((0.0, 0.0), d_des, {"feasible": False, "status": status, "margin": p.margin})
         pose = self._own_pose(obs, own)
-        target, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
-        dx, dy = float(target[0] - pose[0]), float(target[1] - pose[1])
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        seen, used = smooth_frames(obs.frames[obs.predecessor], self.cfg.mpc.lead_window)
+        planned, said = self.plans.prediction(obs, d_des) if self.plans is not None else (None, {})
+        target = planned[0] if planned is not None else seen  # one period ahead, by its plan
+        lx, ly = _in_frame(pose, target)
         d = max(math.hypot(lx, ly), 1e-9)
         kappa = 2.0 * ly / (d * d)
         e = d - d_des
         v = self.kp * e + self.ki * (self.integral + e * p.Ts)
-        v_safe = (d - p.safe_distance) / p.Ts
+        d_seen = max(math.hypot(*_in_frame(pose, seen)), 1e-9)  # Eq. 13's: where it was last seen
+        v_safe = (d_seen - p.safe_distance) / p.Ts
         v = min(v, v_safe)
         if v < 0 and (v_safe >= 0 or lx <= 0):
             v = 0.0  # back off only to keep Eq. 13's distance, and only from a robot ahead
@@ -103,5 +122,21 @@ class PurePursuit:
             "pose": pose.tolist(),
             "spacing_error": e,
             "curvature": kappa,
+            **said,
         }
-        return Decision(omega, d_des, diag)
+        return Decision(omega, d_des, diag, self._plan(pose, omega) if self.sends else None)
+
+    def _plan(self, pose: np.ndarray, omega: tuple[float, float]) -> list[list[float]]:
+        """Its positions (N, 2) [m] at the next N instants if it holds ``omega`` from ``pose``."""
+        p, out = self.params, []
+        for _ in range(p.horizon):
+            pose = exact_step(pose, omega, p.Ts, p.r, p.l)
+            out.append([float(pose[0]), float(pose[1])])
+        return out
+
+
+def _in_frame(pose: np.ndarray, point) -> tuple[float, float]:
+    """``point`` (x, y) [m] in the robot's own frame at ``pose`` (x ahead, y to the left)."""
+    dx, dy = float(point[0] - pose[0]), float(point[1] - pose[1])
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return c * dx + s * dy, -s * dx + c * dy

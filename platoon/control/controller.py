@@ -431,6 +431,9 @@ class HybridMPCPolicy:
         Seconds a solve may take, overriding the config's (``replay`` passes 0).
     """
 
+    #: it uses the plans it hears over the radio (the run's header says so of kinds that do not)
+    uses_plans = True
+
     def __init__(
         self,
         cfg: Config,

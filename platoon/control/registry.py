@@ -28,7 +28,10 @@ from platoon.control.protocol import FollowerPolicy, missing_methods
 from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index, robot_names
 
-__all__ = ["BUILTIN", "GROUP", "available", "build", "check_plugins", "policy_rng", "resolve", "is_shipped"]
+__all__ = [
+    "BUILTIN", "GROUP", "available", "build", "check_plugins", "plan_warnings", "policy_rng", "resolve",
+    "is_shipped",
+]  # fmt: skip
 
 #: The controllers shipped with platoon, by kind.
 BUILTIN: dict[str, type] = {"hybrid_mpc": HybridMPCPolicy, "pure_pursuit": PurePursuit}
@@ -108,6 +111,26 @@ def check_plugins(cfg: Config) -> None:
     for kind in sorted({cfg.for_robot(f).controller.kind for f in robot_names(cfg.platoon.followers)[1:]}):
         resolve(kind)
     check_path_clear(cfg, leader_path(cfg))
+
+
+def plan_warnings(cfg: Config) -> list[str]:
+    """One line per controller kind that hears plans over the radio but does not say it uses them.
+
+    A kind says so with a class attribute ``uses_plans = True`` (the shipped ones do); one that
+    does not runs on the camera alone, whatever the radio delivers (its ``obs.extra["plans"]``).
+    """
+    out = []
+    hearing = cfg.listening()
+    kinds: dict[str, list[str]] = {}
+    for robot in hearing:
+        kinds.setdefault(cfg.for_robot(robot).controller.kind, []).append(robot)
+    for kind, robots in sorted(kinds.items()):
+        if not getattr(resolve(kind), "uses_plans", False):
+            out.append(
+                f"{', '.join(robots)} hear{'s' if len(robots) == 1 else ''} plans over the radio, but "
+                f"controller {kind} does not say it uses them (uses_plans = True): the camera alone steers it"
+            )
+    return out
 
 
 def policy_rng(cfg: Config, robot: str) -> np.random.Generator:

@@ -164,3 +164,44 @@ def test_a_chain_change_forgets_the_old_predecessors_velocity():
     ref = dec.diagnostics["reference"]
     # f2 stands still: the reference is d_des straight behind it (it was 0.18 m further back).
     assert abs(ref[0] - (0.52 - dec.d_des)) < 1e-6 and abs(ref[1] - 0.30) < 1e-6, (ref, dec.d_des)
+
+
+def test_pure_pursuit_steers_by_its_predecessors_plan_over_a_radio():
+    # Issue 36, item 7: with a radio its rows were byte for byte its camera rows, fallback NaN.
+    from agents.local import LocalEngine
+    from platoon.analysis.metrics import summary
+    from platoon.control.registry import plan_warnings
+
+    base = ["platoon.followers=3", "controller.kind=pure_pursuit", "sim.duration=8", "sim.seed=3"]
+    runs = {}
+    for name, extra in (("camera", []), ("radio", ["platoon.topology=predecessor", "radio.loss=0.3"])):
+        cfg = load_config(None, [*base, *extra])
+        res = LocalEngine(cfg, record=False).run()
+        assert res.ok, (res.done, res.failed)
+        runs[name] = res.kept
+    assert runs["camera"].topic("cmd/f2") != runs["radio"].topic("cmd/f2")
+    m = summary(runs["radio"])["followers"]
+    for f in ("f1", "f2", "f3"):
+        share = m[f]["fallback_share"]
+        assert 0.0 < share < 1.0, (f, share)  # the plan steered it, but for the lost ones
+        diags = runs["radio"].topic(f"mpc/{f}/diagnostics")
+        used = [d for d in diags if d.get("fallback") is False]
+        assert used and all(0.11 - 1e-9 <= d["plan_age"] <= cfg.radio.max_age for d in used)
+    assert m["f3"]["min_gap_m"] > cfg.mpc.d_safe  # its own safety rule still holds, by the frames
+    # The shipped kinds use plans; a kind that does not says so in the run's header.
+    assert plan_warnings(cfg) == []
+    mine = load_config(
+        None, [*base, "platoon.topology=predecessor", "controller.kind=tests.control.test_protocol:Deaf"]
+    )
+    (line,) = plan_warnings(mine)
+    assert line.startswith("f1, f2, f3 hear plans over the radio") and "Deaf" in line
+
+
+class Deaf:
+    """A controller that stands still and says nothing of plans."""
+
+    def __init__(self, cfg, robot, rng) -> None:
+        pass
+
+    def decide(self, obs):
+        return Decision((0.0, 0.0), 0.17, {})
