@@ -17,7 +17,7 @@ from rich.table import Table
 from agents.common import step_timer
 from platoon.commands.common import app, console, fail
 from platoon.config import load_config
-from platoon.control.checks import decide_checked, synthetic
+from platoon.control.checks import decide_checked, filled_fields, synthetic
 from platoon.control.registry import build
 from platoon.errors import ConfigError, ControllerError, PlatoonError
 
@@ -61,6 +61,9 @@ def check_controller(
             said = f"[red]{str(exc).split(': ', 1)[-1]}[/red]"
         table.add_row(what, said, f"{(time.perf_counter() - t0) * 1e3:.1f}")
     console.print(table)
+    console.print(f"what {me}'s observations hold in this config:", highlight=False)
+    for line in filled_fields(cfg, me):
+        console.print(f"  {line}", highlight=False, markup=False)
     if wrong:
         console.print(f"{wrong} of {len(cases)} answers wrong: a run would stop there")
         raise typer.Exit(1)

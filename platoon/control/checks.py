@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from platoon.control.protocol import Decision, FollowerPolicy, Observation
+from platoon.control.protocol import Decision, FollowerPolicy, Observation, situated
 from platoon.errors import ControllerError, Stalled
 from platoon.problem.chain import predecessor
 
@@ -124,10 +124,14 @@ def synthetic(cfg: Any, robot: str) -> list[tuple[str, Observation]]:
             plan = [[f["x"] + speed * Ts * j * math.cos(head), f["y"] + speed * Ts * j * math.sin(head), head]
                     for j in range(1, N + 1)]  # fmt: skip
             more["plans"] = {pred: {"t": f["t"], "tick": tick - age, "robot": pred, "plan": plan}}
-        return Observation(tick * Ts, tick, robot, pred, frames, {robot: 1, pred: 1}, (), more)
+        return situated(
+            Observation(tick * Ts, tick, robot, pred, frames, {robot: 1, pred: 1}, ()), more, chain, obstacles
+        )
 
+    chain, obstacles = tuple(["leader", *names]), tuple(cfg.world.obstacles)
     drive = round(1.0 / Ts)
-    out = [("first tick, no frame yet", Observation(0.0, 0, robot, pred, {}, {}, (), {}))]
+    first = situated(Observation(0.0, 0, robot, pred, {}, {}, ()), {}, chain, obstacles)
+    out = [("first tick, no frame yet", first)]
     out.append(("standing behind its predecessor", obs(3)))
     out.append(("its predecessor drives away for 1 s", obs(drive, shift=speed * drive * Ts)))
     stale = math.ceil(mine.mpc.max_age / Ts) + 2
@@ -137,4 +141,23 @@ def synthetic(cfg: Any, robot: str) -> list[tuple[str, Observation]]:
         ("out of the chain, leaving to a parking point", obs(5, extra={"role": "leaving", "park": park}))
     )
     out.append(("out of the chain, parked", obs(5, extra={"role": "parked"})))
+    return out
+
+
+def filled_fields(cfg: Any, robot: str) -> list[str]:
+    """What an :class:`Observation` of ``robot`` holds in a run of ``cfg``, one phrase per field."""
+    everyone = cfg.mpc.avoid == "all" or bool(cfg.events)
+    hears = cfg.listening().get(robot, ())
+    out = [
+        "t, tick, robot, predecessor, delivered, commands",
+        "frames: every robot's"
+        if everyone
+        else f"frames: its own and its predecessor's ({predecessor(robot)})",
+        f"plans: of {', '.join(hears)}, each with its age" if hears else "plans: empty (no radio)",
+        "chain, place: the chain in force" + (" (maneuvers change it)" if cfg.events else ""),
+    ]
+    if cfg.events:
+        out.append("role, park, opening: out of the chain, or opening a gap for a joiner")
+    n = len(cfg.world.obstacles)
+    out.append(f"obstacles: {n}" if n else "obstacles: none")
     return out

@@ -22,16 +22,50 @@ The hybrid MPC (:class:`platoon.control.controller.HybridMPCPolicy`) and the shi
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Frame", "Observation", "Decision", "FollowerPolicy", "REQUIRED", "missing_methods"]
+__all__ = [
+    "Frame", "Plan", "Observation", "Decision", "FollowerPolicy", "REQUIRED", "missing_methods", "situated",
+]  # fmt: skip
 
 #: One camera frame of one robot: ``t`` [s] its capture time, ``x``, ``y`` [m], ``theta`` [rad].
 Frame = Mapping[str, float]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan received over the radio: where ``robot`` said, at ``t``, it would be.
+
+    Attributes
+    ----------
+    robot : str
+        Its sender.
+    tick : int
+        The tick it was made at.
+    t : float
+        Sim time it was made at [s].
+    positions : tuple of tuple of float
+        Its rows (x, y) or (x, y, theta) [m, m, rad] for ``t + Ts``, ``t + 2 Ts``, ...
+    age : float
+        ``obs.t - t`` [s]: how old it is at the decision (at least one period: the radio's
+        latency).
+    """
+
+    robot: str
+    tick: int
+    t: float
+    positions: tuple[tuple[float, ...], ...]
+    age: float
+
+    def at(self, when: float, Ts: float) -> tuple[float, ...]:
+        """Its row for sim time ``when`` [s] (held at its last beyond its end; its first before)."""
+        i = int(round((when - self.t) / Ts)) - 1
+        return self.positions[min(max(i, 0), len(self.positions) - 1)]
 
 
 @dataclass(frozen=True)
@@ -55,7 +89,26 @@ class Observation:
         Its own commands so far, oldest first: (start time [s], omega_L, omega_R [rad/s]), the
         newest 64.
     extra : mapping
-        Room for what later inputs bring (every robot, obstacles, plans received); empty here.
+        What the node gives beside, untyped, for controllers written against it: ``plans``,
+        ``place``, ``opening``, ``role``, ``park`` (the typed fields below say the same).
+    plans : mapping of str to Plan
+        The plans it holds of the robots it hears over the radio, by sender, each with its age
+        (empty without a radio, or before the first arrives).
+    chain : tuple of str
+        The chain in force, leader first (maneuvers change it; else the run's own order).
+    place : int
+        Its place in the chain (1: right behind the leader); 0 while it is out of it.
+    role : str or None
+        None in the chain; ``"leaving"`` (driving to ``park``) or ``"parked"`` out of it.
+    park : (float, float) or None
+        Where a leaving robot parks [m].
+    opening : float
+        How far it has opened its gap for a robot joining ahead of it, 0 (none) to 1.
+    obstacles : tuple of Obstacle
+        The floor's static obstacles (``world.obstacles``; :mod:`platoon.problem.obstacles`).
+
+    ``frames`` holds every robot's frames when it guards against all of them
+    (``mpc.avoid = "all"``) or in a run with maneuvers; else its own and its predecessor's.
     """
 
     t: float
@@ -66,6 +119,13 @@ class Observation:
     delivered: Mapping[str, int]
     commands: tuple[tuple[float, float, float], ...] = ()
     extra: Mapping[str, Any] = field(default_factory=dict)
+    plans: Mapping[str, Plan] = field(default_factory=dict)
+    chain: tuple[str, ...] = ()
+    place: int = 0
+    role: str | None = None
+    park: tuple[float, float] | None = None
+    opening: float = 0.0
+    obstacles: tuple[Any, ...] = ()
 
     def latest(self, robot: str) -> Frame | None:
         """The newest frame held of ``robot``, or None before the first."""
@@ -108,6 +168,37 @@ class FollowerPolicy(Protocol):
     def decide(self, obs: Observation) -> Decision:
         """The command for the instant ``obs.t``."""
         ...
+
+
+def situated(
+    obs: Observation, extra: Mapping[str, Any], chain: Sequence[str], obstacles: tuple[Any, ...] = ()
+) -> Observation:
+    """``obs`` with the node's ``extra`` and the typed fields it says the same of.
+
+    ``extra`` as the node fills it (``plans`` as received messages, ``place``, ``opening``,
+    ``role``, ``park``), ``chain`` the chain in force: one derivation for every shell (the
+    controller node, the SDK, replay, the one-process engine, ``check-controller``).
+    """
+    chain = tuple(chain)
+    role = extra.get("role")
+    place = extra.get("place", chain.index(obs.robot) if obs.robot in chain and role is None else 0)
+    park = extra.get("park")
+    plans = {
+        r: Plan(m["robot"], int(m["tick"]), float(m["t"]), tuple(tuple(map(float, row)) for row in m["plan"]),
+                round(obs.t - float(m["t"]), 9))
+        for r, m in (extra.get("plans") or {}).items()
+    }  # fmt: skip
+    return dataclasses.replace(
+        obs,
+        extra=extra,
+        plans=plans,
+        chain=chain,
+        place=int(place),
+        role=role,
+        park=(float(park[0]), float(park[1])) if park is not None else None,
+        opening=float(extra.get("opening", 0.0)),
+        obstacles=tuple(obstacles),
+    )
 
 
 #: The methods a controller class must have.

@@ -14,7 +14,6 @@ followers of one process (or one SDK node) as the wire's rules say (:mod:`platoo
 
 from __future__ import annotations
 
-import dataclasses
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -23,7 +22,7 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.control.observation import FrameBuffer, observe
-from platoon.control.protocol import Decision, Observation
+from platoon.control.protocol import Decision, Observation, situated
 from platoon.io.messages import Keys, finite, parse
 from platoon.io.transport import Bus, Inbox
 from platoon.problem.chain import predecessor, robot_names
@@ -49,6 +48,8 @@ class Follower:
     def __init__(self, cfg: Config, me: str, *, everyone: bool | None = None) -> None:
         self.cfg, self.me, self.pred = cfg, me, predecessor(me)
         names = robot_names(cfg.platoon.followers)
+        self.names = tuple(names)
+        self.obstacles = tuple(cfg.world.obstacles)
         #: maneuvers (issue 27): who it follows changes with the chain in force
         self.schedule = cfg.schedule() if cfg.events else None
         if everyone is None:
@@ -81,7 +82,11 @@ class Follower:
         obs = observe(t, tick, self.me, pred, self.frames, self.sent)
         if self.plans is not None:
             extra["plans"] = self.plans.held()
-        return dataclasses.replace(obs, extra=extra) if extra else obs
+        return situated(obs, extra, tuple(chain) if chain is not None else self.chain(tick), self.obstacles)
+
+    def chain(self, tick: int) -> tuple[str, ...]:
+        """The chain in force at ``tick`` (the schedule's; the run's order without maneuvers)."""
+        return tuple(self.schedule.chain(tick)) if self.schedule is not None else self.names
 
     def answer(
         self, obs: Observation, decision: Decision

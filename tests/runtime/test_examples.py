@@ -178,3 +178,35 @@ def test_an_sdk_command_is_checked_as_a_launched_controllers_decision(tmp_path, 
     assert "d_des = -1.0" in lines[0] and "plan of shape (1, 4)" in lines[1] and lines[1].endswith("f1 3")
     cmds = read_recording(res.recording).topic("cmd/f1")  # nothing sent by the refused ones
     assert [c["tick"] for c in cmds] == list(range(round(1.0 / load_config(None, over).mpc.Ts)))
+
+
+def test_the_proportional_example_steers_by_its_predecessors_plan_in_a_radio_run(tmp_path, monkeypatch):
+    """examples/proportional.py (issue 36): the README's class, complete; plans read through obs.plans."""
+    import os
+
+    from platoon.analysis.metrics import summary
+    from platoon.runtime.launcher import launch
+
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    base = [
+        "platoon.followers=3",
+        "controller.kind=proportional:Proportional",
+        "sim.duration=8",
+        "sim.seed=1",
+    ]
+    out = {}
+    for name, extra in (("camera", []), ("radio", ["platoon.topology=predecessor", "radio.loss=0.3"])):
+        over = [*base, *extra]
+        res = launch(load_config(None, over), None, over, record=tmp_path / f"{name}.mcap")
+        assert res.ok, (res.done, res.failed, res.returncodes)
+        out[name] = read_recording(res.recording)
+    m = summary(out["radio"])["followers"]
+    for f in ("f1", "f2", "f3"):
+        diags = out["radio"].topic(f"mpc/{f}/diagnostics")
+        used = [d for d in diags if d.get("fallback") is False]
+        assert len(used) > 0.5 * len(diags), f  # the plan steered it, the lost ones aside
+        assert all(0.11 - 1e-9 <= d["plan_age"] <= 0.3 + 1e-9 for d in used)
+        assert 0.0 < m[f]["fallback_share"] < 0.5 and m[f]["min_gap_m"] > 0.15
+    assert out["camera"].topic("cmd/f2") != out["radio"].topic("cmd/f2")
+    assert summary(out["camera"])["followers"]["f2"].get("fallback_share") is None  # no radio: none
