@@ -111,7 +111,8 @@ class NodeContext:
             tls = client_tls(self.tls_dir)
         bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
         bus.announce = encode(self.provenance(name))
-        bus.report = _to_log  # the launcher checks the recording against what each node sent
+        if os.environ.get("PLATOON_LAUNCHER_PID"):  # a launched node: its log is the launcher's
+            bus.report = _to_log  # which checks the recording against what each node sent
         if self.joining:
             bus.after_ready = self._over_already
         if not self.agreed:

@@ -30,6 +30,9 @@ def serve(cfg: Config, bus: Bus, keys: Keys, server: LiveServer) -> int:
     sub = bus.subscribe(keys.all, size=1 << 20)
     put_url = bus.serve_latest(keys.viewer)
     bus.ready()
+    # Nothing waits for the viewer, so it may come up before the recorder: its first messages
+    # (what it is, its address) go out once the recorder listens, or the recording lacks them.
+    bus.wait_alive(["recorder"], cfg.run.startup_timeout)
     put_url(encode({"url": server.url}))
     while True:
         key, payload = sub.recv()

@@ -119,3 +119,54 @@ def test_a_message_a_node_sent_that_the_recording_lacks_fails_the_run_in_one_lin
     assert res.unrecorded == {key: 3}
     code, line = outcome(cfg, res)
     assert code == 1 and "\n" not in line and "the recording lacks 3 messages" in line and "cmd/f1 3" in line
+
+
+def test_a_viewer_up_before_the_recorder_waits_for_it_to_say_anything(tmp_path):
+    # Found by the check above in make test-faults: nothing waits for the viewer, so its first
+    # messages (what it is, its address) could go out before the recorder listened, and the
+    # recording lacked them.  Real Zenoh: the viewer on a router, the recorder's token late.
+    import time
+
+    from agents.viewer import serve
+    from platoon.io.bus import ZenohBus, free_port, open_client, open_router
+    from platoon.io.live import LiveServer
+    from platoon.io.messages import Keys, encode
+
+    keys, endpoint = Keys("vw"), f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    got: list[str] = []
+    sub = router.declare_subscriber(keys.all, lambda s: got.append(str(s.key_expr)))
+    server = LiveServer("127.0.0.1", 0, "test")
+    viewer = ZenohBus(endpoint, "viewer", keys)
+    viewer.announce = encode({"node": "viewer", "kind": "viewer"})
+    out: dict = {}
+    thread = threading.Thread(
+        target=lambda: out.update(code=serve(load_config(None, []), viewer, keys, server))
+    )
+    thread.start()
+    other = open_client(endpoint)
+    try:
+        deadline = time.monotonic() + 10
+        alive: list = []
+        while not alive and time.monotonic() < deadline:  # the viewer is up (its token)
+            alive = [
+                r for r in router.liveliness().get(keys.alive("viewer"), timeout=1.0) if r.ok is not None
+            ]
+        assert alive
+        time.sleep(0.5)  # the fault's span: up, with no recorder yet
+        assert got == [], got  # nothing said before the recorder listens
+        token = other.liveliness().declare_token(keys.alive("recorder"))
+        while keys.viewer not in got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got == [keys.node("viewer"), keys.viewer], got
+        other.put(keys.done, encode({"t": 0.0, "tick": 0, "reason": "duration"}))
+        thread.join(timeout=10)
+        assert out.get("code") == 0
+        token.undeclare()
+    finally:
+        thread.join(timeout=5)
+        viewer.close()
+        server.stop()
+        other.close()
+        sub.undeclare()
+        router.close()
