@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from platoon.config import Config
-from platoon.errors import Stalled, UsageError
+from platoon.errors import PlatoonError, Stalled, UsageError
 from platoon.io.messages import Keys, encode
 from platoon.io.wire import config_answer, served_config
 from platoon.problem.chain import follower_index, robot_names
@@ -133,6 +133,14 @@ class NodeContext:
         if name.startswith("controller-"):
             robot = name[len("controller-") :]
             info.update(robot=robot, kind=self.cfg.for_robot(robot).controller.kind)
+            from platoon.control.registry import source_of
+
+            try:  # a user's class: its module's file, its hash, its package (replay checks them)
+                source = source_of(info["kind"])
+            except PlatoonError:
+                source = {}  # it does not resolve: the node fails on building it, in one line
+            if source:
+                info["source"] = source  # type: ignore[assignment]
         elif name == "leader":
             info.update(robot="leader", kind=f"leader:{self.cfg.leader.profile}")
         return info

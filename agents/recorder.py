@@ -63,7 +63,7 @@ class Provenance:
         """Note one ``node`` message (ignored if malformed)."""
         if msg is not None and conforms(msg, SCHEMAS["node"]):
             self.seen[_entry_name(msg["node"])] = {
-                k: msg[k] for k in ("kind", "version", "command") if k in msg
+                k: msg[k] for k in ("kind", "version", "command", "source") if k in msg
             }
 
     def record(self) -> dict[str, str]:

@@ -15,13 +15,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from platoon.config import Config, apply_overrides, config_from_dict
+from platoon.config import Config, ConfigError, apply_overrides, config_from_dict
 from platoon.control.observation import FrameBuffer
 from platoon.control.registry import build as build_controller
+from platoon.control.registry import load_from, resolve, source_of
 from platoon.io.follower import Follower
 from platoon.io.follower import take as take_plans
 from platoon.io.messages import SCHEMAS, conforms
@@ -59,6 +61,9 @@ class ReplayResult:
     suboptimal: list[Mismatch] = field(default_factory=list)
     #: followers not recomputed, and why (their controller cannot be built here)
     skipped: dict[str, str] = field(default_factory=dict)
+    #: what to say before the comparison: a user's module loaded from its recorded path, or
+    #: code that differs from the recorded (its sha256), one line each
+    notes: list[str] = field(default_factory=list)
 
     @property
     def matched(self) -> bool:
@@ -261,6 +266,40 @@ def _compare(res, me, tick, t, rec_w, new_w, d, ctrl, tolerance) -> None:
         res.mismatches.append(Mismatch(me, tick, t, rec_w, new_w))
 
 
+def _user_code(kind: str, source: Any, res: ReplayResult) -> None:
+    """A user's controller as recorded: importable, else loaded from its recorded file; its hash.
+
+    ``source`` is the recording's (``nodes``: path, sha256).  A module not importable here is
+    loaded from the recorded path, if it is there (a note says so); a module whose sha256 is
+    not the recorded one gets a note before the comparison (its commands may differ).
+    """
+    if not isinstance(source, dict) or not source.get("path"):
+        return
+    path = str(source["path"])
+    try:
+        resolve(kind)
+    except ConfigError:
+        if not Path(path).is_file():
+            raise ConfigError(
+                f"controller.kind {kind!r}: not importable here, and {path} (recorded) is gone"
+            ) from None
+        load_from(kind, path)
+        _note(res, f"{kind}: not importable here; loaded from the recorded {path}")
+    now, then = source_of(kind).get("sha256"), source.get("sha256")
+    if now and then and now != then:
+        where = source_of(kind).get("path", path)
+        said = f"sha256 {now[:12]}, recorded {then[:12]}"
+        _note(
+            res,
+            f"{kind}: the code differs from the recording's ({where}: {said}); its commands may not match",
+        )
+
+
+def _note(res: ReplayResult, line: str) -> None:
+    if line not in res.notes:
+        res.notes.append(line)
+
+
 def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float = 0.0) -> ReplayResult:
     """Recompute every follower's commands from the recorded frames and compare.
 
@@ -278,6 +317,7 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         if kind == "external":
             res.skipped[me] = "its controller was not platoon's own (an external node)"
             continue
+        _user_code(kind, nodes.get(me, {}).get("source"), res)
         _recompute(
             rec,
             cfg if kind == own_kind else cfg.replace(f"robots.{me}.controller.kind", kind),

@@ -138,6 +138,8 @@ def _compare(rec, recording: Path, overrides: list[str], tolerance: float, json_
         res = run_replay(rec, overrides, tolerance)
     except (ConfigError, ValueError) as exc:
         fail(str(exc))
+    for line in res.notes:  # before the comparison: where the code came from, whether it changed
+        console.print(f"[yellow]note:[/] {line}", highlight=False, soft_wrap=True)
     mismatches = {robot: sum(1 for m in res.mismatches if m.robot == robot) for robot in res.compared}
     rows = [
         [robot, str(n), str(mismatches[robot]), f"{res.max_error[robot]:.3g}"]
@@ -260,9 +262,19 @@ def info(
 
 
 def _provenance(node: dict) -> str:
-    """``pure_pursuit (platoon 0.1.0)``, or ``external`` for a node not platoon's own."""
+    """``pure_pursuit (platoon 0.1.0)``, or ``external`` for a node not platoon's own.
+
+    A user's controller adds where its code came from: ``mymod:Mine (platoon 0.1.0; /path/mymod.py
+    sha256 0123456789ab, package mine 1.2)``.
+    """
     kind = str(node.get("kind", "?"))
-    return f"{kind} (platoon {node['version']})" if node.get("version") else kind
+    if not node.get("version"):
+        return kind
+    src = node.get("source") if isinstance(node.get("source"), dict) else {}
+    code = f"; {src['path']} sha256 {str(src.get('sha256', '?'))[:12]}" if src.get("path") else ""
+    if src.get("package"):
+        code += f", package {src['package']} {src.get('package_version', '')}".rstrip()
+    return f"{kind} (platoon {node['version']}{code})"
 
 
 def _in_order(nodes: dict) -> list:

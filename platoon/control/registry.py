@@ -14,8 +14,12 @@ run can refuse a wrong kind before any process starts.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import importlib.util
+import sys
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,8 +33,8 @@ from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index, robot_names
 
 __all__ = [
-    "BUILTIN", "GROUP", "available", "build", "check_plugins", "plan_warnings", "policy_rng", "resolve",
-    "is_shipped",
+    "BUILTIN", "GROUP", "available", "build", "check_plugins", "load_from", "plan_warnings", "policy_rng",
+    "resolve", "is_shipped", "source_of",
 ]  # fmt: skip
 
 #: The controllers shipped with platoon, by kind.
@@ -86,6 +90,55 @@ def _load(kind: str) -> Any:
         if obj is None:
             raise ConfigError(f"controller.kind {kind!r}: {module} has no {name}")
     return obj
+
+
+def source_of(kind: str) -> dict[str, str]:
+    """Where a user's controller class comes from: its module's file, sha256, package and version.
+
+    Empty for a shipped kind.  ``package``/``package_version`` name the installed distribution
+    that provides the module's top-level package, if one does (a module on ``PYTHONPATH``:
+    none).  What the recording's ``nodes`` keep of the controller's code (issue 36).
+    """
+    if kind in BUILTIN:
+        return {}
+    module = sys.modules.get(resolve(kind).__module__)
+    path = getattr(module, "__file__", None)
+    if not path:
+        return {}
+    out = {"path": str(Path(path).resolve())}
+    try:
+        out["sha256"] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        pass
+    top = (getattr(module, "__name__", "") or "").split(".")[0]
+    dists = metadata.packages_distributions().get(top, [])
+    if dists:
+        out["package"] = dists[0]
+        try:
+            out["package_version"] = metadata.version(dists[0])
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def load_from(kind: str, path: str) -> None:
+    """Make ``kind``'s module importable from the file ``path`` (a recording's, when it moved).
+
+    The module is loaded under its own name from that file, so :func:`resolve` finds it.
+    """
+    module = kind.partition(":")[0]
+    spec = importlib.util.spec_from_file_location(module, path)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"controller.kind {kind!r}: cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[module] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except Exception as exc:
+        del sys.modules[module]
+        raise ConfigError(
+            f"controller.kind {kind!r}: loading {path} raised {type(exc).__name__}: {exc}"
+        ) from None
 
 
 def resolve(kind: str) -> type[FollowerPolicy]:

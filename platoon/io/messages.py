@@ -315,6 +315,15 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "version": {"type": "string"},
             "command": {"type": "string"},
             "error": {"type": "string"},
+            "source": {
+                "type": "object",
+                "properties": {
+                    "path": {"type": "string"},
+                    "sha256": {"type": "string"},
+                    "package": {"type": "string"},
+                    "package_version": {"type": "string"},
+                },
+            },
         },
     },
     "done": {

@@ -357,3 +357,58 @@ def test_configs_keys_lists_every_key_a_config_takes():
         with pytest.raises(Exception, match=re.escape(keys[key]["range"])):
             load_config(None, [f"{key}=-3"])
         assert sec in plain and name in plain[sec]
+
+
+GAIN = """
+import math
+from platoon.control.protocol import Decision
+
+GAIN = 2.0
+
+
+class Gain:
+    def __init__(self, cfg, robot, rng):
+        self.p = cfg.mpc_params()
+
+    def decide(self, obs):
+        own, lead = obs.latest(obs.robot), obs.latest(obs.predecessor)
+        if own is None or lead is None:
+            return Decision((0.0, 0.0), 0.17, {})
+        d = math.hypot(lead["x"] - own["x"], lead["y"] - own["y"])
+        w = max(0.0, min(GAIN * (d - 0.17) / self.p.r, self.p.omega_max))
+        return Decision((w, w), 0.17, {})
+"""
+
+
+def test_a_users_module_is_in_the_provenance_and_replay_finds_it_or_says_it_changed(tmp_path):
+    # Issue 36, item 4: provenance stopped at the class name; replay without the same PYTHONPATH
+    # exited 2; after a one-line change, the mismatch came with nothing saying the code changed.
+    import hashlib
+
+    code = tmp_path / "mine"
+    code.mkdir()
+    (code / "gainctl.py").write_text(GAIN)
+    digest = hashlib.sha256((code / "gainctl.py").read_bytes()).hexdigest()
+    cli = [sys.executable, "-m", "platoon.commands.cli"]
+    env = {**os.environ, "PYTHONPATH": f"{code}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    rec = tmp_path / "g.mcap"
+    made = subprocess.run(
+        [*cli, "run", "--engine", "local", "--set", "platoon.followers=2", "--set", "sim.duration=3",
+         "--set", 'controller.kind="gainctl:Gain"', "--record", str(rec)],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stdout + made.stderr
+    info = subprocess.run([*cli, "info", str(rec)], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "COLUMNS": "400"})  # fmt: skip
+    assert "f1: gainctl:Gain (platoon" in info.stdout and str(code / "gainctl.py") in info.stdout
+    assert f"sha256 {digest[:12]}" in info.stdout
+    # Not importable here (no PYTHONPATH): found at its recorded path, and every command matches.
+    moved = subprocess.run([*cli, "replay", str(rec)], capture_output=True, text=True, timeout=120)
+    assert moved.returncode == 0, moved.stdout + moved.stderr
+    assert "loaded from the recorded" in moved.stdout and "all commands match" in moved.stdout
+    # One line changed: said before the comparison, then the mismatch.
+    (code / "gainctl.py").write_text(GAIN.replace("GAIN = 2.0", "GAIN = 2.5"))
+    edited = subprocess.run([*cli, "replay", str(rec)], capture_output=True, text=True, timeout=120)
+    assert edited.returncode == 1, edited.stdout + edited.stderr
+    said = edited.stdout.index("the code differs from the recording's")
+    assert said < edited.stdout.index("replay of") and f"recorded {digest[:12]}" in edited.stdout
