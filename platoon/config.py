@@ -38,6 +38,7 @@ from platoon.problem.params import (
 from platoon.problem.radio import TOPOLOGIES, Link, listening
 from platoon.problem.sections import (
     ENGINES,
+    FITS,
     FOLLOWERS_ONLY,
     PER_ROBOT,
     UNITS,
@@ -112,7 +113,18 @@ class Config:
         names = robot_names(k)
         given = {names.index(n): pose for n, pose in self.start_overrides().items() if n in names}
         lead = given.get(0, (self.leader.x, self.leader.y, self.leader.theta))
-        return start_poses(lead, self.platoon.gap, k, (self.camera.field_w, self.camera.field_h), given)
+        field = (self.camera.field_w, self.camera.field_h)
+        return start_poses(lead, self.platoon.gap, k, field, given, fixed=self.platoon.fit == "fixed")
+
+    def layout_shift(self) -> tuple[float, float]:
+        """How far [m] the layout moved the leader from its configured pose to fit the field (x, y).
+
+        Zero with ``platoon.fit = "fixed"`` or a given leader start; else what ``"shift"`` did.
+        """
+        if "leader" in self.start_overrides():
+            return (0.0, 0.0)
+        x, y = self.layout()[0][0, :2].tolist()
+        return (round(x - self.leader.x, 9), round(y - self.leader.y, 9))
 
     def start_overrides(self) -> dict[str, tuple[float, float, float]]:
         """The start poses that ``[robots.<name>.start]`` tables give, by robot (unset parts 0)."""
@@ -261,6 +273,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "platoon.spacing": (lambda v: v in SPACINGS, one_of(SPACINGS)),
     "platoon.headway": (lambda v: 0 <= v <= 10, "a number of seconds from 0 to 10"),
     "platoon.reference": (lambda v: v in REFERENCES, one_of(REFERENCES)),
+    "platoon.fit": (lambda v: v in FITS, one_of(FITS)),
     "mpc.Q": (
         lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
         "3 non-negative numbers, the first two positive",
@@ -404,14 +417,21 @@ def check_robots(cfg: Config, source: str) -> Config:
                 f"({', '.join(names)})"
             )
     given = cfg.start_overrides()
-    if given:
+    if given or cfg.platoon.fit == "fixed":
         poses, size = cfg.layout()
         for robot, (x, y, th) in zip(names, poses.tolist()):
             if not (0.0 <= x <= size[0] and 0.0 <= y <= size[1]):
                 what = f"robots.{robot}.start" if robot in given else f"{robot}, behind the robot ahead,"
+                how = (
+                    ' (platoon.fit = "fixed": the leader, its path and the obstacles stay where they are; '
+                    "give fewer followers, a smaller platoon.gap, another leader pose, "
+                    f'robots.{robot}.start, or platoon.fit = "shift" to move the chain in)'
+                    if robot not in given
+                    else ""
+                )
                 raise ConfigError(
                     f"{source}: {what} ({x:g}, {y:g}, {th:g}) is outside the camera field, "
-                    f"{size[0]:g} x {size[1]:g} m"
+                    f"{size[0]:g} x {size[1]:g} m{how}"
                 )
     return cfg
 
@@ -575,8 +595,30 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     flat = _flatten(data, str(path))
     cfg = _apply(Config(), flat, str(path))
     source = f"{path} with --set" if overrides else str(path)
-    given = set(flat) | {parse_override(o)[0] for o in overrides or []}
-    return wheel_limits(check_robots(_overrides(cfg, overrides), source), given, source)
+    over = {parse_override(o)[0] for o in overrides or []}
+    given = set(flat) | over
+    # The shipped files' leader poses are ours (Table I's start), a user's file's or --set's theirs.
+    mine = over | (set() if path.parent.resolve() == CONFIG_DIR.resolve() else set(flat))
+    cfg = _fit(_overrides(cfg, overrides), given, mine)
+    return wheel_limits(check_robots(cfg, source), given, source)
+
+
+def _fit(cfg: Config, given: set[str], users: set[str]) -> Config:
+    """``platoon.fit`` unset: "fixed" when the config places what the layout must not move.
+
+    A user's leader pose (``leader.x``/``leader.y`` in their file or ``--set``), a
+    ``"waypoints"`` path and ``world.obstacles`` are world coordinates: shifting the chain would
+    move it away from them.  Resolved as a config is loaded, so the recording holds the answer
+    (a recording without the key: "shift", as it ran).
+    """
+    if "platoon.fit" in given:
+        return cfg
+    placed = (
+        bool({"leader.x", "leader.y"} & users)
+        or bool(cfg.world.obstacles)
+        or cfg.leader.profile == "waypoints"
+    )
+    return dataclasses.replace(cfg, platoon=dataclasses.replace(cfg.platoon, fit="fixed")) if placed else cfg
 
 
 def wheel_limits(cfg: Config, given: set[str], source: str) -> Config:

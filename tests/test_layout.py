@@ -103,3 +103,36 @@ def test_no_function_body_is_over_80_lines_but_the_compiled_kernels_listed():
     root = pathlib.Path(__file__).resolve().parents[1]
     long = {name: n for n, name in _bodies(root) if n > 80}
     assert set(long) == set(LONG_ON_PURPOSE), long
+
+
+def test_what_a_user_placed_stays_placed_and_the_shipped_configs_lay_out_as_before():
+    # Issue 36, item 5: a figure-eight with K = 4 and leader.y = 0.72 given ran with the leader at
+    # y = 0.90, the chain shifted up 0.18 m to fit, silently, while obstacles stayed put.
+    import dataclasses
+
+    import numpy as np
+    import pytest
+
+    from platoon.config import ConfigError, load_config
+    from platoon.shipped import shipped_configs
+
+    for name in shipped_configs():  # the oracle: "shift" is the layout as it was
+        cfg = load_config(name)
+        before = dataclasses.replace(cfg, platoon=dataclasses.replace(cfg.platoon, fit="shift"))
+        (a, fa), (b, fb) = cfg.layout(), before.layout()
+        assert np.array_equal(a, b) and fa == fb, name
+    with pytest.raises(ConfigError, match=r"f4, behind the robot ahead, .* outside the camera field.*fit"):
+        load_config("figure_eight", ["platoon.followers=4", "leader.y=0.72"])
+    cfg = load_config("figure_eight", ["platoon.followers=3", "leader.y=0.72"])
+    assert cfg.platoon.fit == "fixed" and cfg.layout()[0][0, 1] == 0.72 and cfg.layout_shift() == (0.0, 0.0)
+    # Obstacles, or a waypoints path, are world coordinates: the chain is not moved off them.
+    obs = ["world.obstacles=[{x=1.0,y=0.9,radius=0.04}]", "platoon.followers=1", "leader.x=0.3"]
+    assert load_config(None, obs).platoon.fit == "fixed" and load_config(None, obs).layout()[0][0, 0] == 0.3
+    with pytest.raises(ConfigError, match="f2, behind the robot ahead"):
+        load_config(None, [*obs[:1], "platoon.followers=2", "leader.x=0.3"])
+    assert load_config("maneuvers").platoon.fit == "fixed"
+    # Asked for, or nothing placed: the chain moves in, and the run's header says by how much.
+    moved = load_config(None, ["platoon.followers=10"])
+    assert moved.platoon.fit == "shift" and moved.layout_shift()[0] > 1.0
+    asked = load_config("figure_eight", ["platoon.followers=4", "leader.y=0.72", 'platoon.fit="shift"'])
+    assert asked.layout()[0][0, 1] == pytest.approx(0.9) and asked.layout_shift()[1] == pytest.approx(0.18)

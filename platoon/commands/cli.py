@@ -204,6 +204,7 @@ def run(
     _check_endpoints(listen, tls_dir, foxglove)
     _check_external(cfg, external)
     _warn_plans(cfg)
+    _say_layout(cfg)
     if cfg.run.engine == "local":
         _check_local(cfg, listen=listen, tls_dir=tls_dir, external=external)
     run_id = run_id or new_run_id()
@@ -289,6 +290,19 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
             )
     if foxglove is not None:
         check_listen_address("--foxglove", foxglove)
+
+
+def _say_layout(cfg: Config) -> None:
+    """In the run's header: a shift the layout made to fit the chain in the camera field."""
+    dx, dy = cfg.layout_shift()
+    if dx or dy:
+        x, y = cfg.leader.x + dx, cfg.leader.y + dy
+        err.print(
+            f"layout: the chain is shifted by ({dx:.3f}, {dy:.3f}) m to fit the camera field; the leader "
+            f'starts at ({x:.3f}, {y:.3f}) m (platoon.fit = "shift"; "fixed" keeps it where configured)',
+            highlight=False,
+            soft_wrap=True,
+        )
 
 
 def _warn_plans(cfg: Config) -> None:

@@ -24,6 +24,8 @@ def start_poses(
     followers: int,
     field: tuple[float, float],
     given: Mapping[int, tuple[float, float, float]] | None = None,
+    *,
+    fixed: bool = False,
 ) -> tuple[np.ndarray, tuple[float, float]]:
     """Start poses (K+1, 3) [m, m, rad] and the camera field (w, h) [m] that holds them.
 
@@ -33,7 +35,9 @@ def start_poses(
     and the field grows by as much to keep the leader's course in view; one that would start
     past its high side grows the field there (the camera's pixel count stays, so each pixel
     covers more).  Given poses stay where they are, so nothing is shifted nor grown then (a robot
-    left outside the field is the config's to move).
+    left outside the field is the config's to move).  ``fixed`` (``platoon.fit = "fixed"``): the
+    leader's pose is a world coordinate too: nothing is shifted, the field only grows past its
+    high sides.
     """
     given = dict(given or {})
     x, y, th = leader
@@ -47,7 +51,7 @@ def start_poses(
     poses = np.array(rows) if given else _in_line(leader, gap, followers)
     if given:
         return poses, field
-    shift = np.maximum(EDGE - poses[:, :2].min(axis=0), 0.0)
+    shift = np.zeros(2) if fixed else np.maximum(EDGE - poses[:, :2].min(axis=0), 0.0)
     poses[:, :2] += shift
     w = max(field[0], field[0] + shift[0], float(poses[:, 0].max()) + EDGE)
     h = max(field[1], field[1] + shift[1], float(poses[:, 1].max()) + EDGE)

@@ -147,6 +147,12 @@ class PlatoonConfig:
     #: "predecessor" (each follower its predecessor's plan), "predecessor_leader" (and the
     #: leader's); a follower's own ``[robots.<name>.radio] listen`` list comes first
     topology: str = "camera"
+    #: how the start line fits the camera field: "shift" (the chain, leader too, moved in and
+    #: the field grown to fit: the paper's default pose) or "fixed" (the leader's pose, its
+    #: waypoints and the obstacles are world coordinates, never moved: the field grows up and
+    #: right, a robot left outside it is refused).  Unset: "fixed" when the config places any
+    #: of them (leader.x/y, "waypoints", world.obstacles), else "shift"
+    fit: str = "shift"
 
 
 @dataclass(frozen=True)
@@ -205,6 +211,8 @@ class CameraConfig:
 
 
 #: The engines a run can have (``run.engine``).
+#: How the start line fits the camera field (``platoon.fit``).
+FITS = ("shift", "fixed")
 ENGINES = ("processes", "local")
 
 

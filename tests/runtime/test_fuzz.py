@@ -57,7 +57,9 @@ def overrides(draw) -> list[str]:
     profile = draw(st.sampled_from([*PROFILES, "waypoints"]))
     over.append(f'leader.profile="{profile}"')
     if profile == "waypoints":
-        x0, y0 = draw(st.floats(0.9, 1.3)), draw(st.floats(0.3, 0.9))
+        # Waypoints are world coordinates the layout never moves (issue 36): a user starts the
+        # leader where the chain fits behind it (the field grows to the right if need be).
+        x0, y0 = 0.15 + 0.2 * k + draw(st.floats(0.0, 0.4)), draw(st.floats(0.3, 0.9))
         pts = [[0.0, x0, y0], [4.0, x0 + draw(st.floats(-0.3, 0.3)), y0 + draw(st.floats(-0.2, 0.2))]]
         over += [f"leader.x={x0}", f"leader.y={y0}", "leader.theta=0.0", f"leader.waypoints={_toml(pts)}"]
     topology = draw(st.sampled_from(TOPOLOGIES))
@@ -71,6 +73,13 @@ def overrides(draw) -> list[str]:
         r = draw(st.integers(1, k))
         over.append(f"robots.f{r}.robot.omega_max={draw(st.sampled_from([3.0, 4.0, 6.283185307179586]))}")
     if draw(st.integers(0, 3)) == 0:
+        if profile != "waypoints" and draw(st.booleans()):
+            # Obstacles fix the layout (issue 36): a leader placed where the chain fits behind it,
+            # or the chain asked to shift in all the same.
+            x = 0.15 + 0.2 * k * math.cos(0.4) + draw(st.floats(0.0, 0.3))
+            over += [f"leader.x={x}", f"leader.y={0.12 + 0.2 * k * math.sin(0.4)}", "leader.theta=0.4"]
+        elif profile != "waypoints":
+            over.append('platoon.fit="shift"')
         obs = {
             "x": draw(st.floats(0.1, 1.5)),
             "y": draw(st.floats(0.05, 1.15)),
