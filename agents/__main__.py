@@ -140,6 +140,10 @@ def run_node(
         print(f"error: {kind}: {exc}", file=sys.stderr)
         return exc.exit_code
     log.info("%s node of run %s on %s", kind, run, connect)
+    if any(f.kind in ("exit1", "exit0") for f in cfg.faults):
+        # The scenario's exit faults (the launcher sends these at their tick): an abrupt exit.
+        signal.signal(signal.SIGUSR1, lambda *a: os._exit(1))
+        signal.signal(signal.SIGUSR2, lambda *a: os._exit(0))
     from agents.common import nice, on_sigterm
     from agents.nodes import NICE, serve
 

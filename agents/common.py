@@ -7,8 +7,11 @@ import json
 import logging
 import math
 import os
+import random
+import re
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -26,6 +29,38 @@ if TYPE_CHECKING:
     from platoon.io.transport import Bus
 
 log = logging.getLogger("agents")
+
+
+#: A message's sim time, from the start of its JSON (every timed message begins with it).
+_T = re.compile(rb'"t":\s*(-?[0-9][0-9.eE+-]*)')
+
+
+def faulty(
+    put: Callable[[str, bytes], None], faults: list[Any], rng: random.Random
+) -> Callable[[str, bytes], None]:
+    """``put`` with the scenario's ``drop`` and ``delay`` faults of one node applied.
+
+    A message of sim time t within a fault's span is dropped with its probability (``rng``,
+    seeded by the run's seed and the node: the same drops every run), or held its ``arg`` wall
+    seconds (a timer puts it then).  Messages without a time (what the node is) pass.
+    """
+
+    def send(key: str, payload: bytes) -> None:
+        m = _T.search(payload, 0, 64)
+        t = float(m.group(1)) if m else None
+        for f in faults:
+            if t is None or not f.active(t):
+                continue
+            if f.kind == "drop" and rng.random() < f.arg:
+                return
+            if f.kind == "delay":
+                timer = threading.Timer(f.arg, put, (key, payload))
+                timer.daemon = True
+                timer.start()
+                return
+        put(key, payload)
+
+    return send
 
 
 def _to_log(line: str) -> None:
@@ -111,6 +146,9 @@ class NodeContext:
             tls = client_tls(self.tls_dir)
         bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
         bus.announce = encode(self.provenance(name))
+        mine = [f for f in self.cfg.faults if f.node == name and f.kind in ("drop", "delay")]
+        if mine:  # the scenario's drop or delay of this node's messages (issue 36)
+            bus.put = faulty(bus.put, mine, random.Random(f"{self.cfg.sim.seed}-{name}"))  # type: ignore[method-assign]
         if os.environ.get("PLATOON_LAUNCHER_PID"):  # a launched node: its log is the launcher's
             bus.report = _to_log  # which checks the recording against what each node sent
         if self.joining:

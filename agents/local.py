@@ -55,6 +55,11 @@ BACKLOG = 200_000
 
 def check_local(cfg: Config) -> None:
     """What the one-process engine cannot run: :class:`UsageError`, one line naming the key."""
+    if cfg.faults:
+        raise UsageError(
+            'faults ([[faults]], --fault) need run.engine = "processes" (--engine processes): '
+            "they are signals to a node's process and its own messages"
+        )
     if cfg.run.clock != "lockstep":
         raise UsageError(
             f'run.clock = "{cfg.run.clock}" needs run.engine = "processes" (--engine processes): '

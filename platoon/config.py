@@ -21,6 +21,7 @@ import numpy as np
 
 from platoon.errors import ConfigError
 from platoon.problem.chain import robot_names
+from platoon.problem.faults import Fault, faults_from
 from platoon.problem.layout import measurement_margin, start_poses
 from platoon.problem.leader import PROFILES, registered_leaders
 from platoon.problem.maneuvers import Event, Schedule, events_from
@@ -92,6 +93,8 @@ class Config:
     radio: RadioConfig = field(default_factory=RadioConfig)
     #: maneuvers, the ``[[events]]`` tables in time order (:mod:`platoon.problem.maneuvers`)
     events: tuple[Event, ...] = ()
+    #: faults of the scenario, the ``[[faults]]`` tables in time order (:mod:`platoon.problem.faults`)
+    faults: tuple[Fault, ...] = ()
     #: per-robot values, ``(robot, "section.key", value)`` sorted: the ``[robots.<name>.<section>]``
     #: tables (keys of :data:`PER_ROBOT`); :meth:`for_robot` applies them
     robots: tuple[tuple[str, str, Any], ...] = ()
@@ -115,6 +118,11 @@ class Config:
         lead = given.get(0, (self.leader.x, self.leader.y, self.leader.theta))
         field = (self.camera.field_w, self.camera.field_h)
         return start_poses(lead, self.platoon.gap, k, field, given, fixed=self.platoon.fit == "fixed")
+
+    @property
+    def sim_end(self) -> float:
+        """The sim time [s] a run of this config ends at: its ticks (duration / Ts, rounded) times Ts."""
+        return round(int(round(self.sim.duration / self.mpc.Ts)) * self.mpc.Ts, 9)
 
     def layout_shift(self) -> tuple[float, float]:
         """How far [m] the layout moved the leader from its configured pose to fit the field (x, y).
@@ -240,6 +248,9 @@ class Config:
         out.pop("events")
         if self.events:  # none: no key, the bytes as before there were maneuvers
             out["events"] = [e.as_dict() for e in self.events]
+        out.pop("faults")
+        if self.faults:  # none: no key, the bytes as before there were faults
+            out["faults"] = [f.as_dict() for f in self.faults]
         out["world"].pop("obstacles")
         if self.world.obstacles:  # none: no key, the bytes as before there were obstacles
             out["world"]["obstacles"] = [o.as_dict() for o in self.world.obstacles]
@@ -409,6 +420,7 @@ def check_robots(cfg: Config, source: str) -> Config:
             f"{cfg.platoon.followers}: {', '.join(names)})"
         )
     _check_events(cfg, names, source)
+    _check_faults(cfg, names, source)
     for robot, heard in cfg.listening().items():
         stray = [r for r in heard if r not in names]
         if stray:
@@ -436,6 +448,23 @@ def check_robots(cfg: Config, source: str) -> Config:
     return cfg
 
 
+def _check_faults(cfg: Config, names: list[str], source: str) -> None:
+    """Each fault names a node of the run and strikes within it (a one-line ConfigError)."""
+    nodes = ["world", "camera", "leader", "recorder", "viewer"]
+    nodes += ["radio"] if cfg.listening() else []
+    nodes += [f"controller-{n}" for n in names[1:]]
+    for i, f in enumerate(cfg.faults):
+        if f.node not in nodes:
+            raise ConfigError(
+                f"{source}: faults[{i}].node: {f.node!r} is not a node of this run ({', '.join(nodes)})"
+            )
+        if f.at >= cfg.sim.duration:
+            raise ConfigError(
+                f"{source}: faults[{i}].at: {f.at:g} s is not within the run "
+                f"(sim.duration = {cfg.sim.duration:g} s)"
+            )
+
+
 def _check_events(cfg: Config, names: list[str], source: str) -> None:
     """Each event can happen when it takes effect (the schedule says; a one-line ConfigError)."""
     if not cfg.events:
@@ -447,7 +476,7 @@ def _check_events(cfg: Config, names: list[str], source: str) -> None:
 
 
 def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
-    sections = {f.name: f for f in dataclasses.fields(Config) if f.name != "robots"}
+    sections = {f.name: f for f in dataclasses.fields(Config) if f.name not in ("robots", "events", "faults")}
     updates: dict[str, dict[str, Any]] = {}
     robots = {(r, k): v for r, k, v in cfg.robots}
     for dotted, value in flat.items():
@@ -458,6 +487,9 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
             continue
         if dotted == "events":
             cfg = dataclasses.replace(cfg, events=events_from(value, source))
+            continue
+        if dotted == "faults":
+            cfg = dataclasses.replace(cfg, faults=faults_from(value, source))
             continue
         if len(parts) != 2 or parts[0] not in sections:
             raise ConfigError(f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}")
@@ -492,13 +524,13 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
 def _flatten(data: dict[str, Any], source: str) -> dict[str, Any]:
     flat = {}
     for sec, body in data.items():
-        if not isinstance(body, dict) and sec != "events":
+        if not isinstance(body, dict) and sec not in ("events", "faults"):
             raise ConfigError(f"{source}: {sec}: expected a [section] table, got {body!r}")
         if sec == "robots":
             flat.update(_flatten_robots(body, source))
             continue
-        if sec == "events":  # [[events]]: a list of tables, checked as a whole
-            flat["events"] = body
+        if sec in ("events", "faults"):  # [[events]], [[faults]]: lists of tables, checked as a whole
+            flat[sec] = body
             continue
         for key, value in body.items():
             flat[f"{sec}.{key}"] = value
@@ -668,7 +700,7 @@ def config_keys() -> list[dict[str, str]]:
     makes (their one-line messages), per robot from :data:`PER_ROBOT`.
     """
     out = []
-    for sec in (f for f in dataclasses.fields(Config) if f.name not in ("robots", "events")):
+    for sec in (f for f in dataclasses.fields(Config) if f.name not in ("robots", "events", "faults")):
         cls = typing.get_type_hints(Config)[sec.name]
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):

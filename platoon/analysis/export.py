@@ -20,7 +20,8 @@ library; ``dataframes(rec)`` the same as pandas DataFrames (the ``platoon[analys
     seconds, distances in metres named so: ``t_s``, ``own_t_s``, ``d_des_m``, ...; a list of
     numbers as one column per element, ``reference_0``, ...; deeper values as JSON text).
 ``events``
-    One row per ``world/events`` message: t_s, kind, robots (space-separated), tick.
+    One row per ``world/events`` message: t_s, kind, robots (space-separated), tick; and one per
+    fault of the scenario (``control/fault``): kind ``fault:<kind>``, the node in robots.
 ``leader_events``
     The leader path's events from the recording's metadata: t_s, name.
 ``plans``
@@ -159,6 +160,12 @@ def _events(rec: Recording) -> dict[str, list[Any]]:
          "tick": m.get("tick")}
         for m in rec.topic("world/events")
     ]  # fmt: skip
+    # The scenario's faults (control/fault, the launcher's): kind "fault:<kind>", the node in robots.
+    rows += [
+        {"t_s": m.get("t"), "kind": f"fault:{m.get('fault')}", "robots": m.get("node"), "tick": m.get("tick")}
+        for m in rec.topic("control/fault")
+    ]
+    rows.sort(key=lambda r: (r["t_s"] is None, r["t_s"] or 0.0))
     return _columns(rows, ["t_s", "kind", "robots", "tick"])
 
 

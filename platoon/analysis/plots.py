@@ -66,13 +66,17 @@ class _Sheet:
     Ts: float
     decel_start: float | None
     paths: list[Path] = field(default_factory=list)
+    #: the scenario's faults as injected (``control/fault``): (t [s], "hang of controller-f2")
+    faults: list[tuple[float, str]] = field(default_factory=list)
 
     def timeline(self, ax: Axes) -> None:
-        """A time axis over the run, with the leader's deceleration marked if it happened."""
+        """A time axis over the run, the leader's deceleration and each fault marked where they happened."""
         ax.set_xlim(0.0, max(self.t_end, self.Ts))
         ax.set_xlabel("time [s]")
         if self.decel_start is not None and self.decel_start < self.t_end:
             ax.axvline(self.decel_start, ls=":", c="k", lw=1, label="leader decelerates")
+        for t, what in self.faults:
+            ax.axvline(t, ls="-.", c="tab:red", lw=1, label=f"fault: {what}")
 
     def save(self, fig: Figure, name: str) -> None:
         """Write ``fig`` as ``out/name`` and close it."""
@@ -101,16 +105,40 @@ def write_figures(
     style = robot_styles(names)
     poses = {n: _series(rec.topic(f"world/{n}/pose"), "t", "x", "y") for n in names}
     t_end = max((float(p[0][-1]) for p in poses.values() if len(p[0])), default=0.0)
-    sheet = _Sheet(out, t_end, mpc.get("Ts", 0.11), decel_start)
+    faults = [(float(m["t"]), f"{m['fault']} of {m['node']}") for m in rec.topic("control/fault")]
+    sheet = _Sheet(out, t_end, mpc.get("Ts", 0.11), decel_start, faults=faults)
     for f in followers:
         _state_figure(sheet, rec, f, poses[f])
         _input_figure(sheet, rec, f, wheel_limits(rec.config, f))
     _plane_figure(sheet, names, poses, style, rec.config.get("world", {}).get("obstacles", []))
     _gap_figure(sheet, names, poses, style, mpc.get("d_safe", 0.15))
     _solve_time_figure(sheet, rec, followers, style)
+    if any("plan_age" in d for f in followers for d in rec.topic(f"mpc/{f}/diagnostics")):
+        _plan_figure(sheet, rec, followers, style)
     if stability and stability.get("errors"):
         _string_stability_figure(sheet, stability)
     return sheet.paths
+
+
+def _plan_figure(sheet: _Sheet, rec: Recording, followers: list[str], style: dict) -> None:
+    """Radio runs: each follower's plan age over time, and the ticks it fell back (no fresh plan)."""
+    fig, (age, back) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for f in followers:
+        diags = [d for d in rec.topic(f"mpc/{f}/diagnostics") if "plan_age" in d or "fallback" in d]
+        t = np.array([d["t"] for d in diags])
+        ages = np.array([np.nan if d.get("plan_age") is None else d["plan_age"] for d in diags])
+        fell = np.array([bool(d.get("fallback")) for d in diags])
+        age.plot(t, ages, label=f, **style[f])
+        k = followers.index(f)
+        back.plot(t[fell], np.full(fell.sum(), k), "|", ms=8, c=style[f]["color"])
+    age.set_ylabel("plan age [s]")
+    age.set_title("plans over the radio: age of the plan held, and the ticks without a fresh one")
+    back.set_yticks(range(len(followers)), followers)
+    back.set_ylabel("fell back")
+    sheet.timeline(age)
+    sheet.timeline(back)
+    _legend_outside(age)
+    sheet.save(fig, "plans.png")
 
 
 def _state_figure(sheet: _Sheet, rec: Recording, f: str, pose: tuple) -> None:

@@ -181,6 +181,13 @@ def run(
         metavar="HOST:PORT",
         help="Serve the run live to Foxglove at ws://HOST:PORT (8765 is its usual port; 0: any free one).",
     ),
+    fault: list[str] = typer.Option(
+        [],
+        "--fault",
+        metavar="NODE:KIND@T[:ARG]",
+        help="Inject a fault (beside the config's [[faults]]): kill, exit1, exit0, hang (ARG wall s), "
+        "drop (ARG probability), delay (ARG wall s) of NODE at sim time T, e.g. radio:kill@8. Repeatable.",
+    ),
     engine: str | None = typer.Option(
         None,
         "--engine",
@@ -200,7 +207,8 @@ def run(
         "--clock": ("run.clock", clock),
         "--engine": ("run.engine", engine),
     }
-    cfg, overrides = _run_config(config, list(set_), flags)
+    cfg, overrides = _run_config(config, [*set_, *_fault_overrides(config, list(set_), fault)], flags)
+    _say_faults(cfg)
     _check_endpoints(listen, tls_dir, foxglove)
     _check_external(cfg, external)
     _warn_plans(cfg)
@@ -290,6 +298,26 @@ def _check_endpoints(listen: str | None, tls_dir: Path | None, foxglove: str | N
             )
     if foxglove is not None:
         check_listen_address("--foxglove", foxglove)
+
+
+def _fault_overrides(config: Path | None, set_: list[str], given: list[str]) -> list[str]:
+    """``--fault`` lines as the one ``--set faults=[...]`` the nodes get: the config's and these."""
+    if not given:
+        return []
+    from platoon.problem.faults import faults_override, parse_fault
+
+    try:
+        added = [parse_fault(text) for text in given]
+        base = load_config(config, set_).faults
+    except ConfigError as exc:
+        fail(str(exc))
+    return [faults_override([*base, *added])]
+
+
+def _say_faults(cfg: Config) -> None:
+    """In the run's header: the scenario's faults, in time order."""
+    for f in cfg.faults:
+        err.print(f"fault: {f.describe()}", highlight=False, soft_wrap=True)
 
 
 def _say_layout(cfg: Config) -> None:
@@ -491,13 +519,20 @@ def _controller(cfg: Config) -> str:
     return f"N={cfg.mpc.horizon}" if kind == "hybrid_mpc" else kind
 
 
+def _reached(cfg: Config, res: LaunchResult) -> str:
+    """`` (reached 13.2 s)`` when the run ended before its duration (a fault, a stop)."""
+    t = (res.done or {}).get("t")
+    return f" (reached {t:g} s)" if isinstance(t, (int, float)) and t < cfg.sim_end - 1e-9 else ""
+
+
 def print_run_table(cfg: Config, res: LaunchResult) -> dict:
     """Print the per-follower figures of a finished run; returns its analysis summary."""
     full = _summary(res)
     metrics = full["followers"]
     title = (
         f"run {res.run}: {cfg.platoon.followers} follower{'s' if cfg.platoon.followers != 1 else ''}, "
-        f"{_controller(cfg)}, {cfg.run.clock}, {cfg.sim.duration:g} s sim in {res.wall_time:.2f} s wall, "
+        f"{_controller(cfg)}, {cfg.run.clock}, {cfg.sim.duration:g} s sim{_reached(cfg, res)} in "
+        f"{res.wall_time:.2f} s wall, "
         f"{res.running_s:.2f} s running"
     )
     # "own": against the controller's declared d_des; "common": the run's yardstick, alike for all.

@@ -234,6 +234,16 @@ def info(
             "nodes: " + ", ".join(f"{name}: {_provenance(n)}" for name, n in _in_order(nodes)),
             highlight=False,
         )
+    faults = rec.topic("control/fault")
+    if faults:  # the scenario's, as the launcher injected them
+        said = [f"{m['fault']} of {m['node']} at t = {m['t']:g} s (tick {m.get('tick')})" for m in faults]
+        console.print("faults: " + ", ".join(said), highlight=False, soft_wrap=True)
+    done = rec.topic("world/done")
+    if done and isinstance(done[-1].get("t"), (int, float)):
+        sim, Ts = rec.config.get("sim", {}).get("duration", 0.0), rec.config.get("mpc", {}).get("Ts", 0.11)
+        end = round(int(round(sim / Ts)) * Ts, 9)  # its last tick's end (Config.sim_end)
+        said = f"sim reached: {done[-1]['t']:g} s of {end:g} s ({done[-1].get('reason')})"
+        console.print(said, highlight=False)
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     if rec.metadata.get("machine"):
         console.print(f"machine: {json.dumps(rec.metadata['machine'])}", highlight=False)
@@ -257,6 +267,8 @@ def info(
             "machine": rec.metadata.get("machine", {}),
             "config": rec.config,
             "nodes": nodes,
+            "faults": faults,
+            "sim_reached_s": done[-1]["t"] if done else None,
         }
         json_out.write_text(json.dumps(json_safe(figures), indent=2, allow_nan=False))
 

@@ -265,5 +265,6 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
     serves = (k.clock, *((k.topology,) if events else ()), *((k.world_poses,) if hears and ranged else ()))
     nodes.append(NodeSpec("world", "world", puts=own("world", *world_puts), serves=serves,
                           takes=world_takes, needed=False))  # fmt: skip
-    launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()))
+    launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()),
+                *((k.fault,) if cfg.faults else ()))  # fmt: skip
     return RunGraph(keys, tuple(nodes), launcher)

@@ -143,6 +143,11 @@ class Keys:
         return f"{self.root}/world/done"
 
     @property
+    def fault(self) -> str:
+        """The launcher's record of each fault of the scenario it injected (``[[faults]]``)."""
+        return f"{self.root}/control/fault"
+
+    @property
     def stop(self) -> str:
         """The launcher's stop request."""
         return f"{self.root}/control/stop"
@@ -280,6 +285,22 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "required": ["t", "kind"],
         "properties": {"t": _NUM, "kind": {"type": "string"}, "robots": {"type": "array"}},
     },
+    "fault": {
+        "title": "platoon.Fault",
+        "type": "object",
+        "required": ["t", "kind", "fault", "node", "at"],
+        "properties": {
+            "t": _NUM,
+            "tick": _INT,
+            "kind": {"type": "string"},
+            "fault": {"type": "string"},
+            "node": {"type": "string"},
+            "at": _NUM,
+            "arg": _NUM,
+            "until": _NUM,
+            "injected": {"type": "boolean"},
+        },
+    },  # fmt: skip
     "stop": {
         "title": "platoon.Stop",
         "type": "object",
@@ -431,6 +452,7 @@ def schema_for_key(key: str) -> str | None:
         ("world", "done"): "done",
         ("control", "stop"): "stop",
         ("control", "brake"): "brake",
+        ("control", "fault"): "fault",
         ("timing", "world"): "timing",
         ("viewer",): "viewer",
     }.get(tuple(rest))

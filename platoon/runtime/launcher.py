@@ -23,6 +23,7 @@ from platoon.io.bus import read_sent
 from platoon.io.graph import RunGraph, Unit, run_graph
 from platoon.io.messages import Keys, encode
 from platoon.io.recording import recorded_counts
+from platoon.runtime.injector import Injector, group_notes
 from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
@@ -120,6 +121,7 @@ def launch(
     grace = 10.0
     router: RunRouter | None = None
     server: ForkServer | None = None
+    injector: Injector | None = None
     try:
         # Importing the nodes' code while the router opens; Linux only (a forked node is the
         # launcher's child by PR_SET_CHILD_SUBREAPER): elsewhere each node is spawned.
@@ -147,6 +149,7 @@ def launch(
         start(cfg, units, procs, env, paths.logs, server, on_compile)
         if on_spawn is not None:
             on_spawn(dict(procs))
+        injector, on_tick = _arm(cfg, units, router, procs, on_tick)
         assert router.session is not None
         Supervisor(
             cfg,
@@ -176,16 +179,60 @@ def launch(
         grace = 1.0  # anything else: end the nodes quickly
         raise
     finally:
-        finish(result, procs, grace, router)
-        if server is not None:
-            server.close()
-        if not result.interrupted and "recorder" not in result.restarted:
-            result.unrecorded = unrecorded(paths.logs, result.recording)
-        result.ended_at = time.monotonic()
-        result.wall_time = result.ended_at - t0
+        _wind_up(result, procs, grace, router, server, injector, paths.logs)
+        result.wall_time = (result.ended_at or time.monotonic()) - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
         _stop_logging(handler)
     return result
+
+
+def _wind_up(
+    result: LaunchResult,
+    procs: dict[str, Child],
+    grace: float,
+    router: RunRouter | None,
+    server: ForkServer | None,
+    injector: Injector | None,
+    logs: Path,
+) -> None:
+    """End the run's processes, then check its recording against what its nodes sent."""
+    if injector is not None:
+        injector.close()  # a node still held by a hang is resumed, to end with the rest
+    finish(result, procs, grace, router)
+    if server is not None:
+        server.close()
+    if not result.interrupted and "recorder" not in result.restarted:
+        result.unrecorded = unrecorded(logs, result.recording)
+    result.ended_at = time.monotonic()
+
+
+def _arm(
+    cfg: Config,
+    units: list[Unit],
+    router: RunRouter,
+    procs: dict[str, Child],
+    on_tick: Callable[[float], None] | None,
+) -> tuple[Injector | None, Callable[[float], None] | None]:
+    """The scenario's faults, armed: injected at their ticks on the processes as they are then."""
+    if not cfg.faults:
+        return None, on_tick
+    for note in group_notes(cfg, units):
+        log.warning("%s", note)
+    assert router.session is not None
+    injector = Injector(cfg, router.session.put, router.keys)
+    injector.spawn(procs)
+    return injector, _both(injector.tick, on_tick)
+
+
+def _both(first: Callable[[float], None], then: Callable[[float], None] | None) -> Callable[[float], None]:
+    """``first(t)``, then ``then(t)`` if given (two ``on_tick`` callbacks as one)."""
+
+    def tick(t: float) -> None:
+        first(t)
+        if then is not None:
+            then(t)
+
+    return tick
 
 
 def _node_args(

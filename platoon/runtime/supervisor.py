@@ -110,6 +110,8 @@ class LaunchResult:
             "collisions": done.get("collisions", 0),
             "deadline_misses": done.get("deadline_misses", 0),
             "sim_duration_s": cfg.sim.duration,
+            # the sim time the run reached: its duration, or less when a fault or a failure ended it
+            "sim_reached_s": done.get("t", 0.0) if self.done is not None else 0.0,
             "followers": metrics["followers"],
             "string_stability": {
                 k: v

@@ -359,7 +359,8 @@ def row_of(point: Point, status: int, wall: float, data: dict[str, Any] | None) 
         row[key] = json.dumps(value)
     if data is None:
         return row
-    sim, run_wall = data.get("sim_duration_s"), data.get("wall_time_s")
+    # The sim time the run reached (a run a fault ended early ran less than its duration).
+    sim, run_wall = data.get("sim_reached_s", data.get("sim_duration_s")), data.get("wall_time_s")
     if sim and run_wall:
         row["speed"] = round(sim / run_wall, 3)
     followers = data.get("followers") or {}

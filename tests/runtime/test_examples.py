@@ -210,3 +210,43 @@ def test_the_proportional_example_steers_by_its_predecessors_plan_in_a_radio_run
         assert 0.0 < m[f]["fallback_share"] < 0.5 and m[f]["min_gap_m"] > 0.15
     assert out["camera"].topic("cmd/f2") != out["radio"].topic("cmd/f2")
     assert summary(out["camera"])["followers"]["f2"].get("fallback_share") is None  # no radio: none
+
+
+def test_the_faults_example_brakes_on_a_dead_radio_and_a_hung_controller_drives_again(tmp_path, monkeypatch):
+    """examples/faults.toml (issue 36): the faults in the header, the events, info, the report, export."""
+    import os
+
+    from platoon.analysis import plots
+    from platoon.analysis.export import tables
+
+    rec_path = tmp_path / "f.mcap"
+    cli = [sys.executable, "-m", "platoon.commands.cli"]
+    out = subprocess.run([*cli, "run", str(EXAMPLES / "faults.toml"), "--record", str(rec_path)],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 1, out.stdout + out.stderr  # under brake a node that died fails the run
+    assert (
+        "fault: hang of controller-f2 at 4 s for 3 s" in out.stderr
+        and "fault: kill of radio at 8 s" in out.stderr
+    )
+    assert "node radio died; the run went on without it to its end" in out.stderr
+    rec = read_recording(rec_path)
+    faults = rec.topic("control/fault")
+    assert [(f["fault"], f["node"]) for f in faults] == [("hang", "controller-f2"), ("kill", "radio")]
+    brakes = [e for e in rec.topic("world/events") if e["kind"] == "watchdog_brake"]
+    assert brakes and brakes[0]["robots"] == ["f2"] and 4.0 < brakes[0]["t"] < 7.5
+    late = [m for m in rec.topic("cmd/f2") if m["t"] > 7.5]  # resumed: it commands again
+    assert len(late) > 40
+    diags = rec.topic("mpc/f3/diagnostics")
+    assert all(d["fallback"] for d in diags if d["t"] > 8.5)  # no radio: every tick falls back
+    info = subprocess.run([*cli, "info", str(rec_path)], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "COLUMNS": "300"})  # fmt: skip
+    assert (
+        "faults: hang of controller-f2 at t = 4.07 s" in info.stdout and "sim reached: 13.97 s" in info.stdout
+    )
+    events = tables(rec)["events"]
+    assert {"fault:hang", "fault:kill"} <= set(events["kind"])
+    figures = {}
+    monkeypatch.setattr(plots._Sheet, "save", lambda sheet, fig, name: figures.setdefault(name, fig))
+    plots.write_figures(rec, tmp_path, decel_start=None)
+    labels = {line.get_label() for line in figures["f2_input.png"].axes[0].get_lines()}
+    assert {"fault: hang of controller-f2", "fault: kill of radio"} <= labels and "plans.png" in figures

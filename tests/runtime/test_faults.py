@@ -256,3 +256,71 @@ def test_an_error_as_a_run_or_a_player_starts_leaves_nothing_behind(tmp_path, co
     with pytest.raises(RuntimeError, match="boom"):
         play(read_recording(golden), listen=endpoint, announce=boom, settle=0.0)
     open_router(endpoint).close()  # and the player's
+
+
+# ---------------------------------------------------------------- faults in the scenario (issue 36)
+
+
+def _scenario(tmp_path, over, run_id):
+    from platoon.runtime.supervisor import outcome
+
+    cfg = load_config(None, over)
+    res = launch(cfg, None, over, record=tmp_path / f"{run_id}.mcap", run_id=run_id)
+    rec = read_recording(res.recording)
+    return cfg, res, rec, outcome(cfg, res)
+
+
+@pytest.mark.parametrize("kind", ["kill", "exit1", "exit0"])
+def test_a_scenarios_kill_or_exit_ends_the_node_at_its_time_and_is_recorded(tmp_path, kind):
+    over = ["platoon.followers=2", "sim.duration=4.0", "run.controllers_per_process=1",
+            f'faults=[{{node="controller-f2",kind="{kind}",at=1.5}}]']  # fmt: skip
+    cfg, res, rec, (code, line) = _scenario(tmp_path, over, f"sc-{kind}")
+    assert code == 1 and "controller-f2" in line, line  # on_failure = "stop"
+    (fault,) = rec.topic("control/fault")
+    assert fault["fault"] == kind and fault["node"] == "controller-f2" and fault["injected"] is True
+    assert fault["t"] == pytest.approx(14 * cfg.mpc.Ts)  # the first tick at or past 1.5 s
+    assert (
+        1.5 <= res.done["t"] < cfg.sim_end
+        and res.figures(cfg, summary(rec))["sim_reached_s"] == res.done["t"]
+    )
+    assert res.returncodes["controller-f2"] == {"kill": -9, "exit1": 1, "exit0": 0}[kind]
+
+
+def test_a_scenarios_hang_holds_a_node_for_its_seconds_and_the_lockstep_run_goes_on(tmp_path):
+    over = [
+        "platoon.followers=1",
+        "sim.duration=3.0",
+        'faults=[{node="controller-f1",kind="hang",at=1.0,arg=1.5}]',
+    ]
+    cfg, res, rec, (code, line) = _scenario(tmp_path, over, "sc-hang")
+    assert code == 0 and res.ok, line  # resumed: in lockstep sim time did not pass meanwhile
+    (fault,) = rec.topic("control/fault")
+    assert fault["fault"] == "hang" and fault["arg"] == 1.5
+    assert res.running_s > 1.5 and len(rec.topic("cmd/f1")) == round(3.0 / cfg.mpc.Ts)
+
+
+def test_a_scenarios_drop_loses_the_nodes_messages_in_its_span_only(tmp_path):
+    over = ["platoon.followers=1", "sim.duration=3.0", 'run.clock="realtime"',
+            'faults=[{node="controller-f1",kind="drop",at=1.0,arg=1.0,until=2.0}]']  # fmt: skip
+    cfg, res, rec, (code, line) = _scenario(tmp_path, over, "sc-drop")
+    assert code == 0 and res.unrecorded == {}, line  # what was dropped was never sent
+    ts = [m["t"] for m in rec.topic("cmd/f1")]
+    assert (
+        not [t for t in ts if 1.0 - 1e-9 <= t < 2.0 - 1e-9]
+        and any(t >= 2.0 for t in ts)
+        and any(t < 1.0 for t in ts)
+    )
+    missed = {tick for tick, robots in res.done["missed"] if "f1" in robots}
+    assert {round(t / cfg.mpc.Ts) for t in (1.1, 1.5, 1.98)} <= missed
+    assert rec.topic("control/fault")[0]["until"] == 2.0
+
+
+def test_a_scenarios_delay_holds_the_nodes_messages_and_the_world_misses_them(tmp_path):
+    over = ["platoon.followers=1", "sim.duration=3.0", 'run.clock="realtime"',
+            'faults=[{node="controller-f1",kind="delay",at=1.0,arg=0.3,until=1.5}]']  # fmt: skip
+    cfg, res, rec, (code, line) = _scenario(tmp_path, over, "sc-delay")
+    assert code == 0 and res.unrecorded == {}, line
+    ticks = round(3.0 / cfg.mpc.Ts)
+    assert len(rec.topic("cmd/f1")) == ticks  # every command recorded, the held ones late
+    missed = {tick for tick, robots in res.done["missed"] if "f1" in robots}
+    assert {10, 11, 12, 13} <= missed and not [m for m in missed if m < 9 or m > 16]
