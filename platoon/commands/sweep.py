@@ -56,6 +56,11 @@ def sweep(
         "--metrics",
         help="Comma-separated metric columns for the summary [default: the spec's, or a few].",
     ),
+    rank: str = typer.Option(
+        "common_spacing_error_rms_m_mean",
+        "--rank",
+        help="Order the summary's points by this metric's mean, smallest first (\"\": the grid's order).",
+    ),
     keep_recordings: bool = typer.Option(False, "--keep-recordings", help="Keep each run's MCAP recording."),
     recordings: Path | None = typer.Option(
         None,
@@ -87,6 +92,8 @@ def sweep(
         if value is not None:
             fixed.append(f"{key}={value}")
     spec, pts = _spec_and_points(target, grid, seeds, metrics, fixed)
+    if rank and rank not in sw.known_metrics():
+        fail(f"--rank: unknown metric {rank!r}; e.g. {', '.join(sw.DEFAULT_METRICS[1:3])}")
     if engine not in ("local", "processes"):
         fail(f'--engine: expected "local" or "processes", got {engine!r}')
     if engine == "local":
@@ -116,8 +123,11 @@ def sweep(
     t0 = time.monotonic()
     stopped = _run_stoppably(todo, out, keep, jobs, scheduler, rows, results, varied, run_timeout, engine)
     mine = [r for r in rows if r.get("hash") in wanted]
-    summary = sw.summarise(mine, varied, spec.metrics)
-    _report(out, summary, varied, spec.metrics, redraw=bool(todo))
+    shown = spec.metrics if not rank or rank in spec.metrics else [rank, *spec.metrics]
+    summary = (
+        sw.ranked(sw.summarise(mine, varied, shown), rank) if rank else sw.summarise(mine, varied, shown)
+    )
+    _report(out, summary, varied, shown, redraw=bool(todo))
     console.print(f"results: {results} ({len(mine)} rows, {time.monotonic() - t0:.1f} s)", soft_wrap=True)
     if stopped:
         console.print(f"stopped: {len(mine)} of {len(pts)} runs have a row", soft_wrap=True)
@@ -320,7 +330,8 @@ def _report(
     def fmt(v: float) -> str:
         return "NaN" if not math.isfinite(v) else f"{v:.4g}"
 
-    head = ["point", "n"] + [f"{m} mean ± std [min, max]" for m in metrics]
+    ranks = all("rank" in e for e in summary) and bool(summary)
+    head = (["rank"] if ranks else []) + ["point", "n"] + [f"{m} mean ± std [min, max]" for m in metrics]
     table = []
     for entry in summary:
         label = ", ".join(f"{k}={v}" for k, v in entry["point"].items()) or "(base)"
@@ -328,7 +339,7 @@ def _report(
             f"{fmt(s['mean'])} ± {fmt(s['std'])} [{fmt(s['min'])}, {fmt(s['max'])}]"
             for s in (entry[m] for m in metrics)
         ]
-        table.append([label, str(entry["n"]), *cells])
+        table.append(([str(entry["rank"])] if ranks else []) + [label, str(entry["n"]), *cells])
     print_tables("sweep summary (successful runs; std with ddof = 1)", head, table)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in table]

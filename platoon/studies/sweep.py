@@ -46,6 +46,7 @@ __all__ = [
     "FIXED_COLUMNS",
     "DEFAULT_METRICS",
     "LEGEND",
+    "ranked",
 ]
 
 #: The columns every results.csv starts with; grid keys, metrics, log and recording follow.
@@ -463,6 +464,22 @@ def summarise(rows: list[dict[str, Any]], varied: list[str], metrics: list[str])
             else:
                 entry[m] = {"mean": math.nan, "std": math.nan, "min": math.nan, "max": math.nan, "n": 0}
         out.append(entry)
+    return out
+
+
+def ranked(summary: list[dict[str, Any]], metric: str) -> list[dict[str, Any]]:
+    """The summary's points ordered by ``metric``'s mean, smallest first; each with its ``rank``.
+
+    A point without a value goes last; rank 1 is the best.
+    """
+
+    def key(entry: dict[str, Any]) -> tuple[bool, float]:
+        mean = entry.get(metric, {}).get("mean", math.nan)
+        return (not math.isfinite(mean), mean if math.isfinite(mean) else 0.0)
+
+    out = sorted(summary, key=key)
+    for i, entry in enumerate(out, 1):
+        entry["rank"] = i
     return out
 
 

@@ -324,3 +324,25 @@ def test_a_point_run_after_others_in_one_worker_is_the_point_alone(tmp_path):
     name = f"{pts[-1].run_id}.mcap"
     assert pts[-1].run_id in name and (tmp_path / "alone" / name).exists()
     assert not differences(read_recording(keep / name), read_recording(tmp_path / "alone" / name))
+
+
+def test_the_summary_ranks_points_by_a_metric_smallest_first_and_unknown_ones_last():
+    from platoon.studies.sweep import ranked
+
+    nan = math.nan
+    entries = [{"point": {"k": i}, "m": {"mean": v}} for i, v in enumerate([0.3, nan, 0.1, 0.2])]
+    out = ranked(entries, "m")
+    assert [e["point"]["k"] for e in out] == [2, 3, 0, 1] and [e["rank"] for e in out] == [1, 2, 3, 4]
+
+
+def test_an_unknown_rank_metric_is_one_line(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "platoon.commands.cli", "sweep", "--rank", "nonsense",
+         "--out", str(tmp_path / "s")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert (
+        out.returncode == 2
+        and "--rank: unknown metric 'nonsense'" in out.stderr
+        and "Traceback" not in out.stderr
+    )
