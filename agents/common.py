@@ -148,7 +148,7 @@ class NodeContext:
         bus.announce = encode(self.provenance(name))
         mine = [f for f in self.cfg.faults if f.node == name and f.kind in ("drop", "delay")]
         if mine:  # the scenario's drop or delay of this node's messages (issue 36)
-            bus.put = faulty(bus.put, mine, random.Random(f"{self.cfg.sim.seed}-{name}"))  # type: ignore[method-assign]
+            bus.put = faulty(bus.put, mine, random.Random(f"{self.cfg.sim.seed}-{name}"))  # type: ignore[method-assign,assignment]
         if os.environ.get("PLATOON_LAUNCHER_PID"):  # a launched node: its log is the launcher's
             bus.report = _to_log  # which checks the recording against what each node sent
         if self.joining:

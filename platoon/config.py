@@ -663,8 +663,9 @@ def wheel_limits(cfg: Config, given: set[str], source: str) -> Config:
     recorded one: a recording replays with the limits it recorded.
     """
     w = cfg.robot.omega_max
-    mpc = {k: v for k, v in (("omega_max", w), ("omega_min", -w)) if f"mpc.{k}" not in given}
-    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, **mpc))
+    hi = cfg.mpc.omega_max if "mpc.omega_max" in given else w
+    lo = cfg.mpc.omega_min if "mpc.omega_min" in given else -w
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, omega_max=hi, omega_min=lo))
     _looser(cfg.mpc.omega_min, cfg.mpc.omega_max, w, "mpc", "robot.omega_max", source)
     robots = {(r, k): v for r, k, v in cfg.robots}
     for n in robot_names(cfg.platoon.followers):
@@ -705,7 +706,7 @@ def config_keys() -> list[dict[str, str]]:
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             key = f"{sec.name}.{f.name}"
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
             out.append({
                 "key": key,
                 "type": _type_name(hints[f.name]),

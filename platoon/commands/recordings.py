@@ -242,8 +242,8 @@ def info(
     if done and isinstance(done[-1].get("t"), (int, float)):
         sim, Ts = rec.config.get("sim", {}).get("duration", 0.0), rec.config.get("mpc", {}).get("Ts", 0.11)
         end = round(int(round(sim / Ts)) * Ts, 9)  # its last tick's end (Config.sim_end)
-        said = f"sim reached: {done[-1]['t']:g} s of {end:g} s ({done[-1].get('reason')})"
-        console.print(said, highlight=False)
+        reached = f"sim reached: {done[-1]['t']:g} s of {end:g} s ({done[-1].get('reason')})"
+        console.print(reached, highlight=False)
     console.print(f"versions: {json.dumps(rec.metadata.get('versions', {}))}")
     if rec.metadata.get("machine"):
         console.print(f"machine: {json.dumps(rec.metadata['machine'])}", highlight=False)
@@ -282,7 +282,8 @@ def _provenance(node: dict) -> str:
     kind = str(node.get("kind", "?"))
     if not node.get("version"):
         return kind
-    src = node.get("source") if isinstance(node.get("source"), dict) else {}
+    given = node.get("source")
+    src: dict = given if isinstance(given, dict) else {}
     code = f"; {src['path']} sha256 {str(src.get('sha256', '?'))[:12]}" if src.get("path") else ""
     if src.get("package"):
         code += f", package {src['package']} {src.get('package_version', '')}".rstrip()

@@ -126,13 +126,13 @@ class PurePursuit:
         }
         return Decision(omega, d_des, diag, self._plan(pose, omega) if self.sends else None)
 
-    def _plan(self, pose: np.ndarray, omega: tuple[float, float]) -> list[list[float]]:
+    def _plan(self, pose: np.ndarray, omega: tuple[float, float]) -> np.ndarray:
         """Its positions (N, 2) [m] at the next N instants if it holds ``omega`` from ``pose``."""
-        p, out = self.params, []
+        p, out, wheels = self.params, [], np.asarray(omega, dtype=float)
         for _ in range(p.horizon):
-            pose = exact_step(pose, omega, p.Ts, p.r, p.l)
+            pose = exact_step(pose, wheels, p.Ts, p.r, p.l)
             out.append([float(pose[0]), float(pose[1])])
-        return out
+        return np.array(out)
 
 
 def _in_frame(pose: np.ndarray, point) -> tuple[float, float]:

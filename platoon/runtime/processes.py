@@ -292,7 +292,7 @@ def cpu_target() -> tuple[str, str, str]:
     As numba reads them: ``NUMBA_CPU_NAME``, ``NUMBA_CPU_FEATURES`` (empty for ``generic``) and
     ``NUMBA_ENABLE_AVX``, else the host's as LLVM sees it (llvmlite: a fraction of numba's import).
     """
-    import llvmlite.binding as ll  # only when there is a cache to check
+    import llvmlite.binding as ll  # type: ignore[import-untyped]  # only when there is a cache to check
 
     name = os.environ.get("NUMBA_CPU_NAME") or ll.get_host_cpu_name()
     features = os.environ.get("NUMBA_CPU_FEATURES")
@@ -340,9 +340,9 @@ def _pickled_strings(data: bytes) -> list[str]:
         if op.name == "MEMOIZE":
             memo[len(memo)] = last
         elif op.name in ("PUT", "BINPUT", "LONG_BINPUT"):
-            memo[int(arg)] = last
+            memo[int(str(arg))] = last
         elif op.name in ("GET", "BINGET", "LONG_BINGET"):
-            last = memo.get(int(arg))
+            last = memo.get(int(str(arg)))
             if last is not None:
                 texts.append(last)
         elif isinstance(arg, str) and "UNICODE" in op.name:
