@@ -11,6 +11,7 @@ recorded, which is what makes this a test.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -97,7 +98,12 @@ def run_with_intruder(tmp_path: Path, run: str, over: list[str], credential: str
 def comparable(rec) -> dict:
     """A run's metrics without the solve times (wall-clock, never equal twice)."""
     m = summary(rec)["followers"]
-    return {n: {k: v for k, v in f.items() if not k.startswith("solve_ms")} for n, f in m.items()}
+    # NaN (a figure undefined in so short a run, e.g. the path RMS from 5 s on) compares as None.
+    same = {n: {k: v for k, v in f.items() if not k.startswith("solve_ms")} for n, f in m.items()}
+    return {
+        n: {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in f.items()}
+        for n, f in same.items()
+    }
 
 
 def test_an_intruder_cannot_command_a_follower(tmp_path):
