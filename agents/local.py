@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -103,6 +103,9 @@ class LocalEngine:
         Wall seconds after which the run is stopped (as Ctrl-C stops it): ``timed_out``.
     logs : Path, optional
         The run's log folder (default: beside its recording; none without one).
+    watch : mapping of str to callable, optional
+        Key (below the run's root, e.g. ``"world/poses"``) -> called with each payload put there,
+        as it is put (what an environment reads of the run's ground truth).
     """
 
     def __init__(
@@ -118,8 +121,10 @@ class LocalEngine:
         log_level: str = "INFO",
         timeout: float | None = None,
         logs: Path | None = None,
+        watch: Mapping[str, Callable[[bytes], None]] | None = None,
     ) -> None:
         check_plugins(cfg)
+        self.watch = dict(watch or {})
         check_local(cfg)
         self.log_level, self.timeout, self.logs = log_level, timeout, logs
         self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
@@ -153,8 +158,14 @@ class LocalEngine:
         hub.on_end, hub.between = self._ended, self._between
         self._file = file
         # Compared with every key put (tens of thousands a run): made once.
-        self._watched = {keys.clock: self._clock, keys.done: self._done, keys.viewer: self._viewer}
+        self._watched: dict[str, Callable[[bytes], None]] = {
+            keys.clock: self._clock, keys.done: self._done, keys.viewer: self._viewer,
+        }  # fmt: skip
         self._watched[keys.events] = self._event
+        for suffix, fn in self.watch.items():  # the caller's, beside (after) the engine's own
+            key = f"{keys.root}/{suffix}"
+            mine = self._watched.get(key)
+            self._watched[key] = fn if mine is None else _both(mine, fn)
         for spec in graph.nodes:  # a node that fails on purpose says why on its own key
             self._watched[keys.node(spec.name)] = self._said
         self._progress, self._waiting = time.monotonic(), dict[str, Any]()
@@ -464,6 +475,14 @@ class LocalEngine:
         handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, RunLog)), None)
         dump = handler.stream if handler is not None else None
         return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump, steps=self._steps)
+
+
+def _both(first: Callable[[bytes], None], then: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    def both(payload: bytes) -> None:
+        first(payload)
+        then(payload)
+
+    return both
 
 
 def _preload(cfg: Config) -> None:

@@ -49,6 +49,7 @@ from platoon.problem.sections import (
     MPCConfig,
     PlatoonConfig,
     RadioConfig,
+    RewardConfig,
     RobotConfig,
     RunConfig,
     SimConfig,
@@ -91,6 +92,8 @@ class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     run: RunConfig = field(default_factory=RunConfig)
     radio: RadioConfig = field(default_factory=RadioConfig)
+    #: the learning environments' reward weights (:mod:`platoon.envs`)
+    reward: RewardConfig = field(default_factory=RewardConfig)
     #: maneuvers, the ``[[events]]`` tables in time order (:mod:`platoon.problem.maneuvers`)
     events: tuple[Event, ...] = ()
     #: faults of the scenario, the ``[[faults]]`` tables in time order (:mod:`platoon.problem.faults`)
@@ -285,6 +288,10 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "platoon.headway": (lambda v: 0 <= v <= 10, "a number of seconds from 0 to 10"),
     "platoon.reference": (lambda v: v in REFERENCES, one_of(REFERENCES)),
     "platoon.fit": (lambda v: v in FITS, one_of(FITS)),
+    **{
+        f"reward.{k}": (lambda v: v >= 0, "a non-negative weight")
+        for k in ("spacing", "domega", "safety", "collision")
+    },
     "mpc.Q": (
         lambda v: all(x >= 0 for x in v) and v[0] > 0 and v[1] > 0,
         "3 non-negative numbers, the first two positive",

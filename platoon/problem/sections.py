@@ -262,6 +262,22 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class RewardConfig:
+    """The learning environments' reward per step (:mod:`platoon.envs`), each term's weight (>= 0).
+
+    reward = - spacing * e^2 - domega * |delta omega|^2 - safety * [gap < d_safe + margin]
+    - collision * [a collision], with e the ground-truth gap to the predecessor minus the run's
+    d_des (d_safe + margin + eps + h * v, v the true speed) [m] and delta omega the change of the
+    wheel speeds from the last step [rad/s].
+    """
+
+    spacing: float = 100.0
+    domega: float = 0.01
+    safety: float = 1.0
+    collision: float = 100.0
+
+
+@dataclass(frozen=True)
 class RadioConfig:
     """The radio emulator's links (issue 27, :mod:`platoon.problem.radio`): every link the same.
 

@@ -1,0 +1,159 @@
+"""``FollowerEnv``: one follower of a real run as a Gymnasium environment (issue 37).
+
+The run is the one-process engine's (:class:`agents.local.LocalEngine`): the same nodes and the
+same bytes as ``platoon run --engine local`` — the world's physics, the camera, the radio, every
+other robot as the config says (hybrid MPC, the baseline, a user's class, the scripted leader)
+— with one follower's decisions made by the caller, tick by tick.
+
+* ``reset(seed=s)``: the config's scenario with ``sim.seed = s`` (as ``platoon run --seed s``);
+* ``step(action)``: the wheel speeds (omega_L, omega_R) [rad/s] for one period, clipped to the
+  follower's own ``mpc.omega_min``/``omega_max`` (the action space);
+* observation: :func:`platoon.control.features.features` of the protocol's
+  :class:`~platoon.control.protocol.Observation` (``info["observation"]`` holds it whole);
+* reward: the ``[reward]`` section's weighted terms (:class:`platoon.problem.sections.RewardConfig`),
+  from ground truth, each in ``info["reward_terms"]``;
+* terminated on a collision in ground truth (any robot's); truncated at ``sim.duration``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents.local import LocalEngine
+from platoon.config import Config, load_config
+from platoon.control.features import FEATURES, features
+from platoon.control.protocol import Decision, Observation
+from platoon.io.messages import loads
+from platoon.problem.chain import robot_names
+
+__all__ = ["FollowerEnv", "ground_truth_gap"]
+
+
+class FollowerEnv(gym.Env):
+    """One follower of a run, learned (see the module docstring).
+
+    Parameters
+    ----------
+    config : Config, str or Path, optional
+        The run's config, or a TOML file or shipped name (default ``paper.toml``).
+    robot : str, optional
+        The learner (default the last follower).
+    overrides : list of str, optional
+        ``key=value`` settings over ``config`` (as ``--set``).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        config: Config | str | Path | None = None,
+        robot: str | None = None,
+        overrides: list[str] | None = None,
+    ) -> None:
+        cfg = config if isinstance(config, Config) else load_config(config, overrides or [])
+        if isinstance(config, Config) and overrides:
+            for item in overrides:
+                key, _, value = item.partition("=")
+                cfg = cfg.replace(key, value)
+        self.cfg = cfg
+        self.robot = robot or f"f{cfg.platoon.followers}"
+        if self.robot not in robot_names(cfg.platoon.followers)[1:]:
+            raise ValueError(f"robot: {self.robot!r} is not a follower of this config")
+        mine = cfg.for_robot(self.robot)
+        self.params = mine.mpc_params()
+        lo, hi = mine.mpc.omega_min, mine.mpc.omega_max
+        self.action_space = gym.spaces.Box(np.float32(lo), np.float32(hi), shape=(2,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(len(FEATURES),), dtype=np.float32)
+        self._poses: bytes | None = None
+        self._collided = False
+        self.engine = LocalEngine(
+            cfg, record=False, drive=self.robot, log_level="WARNING",
+            watch={"world/poses": self._take_poses, "world/events": self._take_event},
+        )  # fmt: skip
+        self._obs: Observation | None = None
+        self._omega = (0.0, 0.0)
+
+    # ------------------------------------------------------------------ the run's ground truth
+    def _take_poses(self, payload: bytes) -> None:
+        self._poses = payload  # decoded only when a reward needs it
+
+    def _take_event(self, payload: bytes) -> None:
+        if b'"collision"' in payload:
+            self._collided = True
+
+    def _truth(self) -> dict[str, tuple[float, float, float]]:
+        if self._poses is None:
+            return {}
+        return {p["robot"]: (p["x"], p["y"], p["theta"]) for p in loads(self._poses)["poses"]}
+
+    # ------------------------------------------------------------------ Gymnasium
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """A new run of the scenario (``sim.seed = seed`` if given): the learner's first observation."""
+        super().reset(seed=seed)
+        self._poses, self._collided, self._omega = None, False, (0.0, 0.0)
+        self._obs = self.engine.reset(seed)
+        return self._vector(self._obs), {"observation": self._obs}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """The learner's wheel speeds [rad/s] for one period; the next observation, reward, ends, info."""
+        if self._obs is None:
+            raise RuntimeError("step() before reset(), or after the episode's end")
+        box = self.action_space
+        assert isinstance(box, gym.spaces.Box)
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), box.low, box.high)
+        omega = (float(a[0]), float(a[1]))
+        d_des = self._d_des()
+        obs = self.engine.step(Decision(omega, d_des, {}))
+        terms = self._terms(omega, d_des)
+        self._omega = omega
+        reward = -sum(terms.values())
+        terminated = self._collided
+        truncated = obs is None and not terminated
+        self._obs = obs
+        if terminated:
+            self.engine.close()
+            self._obs = None
+        info = {"observation": obs, "reward_terms": terms}
+        return self._vector(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def close(self) -> None:
+        """End a run under way."""
+        self.engine.close()
+
+    # ------------------------------------------------------------------ pieces
+    def _vector(self, obs: Observation | None) -> np.ndarray:
+        if obs is None:
+            return np.zeros(len(FEATURES), dtype=np.float32)
+        return features(obs, self.params, self._d_des(), self.cfg.mpc.max_age)
+
+    def _d_des(self) -> float:
+        """The run's desired distance at the learner's last command (the spacing policy's)."""
+        return float(self.params.desired_distance(self._omega))
+
+    def _terms(self, omega: tuple[float, float], d_des: float) -> dict[str, float]:
+        w, p = self.cfg.reward, self.params
+        gap = ground_truth_gap(self._truth(), self.robot, self._obs.predecessor if self._obs else "")
+        e = 0.0 if gap is None else gap - d_des
+        dw = (omega[0] - self._omega[0]) ** 2 + (omega[1] - self._omega[1]) ** 2
+        inside = gap is not None and gap < p.d_safe + p.margin
+        return {
+            "spacing": w.spacing * e * e,
+            "domega": w.domega * dw,
+            "safety": w.safety * float(inside),
+            "collision": w.collision * float(self._collided),
+        }
+
+
+def ground_truth_gap(truth: dict[str, tuple[float, float, float]], robot: str, ahead: str) -> float | None:
+    """The true distance [m] from ``robot`` to ``ahead`` (None when either has no pose yet)."""
+    if robot not in truth or ahead not in truth:
+        return None
+    (x, y, _), (u, v, _) = truth[robot], truth[ahead]
+    return math.hypot(u - x, v - y)
