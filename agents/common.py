@@ -177,6 +177,10 @@ class NodeContext:
                 source = source_of(info["kind"])
             except PlatoonError:
                 source = {}  # it does not resolve: the node fails on building it, in one line
+            if info["kind"] == "policy":  # a trained policy: its file and hash
+                from platoon.control.policy import policy_source
+
+                source = policy_source(self.cfg.for_robot(robot).controller.policy)
             if source:
                 info["source"] = source  # type: ignore[assignment]
         elif name == "leader":

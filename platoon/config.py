@@ -639,7 +639,32 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     # The shipped files' leader poses are ours (Table I's start), a user's file's or --set's theirs.
     mine = over | (set() if path.parent.resolve() == CONFIG_DIR.resolve() else set(flat))
     cfg = _fit(_overrides(cfg, overrides), given, mine)
+    cfg = _policy_paths(
+        cfg, path.parent if path.parent.resolve() != CONFIG_DIR.resolve() else None, set(flat)
+    )
     return wheel_limits(check_robots(cfg, source), given, source)
+
+
+def _policy_paths(cfg: Config, folder: Path | None, in_file: set[str]) -> Config:
+    """Policy files (``controller.policy``) as absolute paths: the recording holds where they were.
+
+    From the config file's folder if it gave them, else from the working folder (``--set``).
+    """
+
+    def where(value: str, key: str) -> str:
+        if not value or Path(value).is_absolute():
+            return value
+        base = folder if folder is not None and key in in_file else Path.cwd()
+        return str((base / value).resolve())
+
+    ctrl = cfg.controller
+    cfg = dataclasses.replace(
+        cfg, controller=dataclasses.replace(ctrl, policy=where(ctrl.policy, "controller.policy"))
+    )
+    robots = tuple(
+        (r, k, where(v, f"robots.{r}.{k}") if k == "controller.policy" else v) for r, k, v in cfg.robots
+    )
+    return dataclasses.replace(cfg, robots=robots)
 
 
 def _fit(cfg: Config, given: set[str], users: set[str]) -> Config:

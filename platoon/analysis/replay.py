@@ -22,6 +22,7 @@ import numpy as np
 
 from platoon.config import Config, ConfigError, apply_overrides, config_from_dict
 from platoon.control.observation import FrameBuffer
+from platoon.control.policy import policy_source
 from platoon.control.registry import build as build_controller
 from platoon.control.registry import load_from, resolve, source_of
 from platoon.io.follower import Follower
@@ -295,6 +296,17 @@ def _user_code(kind: str, source: Any, res: ReplayResult) -> None:
         )
 
 
+def _policy_file(path: str, source: Any, res: ReplayResult) -> None:
+    """A trained policy's file: a note before the comparison when it is not the recorded one."""
+    then = source.get("sha256") if isinstance(source, dict) else None
+    now = policy_source(path).get("sha256")
+    if then and now and now != then:
+        _note(
+            res,
+            f"policy {path}: the file differs from the recording's (sha256 {now[:12]}, recorded {then[:12]})",
+        )
+
+
 def _note(res: ReplayResult, line: str) -> None:
     if line not in res.notes:
         res.notes.append(line)
@@ -317,7 +329,10 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         if kind == "external":
             res.skipped[me] = "its controller was not platoon's own (an external node)"
             continue
-        _user_code(kind, nodes.get(me, {}).get("source"), res)
+        if kind == "policy":
+            _policy_file(cfg.for_robot(me).controller.policy, nodes.get(me, {}).get("source"), res)
+        else:
+            _user_code(kind, nodes.get(me, {}).get("source"), res)
         _recompute(
             rec,
             cfg if kind == own_kind else cfg.replace(f"robots.{me}.controller.kind", kind),

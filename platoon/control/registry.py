@@ -28,6 +28,7 @@ from platoon.config import Config
 from platoon.control.baseline import PurePursuit
 from platoon.control.controller import HybridMPCPolicy
 from platoon.control.leaders import check_path_clear, leader_path
+from platoon.control.policy import PolicyController, load_policy
 from platoon.control.protocol import FollowerPolicy, missing_methods
 from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index, robot_names
@@ -38,7 +39,11 @@ __all__ = [
 ]  # fmt: skip
 
 #: The controllers shipped with platoon, by kind.
-BUILTIN: dict[str, type] = {"hybrid_mpc": HybridMPCPolicy, "pure_pursuit": PurePursuit}
+BUILTIN: dict[str, type] = {
+    "hybrid_mpc": HybridMPCPolicy,
+    "pure_pursuit": PurePursuit,
+    "policy": PolicyController,
+}
 
 #: The entry-point group an installed package registers its controllers in.
 GROUP = "platoon.controllers"
@@ -163,6 +168,13 @@ def check_plugins(cfg: Config) -> None:
     """
     for kind in sorted({cfg.for_robot(f).controller.kind for f in robot_names(cfg.platoon.followers)[1:]}):
         resolve(kind)
+    for f in robot_names(cfg.platoon.followers)[1:]:  # each trained policy's file, read and checked
+        mine = cfg.for_robot(f).controller
+        if mine.kind == "policy":
+            try:
+                load_policy(mine.policy)
+            except ConfigError as exc:
+                raise ConfigError(f"{f}: {exc}") from None
     check_path_clear(cfg, leader_path(cfg))
 
 

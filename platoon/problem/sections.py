@@ -106,6 +106,9 @@ class ControllerConfig:
     kp: float = 1.0
     ki: float = 0.2
     step_timeout: float = 10.0
+    #: kind "policy": the trained policy's file (a NumPy .npz, :mod:`platoon.control.policy`); a
+    #: relative path is taken from the config file's folder (the working folder for --set)
+    policy: str = ""
 
 
 @dataclass(frozen=True)
@@ -329,6 +332,7 @@ PER_ROBOT: tuple[str, ...] = (
     "mpc.omega_min",
     "mpc.omega_max",
     "controller.kind",
+    "controller.policy",
     "controller.kp",
     "controller.ki",
     "radio.listen",
