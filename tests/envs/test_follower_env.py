@@ -76,3 +76,25 @@ def test_an_episode_driven_by_the_mpcs_own_decisions_is_the_local_run_byte_for_b
     recorded = run.kept.messages.raw("platoon/" + run.run + "/cmd/f3")
     assert [p for _, p in mpc_cmds] == [p for _, p in recorded] and len(recorded) == round(3.0 / 0.11)
     env.close()
+
+
+def _make():
+    return FollowerEnv("paper", overrides=OVER)
+
+
+def test_an_async_vector_of_envs_steps_each_its_own_run():
+    envs = gymnasium.vector.AsyncVectorEnv([_make, _make], context="fork")
+    try:
+        obs, _ = envs.reset(seed=[3, 4])
+        assert obs.shape == (2, len(FEATURES))
+        single = FollowerEnv("paper", overrides=OVER)
+        mine, _ = single.reset(seed=4)
+        assert np.array_equal(obs[1], mine)  # sub-env 1 is the run of seed 4
+        for _ in range(5):
+            action = np.array([[3.0, 3.1], [3.0, 3.1]], dtype=np.float32)
+            obs, rewards, terminated, truncated, _ = envs.step(action)
+            mine, r, *_ = single.step(action[1])
+        assert np.array_equal(obs[1], mine) and rewards[1] == pytest.approx(r)
+        single.close()
+    finally:
+        envs.close()
