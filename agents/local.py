@@ -115,7 +115,7 @@ class LocalEngine:
         run_id: str | None = None,
         record: Path | None | bool = None,
         foxglove: str | None = None,
-        drive: str | None = None,
+        drive: str | tuple[str, ...] | None = None,
         on_tick: Callable[[float], None] | None = None,
         on_viewer: Callable[[str], None] | None = None,
         log_level: str = "INFO",
@@ -128,9 +128,14 @@ class LocalEngine:
         check_local(cfg)
         self.log_level, self.timeout, self.logs = log_level, timeout, logs
         self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
-        self.drive, self.on_tick, self.on_viewer = drive, on_tick, on_viewer
-        if drive is not None and drive not in [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]:
-            raise ValueError(f"drive: {drive!r} is not a follower of this run")
+        #: the followers the caller decides for: one (reset/step) or several (reset_all/step_all)
+        self.drives = (drive,) if isinstance(drive, str) else tuple(drive or ())
+        self.drive = drive if isinstance(drive, str) else None
+        self.on_tick, self.on_viewer = on_tick, on_viewer
+        for robot in self.drives:
+            if robot not in [f"f{k}" for k in range(1, cfg.platoon.followers + 1)]:
+                raise ValueError(f"drive: {robot!r} is not a follower of this run")
+        self._pending: dict[str, tuple[Any, Observation]] = {}
         self.result: LaunchResult | None = None
         #: the run as its recording reads back, held in memory (for its summary)
         self.kept: Recording | None = None
@@ -154,7 +159,7 @@ class LocalEngine:
         self.result = LaunchResult(run, file or Path(""), engine="local", kept=self.kept)
         self.restarts: dict[str, int] = {}
         self.tick, self.final, self.handled = -1, False, set[str]()
-        self.driven = _Driven(hub) if self.drive is not None else None
+        self.driven = _Driven(hub) if self.drives else None
         hub.on_end, hub.between = self._ended, self._between
         self._file = file
         # Compared with every key put (tens of thousands a run): made once.
@@ -184,8 +189,8 @@ class LocalEngine:
     def _context(self, spec: NodeSpec, joining: bool) -> NodeContext:
         hub = self.hub
         driven: dict[str, Any] = {}
-        if self.driven is not None and self.drive is not None and self.drive in spec.robots:
-            driven[self.drive] = self.driven
+        if self.driven is not None:
+            driven = {r: self.driven for r in spec.robots if r in self.drives}
         ctx = NodeContext(
             self.run_cfg,
             self.keys.run,
@@ -425,7 +430,7 @@ class LocalEngine:
 
     def run(self) -> LaunchResult:
         """Run to the end (no follower driven); returns how it went."""
-        if self.drive is not None:
+        if self.drives:
             raise ValueError("a driven run goes with reset() and step()")
         self._build(None)
         with self._logging(), self._signals(), self._watchdog():
@@ -458,8 +463,52 @@ class LocalEngine:
         with self._watchdog():
             return self._go(self.hub.answer(task, decision))
 
+    # ------------------------------------------------------------------ several driven followers
+    def reset_all(self, seed: int | None = None) -> dict[str, Observation]:
+        """A new run with several driven followers: each one's first observation, by robot."""
+        if self._state is not None or self._pending:
+            self.close()
+        self._build(seed)
+        with self._watchdog():
+            return self._gather(self.hub.run())
+
+    def step_all(self, decisions: dict[str, Decision]) -> dict[str, Observation]:
+        """Every driven follower's decision of this tick; their next observations (empty: the end).
+
+        A follower whose node has ended (braked, or the run's end) is no longer asked.
+        """
+        if not self._pending:
+            raise RuntimeError("step_all() before reset_all(), or after the run's end")
+        pending, self._pending = self._pending, {}
+        with self._watchdog():
+            state = self.hub.answer_all({task: decisions[robot] for robot, (task, _) in pending.items()})
+            return self._gather(state)
+
+    def _gather(self, state: tuple[str, Any, Any], asked: dict | None = None) -> dict[str, Observation]:
+        """Run until every driven follower still running has asked (a tick's worth), or the end."""
+        asked = dict(asked or {})
+        while True:
+            while state[0] == "asked":
+                asked[state[2].robot] = (state[1], state[2])
+                if self._expected() <= set(asked):
+                    break  # a tick's worth: the others wait for these answers
+                state = self.hub.run()
+            if asked:
+                self._pending, self._state = asked, ("asked", None, None)
+                return {r: obs for r, (_, obs) in asked.items()}
+            # Nobody asks: the run's end, or a stall (_go ends it as it would a single drive's).
+            if self._go(state) is None:
+                return {}
+            state = self._state if self._state is not None else ("idle", None, None)
+
+    def _expected(self) -> set[str]:
+        """The driven followers whose controller's node still runs (the ones to ask this tick)."""
+        alive = {t.name for t in self.hub.alive()}
+        return {r for r in self.drives if self.graph.of_robot(r) in alive}
+
     def close(self) -> None:
         """End a run under way: every node stopped where it is, the recording finished."""
+        self._pending = {}
         if self._state is not None:
             self._finish()
 

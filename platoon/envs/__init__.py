@@ -11,8 +11,9 @@ from __future__ import annotations
 import gymnasium
 
 from platoon.envs.follower import FollowerEnv
+from platoon.envs.parallel import PlatoonParallelEnv
 
-__all__ = ["FollowerEnv", "register_envs"]
+__all__ = ["FollowerEnv", "PlatoonParallelEnv", "register_envs"]
 
 
 def register_envs() -> None:

@@ -79,6 +79,8 @@ class Hub:
         self.spent: dict[str, float] = {}
         self._loop = greenlet.greenlet(self._main)
         self._driver: Any = None
+        #: the driver's answers to tasks made runnable together (:meth:`answer_all`)
+        self._answers: dict[Task, Any] = {}
         #: called between switches (the engine's checks: a signal, a task that ended)
         self.between: Callable[[], None] = lambda: None
         #: called with each task that ends (returns or raises)
@@ -147,6 +149,8 @@ class Hub:
             raise RuntimeError("ask() outside a task of a driven hub")
         self.current = None
         answer = self._driver.switch(("asked", task, question))
+        if task in self._answers:  # answered with others at once (:meth:`answer_all`), run by the loop
+            answer = self._answers.pop(task)
         self.current, self.since = task, time.monotonic()
         return answer
 
@@ -158,6 +162,18 @@ class Hub:
         """
         self._driver = greenlet.getcurrent()
         return self._loop.switch()
+
+    def answer_all(self, answers: dict[Task, Any]) -> tuple[str, Any, Any]:
+        """Answer several waiting tasks at once: each runnable with its answer; then as :meth:`run`.
+
+        None of them runs before all are answered (the tasks of one tick, which wait for each
+        other), and they run in the order given.
+        """
+        for task, value in answers.items():
+            self._answers[task] = value
+            task.woken = False
+            self._wake(task)
+        return self.run()
 
     def answer(self, task: Task, value: Any) -> tuple[str, Any, Any]:
         """Resume ``task`` with the driver's answer to its question; then as :meth:`run`."""
