@@ -399,7 +399,12 @@ def _robot_key(dotted: str, source: str) -> tuple[str, str]:
 
 
 def _per_robot_keys() -> str:
-    return f"; per robot: {', '.join(PER_ROBOT)}"
+    """``; per robot: robot.{r,l,omega_max}, ...`` (grouped by section: one line stays short)."""
+    groups: dict[str, list[str]] = {}
+    for key in PER_ROBOT:
+        sec, name = key.split(".")
+        groups.setdefault(sec, []).append(name)
+    return "; per robot: " + ", ".join(f"{sec}.{{{','.join(names)}}}" for sec, names in groups.items())
 
 
 def _apply_robot(cfg: Config, dotted: str, value: Any, source: str) -> tuple[str, str, Any]:

@@ -155,7 +155,7 @@ def test_per_robot_tables_set_one_robots_values_and_nothing_else(tmp_path):
         ("robots.f1.mpc.omega_min=9", r"robots\.f1: omega_min must be below omega_max"),
         ("robots.f2.start.x=5.0", r"robots\.f2\.start \(5, 0, 0\) is outside the camera field, 1\.6 x 1\.2"),
         ("robots.f1.start.x=0.12", r"f2, behind the robot ahead, \(-0\.08, 0, 0\) is outside the camera"),
-        ("robots.f1.robot=1", r"unknown key .robots\.f1\.robot.; per robot: robot\.r, robot\.l"),
+        ("robots.f1.robot=1", r"unknown key .robots\.f1\.robot.; per robot: robot\.\{r,l,omega_max\}"),
     ],
 )
 def test_bad_per_robot_values_are_one_line(override, match):
