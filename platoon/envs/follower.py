@@ -25,13 +25,13 @@ import gymnasium as gym
 import numpy as np
 
 from agents.local import LocalEngine
-from platoon.config import Config, load_config
+from platoon.config import Config, apply_overrides, load_config
 from platoon.control.features import FEATURES, features
 from platoon.control.protocol import Decision, Observation
 from platoon.io.messages import loads
 from platoon.problem.chain import robot_names
 
-__all__ = ["FollowerEnv", "ground_truth_gap"]
+__all__ = ["FollowerEnv", "GroundTruth", "as_config", "ground_truth_gap", "reward_terms"]
 
 
 class FollowerEnv(gym.Env):
@@ -55,11 +55,7 @@ class FollowerEnv(gym.Env):
         robot: str | None = None,
         overrides: list[str] | None = None,
     ) -> None:
-        cfg = config if isinstance(config, Config) else load_config(config, overrides or [])
-        if isinstance(config, Config) and overrides:
-            for item in overrides:
-                key, _, value = item.partition("=")
-                cfg = cfg.replace(key, value)
+        cfg = as_config(config, overrides)
         self.cfg = cfg
         self.robot = robot or f"f{cfg.platoon.followers}"
         if self.robot not in robot_names(cfg.platoon.followers)[1:]:
@@ -69,27 +65,12 @@ class FollowerEnv(gym.Env):
         lo, hi = mine.mpc.omega_min, mine.mpc.omega_max
         self.action_space = gym.spaces.Box(np.float32(lo), np.float32(hi), shape=(2,), dtype=np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(len(FEATURES),), dtype=np.float32)
-        self._poses: bytes | None = None
-        self._collided = False
+        self.truth = GroundTruth()
         self.engine = LocalEngine(
-            cfg, record=False, drive=self.robot, log_level="WARNING",
-            watch={"world/poses": self._take_poses, "world/events": self._take_event},
-        )  # fmt: skip
+            cfg, record=False, drive=self.robot, log_level="WARNING", watch=self.truth.watch
+        )
         self._obs: Observation | None = None
         self._omega = (0.0, 0.0)
-
-    # ------------------------------------------------------------------ the run's ground truth
-    def _take_poses(self, payload: bytes) -> None:
-        self._poses = payload  # decoded only when a reward needs it
-
-    def _take_event(self, payload: bytes) -> None:
-        if b'"collision"' in payload:
-            self._collided = True
-
-    def _truth(self) -> dict[str, tuple[float, float, float]]:
-        if self._poses is None:
-            return {}
-        return {p["robot"]: (p["x"], p["y"], p["theta"]) for p in loads(self._poses)["poses"]}
 
     # ------------------------------------------------------------------ Gymnasium
     def reset(
@@ -97,7 +78,8 @@ class FollowerEnv(gym.Env):
     ) -> tuple[np.ndarray, dict]:
         """A new run of the scenario (``sim.seed = seed`` if given): the learner's first observation."""
         super().reset(seed=seed)
-        self._poses, self._collided, self._omega = None, False, (0.0, 0.0)
+        self.truth.reset()
+        self._omega = (0.0, 0.0)
         self._obs = self.engine.reset(seed)
         return self._vector(self._obs), {"observation": self._obs}
 
@@ -114,7 +96,7 @@ class FollowerEnv(gym.Env):
         terms = self._terms(omega, d_des)
         self._omega = omega
         reward = -sum(terms.values())
-        terminated = self._collided
+        terminated = self.truth.collided
         truncated = obs is None and not terminated
         self._obs = obs
         if terminated:
@@ -138,17 +120,67 @@ class FollowerEnv(gym.Env):
         return float(self.params.desired_distance(self._omega))
 
     def _terms(self, omega: tuple[float, float], d_des: float) -> dict[str, float]:
-        w, p = self.cfg.reward, self.params
-        gap = ground_truth_gap(self._truth(), self.robot, self._obs.predecessor if self._obs else "")
-        e = 0.0 if gap is None else gap - d_des
-        dw = (omega[0] - self._omega[0]) ** 2 + (omega[1] - self._omega[1]) ** 2
-        inside = gap is not None and gap < p.d_safe + p.margin
-        return {
-            "spacing": w.spacing * e * e,
-            "domega": w.domega * dw,
-            "safety": w.safety * float(inside),
-            "collision": w.collision * float(self._collided),
-        }
+        ahead = self._obs.predecessor if self._obs else ""
+        gap = ground_truth_gap(self.truth.poses(), self.robot, ahead)
+        return reward_terms(self.cfg.reward, self.params, gap, d_des, omega, self._omega, self.truth.collided)
+
+
+def as_config(config: Config | str | Path | None, overrides: list[str] | None) -> Config:
+    """The env's config: a Config (with ``overrides`` applied), or a file or shipped name loaded with them."""
+    if isinstance(config, Config):
+        return apply_overrides(config, overrides) if overrides else config
+    return load_config(config, overrides or [])
+
+
+class GroundTruth:
+    """What an env reads of the run's ground truth as it is put (``LocalEngine``'s ``watch``).
+
+    The newest ``world/poses`` message, decoded only when a reward needs it, and whether a
+    collision happened.
+    """
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self.collided = False
+        self.watch = {"world/poses": self._poses, "world/events": self._event}
+
+    def reset(self) -> None:
+        """A new run: nothing seen yet."""
+        self.payload, self.collided = None, False
+
+    def _poses(self, payload: bytes) -> None:
+        self.payload = payload
+
+    def _event(self, payload: bytes) -> None:
+        if b'"collision"' in payload:
+            self.collided = True
+
+    def poses(self) -> dict[str, tuple[float, float, float]]:
+        """Every robot's newest true pose (x, y, theta) [m, m, rad]."""
+        if self.payload is None:
+            return {}
+        return {p["robot"]: (p["x"], p["y"], p["theta"]) for p in loads(self.payload)["poses"]}
+
+
+def reward_terms(
+    w: Any, p: Any, gap: float | None, d_des: float, omega: tuple[float, float],
+    prev: tuple[float, float], collided: bool,
+) -> dict[str, float]:  # fmt: skip
+    """The ``[reward]`` section's weighted terms of one step (positive: the reward is minus their sum).
+
+    ``w`` the weights (:class:`~platoon.problem.sections.RewardConfig`), ``p`` the follower's
+    MPCParams, ``gap`` its true gap [m] (None: not known yet), ``omega``/``prev`` this and the
+    last command [rad/s].
+    """
+    e = 0.0 if gap is None else gap - d_des
+    dw = (omega[0] - prev[0]) ** 2 + (omega[1] - prev[1]) ** 2
+    inside = gap is not None and gap < p.d_safe + p.margin
+    return {
+        "spacing": w.spacing * e * e,
+        "domega": w.domega * dw,
+        "safety": w.safety * float(inside),
+        "collision": w.collision * float(collided),
+    }
 
 
 def ground_truth_gap(truth: dict[str, tuple[float, float, float]], robot: str, ahead: str) -> float | None:

@@ -17,11 +17,10 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from agents.local import LocalEngine
-from platoon.config import Config, load_config
+from platoon.config import Config
 from platoon.control.features import FEATURES, features
 from platoon.control.protocol import Decision, Observation
-from platoon.envs.follower import ground_truth_gap
-from platoon.io.messages import loads
+from platoon.envs.follower import GroundTruth, as_config, ground_truth_gap, reward_terms
 from platoon.problem.chain import predecessor, robot_names
 
 __all__ = ["PlatoonParallelEnv"]
@@ -46,7 +45,7 @@ class PlatoonParallelEnv(ParallelEnv):
         self, config: Config | str | Path | None = None, agents: list[str] | None = None,
         overrides: list[str] | None = None,
     ) -> None:  # fmt: skip
-        cfg = config if isinstance(config, Config) else load_config(config, overrides or [])
+        cfg = as_config(config, overrides)
         if cfg.events:
             raise ValueError("PlatoonParallelEnv: a config with maneuvers ([[events]]) is not supported")
         self.cfg = cfg
@@ -62,12 +61,9 @@ class PlatoonParallelEnv(ParallelEnv):
             for a, p in self.params.items()
         }
         self._observations = gym.spaces.Box(-np.inf, np.inf, shape=(len(FEATURES),), dtype=np.float32)
-        self.engine = LocalEngine(
-            cfg, record=False, drive=tuple(self.possible_agents), log_level="WARNING",
-            watch={"world/poses": self._take_poses, "world/events": self._take_event},
-        )  # fmt: skip
-        self._poses: bytes | None = None
-        self._collided = False
+        self.truth = GroundTruth()
+        drive = tuple(self.possible_agents)
+        self.engine = LocalEngine(cfg, record=False, drive=drive, log_level="WARNING", watch=self.truth.watch)
         self._obs: dict[str, Observation] = {}
         self._omega: dict[str, tuple[float, float]] = {}
 
@@ -79,16 +75,9 @@ class PlatoonParallelEnv(ParallelEnv):
         """The agent's wheel speeds [rad/s], within its own limits."""
         return self._actions[agent]
 
-    def _take_poses(self, payload: bytes) -> None:
-        self._poses = payload
-
-    def _take_event(self, payload: bytes) -> None:
-        if b'"collision"' in payload:
-            self._collided = True
-
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """A new run (``sim.seed = seed`` if given): each agent's first observation and info."""
-        self._poses, self._collided = None, False
+        self.truth.reset()
         self._omega = {a: (0.0, 0.0) for a in self.possible_agents}
         self._obs = self.engine.reset_all(seed)
         self.agents = [a for a in self.possible_agents if a in self._obs]
@@ -106,18 +95,18 @@ class PlatoonParallelEnv(ParallelEnv):
             decisions[a] = Decision(omegas[a], self._d_des(a), {})
         before = dict(self._obs)
         self._obs = self.engine.step_all(decisions) if self.agents else {}
-        truth = self._truth()
+        truth = self.truth.poses()
         rewards, terms = {}, {}
         for a in self.agents:
             terms[a] = self._terms(a, truth, before[a].predecessor, omegas[a])
             rewards[a] = -float(sum(terms[a].values()))
             self._omega[a] = omegas[a]
         over = not self._obs
-        terminated = {a: self._collided for a in self.agents}
-        truncated = {a: over and not self._collided for a in self.agents}
+        terminated = {a: self.truth.collided for a in self.agents}
+        truncated = {a: over and not self.truth.collided for a in self.agents}
         obs = {a: self._vector(a) for a in self.agents}
         infos = {a: {"observation": self._obs.get(a), "reward_terms": terms[a]} for a in self.agents}
-        if self._collided or over:
+        if self.truth.collided or over:
             self.engine.close()
             self.agents = []
         return obs, rewards, terminated, truncated, infos
@@ -135,21 +124,9 @@ class PlatoonParallelEnv(ParallelEnv):
             return np.zeros(len(FEATURES), dtype=np.float32)
         return features(obs, self.params[a], self._d_des(a), self.cfg.mpc.max_age)
 
-    def _truth(self) -> dict[str, tuple[float, float, float]]:
-        if self._poses is None:
-            return {}
-        return {p["robot"]: (p["x"], p["y"], p["theta"]) for p in loads(self._poses)["poses"]}
-
     def _terms(self, a: str, truth: dict, ahead: str, omega: tuple[float, float]) -> dict[str, float]:
-        w, p = self.cfg.reward, self.params[a]
         gap = ground_truth_gap(truth, a, ahead or predecessor(a))
-        e = 0.0 if gap is None else gap - self._d_des(a)
         prev = self._omega[a]
-        dw = (omega[0] - prev[0]) ** 2 + (omega[1] - prev[1]) ** 2
-        inside = gap is not None and gap < p.d_safe + p.margin
-        return {
-            "spacing": w.spacing * e * e,
-            "domega": w.domega * dw,
-            "safety": w.safety * float(inside),
-            "collision": w.collision * float(self._collided),
-        }
+        return reward_terms(
+            self.cfg.reward, self.params[a], gap, self._d_des(a), omega, prev, self.truth.collided
+        )
