@@ -124,10 +124,11 @@ class NodeContext:
         """Every robot of the run, leader first."""
         return robot_names(self.cfg.platoon.followers)
 
-    def bus(self, name: str) -> Bus:
+    def bus(self, name: str, *, timestamped: bool = False) -> Bus:
         """The bus of the node called ``name`` (its liveliness name); a context manager.
 
-        A Zenoh session of its own, or (the one-process engine) the engine's bus for it.
+        A Zenoh session of its own (``timestamped``: its samples stamped, :func:`make_config`),
+        or (the one-process engine) the engine's bus for it.
         """
         if self.open_bus is not None:
             bus = self.open_bus(name)
@@ -144,7 +145,7 @@ class NodeContext:
             if not self.tls_dir:
                 raise UsageError("--connect tls/...: give --tls-dir (ca.pem, cert.pem, key.pem)")
             tls = client_tls(self.tls_dir)
-        bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls)
+        bus = ZenohBus(self.endpoint, name, self.keys, auth=cred, tls=tls, timestamped=timestamped)
         bus.announce = encode(self.provenance(name))
         mine = [f for f in self.cfg.faults if f.node == name and f.kind in ("drop", "delay")]
         if mine:  # the scenario's drop or delay of this node's messages (issue 36)

@@ -60,6 +60,11 @@ def check_local(cfg: Config) -> None:
             'faults ([[faults]], --fault) need run.engine = "processes" (--engine processes): '
             "they are signals to a node's process and its own messages"
         )
+    if cfg.run.ros2 >= 0:
+        raise UsageError(
+            'run.ros2 (--ros2) needs run.engine = "processes" (--engine processes): '
+            "ROS 2 tools reach a run through its Zenoh router, and the local engine has none"
+        )
     if cfg.run.clock != "lockstep":
         raise UsageError(
             f'run.clock = "{cfg.run.clock}" needs run.engine = "processes" (--engine processes): '

@@ -17,10 +17,10 @@ from platoon.errors import PlatoonError
 
 __all__ = ["KINDS", "NICE", "serve"]
 
-KINDS = ("world", "camera", "radio", "controller", "leader", "recorder", "viewer")
+KINDS = ("world", "camera", "radio", "controller", "leader", "recorder", "viewer", "ros2")
 #: How much a node's own process yields the cores to the others (os.nice): the world and the
 #: camera are short steps every controller waits on; the recorder is off the critical path.
-NICE = {"controller": 3, "recorder": 10}
+NICE = {"controller": 3, "recorder": 10, "ros2": 10}
 
 log = logging.getLogger("agents")
 

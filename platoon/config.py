@@ -353,6 +353,7 @@ _RANGES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "run.max_restarts": (lambda v: 0 <= v <= 100, "an integer from 0 to 100"),
     "run.restart_backoff": (lambda v: 0 <= v <= 60, "a number of seconds from 0 to 60"),
     "run.stall_timeout": (lambda v: v > 0, "a positive number"),
+    "run.ros2": (lambda v: -1 <= v <= 232, "a ROS domain from 0 to 232, or -1 (no bridge)"),
     "platoon.topology": (lambda v: v in TOPOLOGIES, one_of(TOPOLOGIES)),
     "radio.latency": (lambda v: 0 <= v <= 5, "a number of seconds from 0 to 5"),
     "radio.loss": (lambda v: 0 <= v < 1, "a number from 0 to 1"),
@@ -593,10 +594,11 @@ def config_hash(cfg: Config) -> str:
     """The sha256 of the resolved config's canonical JSON: what a run's nodes and a sweep compare.
 
     ``run.engine`` is left out: both engines run the same run (a sweep's row is one run's, on
-    either).
+    either); so is ``run.ros2``: the bridge only listens.
     """
     plain = cfg.to_dict()
     plain["run"].pop("engine", None)
+    plain["run"].pop("ros2", None)
     return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
 
 

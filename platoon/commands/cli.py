@@ -194,6 +194,12 @@ def run(
         help="processes (a process per node, over Zenoh) or local (every node in this process, the same "
         "bytes; lockstep) [default: the config's, processes].",
     ),
+    ros2: int | None = typer.Option(
+        None,
+        "--ros2",
+        metavar="DOMAIN",
+        help='Publish the run to ROS 2 in this ROS domain, as rmw_zenoh does (run.ros2; README, "ROS 2").',
+    ),
 ) -> None:
     """Run the platoon (separate processes over Zenoh, or all in this process) and record it to MCAP."""
     from platoon.runtime.paths import RunPaths, new_run_id
@@ -206,6 +212,7 @@ def run(
         "--controllers-per-process": ("run.controllers_per_process", controllers_per_process),
         "--clock": ("run.clock", clock),
         "--engine": ("run.engine", engine),
+        "--ros2": ("run.ros2", ros2),
     }
     cfg, overrides = _run_config(config, [*set_, *_fault_overrides(config, list(set_), fault)], flags)
     _say_faults(cfg)

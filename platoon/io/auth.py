@@ -102,12 +102,14 @@ def access_control(graph: RunGraph) -> dict[str, Any]:
                 "permission": "allow",
                 "flows": ["ingress"],
                 "messages": ["liveliness_token"],
-                "key_exprs": [keys.alive(node)],
+                "key_exprs": [keys.alive(node), *spec.tokens],
             }
         )
         own.append(f"{node} token")
         subjects.append({"id": node, "usernames": [node]})
         policies.append({"rules": own, "subjects": [node]})
+    if graph.ros2 is not None:
+        _ros_rules(graph, rules, subjects, policies)
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -115,6 +117,62 @@ def access_control(graph: RunGraph) -> dict[str, Any]:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def _ros_rules(graph: RunGraph, rules: list, subjects: list, policies: list) -> None:
+    """The ROS side: the bridge hears and is heard in its domain; ROS clients read it, put commands.
+
+    The bridge (a node, its puts above) also subscribes in the domain (commands from ROS) and
+    gets what the router delivers there; a ROS client (:attr:`RosAccess.client`) reads the
+    domain's keys and tokens, declares tokens of its own and puts only the commands.
+    """
+    ros = graph.ros2
+    assert ros is not None
+    domain = [ros.keys, ros.tokens]
+    rules.append(
+        {
+            "id": "ros read",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": _READ,
+            "key_exprs": domain,
+        }
+    )
+    rules.append(
+        {
+            "id": "ros receive",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": _DELIVER,
+            "key_exprs": domain,
+        }
+    )
+    bridge = [n.name for n in graph.nodes if n.kind == "ros2"]
+    subjects.append({"id": "ros bridge", "usernames": bridge})
+    policies.append({"rules": ["ros read", "ros receive"], "subjects": ["ros bridge"]})
+    own = ["ros read", "ros receive", "ros client token"]
+    rules.append(
+        {
+            "id": "ros client token",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["liveliness_token"],
+            "key_exprs": [ros.tokens],
+        }
+    )
+    if ros.commands:
+        rules.append(
+            {
+                "id": "ros client commands",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": list(ros.commands),
+            }
+        )
+        own.append("ros client commands")
+    subjects.append({"id": ros.client, "usernames": [ros.client]})
+    policies.append({"rules": own, "subjects": [ros.client]})
 
 
 class RunAuth:

@@ -46,12 +46,15 @@ def make_config(
     auth: dict[str, str] | None = None,
     acl: dict | None = None,
     tls: dict | None = None,
+    timestamped: bool = False,
 ) -> zenoh.Config:
     """A Zenoh config with scouting off (and no wait for it) and only the given endpoints.
 
     ``auth`` is the ``transport/auth/usrpwd`` section (a client's user and password, or a
     router's with its ``dictionary_file``); ``acl`` the router's ``access_control``
-    (:mod:`platoon.io.auth`); ``tls`` the ``transport/link/tls`` section (:mod:`platoon.io.tls`).
+    (:mod:`platoon.io.auth`); ``tls`` the ``transport/link/tls`` section (:mod:`platoon.io.tls`);
+    ``timestamped``: every sample stamped by the session's clock (what zenoh-ext's advanced
+    publisher needs; the run's own nodes go without).
     """
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -68,6 +71,8 @@ def make_config(
         c.insert_json5("access_control", json.dumps(acl))
     if tls is not None:
         c.insert_json5("transport/link/tls", json.dumps(tls))
+    if timestamped:
+        c.insert_json5("timestamping/enabled", "true")
     return c
 
 
@@ -84,10 +89,10 @@ def open_router(
 
 
 def open_client(
-    endpoint: str, *, auth: dict[str, str] | None = None, tls: dict | None = None
+    endpoint: str, *, auth: dict[str, str] | None = None, tls: dict | None = None, timestamped: bool = False
 ) -> zenoh.Session:
     """A client session connected to the router at ``endpoint`` (``auth``: user and password)."""
-    return zenoh.open(make_config("client", connect=[endpoint], auth=auth, tls=tls))
+    return zenoh.open(make_config("client", connect=[endpoint], auth=auth, tls=tls, timestamped=timestamped))
 
 
 class _Subscription:
@@ -121,6 +126,8 @@ class ZenohBus:
         ``{"user", "password"}`` the router knows this node by (a run with access control).
     tls : dict, optional
         The ``transport/link/tls`` section for a ``tls/`` endpoint (:func:`platoon.io.tls.client_tls`).
+    timestamped : bool
+        Stamp every sample with the session's clock (:func:`make_config`).
     """
 
     def __init__(
@@ -131,13 +138,14 @@ class ZenohBus:
         connect_timeout: float = CONNECT_TIMEOUT,
         auth: dict[str, str] | None = None,
         tls: dict | None = None,
+        timestamped: bool = False,
     ) -> None:
         # A node started by hand (on another host, say) may come up a moment before the run's
         # router listens: it keeps trying for a few seconds before it gives up.
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                self.session = open_client(endpoint, auth=auth, tls=tls)
+                self.session = open_client(endpoint, auth=auth, tls=tls, timestamped=timestamped)
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:

@@ -18,6 +18,7 @@ leader         ``cmd/leader``, ``radio/plan/leader``                            
 controller-fK  ``cmd/fK``, ``mpc/fK/diagnostics``, ``radio/plan/fK``                      yes
 recorder       (nothing)                                                                  no
 viewer         ``viewer``                                                                 yes
+ros2           its ROS topics' keys (``<domain>/...``, ``run.ros2``) and ROS tokens       yes
 =============  =========================================================================  =====
 
 A key appears only in a run that uses it (``topology`` with ``[[events]]``, a plan key for a robot
@@ -39,7 +40,8 @@ from platoon.io.transport import key_matches
 from platoon.problem.chain import robot_names
 from platoon.problem.radio import senders
 
-__all__ = ["NodeSpec", "RunGraph", "Unit", "auto_grouping", "check_sizes", "cores", "ready_size", "run_graph"]
+__all__ = ["NodeSpec", "RosAccess", "RunGraph", "Unit", "auto_grouping", "check_sizes", "cores"]
+__all__ += ["ready_size", "run_graph"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,8 @@ class NodeSpec:
     takes: tuple[str, ...] = ()
     spare: bool = False
     needed: bool = True
+    #: liveliness tokens it may declare beyond its ``alive/<name>`` (the bridge's ROS ones)
+    tokens: tuple[str, ...] = ()
 
     def may_put(self, key: str) -> bool:
         """Whether ``key`` is one of this node's (its declared puts, or its ``node/<name>``)."""
@@ -80,6 +84,31 @@ class NodeSpec:
     def may_take(self, expr: str) -> bool:
         """Whether the subscription ``expr`` is one this node declared."""
         return expr in self.takes
+
+
+@dataclass(frozen=True)
+class RosAccess:
+    """What the ROS side of a run may do (``run.ros2``): the bridge's domain, the clients' rights.
+
+    ROS clients (RViz2, ``ros2 topic echo``, a ROS controller) share one credential
+    (:attr:`client`): they may read the domain's keys and tokens, declare their own tokens, and
+    put only :attr:`commands` (``/<robot>/cmd_vel`` of the robots driven from ROS).
+    """
+
+    domain: int
+    topics: dict[str, str]
+    commands: tuple[str, ...] = ()
+    client: str = "ros2-client"
+
+    @property
+    def keys(self) -> str:
+        """Every data key of the domain."""
+        return f"{self.domain}/**"
+
+    @property
+    def tokens(self) -> str:
+        """Every ROS liveliness token of the domain."""
+        return f"@ros2_lv/{self.domain}/**"
 
 
 @dataclass(frozen=True)
@@ -118,6 +147,8 @@ class RunGraph:
     nodes: tuple[NodeSpec, ...]
     #: what the launcher puts (it is the router's session: not a node, outside the access rules)
     launcher: tuple[str, ...]
+    #: the ROS side of the run (``run.ros2``), None without a bridge
+    ros2: RosAccess | None = None
 
     @property
     def names(self) -> list[str]:
@@ -265,6 +296,43 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
     serves = (k.clock, *((k.topology,) if events else ()), *((k.world_poses,) if hears and ranged else ()))
     nodes.append(NodeSpec("world", "world", puts=own("world", *world_puts), serves=serves,
                           takes=world_takes, needed=False))  # fmt: skip
+    ros = _ros_access(cfg, names)
+    if ros is not None:
+        nodes.insert(1, _bridge(ros, k))
     launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()),
                 *((k.fault,) if cfg.faults else ()))  # fmt: skip
-    return RunGraph(keys, tuple(nodes), launcher)
+    return RunGraph(keys, tuple(nodes), launcher, ros)
+
+
+def _ros_access(cfg: Config, names: list[str]) -> RosAccess | None:
+    """The ROS side of a run with a bridge (``run.ros2`` >= 0)."""
+    if cfg.run.ros2 < 0:
+        return None
+    # platoon.io.ros2_view needs the ros2 extra: imported only for a run that asks for a bridge.
+    from platoon.io.ros2 import topic_key
+    from platoon.io.ros2_view import TOPIC_TYPES, robot_topics
+
+    topics = robot_topics(names, names[1:])
+    cmd = TOPIC_TYPES["/<robot>/cmd_vel"]
+    driven = [r for r in names[1:] if cfg.for_robot(r).controller.kind == "ros2"]
+    commands = tuple(topic_key(cfg.run.ros2, f"/{r}/cmd_vel", cmd) for r in driven)
+    return RosAccess(cfg.run.ros2, topics, commands)
+
+
+def _bridge(ros: RosAccess, k: Keys) -> NodeSpec:
+    """The bridge: it puts its topics' keys (a transient-local one's cache answers below it)."""
+    from platoon.io.ros2 import topic_key
+    from platoon.io.ros2_view import QOS
+
+    puts = tuple(topic_key(ros.domain, t, ty) for t, ty in ros.topics.items())
+    serves = tuple(f"{topic_key(ros.domain, t, ros.topics[t])}/**" for t in QOS if t in ros.topics)
+    takes = (k.world_poses, k.camera_poses, k.clock, k.cmd("*"), k.diagnostics("*"), k.done)
+    return NodeSpec(
+        "ros2",
+        "ros2",
+        puts=(*puts, k.node("ros2")),
+        serves=serves,
+        takes=takes,
+        spare=True,
+        tokens=(ros.tokens,),
+    )

@@ -262,6 +262,9 @@ class RunConfig:
     fork_server: bool = True
     #: a run in which robots collided (the world's collision events) exits 1 instead of 0
     fail_on_collision: bool = False
+    #: the ROS 2 bridge (``platoon run --ros2 DOMAIN``): the ROS domain it publishes the run in,
+    #: as rmw_zenoh does (README, "ROS 2"); -1: no bridge
+    ros2: int = -1
 
 
 @dataclass(frozen=True)

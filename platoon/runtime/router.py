@@ -109,7 +109,8 @@ class RunRouter:
         """Credentials (``run.secure``), certificates (``tls/``), then the session itself."""
         secure: dict[str, Any] = {}
         if cfg.run.secure:
-            self.auth = RunAuth(auth_folder, graph.names)
+            clients = [graph.ros2.client] if graph.ros2 is not None else []
+            self.auth = RunAuth(auth_folder, graph.names + clients)
             secure = {"auth": self.auth.router_auth(), "acl": access_control(graph)}
         #: where the run's own nodes connect, if not the listen endpoint (loopback beside TLS)
         self.local: str | None = None

@@ -1,0 +1,97 @@
+"""The ROS 2 bridge: the run as rmw_zenoh's ROS topics, on the run's own router (``run.ros2``).
+
+It only listens to the run (a run is the same bytes with and without it) and publishes, in sim
+time, what :class:`platoon.io.ros2_view.RosView` makes due: ``/clock``, ``/tf`` and every
+robot's pose, odometry and wheels each tick, ``/tf_static`` once (transient local), the camera's
+frames as delivered, the followers' plans, the scene for RViz2; with the node's and every
+endpoint's liveliness token, so ``ros2 node list`` and ``ros2 topic list`` see them.  The world
+waits for it before the first tick (a ROS tool sees every tick of a lockstep run).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from agents.common import NodeContext
+from platoon.config import Config
+from platoon.io.messages import Keys, decode, poses
+from platoon.io.ros2_bus import RosNode
+from platoon.io.ros2_view import QOS, RosOut, RosView, robot_topics
+from platoon.problem.chain import robot_names
+
+__all__ = ["bridge", "main", "view_of"]
+
+log = logging.getLogger("agents.ros2")
+
+#: the bridge's ROS node name (namespace ``/``)
+NODE_NAME = "platoon"
+
+
+def view_of(cfg: Config) -> RosView:
+    """The run's :class:`RosView` (robots, their wheels, the scene's sizes)."""
+    names = robot_names(cfg.platoon.followers)
+    wheels = {}
+    for n in names:
+        robot = cfg.for_robot(n).robot
+        wheels[n] = (robot.r, robot.l, robot.omega_max)
+    return RosView(names, wheels, cfg.mpc.Ts, cfg.mpc.d_safe, cfg.world.robot_radius, cfg.world.obstacles)
+
+
+def _publish(node: RosNode, out: list[RosOut]) -> None:
+    for o in out:
+        node.publisher(o.topic, o.msgtype, QOS.get(o.topic)).put(o.msg, o.stamp_ns)
+
+
+def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
+    """Publish the run on ``node`` until the world says done; returns 0."""
+    view = view_of(cfg)
+    root = len(keys.root) + 1
+    takes = (keys.world_poses, keys.camera_poses, keys.clock, keys.cmd("*"), keys.diagnostics("*"), keys.done)
+    box = bus.inbox(*takes)
+    for topic, msgtype in view_topics(cfg).items():  # every endpoint's token before the first tick
+        node.publisher(topic, msgtype, QOS.get(topic))
+    _publish(node, view.start())
+    bus.ready()
+    while True:
+        key, payload = box.get()
+        what = key[root:]
+        if what == "world/poses":
+            for robot, pose in poses(payload) or []:
+                if pose is not None:
+                    view.ground(robot, pose)
+            continue
+        if what == "camera/poses":
+            for robot, pose in poses(payload) or []:
+                if pose is not None:
+                    _publish(node, view.frame(robot, pose))
+            continue
+        try:
+            msg = decode(payload)
+        except ValueError:
+            continue
+        if what == "clock":
+            _publish(node, view.tick(float(msg["t"])))
+        elif what.startswith("cmd/"):
+            view.command(what[4:], msg)
+        elif what.startswith("mpc/"):
+            _publish(node, view.plan(what.split("/")[1], msg))
+        elif what == "world/done":
+            return 0
+
+
+def view_topics(cfg: Config) -> dict[str, str]:
+    """Every topic the bridge publishes in this run -> its type."""
+    names = robot_names(cfg.platoon.followers)
+    return robot_topics(names, names[1:])
+
+
+def main(ctx: NodeContext) -> int:
+    """The bridge: a ROS node ``/platoon`` on the node's own session, in domain ``run.ros2``."""
+    with ctx.bus("ros2", timestamped=True) as bus:
+        # The processes engine's bus (the local engine refuses run.ros2): its Zenoh session.
+        node = RosNode(bus.session, ctx.cfg.run.ros2, NODE_NAME)  # type: ignore[attr-defined]
+        try:
+            return bridge(ctx.cfg, bus, ctx.keys, node)
+        finally:
+            node.close()

@@ -1,0 +1,294 @@
+"""A run as ROS 2 topics: what the bridge publishes live and what a rosbag2 export writes.
+
+:class:`RosView` takes a run's messages in the order they came (live, or from a recording) and
+gives the ROS messages they make due, each as a :class:`RosOut` (topic, type, message, sim time):
+
+=============================  =============================  ==========================================
+topic                          type                           when, from what
+=============================  =============================  ==========================================
+``/clock``                     rosgraph_msgs/msg/Clock        every tick (``clock``)
+``/tf``                        tf2_msgs/msg/TFMessage         every tick: ``world`` -> ``<robot>/base_link``,
+                                                              ground truth at the tick
+``/tf_static``                 tf2_msgs/msg/TFMessage         once (transient local): ``world`` ->
+                                                              ``field`` and ``obstacle_<i>``
+``/<robot>/pose``              geometry_msgs/msg/PoseStamped  every tick, ground truth
+``/<robot>/odom``              nav_msgs/msg/Odometry          every tick: ground truth, the twist of the
+                                                              wheel speeds commanded (clipped)
+``/<robot>/wheels``            sensor_msgs/msg/JointState     every tick: left and right wheel speed
+``/<robot>/camera_pose``       geometry_msgs/msg/PoseStamped  every camera frame delivered (its capture
+                                                              time)
+``/<robot>/plan``              nav_msgs/msg/Path              a follower's every MPC decision: its
+                                                              predicted path
+``/platoon/scene``             visualization_msgs/msg/        every tick: robots, d_safe circles,
+                               MarkerArray                    obstacles
+=============================  =============================  ==========================================
+
+Ground truth (``/tf``, ``/<robot>/pose``, ``/odom``) is for viewing: a controller driven from
+ROS gets what a platoon controller gets, ``/<robot>/camera_pose``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from platoon.io.ros2 import Qos, make, stamp, yaw_quaternion
+from platoon.problem.model import unicycle_rates
+from platoon.problem.obstacles import Obstacle
+
+__all__ = ["RosOut", "RosView", "TOPIC_TYPES", "robot_topics", "QOS"]
+
+#: Every topic's type (robots' topics with ``<robot>`` for the robot's name).
+TOPIC_TYPES = {
+    "/clock": "rosgraph_msgs/msg/Clock",
+    "/tf": "tf2_msgs/msg/TFMessage",
+    "/tf_static": "tf2_msgs/msg/TFMessage",
+    "/platoon/scene": "visualization_msgs/msg/MarkerArray",
+    "/<robot>/pose": "geometry_msgs/msg/PoseStamped",
+    "/<robot>/odom": "nav_msgs/msg/Odometry",
+    "/<robot>/wheels": "sensor_msgs/msg/JointState",
+    "/<robot>/camera_pose": "geometry_msgs/msg/PoseStamped",
+    "/<robot>/plan": "nav_msgs/msg/Path",
+    "/<robot>/cmd_vel": "geometry_msgs/msg/Twist",
+}
+#: Endpoints' QoS where it is not the default (``/tf_static``: transient local, as tf2 has it).
+QOS = {"/tf_static": Qos(depth=1, transient_local=True)}
+
+
+def robot_topics(robots: Iterable[str], followers: Iterable[str]) -> dict[str, str]:
+    """Every topic the bridge publishes for these robots -> its type (plans for followers only)."""
+    out = {t: ty for t, ty in TOPIC_TYPES.items() if "<robot>" not in t}
+    plan = set(followers)
+    for r in robots:
+        for t, ty in TOPIC_TYPES.items():
+            if "<robot>" in t and not t.endswith("/cmd_vel") and (r in plan or not t.endswith("/plan")):
+                out[t.replace("<robot>", r)] = ty
+    return out
+
+
+@dataclass(frozen=True)
+class RosOut:
+    """One ROS message due: its topic, type, the message (rosbags' class) and its sim time [s]."""
+
+    topic: str
+    msgtype: str
+    msg: Any
+    t: float
+
+    @property
+    def stamp_ns(self) -> int:
+        """Its time as integer nanoseconds."""
+        return int(round(self.t * 1e9))
+
+
+def _header(t: float, frame: str) -> Any:
+    return make("std_msgs/msg/Header", stamp=stamp(t), frame_id=frame)
+
+
+def _pose(x: float, y: float, theta: float) -> Any:
+    return make(
+        "geometry_msgs/msg/Pose",
+        position=make("geometry_msgs/msg/Point", x=x, y=y),
+        orientation=yaw_quaternion(theta),
+    )
+
+
+def _transform(t: float, parent: str, child: str, x: float, y: float, theta: float) -> Any:
+    tr = make(
+        "geometry_msgs/msg/Transform",
+        translation=make("geometry_msgs/msg/Vector3", x=x, y=y),
+        rotation=yaw_quaternion(theta),
+    )
+    return make(
+        "geometry_msgs/msg/TransformStamped", header=_header(t, parent), child_frame_id=child, transform=tr
+    )
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> Any:
+    return make("std_msgs/msg/ColorRGBA", r=r, g=g, b=b, a=a)
+
+
+class RosView:
+    """The ROS messages of a run, fed its messages in order (see the module's table).
+
+    Parameters
+    ----------
+    robots : list of str
+        Every robot, the leader first.
+    wheels : dict of str -> (r [m], l [m], omega_max [rad/s])
+        Each robot's wheel radius, track and wheel-speed limit.
+    Ts : float
+        Control period [s] (a plan's poses are Ts apart).
+    d_safe, robot_radius : float
+        [m], for the scene's circles.
+    obstacles : list of Obstacle
+    """
+
+    def __init__(
+        self,
+        robots: list[str],
+        wheels: dict[str, tuple[float, float, float]],
+        Ts: float,
+        d_safe: float,
+        robot_radius: float,
+        obstacles: Iterable[Obstacle] = (),
+    ) -> None:
+        self.robots, self.wheels, self.Ts = list(robots), dict(wheels), Ts
+        self.d_safe, self.radius, self.obstacles = d_safe, robot_radius, list(obstacles)
+        self.truth: dict[str, tuple[float, float, float]] = {}
+        self.commands: dict[str, tuple[float, float]] = {}
+
+    # ------------------------------------------------------------------ what comes in
+    def ground(self, robot: str, pose: dict[str, Any]) -> None:
+        """A ground-truth pose of ``robot`` (the newest is the tick's at its clock)."""
+        self.truth[robot] = (float(pose["x"]), float(pose["y"]), float(pose["theta"]))
+
+    def command(self, robot: str, msg: dict[str, Any]) -> None:
+        """A wheel-speed command of ``robot``, clipped to its limit as the world clips it."""
+        _, _, top = self.wheels[robot]
+        clip = (lambda w: max(-top, min(top, float(w)))) if top > 0 else float
+        self.commands[robot] = (clip(msg["omega_l"]), clip(msg["omega_r"]))
+
+    def start(self) -> list[RosOut]:
+        """What goes out once, before the first tick: ``/tf_static``."""
+        frames = [_transform(0.0, "world", "field", 0.0, 0.0, 0.0)]
+        frames += [
+            _transform(0.0, "world", f"obstacle_{i}", o.x, o.y, o.theta) for i, o in enumerate(self.obstacles)
+        ]
+        return [
+            RosOut(
+                "/tf_static",
+                TOPIC_TYPES["/tf_static"],
+                make("tf2_msgs/msg/TFMessage", transforms=frames),
+                0.0,
+            )
+        ]
+
+    def frame(self, robot: str, pose: dict[str, Any]) -> list[RosOut]:
+        """A camera frame of ``robot`` as delivered: its ``/<robot>/camera_pose``."""
+        x, y, th = (float(pose[k]) for k in ("x", "y", "theta"))
+        if not all(math.isfinite(v) for v in (x, y, th)):
+            return []  # a broken frame: nothing a ROS pose can say
+        t = float(pose["t"])
+        msg = make("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(x, y, th))
+        return [RosOut(f"/{robot}/camera_pose", TOPIC_TYPES["/<robot>/camera_pose"], msg, t)]
+
+    def plan(self, robot: str, msg: dict[str, Any]) -> list[RosOut]:
+        """A follower's decision (its diagnostics): its predicted path as ``/<robot>/plan``."""
+        predicted, t = msg.get("predicted"), float(msg["t"])
+        if not predicted:
+            return []
+        poses = []
+        for k, p in enumerate(predicted):
+            theta = float(p[2]) if len(p) > 2 else 0.0
+            at = t + (k + 1) * self.Ts
+            poses.append(
+                make(
+                    "geometry_msgs/msg/PoseStamped",
+                    header=_header(at, "world"),
+                    pose=_pose(float(p[0]), float(p[1]), theta),
+                )
+            )
+        path = make("nav_msgs/msg/Path", header=_header(t, "world"), poses=poses)
+        return [RosOut(f"/{robot}/plan", TOPIC_TYPES["/<robot>/plan"], path, t)]
+
+    def tick(self, t: float) -> list[RosOut]:
+        """What a tick at ``t`` makes due: ``/clock``, ``/tf``, each robot's pose, odom, wheels, the scene."""
+        out = [RosOut("/clock", TOPIC_TYPES["/clock"], make("rosgraph_msgs/msg/Clock", clock=stamp(t)), t)]
+        seen = [r for r in self.robots if r in self.truth]
+        tfs = [_transform(t, "world", f"{r}/base_link", *self.truth[r]) for r in seen]
+        out.append(RosOut("/tf", TOPIC_TYPES["/tf"], make("tf2_msgs/msg/TFMessage", transforms=tfs), t))
+        for r in seen:
+            x, y, th = self.truth[r]
+            out.append(
+                RosOut(
+                    f"/{r}/pose",
+                    TOPIC_TYPES["/<robot>/pose"],
+                    make("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(x, y, th)),
+                    t,
+                )
+            )
+            wl, wr = self.commands.get(r, (0.0, 0.0))
+            radius, track, _ = self.wheels[r]
+            v, w = unicycle_rates(radius, track, wl, wr)
+            twist = make(
+                "geometry_msgs/msg/Twist",
+                linear=make("geometry_msgs/msg/Vector3", x=v),
+                angular=make("geometry_msgs/msg/Vector3", z=w),
+            )
+            odom = make(
+                "nav_msgs/msg/Odometry",
+                header=_header(t, "world"),
+                child_frame_id=f"{r}/base_link",
+                pose=make("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, th)),
+                twist=make("geometry_msgs/msg/TwistWithCovariance", twist=twist),
+            )
+            out.append(RosOut(f"/{r}/odom", TOPIC_TYPES["/<robot>/odom"], odom, t))
+            joints = make(
+                "sensor_msgs/msg/JointState",
+                header=_header(t, f"{r}/base_link"),
+                name=["left_wheel", "right_wheel"],
+                velocity=np.array([wl, wr], dtype=np.float64),
+            )
+            out.append(RosOut(f"/{r}/wheels", TOPIC_TYPES["/<robot>/wheels"], joints, t))
+        out.append(RosOut("/platoon/scene", TOPIC_TYPES["/platoon/scene"], self._scene(t, seen), t))
+        return out
+
+    def _scene(self, t: float, seen: list[str]) -> Any:
+        markers = []
+        cyl, line = 3, 4  # visualization_msgs/Marker CYLINDER, LINE_STRIP
+        for i, r in enumerate(seen):
+            x, y, th = self.truth[r]
+            lead = r == "leader"
+            markers.append(
+                make(
+                    "visualization_msgs/msg/Marker",
+                    header=_header(t, "world"),
+                    ns="robots",
+                    id=i,
+                    type=cyl,
+                    pose=_pose(x, y, th),
+                    color=_color(0.9, 0.4, 0.1) if lead else _color(0.2, 0.5, 0.9),
+                    scale=make("geometry_msgs/msg/Vector3", x=2 * self.radius, y=2 * self.radius, z=0.03),
+                )
+            )
+            ring = [
+                make(
+                    "geometry_msgs/msg/Point",
+                    x=x + self.d_safe * math.cos(a),
+                    y=y + self.d_safe * math.sin(a),
+                )
+                for a in np.linspace(0.0, 2 * math.pi, 33)
+            ]
+            markers.append(
+                make(
+                    "visualization_msgs/msg/Marker",
+                    header=_header(t, "world"),
+                    ns="d_safe",
+                    id=i,
+                    type=line,
+                    points=ring,
+                    color=_color(0.8, 0.1, 0.1, 0.6),
+                    scale=make("geometry_msgs/msg/Vector3", x=0.004),
+                    pose=_pose(0.0, 0.0, 0.0),
+                )
+            )
+        for i, o in enumerate(self.obstacles):
+            size = (2 * o.radius, 2 * o.radius) if o.is_circle else (o.w, o.h)
+            markers.append(
+                make(
+                    "visualization_msgs/msg/Marker",
+                    header=_header(t, "world"),
+                    ns="obstacles",
+                    id=i,
+                    type=cyl if o.is_circle else 1,
+                    pose=_pose(o.x, o.y, o.theta),
+                    color=_color(0.4, 0.4, 0.4),
+                    scale=make("geometry_msgs/msg/Vector3", x=size[0], y=size[1], z=0.05),
+                )
+            )
+        return make("visualization_msgs/msg/MarkerArray", markers=markers)
