@@ -47,14 +47,15 @@ def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
     """Publish the run on ``node`` until the world says done; returns 0."""
     view = view_of(cfg)
     root = len(keys.root) + 1
-    takes = (keys.world_poses, keys.camera_poses, keys.clock, keys.cmd("*"), keys.diagnostics("*"), keys.done)
-    box = bus.inbox(*takes)
+    # One subscription to the whole run, as the recorder's: its samples in the order they were put
+    # (a pose of the tick before the tick's clock), which subscriptions of their own do not keep.
+    sub = bus.subscribe(keys.all, size=1 << 20)
     for topic, msgtype in view_topics(cfg).items():  # every endpoint's token before the first tick
         node.publisher(topic, msgtype, QOS.get(topic))
     _publish(node, view.start())
     bus.ready()
     while True:
-        key, payload = box.get()
+        key, payload = sub.recv()
         what = key[root:]
         if what == "world/poses":
             for robot, pose in poses(payload) or []:

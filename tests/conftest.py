@@ -1,5 +1,6 @@
 """Fixtures shared by the tests."""
 
+import os
 import time
 
 import numpy as np
@@ -316,3 +317,39 @@ def pytest_report_header(config):
     import os
 
     return f"fault matrix: PLATOON_FAULT_SEED={os.environ.get('PLATOON_FAULT_SEED', '22')}"
+
+
+@pytest.fixture(scope="session")
+def ros2_sdk_cache(tmp_path_factory):
+    """A message cache for zenoh-ros2-sdk, made offline: its repositories from rosbags' definitions.
+
+    The SDK clones ROS 2's message repositories with git (checking out ``jazzy``) into
+    ``ZENOH_ROS2_SDK_CACHE``; here each is a local git repository of ``<pkg>/msg/<Type>.msg``
+    files written from rosbags' Jazzy type store, so the SDK finds them without a network.
+    """
+    import subprocess
+
+    from platoon.io.ros2 import STORE
+
+    repos = {
+        "rcl_interfaces": ["builtin_interfaces", "rosgraph_msgs"],
+        "common_interfaces": ["std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs", "visualization_msgs"],
+        "geometry2": ["tf2_msgs"],
+    }
+    root = tmp_path_factory.mktemp("zenoh_ros2_sdk")
+    who = {
+        "GIT_AUTHOR_NAME": "t",
+        "GIT_AUTHOR_EMAIL": "t@t",
+        "GIT_COMMITTER_NAME": "t",
+        "GIT_COMMITTER_EMAIL": "t@t",
+    }
+    for repo, packages in repos.items():
+        for msgtype in STORE.fielddefs:
+            pkg, kind, name = msgtype.split("/")
+            if pkg in packages and kind == "msg":
+                path = root / repo / pkg / "msg" / f"{name}.msg"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(STORE.gendefhash(msgtype, {}, ros_version=2)[0])
+        for cmd in (["init", "-q", "-b", "jazzy"], ["add", "-A"], ["commit", "-q", "-m", "from rosbags"]):
+            subprocess.run(["git", *cmd], cwd=root / repo, check=True, env={**os.environ, **who})
+    return root

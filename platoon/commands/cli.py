@@ -394,6 +394,8 @@ class _Joining:
         from platoon.io.auth import credential_file
         from platoon.io.tls import client_folder
 
+        if self.cfg.run.ros2 >= 0:
+            _say_ros2(self.cfg, endpoint, self.paths.auth)
         if not self.external:
             return
         if self.listen is None:
@@ -418,6 +420,19 @@ class _Joining:
                 highlight=False,
                 soft_wrap=True,
             )
+
+
+def _say_ros2(cfg: Config, endpoint: str, folder: Path) -> None:
+    """How a ROS 2 tool reaches the run: rmw_zenoh's environment, with the ROS clients' credential."""
+    from platoon.io.auth import read_credential
+    from platoon.io.ros2 import zenoh_override
+
+    auth = read_credential(folder, "ros2-client") if cfg.run.secure else None
+    env = f"RMW_IMPLEMENTATION=rmw_zenoh_cpp ROS_DOMAIN_ID={cfg.run.ros2} "
+    env += f"ZENOH_CONFIG_OVERRIDE='{zenoh_override(endpoint, auth)}'"
+    console.print(
+        f"ROS 2 (domain {cfg.run.ros2}): export {env}", highlight=False, soft_wrap=True, markup=False
+    )
 
 
 def _launch_with_progress(cfg: Config, config: Path | None, overrides: list[str], **kwargs) -> LaunchResult:

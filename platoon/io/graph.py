@@ -326,7 +326,7 @@ def _bridge(ros: RosAccess, k: Keys) -> NodeSpec:
 
     puts = tuple(topic_key(ros.domain, t, ty) for t, ty in ros.topics.items())
     serves = tuple(f"{topic_key(ros.domain, t, ros.topics[t])}/**" for t in QOS if t in ros.topics)
-    takes = (k.world_poses, k.camera_poses, k.clock, k.cmd("*"), k.diagnostics("*"), k.done)
+    takes = (k.all,)  # in order, as the recorder takes them: the tick's poses before its clock
     return NodeSpec(
         "ros2",
         "ros2",

@@ -48,6 +48,7 @@ __all__ = [
     "topic_key",
     "type_hash",
     "yaw_quaternion",
+    "zenoh_override",
 ]
 
 #: The ROS 2 Jazzy message types (rosbags' type store): classes, CDR, RIHS01 hashes.
@@ -170,3 +171,17 @@ def stamp(t: float) -> Any:
 def yaw_quaternion(theta: float) -> Any:
     """A rotation by ``theta`` [rad] about z as a ``geometry_msgs/msg/Quaternion``."""
     return make("geometry_msgs/msg/Quaternion", z=math.sin(theta / 2), w=math.cos(theta / 2))
+
+
+def zenoh_override(endpoint: str, auth: dict[str, str] | None) -> str:
+    """The ``ZENOH_CONFIG_OVERRIDE`` that points an rmw_zenoh session at ``endpoint``, with ``auth``.
+
+    rmw_zenoh (and zenoh-ros2-sdk) read ``key=json5 value`` pairs separated by ``;``.
+    """
+    parts = [f'connect/endpoints=["{endpoint}"]']
+    if auth is not None:
+        parts += [
+            f'transport/auth/usrpwd/user="{auth["user"]}"',
+            f'transport/auth/usrpwd/password="{auth["password"]}"',
+        ]
+    return ";".join(parts)

@@ -265,6 +265,8 @@ def test_a_time_limit_stops_the_run_as_a_stop_would(tmp_path):
 def test_what_one_process_cannot_run_is_refused_in_one_line():
     with pytest.raises(UsageError, match='run.clock = "realtime" needs run.engine = "processes"'):
         LocalEngine(load_config(None, ['run.clock="realtime"']))
+    with pytest.raises(UsageError, match=r"run.ros2 \(--ros2\) needs run.engine = \"processes\""):
+        LocalEngine(load_config(None, ["run.ros2=0"]))
 
 
 # ---------------------------------------------------------------- driven tick by tick

@@ -1,0 +1,142 @@
+"""The ROS 2 bridge of a real run, seen by zenoh-ros2-sdk: an independent client of rmw_zenoh's format."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import pytest
+import zenoh
+
+from platoon.io.bus import make_config
+from platoon.io.messages import Keys, encode
+from platoon.io.recording import read_recording
+from platoon.io.ros2 import topic_key
+
+pytestmark = pytest.mark.slow
+
+TYPES = {
+    "/tf": "tf2_msgs/msg/TFMessage",
+    "/f1/pose": "geometry_msgs/msg/PoseStamped",
+    "/clock": "rosgraph_msgs/msg/Clock",
+}
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def _yaw(q) -> float:
+    return 2 * math.atan2(q.z, q.w)
+
+
+@pytest.fixture
+def sdk(monkeypatch, ros2_sdk_cache):
+    """zenoh-ros2-sdk with its message cache made offline; its one session closed after the test."""
+    monkeypatch.setenv("ZENOH_ROS2_SDK_CACHE", str(ros2_sdk_cache))
+    import zenoh_ros2_sdk
+    from zenoh_ros2_sdk.session import ZenohSession
+
+    yield zenoh_ros2_sdk
+    if ZenohSession._instance is not None:
+        ZenohSession._instance.session.close()
+        ZenohSession._instance = None
+
+
+def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, monkeypatch):
+    over = ["platoon.followers=2", "sim.duration=5.0", "run.clock=realtime", "run.ros2=0"]
+    run = background_run(over, "ros2-bridge")
+    port = int(run.endpoint.rsplit(":", 1)[1])
+    cred = json.loads(run.credential("ros2-client").read_text())
+    # What the run prints for rmw_zenoh, here for the SDK (it reads the same variable).
+    monkeypatch.setenv(
+        "ZENOH_CONFIG_OVERRIDE",
+        f'connect/endpoints=["{run.endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"];'
+        f'transport/auth/usrpwd/user="{cred["user"]}";transport/auth/usrpwd/password="{cred["password"]}"',
+    )
+    got: dict[str, list] = {t: [] for t in TYPES}
+    subs = [
+        sdk.ROS2Subscriber(
+            topic=t, msg_type=ty, callback=got[t].append, router_ip="127.0.0.1", router_port=port
+        )
+        for t, ty in TYPES.items()
+    ]
+    # Discovery while the run goes on: the bridge's topics, by the SDK's own reading of the tokens.
+    listed: dict[str, list[str]] = {}
+    deadline = time.monotonic() + 20
+    while "/f2/plan" not in listed and time.monotonic() < deadline:
+        listed = dict(sdk.get_topic_names_and_types(router_ip="127.0.0.1", router_port=port))
+    # The ROS credential may not put what is not a ROS command: a forged pose and a forged command.
+    rogue = zenoh.open(make_config("client", connect=[run.endpoint], auth=cred))
+    rogue.put(topic_key(0, "/f1/pose", TYPES["/f1/pose"]), b"\x00\x01\x00\x00" + bytes(60))
+    rogue.put(Keys("ros2-bridge").cmd("f1"), encode({"t": 0.0, "tick": 1, "omega_l": 9.0, "omega_r": 9.0}))
+    res = run.result()
+    rogue.close()
+    last = round(res.done["t"] * 1e9) if "t" in res.done else None
+    deadline = time.monotonic() + 10  # the bridge's last messages may still be on their way
+    while time.monotonic() < deadline and not (
+        got["/clock"] and _ns(got["/clock"][-1].clock) >= (last or 0) - 110_000_000
+    ):
+        time.sleep(0.01)
+    for s in subs:
+        s.close()
+    assert res.ok, (res.done, res.failed)
+    print(f"FIGURE ros2: received {', '.join(f'{t} {len(v)}' for t, v in got.items())}")
+    assert listed["/f1/pose"] == ["geometry_msgs/msg/PoseStamped"] and listed["/tf"] == [
+        "tf2_msgs/msg/TFMessage"
+    ]
+    assert {"/clock", "/tf_static", "/platoon/scene", "/f1/odom", "/f1/wheels", "/f1/camera_pose"} <= set(
+        listed
+    )
+
+    rec = read_recording(res.recording)
+    ticks = [round(c["t"] * 1e9) for c in rec.topic("clock")]
+    truth = {
+        (p["robot"], round(p["t"] * 1e9)): p
+        for r in ("leader", "f1", "f2")
+        for p in rec.topic(f"world/{r}/pose")
+    }
+    clocks = [_ns(m.clock) for m in got["/clock"]]
+    # Every tick from the first the SDK heard on, in order, once.
+    assert clocks and clocks == [t for t in ticks if t >= clocks[0]] and len(clocks) > len(ticks) // 2
+    poses = got["/f1/pose"]
+    assert [_ns(p.header.stamp) for p in poses] == [t for t in ticks if t >= _ns(poses[0].header.stamp)]
+    for p in poses:  # the ground truth at each tick, to the bit (no forged pose among them)
+        want = truth[("f1", _ns(p.header.stamp))]
+        assert (p.pose.position.x, p.pose.position.y) == (want["x"], want["y"])
+        assert _yaw(p.pose.orientation) == pytest.approx(want["theta"], abs=1e-12)
+    for tf in got["/tf"]:
+        assert [t.child_frame_id for t in tf.transforms] == [
+            "leader/base_link",
+            "f1/base_link",
+            "f2/base_link",
+        ]
+        for t in tf.transforms:
+            want = truth[(t.child_frame_id.split("/")[0], _ns(t.header.stamp))]
+            assert (t.transform.translation.x, t.transform.translation.y) == (want["x"], want["y"])
+    assert all(c["omega_l"] != 9.0 for c in rec.topic("cmd/f1"))  # the forged command never reached the run
+
+
+def test_the_command_prints_how_rmw_zenoh_reaches_the_run_and_refuses_what_cannot(tmp_path):
+    import subprocess
+    import sys
+
+    base = [sys.executable, "-m", "platoon.commands.cli", "run", "-k", "1", "--duration", "1", "--record"]
+    ok = subprocess.run(
+        [*base, str(tmp_path / "a.mcap"), "--ros2", "5"], capture_output=True, text=True, timeout=120
+    )
+    assert ok.returncode == 0, ok.stderr
+    line = next(x for x in ok.stdout.splitlines() if x.startswith("ROS 2 (domain 5): export "))
+    env = "RMW_IMPLEMENTATION=rmw_zenoh_cpp ROS_DOMAIN_ID=5 ZENOH_CONFIG_OVERRIDE="
+    assert env + "'connect/endpoints=[\"tcp/127.0.0.1:" in line
+    assert 'transport/auth/usrpwd/user="ros2-client"' in line
+    for extra, says in (
+        (["--engine", "local"], "run.ros2 (--ros2) needs run.engine"),
+        ([], "expected a ROS domain"),
+    ):
+        bad = subprocess.run([*base, str(tmp_path / "b.mcap"), "--ros2", "0" if extra else "300", *extra],
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert bad.returncode == 2 and says in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, (
+            bad.stderr
+        )
