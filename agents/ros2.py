@@ -67,6 +67,8 @@ def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
                 if pose is not None:
                     _publish(node, view.frame(robot, pose))
             continue
+        if not (what == "clock" or what == "world/done" or what.startswith(("cmd/", "mpc/"))):
+            continue
         try:
             msg = decode(payload)
         except ValueError:

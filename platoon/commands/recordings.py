@@ -307,13 +307,21 @@ def _in_order(nodes: dict) -> list:
 def export(
     recording: Path = typer.Argument(..., help="An MCAP recording of a run."),
     out: Path = typer.Option(..., "--out", help="Directory for the tables (one file each)."),
-    fmt: str = typer.Option("csv", "--format", help="csv, or parquet (needs pyarrow: platoon[analysis])."),
+    fmt: str = typer.Option(
+        "csv",
+        "--format",
+        help="csv, parquet (needs pyarrow: platoon[analysis]) or rosbag2 (the ROS 2 topics of --ros2 as an "
+        "MCAP bag with its metadata.yaml, in a new folder --out; needs platoon[ros2]).",
+    ),
 ) -> None:
-    """The recording as tables: poses, commands, frames, diagnostics, events (units in the names)."""
+    """The recording as tables (poses, commands, frames, diagnostics, events), or as a rosbag2."""
     from platoon.analysis.export import FORMATS, write_tables
 
+    if fmt == "rosbag2":
+        _export_rosbag2(recording, out)
+        return
     if fmt not in FORMATS:
-        fail(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+        fail(f"--format: expected one of {', '.join([*FORMATS, 'rosbag2'])}, got {fmt!r}")
     if fmt == "parquet":
         try:
             import pyarrow  # noqa: F401
@@ -327,6 +335,27 @@ def export(
         fail(f"{out}: cannot write: {exc.strerror or exc}")
     for name, path in paths.items():
         console.print(f"{name}: {path}", highlight=False)
+
+
+def _export_rosbag2(recording: Path, out: Path) -> None:
+    """``platoon export --format rosbag2``: the bag in the new folder ``out`` (an empty one is taken)."""
+    try:
+        from platoon.analysis.rosbag import write_rosbag2
+    except ImportError:
+        fail("--format rosbag2 needs rosbags and xxhash: pip install 'platoon[ros2]'")
+    rec = read_or_fail(recording)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        fail(f"--out: {out} exists and is not an empty folder (a rosbag2 is a folder of its own)")
+    check_folder("--out", out)
+    if out.exists():
+        out.rmdir()  # the writer makes the folder itself
+    try:
+        counts = write_rosbag2(rec, out)
+    except OSError as exc:
+        fail(f"{out}: cannot write: {exc.strerror or exc}")
+    console.print(
+        f"rosbag2: {out} ({sum(counts.values())} messages on {len(counts)} topics)", highlight=False
+    )
 
 
 @app.command()

@@ -152,14 +152,18 @@ def _zero(desc: tuple) -> Any:
     return [_zero(sub) for _ in range(count)] if kind == Nodetype.ARRAY else []
 
 
+#: each type's fields with their zero values, made once (messages share them: nothing mutates them)
+_ZEROS: dict[str, dict[str, Any]] = {}
+
+
 def make(msgtype: str, **fields: Any) -> Any:
     """A message of ``msgtype`` with ``fields`` given and every other field zero (empty, false)."""
-    cls = STORE.types[msgtype]
-    values = {name: fields[name] if name in fields else _zero(d) for name, d in STORE.fielddefs[msgtype][1]}
-    unknown = set(fields) - set(values)
-    if unknown:
-        raise TypeError(f"{msgtype} has no field {sorted(unknown)[0]!r}")
-    return cls(**values)
+    zeros = _ZEROS.get(msgtype)
+    if zeros is None:
+        zeros = _ZEROS[msgtype] = {name: _zero(desc) for name, desc in STORE.fielddefs[msgtype][1]}
+    if not fields.keys() <= zeros.keys():
+        raise TypeError(f"{msgtype} has no field {sorted(fields.keys() - zeros.keys())[0]!r}")
+    return STORE.types[msgtype](**{**zeros, **fields})
 
 
 def stamp(t: float) -> Any:

@@ -57,6 +57,8 @@ TOPIC_TYPES = {
 }
 #: Endpoints' QoS where it is not the default (``/tf_static``: transient local, as tf2 has it).
 QOS = {"/tf_static": Qos(depth=1, transient_local=True)}
+#: visualization_msgs/Marker's shapes
+_CUBE, _CYLINDER = 1, 3
 
 
 def robot_topics(robots: Iterable[str], followers: Iterable[str]) -> dict[str, str]:
@@ -141,6 +143,7 @@ class RosView:
         self.d_safe, self.radius, self.obstacles = d_safe, robot_radius, list(obstacles)
         self.truth: dict[str, tuple[float, float, float]] = {}
         self.commands: dict[str, tuple[float, float]] = {}
+        self._looks: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ what comes in
     def ground(self, robot: str, pose: dict[str, Any]) -> None:
@@ -200,15 +203,18 @@ class RosView:
         """What a tick at ``t`` makes due: ``/clock``, ``/tf``, each robot's pose, odom, wheels, the scene."""
         out = [RosOut("/clock", TOPIC_TYPES["/clock"], make("rosgraph_msgs/msg/Clock", clock=stamp(t)), t)]
         seen = [r for r in self.robots if r in self.truth]
+        header = _header(t, "world")
+        poses: dict[str, Any] = {}
         tfs = [_transform(t, "world", f"{r}/base_link", *self.truth[r]) for r in seen]
         out.append(RosOut("/tf", TOPIC_TYPES["/tf"], make("tf2_msgs/msg/TFMessage", transforms=tfs), t))
         for r in seen:
-            x, y, th = self.truth[r]
+            pose = _pose(*self.truth[r])  # one object for the pose, the odometry and the scene
+            poses[r] = pose
             out.append(
                 RosOut(
                     f"/{r}/pose",
                     TOPIC_TYPES["/<robot>/pose"],
-                    make("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(x, y, th)),
+                    make("geometry_msgs/msg/PoseStamped", header=header, pose=pose),
                     t,
                 )
             )
@@ -222,9 +228,9 @@ class RosView:
             )
             odom = make(
                 "nav_msgs/msg/Odometry",
-                header=_header(t, "world"),
+                header=header,
                 child_frame_id=f"{r}/base_link",
-                pose=make("geometry_msgs/msg/PoseWithCovariance", pose=_pose(x, y, th)),
+                pose=make("geometry_msgs/msg/PoseWithCovariance", pose=pose),
                 twist=make("geometry_msgs/msg/TwistWithCovariance", twist=twist),
             )
             out.append(RosOut(f"/{r}/odom", TOPIC_TYPES["/<robot>/odom"], odom, t))
@@ -235,60 +241,33 @@ class RosView:
                 velocity=np.array([wl, wr], dtype=np.float64),
             )
             out.append(RosOut(f"/{r}/wheels", TOPIC_TYPES["/<robot>/wheels"], joints, t))
-        out.append(RosOut("/platoon/scene", TOPIC_TYPES["/platoon/scene"], self._scene(t, seen), t))
+        out.append(RosOut("/platoon/scene", TOPIC_TYPES["/platoon/scene"], self._scene(header, poses), t))
         return out
 
-    def _scene(self, t: float, seen: list[str]) -> Any:
+    def _scene(self, header: Any, poses: dict[str, Any]) -> Any:
+        """The scene's markers: each robot (its d_safe disc under it), then the obstacles."""
+        if self._looks is None:  # sizes and colours, made once
+            vec = "geometry_msgs/msg/Vector3"
+            self._looks = {
+                "body": make(vec, x=2 * self.radius, y=2 * self.radius, z=0.03),
+                "disc": make(vec, x=2 * self.d_safe, y=2 * self.d_safe, z=0.002),
+                "leader": _color(0.9, 0.4, 0.1),
+                "follower": _color(0.2, 0.5, 0.9),
+                "safe": _color(0.8, 0.1, 0.1, 0.25),
+                "obstacle": _color(0.4, 0.4, 0.4),
+            }
+        looks, kind = self._looks, "visualization_msgs/msg/Marker"
         markers = []
-        cyl, line = 3, 4  # visualization_msgs/Marker CYLINDER, LINE_STRIP
-        for i, r in enumerate(seen):
-            x, y, th = self.truth[r]
-            lead = r == "leader"
-            markers.append(
-                make(
-                    "visualization_msgs/msg/Marker",
-                    header=_header(t, "world"),
-                    ns="robots",
-                    id=i,
-                    type=cyl,
-                    pose=_pose(x, y, th),
-                    color=_color(0.9, 0.4, 0.1) if lead else _color(0.2, 0.5, 0.9),
-                    scale=make("geometry_msgs/msg/Vector3", x=2 * self.radius, y=2 * self.radius, z=0.03),
-                )
-            )
-            ring = [
-                make(
-                    "geometry_msgs/msg/Point",
-                    x=x + self.d_safe * math.cos(a),
-                    y=y + self.d_safe * math.sin(a),
-                )
-                for a in np.linspace(0.0, 2 * math.pi, 33)
-            ]
-            markers.append(
-                make(
-                    "visualization_msgs/msg/Marker",
-                    header=_header(t, "world"),
-                    ns="d_safe",
-                    id=i,
-                    type=line,
-                    points=ring,
-                    color=_color(0.8, 0.1, 0.1, 0.6),
-                    scale=make("geometry_msgs/msg/Vector3", x=0.004),
-                    pose=_pose(0.0, 0.0, 0.0),
-                )
-            )
+        for i, (r, pose) in enumerate(poses.items()):
+            color = looks["leader" if r == "leader" else "follower"]
+            body = {"header": header, "id": i, "type": _CYLINDER, "pose": pose}
+            markers.append(make(kind, ns="robots", color=color, scale=looks["body"], **body))
+            markers.append(make(kind, ns="d_safe", color=looks["safe"], scale=looks["disc"], **body))
         for i, o in enumerate(self.obstacles):
             size = (2 * o.radius, 2 * o.radius) if o.is_circle else (o.w, o.h)
-            markers.append(
-                make(
-                    "visualization_msgs/msg/Marker",
-                    header=_header(t, "world"),
-                    ns="obstacles",
-                    id=i,
-                    type=cyl if o.is_circle else 1,
-                    pose=_pose(o.x, o.y, o.theta),
-                    color=_color(0.4, 0.4, 0.4),
-                    scale=make("geometry_msgs/msg/Vector3", x=size[0], y=size[1], z=0.05),
-                )
-            )
+            scale = make("geometry_msgs/msg/Vector3", x=size[0], y=size[1], z=0.05)
+            shape = _CYLINDER if o.is_circle else _CUBE
+            pose = _pose(o.x, o.y, o.theta)
+            markers.append(make(kind, header=header, ns="obstacles", id=i, type=shape, pose=pose,
+                                color=looks["obstacle"], scale=scale))  # fmt: skip
         return make("visualization_msgs/msg/MarkerArray", markers=markers)
