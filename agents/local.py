@@ -40,6 +40,7 @@ from platoon.errors import UsageError
 from platoon.io.graph import NodeSpec, run_graph
 from platoon.io.messages import Keys, encode, parse
 from platoon.io.recording import Recording
+from platoon.problem.chain import robot_names
 from platoon.runtime.local import Hub, LocalBus, LocalRouter, Task
 from platoon.runtime.paths import RunPaths, new_run_id
 from platoon.runtime.supervisor import LaunchResult, stall_allowance
@@ -59,6 +60,12 @@ def check_local(cfg: Config) -> None:
         raise UsageError(
             'faults ([[faults]], --fault) need run.engine = "processes" (--engine processes): '
             "they are signals to a node's process and its own messages"
+        )
+    driven = [r for r in robot_names(cfg.platoon.followers)[1:] if cfg.for_robot(r).controller.kind == "ros2"]
+    if driven:
+        raise UsageError(
+            f'robots.{driven[0]}.controller.kind = "ros2" needs run.engine = "processes" '
+            "(--engine processes): its commands come from ROS 2 through the run's Zenoh router"
         )
     if cfg.run.ros2 >= 0:
         raise UsageError(

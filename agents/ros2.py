@@ -15,12 +15,13 @@ from typing import Any
 
 from agents.common import NodeContext
 from platoon.config import Config
+from platoon.control.registry import build as build_controller
 from platoon.io.messages import Keys, decode, poses
-from platoon.io.ros2_bus import RosNode
+from platoon.io.ros2_bus import RosNode, TwistInbox
 from platoon.io.ros2_view import QOS, RosOut, RosView, robot_topics
 from platoon.problem.chain import robot_names
 
-__all__ = ["bridge", "main", "view_of"]
+__all__ = ["bridge", "driven", "main", "view_of"]
 
 log = logging.getLogger("agents.ros2")
 
@@ -98,3 +99,15 @@ def main(ctx: NodeContext) -> int:
             return bridge(ctx.cfg, bus, ctx.keys, node)
         finally:
             node.close()
+
+
+def driven(cfg: Config, bus: Any, robot: str) -> tuple[Any, RosNode]:
+    """The controller of ``robot`` driven from ROS 2 (``controller.kind = "ros2"``) and its ROS node.
+
+    The node ``/platoon_<robot>`` subscribes to ``/clock`` and ``/<robot>/cmd_vel`` on the
+    controller node's own session (its tokens, so ``ros2 topic info`` shows the subscriber).
+    """
+    node = RosNode(bus.session, cfg.run.ros2, f"platoon_{robot}")
+    ctrl = build_controller(cfg, robot)
+    ctrl.source = TwistInbox(node, robot, cfg.for_robot(robot).controller.step_timeout)  # type: ignore[attr-defined]
+    return ctrl, node

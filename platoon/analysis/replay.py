@@ -329,6 +329,9 @@ def replay(rec: Recording, overrides: list[str] | None = None, tolerance: float 
         if kind == "external":
             res.skipped[me] = "its controller was not platoon's own (an external node)"
             continue
+        if kind == "ros2":
+            res.skipped[me] = 'driven from ROS 2 (controller.kind = "ros2"): its commands came from outside'
+            continue
         if kind == "policy":
             _policy_file(cfg.for_robot(me).controller.policy, nodes.get(me, {}).get("source"), res)
         else:

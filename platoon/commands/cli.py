@@ -32,8 +32,8 @@ from platoon.commands.common import (
 )
 from platoon.config import Config, ConfigError, load_config
 from platoon.errors import PlatoonError
-from platoon.io.graph import check_sizes
-from platoon.io.messages import json_safe
+from platoon.io.graph import run_graph
+from platoon.io.messages import Keys, json_safe
 from platoon.runtime.paths import RunPaths
 
 if TYPE_CHECKING:
@@ -274,7 +274,7 @@ def _run_config(
         cfg = load_config(config, set_)
         for flag, key, value in given:
             cfg = cfg.replace(key, value, source=flag)
-        check_sizes(cfg)  # a config is valid only if its messages can be built
+        run_graph(cfg, Keys("check"))  # a config is valid only if its node graph and messages can be built
     except ConfigError as exc:
         fail(str(exc))
     return check_plugins(cfg), overrides
@@ -367,9 +367,6 @@ def _check_local(cfg: Config, *, listen: str | None, tls_dir: Path | None, exter
 
 def _check_external(cfg: Config, external: list[str]) -> None:
     """Every ``--external`` a node of this run, or exit 2."""
-    from platoon.io.graph import run_graph
-    from platoon.io.messages import Keys
-
     known = run_graph(cfg, Keys("check")).needed()
     for name in external:
         if name not in known:

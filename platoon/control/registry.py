@@ -2,8 +2,9 @@
 
 A kind is one of
 
-* a shipped name: ``"hybrid_mpc"`` (the paper's controller, the default) or ``"pure_pursuit"``
-  (the baseline, :mod:`platoon.control.baseline`);
+* a shipped name: ``"hybrid_mpc"`` (the paper's controller, the default), ``"pure_pursuit"``
+  (the baseline, :mod:`platoon.control.baseline`), ``"policy"`` (a trained policy's file) or
+  ``"ros2"`` (commanded by a ROS 2 node, :mod:`platoon.control.remote`);
 * a name an installed package registers in the entry-point group ``platoon.controllers``
   (``[project.entry-points."platoon.controllers"] my_ctrl = "my_pkg.ctrl:MyController"``);
 * ``"package.module:Class"``, a class importable from ``sys.path``.
@@ -30,6 +31,7 @@ from platoon.control.controller import HybridMPCPolicy
 from platoon.control.leaders import check_path_clear, leader_path
 from platoon.control.policy import PolicyController, load_policy
 from platoon.control.protocol import FollowerPolicy, missing_methods
+from platoon.control.remote import RosDriven
 from platoon.errors import ConfigError
 from platoon.problem.chain import follower_index, robot_names
 
@@ -43,6 +45,7 @@ BUILTIN: dict[str, type] = {
     "hybrid_mpc": HybridMPCPolicy,
     "pure_pursuit": PurePursuit,
     "policy": PolicyController,
+    "ros2": RosDriven,
 }
 
 #: The entry-point group an installed package registers its controllers in.

@@ -147,7 +147,8 @@ def _ros_rules(graph: RunGraph, rules: list, subjects: list, policies: list) -> 
             "key_exprs": domain,
         }
     )
-    bridge = [n.name for n in graph.nodes if n.kind == "ros2"]
+    # the bridge, and the controller nodes that take their robot's commands from ROS
+    bridge = [n.name for n in graph.nodes if n.kind == "ros2"] + [f"controller-{r}" for r in ros.driven]
     subjects.append({"id": "ros bridge", "usernames": bridge})
     policies.append({"rules": ["ros read", "ros receive"], "subjects": ["ros bridge"]})
     own = ["ros read", "ros receive", "ros client token"]

@@ -98,6 +98,8 @@ class RosAccess:
     domain: int
     topics: dict[str, str]
     commands: tuple[str, ...] = ()
+    #: the followers whose controller node takes its commands from ROS (``controller.kind = "ros2"``)
+    driven: tuple[str, ...] = ()
     client: str = "ros2-client"
 
     @property
@@ -262,6 +264,7 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
     events = bool(cfg.events)
     ranged = any(math.isfinite(link.range) for link in cfg.links().values())
     k = keys
+    ros = _ros_access(cfg, names)
 
     def own(name: str, *puts: str) -> tuple[str, ...]:
         return (*puts, k.node(name))
@@ -287,7 +290,8 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
         takes = (k.camera_poses, k.camera_ready)
         takes += (k.radio_ready,) if me in hears else ()
         takes += (k.topology,) if events else ()
-        nodes.append(NodeSpec(name, "controller", (me,), puts, takes=takes, spare=True))
+        tokens = (ros.tokens,) if ros is not None and me in ros.driven else ()
+        nodes.append(NodeSpec(name, "controller", (me,), puts, takes=takes, spare=True, tokens=tokens))
     world_puts: tuple[str, ...] = (k.world_poses, k.events, k.done, k.clock, k.camera_ready, k.timing)
     world_puts += (k.topology,) if events else ()
     world_takes = (k.cmd("*"), k.stop, k.brake)
@@ -296,7 +300,6 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
     serves = (k.clock, *((k.topology,) if events else ()), *((k.world_poses,) if hears and ranged else ()))
     nodes.append(NodeSpec("world", "world", puts=own("world", *world_puts), serves=serves,
                           takes=world_takes, needed=False))  # fmt: skip
-    ros = _ros_access(cfg, names)
     if ros is not None:
         nodes.insert(1, _bridge(ros, k))
     launcher = (k.stop, k.brake, k.clock, k.camera_ready, k.done, *((k.radio_ready,) if hears else ()),
@@ -305,8 +308,14 @@ def run_graph(cfg: Config, keys: Keys, *, viewer: bool = True) -> RunGraph:
 
 
 def _ros_access(cfg: Config, names: list[str]) -> RosAccess | None:
-    """The ROS side of a run with a bridge (``run.ros2`` >= 0)."""
+    """The ROS side of a run with a bridge (``run.ros2`` >= 0); a follower driven from ROS needs one."""
+    driven = tuple(r for r in names[1:] if cfg.for_robot(r).controller.kind == "ros2")
     if cfg.run.ros2 < 0:
+        if driven:
+            raise ConfigError(
+                f'robots.{driven[0]}.controller.kind = "ros2" needs the ROS 2 bridge: '
+                "run.ros2 = DOMAIN (--ros2 DOMAIN)"
+            )
         return None
     # platoon.io.ros2_view needs the ros2 extra: imported only for a run that asks for a bridge.
     from platoon.io.ros2 import topic_key
@@ -314,9 +323,8 @@ def _ros_access(cfg: Config, names: list[str]) -> RosAccess | None:
 
     topics = robot_topics(names, names[1:])
     cmd = TOPIC_TYPES["/<robot>/cmd_vel"]
-    driven = [r for r in names[1:] if cfg.for_robot(r).controller.kind == "ros2"]
     commands = tuple(topic_key(cfg.run.ros2, f"/{r}/cmd_vel", cmd) for r in driven)
-    return RosAccess(cfg.run.ros2, topics, commands)
+    return RosAccess(cfg.run.ros2, topics, commands, driven)
 
 
 def _bridge(ros: RosAccess, k: Keys) -> NodeSpec:

@@ -10,15 +10,18 @@ rmw_zenoh's subscriptions accept).  The formats are :mod:`platoon.io.ros2`'s.
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 import zenoh.ext
 
+from platoon.errors import ControllerError
 from platoon.io.ros2 import STORE, Qos, attachment, cdr, endpoint_token, gid, node_token, topic_key
 
-__all__ = ["RosNode", "RosPublisher"]
+__all__ = ["RosNode", "RosPublisher", "TwistInbox"]
 
 log = logging.getLogger(__name__)
 
@@ -119,3 +122,49 @@ class RosNode:
                 thing.undeclare()
             except zenoh.ZError as exc:
                 log.debug("undeclare: %s", exc)
+
+
+class TwistInbox:
+    """What a ROS 2 controller commands one robot: each tick, the newest Twist after the tick's ``/clock``.
+
+    Called with a tick's sim time ``t`` [s], it returns ``(linear.x, angular.z)`` of the newest
+    ``/<robot>/cmd_vel`` received after the bridge's ``/clock`` of that tick (waiting for both),
+    or raises :class:`ControllerError` naming the robot after most of ``timeout`` wall seconds
+    (the step's own timer, at ``timeout``, would say less).
+    """
+
+    def __init__(self, node: RosNode, robot: str, timeout: float) -> None:
+        self.robot, self.timeout = robot, timeout
+        self._cond = threading.Condition()
+        self._clock = -1  # the newest /clock [ns]
+        self._twist: tuple[float, float] | None = None
+        self._twist_after = -1  # the /clock [ns] the newest Twist came after
+        node.subscribe("/clock", "rosgraph_msgs/msg/Clock", self._on_clock)
+        node.subscribe(f"/{robot}/cmd_vel", "geometry_msgs/msg/Twist", self._on_twist)
+
+    def _on_clock(self, msg: Any, _attachment: bytes) -> None:
+        with self._cond:
+            self._clock = max(self._clock, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+            self._cond.notify_all()
+
+    def _on_twist(self, msg: Any, _attachment: bytes) -> None:
+        with self._cond:
+            self._twist, self._twist_after = (float(msg.linear.x), float(msg.angular.z)), self._clock
+            self._cond.notify_all()
+
+    def __call__(self, t: float, tick: int) -> tuple[float, float]:
+        """The Twist for the tick at ``t`` (see the class)."""
+        want = int(round(t * 1e9))
+        deadline = time.monotonic() + 0.95 * self.timeout
+        with self._cond:
+            while self._twist is None or self._twist_after < want:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ControllerError(
+                        f"{self.robot}: no Twist on /{self.robot}/cmd_vel after /clock of tick {tick} "
+                        f"(controller.step_timeout = {self.timeout:g} s): is its ROS 2 controller up?",
+                        robot=self.robot,
+                        tick=tick,
+                    )
+                self._cond.wait(left)
+            return self._twist

@@ -16,6 +16,7 @@ import numpy as np
 
 __all__ = [
     "unicycle_rates",
+    "wheel_speeds",
     "exact_step",
     "euler_step",
     "mode_angle",
@@ -37,6 +38,14 @@ __all__ = [
 def unicycle_rates(r: float, l: float, omega_l: float, omega_r: float) -> tuple[float, float]:
     """Forward speed [m/s] and yaw rate [rad/s] for wheel speeds [rad/s] (Eq. 4)."""
     return 0.5 * r * (omega_l + omega_r), r / l * (omega_r - omega_l)
+
+
+def wheel_speeds(r: float, l: float, v: float, w: float) -> tuple[float, float]:
+    """Wheel speeds (omega_L, omega_R) [rad/s] for forward speed ``v`` [m/s] and yaw rate ``w`` [rad/s].
+
+    The inverse of :func:`unicycle_rates` (a ``geometry_msgs/Twist``'s ``linear.x`` and ``angular.z``).
+    """
+    return (v - 0.5 * l * w) / r, (v + 0.5 * l * w) / r
 
 
 def step_gains(r: float, l: float, Ts: float) -> tuple[float, float]:

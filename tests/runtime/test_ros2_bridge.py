@@ -9,6 +9,7 @@ import time
 import pytest
 import zenoh
 
+from platoon.config import load_config
 from platoon.io.bus import make_config
 from platoon.io.messages import Keys, encode
 from platoon.io.recording import read_recording
@@ -140,3 +141,88 @@ def test_the_command_prints_how_rmw_zenoh_reaches_the_run_and_refuses_what_canno
         assert bad.returncode == 2 and says in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, (
             bad.stderr
         )
+
+
+def _twist(ns: int) -> tuple[float, float]:
+    """The test's ROS controller: a speed and a turn that change with the tick (-1: before any /clock)."""
+    n = round(ns / 110_000_000) if ns >= 0 else -1
+    return 0.04 + 0.005 * (n % 7), 0.6 * (-1) ** n
+
+
+def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, monkeypatch):
+    import queue
+    import threading
+
+    over = ["platoon.followers=2", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
+            "run.cmd_timeout=20.0", "controller.step_timeout=20.0"]  # fmt: skip
+    run = background_run(over, "ros2-driven")
+    port = int(run.endpoint.rsplit(":", 1)[1])
+    cred = json.loads(run.credential("ros2-client").read_text())
+    monkeypatch.setenv(
+        "ZENOH_CONFIG_OVERRIDE",
+        f'connect/endpoints=["{run.endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"];'
+        f'transport/auth/usrpwd/user="{cred["user"]}";transport/auth/usrpwd/password="{cred["password"]}"',
+    )
+    clocks: queue.Queue = queue.Queue()
+    sub = sdk.ROS2Subscriber(topic="/clock", msg_type="rosgraph_msgs/msg/Clock", router_ip="127.0.0.1",
+                             router_port=port, callback=lambda m: clocks.put(_ns(m.clock)))  # fmt: skip
+    pub = sdk.ROS2Publisher(topic="/f1/cmd_vel", msg_type="geometry_msgs/msg/Twist", router_ip="127.0.0.1",
+                            router_port=port)  # fmt: skip
+    vector = sdk.get_message_class("geometry_msgs/msg/Vector3")
+    sent: dict[int, tuple[float, float]] = {}
+    done = threading.Event()
+
+    def controller() -> None:  # each /clock answered with its tick's Twist; before the first, a heartbeat
+        seen = False
+        while not done.is_set():
+            try:
+                ns = clocks.get(timeout=0.1)
+            except queue.Empty:
+                if seen:
+                    continue
+                ns = -1
+            seen = seen or ns >= 0
+            v, w = sent[ns] = _twist(ns)
+            pub.publish(linear=vector(x=v, y=0.0, z=0.0), angular=vector(x=0.0, y=0.0, z=w))
+
+    thread = threading.Thread(target=controller, daemon=True)
+    thread.start()
+    try:
+        res = run.result(timeout=120)
+    finally:
+        done.set()
+        thread.join(5)
+        sub.close()
+        pub.close()
+    assert res.ok, (res.done, res.failed)
+    rec = read_recording(res.recording)
+    robot = load_config(None, over).for_robot("f1")
+    r, l, top = robot.robot.r, robot.robot.l, robot.mpc.omega_max
+    cmds = rec.topic("cmd/f1")
+    assert len(cmds) == len(rec.topic("clock")) - 1 == round(3.0 / 0.11)
+    answered = 0
+    for c in cmds:  # every recorded command is its tick's Twist in wheel speeds (clipped)
+        ns = round(c["t"] * 1e9)
+        v, w = sent[ns] if ns in sent else sent[-1]
+        answered += ns in sent
+        want = [min(top, max(-top, x)) for x in ((v - 0.5 * l * w) / r, (v + 0.5 * l * w) / r)]
+        assert [c["omega_l"], c["omega_r"]] == pytest.approx(want, rel=1e-12, abs=1e-12)
+    assert answered >= len(cmds) - 3  # all but the ticks before the SDK heard its first /clock
+    print(f"FIGURE ros2 driven: {answered} of {len(cmds)} commands from their tick's Twist")
+    assert rec.nodes["f1"]["kind"] == "ros2"
+    from platoon.analysis.replay import replay
+
+    assert "driven from ROS 2" in replay(rec).skipped["f1"]
+
+
+def test_a_ros_driven_follower_with_no_twist_fails_the_run_naming_it(tmp_path):
+    from platoon.runtime.launcher import launch
+    from platoon.runtime.supervisor import outcome
+
+    over = ["platoon.followers=1", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
+            "controller.step_timeout=1.0", "run.cmd_timeout=5.0"]  # fmt: skip
+    cfg = load_config(None, over)
+    res = launch(cfg, None, over, record=tmp_path / "n.mcap", run_id="ros2-silent")
+    code, line = outcome(cfg, res)
+    assert code == 1 and res.failed == ["controller-f1"], (res.done, res.failed)
+    assert "no Twist on /f1/cmd_vel after /clock of tick 0 (controller.step_timeout = 1 s)" in line, line
