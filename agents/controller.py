@@ -163,14 +163,14 @@ def main(ctx: NodeContext) -> int:
     with contextlib.ExitStack() as stack:
         buses: dict[str, Bus] = {me: stack.enter_context(ctx.bus(f"controller-{me}")) for me in robots}
         controllers = dict(ctx.controllers)
-        for me in robots:
-            if me not in controllers and ctx.cfg.for_robot(me).controller.kind == "ros2":
-                # Driven from ROS 2: the ros2 extra's code, loaded only by a run that has such a robot.
-                from agents.ros2 import driven
-
-                controllers[me], node = driven(ctx.cfg, buses[me], me)
-                stack.callback(node.close)
         try:
+            for me in robots:
+                if me not in controllers and ctx.cfg.for_robot(me).controller.kind == "ros2":
+                    # Driven from ROS 2: the ros2 extra's code, loaded only by a run that has such a robot.
+                    from agents.ros2 import driven
+
+                    controllers[me], node = driven(ctx.cfg, buses[me], me)
+                    stack.callback(node.close)
             return run(ctx.cfg, buses, ctx.keys, joining=ctx.joining, controllers=controllers, timer=timer)
         except ControllerError as exc:
             # Said on the node's own key before it exits, so the run's last line says what was wrong.

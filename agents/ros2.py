@@ -16,7 +16,8 @@ from typing import Any
 from agents.common import NodeContext
 from platoon.config import Config
 from platoon.control.registry import build as build_controller
-from platoon.io.messages import Keys, decode, poses
+from platoon.errors import ControllerError
+from platoon.io.messages import Keys, decode
 from platoon.io.ros2_bus import RosNode, TwistInbox
 from platoon.io.ros2_view import QOS, RosOut, RosView, robot_topics
 from platoon.problem.chain import robot_names
@@ -27,6 +28,8 @@ log = logging.getLogger("agents.ros2")
 
 #: the bridge's ROS node name (namespace ``/``)
 NODE_NAME = "platoon"
+#: what the bridge decodes of the run (besides ``cmd/*`` and ``mpc/*``)
+_TAKEN = ("world/poses", "camera/poses", "clock", "world/done")
 
 
 def view_of(cfg: Config) -> RosView:
@@ -58,29 +61,14 @@ def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
     while True:
         key, payload = sub.recv()
         what = key[root:]
-        if what == "world/poses":
-            for robot, pose in poses(payload) or []:
-                if pose is not None:
-                    view.ground(robot, pose)
-            continue
-        if what == "camera/poses":
-            for robot, pose in poses(payload) or []:
-                if pose is not None:
-                    _publish(node, view.frame(robot, pose))
-            continue
-        if not (what == "clock" or what == "world/done" or what.startswith(("cmd/", "mpc/"))):
-            continue
+        if what not in _TAKEN and not what.startswith(("cmd/", "mpc/")):
+            continue  # the rest of the run is not the bridge's to decode
         try:
             msg = decode(payload)
         except ValueError:
             continue
-        if what == "clock":
-            _publish(node, view.tick(float(msg["t"])))
-        elif what.startswith("cmd/"):
-            view.command(what[4:], msg)
-        elif what.startswith("mpc/"):
-            _publish(node, view.plan(what.split("/")[1], msg))
-        elif what == "world/done":
+        _publish(node, view.take(what, msg))
+        if what == "world/done":
             return 0
 
 
@@ -104,10 +92,22 @@ def main(ctx: NodeContext) -> int:
 def driven(cfg: Config, bus: Any, robot: str) -> tuple[Any, RosNode]:
     """The controller of ``robot`` driven from ROS 2 (``controller.kind = "ros2"``) and its ROS node.
 
-    The node ``/platoon_<robot>`` subscribes to ``/clock`` and ``/<robot>/cmd_vel`` on the
-    controller node's own session (its tokens, so ``ros2 topic info`` shows the subscriber).
+    The node ``/platoon_<robot>`` subscribes to ``/<robot>/cmd_vel`` on the controller node's own
+    session (its token, so ``ros2 topic info`` shows the subscriber); it first waits for a ROS
+    publisher of that topic (the run begins with it).
     """
     node = RosNode(bus.session, cfg.run.ros2, f"platoon_{robot}")
+    # The run begins once the robot's ROS controller is up: the world waits for this node's token.
+    topic = f"/{robot}/cmd_vel"
+    log.info("%s: waiting for a ROS 2 publisher of %s", robot, topic)
+    if not node.wait_for_publisher(topic, "geometry_msgs/msg/Twist", 0.9 * cfg.run.startup_timeout):
+        node.close()
+        raise ControllerError(
+            f'{robot}: no ROS 2 node publishes {topic} (controller.kind = "ros2") within run.startup_timeout '
+            f"= {cfg.run.startup_timeout:g} s",
+            robot=robot,
+        )
     ctrl = build_controller(cfg, robot)
-    ctrl.source = TwistInbox(node, robot, cfg.for_robot(robot).controller.step_timeout)  # type: ignore[attr-defined]
+    timeout = cfg.for_robot(robot).controller.step_timeout
+    ctrl.source = TwistInbox(node, robot, timeout)  # type: ignore[attr-defined]
     return ctrl, node

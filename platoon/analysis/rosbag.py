@@ -84,17 +84,7 @@ def ros_messages(rec: Recording) -> Iterator[RosOut]:
     view = view_for(rec)
     yield from view.start()
     for _, _, _, what, msg in _inputs(rec):
-        parts = what.split("/")
-        if parts[0] == "world":
-            view.ground(parts[1], msg)
-        elif parts[0] == "camera":
-            yield from view.frame(parts[1], msg)
-        elif what == "clock":
-            yield from view.tick(float(msg["t"]))
-        elif parts[0] == "cmd" and parts[1] in view.wheels:
-            view.command(parts[1], msg)
-        elif parts[0] == "mpc":
-            yield from view.plan(parts[1], msg)
+        yield from view.take(what, msg)
 
 
 def write_rosbag2(rec: Recording, out: Path) -> dict[str, int]:

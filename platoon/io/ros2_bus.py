@@ -19,6 +19,7 @@ import zenoh
 import zenoh.ext
 
 from platoon.errors import ControllerError
+from platoon.io import ros2
 from platoon.io.ros2 import STORE, Qos, attachment, cdr, endpoint_token, gid, node_token, topic_key
 
 __all__ = ["RosNode", "RosPublisher", "TwistInbox"]
@@ -83,26 +84,27 @@ class RosNode:
             pub = self.publishers[topic] = RosPublisher(self, topic, msgtype, qos or Qos(), self._entity())
         return pub
 
-    def subscribe(
-        self, topic: str, msgtype: str, take: Callable[[Any, bytes], None], qos: Qos | None = None
-    ) -> None:
-        """Call ``take(msg, attachment)`` with every sample of ``topic`` that has an attachment."""
-        token = endpoint_token(
-            self.domain,
-            self.zid,
-            self.node_id,
-            self._entity(),
-            "MS",
-            self.namespace,
-            self.name,
-            topic,
-            msgtype,
-            qos or Qos(),
-        )
+    def listen(self, takes: dict[str, tuple[str, Callable[[Any, bytes], None]]]) -> None:
+        """Call ``take(msg, attachment)`` with every sample of each topic (topic -> (type, take)).
+
+        One subscription to the whole domain, dispatched by key: samples of several topics come in
+        the order they reached this session (subscriptions of their own do not keep it: a Twist
+        answering a ``/clock`` could be seen before that ``/clock``).  A subscription token per
+        topic; samples without an attachment are dropped, as rmw_zenoh drops them.
+        """
+        by_key = {topic_key(self.domain, t, ty): (t, ty, take) for t, (ty, take) in takes.items()}
+        for topic, (msgtype, _) in takes.items():
+            token = endpoint_token(
+                self.domain, self.zid, self.node_id, self._entity(), "MS", self.namespace, self.name, topic,
+                msgtype, Qos(),
+            )  # fmt: skip
+            self._decls.append(self.session.liveliness().declare_token(token))
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.attachment is None:
-                return  # what rmw_zenoh drops too
+            hit = by_key.get(str(sample.key_expr))
+            if hit is None or sample.attachment is None:
+                return
+            topic, msgtype, take = hit
             try:
                 msg = STORE.deserialize_cdr(sample.payload.to_bytes(), msgtype)
             except Exception as exc:  # a peer's bad bytes: not ours to crash on
@@ -110,8 +112,25 @@ class RosNode:
                 return
             take(msg, sample.attachment.to_bytes())
 
-        self._decls.append(self.session.declare_subscriber(topic_key(self.domain, topic, msgtype), on_sample))
-        self._decls.append(self.session.liveliness().declare_token(token))
+        self._decls.append(self.session.declare_subscriber(f"{self.domain}/**", on_sample))
+
+    def wait_for_publisher(self, topic: str, msgtype: str, timeout: float) -> bool:
+        """Wait until some ROS node publishes ``topic`` (its publisher's token); whether one did."""
+        pattern = f"@ros2_lv/{self.domain}/*/*/*/MP/*/*/*/{ros2.mangle(topic)}/{ros2.dds_type(msgtype)}/**"
+        sub = self.session.liveliness().declare_subscriber(
+            pattern, zenoh.handlers.FifoChannel(64), history=True
+        )
+        deadline = time.monotonic() + timeout
+        try:
+            while time.monotonic() < deadline:
+                sample = sub.try_recv()
+                if sample is not None and sample.kind == zenoh.SampleKind.PUT:
+                    return True
+                if sample is None:
+                    time.sleep(0.01)
+            return False
+        finally:
+            sub.undeclare()
 
     def close(self) -> None:
         """Undeclare every endpoint and the node's token (the session stays open)."""
@@ -125,46 +144,45 @@ class RosNode:
 
 
 class TwistInbox:
-    """What a ROS 2 controller commands one robot: each tick, the newest Twist after the tick's ``/clock``.
+    """What a ROS 2 controller commands one robot: each tick, the newest Twist since the tick before.
 
     Called with a tick's sim time ``t`` [s], it returns ``(linear.x, angular.z)`` of the newest
-    ``/<robot>/cmd_vel`` received after the bridge's ``/clock`` of that tick (waiting for both),
-    or raises :class:`ControllerError` naming the robot after most of ``timeout`` wall seconds
-    (the step's own timer, at ``timeout``, would say less).
+    ``/<robot>/cmd_vel`` received since the tick before took its own (waiting for one), or raises
+    :class:`ControllerError` naming the robot after most of ``timeout`` wall seconds (the step's
+    own timer, at ``timeout``, would say less).  In lockstep this is the newest Twist after the
+    bridge's ``/clock`` of the tick: the world sends that clock only once the tick before was
+    commanded, so the Twist that answers it always counts and the one of the tick before never
+    does.  What a node has seen of the clock is not the measure: a ``/clock`` and the Twist
+    answering it reach a node by two routes through the router and can pass each other there.
     """
 
     def __init__(self, node: RosNode, robot: str, timeout: float) -> None:
         self.robot, self.timeout = robot, timeout
         self._cond = threading.Condition()
-        self._clock = -1  # the newest /clock [ns]
         self._twist: tuple[float, float] | None = None
-        self._twist_after = -1  # the /clock [ns] the newest Twist came after
-        node.subscribe("/clock", "rosgraph_msgs/msg/Clock", self._on_clock)
-        node.subscribe(f"/{robot}/cmd_vel", "geometry_msgs/msg/Twist", self._on_twist)
-
-    def _on_clock(self, msg: Any, _attachment: bytes) -> None:
-        with self._cond:
-            self._clock = max(self._clock, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-            self._cond.notify_all()
+        self._received = 0  # Twists received so far
+        self._taken = 0  # of them, those before the last tick took one
+        node.listen({f"/{robot}/cmd_vel": ("geometry_msgs/msg/Twist", self._on_twist)})
 
     def _on_twist(self, msg: Any, _attachment: bytes) -> None:
         with self._cond:
-            self._twist, self._twist_after = (float(msg.linear.x), float(msg.angular.z)), self._clock
+            self._twist = (float(msg.linear.x), float(msg.angular.z))
+            self._received += 1
             self._cond.notify_all()
 
     def __call__(self, t: float, tick: int) -> tuple[float, float]:
         """The Twist for the tick at ``t`` (see the class)."""
-        want = int(round(t * 1e9))
         deadline = time.monotonic() + 0.95 * self.timeout
         with self._cond:
-            while self._twist is None or self._twist_after < want:
+            while self._twist is None or self._received <= self._taken:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise ControllerError(
-                        f"{self.robot}: no Twist on /{self.robot}/cmd_vel after /clock of tick {tick} "
-                        f"(controller.step_timeout = {self.timeout:g} s): is its ROS 2 controller up?",
+                        f"{self.robot}: no Twist on /{self.robot}/cmd_vel for tick {tick} (t = {t:g} s) "
+                        f"within controller.step_timeout = {self.timeout:g} s: is its ROS 2 controller up?",
                         robot=self.robot,
                         tick=tick,
                     )
                 self._cond.wait(left)
+            self._taken = self._received
             return self._twist

@@ -87,6 +87,11 @@ class RosOut:
         return int(round(self.t * 1e9))
 
 
+def _is_pose(p: Any) -> bool:
+    """Whether ``p`` is a pose with numbers (a broken frame may hold nulls: nothing a ROS pose can say)."""
+    return isinstance(p, dict) and all(isinstance(p.get(k), (int, float)) for k in ("t", "x", "y", "theta"))
+
+
 def _header(t: float, frame: str) -> Any:
     return make("std_msgs/msg/Header", stamp=stamp(t), frame_id=frame)
 
@@ -146,6 +151,36 @@ class RosView:
         self._looks: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ what comes in
+    def take(self, what: str, msg: dict[str, Any]) -> list[RosOut]:
+        """One message of the run (``what``: its key below the run's root), as it came: what it makes due.
+
+        Both the wire's ``world/poses``/``camera/poses`` (every robot's, one message) and a
+        recording's ``world/<robot>/pose``/``camera/<robot>/pose`` are taken.
+        """
+        parts = what.split("/")
+        head = parts[0]
+        if head in ("world", "camera") and parts[-1] in ("pose", "poses"):
+            group = (
+                [(p.get("robot"), p) for p in msg.get("poses", [])]
+                if parts[-1] == "poses"
+                else [(parts[1], msg)]
+            )
+            out: list[RosOut] = []
+            for robot, pose in group:
+                if robot in self.wheels and _is_pose(pose):
+                    if head == "world":
+                        self.ground(robot, pose)
+                    else:
+                        out += self.frame(robot, pose)
+            return out
+        if what == "clock":
+            return self.tick(float(msg["t"]))
+        if head == "cmd" and len(parts) == 2 and parts[1] in self.wheels:
+            self.command(parts[1], msg)
+        elif head == "mpc" and parts[-1] == "diagnostics" and parts[1] in self.wheels:
+            return self.plan(parts[1], msg)
+        return []
+
     def ground(self, robot: str, pose: dict[str, Any]) -> None:
         """A ground-truth pose of ``robot`` (the newest is the tick's at its clock)."""
         self.truth[robot] = (float(pose["x"]), float(pose["y"]), float(pose["theta"]))

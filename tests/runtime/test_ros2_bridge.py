@@ -34,28 +34,29 @@ def _yaw(q) -> float:
 
 @pytest.fixture
 def sdk(monkeypatch, ros2_sdk_cache):
-    """zenoh-ros2-sdk with its message cache made offline; its one session closed after the test."""
+    """zenoh-ros2-sdk with its message cache made offline; its one session closed after the test.
+
+    The SDK keeps one session and one registry of loaded types per process: both start afresh
+    (a registry that outlives its session would not load its types into the next one's store).
+    """
     monkeypatch.setenv("ZENOH_ROS2_SDK_CACHE", str(ros2_sdk_cache))
     import zenoh_ros2_sdk
+    from zenoh_ros2_sdk import message_registry
     from zenoh_ros2_sdk.session import ZenohSession
 
+    message_registry._registry = None
     yield zenoh_ros2_sdk
     if ZenohSession._instance is not None:
         ZenohSession._instance.session.close()
         ZenohSession._instance = None
+    message_registry._registry = None
 
 
 def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, monkeypatch):
     over = ["platoon.followers=2", "sim.duration=5.0", "run.clock=realtime", "run.ros2=0"]
     run = background_run(over, "ros2-bridge")
-    port = int(run.endpoint.rsplit(":", 1)[1])
+    port = _sdk_env(monkeypatch, run)  # what the run prints for rmw_zenoh, here for the SDK
     cred = json.loads(run.credential("ros2-client").read_text())
-    # What the run prints for rmw_zenoh, here for the SDK (it reads the same variable).
-    monkeypatch.setenv(
-        "ZENOH_CONFIG_OVERRIDE",
-        f'connect/endpoints=["{run.endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"];'
-        f'transport/auth/usrpwd/user="{cred["user"]}";transport/auth/usrpwd/password="{cred["password"]}"',
-    )
     got: dict[str, list] = {t: [] for t in TYPES}
     subs = [
         sdk.ROS2Subscriber(
@@ -144,8 +145,8 @@ def test_the_command_prints_how_rmw_zenoh_reaches_the_run_and_refuses_what_canno
 
 
 def _twist(ns: int) -> tuple[float, float]:
-    """The test's ROS controller: a speed and a turn that change with the tick (-1: before any /clock)."""
-    n = round(ns / 110_000_000) if ns >= 0 else -1
+    """The test's ROS controller: a speed and a turn that change with the tick."""
+    n = round(ns / 110_000_000)
     return 0.04 + 0.005 * (n % 7), 0.6 * (-1) ** n
 
 
@@ -156,13 +157,7 @@ def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, mon
     over = ["platoon.followers=2", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
             "run.cmd_timeout=20.0", "controller.step_timeout=20.0"]  # fmt: skip
     run = background_run(over, "ros2-driven")
-    port = int(run.endpoint.rsplit(":", 1)[1])
-    cred = json.loads(run.credential("ros2-client").read_text())
-    monkeypatch.setenv(
-        "ZENOH_CONFIG_OVERRIDE",
-        f'connect/endpoints=["{run.endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"];'
-        f'transport/auth/usrpwd/user="{cred["user"]}";transport/auth/usrpwd/password="{cred["password"]}"',
-    )
+    port = _sdk_env(monkeypatch, run)
     clocks: queue.Queue = queue.Queue()
     sub = sdk.ROS2Subscriber(topic="/clock", msg_type="rosgraph_msgs/msg/Clock", router_ip="127.0.0.1",
                              router_port=port, callback=lambda m: clocks.put(_ns(m.clock)))  # fmt: skip
@@ -172,16 +167,12 @@ def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, mon
     sent: dict[int, tuple[float, float]] = {}
     done = threading.Event()
 
-    def controller() -> None:  # each /clock answered with its tick's Twist; before the first, a heartbeat
-        seen = False
+    def controller() -> None:  # each /clock answered with its tick's Twist
         while not done.is_set():
             try:
                 ns = clocks.get(timeout=0.1)
             except queue.Empty:
-                if seen:
-                    continue
-                ns = -1
-            seen = seen or ns >= 0
+                continue
             v, w = sent[ns] = _twist(ns)
             pub.publish(linear=vector(x=v, y=0.0, z=0.0), angular=vector(x=0.0, y=0.0, z=w))
 
@@ -194,20 +185,17 @@ def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, mon
         thread.join(5)
         sub.close()
         pub.close()
-    assert res.ok, (res.done, res.failed)
+    assert res.ok, (res.failed, sorted(sent)[-3:])
     rec = read_recording(res.recording)
     robot = load_config(None, over).for_robot("f1")
     r, l, top = robot.robot.r, robot.robot.l, robot.mpc.omega_max
     cmds = rec.topic("cmd/f1")
     assert len(cmds) == len(rec.topic("clock")) - 1 == round(3.0 / 0.11)
-    answered = 0
     for c in cmds:  # every recorded command is its tick's Twist in wheel speeds (clipped)
-        ns = round(c["t"] * 1e9)
-        v, w = sent[ns] if ns in sent else sent[-1]
-        answered += ns in sent
+        v, w = sent[round(c["t"] * 1e9)]
         want = [min(top, max(-top, x)) for x in ((v - 0.5 * l * w) / r, (v + 0.5 * l * w) / r)]
         assert [c["omega_l"], c["omega_r"]] == pytest.approx(want, rel=1e-12, abs=1e-12)
-    assert answered >= len(cmds) - 3  # all but the ticks before the SDK heard its first /clock
+    answered = len(cmds)
     print(f"FIGURE ros2 driven: {answered} of {len(cmds)} commands from their tick's Twist")
     assert rec.nodes["f1"]["kind"] == "ros2"
     from platoon.analysis.replay import replay
@@ -215,14 +203,41 @@ def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, mon
     assert "driven from ROS 2" in replay(rec).skipped["f1"]
 
 
-def test_a_ros_driven_follower_with_no_twist_fails_the_run_naming_it(tmp_path):
-    from platoon.runtime.launcher import launch
+def _sdk_env(monkeypatch, run) -> int:
+    """Point the SDK at ``run``'s router with the ROS clients' credential; returns the port."""
+    cred = json.loads(run.credential("ros2-client").read_text())
+    monkeypatch.setenv(
+        "ZENOH_CONFIG_OVERRIDE",
+        f'connect/endpoints=["{run.endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"];'
+        f'transport/auth/usrpwd/user="{cred["user"]}";transport/auth/usrpwd/password="{cred["password"]}"',
+    )
+    return int(run.endpoint.rsplit(":", 1)[1])
+
+
+def test_a_ros_driven_follower_whose_ros_side_is_silent_fails_the_run_naming_it(
+    background_run, sdk, monkeypatch
+):
     from platoon.runtime.supervisor import outcome
 
-    over = ["platoon.followers=1", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
-            "controller.step_timeout=1.0", "run.cmd_timeout=5.0"]  # fmt: skip
-    cfg = load_config(None, over)
-    res = launch(cfg, None, over, record=tmp_path / "n.mcap", run_id="ros2-silent")
-    code, line = outcome(cfg, res)
+    base = ["platoon.followers=1", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"']
+    # No ROS controller at all: the run does not begin (the follower waits for its publisher).
+    over = [*base, "run.startup_timeout=3.0"]
+    res = background_run(over, "ros2-nobody").result(timeout=60)
+    code, line = outcome(load_config(None, over), res)
     assert code == 1 and res.failed == ["controller-f1"], (res.done, res.failed)
-    assert "no Twist on /f1/cmd_vel after /clock of tick 0 (controller.step_timeout = 1 s)" in line, line
+    assert "f1: no ROS 2 node publishes /f1/cmd_vel" in line and "run.startup_timeout = 3 s" in line, line
+    # A publisher that never publishes: the first tick waits controller.step_timeout for its Twist.
+    over = [*base, "controller.step_timeout=1.0", "run.cmd_timeout=5.0"]
+    run = background_run(over, "ros2-silent")
+    port = _sdk_env(monkeypatch, run)
+    pub = sdk.ROS2Publisher(topic="/f1/cmd_vel", msg_type="geometry_msgs/msg/Twist", router_ip="127.0.0.1",
+                            router_port=port)  # fmt: skip
+    try:
+        res = run.result(timeout=60)
+    finally:
+        pub.close()
+    code, line = outcome(load_config(None, over), res)
+    assert code == 1 and res.failed == ["controller-f1"], (res.done, res.failed)
+    assert "f1: no Twist on /f1/cmd_vel for tick 0 (t = 0 s) within controller.step_timeout = 1 s" in line, (
+        line
+    )
