@@ -33,13 +33,8 @@ _TAKEN = ("world/poses", "camera/poses", "clock", "world/done")
 
 
 def view_of(cfg: Config) -> RosView:
-    """The run's :class:`RosView` (robots, their wheels, the scene's sizes)."""
-    names = robot_names(cfg.platoon.followers)
-    wheels = {}
-    for n in names:
-        robot = cfg.for_robot(n).robot
-        wheels[n] = (robot.r, robot.l, robot.omega_max)
-    return RosView(names, wheels, cfg.mpc.Ts, cfg.mpc.d_safe, cfg.world.robot_radius, cfg.world.obstacles)
+    """The run's :class:`RosView` (robots, their wheels, the scene's sizes), as a recording's would be."""
+    return RosView.for_config(cfg.to_dict())
 
 
 def _publish(node: RosNode, out: list[RosOut]) -> None:

@@ -21,7 +21,6 @@ from rosbags.rosbag2.metadata import parse_qos
 from platoon.io.recording import Recording
 from platoon.io.ros2 import STORE, cdr
 from platoon.io.ros2_view import QOS, RosOut, RosView
-from platoon.problem.obstacles import obstacles_from
 
 __all__ = ["ros_messages", "view_for", "write_rosbag2"]
 
@@ -31,23 +30,7 @@ _RANK = {"world": 0, "clock": 1}
 
 def view_for(rec: Recording) -> RosView:
     """The :class:`RosView` of the recorded run (its robots, wheels and scene from its config)."""
-    cfg = rec.config
-    robots = rec.robots("world") or ["leader"]
-    base, per = cfg.get("robot", {}), cfg.get("robots", {})
-    wheels = {}
-    for r in robots:
-        own = {**base, **per.get(r, {}).get("robot", {})}
-        wheels[r] = (float(own.get("r", 0.0)), float(own.get("l", 1.0)), float(own.get("omega_max", 0.0)))
-    mpc, world = cfg.get("mpc", {}), cfg.get("world", {})
-    obstacles = obstacles_from(world.get("obstacles", []), "world.obstacles", "the recording")
-    return RosView(
-        robots,
-        wheels,
-        float(mpc.get("Ts", 0.11)),
-        float(mpc.get("d_safe", 0.15)),
-        float(world.get("robot_radius", 0.035)),
-        obstacles,
-    )
+    return RosView.for_config(rec.config)
 
 
 def _inputs(rec: Recording) -> list[tuple[int, int, int, str, dict[str, Any]]]:

@@ -51,6 +51,14 @@ def replay(
         None, "--foxglove", metavar="HOST:PORT", help="--publish: also serve what is played to Foxglove."
     ),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison as JSON."),
+    ros2: int | None = typer.Option(
+        None,
+        "--ros2",
+        metavar="DOMAIN",
+        min=0,
+        max=232,
+        help="--publish: also publish the run's ROS 2 topics in this ROS domain, as platoon run --ros2 does.",
+    ),
 ) -> None:
     """Recompute the recorded commands from the recorded frames and compare, tick by tick."""
     player_flags = {
@@ -61,6 +69,7 @@ def replay(
         "--loop": loop or None,
         "--foxglove": foxglove,
         "--listen": listen,
+        "--ros2": ros2,
     }
     _check_replay_flags(player_flags, publish, start, end, json_out, listen, foxglove)
     rec = read_or_fail(recording)
@@ -77,6 +86,7 @@ def replay(
             loop=loop,
             foxglove=parse_address(foxglove) if foxglove is not None else None,
             wait_for_subscribers=wait_for_subscribers,
+            ros2=ros2,
         )
         return
     overrides = list(set_) + ([f"mpc.horizon={horizon}"] if horizon is not None else [])
@@ -118,11 +128,28 @@ def _publish(rec, **kwargs) -> None:
     """
     from platoon.io.player import play
 
+    domain = kwargs.get("ros2")
+    if domain is not None:
+        try:
+            import rosbags  # noqa: F401
+            import xxhash  # noqa: F401
+        except ImportError:
+            fail("--ros2 needs rosbags and xxhash: pip install 'platoon[ros2]'")
+
+    def announce(endpoint: str) -> None:
+        console.print(f"publishing on {endpoint}", highlight=False)
+        if domain is not None:  # the player's router: no credentials
+            line = f"ZENOH_CONFIG_OVERRIDE='connect/endpoints=[\"{endpoint}\"]'"
+            env = f"RMW_IMPLEMENTATION=rmw_zenoh_cpp ROS_DOMAIN_ID={domain} {line}"
+            console.print(
+                f"ROS 2 (domain {domain}): export {env}", highlight=False, soft_wrap=True, markup=False
+            )
+
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, interrupt)
     n = play(
         rec,
-        announce=lambda ep: console.print(f"publishing on {ep}", highlight=False),
+        announce=announce,
         on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
         **kwargs,
     )

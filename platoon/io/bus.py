@@ -83,9 +83,13 @@ def open_router(
     acl: dict | None = None,
     tls: dict | None = None,
     also: Iterable[str] = (),
+    timestamped: bool = False,
 ) -> zenoh.Session:
     """A router session listening on ``endpoint`` (e.g. ``tcp/127.0.0.1:7447``) and ``also``."""
-    return zenoh.open(make_config("router", listen=[endpoint, *also], auth=auth, acl=acl, tls=tls))
+    config = make_config(
+        "router", listen=[endpoint, *also], auth=auth, acl=acl, tls=tls, timestamped=timestamped
+    )
+    return zenoh.open(config)
 
 
 def open_client(

@@ -59,6 +59,7 @@ def play(
     foxglove: tuple[str, int] | None = None,
     on_viewer: Callable[[str], None] | None = None,
     wait_for_subscribers: float = 0.0,
+    ros2: int | None = None,
 ) -> int:
     """Publish the recorded messages on their keys, spaced by sim time / ``rate`` (0: no pause).
 
@@ -67,12 +68,14 @@ def play(
     played to Foxglove, with the derived scene.  ``loop`` plays again from the start until
     interrupted.  ``wait_for_subscribers`` [s]: first wait, at most that long, until some
     subscriber matches one of the keys to be played (no one listening: nothing is lost).
-    Returns the number of messages published.
+    ``ros2`` (a ROS domain) also publishes the run's ROS 2 topics as the bridge does
+    (:class:`_Ros`).  Returns the number of messages published (the platoon's keys).
     """
     msgs = select(rec, start=start, end=end, topics=topics)
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(endpoint)
+    session = open_router(endpoint, timestamped=ros2 is not None)
     view = None
+    ros = None
     published = 0
     try:  # from the router's opening on: whatever happens next, it is closed
         if announce is not None:
@@ -80,17 +83,22 @@ def play(
         view = _View(rec, foxglove) if foxglove is not None else None
         if view is not None and on_viewer is not None:
             on_viewer(view.url)
+        ros = _Ros(rec, session, ros2) if ros2 is not None else None
         pubs: dict[str, Any] = {}
         if wait_for_subscribers > 0:
             for topic in sorted({topic for _, topic, _, shown in msgs if shown}):
                 pubs[topic] = session.declare_publisher(topic)
+            # ROS subscribers count too (--ros2): the publishers of every ROS topic, declared now
+            waited = list(pubs.values()) + (ros.publishers() if ros is not None else [])
             deadline = time.monotonic() + wait_for_subscribers
-            while time.monotonic() < deadline and not any(p.matching_status.matching for p in pubs.values()):
+            while time.monotonic() < deadline and not any(p.matching_status.matching for p in waited):
                 time.sleep(0.02)
         time.sleep(settle)
         while True:
             if view is not None:
                 view.restart()
+            if ros is not None:
+                ros.restart()
             t0_wall = time.monotonic()
             t0_log = msgs[0][0] if msgs else 0
             for lt, topic, data, shown in msgs:
@@ -100,6 +108,8 @@ def play(
                         time.sleep(pause)
                 if view is not None:
                     view.show(lt, topic, data, shown)
+                if ros is not None:
+                    ros.show(topic, data)
                 if not shown:
                     continue
                 pub = pubs.get(topic)
@@ -115,6 +125,8 @@ def play(
     finally:
         if view is not None:
             view.stop()
+        if ros is not None:
+            ros.node.close()
         session.close()
 
 
@@ -157,3 +169,48 @@ class _View:
     def stop(self) -> None:
         """Stop serving."""
         self.server.stop()
+
+
+class _Ros:
+    """The ROS 2 topics of what the player plays, as the bridge publishes them (``--ros2``)."""
+
+    def __init__(self, rec: Recording, session: Any, domain: int) -> None:
+        # The ros2 extra (rosbags, xxhash): loaded only by a player asked for ROS 2.
+        from platoon.io.ros2_bus import RosNode
+
+        self.rec, self.root = rec, f"platoon/{rec.run}/"
+        self.node = RosNode(session, domain, "platoon_replay")
+        self.view: Any = None
+
+    def publishers(self) -> list[Any]:
+        """The Zenoh publishers of every ROS topic of the run (declared now; not the transient-local one)."""
+        from platoon.io.ros2_view import QOS, RosView, robot_topics
+
+        view = RosView.for_config(self.rec.config)
+        topics = {o.topic: o.msgtype for o in view.start()}
+        topics.update(robot_topics(view.robots, view.robots[1:]))
+        pubs = [self.node.publisher(t, ty, QOS.get(t)) for t, ty in topics.items()]
+        return [p.zenoh for p in pubs if not p.qos.transient_local]
+
+    def restart(self) -> None:
+        """A fresh view for a (new) pass through the recording; ``/tf_static`` first."""
+        from platoon.io.ros2_view import QOS, RosView
+
+        self.qos = QOS
+        self.view = RosView.for_config(self.rec.config)
+        self._put(self.view.start())
+
+    def _put(self, out: list) -> None:
+        for o in out:
+            self.node.publisher(o.topic, o.msgtype, self.qos.get(o.topic)).put(o.msg, o.stamp_ns)
+
+    def show(self, topic: str, data: bytes) -> None:
+        """One played message of the run: the ROS messages it makes due, published."""
+        if not topic.startswith(self.root):
+            return
+        try:
+            msg = json.loads(data)
+        except ValueError:
+            return
+        if isinstance(msg, dict):
+            self._put(self.view.take(topic[len(self.root) :], msg))

@@ -46,6 +46,11 @@ class RosPublisher:
             self._pub = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._token = session.liveliness().declare_token(self.token_key)
 
+    @property
+    def zenoh(self) -> Any:
+        """Its Zenoh publisher (``matching_status``: whether anyone subscribes)."""
+        return self._pub
+
     def put(self, msg: Any, stamp_ns: int) -> None:
         """Publish ``msg`` (of this topic's type) stamped ``stamp_ns``."""
         self.sequence += 1

@@ -37,8 +37,9 @@ from typing import Any
 import numpy as np
 
 from platoon.io.ros2 import Qos, make, stamp, yaw_quaternion
+from platoon.problem.chain import robot_names
 from platoon.problem.model import unicycle_rates
-from platoon.problem.obstacles import Obstacle
+from platoon.problem.obstacles import Obstacle, obstacles_from
 
 __all__ = ["RosOut", "RosView", "TOPIC_TYPES", "robot_topics", "QOS"]
 
@@ -149,6 +150,23 @@ class RosView:
         self.truth: dict[str, tuple[float, float, float]] = {}
         self.commands: dict[str, tuple[float, float]] = {}
         self._looks: dict[str, Any] | None = None
+
+    @classmethod
+    def for_config(cls, cfg: dict[str, Any]) -> RosView:
+        """The view of a run's config (the nested dict a recording's metadata holds).
+
+        Each robot's wheels are its own ``[robots.<name>.robot]`` over ``[robot]``.
+        """
+        names = robot_names(int(cfg.get("platoon", {}).get("followers", 1)))
+        base, per = cfg.get("robot", {}), cfg.get("robots", {})
+        wheels = {}
+        for r in names:
+            own = {**base, **per.get(r, {}).get("robot", {})}
+            wheels[r] = (float(own["r"]), float(own["l"]), float(own["omega_max"]))
+        mpc, world = cfg.get("mpc", {}), cfg.get("world", {})
+        obstacles = obstacles_from(world.get("obstacles", []), "world.obstacles", "the run's config")
+        radius = float(world.get("robot_radius", 0.035))
+        return cls(names, wheels, float(mpc["Ts"]), float(mpc["d_safe"]), radius, obstacles)
 
     # ------------------------------------------------------------------ what comes in
     def take(self, what: str, msg: dict[str, Any]) -> list[RosOut]:

@@ -241,3 +241,50 @@ def test_a_ros_driven_follower_whose_ros_side_is_silent_fails_the_run_naming_it(
     assert "f1: no Twist on /f1/cmd_vel for tick 0 (t = 0 s) within controller.step_timeout = 1 s" in line, (
         line
     )
+
+
+def test_a_recording_replayed_to_ros_is_what_the_bridge_published(tmp_path, sdk, monkeypatch):
+    """``platoon replay --publish --ros2``: the SDK gets every tick's pose of the recording."""
+    import threading
+
+    from agents.local import LocalEngine
+    from platoon.io.bus import free_port
+    from platoon.io.player import play
+
+    cfg = load_config(None, ["platoon.followers=2", "sim.duration=3.0"])
+    assert LocalEngine(cfg, run_id="to-ros", record=tmp_path / "r.mcap").run().ok
+    rec = read_recording(tmp_path / "r.mcap")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out: dict = {}
+    player = threading.Thread(
+        target=lambda: out.update(
+            n=play(rec, rate=0, listen=endpoint, ros2=0, wait_for_subscribers=30, settle=0.2)
+        )
+    )
+    player.start()
+    monkeypatch.setenv(
+        "ZENOH_CONFIG_OVERRIDE", f'connect/endpoints=["{endpoint}"];listen/endpoints=["tcp/127.0.0.1:0"]'
+    )
+    got: list = []
+    deadline = time.monotonic() + 20
+    while True:  # the player's router opens in its thread
+        try:
+            sub = sdk.ROS2Subscriber(topic="/f1/pose", msg_type=TYPES["/f1/pose"], callback=got.append,
+                                     router_ip="127.0.0.1", router_port=port)  # fmt: skip
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+    player.join(60)
+    ticks = [round(c["t"] * 1e9) for c in rec.topic("clock")]
+    deadline = time.monotonic() + 10
+    while len(got) < len(ticks) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.close()
+    assert out["n"] > 0 and [_ns(p.header.stamp) for p in got] == ticks
+    truth = {round(p["t"] * 1e9): p for p in rec.topic("world/f1/pose")}
+    for p in got:
+        want = truth[_ns(p.header.stamp)]
+        assert (p.pose.position.x, p.pose.position.y) == (want["x"], want["y"])
