@@ -465,6 +465,7 @@ def _check_faults(cfg: Config, names: list[str], source: str) -> None:
     """Each fault names a node of the run and strikes within it (a one-line ConfigError)."""
     nodes = ["world", "camera", "leader", "recorder", "viewer"]
     nodes += ["radio"] if cfg.listening() else []
+    nodes += ["ros2"] if cfg.run.ros2 >= 0 else []
     nodes += [f"controller-{n}" for n in names[1:]]
     for i, f in enumerate(cfg.faults):
         if f.node not in nodes:

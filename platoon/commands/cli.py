@@ -212,8 +212,11 @@ def run(
         "--controllers-per-process": ("run.controllers_per_process", controllers_per_process),
         "--clock": ("run.clock", clock),
         "--engine": ("run.engine", engine),
-        "--ros2": ("run.ros2", ros2),
     }
+    if ros2 is not None:  # before the faults: a fault may strike the bridge
+        if not 0 <= ros2 <= 232:
+            fail(f"--ros2: expected a ROS domain from 0 to 232, got {ros2}")
+        set_ = [f"run.ros2={ros2}", *set_]
     cfg, overrides = _run_config(config, [*set_, *_fault_overrides(config, list(set_), fault)], flags)
     _say_faults(cfg)
     _check_endpoints(listen, tls_dir, foxglove)

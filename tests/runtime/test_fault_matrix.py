@@ -41,6 +41,8 @@ CELLS = list(itertools.product(KINDS, WAYS, POLICIES, CLOCKS))
 RADIO_CELLS = list(itertools.product(("radio",), WAYS, POLICIES, CLOCKS))
 #: A radio with a range (it reads ground truth), restarted (issue 35, item 3: it deadlocked).
 RADIO_CELLS += list(itertools.product(("ranged_radio",), WAYS, ("restart",), CLOCKS))
+#: The ROS 2 bridge (issue 38): run with run.ros2 = 0, so that it exists.
+ROS2_CELLS = list(itertools.product(("ros2",), WAYS, POLICIES, CLOCKS))
 #: controller-f2 of configs/maneuvers.toml, 16 s (issue 35): a fault while the chain changes.
 MANEUVER_CELLS = list(itertools.product(("maneuver",), WAYS, POLICIES, ("lockstep",)))
 #: The cells ``make test`` runs are drawn afresh each run (tests/conftest.py sets the seed for
@@ -48,9 +50,12 @@ MANEUVER_CELLS = list(itertools.product(("maneuver",), WAYS, POLICIES, ("lockste
 SEED = int(os.environ.get("PLATOON_FAULT_SEED", "22"))
 _draw = random.Random(SEED)
 CHOSEN = (
-    CELLS + RADIO_CELLS + MANEUVER_CELLS
+    CELLS + RADIO_CELLS + MANEUVER_CELLS + ROS2_CELLS
     if os.environ.get("PLATOON_FAULT_MATRIX") == "all"
-    else _draw.sample(CELLS, 3) + _draw.sample(RADIO_CELLS, 1) + _draw.sample(MANEUVER_CELLS, 1)
+    else _draw.sample(CELLS, 3)
+    + _draw.sample(RADIO_CELLS, 1)
+    + _draw.sample(MANEUVER_CELLS, 1)
+    + _draw.sample(ROS2_CELLS, 1)
 )
 
 
@@ -67,9 +72,9 @@ class Expected:
 def expected(kind: str, way: str, policy: str, clock: str) -> Expected:
     """The README's fault table, as code."""
     names = {"group": ("controller-f1", "controller-f2")}.get(kind, (_node(kind),))
-    if kind == "viewer" and way == "hang" and clock == "lockstep":
-        # Nothing waits for the viewer: a lockstep run ends before its hang is seen, and the
-        # stopped viewer is ended with the run ("did not end with the run").
+    if kind in ("viewer", "ros2") and way == "hang" and clock == "lockstep":
+        # Nothing waits for the viewer (or the bridge, once the run began): a lockstep run ends
+        # before its hang is seen, and the stopped node is ended with the run ("did not end with the run").
         return Expected(1, names)
     if not _spare(kind) or policy == "stop":
         return Expected(1, names)
@@ -80,7 +85,9 @@ def expected(kind: str, way: str, policy: str, clock: str) -> Expected:
 
 def _spare(kind: str) -> bool:
     """Whether the run's node graph says the run can restart, or go on without, that node."""
-    over = ["platoon.topology=predecessor"] + ([] if kind == "maneuver" else ["platoon.followers=2"])
+    over = ["platoon.topology=predecessor", "run.ros2=0"] + (
+        [] if kind == "maneuver" else ["platoon.followers=2"]
+    )
     cfg = load_config("maneuvers" if kind == "maneuver" else None, over)
     return run_graph(cfg, Keys("fm")).node(_node(kind)).spare
 
@@ -106,6 +113,7 @@ def _overrides(kind: str, policy: str, clock: str) -> tuple[str | None, list[str
         "sim.duration=6.0",
     ]
     over += ["platoon.topology=predecessor"] if kind in ("radio", "ranged_radio") else []
+    over += ["run.ros2=0"] if kind == "ros2" else []
     return None, over + (["radio.range=5.0"] if kind == "ranged_radio" else [])
 
 
@@ -138,8 +146,8 @@ def test_a_fault_ends_the_run_or_not_as_documented(tmp_path, faults, command_lin
     for name in want.names:
         assert name in line, line
     if want.restarted and not res.restarted:
-        # Nothing waits for a viewer: a lockstep run may end before its restart is due.
-        assert kind == "viewer" and clock == "lockstep" and res.pending == ["viewer"], res
+        # Nothing waits for a viewer (or the bridge): a lockstep run may end before its restart is due.
+        assert kind in ("viewer", "ros2") and clock == "lockstep" and res.pending == [kind], res
     elif want.restarted:
         # Only the failed node: no innocent one blamed (a restarted ranged radio once stalled
         # the run until the stall check restarted both controllers).
