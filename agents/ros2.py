@@ -51,6 +51,8 @@ def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
     sub = bus.subscribe(keys.all, size=1 << 20)
     for topic, msgtype in view_topics(cfg).items():  # every endpoint's token before the first tick
         node.publisher(topic, msgtype, QOS.get(topic))
+    # A topic no one hears is not made: with no ROS tool listening the bridge costs little.
+    view.wants = lambda topic: topic not in node.publishers or node.publishers[topic].wanted
     _publish(node, view.start())
     bus.ready()
     while True:

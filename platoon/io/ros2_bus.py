@@ -47,6 +47,11 @@ class RosPublisher:
         self._token = session.liveliness().declare_token(self.token_key)
 
     @property
+    def wanted(self) -> bool:
+        """Whether anyone subscribes (a transient-local topic always is: its cache answers late joiners)."""
+        return self.qos.transient_local or bool(self._pub.matching_status.matching)
+
+    @property
     def zenoh(self) -> Any:
         """Its Zenoh publisher (``matching_status``: whether anyone subscribes)."""
         return self._pub

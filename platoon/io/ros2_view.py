@@ -30,7 +30,7 @@ ROS gets what a platoon controller gets, ``/<robot>/camera_pose``.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -150,6 +150,9 @@ class RosView:
         self.truth: dict[str, tuple[float, float, float]] = {}
         self.commands: dict[str, tuple[float, float]] = {}
         self._looks: dict[str, Any] | None = None
+        #: whether a topic has anyone to hear it (a live bridge: its publisher's matching status);
+        #: the messages of one that has not are not made (ground truth and commands still kept)
+        self.wants: Callable[[str], bool] = lambda topic: True
 
     @classmethod
     def for_config(cls, cfg: dict[str, Any]) -> RosView:
@@ -227,16 +230,17 @@ class RosView:
     def frame(self, robot: str, pose: dict[str, Any]) -> list[RosOut]:
         """A camera frame of ``robot`` as delivered: its ``/<robot>/camera_pose``."""
         x, y, th = (float(pose[k]) for k in ("x", "y", "theta"))
-        if not all(math.isfinite(v) for v in (x, y, th)):
+        topic = f"/{robot}/camera_pose"
+        if not all(math.isfinite(v) for v in (x, y, th)) or not self.wants(topic):
             return []  # a broken frame: nothing a ROS pose can say
         t = float(pose["t"])
         msg = make("geometry_msgs/msg/PoseStamped", header=_header(t, "world"), pose=_pose(x, y, th))
-        return [RosOut(f"/{robot}/camera_pose", TOPIC_TYPES["/<robot>/camera_pose"], msg, t)]
+        return [RosOut(topic, TOPIC_TYPES["/<robot>/camera_pose"], msg, t)]
 
     def plan(self, robot: str, msg: dict[str, Any]) -> list[RosOut]:
         """A follower's decision (its diagnostics): its predicted path as ``/<robot>/plan``."""
         predicted, t = msg.get("predicted"), float(msg["t"])
-        if not predicted:
+        if not predicted or not self.wants(f"/{robot}/plan"):
             return []
         poses = []
         for k, p in enumerate(predicted):
@@ -253,49 +257,54 @@ class RosView:
         return [RosOut(f"/{robot}/plan", TOPIC_TYPES["/<robot>/plan"], path, t)]
 
     def tick(self, t: float) -> list[RosOut]:
-        """What a tick at ``t`` makes due: ``/clock``, ``/tf``, each robot's pose, odom, wheels, the scene."""
-        out = [RosOut("/clock", TOPIC_TYPES["/clock"], make("rosgraph_msgs/msg/Clock", clock=stamp(t)), t)]
-        seen = [r for r in self.robots if r in self.truth]
-        header = _header(t, "world")
-        poses: dict[str, Any] = {}
-        tfs = [_transform(t, "world", f"{r}/base_link", *self.truth[r]) for r in seen]
-        out.append(RosOut("/tf", TOPIC_TYPES["/tf"], make("tf2_msgs/msg/TFMessage", transforms=tfs), t))
-        for r in seen:
-            pose = _pose(*self.truth[r])  # one object for the pose, the odometry and the scene
-            poses[r] = pose
+        """What a tick at ``t`` makes due: ``/clock``, ``/tf``, each robot's pose, odom, wheels, the scene.
+
+        Only the topics someone hears (:attr:`wants`) are made.
+        """
+        wants = self.wants
+        out = []
+        if wants("/clock"):
             out.append(
-                RosOut(
-                    f"/{r}/pose",
-                    TOPIC_TYPES["/<robot>/pose"],
-                    make("geometry_msgs/msg/PoseStamped", header=header, pose=pose),
-                    t,
+                RosOut("/clock", TOPIC_TYPES["/clock"], make("rosgraph_msgs/msg/Clock", clock=stamp(t)), t)
+            )
+        seen = [r for r in self.robots if r in self.truth]
+        if wants("/tf"):
+            tfs = [_transform(t, "world", f"{r}/base_link", *self.truth[r]) for r in seen]
+            out.append(RosOut("/tf", TOPIC_TYPES["/tf"], make("tf2_msgs/msg/TFMessage", transforms=tfs), t))
+        header = _header(t, "world")
+        poses = {r: _pose(*self.truth[r]) for r in seen}  # one object each for pose, odometry, scene
+        for r in seen:
+            if wants(f"/{r}/pose"):
+                msg = make("geometry_msgs/msg/PoseStamped", header=header, pose=poses[r])
+                out.append(RosOut(f"/{r}/pose", TOPIC_TYPES["/<robot>/pose"], msg, t))
+            if wants(f"/{r}/odom"):
+                out.append(
+                    RosOut(f"/{r}/odom", TOPIC_TYPES["/<robot>/odom"], self._odom(r, header, poses[r]), t)
                 )
-            )
-            wl, wr = self.commands.get(r, (0.0, 0.0))
-            radius, track, _ = self.wheels[r]
-            v, w = unicycle_rates(radius, track, wl, wr)
-            twist = make(
-                "geometry_msgs/msg/Twist",
-                linear=make("geometry_msgs/msg/Vector3", x=v),
-                angular=make("geometry_msgs/msg/Vector3", z=w),
-            )
-            odom = make(
-                "nav_msgs/msg/Odometry",
-                header=header,
-                child_frame_id=f"{r}/base_link",
-                pose=make("geometry_msgs/msg/PoseWithCovariance", pose=pose),
-                twist=make("geometry_msgs/msg/TwistWithCovariance", twist=twist),
-            )
-            out.append(RosOut(f"/{r}/odom", TOPIC_TYPES["/<robot>/odom"], odom, t))
-            joints = make(
-                "sensor_msgs/msg/JointState",
-                header=_header(t, f"{r}/base_link"),
-                name=["left_wheel", "right_wheel"],
-                velocity=np.array([wl, wr], dtype=np.float64),
-            )
-            out.append(RosOut(f"/{r}/wheels", TOPIC_TYPES["/<robot>/wheels"], joints, t))
-        out.append(RosOut("/platoon/scene", TOPIC_TYPES["/platoon/scene"], self._scene(header, poses), t))
+            if wants(f"/{r}/wheels"):
+                wl, wr = self.commands.get(r, (0.0, 0.0))
+                speeds = np.array([wl, wr], dtype=np.float64)
+                joints = make("sensor_msgs/msg/JointState", header=_header(t, f"{r}/base_link"),
+                              name=["left_wheel", "right_wheel"], velocity=speeds)  # fmt: skip
+                out.append(RosOut(f"/{r}/wheels", TOPIC_TYPES["/<robot>/wheels"], joints, t))
+        if wants("/platoon/scene"):
+            out.append(RosOut("/platoon/scene", TOPIC_TYPES["/platoon/scene"], self._scene(header, poses), t))
         return out
+
+    def _odom(self, robot: str, header: Any, pose: Any) -> Any:
+        """``robot``'s odometry: its pose, and the twist of its commanded (clipped) wheel speeds."""
+        wl, wr = self.commands.get(robot, (0.0, 0.0))
+        radius, track, _ = self.wheels[robot]
+        v, w = unicycle_rates(radius, track, wl, wr)
+        vec = "geometry_msgs/msg/Vector3"
+        twist = make("geometry_msgs/msg/Twist", linear=make(vec, x=v), angular=make(vec, z=w))
+        return make(
+            "nav_msgs/msg/Odometry",
+            header=header,
+            child_frame_id=f"{robot}/base_link",
+            pose=make("geometry_msgs/msg/PoseWithCovariance", pose=pose),
+            twist=make("geometry_msgs/msg/TwistWithCovariance", twist=twist),
+        )
 
     def _scene(self, header: Any, poses: dict[str, Any]) -> Any:
         """The scene's markers: each robot (its d_safe disc under it), then the obstacles."""
