@@ -128,7 +128,7 @@ def _ros_rules(graph: RunGraph, rules: list, subjects: list, policies: list) -> 
     """
     ros = graph.ros2
     assert ros is not None
-    domain = [ros.keys, ros.tokens]
+    domain = [ros.keys, ros.caches, ros.tokens]
     rules.append(
         {
             "id": "ros read",

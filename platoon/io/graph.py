@@ -108,6 +108,11 @@ class RosAccess:
         return f"{self.domain}/**"
 
     @property
+    def caches(self) -> str:
+        """Every transient-local cache of the domain (``@adv`` is a verbatim chunk: ``**`` skips it)."""
+        return f"{self.domain}/**/@adv/**"
+
+    @property
     def tokens(self) -> str:
         """Every ROS liveliness token of the domain."""
         return f"@ros2_lv/{self.domain}/**"
@@ -333,7 +338,9 @@ def _bridge(ros: RosAccess, k: Keys) -> NodeSpec:
     from platoon.io.ros2_view import QOS
 
     puts = tuple(topic_key(ros.domain, t, ty) for t, ty in ros.topics.items())
-    serves = tuple(f"{topic_key(ros.domain, t, ros.topics[t])}/**" for t in QOS if t in ros.topics)
+    # A transient-local topic's cache answers under its key's verbatim @adv chunk, on the key itself.
+    cached = [topic_key(ros.domain, t, ros.topics[t]) for t in QOS if t in ros.topics]
+    serves = tuple(x for key in cached for x in (f"{key}/@adv/**", key))
     takes = (k.all,)  # in order, as the recorder takes them: the tick's poses before its clock
     return NodeSpec(
         "ros2",

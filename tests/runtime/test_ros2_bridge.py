@@ -69,6 +69,15 @@ def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, mo
     deadline = time.monotonic() + 20
     while "/f2/plan" not in listed and time.monotonic() < deadline:
         listed = dict(sdk.get_topic_names_and_types(router_ip="127.0.0.1", router_port=port))
+    # /tf_static, transient local: a subscriber that comes after it was sent gets it from the cache.
+    from zenoh_ros2_sdk.qos import QosDurability, QosProfile
+
+    late: list = []
+    static = sdk.ROS2Subscriber(topic="/tf_static", msg_type="tf2_msgs/msg/TFMessage", callback=late.append,
+                                router_ip="127.0.0.1", router_port=port,
+                                qos=QosProfile(durability=QosDurability.TRANSIENT_LOCAL, history_depth=1))  # fmt: skip
+    static.close()
+    assert [[t.child_frame_id for t in m.transforms] for m in late] == [["field"]]
     # The ROS credential may not put what is not a ROS command: a forged pose and a forged command.
     rogue = zenoh.open(make_config("client", connect=[run.endpoint], auth=cred))
     rogue.put(topic_key(0, "/f1/pose", TYPES["/f1/pose"]), b"\x00\x01\x00\x00" + bytes(60))
