@@ -73,9 +73,9 @@ def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, mo
     from zenoh_ros2_sdk.qos import QosDurability, QosProfile
 
     late: list = []
+    kept = QosProfile(durability=QosDurability.TRANSIENT_LOCAL, history_depth=1)
     static = sdk.ROS2Subscriber(topic="/tf_static", msg_type="tf2_msgs/msg/TFMessage", callback=late.append,
-                                router_ip="127.0.0.1", router_port=port,
-                                qos=QosProfile(durability=QosDurability.TRANSIENT_LOCAL, history_depth=1))  # fmt: skip
+                                router_ip="127.0.0.1", router_port=port, qos=kept)  # fmt: skip
     static.close()
     assert [[t.child_frame_id for t in m.transforms] for m in late] == [["field"]]
     # The ROS credential may not put what is not a ROS command: a forged pose and a forged command.
