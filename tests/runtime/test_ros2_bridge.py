@@ -52,46 +52,80 @@ def sdk(monkeypatch, ros2_sdk_cache):
     message_registry._registry = None
 
 
-def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, monkeypatch):
-    over = ["platoon.followers=2", "sim.duration=5.0", "run.clock=realtime", "run.ros2=0"]
+def test_a_ros2_client_sees_the_run_and_drives_a_follower(background_run, sdk, monkeypatch):
+    """The must-show of issue 38 in one run: zenoh-ros2-sdk subscribes, lists, and drives f1."""
+    import queue
+    import threading
+
+    from zenoh_ros2_sdk.qos import QosDurability, QosProfile
+
+    over = ["platoon.followers=2", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
+            "run.cmd_timeout=20.0", "controller.step_timeout=20.0"]  # fmt: skip
     run = background_run(over, "ros2-bridge")
     port = _sdk_env(monkeypatch, run)  # what the run prints for rmw_zenoh, here for the SDK
     cred = json.loads(run.credential("ros2-client").read_text())
     got: dict[str, list] = {t: [] for t in TYPES}
+    clocks: queue.Queue = queue.Queue()
+
+    def hear(topic: str):
+        def take(msg) -> None:
+            got[topic].append(msg)
+            if topic == "/clock":
+                clocks.put(_ns(msg.clock))
+
+        return take
+
     subs = [
-        sdk.ROS2Subscriber(
-            topic=t, msg_type=ty, callback=got[t].append, router_ip="127.0.0.1", router_port=port
-        )
+        sdk.ROS2Subscriber(topic=t, msg_type=ty, callback=hear(t), router_ip="127.0.0.1", router_port=port)
         for t, ty in TYPES.items()
     ]
-    # Discovery while the run goes on: the bridge's topics, by the SDK's own reading of the tokens.
+    # Discovery: the bridge's topics, by the SDK's own reading of the tokens (the run waits for
+    # f1's ROS controller: the bridge is up, the first tick not yet).
     listed: dict[str, list[str]] = {}
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 30
     while "/f2/plan" not in listed and time.monotonic() < deadline:
         listed = dict(sdk.get_topic_names_and_types(router_ip="127.0.0.1", router_port=port))
     # /tf_static, transient local: a subscriber that comes after it was sent gets it from the cache.
-    from zenoh_ros2_sdk.qos import QosDurability, QosProfile
-
     late: list = []
     kept = QosProfile(durability=QosDurability.TRANSIENT_LOCAL, history_depth=1)
     static = sdk.ROS2Subscriber(topic="/tf_static", msg_type="tf2_msgs/msg/TFMessage", callback=late.append,
                                 router_ip="127.0.0.1", router_port=port, qos=kept)  # fmt: skip
     static.close()
-    assert [[t.child_frame_id for t in m.transforms] for m in late] == [["field"]]
     # The ROS credential may not put what is not a ROS command: a forged pose and a forged command.
     rogue = zenoh.open(make_config("client", connect=[run.endpoint], auth=cred))
     rogue.put(topic_key(0, "/f1/pose", TYPES["/f1/pose"]), b"\x00\x01\x00\x00" + bytes(60))
     rogue.put(Keys("ros2-bridge").cmd("f1"), encode({"t": 0.0, "tick": 1, "omega_l": 9.0, "omega_r": 9.0}))
-    res = run.result()
-    rogue.close()
-    last = round(res.done["t"] * 1e9) if "t" in res.done else None
-    deadline = time.monotonic() + 10  # the bridge's last messages may still be on their way
-    while time.monotonic() < deadline and not (
-        got["/clock"] and _ns(got["/clock"][-1].clock) >= (last or 0) - 110_000_000
-    ):
-        time.sleep(0.01)
-    for s in subs:
-        s.close()
+    # f1's ROS controller: each /clock answered with its tick's Twist (the run begins with it).
+    pub = sdk.ROS2Publisher(topic="/f1/cmd_vel", msg_type="geometry_msgs/msg/Twist", router_ip="127.0.0.1",
+                            router_port=port)  # fmt: skip
+    vector = sdk.get_message_class("geometry_msgs/msg/Vector3")
+    sent: dict[int, tuple[float, float]] = {}
+    done = threading.Event()
+
+    def controller() -> None:
+        while not done.is_set():
+            try:
+                ns = clocks.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            v, w = sent[ns] = _twist(ns)
+            pub.publish(linear=vector(x=v, y=0.0, z=0.0), angular=vector(x=0.0, y=0.0, z=w))
+
+    thread = threading.Thread(target=controller, daemon=True)
+    thread.start()
+    try:
+        res = run.result(timeout=120)
+        ticks = round(3.0 / 0.11) + 1
+        deadline = time.monotonic() + 10  # the bridge's last messages may still be on their way
+        while time.monotonic() < deadline and min(len(v) for v in got.values()) < ticks:
+            time.sleep(0.01)
+    finally:
+        done.set()
+        thread.join(5)
+        rogue.close()
+        pub.close()
+        for s in subs:
+            s.close()
     assert res.ok, (res.done, res.failed)
     print(f"FIGURE ros2: received {', '.join(f'{t} {len(v)}' for t, v in got.items())}")
     assert listed["/f1/pose"] == ["geometry_msgs/msg/PoseStamped"] and listed["/tf"] == [
@@ -100,23 +134,23 @@ def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, mo
     assert {"/clock", "/tf_static", "/platoon/scene", "/f1/odom", "/f1/wheels", "/f1/camera_pose"} <= set(
         listed
     )
+    assert [[t.child_frame_id for t in m.transforms] for m in late] == [["field"]]
 
     rec = read_recording(res.recording)
-    ticks = [round(c["t"] * 1e9) for c in rec.topic("clock")]
+    ticks_ns = [round(c["t"] * 1e9) for c in rec.topic("clock")]
     truth = {
         (p["robot"], round(p["t"] * 1e9)): p
         for r in ("leader", "f1", "f2")
         for p in rec.topic(f"world/{r}/pose")
     }
-    clocks = [_ns(m.clock) for m in got["/clock"]]
-    # Every tick from the first the SDK heard on, in order, once.
-    assert clocks and clocks == [t for t in ticks if t >= clocks[0]] and len(clocks) > len(ticks) // 2
-    poses = got["/f1/pose"]
-    assert [_ns(p.header.stamp) for p in poses] == [t for t in ticks if t >= _ns(poses[0].header.stamp)]
-    for p in poses:  # the ground truth at each tick, to the bit (no forged pose among them)
+    # Every tick, in order, once (the subscriptions were in before the run began).
+    assert [_ns(m.clock) for m in got["/clock"]] == ticks_ns and len(ticks_ns) == ticks
+    assert [_ns(p.header.stamp) for p in got["/f1/pose"]] == ticks_ns
+    for p in got["/f1/pose"]:  # the ground truth at each tick, to the bit (no forged pose among them)
         want = truth[("f1", _ns(p.header.stamp))]
         assert (p.pose.position.x, p.pose.position.y) == (want["x"], want["y"])
         assert _yaw(p.pose.orientation) == pytest.approx(want["theta"], abs=1e-12)
+    assert len(got["/tf"]) == ticks
     for tf in got["/tf"]:
         assert [t.child_frame_id for t in tf.transforms] == [
             "leader/base_link",
@@ -126,7 +160,20 @@ def test_a_ros2_client_sees_the_run_by_rmw_zenohs_format(background_run, sdk, mo
         for t in tf.transforms:
             want = truth[(t.child_frame_id.split("/")[0], _ns(t.header.stamp))]
             assert (t.transform.translation.x, t.transform.translation.y) == (want["x"], want["y"])
-    assert all(c["omega_l"] != 9.0 for c in rec.topic("cmd/f1"))  # the forged command never reached the run
+    # f1 moved by the Twists: each recorded command is its tick's Twist in wheel speeds (clipped).
+    robot = load_config(None, over).for_robot("f1")
+    r, l, top = robot.robot.r, robot.robot.l, robot.mpc.omega_max
+    cmds = rec.topic("cmd/f1")
+    assert len(cmds) == ticks - 1 and all(c["omega_l"] != 9.0 for c in cmds)  # nor the forged one
+    for c in cmds:
+        v, w = sent[round(c["t"] * 1e9)]
+        want = [min(top, max(-top, x)) for x in ((v - 0.5 * l * w) / r, (v + 0.5 * l * w) / r)]
+        assert [c["omega_l"], c["omega_r"]] == pytest.approx(want, rel=1e-12, abs=1e-12)
+    print(f"FIGURE ros2 driven: {len(cmds)} of {len(cmds)} commands from their tick's Twist")
+    assert rec.nodes["f1"]["kind"] == "ros2"
+    from platoon.analysis.replay import replay
+
+    assert "driven from ROS 2" in replay(rec).skipped["f1"]
 
 
 def test_the_command_prints_how_rmw_zenoh_reaches_the_run_and_refuses_what_cannot(tmp_path):
@@ -157,59 +204,6 @@ def _twist(ns: int) -> tuple[float, float]:
     """The test's ROS controller: a speed and a turn that change with the tick."""
     n = round(ns / 110_000_000)
     return 0.04 + 0.005 * (n % 7), 0.6 * (-1) ** n
-
-
-def test_a_follower_driven_from_ros_moves_by_its_twists(background_run, sdk, monkeypatch):
-    import queue
-    import threading
-
-    over = ["platoon.followers=2", "sim.duration=3.0", "run.ros2=0", 'robots.f1.controller.kind="ros2"',
-            "run.cmd_timeout=20.0", "controller.step_timeout=20.0"]  # fmt: skip
-    run = background_run(over, "ros2-driven")
-    port = _sdk_env(monkeypatch, run)
-    clocks: queue.Queue = queue.Queue()
-    sub = sdk.ROS2Subscriber(topic="/clock", msg_type="rosgraph_msgs/msg/Clock", router_ip="127.0.0.1",
-                             router_port=port, callback=lambda m: clocks.put(_ns(m.clock)))  # fmt: skip
-    pub = sdk.ROS2Publisher(topic="/f1/cmd_vel", msg_type="geometry_msgs/msg/Twist", router_ip="127.0.0.1",
-                            router_port=port)  # fmt: skip
-    vector = sdk.get_message_class("geometry_msgs/msg/Vector3")
-    sent: dict[int, tuple[float, float]] = {}
-    done = threading.Event()
-
-    def controller() -> None:  # each /clock answered with its tick's Twist
-        while not done.is_set():
-            try:
-                ns = clocks.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            v, w = sent[ns] = _twist(ns)
-            pub.publish(linear=vector(x=v, y=0.0, z=0.0), angular=vector(x=0.0, y=0.0, z=w))
-
-    thread = threading.Thread(target=controller, daemon=True)
-    thread.start()
-    try:
-        res = run.result(timeout=120)
-    finally:
-        done.set()
-        thread.join(5)
-        sub.close()
-        pub.close()
-    assert res.ok, (res.failed, sorted(sent)[-3:])
-    rec = read_recording(res.recording)
-    robot = load_config(None, over).for_robot("f1")
-    r, l, top = robot.robot.r, robot.robot.l, robot.mpc.omega_max
-    cmds = rec.topic("cmd/f1")
-    assert len(cmds) == len(rec.topic("clock")) - 1 == round(3.0 / 0.11)
-    for c in cmds:  # every recorded command is its tick's Twist in wheel speeds (clipped)
-        v, w = sent[round(c["t"] * 1e9)]
-        want = [min(top, max(-top, x)) for x in ((v - 0.5 * l * w) / r, (v + 0.5 * l * w) / r)]
-        assert [c["omega_l"], c["omega_r"]] == pytest.approx(want, rel=1e-12, abs=1e-12)
-    answered = len(cmds)
-    print(f"FIGURE ros2 driven: {answered} of {len(cmds)} commands from their tick's Twist")
-    assert rec.nodes["f1"]["kind"] == "ros2"
-    from platoon.analysis.replay import replay
-
-    assert "driven from ROS 2" in replay(rec).skipped["f1"]
 
 
 def _sdk_env(monkeypatch, run) -> int:
