@@ -323,8 +323,14 @@ def _ros_access(cfg: Config, names: list[str]) -> RosAccess | None:
             )
         return None
     # platoon.io.ros2_view needs the ros2 extra: imported only for a run that asks for a bridge.
-    from platoon.io.ros2 import topic_key
-    from platoon.io.ros2_view import TOPIC_TYPES, robot_topics
+    try:
+        from platoon.io.ros2 import topic_key
+        from platoon.io.ros2_view import TOPIC_TYPES, robot_topics
+    except ImportError as exc:
+        raise ConfigError(
+            f"run.ros2 (--ros2) needs rosbags and xxhash ({(exc.name or '?').split('.')[0]} is missing): "
+            "pip install 'platoon[ros2]'"
+        ) from None
 
     topics = robot_topics(names, names[1:])
     cmd = TOPIC_TYPES["/<robot>/cmd_vel"]

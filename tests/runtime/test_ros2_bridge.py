@@ -200,6 +200,19 @@ def test_the_command_prints_how_rmw_zenoh_reaches_the_run_and_refuses_what_canno
         )
 
 
+def test_without_the_ros2_extra_the_bridge_is_refused_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['rosbags'] = None; from platoon.commands.cli import main; "
+        f"sys.argv = ['platoon', 'run', '--ros2', '0', '--record', {str(tmp_path / 'x.mcap')!r}]; main()"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "needs rosbags and xxhash (rosbags is missing): pip install 'platoon[ros2]'" in res.stderr
+
+
 def _twist(ns: int) -> tuple[float, float]:
     """The test's ROS controller: a speed and a turn that change with the tick."""
     n = round(ns / 110_000_000)
