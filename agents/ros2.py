@@ -19,60 +19,41 @@ from platoon.control.registry import build as build_controller
 from platoon.errors import ControllerError
 from platoon.io.messages import Keys, decode
 from platoon.io.ros2_bus import RosNode, TwistInbox
-from platoon.io.ros2_view import QOS, RosOut, RosView, robot_topics
-from platoon.problem.chain import robot_names
+from platoon.io.ros2_view import TOPIC_TYPES, RosView
 
-__all__ = ["bridge", "driven", "main", "view_of"]
+__all__ = ["bridge", "driven", "main"]
 
 log = logging.getLogger("agents.ros2")
 
 #: the bridge's ROS node name (namespace ``/``)
 NODE_NAME = "platoon"
-#: what the bridge decodes of the run (besides ``cmd/*`` and ``mpc/*``)
-_TAKEN = ("world/poses", "camera/poses", "clock", "world/done")
-
-
-def view_of(cfg: Config) -> RosView:
-    """The run's :class:`RosView` (robots, their wheels, the scene's sizes), as a recording's would be."""
-    return RosView.for_config(cfg.to_dict())
-
-
-def _publish(node: RosNode, out: list[RosOut]) -> None:
-    for o in out:
-        node.publisher(o.topic, o.msgtype, QOS.get(o.topic)).put(o.msg, o.stamp_ns)
 
 
 def bridge(cfg: Config, bus: Any, keys: Keys, node: RosNode) -> int:
     """Publish the run on ``node`` until the world says done; returns 0."""
-    view = view_of(cfg)
+    view = RosView.for_config(cfg.to_dict())  # as a recording of the run would give it
     root = len(keys.root) + 1
     # One subscription to the whole run, as the recorder's: its samples in the order they were put
     # (a pose of the tick before the tick's clock), which subscriptions of their own do not keep.
     sub = bus.subscribe(keys.all, size=1 << 20)
-    for topic, msgtype in view_topics(cfg).items():  # every endpoint's token before the first tick
-        node.publisher(topic, msgtype, QOS.get(topic))
+    for topic, msgtype in view.topics.items():  # every endpoint's token before the first tick
+        node.publisher(topic, msgtype)
     # A topic no one hears is not made: with no ROS tool listening the bridge costs little.
     view.wants = lambda topic: topic not in node.publishers or node.publishers[topic].wanted
-    _publish(node, view.start())
+    node.publish(view.start())
     bus.ready()
     while True:
         key, payload = sub.recv()
         what = key[root:]
-        if what not in _TAKEN and not what.startswith(("cmd/", "mpc/")):
+        if not (RosView.takes(what) or what == "world/done"):
             continue  # the rest of the run is not the bridge's to decode
         try:
             msg = decode(payload)
         except ValueError:
             continue
-        _publish(node, view.take(what, msg))
+        node.publish(view.take(what, msg))
         if what == "world/done":
             return 0
-
-
-def view_topics(cfg: Config) -> dict[str, str]:
-    """Every topic the bridge publishes in this run -> its type."""
-    names = robot_names(cfg.platoon.followers)
-    return robot_topics(names, names[1:])
 
 
 def main(ctx: NodeContext) -> int:
@@ -97,7 +78,7 @@ def driven(cfg: Config, bus: Any, robot: str) -> tuple[Any, RosNode]:
     # The run begins once the robot's ROS controller is up: the world waits for this node's token.
     topic = f"/{robot}/cmd_vel"
     log.info("%s: waiting for a ROS 2 publisher of %s", robot, topic)
-    if not node.wait_for_publisher(topic, "geometry_msgs/msg/Twist", 0.9 * cfg.run.startup_timeout):
+    if not node.wait_for_publisher(topic, TOPIC_TYPES["/<robot>/cmd_vel"], 0.9 * cfg.run.startup_timeout):
         node.close()
         raise ControllerError(
             f'{robot}: no ROS 2 node publishes {topic} (controller.kind = "ros2") within run.startup_timeout '

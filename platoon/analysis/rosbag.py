@@ -19,7 +19,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.metadata import parse_qos
 
 from platoon.io.recording import Recording
-from platoon.io.ros2 import STORE, cdr
+from platoon.io.ros2 import STORE, Qos, cdr
 from platoon.io.ros2_view import QOS, RosOut, RosView
 
 __all__ = ["ros_messages", "view_for", "write_rosbag2"]
@@ -38,19 +38,10 @@ def _inputs(rec: Recording) -> list[tuple[int, int, int, str, dict[str, Any]]]:
     root = f"platoon/{rec.run}/"
     out = []
     for topic in rec.messages:
-        what = topic[len(root) :] if topic.startswith(root) else None
-        if what is None:
+        what = topic[len(root) :]
+        if not topic.startswith(root) or not RosView.takes(what):
             continue
-        parts = what.split("/")
-        wanted = (
-            (parts[0] in ("world", "camera") and parts[-1] == "pose" and len(parts) == 3)
-            or what == "clock"
-            or (parts[0] == "cmd" and len(parts) == 2)
-            or (parts[0] == "mpc" and parts[-1] == "diagnostics")
-        )
-        if not wanted:
-            continue
-        rank = _RANK.get(parts[0], 2)
+        rank = _RANK.get(what.split("/")[0], 2)
         for order, (ns, data) in enumerate(rec.messages.raw(topic)):
             try:
                 msg = json.loads(data)
@@ -78,8 +69,7 @@ def write_rosbag2(rec: Recording, out: Path) -> dict[str, int]:
         for o in ros_messages(rec):
             conn = conns.get(o.topic)
             if conn is None:
-                qos = QOS.get(o.topic)
-                profiles = _qos_profiles(qos.transient_local if qos else False, qos.depth if qos else 10)
+                profiles = _qos_profiles(QOS.get(o.topic, Qos()))
                 conn = conns[o.topic] = writer.add_connection(
                     o.topic, o.msgtype, typestore=STORE, offered_qos_profiles=profiles
                 )
@@ -88,8 +78,9 @@ def write_rosbag2(rec: Recording, out: Path) -> dict[str, int]:
     return counts
 
 
-def _qos_profiles(transient_local: bool, depth: int) -> list[Any]:
+def _qos_profiles(qos: Qos) -> list[Any]:
     """rosbag2's offered QoS of one publisher: reliable, keep last ``depth``, volatile or transient local."""
+    transient_local, depth = qos.transient_local, qos.depth
     forever = {"sec": 2147483647, "nsec": 4294967295}
     profile = {
         "history": 1, "depth": depth, "reliability": 1, "durability": 1 if transient_local else 2,

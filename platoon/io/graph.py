@@ -325,14 +325,14 @@ def _ros_access(cfg: Config, names: list[str]) -> RosAccess | None:
     # platoon.io.ros2_view needs the ros2 extra: imported only for a run that asks for a bridge.
     try:
         from platoon.io.ros2 import topic_key
-        from platoon.io.ros2_view import TOPIC_TYPES, robot_topics
+        from platoon.io.ros2_view import TOPIC_TYPES, run_topics
     except ImportError as exc:
         raise ConfigError(
             f"run.ros2 (--ros2) needs rosbags and xxhash ({(exc.name or '?').split('.')[0]} is missing): "
             "pip install 'platoon[ros2]'"
         ) from None
 
-    topics = robot_topics(names, names[1:])
+    topics = run_topics(names)
     cmd = TOPIC_TYPES["/<robot>/cmd_vel"]
     commands = tuple(topic_key(cfg.run.ros2, f"/{r}/cmd_vel", cmd) for r in driven)
     return RosAccess(cfg.run.ros2, topics, commands, driven)

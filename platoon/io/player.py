@@ -184,25 +184,17 @@ class _Ros:
 
     def publishers(self) -> list[Any]:
         """The Zenoh publishers of every ROS topic of the run (declared now; not the transient-local one)."""
-        from platoon.io.ros2_view import QOS, RosView, robot_topics
+        from platoon.io.ros2_view import RosView
 
-        view = RosView.for_config(self.rec.config)
-        topics = {o.topic: o.msgtype for o in view.start()}
-        topics.update(robot_topics(view.robots, view.robots[1:]))
-        pubs = [self.node.publisher(t, ty, QOS.get(t)) for t, ty in topics.items()]
+        pubs = [self.node.publisher(t, ty) for t, ty in RosView.for_config(self.rec.config).topics.items()]
         return [p.zenoh for p in pubs if not p.qos.transient_local]
 
     def restart(self) -> None:
         """A fresh view for a (new) pass through the recording; ``/tf_static`` first."""
-        from platoon.io.ros2_view import QOS, RosView
+        from platoon.io.ros2_view import RosView
 
-        self.qos = QOS
         self.view = RosView.for_config(self.rec.config)
-        self._put(self.view.start())
-
-    def _put(self, out: list) -> None:
-        for o in out:
-            self.node.publisher(o.topic, o.msgtype, self.qos.get(o.topic)).put(o.msg, o.stamp_ns)
+        self.node.publish(self.view.start())
 
     def show(self, topic: str, data: bytes) -> None:
         """One played message of the run: the ROS messages it makes due, published."""
@@ -213,4 +205,4 @@ class _Ros:
         except ValueError:
             return
         if isinstance(msg, dict):
-            self._put(self.view.take(topic[len(self.root) :], msg))
+            self.node.publish(self.view.take(topic[len(self.root) :], msg))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -21,6 +21,7 @@ import zenoh.ext
 from platoon.errors import ControllerError
 from platoon.io import ros2
 from platoon.io.ros2 import STORE, Qos, attachment, cdr, endpoint_token, gid, node_token, topic_key
+from platoon.io.ros2_view import QOS, TOPIC_TYPES, RosOut
 
 __all__ = ["RosNode", "RosPublisher", "TwistInbox"]
 
@@ -87,12 +88,19 @@ class RosNode:
         self._entities += 1
         return self._entities
 
-    def publisher(self, topic: str, msgtype: str, qos: Qos | None = None) -> RosPublisher:
-        """The publisher of ``topic`` (declared on first use)."""
+    def publisher(self, topic: str, msgtype: str) -> RosPublisher:
+        """The publisher of ``topic`` (declared on first use; its QoS the bridge's, :data:`QOS`)."""
         pub = self.publishers.get(topic)
         if pub is None:
-            pub = self.publishers[topic] = RosPublisher(self, topic, msgtype, qos or Qos(), self._entity())
+            pub = self.publishers[topic] = RosPublisher(
+                self, topic, msgtype, QOS.get(topic, Qos()), self._entity()
+            )
         return pub
+
+    def publish(self, out: Iterable[RosOut]) -> None:
+        """Publish each message due (its topic's publisher declared on first use)."""
+        for o in out:
+            self.publisher(o.topic, o.msgtype).put(o.msg, o.stamp_ns)
 
     def listen(self, takes: dict[str, tuple[str, Callable[[Any, bytes], None]]]) -> None:
         """Call ``take(msg, attachment)`` with every sample of each topic (topic -> (type, take)).
@@ -172,7 +180,7 @@ class TwistInbox:
         self._twist: tuple[float, float] | None = None
         self._received = 0  # Twists received so far
         self._taken = 0  # of them, those before the last tick took one
-        node.listen({f"/{robot}/cmd_vel": ("geometry_msgs/msg/Twist", self._on_twist)})
+        node.listen({f"/{robot}/cmd_vel": (TOPIC_TYPES["/<robot>/cmd_vel"], self._on_twist)})
 
     def _on_twist(self, msg: Any, _attachment: bytes) -> None:
         with self._cond:

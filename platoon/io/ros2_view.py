@@ -41,7 +41,7 @@ from platoon.problem.chain import robot_names
 from platoon.problem.model import unicycle_rates
 from platoon.problem.obstacles import Obstacle, obstacles_from
 
-__all__ = ["RosOut", "RosView", "TOPIC_TYPES", "robot_topics", "QOS"]
+__all__ = ["RosOut", "RosView", "TOPIC_TYPES", "run_topics", "QOS"]
 
 #: Every topic's type (robots' topics with ``<robot>`` for the robot's name).
 TOPIC_TYPES = {
@@ -62,13 +62,13 @@ QOS = {"/tf_static": Qos(depth=1, transient_local=True)}
 _CUBE, _CYLINDER = 1, 3
 
 
-def robot_topics(robots: Iterable[str], followers: Iterable[str]) -> dict[str, str]:
-    """Every topic the bridge publishes for these robots -> its type (plans for followers only)."""
+def run_topics(robots: Iterable[str]) -> dict[str, str]:
+    """Every topic the bridge publishes for a run of ``robots`` (the leader first) -> its type."""
+    names = list(robots)
     out = {t: ty for t, ty in TOPIC_TYPES.items() if "<robot>" not in t}
-    plan = set(followers)
-    for r in robots:
+    for r in names:
         for t, ty in TOPIC_TYPES.items():
-            if "<robot>" in t and not t.endswith("/cmd_vel") and (r in plan or not t.endswith("/plan")):
+            if "<robot>" in t and not t.endswith("/cmd_vel") and (r != names[0] or not t.endswith("/plan")):
                 out[t.replace("<robot>", r)] = ty
     return out
 
@@ -170,6 +170,22 @@ class RosView:
         obstacles = obstacles_from(world.get("obstacles", []), "world.obstacles", "the run's config")
         radius = float(world.get("robot_radius", 0.035))
         return cls(names, wheels, float(mpc["Ts"]), float(mpc["d_safe"]), radius, obstacles)
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Every topic this run's view can make -> its type."""
+        return run_topics(self.robots)
+
+    @staticmethod
+    def takes(what: str) -> bool:
+        """Whether :meth:`take` uses a message of ``what`` (its key below the run's root)."""
+        parts = what.split("/")
+        return (
+            (parts[0] in ("world", "camera") and parts[-1] in ("pose", "poses") and len(parts) <= 3)
+            or what == "clock"
+            or (parts[0] == "cmd" and len(parts) == 2)
+            or (parts[0] == "mpc" and parts[-1] == "diagnostics")
+        )
 
     # ------------------------------------------------------------------ what comes in
     def take(self, what: str, msg: dict[str, Any]) -> list[RosOut]:
