@@ -106,7 +106,10 @@ def _serve(conn: Connection, workdir: str) -> None:
             row = row_of(point, 1, math.nan, None)
             row.update(engine="local", recording="", error=f"{type(exc).__name__}: {exc}"[:300])
             row["log"] = str(RunPaths.of(point.run_id, folder=Path(workdir) / "runs").logs)
-        conn.send(row)
+        try:
+            conn.send(row)
+        except OSError:  # the sweep stopped and hung up: this point's row is nobody's
+            return
 
 
 @dataclass
@@ -187,13 +190,18 @@ class LocalPool:
         self._start()
 
     def _end(self, sig: int | None) -> None:
-        """End every worker: told to stop (None), or signalled (a stop: their points end too)."""
+        """End every worker: told to stop (None), or signalled (a stop: their points end too).
+
+        On a stop the pipes close too: a worker whose point ended on the signal, or that was
+        waiting for one, reads the end of its pipe and returns at once.
+        """
         for w in self.workers:
             try:
                 if sig is None:
                     w.conn.send(None)
                 elif w.proc.is_alive() and w.proc.pid is not None:
                     os.kill(w.proc.pid, sig)
+                    w.conn.close()
             except (OSError, ValueError):
                 pass
         deadline = time.monotonic() + 10.0
