@@ -23,7 +23,7 @@ demo: $(STAMP)
 
 # Two workers (pytest-xdist), the machine's two cores: most tests wait on processes they start.
 test: $(STAMP_TEST)
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 # The tests that start no process and brute-force no solver: under a minute.
 test-fast: $(STAMP_TEST)

@@ -10,11 +10,11 @@ from collections import defaultdict
 
 import pytest
 
+from agents.local import LocalEngine
 from platoon.analysis.export import TABLES, dataframes, tables
 from platoon.analysis.metrics import summary
 from platoon.config import load_config
 from platoon.io.recording import read_recording
-from platoon.runtime.launcher import launch
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +22,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     over = ["platoon.followers=3", "sim.duration=4.0", 'leader.profile="lane_change"']
-    res = launch(load_config(None, over), None, over, record=tmp_path_factory.mktemp("export") / "k3.mcap")
+    # The local engine: its recording is a processes run's, byte for byte (tests/runtime/test_engines.py).
+    res = LocalEngine(load_config(None, over), record=tmp_path_factory.mktemp("export") / "k3.mcap").run()
     assert res.ok
     return res.recording
 

@@ -107,19 +107,19 @@ def test_an_external_node_that_never_joins_is_named_within_the_timeout(tmp_path)
     out = subprocess.run(
         [sys.executable, "-m", "platoon.commands.cli", "run", "--run-id", "nobody",
          "--external", "controller-f1",
-         "--duration", "10", "--set", "run.startup_timeout=5", "--record", str(tmp_path / "x.mcap")],
+         "--duration", "10", "--set", "run.startup_timeout=3", "--record", str(tmp_path / "x.mcap")],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     took = time.monotonic() - t0
     assert out.returncode == 1, out.stdout + out.stderr
     errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and "controller-f1 did not join within 5 s" in errors[0], out.stderr
+    assert len(errors) == 1 and "controller-f1 did not join within 3 s" in errors[0], out.stderr
     assert "tcp/127.0.0.1:" in errors[0] and "Traceback" not in out.stderr
     assert "loopback only" in out.stderr  # no --listen: nobody elsewhere could have joined
     # The command to start it elsewhere, complete, and no table of a run that did not run.
     join = [line.strip() for line in out.stdout.splitlines() if line.strip().startswith("platoon node")]
     assert join and "--robot f1" in join[0] and "--run nobody" in join[0] and "--config paper" in join[0]
-    assert "run.startup_timeout=5" in join[0] and "RMS err" not in out.stdout
+    assert "run.startup_timeout=3" in join[0] and "RMS err" not in out.stdout
     assert took <= 10.0, took
     print(f"missing node reported {took:.1f} s after launch")
 

@@ -33,7 +33,8 @@ def installed(tmp_path_factory):
     )
     (wheel,) = wheels.glob("platoon-*.whl")
     venv = base / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    # No pip of its own (ensurepip costs seconds): this environment's pip installs into it.
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     py = venv / "bin" / "python"
     purelib = subprocess.run(
         [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
@@ -52,7 +53,11 @@ def installed(tmp_path_factory):
         if line.strip()
     ]
     Path(purelib, "deps-of-the-test-env.pth").write_text("\n".join([str(ours), *hooks]) + "\n")
-    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheel)], check=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps", str(wheel)],
+        check=True,
+        timeout=300,
+    )
     return venv / "bin"
 
 

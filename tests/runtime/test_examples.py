@@ -221,8 +221,9 @@ def test_the_faults_example_brakes_on_a_dead_radio_and_a_hung_controller_drives_
 
     rec_path = tmp_path / "f.mcap"
     cli = [sys.executable, "-m", "platoon.commands.cli"]
-    out = subprocess.run([*cli, "run", str(EXAMPLES / "faults.toml"), "--record", str(rec_path)],
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    # Its 14 s cut to 10 (realtime: seconds of the test): both faults and the resumed drive fit.
+    out = subprocess.run([*cli, "run", str(EXAMPLES / "faults.toml"), "--record", str(rec_path),
+                          "--duration", "10"], capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 1, out.stdout + out.stderr  # under brake a node that died fails the run
     assert (
         "fault: hang of controller-f2 at 4 s for 3 s" in out.stderr
@@ -235,13 +236,13 @@ def test_the_faults_example_brakes_on_a_dead_radio_and_a_hung_controller_drives_
     brakes = [e for e in rec.topic("world/events") if e["kind"] == "watchdog_brake"]
     assert brakes and brakes[0]["robots"] == ["f2"] and 4.0 < brakes[0]["t"] < 7.5
     late = [m for m in rec.topic("cmd/f2") if m["t"] > 7.5]  # resumed: it commands again
-    assert len(late) > 40
+    assert len(late) > 20  # 2.5 s of it
     diags = rec.topic("mpc/f3/diagnostics")
     assert all(d["fallback"] for d in diags if d["t"] > 8.5)  # no radio: every tick falls back
     info = subprocess.run([*cli, "info", str(rec_path)], capture_output=True, text=True, timeout=60,
                           env={**os.environ, "COLUMNS": "300"})  # fmt: skip
     assert (
-        "faults: hang of controller-f2 at t = 4.07 s" in info.stdout and "sim reached: 13.97 s" in info.stdout
+        "faults: hang of controller-f2 at t = 4.07 s" in info.stdout and "(duration)" in info.stdout.split("sim reached:")[1].splitlines()[0]
     )
     events = tables(rec)["events"]
     assert {"fault:hang", "fault:kill"} <= set(events["kind"])

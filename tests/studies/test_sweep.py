@@ -90,12 +90,17 @@ def sweeps(tmp_path_factory):
     return out
 
 
+#: The tests that read :func:`sweeps` share one worker (``--dist loadgroup``): computed once.
+SHARED = pytest.mark.xdist_group("sweeps")
+
+
 @pytest.fixture(params=ENGINES)
 def local(request, sweeps):
     """One engine's sweep (see :func:`sweeps`)."""
     return sweeps[request.param]
 
 
+@SHARED
 def test_a_sweep_is_real_runs_whose_rows_are_their_reports(local):
     out, res, _ = local
     engine = out.name
@@ -127,6 +132,7 @@ def test_a_sweep_is_real_runs_whose_rows_are_their_reports(local):
     assert len(list((out / "figures").glob("*.png"))) == len(DEFAULT_METRICS)
 
 
+@SHARED
 def test_the_same_sweep_again_runs_nothing(local):
     out, _, first = local
     before = (out / "results.csv").read_text()
@@ -143,6 +149,7 @@ def test_the_same_sweep_again_runs_nothing(local):
     assert {p: p.stat().st_mtime_ns for p in (out / "figures").glob("*.png")} == figs  # not redrawn
 
 
+@SHARED
 def test_both_engines_give_the_same_rows_but_machine_time(sweeps):
     a, b = ({r["hash"]: r for r in rows_of(sweeps[e][0] / "results.csv")} for e in ENGINES)
     assert set(a) == set(b) and len(a) == 4
@@ -156,8 +163,8 @@ def test_both_engines_give_the_same_rows_but_machine_time(sweeps):
 def test_ctrl_c_keeps_the_finished_rows_and_leaves_no_process(tmp_path, command_lines, engine):
     out = tmp_path / "stopped"
     # The same sweep both times (the second resumes the first).
-    # Long enough that runs are under way when the stop comes (the local engine is ~20x faster).
-    duration = "40" if engine == "local" else "3"
+    # Long enough that runs are under way when the stop comes (a local point is the shorter).
+    duration = "15" if engine == "local" else "3"
     sweep = ["sweep", "--grid", "mpc.horizon=[1,2]", "--seeds", "0-1", "--duration", duration, "--jobs", "2"]
     sweep += ["--out", str(out), "--engine", engine]
     proc = subprocess.Popen(
@@ -229,6 +236,7 @@ def test_the_paper_claims_spec_loads_as_shipped():
     }  # fmt: skip
 
 
+@SHARED
 def test_a_dask_scheduler_gives_the_same_rows(sweeps, tmp_path):
     import distributed  # a test extra, like the rest of the sweep's cluster path
 
