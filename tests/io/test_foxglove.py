@@ -68,6 +68,10 @@ def decode_all(seen: dict, topic: str, decode_proto) -> list:
     return [decode_proto(ch["schemaName"], descriptor, payload) for _, payload in seen["messages"][topic]]
 
 
+#: The tests of :func:`live` share one worker (``--dist loadgroup``): one realtime run for all.
+LIVE = pytest.mark.xdist_group("foxglove-live")
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """A realtime run of three followers for 10 s, served to Foxglove, and its recording."""
@@ -93,6 +97,7 @@ def live(tmp_path_factory):
     return proc, record
 
 
+@LIVE
 def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, decode_proto):
     proc, record = live
     url = url_of(proc)
@@ -142,6 +147,7 @@ def test_the_live_view_serves_every_key_and_the_scene(live, watch_foxglove, deco
     assert seen["times"] and 2e9 < max(seen["times"]) < 11e9
 
 
+@LIVE
 def test_a_recording_holds_the_sdk_descriptors_and_replays(live, decode_proto):
     proc, record = live
     proc.wait(timeout=60)
@@ -166,6 +172,7 @@ def test_a_recording_holds_the_sdk_descriptors_and_replays(live, decode_proto):
     assert re.search(r"foxglove/scene +│ foxglove.SceneUpdate +│ protobuf", info.stdout), info.stdout
 
 
+@LIVE
 def test_the_player_serves_only_the_chosen_keys_and_times(live, watch_foxglove, decode_proto, tmp_path):
     proc, record = live
     proc.wait(timeout=60)
@@ -198,6 +205,7 @@ def test_the_player_serves_only_the_chosen_keys_and_times(live, watch_foxglove, 
     assert decode_all(seen, "foxglove/scene", decode_proto)
 
 
+@LIVE
 def test_the_shipped_layout_fits_every_run(live, tmp_path):
     proc, record = live
     proc.wait(timeout=60)
@@ -289,6 +297,7 @@ def test_bad_foxglove_addresses_are_one_line(tmp_path):
             assert len(lines) == 1 and says in lines[0] and "Traceback" not in out.stderr, (value, out.stderr)
 
 
+@LIVE
 def test_a_looping_player_stops_cleanly_on_ctrl_c(live, tmp_path, connect_when_up):
     import signal
 

@@ -241,9 +241,8 @@ def test_the_faults_example_brakes_on_a_dead_radio_and_a_hung_controller_drives_
     assert all(d["fallback"] for d in diags if d["t"] > 8.5)  # no radio: every tick falls back
     info = subprocess.run([*cli, "info", str(rec_path)], capture_output=True, text=True, timeout=60,
                           env={**os.environ, "COLUMNS": "300"})  # fmt: skip
-    assert (
-        "faults: hang of controller-f2 at t = 4.07 s" in info.stdout and "(duration)" in info.stdout.split("sim reached:")[1].splitlines()[0]
-    )
+    reached = info.stdout.split("sim reached:")[1].splitlines()[0]
+    assert "faults: hang of controller-f2 at t = 4.07 s" in info.stdout and "(duration)" in reached, reached
     events = tables(rec)["events"]
     assert {"fault:hang", "fault:kill"} <= set(events["kind"])
     figures = {}
