@@ -41,8 +41,7 @@ _WALL = Waits()
 
 #: How long the recorder sleeps when its queue is empty [s].  Draining in batches instead of
 #: blocking on every message spares a thread wake-up per message (about 100 a tick at K = 10;
-#: the CPU it saves: docs/benchmarks.md, "Design choices, measured").  ``publish_time`` is the
-#: time a message was taken from the queue, so it may lag the arrival by up to this much.
+#: the CPU it saves: docs/benchmarks.md, "Design choices, measured").
 POLL = 0.01
 
 

@@ -1,8 +1,10 @@
 """MCAP recordings: one channel per key (topic = key), JSON payloads written as received.
 
-``log_time`` is sim time (from the payload's ``t``); ``publish_time`` is the wall time at which
-the recorder took the message from its queue (it drains the queue every 10 ms, so within about
-that of its arrival).  The run's config and versions go in as metadata.  Beside the run's own
+``log_time`` is sim time (from the payload's ``t``), and so is ``publish_time``: the Foxglove
+SDK's MCAP writer (Rust, three times the mcap library's pure-Python writer on a long chain's
+messages) sets it to the log time.  Recordings made before it carry in ``publish_time`` the wall
+time at which the recorder took the message from its queue; nothing reads it.  The run's config
+and versions go in as metadata.  Beside the run's own
 JSON channels, a recording holds the channels derived for Foxglove by
 :class:`platoon.io.scene.SceneBuilder` (``foxglove/tf``, ``foxglove/scene`` in protobuf with
 the Foxglove SDK's full descriptors; per-robot JSON ``foxglove/<robot>/...``): it opens in
@@ -16,16 +18,16 @@ import json
 import logging
 import math
 import struct
-import time
 from collections import defaultdict
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.writer import CompressionType, Writer
 
 from platoon.errors import RecordingError
 from platoon.io.messages import SCHEMAS, loads, per_robot, schema_for_key
@@ -69,98 +71,85 @@ class Recorder:
         self.keep = keep
         if keep is not None:
             keep.writer = self
-        self._file = None
-        self._w: Writer | None = None
+        self._w: MCAPWriter | None = None
+        # A context of its own: a viewer's channels in this process are not recorded twice.
+        self._context = foxglove.Context()
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")
-            # Small chunks: a hard kill loses at most the chunk being written.
-            self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-            self._w.start(profile="", library="platoon")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq = 0
+            # Small chunks: a hard kill loses at most the chunk being written (the writer hands
+            # each finished chunk to the file).  One thread: the run's nodes have the cores.
+            options = MCAPWriteOptions(
+                compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0, profile=""
+            )
+            self._w = foxglove.open_mcap(
+                self.path, allow_overwrite=True, context=self._context, writer_options=options
+            )
+        self._channels: dict[str, foxglove.Channel] = {}
         self._t = 0.0
         self._scene = scene
         for name, data in (metadata or {}).items():
             self.add_metadata(name, data)
         self.count = 0
 
-    def _schema(self, name: str, encoding: str, data: bytes) -> int:
-        sid = self._schemas.get(name)
-        if sid is None:
-            assert self._w is not None
-            sid = self._w.register_schema(name=name, encoding=encoding, data=data)
-            self._schemas[name] = sid
-        return sid
+    def _new(self, topic: str, encoding: str, name: str, schema_enc: str, data: bytes) -> foxglove.Channel:
+        """The channel of ``topic``, made (and its schema; the writer writes each schema once)."""
+        schema = foxglove.Schema(name=name, encoding=schema_enc, data=data)
+        channel = foxglove.Channel(topic, message_encoding=encoding, schema=schema, context=self._context)
+        self._channels[topic] = channel
+        return channel
 
-    def _channel(self, topic: str) -> int:
-        cid = self._channels.get(topic)
-        if cid is None:
+    def _channel(self, topic: str) -> foxglove.Channel:
+        channel = self._channels.get(topic)
+        if channel is None:
             schema = SCHEMAS.get(schema_for_key(topic) or "", _GENERIC)
-            sid = self._schema(schema["title"], "jsonschema", json.dumps(schema).encode())
-            assert self._w is not None
-            cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-            self._channels[topic] = cid
-        return cid
+            channel = self._new(topic, "json", schema["title"], "jsonschema", json.dumps(schema).encode())
+        return channel
 
-    def _derived_channel(self, d: Derived) -> int:
-        cid = self._channels.get(d.topic)
-        if cid is None:
-            sid = self._schema(d.schema.name, d.schema.encoding, bytes(d.schema.data))
-            assert self._w is not None
-            cid = self._w.register_channel(topic=d.topic, message_encoding=d.encoding, schema_id=sid)
-            self._channels[d.topic] = cid
-        return cid
+    def _derived_channel(self, d: Derived) -> foxglove.Channel:
+        channel = self._channels.get(d.topic)
+        if channel is None:
+            channel = self._new(d.topic, d.encoding, d.schema.name, d.schema.encoding, bytes(d.schema.data))
+        return channel
 
-    def write(
-        self, key: str, payload: bytes, msg: dict[str, Any] | None = None, wall_ns: int | None = None
-    ) -> None:
+    def write(self, key: str, payload: bytes, msg: dict[str, Any] | None = None) -> None:
         """Record one message of ``key`` exactly as received; ``msg`` is its decoded form.
 
         A ``world/poses`` or ``camera/poses`` message goes in as the messages it holds, one per
         robot on its ``world/<robot>/pose`` or ``camera/<robot>/pose`` channel (the bytes of each
         as they are in the message; ``t`` of each its own), as recordings always had them.
         """
-        wall_ns = time.time_ns() if wall_ns is None else wall_ns
         poses = per_robot(key, payload)
         if poses is not None:
             for topic, at, data in poses:
-                self._add(topic, at, data, wall_ns)
+                self._add(topic, at, data)
         else:
-            self._add(key, msg.get("t") if msg is not None else None, payload, wall_ns)
-        if self._file is not None:
-            # Hand each finished chunk to the OS at once, so a hard kill loses at most the chunk
-            # being filled.
-            self._file.flush()
+            self._add(key, msg.get("t") if msg is not None else None, payload)
         if self._scene is not None and self._w is not None:
             for d in self._scene.feed(key, msg):
-                self._w.add_message(self._derived_channel(d), d.log_ns, d.payload, wall_ns, self._seq)
-                self._seq += 1
+                self._derived_channel(d).log(d.payload, log_time=d.log_ns)
 
-    def _add(self, topic: str, t: Any, payload: bytes, wall_ns: int) -> None:
+    def _add(self, topic: str, t: Any, payload: bytes) -> None:
         if isinstance(t, (int, float)) and math.isfinite(t):
             self._t = float(t)
         log_ns = int(round(self._t * 1e9))
         if self._w is not None:
-            self._w.add_message(self._channel(topic), log_ns, payload, wall_ns, self._seq)
+            self._channel(topic).log(payload, log_time=log_ns)
         if self.keep is not None:
             self.keep.messages.add(topic, log_ns, payload)
-        self._seq += 1
         self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """One more metadata record (before :meth:`finish`), e.g. what only the run's end knows."""
         if self._w is not None:
-            self._w.add_metadata(name, data)
+            self._w.write_metadata(name, data)
         if self.keep is not None:
             self.keep.metadata[name] = dict(data)
 
     def finish(self) -> None:
         """Write the summary and footer and close the file."""
-        if self._w is not None and self._file is not None:
-            self._w.finish()
-            self._file.close()
+        if self._w is not None:
+            self._w.close()
+            self._w = None
 
 
 @dataclass(frozen=True)
