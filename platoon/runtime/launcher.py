@@ -8,13 +8,14 @@ left and fills in the result.  Nothing of a run outlives ``launch``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from platoon.config import Config
@@ -179,7 +180,9 @@ def launch(
         grace = 1.0  # anything else: end the nodes quickly
         raise
     finally:
-        _wind_up(result, procs, grace, router, server, injector, paths.logs)
+        with _signals_noted() as noted:  # a stop that comes now must not cut the wind-up short
+            _wind_up(result, procs, grace, router, server, injector, paths.logs)
+        result.interrupted = result.interrupted or bool(noted)
         result.wall_time = (result.ended_at or time.monotonic()) - t0
         log.info("run %s over in %.2f s: %s", run, result.wall_time, result.done)
         _stop_logging(handler)
@@ -263,6 +266,29 @@ def _node_env(router: RunRouter | None) -> dict[str, str]:
     if router is not None and router.auth is not None:
         env["PLATOON_AUTH"] = str(router.auth.folder)  # the folder's path, never a password
     return env
+
+
+@contextlib.contextmanager
+def _signals_noted() -> Iterator[list[int]]:
+    """Ctrl-C and SIGTERM noted (in the list yielded), not raised, for as long as this lasts.
+
+    The run's nodes are being ended and its recording checked: a signal then (SIGTERM to every
+    process of the run at once reaches the launcher as they end) must neither leave nodes behind
+    nor skip the result; the run still counts as interrupted.  Off the main thread: nothing to do.
+    """
+    noted: list[int] = []
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            if signal.getsignal(sig) is not signal.SIG_IGN:
+                old[sig] = signal.signal(sig, lambda signum, frame: noted.append(signum))
+        except ValueError:  # not the main thread
+            break
+    try:
+        yield noted
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], result: LaunchResult) -> None:

@@ -511,7 +511,7 @@ def test_signal_shuts_the_run_down_cleanly(tmp_path, sig, connect_when_up):
     assert p.returncode == 130, errs
     print(f"FIGURE {sig}: exit 130 after {took:.2f} s")
     assert took < 5.0
-    assert "interrupted" in errs and "Traceback" not in errs
+    assert "interrupted" in errs and "Traceback" not in errs, (out, errs)
     assert _run_processes(f"sig{sig}") == []  # the launcher reaped every node before it exited
     rec = read_recording(rec_path)
     assert not rec.truncated  # summary and footer written
