@@ -535,7 +535,15 @@ class LocalEngine:
     def _watchdog(self) -> Watchdog:
         handler = next((h for h in logging.getLogger("agents").handlers if isinstance(h, RunLog)), None)
         dump = handler.stream if handler is not None else None
-        return Watchdog(self.hub, self.cfg.run.stall_timeout, self._abandon, dump=dump, steps=self._steps)
+        run = self.cfg.run
+        return Watchdog(
+            self.hub,
+            run.stall_timeout,
+            self._abandon,
+            dump=dump,
+            steps=self._steps,
+            startup=run.startup_timeout,  # as long as a node process has to join its run
+        )
 
 
 def _both(first: Callable[[bytes], None], then: Callable[[bytes], None]) -> Callable[[bytes], None]:

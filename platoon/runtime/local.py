@@ -51,6 +51,8 @@ class Task:
     woken: bool = False
     #: the hub's deadline entry of its current wait, if it waits with a timeout
     entry: list | None = None
+    #: it has given control back once: its start-up (building its node) is behind it
+    started: bool = False
 
 
 class Hub:
@@ -189,7 +191,7 @@ class Hub:
             self.current, self.since = task, time.monotonic()
             self.switches += 1
             task.glet.switch()
-            self.current = None
+            self.current, task.started = None, True
             self.spent[task.name] = self.spent.get(task.name, 0.0) + time.monotonic() - self.since
             if task.done:
                 self.on_end(task)

@@ -552,10 +552,9 @@ def outcome(cfg: Config, res: LaunchResult) -> tuple[int, str]:
     if res.interrupted:
         return 130, f"interrupted: robots braked, nodes stopped, recording {res.recording} finished"
     if res.missing:
-        return 1, (
-            f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s "
-            f"(router at {res.endpoint}); logs in {logs}"
-        )
+        where = f" (router at {res.endpoint})" if res.endpoint else ""  # the local engine has none
+        late = f"{', '.join(res.missing)} did not join within {cfg.run.startup_timeout:g} s"
+        return 1, f"{late}{where}; logs in {logs}"
     if res.done is None and res.failed:
         return 1, f"node {', '.join(res.failed)} died ({res.reason}); logs in {logs}"
     if res.done is None:

@@ -42,6 +42,10 @@ class Watchdog:
     process.  A call in C that never lets go of the interpreter stops this thread too: then
     ``faulthandler``'s own thread (no interpreter needed), re-armed here as long as this thread
     runs, writes every thread's stack to ``dump`` and ends the process with exit 1.
+
+    A task's first call (its start-up: a controller built, a world made) has ``startup`` [s]
+    (``run.startup_timeout``) if that is longer: a node process has as long to join its run, and
+    its step timer starts with its first decide.
     """
 
     def __init__(
@@ -52,6 +56,7 @@ class Watchdog:
         grace: float | None = None,
         dump: Any = None,
         steps: dict[str, float] | None = None,
+        startup: float = 0.0,
     ) -> None:
         import sys
         import threading
@@ -62,6 +67,7 @@ class Watchdog:
         #: controllers' tasks -> their ``controller.step_timeout`` [s] (as in a node process, whose
         #: own timer ends a decide past it, and whose run counts as stalled only later)
         self.steps = dict(steps or {})
+        self.startup = startup
         self._hung: type[NodeHung] = NodeHung
         self.dump = dump if dump is not None else sys.stderr
         #: seconds after which faulthandler ends a process whose interpreter is held in C
@@ -85,6 +91,7 @@ class Watchdog:
         import faulthandler
 
         try:
+            # From now: while this thread runs (a long start-up included) the deadline moves on.
             faulthandler.dump_traceback_later(self.last_resort, exit=True, file=self.dump)
         except (ValueError, OSError, AttributeError):  # no file descriptor to write to
             pass
@@ -110,11 +117,15 @@ class Watchdog:
         while not self._stop.wait(0.1):
             task, since = self.hub.current, self.hub.since
             limit = self.steps.get(task.name, self.stall_timeout) if task is not None else 0.0
+            starting = task is not None and not task.started and self.startup > limit
+            limit = self.startup if starting else limit
             if task is None or time.monotonic() - since < limit:
                 self._arm()  # the run goes on: the last resort starts again
                 continue
             self.hung = task
-            if task.name in self.steps:  # a decide past its time: the controller's own fault
+            if starting:
+                self._hung = type("NodeHung", (NodeHung,), {"limit": f"run.startup_timeout = {limit:g} s"})
+            elif task.name in self.steps:  # a decide past its time: the controller's own fault
                 text = f"controller.step_timeout = {limit:g} s"
                 self._hung = type("StepHung", (StepHung,), {"limit": text})
             else:

@@ -49,6 +49,8 @@ class Faulty:
     '''The hybrid MPC, but follower f2 does WHAT at tick 5 (the first one built, or all: ALWAYS).'''
 
     def __init__(self, cfg, robot, rng):
+        if robot == "f2" and WHAT in ("slow_build", "stuck_build"):  # its build, not a decide
+            time.sleep(1.5 if WHAT == "slow_build" else 1000)
         self.robot, self.mpc = robot, build(cfg.replace("controller.kind", "hybrid_mpc"), robot)
         self.first = robot != "f2" or not BUILT
         if robot == "f2":
@@ -165,6 +167,24 @@ def test_brake_stands_the_failed_robot_and_the_run_goes_on(plugins, tmp_path):
     after = [p for p in rec.topic("world/f2/pose") if p["t"] > brake["t"] + 1e-9]
     assert len(after) > 10 and len({(p["x"], p["y"]) for p in after}) == 1  # it stands
     assert max(c["tick"] for c in rec.topic("cmd/f1")) == 19  # f1 went on to the end
+
+
+def test_a_controllers_build_has_the_start_up_time_not_a_steps(plugins, tmp_path):
+    """Building a controller is its start-up: past controller.step_timeout and run.stall_timeout
+    it is no fault (a node process has run.startup_timeout to join); past run.startup_timeout it is."""
+    base = ["platoon.followers=2", "sim.duration=1.1", "run.stall_timeout=1", "controller.step_timeout=1"]
+    over = [*base, f"controller.kind={faulty(plugins, 'slow_build')}"]
+    res, rec = _run(load_config(None, over), tmp_path)
+    assert outcome(load_config(None, over), res) == (0, "") and not res.restarted
+    ticks = [c["tick"] for c in rec.topic("cmd/f2")]
+    assert ticks == [c["tick"] for c in rec.topic("cmd/f1")] == list(range(10))  # every tick, from 0
+    over = [*base, f"controller.kind={faulty(plugins, 'stuck_build')}", "run.startup_timeout=2"]
+    t0 = time.monotonic()
+    res, _ = _run(load_config(None, over), tmp_path / "stuck")
+    code, line = outcome(load_config(None, over), res)
+    # As a node process that never joins: named, with its start-up time.
+    assert code == 1 and line.startswith("controller-f2 did not join within 2 s; logs in"), line
+    assert time.monotonic() - t0 < 10
 
 
 @pytest.mark.parametrize("what", ["raise", "sleep"])
