@@ -408,12 +408,27 @@ def _per_robot_keys() -> str:
     return "; per robot: " + ", ".join(f"{sec}.{{{','.join(names)}}}" for sec, names in groups.items())
 
 
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints(cls)``, once per class (not to be changed: it is shared).
+
+    A config's keys are checked by the hundred (a summary's per-robot configs), and each call
+    evaluates every annotation's string again.
+    """
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = _HINTS[cls] = typing.get_type_hints(cls)
+    return hints
+
+
 def _apply_robot(cfg: Config, dotted: str, value: Any, source: str) -> tuple[str, str, Any]:
     """One per-robot value, checked as the section's own key is: ``(robot, "section.key", value)``."""
     name, key = _robot_key(dotted, source)
     sec, field_name = key.split(".")
     sec_type = StartConfig if sec == "start" else type(getattr(cfg, sec))
-    v = coerce(typing.get_type_hints(sec_type)[field_name], value, dotted, source)
+    v = coerce(_hints(sec_type)[field_name], value, dotted, source)
     check = _RANGES.get(key)
     if check is not None and not check[0](v):
         raise ConfigError(f"{source}: {dotted}: expected {check[1]}, got {value!r}")
@@ -509,7 +524,7 @@ def _apply(cfg: Config, flat: dict[str, Any], source: str) -> Config:
             raise ConfigError(f"{source}: unknown key {dotted!r}; sections are {', '.join(sections)}")
         sec_name, key = parts
         sec_type = type(getattr(cfg, sec_name))
-        hints = typing.get_type_hints(sec_type)
+        hints = _hints(sec_type)
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {dotted!r}; {sec_name} has {', '.join(hints)}")
         if dotted == "world.obstacles":
@@ -742,8 +757,8 @@ def config_keys() -> list[dict[str, str]]:
     """
     out = []
     for sec in (f for f in dataclasses.fields(Config) if f.name not in ("robots", "events", "faults")):
-        cls = typing.get_type_hints(Config)[sec.name]
-        hints = typing.get_type_hints(cls)
+        cls = _hints(Config)[sec.name]
+        hints = _hints(cls)
         for f in dataclasses.fields(cls):
             key = f"{sec.name}.{f.name}"
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
