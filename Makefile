@@ -22,6 +22,7 @@ demo: $(STAMP)
 	$(VENV)/bin/platoon run
 
 # Two workers (pytest-xdist), the machine's two cores: most tests wait on processes they start.
+# Tests marked xdist_group share one worker (--dist loadgroup): their module's fixture is made once.
 test: $(STAMP_TEST)
 	$(PY) -m pytest -q -n 2 --dist loadgroup
 
