@@ -1,8 +1,8 @@
 """MCAP recordings: one channel per key (topic = key), JSON payloads written as received.
 
 ``log_time`` is sim time (from the payload's ``t``), and so is ``publish_time``: the Foxglove
-SDK's MCAP writer (Rust, three times the mcap library's pure-Python writer on a long chain's
-messages) sets it to the log time.  Recordings made before it carry in ``publish_time`` the wall
+SDK's MCAP writer (Rust; why it, not the mcap library's: docs/benchmarks.md, "Design choices,
+measured") sets it to the log time.  Recordings made before it carry in ``publish_time`` the wall
 time at which the recorder took the message from its queue; nothing reads it.  The run's config
 and versions go in as metadata.  Beside the run's own
 JSON channels, a recording holds the channels derived for Foxglove by
@@ -72,9 +72,9 @@ class Recorder:
         if keep is not None:
             keep.writer = self
         self._w: MCAPWriter | None = None
-        # A context of its own: a viewer's channels in this process are not recorded twice.
-        self._context = foxglove.Context()
         if self.path is not None:
+            # A context of its own: a viewer's channels in this process are not recorded twice.
+            self._context = foxglove.Context()
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # Small chunks: a hard kill loses at most the chunk being written (the writer hands
             # each finished chunk to the file).  One thread: the run's nodes have the cores.

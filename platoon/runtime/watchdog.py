@@ -123,13 +123,12 @@ class Watchdog:
                 self._arm()  # the run goes on: the last resort starts again
                 continue
             self.hung = task
-            if starting:
-                self._hung = type("NodeHung", (NodeHung,), {"limit": f"run.startup_timeout = {limit:g} s"})
-            elif task.name in self.steps:  # a decide past its time: the controller's own fault
+            if task.name in self.steps and not starting:  # a decide past its time: its own fault
                 text = f"controller.step_timeout = {limit:g} s"
                 self._hung = type("StepHung", (StepHung,), {"limit": text})
             else:
-                self._hung = type("NodeHung", (NodeHung,), {"limit": f"run.stall_timeout = {limit:g} s"})
+                key = "run.startup_timeout" if starting else "run.stall_timeout"
+                self._hung = type("NodeHung", (NodeHung,), {"limit": f"{key} = {limit:g} s"})
             ctypes.pythonapi.PyThreadState_SetAsyncExc(
                 ctypes.c_ulong(self.thread_id), ctypes.py_object(self._hung)
             )
