@@ -120,22 +120,23 @@ class Recorder:
         """
         poses = per_robot(key, payload)
         if poses is not None:
-            for topic, at, data in poses:
-                self._add(topic, at, data)
+            each = _poses_of(msg, poses)
+            for (topic, at, data), pose in zip(poses, each):
+                self._add(topic, at, data, pose)
         else:
-            self._add(key, msg.get("t") if msg is not None else None, payload)
+            self._add(key, msg.get("t") if msg is not None else None, payload, msg)
         if self._scene is not None and self._w is not None:
             for d in self._scene.feed(key, msg):
                 self._derived_channel(d).log(d.payload, log_time=d.log_ns)
 
-    def _add(self, topic: str, t: Any, payload: bytes) -> None:
+    def _add(self, topic: str, t: Any, payload: bytes, msg: dict[str, Any] | None) -> None:
         if isinstance(t, (int, float)) and math.isfinite(t):
             self._t = float(t)
         log_ns = int(round(self._t * 1e9))
         if self._w is not None:
             self._channel(topic).log(payload, log_time=log_ns)
         if self.keep is not None:
-            self.keep.messages.add(topic, log_ns, payload)
+            self.keep.messages.add(topic, log_ns, payload, msg)
         self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -173,10 +174,22 @@ class _Messages(Mapping):
     def __init__(self) -> None:
         self._raw: dict[str, list[tuple[int, bytes]]] = {}
         self._decoded: dict[str, list[tuple[int, Any, bytes]]] = {}
+        # Messages added with their decoded form (a recording kept as it is written): while every
+        # message of a topic came so, its decoded list needs no decoding.
+        self._given: dict[str, list[tuple[int, Any, bytes]]] = {}
         self.encodings: dict[str, str] = {}
 
-    def add(self, topic: str, log_time: int, data: bytes) -> None:
-        self._raw.setdefault(topic, []).append((log_time, data))
+    def add(self, topic: str, log_time: int, data: bytes, msg: dict[str, Any] | None = None) -> None:
+        """One message; ``msg``, if given, is ``data`` decoded (a JSON object)."""
+        raw = self._raw.setdefault(topic, [])
+        raw.append((log_time, data))
+        given = self._given.get(topic)
+        if msg is not None and (given is not None or len(raw) == 1):
+            if given is None:
+                given = self._given[topic] = []
+            given.append((log_time, msg, data))
+        elif given is not None:
+            del self._given[topic]  # one came undecoded: the topic is decoded when asked for
 
     def raw_list(self, topic: str) -> list[tuple[int, bytes]]:
         """The list ``topic``'s messages go to (made, empty, if it has none yet)."""
@@ -189,6 +202,14 @@ class _Messages(Mapping):
     def __getitem__(self, topic: str) -> list[tuple[int, Any, bytes]]:
         out = self._decoded.get(topic)
         if out is None:
+            given = self._given.get(topic)
+            if (
+                given is not None
+                and len(given) == len(self._raw[topic])
+                and self.encodings.get(topic, "json") == "json"
+            ):
+                self._decoded[topic] = given
+                return given
             if self.encodings.get(topic, "json") != "json":
                 out = [(lt, None, data) for lt, data in self._raw[topic]]
             else:
@@ -271,7 +292,9 @@ class Recording:
 
 #: A record's opcode and length; a Message record's header (channel, sequence, log and publish time).
 _RECORD = struct.Struct("<BQ")
-_MESSAGE = struct.Struct("<HIQQ")
+_HEADED = struct.Struct(
+    "<BQHIQ"
+)  # a record's opcode and length, then a Message's channel, sequence, log time
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
 
 
@@ -295,16 +318,18 @@ def _records(data: bytes, start: int, end: int, take: Any, lists: dict[int, list
 
     readers: dict[int, Any] = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata,
                Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer}  # fmt: skip
-    head, message, chunk = _RECORD.unpack_from, _MESSAGE.unpack_from, _CHUNK.unpack_from
-    i = start
+    head, headed, chunk = _RECORD.unpack_from, _HEADED.unpack_from, _CHUNK.unpack_from
+    i, last = start, end - _HEADED.size  # up to last, a record's header and a Message's read in one go
     while i < end:
-        op, length = head(data, i)
+        if i <= last:
+            op, length, cid, _, log_time = headed(data, i)  # the last three: a Message's (else unused)
+        else:
+            op, length = head(data, i)
         body = i + 9
         i = body + length
         if i > end:
             raise struct.error("a record runs past the end")
         if op == Opcode.MESSAGE:
-            cid, _, log_time, _ = message(data, body)
             lists[cid].append((log_time, data[body + 22 : i]))
         elif op == Opcode.CHUNK:
             _, _, size, _, n = chunk(data, body)
@@ -320,6 +345,16 @@ def _records(data: bytes, start: int, end: int, take: Any, lists: dict[int, list
             take(readers[op].read(ReadDataStream(BytesIO(data[body:i]))))
             if op == Opcode.FOOTER:
                 return
+
+
+def _poses_of(msg: dict[str, Any] | None, poses: list[tuple[str, float, bytes]]) -> list[Any]:
+    """The decoded pose of each of ``poses`` (a message's, split), from ``msg``; None where unknown."""
+    got = msg.get("poses") if msg is not None else None
+    if isinstance(got, list) and len(got) == len(poses):
+        if all(isinstance(p, dict) and p.get("t") == at and topic.split("/")[-2] == p.get("robot")
+               for p, (topic, at, _) in zip(got, poses)):  # fmt: skip
+            return got
+    return [None] * len(poses)
 
 
 def read_recording(path: str | Path) -> Recording:

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -339,3 +340,37 @@ def test_a_tick_of_frames_over_the_message_limit_goes_in_several_messages(tmp_pa
     assert sum(len(rec.topic(f"camera/{n}/pose")) for n in last["sent"]) == sum(last["sent"].values())
     stale = [d for d in rec.topic("mpc/f20/diagnostics") if d.get("status") in ("stale", "no_observation")]
     assert len(stale) <= 1, stale  # (before its first frames)
+
+
+def test_the_run_kept_in_memory_reads_as_its_file_and_gives_the_same_summary(tmp_path):
+    # The kept recording holds each message decoded as the recorder decoded it (the summary then
+    # decodes nothing): every topic must read as the file does, a broken camera's NaNs and all.
+    from platoon.analysis.metrics import summary
+
+    over = ["platoon.followers=3", "sim.duration=4", "camera.bad=0.2"]
+    res = LocalEngine(load_config("paper", over), record=tmp_path / "kept.mcap").run()
+    assert res.ok and res.kept is not None, res
+    back = read_recording(tmp_path / "kept.mcap")
+    ours = [t for t in back.messages if not t.startswith("foxglove/")]  # (the viewer's, not kept)
+    assert list(res.kept.messages) == ours
+    given = res.kept.messages._given
+    assert any(t.endswith("world/f1/pose") for t in given) and any("diagnostics" in t for t in given)
+    for topic in ours:
+        mine, theirs = res.kept.messages[topic], back.messages[topic]
+        assert [(lt, data) for lt, _, data in mine] == [(lt, data) for lt, _, data in theirs], topic
+        assert repr([m for _, m, _ in mine]) == repr([m for _, m, _ in theirs]), topic
+    assert repr(summary(res.kept)) == repr(summary(back))
+
+
+def test_a_topic_with_one_message_not_given_decoded_is_decoded_whole():
+    from platoon.io.recording import Recording
+
+    rec = Recording(Path("x.mcap"))
+    rec.messages.add("a", 1, b'{"t":1}', {"t": 1})
+    rec.messages.add("a", 2, b'{"t":2}')  # not given: the list is decoded from the bytes
+    rec.messages.add("b", 1, b'{"t":1}', {"t": 1, "given": True})
+    rec.messages.add("c", 1, b"[1]")  # JSON, not an object: never given decoded
+    rec.messages.add("c", 2, b'{"t":2}', {"t": 2})
+    assert rec.messages["a"] == [(1, {"t": 1}, b'{"t":1}'), (2, {"t": 2}, b'{"t":2}')]
+    assert rec.messages["b"] == [(1, {"t": 1, "given": True}, b'{"t":1}')]
+    assert rec.messages["c"] == [(1, [1], b"[1]"), (2, {"t": 2}, b'{"t":2}')]
