@@ -20,6 +20,7 @@ processes engine (the robots braked, the recording finished, exit 130).
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -195,6 +196,7 @@ class LocalEngine:
         }
         self._backlog: Any = None  # the recorder's subscription, once it has one
         _preload(cfg)  # the solver's kernels loaded once, before any node's first step
+        _freeze_once()
         for spec in graph.nodes:
             self._spawn(spec, joining=False)
 
@@ -560,6 +562,23 @@ def _preload(cfg: Config) -> None:
         warm_up = getattr(build_controller(cfg, "f1"), "warm_up", None)
         if callable(warm_up):
             warm_up()
+
+
+_FROZEN: list[bool] = []
+
+
+def _freeze_once() -> None:
+    """What this process has imported and loaded, out of the garbage collector's way (once).
+
+    A full collection walks every live object (numba's, numpy's, the modules': some hundred
+    thousand); frozen ones are skipped, as in a node process (:meth:`platoon.io.bus.Bus.ready`).
+    Once per process: later runs' objects (a sweep's points, an environment's episodes) are
+    collected as usual.
+    """
+    if not _FROZEN:
+        gc.collect()
+        gc.freeze()
+        _FROZEN.append(True)
 
 
 def run_local(cfg: Config, **kwargs: Any) -> LaunchResult:
