@@ -11,6 +11,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from agents.common import TERM_DRAIN, TERMINATED, NodeContext, Waits
+from platoon.analysis.metrics import write_summary
 from platoon.config import Config
 from platoon.control.leaders import leader_record
 from platoon.io.graph import run_graph
@@ -159,6 +160,23 @@ def main(ctx: NodeContext) -> int:
         "machine": machine_record(),
         "leader": leader_record(ctx.cfg),
     }
+    # On the processes engine the run is also held here as it is written, for its summary: the
+    # command's table then needs no reading back of the file (a restarted recorder has only a
+    # part of the run: it holds nothing).
+    held = Recording(path) if ctx.keep is None and path is not None and not ctx.joining else None
     with ctx.bus("recorder") as bus:
-        return run(ctx.cfg, bus, ctx.keys, path, meta, sleep=ctx.waits.sleep, settled=ctx.waits.settled,
-                   keep=ctx.keep)  # fmt: skip
+        code = run(ctx.cfg, bus, ctx.keys, path, meta, sleep=ctx.waits.sleep, settled=ctx.waits.settled,
+                   keep=ctx.keep if ctx.keep is not None else held)  # fmt: skip
+    if held is not None and code == 0 and not TERMINATED and held.topic("world/done"):
+        _summarize(held, RunPaths(path).summary)
+    return code
+
+
+def _summarize(held: Recording, where: Path) -> None:
+    """The run's summary into ``where`` (:func:`platoon.analysis.metrics.write_summary`); never fails."""
+    try:
+        where.parent.mkdir(parents=True, exist_ok=True)
+        if not write_summary(held, where):
+            log.info("the run's summary does not go into JSON as it is: its reader computes it")
+    except Exception:  # the recording is finished: a summary not written is computed by its reader
+        log.exception("the run's summary was not written")

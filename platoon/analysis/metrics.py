@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,8 @@ __all__ = [
     "yardstick",
     "string_stability",
     "summary",
+    "write_summary",
+    "read_summary",
     "ground_truth_safety",
     "path_deviation",
     "FOLLOWER_METRICS",
@@ -454,6 +458,31 @@ def summary(rec: Recording) -> dict[str, Any]:
             "events": leader_events(rec),
         },
     }
+
+
+def write_summary(rec: Recording, path: Path) -> bool:
+    """:func:`summary` of ``rec`` into ``path`` as JSON, if JSON gives it back exactly; whether it did.
+
+    Written whole or not at all (a reader never sees half of it).  What JSON would change (a
+    tuple, a key that is not a string) is not written: its reader computes the summary instead.
+    """
+    full = summary(rec)
+    text = json.dumps(full)
+    if repr(json.loads(text)) != repr(full):
+        return False
+    part = path.with_name(path.name + ".part")
+    part.write_text(text)
+    os.replace(part, path)
+    return True
+
+
+def read_summary(path: Path) -> dict[str, Any] | None:
+    """What :func:`write_summary` wrote in ``path`` (None: no such file, or not one of those)."""
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return out if isinstance(out, dict) and isinstance(out.get("followers"), dict) else None
 
 
 def ground_truth_safety(rec: Recording, truth: Truth | None = None) -> dict[str, Any]:

@@ -122,11 +122,19 @@ def demo(
 
 
 def _summary(res: LaunchResult) -> dict:
-    """The run's analysis summary: from what the run holds (local engine), else its recording."""
-    from platoon.analysis.metrics import summary
-    from platoon.io.recording import read_recording
+    """The run's analysis summary, from what the run held if it can, else from its recording.
 
-    return summary(res.kept if res.kept is not None else read_recording(res.recording))
+    The local engine holds the run; on the processes engine its recorder held it and wrote its
+    summary as the run ended (``<stem>.logs/summary.json``).
+    """
+    from platoon.analysis.metrics import read_summary, summary
+    from platoon.io.recording import read_recording
+    from platoon.runtime.paths import RunPaths
+
+    if res.kept is not None:
+        return summary(res.kept)
+    held = None if "recorder" in res.restarted else read_summary(RunPaths(res.recording).summary)
+    return held if held is not None else summary(read_recording(res.recording))
 
 
 @app.command()

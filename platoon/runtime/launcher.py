@@ -115,6 +115,7 @@ def launch(
     graph = run_graph(cfg, keys, viewer=foxglove is not None)
     paths = RunPaths.of(run, record)
     paths.logs.mkdir(parents=True, exist_ok=True)
+    paths.summary.unlink(missing_ok=True)  # an earlier run's of this id (--overwrite): not this one's
     handler = _log_to(paths.logs / "launcher.log", log_level)
     procs: dict[str, Child] = {}
     result = LaunchResult(run, paths.recording)

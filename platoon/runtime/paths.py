@@ -50,6 +50,11 @@ class RunPaths:
         return self.beside(".logs")
 
     @property
+    def summary(self) -> Path:
+        """The run's summary as its recorder held it, ``<stem>.logs/summary.json`` (the command's table)."""
+        return self.logs / "summary.json"
+
+    @property
     def auth(self) -> Path:
         """The folder of the run's credentials, ``<stem>.auth/`` (one file per node; gone when it ends)."""
         return self.beside(".auth")

@@ -14,6 +14,7 @@ import pytest
 
 from agents.local import LocalEngine
 from platoon.analysis.identity import differences, run_channels
+from platoon.analysis.metrics import read_summary, summary
 from platoon.config import load_config
 from platoon.io.graph import run_graph
 from platoon.io.messages import Keys
@@ -21,6 +22,7 @@ from platoon.io.recording import read_recording
 from platoon.io.transport import key_matches
 from platoon.runtime import local
 from platoon.runtime.launcher import launch
+from platoon.runtime.paths import RunPaths
 from platoon.shipped import shipped_configs
 
 pytestmark = pytest.mark.slow
@@ -50,8 +52,11 @@ def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, n
     ticks = round(seconds / cfg.mpc.Ts)
     for robot in a.robots("cmd"):
         assert len(run_channels(b)[f"cmd/{robot}"]) == ticks
-    # What the run held in memory is what its file reads back.
+    # What the run held in memory is what its file reads back; so is the summary the processes
+    # engine's recorder wrote from what it held (the command's table).
     assert run_channels(mine.kept) == run_channels(b)
+    held = read_summary(RunPaths(tmp_path / "p.mcap").summary)
+    assert held is not None and repr(held) == repr(summary(a))
 
 
 def _puts(cfg) -> dict[str, set[str]]:

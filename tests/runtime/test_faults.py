@@ -14,10 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from platoon.analysis.metrics import summary
+from platoon.analysis.metrics import read_summary, summary
 from platoon.config import load_config
 from platoon.io.recording import read_recording
 from platoon.runtime.launcher import launch
+from platoon.runtime.paths import RunPaths
 
 pytestmark = pytest.mark.slow
 
@@ -148,6 +149,9 @@ def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node, comm
     cfg = load_config(None, over)
     stop = faults.At(node, signal.SIGSTOP, 20, cfg.mpc.Ts)
     run_id = f"stalled-{node}"
+    held = RunPaths(tmp_path / "s.mcap").summary  # an earlier run's, of this id: never taken for this one's
+    held.parent.mkdir()
+    held.write_text('{"followers": {"f1": {}}}')
     res = launch(
         cfg, None, over, record=tmp_path / "s.mcap", run_id=run_id, on_spawn=stop.spawn, on_tick=stop.tick
     )
@@ -158,6 +162,13 @@ def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node, comm
     assert not command_lines(run_id) and not (tmp_path / "s.auth").exists()
     rec = read_recording(tmp_path / "s.mcap")
     assert rec.topic("cmd/f1")  # finished or truncated, readable up to the fault
+    # A recorder ended before the run's end wrote no summary (the command reads the file); one
+    # that saw the end wrote what its file reads back.
+    assert (
+        (read_summary(held) is None)
+        if node == "recorder"
+        else (repr(read_summary(held)) == repr(summary(rec)))
+    )
 
 
 def test_the_world_clips_commands_to_the_wheel_limit(background_run):
