@@ -33,6 +33,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", required=True, help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="section.key=value")
     ap.add_argument("--record", default=None, help="recorder: output path (default recordings/<run>.mcap)")
+    ap.add_argument(
+        "--summary",
+        action="store_true",
+        help="recorder: write the run's summary as it ends (<run>.logs/summary.json)",
+    )
     ap.add_argument("--foxglove", default="127.0.0.1:8765", help="viewer: HOST:PORT of its WebSocket server")
     ap.add_argument("--join", action="store_true", help="join a run under way (a restarted node)")
     ap.add_argument("--log-level", default="INFO", choices=LOG_LEVELS, help="logging threshold")
@@ -95,6 +100,7 @@ def run_node(
     foxglove: str = "127.0.0.1:8765",
     auth: str | None = None,
     tls_dir: str | None = None,
+    summarize: bool = False,
 ) -> int:
     """Load the config and run one node until the world says done; returns an exit code."""
     from agents.common import NodeContext
@@ -121,6 +127,7 @@ def run_node(
             command=command_line(kind, run, config, robot, connect, overrides),
             record=RunPaths.of(run, record).recording if kind == "recorder" else None,
             foxglove=foxglove,
+            summarize=summarize and kind == "recorder",
         )
         if kind == "controller" and not ctx.adopt:
             ctx.check_robots()  # before connecting: a wrong --robot is bad usage, whatever the router does
@@ -169,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         a.foxglove,
         a.auth,
         a.tls_dir,
+        a.summary,
     )
 
 

@@ -111,6 +111,10 @@ class NodeContext:
     waits: Waits = field(default_factory=Waits)
     #: the one-process engine: a recording the recorder fills as it writes (what the run holds)
     keep: Any = None
+    #: the one-process engine: the recorder's file written by a process of its own (another core)
+    apart: bool = False
+    #: the recorder: also hold the run and write its summary as it ends (``--summary``)
+    summarize: bool = False
     #: the one-process engine: followers whose controller is given, not built from the config
     controllers: Mapping[str, Any] = field(default_factory=dict)
 

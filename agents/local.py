@@ -53,6 +53,9 @@ log = logging.getLogger("agents.local")
 
 #: Messages the recorder may leave waiting before it is run (about 20 MB of a run's messages).
 BACKLOG = 200_000
+#: ... and when its file is written by a process of its own, as soon as there is a batch for it
+#: (a few ticks of a long chain's messages: that process then keeps pace with the run).
+BACKLOG_APART = 2_000
 
 
 def check_local(cfg: Config) -> None:
@@ -119,6 +122,11 @@ class LocalEngine:
     watch : mapping of str to callable, optional
         Key (below the run's root, e.g. ``"world/poses"``) -> called with each payload put there,
         as it is put (what an environment reads of the run's ground truth).
+    write_apart : bool
+        The recording's file written by a process of its own (:mod:`agents.writer`),
+        fed as the run goes: its work (the Foxglove scene, zstd) on another core, the same bytes.
+        What ``platoon run`` and ``platoon demo`` do on a machine of more than one core; not
+        worth a process where the cores are taken (a sweep's workers).
     """
 
     def __init__(
@@ -135,11 +143,13 @@ class LocalEngine:
         timeout: float | None = None,
         logs: Path | None = None,
         watch: Mapping[str, Callable[[bytes], None]] | None = None,
+        write_apart: bool = False,
     ) -> None:
         check_plugins(cfg)
         self.watch = dict(watch or {})
         check_local(cfg)
         self.log_level, self.timeout, self.logs = log_level, timeout, logs
+        self.write_apart = write_apart
         self.cfg, self.run_id, self.record, self.foxglove = cfg, run_id, record, foxglove
         #: the followers the caller decides for: one (reset/step) or several (reset_all/step_all)
         self.drives = (drive,) if isinstance(drive, str) else tuple(drive or ())
@@ -150,7 +160,8 @@ class LocalEngine:
                 raise ValueError(f"drive: {robot!r} is not a follower of this run")
         self._pending: dict[str, tuple[Any, Observation]] = {}
         self.result: LaunchResult | None = None
-        #: the run as its recording reads back, held in memory (for its summary)
+        #: the run as its recording reads back, held in memory (for its summary; None when its
+        #: file is written apart: that process holds it)
         self.kept: Recording | None = None
         self._state: tuple[str, Any, Any] | None = None
         self._interrupted = False
@@ -168,7 +179,13 @@ class LocalEngine:
         self.buses: dict[str, LocalBus] = {}
         given = self.record if isinstance(self.record, Path) else None
         file = None if self.record is False else RunPaths.of(run, given).recording
-        self.kept = Recording(file or Path(f"{run}.mcap"))
+        # What the recorder writes, held here; with its file written apart, that process holds
+        # the run and writes its summary (an earlier run's of this id is not this one's).
+        self._held = Recording(file or Path(f"{run}.mcap"))
+        apart = self.write_apart and file is not None
+        if file is not None and apart:
+            RunPaths(file).summary.unlink(missing_ok=True)
+        self.kept = None if apart else self._held
         self.result = LaunchResult(run, file or Path(""), engine="local", kept=self.kept)
         self.restarts: dict[str, int] = {}
         self.tick, self.final, self.handled = -1, False, set[str]()
@@ -217,7 +234,8 @@ class LocalEngine:
             foxglove=self.foxglove or "127.0.0.1:0",
             open_bus=self._bus,
             waits=Waits(sleep=lambda s: hub.idle(), settled=lambda since: hub.stalled),
-            keep=self.kept,
+            keep=self._held,
+            apart=self.write_apart and self._file is not None,
             controllers=driven,
         )
         return ctx
@@ -294,12 +312,14 @@ class LocalEngine:
         """Between two tasks: a signal, or the run's time limit, asks the run to stop (once).
 
         The recorder runs when nothing else can (in a lockstep run: at the end): it is woken
-        sooner when what it has not taken yet reaches :data:`BACKLOG` messages.
+        sooner when what it has not taken yet reaches :data:`BACKLOG` messages
+        (:data:`BACKLOG_APART` when a process of its own writes its file).
         """
         res = self.result
         if self._backlog is None and "recorder" in self.buses and self.buses["recorder"].subscriptions:
             self._backlog = self.buses["recorder"].subscriptions[0]
-        if self._backlog is not None and len(self._backlog.samples) > BACKLOG:
+        wake = BACKLOG_APART if self.write_apart else BACKLOG
+        if self._backlog is not None and len(self._backlog.samples) > wake:
             self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
         if res is None or res.interrupted or res.timed_out:
             return
@@ -393,7 +413,7 @@ class LocalEngine:
         line = f"node {name} hung (no return for {self.cfg.run.stall_timeout:g} s): run ended"
         try:
             self._end_for_the_world(f"node {name} hung")
-            writer = self.kept.writer if self.kept is not None else None
+            writer = self._held.writer
             recorder = self.buses.get("recorder")
             if writer is not None and recorder is not None:
                 for sub in recorder.subscriptions:

@@ -11,7 +11,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from agents.common import TERM_DRAIN, TERMINATED, NodeContext, Waits
-from platoon.analysis.metrics import write_summary
+from agents.writer import WriterProcess, summarize
 from platoon.config import Config
 from platoon.control.leaders import leader_record
 from platoon.io.graph import run_graph
@@ -89,27 +89,29 @@ def run(
     sleep: Callable[[float], None] = time.sleep,
     settled: Callable[[float], bool] = _WALL.settled,
     keep: Recording | None = None,
+    apart: bool = False,
 ) -> int:
     """Record every message under the run's keys into ``path`` until the world says done.
 
     ``sleep`` is how the recorder waits when its queue is empty, ``settled(since)`` whether the
     run is quiet enough to end, the done having come at ``since`` (:class:`agents.common.Waits`).
     ``keep``, if given, gets every message as written (what the run holds, for its summary);
-    ``path`` None writes no file.
+    ``path`` None writes no file; ``apart``: a process of its own writes it
+    (:mod:`agents.writer`), and holds the run for its summary.
     """
     # Foxglove's channels at half the control period (18 Hz): smooth in a 3D panel, and a
     # quarter of the records the recorder would write for every physics substep.
     # A run writes about 25 KB/s per robot: 10 KB of chunk per robot is under half a second of
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
-    rec = Recorder(
-        path,
-        metadata,
-        scene=SceneBuilder.for_config(cfg.to_dict()) if path is not None else None,
-        chunk_size=min(256, 10 * robots) * 1024,
-        keep=keep,
-    )
+    chunk = min(256, 10 * robots) * 1024
+    if apart and path is not None:
+        rec = Recorder(None, metadata, keep=keep, apart=WriterProcess(path, cfg.to_dict(), chunk))
+    else:
+        scene = SceneBuilder.for_config(cfg.to_dict()) if path is not None else None
+        rec = Recorder(path, metadata, scene=scene, chunk_size=chunk, keep=keep)
     nodes = Provenance(cfg, keys, metadata)
+    decoding = rec.decodes  # (a file written apart decodes there)
     received: dict[str, int] = {}  # per key, what was written: checked against what was sent
     try:
         sub = bus.subscribe(keys.all, size=1 << 20)
@@ -124,16 +126,19 @@ def run(
                 # After the world says done, stop once the bus has been quiet for a moment.
                 if done_at is not None and settled(done_at):
                     return 0
+                rec.flush()
                 sleep(POLL)
                 continue
             key, payload = sample
             if len(payload) > MAX_PAYLOAD:
                 continue  # oversized: not recorded
             received[key] = received.get(key, 0) + 1
-            try:
-                msg = decode(payload)
-            except ValueError:
-                msg = None
+            msg = None
+            if decoding or key.startswith(nodes.prefix):
+                try:
+                    msg = decode(payload)
+                except ValueError:
+                    pass
             rec.write(key, payload, msg)
             if key.startswith(nodes.prefix):
                 nodes.take(msg)
@@ -160,23 +165,17 @@ def main(ctx: NodeContext) -> int:
         "machine": machine_record(),
         "leader": leader_record(ctx.cfg),
     }
-    # On the processes engine the run is also held here as it is written, for its summary: the
-    # command's table then needs no reading back of the file (a restarted recorder has only a
-    # part of the run: it holds nothing).
-    held = Recording(path) if ctx.keep is None and path is not None and not ctx.joining else None
+    # On the processes engine, asked to (``--summary``), the run is also held here as it is
+    # written, for its summary: the command's table then needs no reading back of the file (a
+    # restarted recorder has only a part of the run: it holds nothing).
+    held = (
+        Recording(path)
+        if ctx.summarize and ctx.keep is None and path is not None and not ctx.joining
+        else None
+    )
     with ctx.bus("recorder") as bus:
         code = run(ctx.cfg, bus, ctx.keys, path, meta, sleep=ctx.waits.sleep, settled=ctx.waits.settled,
-                   keep=ctx.keep if ctx.keep is not None else held)  # fmt: skip
+                   keep=ctx.keep if ctx.keep is not None else held, apart=ctx.apart)  # fmt: skip
     if held is not None and code == 0 and not TERMINATED and held.topic("world/done"):
-        _summarize(held, RunPaths(path).summary)
+        summarize(held, RunPaths(held.path).summary)
     return code
-
-
-def _summarize(held: Recording, where: Path) -> None:
-    """The run's summary into ``where`` (:func:`platoon.analysis.metrics.write_summary`); never fails."""
-    try:
-        where.parent.mkdir(parents=True, exist_ok=True)
-        if not write_summary(held, where):
-            log.info("the run's summary does not go into JSON as it is: its reader computes it")
-    except Exception:  # the recording is finished: a summary not written is computed by its reader
-        log.exception("the run's summary was not written")

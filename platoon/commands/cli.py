@@ -266,6 +266,7 @@ def run(
         on_router=joining.announce,
         foxglove=foxglove,
         tls_dir=tls_dir,
+        summarize=True,  # the table below, from what the recorder held
     )
     _end_run(cfg, res, json_out)
 
@@ -478,7 +479,10 @@ def _local_with_progress(cfg: Config, **kwargs) -> LaunchResult:
     """:class:`~agents.local.LocalEngine`'s run with a progress bar; a usage error exits 2.
 
     Ctrl-C and SIGTERM stop the run (the robots braked, the recording finished), exit 130.
+    The recording's file is written by a process of its own where there is another core.
     """
+    import os
+
     from agents.local import LocalEngine
 
     with Progress(console=console, transient=True) as prog:
@@ -488,6 +492,7 @@ def _local_with_progress(cfg: Config, **kwargs) -> LaunchResult:
                 cfg,
                 on_tick=lambda t: prog.update(task, completed=t, description="sim time"),
                 on_viewer=lambda url: console.print(f"foxglove: {url}", highlight=False, soft_wrap=True),
+                write_apart=len(os.sched_getaffinity(0)) > 1,
                 **kwargs,
             ).run()
         except PlatoonError as exc:

@@ -22,7 +22,7 @@ from collections import defaultdict
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
@@ -42,6 +42,15 @@ log = logging.getLogger(__name__)
 _GENERIC = {"title": "platoon.Json", "type": "object"}
 
 
+class FileWriter(Protocol):
+    """Whoever else writes a recording's file (:class:`agents.writer.WriterProcess`)."""
+
+    def write(self, key: str, payload: bytes) -> None: ...
+    def add_metadata(self, name: str, data: dict[str, str]) -> None: ...
+    def flush(self) -> None: ...
+    def finish(self) -> None: ...
+
+
 class Recorder:
     """Writes messages of a run to an MCAP file as they come.
 
@@ -57,6 +66,10 @@ class Recorder:
     keep : Recording, optional
         Also gets every message written (topic, log time, payload) and the metadata: the run as
         its recording will read back, without reading it back.
+    apart : FileWriter, optional
+        The file written by another (a process of its own, :mod:`agents.writer`), given every
+        message and metadata record as it comes (``path`` then None here).  That other holds
+        the run: ``keep`` then gets only this recorder (:attr:`Recording.writer`), no message.
     """
 
     def __init__(
@@ -66,9 +79,11 @@ class Recorder:
         scene: SceneBuilder | None = None,
         chunk_size: int = 32 * 1024,
         keep: Recording | None = None,
+        apart: FileWriter | None = None,
     ) -> None:
         self.path = Path(path) if path is not None else None
-        self.keep = keep
+        self.keep = keep if apart is None else None
+        self.apart = apart
         if keep is not None:
             keep.writer = self
         self._w: MCAPWriter | None = None
@@ -89,7 +104,6 @@ class Recorder:
         self._scene = scene
         for name, data in (metadata or {}).items():
             self.add_metadata(name, data)
-        self.count = 0
 
     def _new(self, topic: str, encoding: str, name: str, schema_enc: str, data: bytes) -> foxglove.Channel:
         """The channel of ``topic``, made (and its schema; the writer writes each schema once)."""
@@ -111,6 +125,11 @@ class Recorder:
             channel = self._new(d.topic, d.encoding, d.schema.name, d.schema.encoding, bytes(d.schema.data))
         return channel
 
+    @property
+    def decodes(self) -> bool:
+        """Whether :meth:`write` uses a message's decoded form (not when another writes and holds)."""
+        return self._w is not None or self.keep is not None
+
     def write(self, key: str, payload: bytes, msg: dict[str, Any] | None = None) -> None:
         """Record one message of ``key`` exactly as received; ``msg`` is its decoded form.
 
@@ -118,6 +137,10 @@ class Recorder:
         robot on its ``world/<robot>/pose`` or ``camera/<robot>/pose`` channel (the bytes of each
         as they are in the message; ``t`` of each its own), as recordings always had them.
         """
+        if self.apart is not None:
+            self.apart.write(key, payload)
+            if self._w is None and self.keep is None:
+                return  # the other writer splits, derives and holds: nothing to do here
         poses = per_robot(key, payload)
         if poses is not None:
             each = _poses_of(msg, poses)
@@ -137,7 +160,6 @@ class Recorder:
             self._channel(topic).log(payload, log_time=log_ns)
         if self.keep is not None:
             self.keep.messages.add(topic, log_ns, payload, msg)
-        self.count += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """One more metadata record (before :meth:`finish`), e.g. what only the run's end knows."""
@@ -145,12 +167,21 @@ class Recorder:
             self._w.write_metadata(name, data)
         if self.keep is not None:
             self.keep.metadata[name] = dict(data)
+        if self.apart is not None:
+            self.apart.add_metadata(name, data)
+
+    def flush(self) -> None:
+        """Nothing more to write for now: what is gathered for the file's own process goes to it."""
+        if self.apart is not None:
+            self.apart.flush()
 
     def finish(self) -> None:
-        """Write the summary and footer and close the file."""
+        """Write the summary and footer and close the file (its own process: wait for it to)."""
         if self._w is not None:
             self._w.close()
             self._w = None
+        if self.apart is not None:
+            self.apart.finish()
 
 
 @dataclass(frozen=True)

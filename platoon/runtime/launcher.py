@@ -46,13 +46,16 @@ def plan(
     paths: RunPaths,
     foxglove: str | None,
     external: tuple[str, ...],
+    summarize: bool = False,
 ) -> list[Unit]:
     """The processes of a run in start order (:meth:`~platoon.io.graph.RunGraph.units`).
 
     Controllers go ``run.controllers_per_process`` to a process (0: one process per core); nodes
-    in ``external`` are started by someone else and have none.
+    in ``external`` are started by someone else and have none.  ``summarize``: the recorder
+    writes the run's summary as it ends.
     """
-    extra = {"recorder": ("--record", str(paths.recording)), "viewer": ("--foxglove", str(foxglove))}
+    recorder = ("--record", str(paths.recording), *(("--summary",) if summarize else ()))
+    extra = {"recorder": recorder, "viewer": ("--foxglove", str(foxglove))}
     return graph.units(cfg.run.controllers_per_process, external, tuple(common), extra)
 
 
@@ -74,6 +77,7 @@ def launch(
     on_viewer: Callable[[str], None] | None = None,
     tls_dir: Path | None = None,
     on_compile: Callable[[], None] | None = None,
+    summarize: bool = False,
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
@@ -107,6 +111,10 @@ def launch(
     on_compile : callable, optional
         Called if the solver's kernels are not cached yet, as their compile begins (the first
         run on a machine: seconds more of start-up).
+    summarize : bool
+        The recorder also holds the run as it writes and, once it has seen the end, writes the
+        run's summary to ``<stem>.logs/summary.json`` (:func:`platoon.analysis.metrics.read_summary`):
+        what ``platoon run``'s table reads instead of the file.
     """
     # A wrong controller kind or leader path: ConfigError before any process starts.
     check_plugins(cfg)
@@ -147,7 +155,7 @@ def launch(
             on_router(router.endpoint)
         env = _node_env(router)
         common = _node_args(run, config_path, overrides, router.connect, log_level)
-        units = plan(graph, cfg, common, paths, foxglove, external)
+        units = plan(graph, cfg, common, paths, foxglove, external, summarize)
         start(cfg, units, procs, env, paths.logs, server, on_compile)
         if on_spawn is not None:
             on_spawn(dict(procs))

@@ -42,7 +42,7 @@ def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, n
     seconds = 2.2 if name == "long_chain" else 3.3  # twenty followers: fewer ticks
     over = [f"sim.duration={seconds}", "sim.seed=0"]
     cfg = load_config(name, over)
-    res = launch(cfg, shipped_configs()[name], over, record=tmp_path / "p.mcap")
+    res = launch(cfg, shipped_configs()[name], over, record=tmp_path / "p.mcap", summarize=True)
     assert res.ok, (res.done, res.failed, res.returncodes)
     mine = LocalEngine(cfg, record=tmp_path / "l.mcap").run()
     assert mine.ok, (mine.done, mine.failed, mine.returncodes)

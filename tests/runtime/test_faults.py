@@ -153,7 +153,14 @@ def test_a_stopped_node_stalls_the_run_and_is_named(tmp_path, faults, node, comm
     held.parent.mkdir()
     held.write_text('{"followers": {"f1": {}}}')
     res = launch(
-        cfg, None, over, record=tmp_path / "s.mcap", run_id=run_id, on_spawn=stop.spawn, on_tick=stop.tick
+        cfg,
+        None,
+        over,
+        record=tmp_path / "s.mcap",
+        run_id=run_id,
+        on_spawn=stop.spawn,
+        on_tick=stop.tick,
+        summarize=True,
     )
     took = time.monotonic() - stop.sent
     print(f"FIGURE stall: {node} stopped, the run over {took:.1f} s later ({res.done})")
