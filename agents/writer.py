@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import struct
 import subprocess
 import sys
@@ -209,4 +210,8 @@ def main(src: BinaryIO | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # Its file and summary are written: the interpreter's own teardown (freeing the run it held,
+    # a tenth of a second at K = 10, 60 s) is not waited for by the run that waits for it.
+    sys.stderr.flush()
+    os._exit(code)
