@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import math
 import os
+import statistics
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from platoon.io.recording import Recording
@@ -74,6 +76,18 @@ FOLLOWER_METRICS = (
 )
 
 
+class _Pose(msgspec.Struct):
+    """The numbers of a pose message that a :class:`Track` keeps (its other fields skipped)."""
+
+    t: float
+    x: float
+    y: float
+    theta: float
+
+
+_POSES = msgspec.json.Decoder(list[_Pose])
+
+
 @dataclass(frozen=True)
 class Track:
     """One robot's ground truth: sim times ``t`` [s] (rounded to 1 us, sorted, unique), ``pose`` (n, 3)."""
@@ -86,8 +100,36 @@ class Track:
         """From ``pose`` messages in any order; of two at one time, the later one."""
         if not msgs:
             return cls(np.zeros(0), np.zeros((0, 3)))
-        t = np.round(np.array([m["t"] for m in msgs], dtype=float), 6)
-        pose = np.array([(m["x"], m["y"], m["theta"]) for m in msgs], dtype=float)
+        t = np.array([m["t"] for m in msgs], dtype=float)
+        return cls.of_arrays(t, np.array([(m["x"], m["y"], m["theta"]) for m in msgs], dtype=float))
+
+    @classmethod
+    def of_topic(cls, rec: Recording, suffix: str) -> Track:
+        """``of(rec.topic(suffix))``, read straight from the payloads when each is a plain pose.
+
+        A run's poses are: msgspec reads their numbers into :class:`_Pose` without making a dict
+        of each (a chain's ground truth is most of a run's messages); anything else (a NaN, a
+        missing field, a topic already decoded) goes the way of :meth:`of`.
+        """
+        name = rec.find(suffix)
+        if name is None or rec.messages.decoded(name):
+            return cls.of(rec.topic(suffix))
+        raw = rec.messages.raw(name)
+        try:
+            poses = _POSES.decode(b"[" + b",".join([data for _, data in raw]) + b"]")
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return cls.of(rec.topic(suffix))
+        if len(poses) != len(raw):  # (a payload that was not one JSON value)
+            return cls.of(rec.topic(suffix))
+        if not poses:
+            return cls(np.zeros(0), np.zeros((0, 3)))
+        t = np.array([p.t for p in poses], dtype=float)
+        return cls.of_arrays(t, np.array([(p.x, p.y, p.theta) for p in poses], dtype=float))
+
+    @classmethod
+    def of_arrays(cls, t: np.ndarray, pose: np.ndarray) -> Track:
+        """From times [s] and poses (n, 3) in any order; of two at one time, the later one."""
+        t = np.round(t, 6)
         order = np.argsort(t, kind="stable")[::-1]  # the latest of equal times first
         t_u, first = np.unique(t[order], return_index=True)
         return cls(t_u, pose[order][first])
@@ -170,7 +212,7 @@ def _ahead(truth: Truth, pred_at, times: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def _chain_truth(rec: Recording, names: list[str]) -> Truth:
-    return {n: Track.of(rec.topic(f"world/{n}/pose")) for n in names}
+    return {n: Track.of_topic(rec, f"world/{n}/pose") for n in names}
 
 
 def follower_metrics(
@@ -254,6 +296,18 @@ def _gaps_and_errors(
     }
 
 
+def _median_p99(name: str, values: list[float]) -> dict[str, float]:
+    """``<name>_median`` and ``<name>_p99`` of ``values`` (nan if none), by the standard library.
+
+    numpy's median and percentile import numpy.ma the first time they run, which a one-off
+    summary pays in full; these are the same median and the linear (inclusive) percentile.
+    """
+    if not values:
+        return {f"{name}_median": math.nan, f"{name}_p99": math.nan}
+    p99 = statistics.quantiles(values, n=100, method="inclusive")[-1] if len(values) > 1 else values[0]
+    return {f"{name}_median": float(statistics.median(values)), f"{name}_p99": float(p99)}
+
+
 def _from_diagnostics(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
     """A follower's counts of kinds of steps and its solve times, from its diagnostics."""
     solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
@@ -267,8 +321,7 @@ def _from_diagnostics(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
         "held_back_steps": sum(1 for d in diags.values() if d.get("held_back")),
         "suboptimal_steps": sum(1 for d in diags.values() if d.get("optimal") is False),
         "unobserved_steps": status.count("no_observation"),
-        "solve_ms_median": float(np.median(solve)) if len(solve) else float("nan"),
-        "solve_ms_p99": float(np.percentile(solve, 99)) if len(solve) else float("nan"),
+        **_median_p99("solve_ms", [float(v) for v in solve]),
         "margin_m": float(margins[-1]) if margins else 0.0,
     }
 

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import foxglove
+import msgspec
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -40,6 +41,8 @@ __all__ = ["Recorder", "Recording", "RecordingError", "read_recording", "recorde
 log = logging.getLogger(__name__)
 
 _GENERIC = {"title": "platoon.Json", "type": "object"}
+#: What :func:`~platoon.io.messages.loads` tries first (its fallback, json, reads NaN tokens).
+_fast = msgspec.json.Decoder().decode
 
 
 class FileWriter(Protocol):
@@ -244,14 +247,22 @@ class _Messages(Mapping):
             if self.encodings.get(topic, "json") != "json":
                 out = [(lt, None, data) for lt, data in self._raw[topic]]
             else:
-                out = []
-                for lt, data in self._raw[topic]:
-                    try:
-                        out.append((lt, loads(data), data))
-                    except ValueError:
-                        continue  # not JSON: not a message of ours
+                try:  # in one go: every message is JSON msgspec reads, as a run's are
+                    out = [(lt, _fast(data), data) for lt, data in self._raw[topic]]
+                except msgspec.DecodeError:
+                    out = []
+                    for lt, data in self._raw[topic]:
+                        try:
+                            out.append((lt, loads(data), data))
+                        except ValueError:
+                            continue  # not JSON: not a message of ours
             self._decoded[topic] = out
         return out
+
+    def decoded(self, topic: str) -> bool:
+        """Whether ``topic``'s decoded list is at hand (asked for before, or given as written)."""
+        given = self._given.get(topic)
+        return topic in self._decoded or (given is not None and len(given) == len(self._raw[topic]))
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._raw)
@@ -275,10 +286,12 @@ class Recording:
 
     def topic(self, suffix: str) -> list[dict[str, Any]]:
         """Decoded messages of the topic ``platoon/<run>/<suffix>``."""
-        for topic in self.messages:
-            if topic.split("/", 2)[-1] == suffix:
-                return [m for _, m, _ in self.messages[topic] if isinstance(m, dict)]
-        return []
+        name = self.find(suffix)
+        return [m for _, m, _ in self.messages[name] if isinstance(m, dict)] if name is not None else []
+
+    def find(self, suffix: str) -> str | None:
+        """The topic ``platoon/<run>/<suffix>`` (None: the recording has none)."""
+        return next((t for t in self.messages if t.split("/", 2)[-1] == suffix), None)
 
     def robots(self, kind: str) -> list[str]:
         """Robots with a ``<kind>/<robot>`` topic (``"cmd"``, ``"mpc"``): leader, then f1, f2, ..."""

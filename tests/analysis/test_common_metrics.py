@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import statistics
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -101,3 +102,31 @@ def test_a_time_gap_policy_measures_against_the_true_speed():
     # The MPC's d_des takes its last command's speed, the yardstick the true one: close, not equal.
     assert m["common_spacing_error_rms_m"] != m["spacing_error_rms_m"]
     assert m["common_spacing_error_rms_m"] == pytest.approx(m["spacing_error_rms_m"], abs=0.02)
+
+
+@pytest.mark.parametrize(
+    "odd",
+    [None, b'{"t":0.33,"x":NaN,"y":0.0,"theta":0.0}', b'{"t":0.33,"x":1,"y":true,"theta":0.0}', b"[1]"],
+)
+def test_a_track_read_straight_from_its_payloads_is_the_one_read_from_its_messages(odd):
+    # Track.of_topic reads plain poses without a dict each; anything else goes the dicts' way.
+    import numpy as np
+
+    from platoon.analysis.metrics import Track
+    from platoon.io.recording import Recording
+
+    def recording() -> Recording:
+        rec = Recording(Path("t.mcap"))
+        payloads = [
+            b'{"t":0.22,"x":2,"y":0.5,"theta":0.1,"robot":"f1"}',
+            b'{"t":0.11,"x":1.5,"y":0.25,"theta":0.0}',
+        ]
+        payloads += [b'{"t":0.22,"x":2.5,"y":0.5,"theta":0.1}'] + ([odd] if odd is not None else [])
+        for i, p in enumerate(payloads):
+            rec.messages.add("platoon/r/world/f1/pose", i, p)
+        return rec
+
+    mine, theirs = Track.of_topic(recording(), "world/f1/pose"), Track.of(recording().topic("world/f1/pose"))
+    assert np.array_equal(mine.t, theirs.t) and np.array_equal(mine.pose, theirs.pose, equal_nan=True)
+    assert list(mine.t[:2]) == [0.11, 0.22] and mine.pose[1, 0] == 2.5  # the later of equal times
+    assert Track.of_topic(recording(), "world/f2/pose").t.size == 0
