@@ -146,7 +146,7 @@ class Recorder:
                 return  # the other writer splits, derives and holds: nothing to do here
         poses = per_robot(key, payload)
         if poses is not None:
-            each = _poses_of(msg, poses)
+            each = _poses_of(msg, poses) if self.keep is not None else [None] * len(poses)
             for (topic, at, data), pose in zip(poses, each):
                 self._add(topic, at, data, pose)
         else:
