@@ -167,9 +167,11 @@ def main(ctx: NodeContext) -> int:
     }
     # On the processes engine, asked to (``--summary``), the run is also held here as it is
     # written, for its summary: the command's table then needs no reading back of the file (a
-    # restarted recorder has only a part of the run: it holds nothing).
+    # restarted recorder has only a part of the run: it holds nothing).  Its bytes only: this
+    # process shares the cores with the run's nodes, and a run's worth of decoded messages is a
+    # run's worth of objects for its collector to walk.
     held = (
-        Recording(path)
+        Recording(path, as_decoded=False)
         if ctx.summarize and ctx.keep is None and path is not None and not ctx.joining
         else None
     )

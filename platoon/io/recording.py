@@ -146,7 +146,8 @@ class Recorder:
                 return  # the other writer splits, derives and holds: nothing to do here
         poses = per_robot(key, payload)
         if poses is not None:
-            each = _poses_of(msg, poses) if self.keep is not None else [None] * len(poses)
+            held = self.keep is not None and self.keep.as_decoded
+            each = _poses_of(msg, poses) if held else [None] * len(poses)
             for (topic, at, data), pose in zip(poses, each):
                 self._add(topic, at, data, pose)
         else:
@@ -162,7 +163,7 @@ class Recorder:
         if self._w is not None:
             self._channel(topic).log(payload, log_time=log_ns)
         if self.keep is not None:
-            self.keep.messages.add(topic, log_ns, payload, msg)
+            self.keep.messages.add(topic, log_ns, payload, msg if self.keep.as_decoded else None)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """One more metadata record (before :meth:`finish`), e.g. what only the run's end knows."""
@@ -283,6 +284,9 @@ class Recording:
     channels: dict[str, ChannelInfo] = field(default_factory=dict)
     #: a recording held in memory as it is written: its writer (None once read back from a file)
     writer: Recorder | None = None
+    #: held as written: whether each message keeps the decoded form it was written with (its
+    #: topic then needs no decoding; else only its bytes are held: fewer objects for a long run)
+    as_decoded: bool = True
 
     def topic(self, suffix: str) -> list[dict[str, Any]]:
         """Decoded messages of the topic ``platoon/<run>/<suffix>``."""

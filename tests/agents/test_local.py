@@ -374,3 +374,14 @@ def test_a_topic_with_one_message_not_given_decoded_is_decoded_whole():
     assert rec.messages["a"] == [(1, {"t": 1}, b'{"t":1}'), (2, {"t": 2}, b'{"t":2}')]
     assert rec.messages["b"] == [(1, {"t": 1, "given": True}, b'{"t":1}')]
     assert rec.messages["c"] == [(1, [1], b"[1]"), (2, {"t": 2}, b'{"t":2}')]
+
+
+def test_a_recording_held_as_bytes_keeps_no_decoded_form():
+    from platoon.io.recording import Recorder, Recording
+
+    held = Recording(Path("x.mcap"), as_decoded=False)
+    rec = Recorder(None, keep=held)
+    rec.write("platoon/r/cmd/f1", b'{"t":0.11,"omega_l":1.0}', {"t": 0.11, "omega_l": 1.0, "mine": True})
+    assert held.messages.raw("platoon/r/cmd/f1") == [(110_000_000, b'{"t":0.11,"omega_l":1.0}')]
+    assert not held.messages.decoded("platoon/r/cmd/f1")
+    assert held.topic("cmd/f1") == [{"t": 0.11, "omega_l": 1.0}]  # decoded from its bytes
