@@ -178,6 +178,6 @@ def main(ctx: NodeContext) -> int:
     with ctx.bus("recorder") as bus:
         code = run(ctx.cfg, bus, ctx.keys, path, meta, sleep=ctx.waits.sleep, settled=ctx.waits.settled,
                    keep=ctx.keep if ctx.keep is not None else held, apart=ctx.apart)  # fmt: skip
-    if held is not None and code == 0 and not TERMINATED and held.topic("world/done"):
+    if held is not None and code == 0 and not TERMINATED:
         summarize(held, RunPaths(held.path).summary)
     return code

@@ -131,7 +131,14 @@ class WriterProcess:
 
 
 def summarize(held: Recording, where: Path) -> None:
-    """The run's summary into ``where`` (:func:`platoon.analysis.metrics.write_summary`); never fails."""
+    """The run's summary into ``where`` (:func:`platoon.analysis.metrics.write_summary`); never fails.
+
+    None for a run that has not ended, nor for one Ctrl-C or SIGTERM stopped (its command prints
+    no table: nothing to hold its end up for).
+    """
+    done = held.topic("world/done")
+    if not done or done[-1].get("reason") == "stopped: interrupted":
+        return
     try:
         where.parent.mkdir(parents=True, exist_ok=True)
         if not write_summary(held, where):
@@ -204,7 +211,7 @@ def main(src: BinaryIO | None = None) -> int:
                 rec.add_metadata(first_part.decode(), json.loads(second))
     finally:
         rec.finish()
-    if ended and held.topic("world/done"):  # the whole run came: its summary
+    if ended:  # the whole run came: its summary
         summarize(held, RunPaths(path).summary)
     return 0
 

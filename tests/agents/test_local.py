@@ -274,6 +274,7 @@ def test_a_signal_stops_the_run_its_recording_finished(plugins, tmp_path, sig):
     assert took < 5
     rec = read_recording(tmp_path / "s.mcap")
     assert not rec.truncated and rec.topic("world/done")[0]["reason"] == "stopped: interrupted"
+    assert not (tmp_path / "s.logs" / "summary.json").exists()  # no table for it: no summary made
 
 
 def test_a_time_limit_stops_the_run_as_a_stop_would(tmp_path):
