@@ -182,10 +182,10 @@ class LocalEngine:
         # What the recorder writes, held here; with its file written apart, that process holds
         # the run and writes its summary (an earlier run's of this id is not this one's).
         self._held = Recording(file or Path(f"{run}.mcap"))
-        apart = self.write_apart and file is not None
-        if file is not None and apart:
+        self._apart = self.write_apart and file is not None
+        if file is not None and self._apart:
             RunPaths(file).summary.unlink(missing_ok=True)
-        self.kept = None if apart else self._held
+        self.kept = None if self._apart else self._held
         self.result = LaunchResult(run, file or Path(""), engine="local", kept=self.kept)
         self.restarts: dict[str, int] = {}
         self.tick, self.final, self.handled = -1, False, set[str]()
@@ -235,7 +235,7 @@ class LocalEngine:
             open_bus=self._bus,
             waits=Waits(sleep=lambda s: hub.idle(), settled=lambda since: hub.stalled),
             keep=self._held,
-            apart=self.write_apart and self._file is not None,
+            apart=self._apart,
             controllers=driven,
         )
         return ctx
@@ -318,7 +318,7 @@ class LocalEngine:
         res = self.result
         if self._backlog is None and "recorder" in self.buses and self.buses["recorder"].subscriptions:
             self._backlog = self.buses["recorder"].subscriptions[0]
-        wake = BACKLOG_APART if self.write_apart else BACKLOG
+        wake = BACKLOG_APART if self._apart else BACKLOG
         if self._backlog is not None and len(self._backlog.samples) > wake:
             self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
         if res is None or res.interrupted or res.timed_out:

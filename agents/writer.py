@@ -28,7 +28,10 @@ from typing import IO, Any, BinaryIO
 
 from platoon.analysis.metrics import write_summary
 from platoon.errors import RecordingError
-from platoon.io.recording import Recording
+from platoon.io.messages import decode
+from platoon.io.recording import Recorder, Recording
+from platoon.io.scene import SceneBuilder
+from platoon.runtime.paths import RunPaths
 
 __all__ = ["WriterProcess", "main", "summarize"]
 
@@ -148,7 +151,7 @@ def summarize(held: Recording, where: Path) -> None:
 
 
 def _widen(pipe: IO[bytes]) -> None:
-    """The pipe's buffer as large as the system lets it be (Linux; elsewhere as it is).
+    """The pipe's buffer as large as the system lets it be (Linux; elsewhere as it is: fcntl is Unix's).
 
     A pipe holds 64 KiB: a few ticks of a long chain's messages would wait for the child to work
     through them, and the run with them.  With a megabyte the run hands over a batch and goes on.
@@ -179,11 +182,6 @@ def _read(src: BinaryIO) -> tuple[int, bytes, bytes] | None:
 
 def main(src: BinaryIO | None = None) -> int:
     """The child: frames from ``src`` (standard input) into the file its start frame names."""
-    from platoon.io.messages import decode
-    from platoon.io.recording import Recorder
-    from platoon.io.scene import SceneBuilder
-    from platoon.runtime.paths import RunPaths
-
     src = src if src is not None else sys.stdin.buffer
     first = _read(src)
     if first is None or first[0] != _START:
