@@ -98,6 +98,12 @@ def test_the_wheel_runs_from_an_empty_folder(installed, tmp_path):
     assert help_.returncode == 0 and "--connect" in help_.stdout
     configs = _run([installed / "platoon", "configs"], tmp_path, timeout=60)
     assert configs.returncode == 0 and "long_chain" in configs.stdout and "site-packages" in configs.stdout
+    # The local engine, its file written by the wheel's own writer process (agents.writer).
+    demo = _run(
+        [installed / "platoon", "demo", "--duration", "3", "--record", "d.mcap"], tmp_path, timeout=120
+    )
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    assert (tmp_path / "d.mcap").stat().st_size > 10_000 and (tmp_path / "d.logs" / "summary.json").exists()
 
 
 def test_the_wheel_runs_from_a_read_only_install(installed, tmp_path):
