@@ -212,6 +212,7 @@ class LocalEngine:
             if n.kind == "controller"
         }
         self._backlog: Any = None  # the recorder's subscription, once it has one
+        self._unheard: str | None = None  # a stop asked for before the run's first tick
         _preload(cfg)  # the solver's kernels loaded once, before any node's first step
         _freeze_once()
         for spec in graph.nodes:
@@ -321,6 +322,9 @@ class LocalEngine:
         wake = BACKLOG_APART if self._apart else BACKLOG
         if self._backlog is not None and len(self._backlog.samples) > wake:
             self.hub.wake(next(t for t in self.hub.tasks if t.name == "recorder" and not t.done))
+        if self._unheard is not None and res is not None and res.first_tick_at is not None:
+            reason, self._unheard = self._unheard, None
+            self._request_stop(reason)  # asked before the world listened: once more, now it does
         if res is None or res.interrupted or res.timed_out:
             return
         self._stalled()
@@ -387,6 +391,8 @@ class LocalEngine:
         world = next((t for t in self.hub.tasks if t.name == "world"), None)
         if world is not None and not world.done:
             self.launcher.put(self.keys.stop, encode({"reason": reason}))
+            if self.result is not None and self.result.first_tick_at is None:
+                self._unheard = reason  # the world may not listen yet (it does by its first tick)
         elif self.result is not None and self.result.done is None:
             self._end_for_the_world(reason)
 
