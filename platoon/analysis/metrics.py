@@ -310,7 +310,7 @@ def _median_p99(name: str, values: list[float]) -> dict[str, float]:
 
 def _from_diagnostics(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
     """A follower's counts of kinds of steps and its solve times, from its diagnostics."""
-    solve = np.array([d["solve_ms"] for d in diags.values()]) if diags else np.zeros(0)
+    solve = [float(d["solve_ms"]) for d in diags.values()]
     margins = [d["margin"] for d in diags.values() if d.get("margin") is not None]
     status = [d.get("status") for d in diags.values()]
     return {
@@ -321,7 +321,7 @@ def _from_diagnostics(diags: dict[int, dict[str, Any]]) -> dict[str, float]:
         "held_back_steps": sum(1 for d in diags.values() if d.get("held_back")),
         "suboptimal_steps": sum(1 for d in diags.values() if d.get("optimal") is False),
         "unobserved_steps": status.count("no_observation"),
-        **_median_p99("solve_ms", [float(v) for v in solve]),
+        **_median_p99("solve_ms", solve),
         "margin_m": float(margins[-1]) if margins else 0.0,
     }
 
