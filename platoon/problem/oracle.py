@@ -67,7 +67,9 @@ def _reference(
         dist = math.hypot(lx - x0, ly - y0)
         ex, ey = ((lx - x0) / dist, (ly - y0) / dist) if dist >= 1e-9 else (math.cos(th0), math.sin(th0))
         th_e = math.atan2(ey, ex)
-        th_e += 2.0 * math.pi * round((th0 - th_e) / (2.0 * math.pi))  # within pi of theta(t)
+        # Within pi of theta(t), in [-pi, pi) of it: exactly pi away (a leader straight behind)
+        # is -pi, as docs/design.md defines it (round() would go either way, half to even).
+        th_e -= 2.0 * math.pi * math.floor((th_e - th0 + math.pi) / (2.0 * math.pi))
         rows.append((lx - d_des * ex, ly - d_des * ey, th_e, ex, ey, lx - d_c * ex, ly - d_c * ey))
     return rows
 

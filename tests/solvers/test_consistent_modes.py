@@ -103,6 +103,11 @@ PEER_CASES = [
             [-0.00804191848056086, -0.13275074586138125],
         ],
     ),
+    (  # CPLEX: says 1.0e-8 below what its inputs cost (the enumeration's, resimulated)
+        MPCParams(horizon=4, R=(0.0, 0.0), eps=0.006, margin=0.0, headway=0.0, Q=(1.0, 1.0, 0.1)),
+        [0.0, 0.0, -0.5, 0.0, 0.0],
+        [[0.20718333769141373, -0.08155286780431528]] * 4,
+    ),
 ]
 
 
@@ -111,6 +116,10 @@ PEER_CASES = [
 @given(steps())
 @example(PEER_CASES[0])
 @example(PEER_CASES[1])
+@example(PEER_CASES[2])
+# The leader straight behind (theta = 3 pi, the leader at heading 0): the reference heading pi
+# either way; the backends and the oracle take the same one (docs/design.md: -pi).
+@example((MPCParams(horizon=1, R=(0.0, 0.0)), [0.0, 0.0, 3 * math.pi, 0.0, 0.0], [[0.25, 0.0]]))
 def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
     p, state, lead = case
     backends = ["enumeration", "cplex", "daqp"] + (["brute"] if p.horizon <= 3 else [])
@@ -134,9 +143,11 @@ def test_every_backend_answer_resimulates_to_its_cost_and_none_is_beaten(case):
     # Nobody costs more than the exact optimum beyond its own tolerance, and no answer that
     # meets every constraint exactly (1e-9) beats the exact ones.  An MIQP answer that bends a
     # constraint within its 1e-6 may cost less (CPLEX was seen 1.3e-5 below, a safety row bent
-    # by 5.6e-7): that is its tolerance, not a better answer.
+    # by 5.6e-7): that is its tolerance, not a better answer.  An answer's cost there is what
+    # its inputs cost the plant (CPLEX was seen to say 1.0e-8 less than its inputs cost, within
+    # its 1e-6: the same inputs as the enumeration's to 3e-6, the same cost resimulated).
     best_exact = min(sols[b].cost for b in ("enumeration", "brute") if b in runs)
-    exactly_feasible = min(sols[b].cost for b, run in runs.items() if run.violation <= 1e-9)
+    exactly_feasible = min(run.cost for run in runs.values() if run.violation <= 1e-9)
     for b in runs:
         assert sols[b].cost <= best_exact + tolerance(b, best_exact), (b, sols[b].cost, best_exact)
     for b in ("enumeration", "brute"):
