@@ -422,17 +422,25 @@ def test_a_dead_node_stops_the_run_by_default(tmp_path):
 
 
 def _run_processes(run: str) -> list[int]:
-    """PIDs of processes whose command line names the run."""
+    """PIDs of processes one of whose command-line arguments is ``run`` (the run's id).
+
+    The whole argument, not a part of one: run ``sigSIGTERM``'s test, beside run
+    ``sigSIGTERM-all``'s on the other worker, counted and killed that run's nodes as its own
+    (both tests failed, in 3 of about 10 whole runs).
+    """
     import os
 
     pids = []
+    want = run.encode()
     for d in os.listdir("/proc"):
         if d.isdigit():
             try:
-                cmd = open(f"/proc/{d}/cmdline", "rb").read().decode(errors="replace")
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    # (a node the fork server made has its command line as one string)
+                    args = f.read().replace(b"\0", b" ").split()
             except OSError:
                 continue
-            if run in cmd:
+            if want in args:
                 pids.append(int(d))
     return pids
 
@@ -665,22 +673,6 @@ def _kind_of(pid: int) -> str:
     return words[words.index("agents") + 1] if "agents" in words else ""
 
 
-def _processes_of_run(run_id: str) -> list[int]:
-    """PIDs whose command line names ``run_id`` (read from /proc)."""
-    import os
-
-    pids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/cmdline", "rb") as f:
-                    if run_id.encode() in f.read():
-                        pids.append(int(entry))
-            except OSError:
-                continue
-    return pids
-
-
 def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
     """SIGKILL takes the launcher and its router: every node must go too, none left waiting."""
     import os
@@ -714,18 +706,18 @@ def test_nodes_end_when_their_launcher_is_killed_hard(tmp_path):
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and (not recording.exists() or recording.stat().st_size < 20_000):
             time.sleep(0.2)
-        nodes = [p for p in _processes_of_run(run_id) if p != cli.pid]
+        nodes = [p for p in _run_processes(run_id) if p != cli.pid]
         kinds = sorted(_kind_of(p) for p in nodes)
         # The five nodes (forked, each named as if spawned) and the fork server.
         assert kinds == ["camera", "controller", "leader", "recorder", "world", "zygote"], kinds
         cli.kill()
         cli.wait()
         deadline = time.monotonic() + 5
-        while _processes_of_run(run_id) and time.monotonic() < deadline:
+        while _run_processes(run_id) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert _processes_of_run(run_id) == []
+        assert _run_processes(run_id) == []
     finally:
-        for pid in _processes_of_run(run_id):
+        for pid in _run_processes(run_id):
             os.kill(pid, signal.SIGKILL)
         if cli.poll() is None:
             cli.kill()
