@@ -79,6 +79,16 @@ def _entry_name(node: str) -> str:
     return node[len("controller-") :] if node.startswith("controller-") else node
 
 
+def order_hold(cfg: Config) -> float:
+    """Sim time [s] the recorder holds a message for the rest of its instant (:class:`Recorder`'s ``hold``).
+
+    In a lockstep run an instant's messages all come within a tick or so of the next's (the
+    world waits for every command): 2.5 ticks.  A realtime run is ordered only as its
+    messages come (nothing to make equal across engines; a hard kill takes less).
+    """
+    return 2.5 * cfg.mpc.Ts if cfg.run.clock == "lockstep" else 0.0
+
+
 def run(
     cfg: Config,
     bus: Bus,
@@ -105,11 +115,13 @@ def run(
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
     chunk = min(256, 10 * robots) * 1024
+    order, hold = run_graph(cfg, keys).instant_order(), order_hold(cfg)
     if apart and path is not None:
-        rec = Recorder(None, metadata, keep=keep, apart=WriterProcess(path, cfg.to_dict(), chunk))
+        writer = WriterProcess(path, cfg.to_dict(), chunk, order=order, hold=hold)
+        rec = Recorder(None, metadata, keep=keep, apart=writer)
     else:
         scene = SceneBuilder.for_config(cfg.to_dict()) if path is not None else None
-        rec = Recorder(path, metadata, scene=scene, chunk_size=chunk, keep=keep)
+        rec = Recorder(path, metadata, scene=scene, chunk_size=chunk, keep=keep, order=order, hold=hold)
     nodes = Provenance(cfg, keys, metadata)
     decoding = rec.decodes  # (a file written apart decodes there)
     received: dict[str, int] = {}  # per key, what was written: checked against what was sent

@@ -57,9 +57,19 @@ class WriterProcess:
         The run's config (nested sections): the child's scene is made from it.
     chunk_size : int
         Bytes of messages per MCAP chunk (the recorder's).
+    order, hold
+        The order the recorder writes its messages in (:class:`~platoon.io.recording.Recorder`).
     """
 
-    def __init__(self, path: Path, config: dict[str, Any], chunk_size: int) -> None:
+    def __init__(
+        self,
+        path: Path,
+        config: dict[str, Any],
+        chunk_size: int,
+        *,
+        order: dict[str, int] | None = None,
+        hold: float = 0.0,
+    ) -> None:
         self.path = Path(path)
         self._err = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
@@ -73,7 +83,13 @@ class WriterProcess:
         assert self._proc.stdin is not None
         _widen(self._proc.stdin)
         self._out: IO[bytes] | None = self._proc.stdin
-        start = {"path": str(self.path), "config": config, "chunk_size": chunk_size}
+        start = {
+            "path": str(self.path),
+            "config": config,
+            "chunk_size": chunk_size,
+            "order": order,
+            "hold": hold,
+        }
         self._frame(_START, json.dumps(start).encode(), b"")
 
     def write(self, key: str, payload: bytes) -> None:
@@ -191,7 +207,9 @@ def main(src: BinaryIO | None = None) -> int:
     path = Path(start["path"])
     held = Recording(path)
     scene = SceneBuilder.for_config(start["config"])
-    rec = Recorder(path, scene=scene, chunk_size=start["chunk_size"], keep=held)
+    rec = Recorder(
+        path, scene=scene, chunk_size=start["chunk_size"], keep=held, order=start["order"], hold=start["hold"]
+    )
     ended = False
     try:
         while (frame := _read(src)) is not None:

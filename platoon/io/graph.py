@@ -182,6 +182,21 @@ class RunGraph:
         out = [n.name for n in self.nodes if n.may_put(key)]
         return out + (["launcher"] if any(key_matches(p, key) for p in self.launcher) else [])
 
+    def instant_order(self) -> dict[str, int]:
+        """Each key a node puts -> its place among the messages of one instant (the recording's order).
+
+        The world first (an instant starts with its poses), then the nodes in this graph's
+        order, each node's keys in the order it declares them; a key two nodes put, in the
+        first's place.  Processes' messages come in whatever order they come: written in this
+        one, every engine's recording reads the same by log time.
+        """
+        out: dict[str, int] = {}
+        world = [n for n in self.nodes if n.kind == "world"]
+        for n in world + [n for n in self.nodes if n.kind != "world"]:
+            for key in n.puts:
+                out.setdefault(key, len(out))
+        return out
+
     def units(
         self,
         per: int,

@@ -14,6 +14,7 @@ Foxglove's 3D panel, and the shipped layout fits every run.  Recordings made bef
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
@@ -73,6 +74,16 @@ class Recorder:
         The file written by another (a process of its own, :mod:`agents.writer`), given every
         message and metadata record as it comes (``path`` then None here).  That other holds
         the run: ``keep`` then gets only this recorder (:attr:`Recording.writer`), no message.
+    order : mapping of str -> int, optional
+        Each key's place among the messages of one instant
+        (:meth:`platoon.io.graph.RunGraph.instant_order`; a key not in it comes after those
+        that are).  Given it, messages are written in order of sim time, then of that place,
+        then as they came: held until the run is ``hold`` [s] of sim time past them.  What
+        came in whatever order separate processes' messages come in is then written in one
+        order, the same on every engine (a reader going by log time, as Foxglove does, sees
+        the same run).  Without it, as they come.
+    hold : float
+        Sim time [s] a message is held for the messages of its instant still to come.
     """
 
     def __init__(
@@ -83,8 +94,17 @@ class Recorder:
         chunk_size: int = 32 * 1024,
         keep: Recording | None = None,
         apart: FileWriter | None = None,
+        order: Mapping[str, int] | None = None,
+        hold: float = 0.0,
     ) -> None:
         self.path = Path(path) if path is not None else None
+        self._order = dict(order) if order is not None and apart is None else None
+        self._unranked = len(self._order or ())  # a key not in the order: after those that are
+        self._hold = hold
+        self._waiting: dict[float, list[tuple[int, int, str, bytes, dict[str, Any] | None]]] = {}
+        self._times: list[float] = []  # the instants waiting, in order
+        self._latest = 0.0  # the latest sim time a message said
+        self._seq = 0
         self.keep = keep if apart is None else None
         self.apart = apart
         if keep is not None:
@@ -144,6 +164,38 @@ class Recorder:
             self.apart.write(key, payload)
             if self._w is None and self.keep is None:
                 return  # the other writer splits, derives and holds: nothing to do here
+        if self._order is None:
+            self._write(key, payload, msg)
+            return
+        t = msg.get("t") if msg is not None else None
+        if t.__class__ is float and t - t == 0.0:  # (a finite float: nearly every message)
+            at = t
+        elif isinstance(t, (int, float)) and math.isfinite(t):
+            at = float(t)
+        else:
+            at = self._latest  # (a message of no time: the time the run is at)
+        waiting = self._waiting.get(at)
+        if waiting is None:
+            waiting = self._waiting[at] = []
+            bisect.insort(self._times, at)
+        self._seq += 1
+        waiting.append((self._order.get(key, self._unranked), self._seq, key, payload, msg))
+        if at > self._latest:
+            self._latest = at
+            self._release(at - self._hold)
+
+    def _release(self, before: float) -> None:
+        """Every message of an instant before ``before`` [s] written, in the order of ``order``."""
+        n = bisect.bisect_left(self._times, before)
+        for at in self._times[:n]:
+            self._t = at
+            waiting = self._waiting.pop(at)
+            waiting.sort()  # (rank, seq) are unique: no message is compared
+            for _, _, key, payload, msg in waiting:
+                self._write(key, payload, msg)
+        del self._times[:n]
+
+    def _write(self, key: str, payload: bytes, msg: dict[str, Any] | None) -> None:
         poses = per_robot(key, payload)
         if poses is not None:
             held = self.keep is not None and self.keep.as_decoded
@@ -181,6 +233,7 @@ class Recorder:
 
     def finish(self) -> None:
         """Write the summary and footer and close the file (its own process: wait for it to)."""
+        self._release(math.inf)
         if self._w is not None:
             self._w.close()
             self._w = None

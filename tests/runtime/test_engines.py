@@ -13,7 +13,7 @@ from collections import defaultdict
 import pytest
 
 from agents.local import LocalEngine
-from platoon.analysis.identity import differences, run_channels
+from platoon.analysis.identity import differences, in_log_order, run_channels
 from platoon.analysis.metrics import read_summary, summary
 from platoon.config import load_config
 from platoon.io.graph import run_graph
@@ -48,6 +48,11 @@ def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, n
     assert mine.ok, (mine.done, mine.failed, mine.returncodes)
     a, b = read_recording(tmp_path / "p.mcap"), read_recording(tmp_path / "l.mcap")
     assert not differences(a, b), differences(a, b)[:3]
+    # Across channels too: read by log time (Foxglove's way, mcap's), the same messages in the
+    # same order, though the processes' messages of a tick came in whatever order they came.
+    x, y = in_log_order(tmp_path / "p.mcap"), in_log_order(tmp_path / "l.mcap")
+    first = next((i for i, (p, q) in enumerate(zip(x, y)) if p != q), None)
+    assert len(x) == len(y) and first is None, (len(x), len(y), first is not None and (x[first], y[first]))
     # Not empty, and not trivially so: every robot's command of every tick is there.
     ticks = round(seconds / cfg.mpc.Ts)
     for robot in a.robots("cmd"):
