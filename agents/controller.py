@@ -131,12 +131,8 @@ def run(
     missed = first.bus.fetch(keys.camera_ready) if joining else None
     while True:
         payload, missed = (missed, None) if missed is not None else (ready.recv()[1], None)
-        msg = parse(payload, "ready")
-        if (
-            msg is None
-            or not in_sequence(msg, expected, cfg.mpc.Ts)
-            or not all(isinstance(v, (int, float)) for v in msg["frames"].values())
-        ):
+        msg = _ready(payload)
+        if msg is None or not in_sequence(msg, expected, cfg.mpc.Ts):
             for f in followers:
                 f.dropped += 1
             continue
@@ -152,6 +148,22 @@ def run(
             return 0
         for shell in shells:
             shell.step(msg, time.monotonic(), chains.chain if chains is not None else None)
+
+
+#: The last ``camera/ready`` read, and what it read: on the one-process engine every follower
+#: of a tick gets the same bytes, read then once (a tick's frame counts are as many as robots).
+_LAST_READY: list = [None, None]
+
+
+def _ready(payload: bytes) -> dict | None:
+    """A ``camera/ready`` message, None if it is not one or a frame count is not a number."""
+    if payload is _LAST_READY[0]:
+        return _LAST_READY[1]
+    msg = parse(payload, "ready")
+    if msg is not None and not all(isinstance(v, (int, float)) for v in msg["frames"].values()):
+        msg = None
+    _LAST_READY[:] = [payload, msg]
+    return msg
 
 
 def main(ctx: NodeContext) -> int:

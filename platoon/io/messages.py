@@ -64,6 +64,7 @@ __all__ = [
     "MAX_PAYLOAD",
     "split",
     "poses",
+    "poses_by_robot",
     "loads",
     "poses_payload",
     "per_robot",
@@ -583,6 +584,29 @@ def poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
         return _LAST_POSES[1]
     out = _poses(payload)
     _LAST_POSES[:] = [payload, out]
+    return out
+
+
+#: The same for :func:`poses_by_robot`.
+_LAST_BY_ROBOT: list[Any] = [None, None]
+
+
+def poses_by_robot(payload: bytes) -> dict[str, list[dict[str, Any] | None]] | None:
+    """:func:`poses` by robot, each robot's in the message's order; None if unreadable.
+
+    What a reader of a few robots' poses looks up: a follower of a long chain reads its own
+    robots', not every robot's (the one-process engine's followers read each tick's message
+    once each: over every robot's poses, a chain's steps would grow with its square).
+    """
+    if payload is _LAST_BY_ROBOT[0]:
+        return _LAST_BY_ROBOT[1]
+    frames = poses(payload)
+    out: dict[str, list[dict[str, Any] | None]] | None = None
+    if frames is not None:
+        out = {}
+        for robot, frame in frames:
+            out.setdefault(robot, []).append(frame)
+    _LAST_BY_ROBOT[:] = [payload, out]
     return out
 
 

@@ -14,7 +14,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from platoon.control.observation import FrameBuffer
-from platoon.io.messages import poses
+from platoon.io.messages import poses_by_robot
 from platoon.io.transport import Bus, Sample, Subscription
 
 __all__ = ["AGREE_TIMEOUT", "FrameFeed", "config_answer", "in_sequence", "served_config"]
@@ -114,11 +114,12 @@ class FrameFeed:
 
     def _take(self, sample: Sample) -> None:
         self.received += 1
-        frames = poses(sample[1])
+        frames = poses_by_robot(sample[1])
         if frames is None:
             self.on_unreadable()
             return
-        for robot, frame in frames:
-            # Malformed, NaN or outside the field: counted, and the last good estimate stays.
-            for buf in self.buffers.get(robot, ()):
-                buf.offer(frame)
+        for robot, buffers in self.buffers.items():
+            for frame in frames.get(robot, ()):
+                # Malformed, NaN or outside the field: counted, and the last good estimate stays.
+                for buf in buffers:
+                    buf.offer(frame)
