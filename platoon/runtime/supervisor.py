@@ -248,6 +248,7 @@ class Supervisor:
                 break
             time.sleep(0.01)
         else:
+            self._clock()  # the last ticks' clocks came before the done: seen too, as in _loop
             return
         code = world.poll()
         if code is None:

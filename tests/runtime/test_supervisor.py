@@ -64,6 +64,28 @@ def test_a_done_that_comes_after_the_worlds_exit_is_taken(stopped_run):
     assert code == 1 and "node camera died" in line and "world" not in line.split("(")[0], line
 
 
+def test_the_last_ticks_before_a_late_done_are_seen_too(stopped_run):
+    """The world's final clock and its done came after its exit was seen: ``on_tick`` gets the
+    final tick before the run's nodes are ended (tests/runtime/test_load.py holds the recorder
+    until then: it was killed, stopped, when the final tick went unseen on a loaded machine)."""
+    sv, client = stopped_run
+    seen: list[float] = []
+    sv.on_tick = seen.append
+    done = {"t": 1.6, "tick": 16, "reason": "stopped: node camera died"}
+
+    def late() -> None:
+        client.put(sv.keys.clock, encode({"t": 1.6, "tick": 16, "final": True}))
+        client.put(sv.keys.done, encode(done))
+
+    timer = threading.Timer(0.3, late)
+    timer.start()
+    try:
+        sv._last_word(sv.procs["world"])
+    finally:
+        timer.cancel()
+    assert sv.result.done is not None and seen == [1.6] and sv.final
+
+
 def test_a_stopped_world_without_its_done_still_names_the_node_that_failed(stopped_run):
     sv, _ = stopped_run
     start = time.monotonic()
