@@ -26,7 +26,7 @@ from platoon.control.protocol import FollowerPolicy
 from platoon.control.registry import build as build_controller
 from platoon.errors import ControllerError
 from platoon.io.follower import ChainFeed, Follower, RadioFeed
-from platoon.io.messages import Keys, encode, parse
+from platoon.io.messages import Keys, encode, parse, read_once
 from platoon.io.transport import Bus
 from platoon.io.wire import FrameFeed, in_sequence
 
@@ -150,19 +150,16 @@ def run(
             shell.step(msg, time.monotonic(), chains.chain if chains is not None else None)
 
 
-#: The last ``camera/ready`` read, and what it read: on the one-process engine every follower
-#: of a tick gets the same bytes, read then once (a tick's frame counts are as many as robots).
-_LAST_READY: list = [None, None]
-
-
+@read_once
 def _ready(payload: bytes) -> dict | None:
-    """A ``camera/ready`` message, None if it is not one or a frame count is not a number."""
-    if payload is _LAST_READY[0]:
-        return _LAST_READY[1]
+    """A ``camera/ready`` message, None if it is not one or a frame count is not a number.
+
+    Read once per payload (:func:`~platoon.io.messages.read_once`): a tick's frame counts are
+    as many as robots, and the one-process engine's followers get the same bytes.
+    """
     msg = parse(payload, "ready")
     if msg is not None and not all(isinstance(v, (int, float)) for v in msg["frames"].values()):
-        msg = None
-    _LAST_READY[:] = [payload, msg]
+        return None
     return msg
 
 

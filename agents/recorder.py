@@ -14,7 +14,7 @@ from agents.common import TERM_DRAIN, TERMINATED, NodeContext, Waits
 from agents.writer import WriterProcess, summarize
 from platoon.config import Config
 from platoon.control.leaders import leader_record
-from platoon.io.graph import run_graph
+from platoon.io.graph import RunGraph, run_graph
 from platoon.io.machine import machine_record
 from platoon.io.messages import MAX_PAYLOAD, SCHEMAS, Keys, conforms, decode, parse
 from platoon.io.recording import Recorder, Recording
@@ -53,10 +53,10 @@ class Provenance:
     needs that said nothing (started by someone else, e.g. an SDK node) is ``{"kind": "external"}``.
     """
 
-    def __init__(self, cfg: Config, keys: Keys, metadata: dict[str, dict[str, str]]) -> None:
-        self.prefix = keys.node("")
+    def __init__(self, graph: RunGraph, metadata: dict[str, dict[str, str]]) -> None:
+        self.prefix = graph.keys.node("")
         version = metadata.get("versions", {}).get("platoon", "unknown")
-        self.expected = {name: _entry_name(name) for name in run_graph(cfg, keys).needed()}
+        self.expected = {name: _entry_name(name) for name in graph.needed()}
         self.seen: dict[str, dict] = {"recorder": {"kind": "recorder", "version": version, "command": ""}}
 
     def take(self, msg: dict | None) -> None:
@@ -115,14 +115,15 @@ def run(
     # it, all a hard kill can take (the file is flushed as each chunk is finished).
     robots = cfg.platoon.followers + 1
     chunk = min(256, 10 * robots) * 1024
-    order, hold = run_graph(cfg, keys).instant_order(), order_hold(cfg)
+    graph = run_graph(cfg, keys)
+    order, hold = graph.instant_order(), order_hold(cfg)
     if apart and path is not None:
         writer = WriterProcess(path, cfg.to_dict(), chunk, order=order, hold=hold)
         rec = Recorder(None, metadata, keep=keep, apart=writer)
     else:
         scene = SceneBuilder.for_config(cfg.to_dict()) if path is not None else None
         rec = Recorder(path, metadata, scene=scene, chunk_size=chunk, keep=keep, order=order, hold=hold)
-    nodes = Provenance(cfg, keys, metadata)
+    nodes = Provenance(graph, metadata)
     decoding = rec.decodes  # (a file written apart decodes there)
     received: dict[str, int] = {}  # per key, what was written: checked against what was sent
     try:

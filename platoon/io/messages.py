@@ -40,9 +40,11 @@ in seconds; no wall time appears in world, camera or command payloads.  Wall tim
 
 from __future__ import annotations
 
+import functools
 import json
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import msgspec
 
@@ -65,6 +67,7 @@ __all__ = [
     "split",
     "poses",
     "poses_by_robot",
+    "read_once",
     "loads",
     "poses_payload",
     "per_robot",
@@ -568,29 +571,37 @@ def _named(payload: bytes) -> list[dict[str, Any]] | None:
     ]
 
 
-#: The last payload :func:`poses` read, and what it read: the one-process engine hands the same
-#: bytes object to every follower of a tick, which then reads it once (its poses are not changed
-#: by anyone who reads them).
-_LAST_POSES: list[Any] = [None, None]
+_T = TypeVar("_T")
 
 
+def read_once(read: Callable[[bytes], _T]) -> Callable[[bytes], _T]:
+    """``read(payload)``, remembered for the last payload object it was given.
+
+    The one-process engine hands the same bytes object to every reader of a message (each
+    follower of a tick): it is read then once.  What it returns is shared: nobody changes it.
+    """
+    last: list[Any] = [None, None]
+
+    @functools.wraps(read)
+    def once(payload: bytes) -> _T:
+        if payload is not last[0]:
+            last[:] = [payload, read(payload)]
+        return last[1]
+
+    return once
+
+
+@read_once
 def poses(payload: bytes) -> list[tuple[str, dict[str, Any] | None]] | None:
     """A ``poses`` message as (robot, the pose or None if not of the ``pose`` schema) per pose.
 
     What a node that uses the poses reads (one decode of the whole message); the same poses,
     and the same verdicts, as :func:`split` followed by :func:`parse` of each.  None if unreadable.
     """
-    if payload is _LAST_POSES[0]:
-        return _LAST_POSES[1]
-    out = _poses(payload)
-    _LAST_POSES[:] = [payload, out]
-    return out
+    return _poses(payload)
 
 
-#: The same for :func:`poses_by_robot`.
-_LAST_BY_ROBOT: list[Any] = [None, None]
-
-
+@read_once
 def poses_by_robot(payload: bytes) -> dict[str, list[dict[str, Any] | None]] | None:
     """:func:`poses` by robot, each robot's in the message's order; None if unreadable.
 
@@ -598,15 +609,12 @@ def poses_by_robot(payload: bytes) -> dict[str, list[dict[str, Any] | None]] | N
     robots', not every robot's (the one-process engine's followers read each tick's message
     once each: over every robot's poses, a chain's steps would grow with its square).
     """
-    if payload is _LAST_BY_ROBOT[0]:
-        return _LAST_BY_ROBOT[1]
     frames = poses(payload)
-    out: dict[str, list[dict[str, Any] | None]] | None = None
-    if frames is not None:
-        out = {}
-        for robot, frame in frames:
-            out.setdefault(robot, []).append(frame)
-    _LAST_BY_ROBOT[:] = [payload, out]
+    if frames is None:
+        return None
+    out: dict[str, list[dict[str, Any] | None]] = {}
+    for robot, frame in frames:
+        out.setdefault(robot, []).append(frame)
     return out
 
 
