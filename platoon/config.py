@@ -641,8 +641,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
     ``path`` is a file, or the name of a shipped config (``paper``, ``long_chain``, ...); None
     is the shipped ``paper.toml``.  A sweep spec (a ``[sweep]`` table) is not a run config.
+    A ``.json`` file is a resolved config, every key given (:meth:`Config.to_dict`, as a run
+    writes the config it was handed in code): read as it is, as a recorded one is.
     """
     path = resolve_config(path)
+    if path.suffix == ".json":
+        return _resolved(path, overrides)
     try:
         text = path.read_text()
     except OSError as exc:
@@ -706,6 +710,19 @@ def _fit(cfg: Config, given: set[str], users: set[str]) -> Config:
         or cfg.leader.profile == "waypoints"
     )
     return dataclasses.replace(cfg, platoon=dataclasses.replace(cfg.platoon, fit="fixed")) if placed else cfg
+
+
+def _resolved(path: Path, overrides: list[str] | None) -> Config:
+    """A resolved config from a JSON file (:func:`config_from_dict`), then ``overrides``."""
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: not a config: a JSON object of sections expected")
+    return apply_overrides(config_from_dict(data, str(path)), overrides)
 
 
 def wheel_limits(cfg: Config, given: set[str], source: str) -> Config:

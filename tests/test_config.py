@@ -1,3 +1,4 @@
+import json
 import math
 import re
 import tomllib
@@ -203,3 +204,19 @@ def test_a_robots_controller_keeps_within_its_own_wheels_unless_told_looser():
     old = load_config(None, ["platoon.followers=3"]).to_dict()
     old["robots"] = {"f2": {"robot": {"omega_max": 4.0}}}
     assert config_from_dict(old).for_robot("f2").mpc.omega_max == 2 * math.pi
+
+
+@pytest.mark.parametrize("name", ["paper", "mixed", "maneuvers", "obstacles"])
+def test_a_resolved_config_written_as_json_reads_back_the_same(tmp_path, name):
+    # What the launcher writes for its nodes when handed a config made in code.
+    cfg = load_config(name).replace("sim.seed", 7)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(cfg.to_dict()))
+    assert load_config(path) == cfg
+    assert load_config(path, ["sim.seed=8"]) == cfg.replace("sim.seed", 8)
+    path.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        load_config(path)
+    path.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match="a JSON object of sections"):
+        load_config(path)

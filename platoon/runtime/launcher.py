@@ -9,6 +9,7 @@ left and fills in the result.  Nothing of a run outlives ``launch``.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -18,8 +19,9 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from platoon.config import Config
+from platoon.config import Config, config_differences, load_config
 from platoon.control.registry import check_plugins
+from platoon.errors import ConfigError
 from platoon.io.bus import read_sent
 from platoon.io.graph import RunGraph, Unit, run_graph
 from platoon.io.messages import Keys, encode
@@ -81,6 +83,9 @@ def launch(
 ) -> LaunchResult:
     """Run the platoon described by ``cfg`` (loaded from ``config_path`` + ``overrides``).
 
+    The nodes load ``config_path`` + ``overrides``; a ``cfg`` that is not what those load (one
+    made in code) is what they run all the same (:func:`_nodes_config`).
+
     Parameters
     ----------
     listen : str, optional
@@ -124,6 +129,7 @@ def launch(
     paths = RunPaths.of(run, record)
     paths.logs.mkdir(parents=True, exist_ok=True)
     paths.summary.unlink(missing_ok=True)  # an earlier run's of this id (--overwrite): not this one's
+    config_path, overrides = _nodes_config(cfg, config_path, overrides, paths.logs)
     handler = _log_to(paths.logs / "launcher.log", log_level)
     procs: dict[str, Child] = {}
     result = LaunchResult(run, paths.recording)
@@ -245,6 +251,26 @@ def _both(first: Callable[[float], None], then: Callable[[float], None] | None) 
             then(t)
 
     return tick
+
+
+def _nodes_config(
+    cfg: Config, config_path: Path | None, overrides: list[str], logs: Path
+) -> tuple[Path | None, list[str]]:
+    """What the nodes load: ``config_path`` + ``overrides``, or ``cfg`` itself where that is not it.
+
+    A caller in Python may hand :func:`launch` a config made in code (``cfg.replace(...)``):
+    the nodes then load it, written whole to ``<logs>/config.json``, as the one-process engine
+    runs it, instead of refusing the run's config as another.
+    """
+    try:
+        same = not config_differences(cfg.to_dict(), load_config(config_path, overrides).to_dict())
+    except ConfigError:
+        same = False
+    if same:
+        return config_path, overrides
+    path = logs / "config.json"
+    path.write_text(json.dumps(cfg.to_dict(), indent=1))
+    return path, []
 
 
 def _node_args(

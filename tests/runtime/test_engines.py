@@ -109,3 +109,17 @@ def test_every_declared_key_is_put_by_a_run_and_no_other(monkeypatch, tmp_path):
         never = {d for d in keys if not any(key_matches(d, k) for k in put[kind])}
         assert not never, f"{kind} declares keys no run puts: {sorted(never)}"
     assert {"control/brake", "world/done"} <= put["launcher"] | put["world"]
+
+
+def test_a_config_made_in_code_runs_as_given_on_both_engines(tmp_path):
+    # Made in Python, not loaded from a file: the processes engine's nodes run this one too
+    # (written whole for them), not the file's, and give the one-process engine's bytes.
+    cfg = load_config("paper", ["sim.duration=2.0"]).replace("platoon.followers", 2).replace("sim.seed", 5)
+    res = launch(cfg, None, [], record=tmp_path / "p.mcap")
+    assert res.ok, (res.done, res.failed, res.returncodes)
+    assert LocalEngine(cfg, record=tmp_path / "l.mcap").run().ok
+    a, b = read_recording(tmp_path / "p.mcap"), read_recording(tmp_path / "l.mcap")
+    assert a.config == cfg.to_dict() and a.robots("cmd") == ["leader", "f1", "f2"]
+    assert not differences(a, b), differences(a, b)[:3]
+    # What the nodes loaded, beside their logs.
+    assert (RunPaths(tmp_path / "p.mcap").logs / "config.json").exists()
