@@ -75,7 +75,9 @@ def run(cfg: Config, bus: Bus, keys: Keys) -> int:
             tf = cam.frame_time(k)
             for n in names:
                 hist = history[n]
-                i = next(i for i in range(len(hist) - 1, -1, -1) if hist[i][0] <= tf + 1e-9)
+                i = len(hist) - 1  # the newest pose at or before the frame's instant
+                while hist[i][0] > tf + 1e-9:
+                    i -= 1  # (the history reaches back past every frame not yet taken)
                 t0, p0 = hist[i]
                 t1, p1 = hist[min(i + 1, len(hist) - 1)]
                 obs = cam.observe(n, tf, interpolate(tf, t0, p0, t1, p1))

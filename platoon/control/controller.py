@@ -69,6 +69,11 @@ def to_moving_frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     ).reshape(-1, 2)
 
 
+def clip_wheels(omega: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``np.clip(omega, lo, hi)`` of a command's wheel speeds, NaN kept (a fifth of its cost)."""
+    return np.array([lo if w < lo else hi if w > hi else w for w in np.asarray(omega, dtype=float).tolist()])
+
+
 def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     """A moving-frame pose ``local`` = (x, y, theta) of ``pose``'s frame, in world coordinates."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
@@ -119,7 +124,8 @@ def predict_leader(
     """
     last = np.asarray(last, dtype=float)
     if mode == "hold" or velocity is None:
-        return np.tile(last, (horizon, 1))
+        # (the rows built from a list: np.tile costs four times as much at this size)
+        return np.array([last.tolist()] * horizon) if last.ndim == 1 else np.tile(last, (horizon, 1))
     if mode != "constant_velocity":
         raise ValueError(f"unknown prediction {mode!r}; expected {one_of(PREDICTIONS)}")
     k = np.arange(1, horizon + 1)[:, None]
@@ -144,7 +150,11 @@ class Step:
 
     def predicted_poses(self) -> np.ndarray:
         """The predicted poses (x, y [m], theta [rad]) over the horizon, (N, 3), world frame: its plan."""
-        return np.array([to_world_frame(self.own_pose, s[:3]) for s in self.solution.states[1:]])
+        # to_world_frame of each state, the frame's cosine and sine taken once
+        x, y, th = (float(v) for v in self.own_pose[:3])
+        c, s = math.cos(th), math.sin(th)
+        local = np.asarray(self.solution.states, dtype=float)[1:, :3].tolist()
+        return np.array([[x + c * lx - s * ly, y + s * lx + c * ly, th + lth] for lx, ly, lth in local])
 
     @property
     def reference_world(self) -> np.ndarray:
@@ -355,14 +365,15 @@ class FollowerController:
                 ahead = widen(ahead, pose, extra_gap)
             target = plan_reference(p, state, to_moving_frame(pose, ahead))
         sol = self.mpc.solve(state, lead_local, target, guards)
-        omega = np.clip(sol.command, p.omega_min, p.omega_max)
+        omega = clip_wheels(sol.command, p.omega_min, p.omega_max)
         held_back = False
         if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
+            mean = float(omega[0] + omega[1]) / 2  # omega.mean(), at a tenth of its cost
             # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is
             # d_safe + margin away (the tightened distance, or robots would park inside it).
             dist = math.hypot(*(lead_world[0] - pose[:2]))
             if dist >= p.safe_distance:
-                omega = omega - omega.mean()  # keep the turn, drop the backward part
+                omega = omega - mean  # keep the turn, drop the backward part
                 held_back = True
             elif self.back_off == "minimal":
                 lx, ly = lead_local[0].tolist()
@@ -371,10 +382,9 @@ class FollowerController:
                     # The least backward speed that meets Eq. 13 at k = 0 (the robot moves along
                     # its heading, the x axis of the moving frame): r Ts s ex = dist - d_safe'.
                     need = (dist - p.safe_distance) / (p.r * p.Ts * ex)
-                    mean = float(omega.mean())
                     if need > mean + 1e-9:  # the optimum backs faster than Eq. 13 demands
                         turn = omega - mean
-                        omega = np.clip(turn + need, p.omega_min, p.omega_max)
+                        omega = clip_wheels(turn + need, p.omega_min, p.omega_max)
                         held_back = True
         self.omega_prev = omega.copy()
         self._sent.append((now, omega.copy()))

@@ -67,18 +67,23 @@ def exact_step(pose: np.ndarray, omega: np.ndarray, dt: float, r: float, l: floa
         (omega_L, omega_R) [rad/s].
     """
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
-    v, w = unicycle_rates(r, l, float(omega[0]), float(omega[1]))
+    return np.array(exact_pose(x, y, th, float(omega[0]), float(omega[1]), dt, r, l))
+
+
+def exact_pose(
+    x: float, y: float, th: float, omega_l: float, omega_r: float, dt: float, r: float, l: float
+) -> tuple[float, float, float]:
+    """:func:`exact_step` on Python floats: the pose (x, y, theta) after ``dt`` [s]."""
+    v, w = unicycle_rates(r, l, omega_l, omega_r)
     dth = w * dt
     if abs(dth) < 1e-9:
         # Second-order expansion avoids 0/0; the arc is a straight chord to 1e-18.
         mid = th + 0.5 * dth
-        return np.array([x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), th + dth])
-    return np.array(
-        [
-            x + v / w * (math.sin(th + dth) - math.sin(th)),
-            y - v / w * (math.cos(th + dth) - math.cos(th)),
-            th + dth,
-        ]
+        return x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), th + dth
+    return (
+        x + v / w * (math.sin(th + dth) - math.sin(th)),
+        y - v / w * (math.cos(th + dth) - math.cos(th)),
+        th + dth,
     )
 
 

@@ -61,7 +61,9 @@ class CameraModel:
     ) -> None:
         self.names = list(names)
         self.period = 1.0 / fps
-        self.px = (field[0] / resolution[0], field[1] / resolution[1])
+        # Python floats, not numpy's (a layout's field may be): the same values, and a frame of
+        # plain floats goes straight through the JSON encoder.
+        self.px = (float(field[0]) / resolution[0], float(field[1]) / resolution[1])
         self.noise_pos = noise_pos
         self.noise_theta = noise_theta
         self.latency = latency
@@ -69,7 +71,7 @@ class CameraModel:
         self.burst, self.burst_len = burst, burst_len
         self.spike, self.spike_latency = spike, spike_latency
         self.bad = bad
-        self.field = field
+        self.field = (float(field[0]), float(field[1]))
         self._burst_left = {n: 0 for n in names}
         self._rng = {n: np.random.default_rng([seed, i]) for i, n in enumerate(self.names)}
         self.next_frame = 0
@@ -124,7 +126,7 @@ class CameraModel:
         if u_drop < self.drop:
             return None
         delay = self.latency + (self.spike_latency if u_spike < self.spike else 0.0)
-        px, py, pth = (float(v) for v in pose)
+        px, py, pth = map(float, pose)
         x = (math.floor(px / self.px[0]) + 0.5) * self.px[0] + self.noise_pos * n[0]
         y = (math.floor(py / self.px[1]) + 0.5) * self.px[1] + self.noise_pos * n[1]
         th = pth + self.noise_theta * n[2]
@@ -138,8 +140,8 @@ def interpolate(
     t: float, t0: float, p0: Sequence[float], t1: float, p1: Sequence[float]
 ) -> tuple[float, float, float]:
     """Pose (x, y, theta) at ``t`` between two poses (heading unwrapped along the shorter turn)."""
-    x0, y0, th0 = (float(v) for v in p0)
-    x1, y1, th1 = (float(v) for v in p1)
+    x0, y0, th0 = map(float, p0)
+    x1, y1, th1 = map(float, p1)
     if t1 <= t0:
         return x1, y1, th1
     a = (t - t0) / (t1 - t0)

@@ -15,10 +15,13 @@ import pymunk
 
 from platoon.config import Config
 from platoon.problem.chain import robot_names
-from platoon.problem.model import exact_step
+from platoon.problem.model import exact_pose
 from platoon.problem.obstacles import Obstacle
 
 __all__ = ["World", "clip_command"]
+
+#: [m] beyond touching that a robot must be from everything for the step to skip pymunk's queries
+_CLEAR = 1e-3
 
 
 def _static_shape(body: pymunk.Body, ob: Obstacle, index: int) -> pymunk.Shape:
@@ -99,7 +102,8 @@ class World:
         self.lag = lag
         self.space = pymunk.Space()
         self.bodies, self.shapes = [], []
-        for i, (pose, radius) in enumerate(zip(self.poses, _each(robot_radius, n))):
+        self._radii = _each(robot_radius, n)
+        for i, (pose, radius) in enumerate(zip(self.poses, self._radii)):
             body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
             body.position = (float(pose[0]), float(pose[1]))
             body.angle = float(pose[2])
@@ -109,11 +113,42 @@ class World:
             self.space.add(body, shape)
             self.bodies.append(body)
             self.shapes.append(shape)
+        #: the obstacles' bounding boxes (left, bottom, right, top) [m], as pymunk's queries see them
+        self._boxes: list[tuple[float, float, float, float]] = []
         for j, ob in enumerate(obstacles):
-            self.space.add(_static_shape(self.space.static_body, ob, len(self.names) + j))
+            fixed = _static_shape(self.space.static_body, ob, len(self.names) + j)
+            self.space.add(fixed)
+            bb = fixed.cache_bb()
+            self._boxes.append((bb.left, bb.bottom, bb.right, bb.top))
         #: who a touch is with: the robots, then the obstacles by index
         self.parties = self.names + [f"obstacle{j}" for j in range(len(obstacles))]
         self._touching: set[tuple[int, int]] = set()
+
+    def _near(self, poses: Sequence[Sequence[float]]) -> bool:
+        """Whether a robot may touch another or an obstacle: within ``_CLEAR`` of touching it.
+
+        Where none is, pymunk's queries would find nothing (two circles touch closer than their
+        radii; a query finds no shape whose bounding box its own does not meet), and are skipped:
+        most steps of a platoon that keeps its distances.
+        """
+        radii = self._radii
+        for (x, y, _), r in zip(poses, radii):
+            m = r + _CLEAR
+            for left, bottom, right, top in self._boxes:
+                if left - m <= x <= right + m and bottom - m <= y <= top + m:
+                    return True
+        # Robot pairs, swept along x: only those within reach in x are measured.
+        order = sorted(range(len(poses)), key=lambda i: poses[i][0])
+        reach = 2 * max(radii, default=0.0) + _CLEAR
+        for a, i in enumerate(order):
+            xi, yi = poses[i][0], poses[i][1]
+            for j in order[a + 1 :]:
+                dx = poses[j][0] - xi
+                if dx > reach:
+                    break
+                if math.hypot(dx, poses[j][1] - yi) <= radii[i] + radii[j] + _CLEAR:
+                    return True
+        return False
 
     @classmethod
     def from_config(cls, cfg: Config) -> World:
@@ -144,19 +179,26 @@ class World:
             self.wheels += a * (np.asarray(commands) - self.wheels)
         else:
             self.wheels = np.array(commands, dtype=float)
-        for i in range(len(self.names)):
-            self.poses[i] = exact_step(self.poses[i], self.wheels[i], dt, self.r_true[i], self.l[i])
-            body = self.bodies[i]
-            body.position = (float(self.poses[i, 0]), float(self.poses[i, 1]))
-            body.angle = float(self.poses[i, 2])
-        for body in self.bodies:
-            self.space.reindex_shapes_for_body(body)
+        # On Python floats (exact_step's arithmetic, without an array a robot): the same poses.
+        poses = [
+            exact_pose(x, y, th, wl, wr, dt, rt, lt)
+            for (x, y, th), (wl, wr), rt, lt in zip(
+                self.poses.tolist(), self.wheels.tolist(), self.r_true, self.l
+            )
+        ]
+        self.poses[:] = poses
+        for (x, y, th), body in zip(poses, self.bodies):
+            body.position = (x, y)
+            body.angle = th
         touching = set()
-        for shape in self.shapes:
-            for hit in self.space.shape_query(shape):
-                j = hit.shape.robot
-                if j != shape.robot:
-                    touching.add((min(j, shape.robot), max(j, shape.robot)))
+        if self._near(poses):
+            for body in self.bodies:
+                self.space.reindex_shapes_for_body(body)
+            for shape in self.shapes:
+                for hit in self.space.shape_query(shape):
+                    j = hit.shape.robot
+                    if j != shape.robot:
+                        touching.add((min(j, shape.robot), max(j, shape.robot)))
         new = sorted(touching - self._touching)
         self._touching = touching
         return [(self.parties[i], self.parties[j]) for i, j in new]

@@ -1,9 +1,12 @@
 import math
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from platoon.config import load_config
 from platoon.problem.model import exact_step
+from platoon.problem.obstacles import Obstacle
 from platoon.sim.camera import CameraModel, interpolate
 from platoon.sim.world import World
 
@@ -106,3 +109,39 @@ def test_camera_faults_bursts_spikes_and_broken_poses():
     broken = [o for o in kept if not (0 <= o["x"] <= 1.6)]
     assert any(math.isnan(o["x"]) for o in broken) and any(o["x"] > 1.6 for o in broken)
     assert 0.05 < len(broken) / len(kept) < 0.15
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(0, 0.6), st.floats(0, 0.6), st.floats(-math.pi, math.pi), st.floats(0.02, 0.05)),
+        min_size=2,
+        max_size=7,
+    ),
+    st.lists(st.tuples(st.floats(-6, 6), st.floats(-6, 6)), min_size=2, max_size=7),
+    st.lists(
+        st.one_of(
+            st.builds(Obstacle, st.floats(0, 0.6), st.floats(0, 0.6), radius=st.floats(0.01, 0.1)),
+            st.builds(
+                Obstacle,
+                st.floats(0, 0.6),
+                st.floats(0, 0.6),
+                w=st.floats(0.01, 0.2),
+                h=st.floats(0.01, 0.2),
+                theta=st.floats(-math.pi, math.pi),
+            ),
+        ),
+        max_size=3,
+    ),
+)
+def test_a_step_that_skips_the_queries_reports_the_touches_pymunk_finds(robots, wheels, obstacles):
+    # The oracle: the same world asking pymunk at every step, as the world always did.
+    n = min(len(robots), len(wheels))
+    kw = dict(r=R, l=L, robot_radius=[r[3] for r in robots[:n]], obstacles=obstacles)
+    names, poses = [f"r{i}" for i in range(n)], [r[:3] for r in robots[:n]]
+    fast, oracle = World(names, poses, **kw), World(names, poses, **kw)
+    oracle._near = lambda poses: True  # type: ignore[method-assign]
+    cmd = np.array(wheels[:n])
+    for _ in range(30):
+        assert fast.advance(cmd, 0.05) == oracle.advance(cmd, 0.05)
+    assert np.array_equal(fast.poses, oracle.poses)
