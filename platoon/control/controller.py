@@ -38,7 +38,7 @@ from platoon.control.mpc import HybridMPC, Solution
 from platoon.control.observation import smooth_frames
 from platoon.control.protocol import Decision, Observation
 from platoon.problem.guards import guard_rows
-from platoon.problem.model import exact_step
+from platoon.problem.model import exact_pose
 from platoon.problem.obstacles import Obstacle
 from platoon.problem.params import AVOID, BACK_OFF, PREDICTIONS, REFERENCES, MPCParams, one_of
 from platoon.problem.tracking import plan_reference
@@ -97,14 +97,16 @@ def roll(
     first = len(sent) - 1
     while first > 0 and sent[first][0] > since:
         first -= 1
+    moved = None  # on Python floats (exact_step's arithmetic, without an array a command)
     for i in range(max(first, 0), len(sent)):
         start, cmd = sent[i]
         end = sent[i + 1][0] if i + 1 < len(sent) else now
         a, b = max(start, t), min(end, now)
         if b > a:
-            pose = exact_step(pose, cmd, b - a, r, l)
+            x, y, th = (float(v) for v in pose[:3]) if moved is None else moved
+            moved = exact_pose(x, y, th, float(cmd[0]), float(cmd[1]), b - a, r, l)
             t = b
-    return pose
+    return pose if moved is None else np.array(moved)
 
 
 def predict_leader(
