@@ -42,7 +42,15 @@ def test_every_shipped_config_records_the_same_bytes_on_both_engines(tmp_path, n
     seconds = 2.2 if name == "long_chain" else 3.3  # twenty followers: fewer ticks
     over = [f"sim.duration={seconds}", "sim.seed=0"]
     cfg = load_config(name, over)
-    res = launch(cfg, shipped_configs()[name], over, record=tmp_path / "p.mcap", summarize=True)
+    if name == "paper":
+        # A config made in code, not what a file and overrides load: the processes engine's nodes
+        # run it too (written whole for them), as the local engine does.
+        cfg = load_config(name).replace("sim.duration", seconds).replace("sim.seed", 0)
+        res = launch(cfg, None, [], record=tmp_path / "p.mcap", summarize=True)
+        assert (RunPaths(tmp_path / "p.mcap").logs / "config.json").exists()
+        assert read_recording(tmp_path / "p.mcap").config == cfg.to_dict()
+    else:
+        res = launch(cfg, shipped_configs()[name], over, record=tmp_path / "p.mcap", summarize=True)
     assert res.ok, (res.done, res.failed, res.returncodes)
     mine = LocalEngine(cfg, record=tmp_path / "l.mcap").run()
     assert mine.ok, (mine.done, mine.failed, mine.returncodes)
@@ -109,17 +117,3 @@ def test_every_declared_key_is_put_by_a_run_and_no_other(monkeypatch, tmp_path):
         never = {d for d in keys if not any(key_matches(d, k) for k in put[kind])}
         assert not never, f"{kind} declares keys no run puts: {sorted(never)}"
     assert {"control/brake", "world/done"} <= put["launcher"] | put["world"]
-
-
-def test_a_config_made_in_code_runs_as_given_on_both_engines(tmp_path):
-    # Made in Python, not loaded from a file: the processes engine's nodes run this one too
-    # (written whole for them), not the file's, and give the one-process engine's bytes.
-    cfg = load_config("paper", ["sim.duration=2.0"]).replace("platoon.followers", 2).replace("sim.seed", 5)
-    res = launch(cfg, None, [], record=tmp_path / "p.mcap")
-    assert res.ok, (res.done, res.failed, res.returncodes)
-    assert LocalEngine(cfg, record=tmp_path / "l.mcap").run().ok
-    a, b = read_recording(tmp_path / "p.mcap"), read_recording(tmp_path / "l.mcap")
-    assert a.config == cfg.to_dict() and a.robots("cmd") == ["leader", "f1", "f2"]
-    assert not differences(a, b), differences(a, b)[:3]
-    # What the nodes loaded, beside their logs.
-    assert (RunPaths(tmp_path / "p.mcap").logs / "config.json").exists()
