@@ -75,11 +75,20 @@ def clip_wheels(omega: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """A moving-frame pose ``local`` = (x, y, theta) of ``pose``'s frame, in world coordinates."""
+    """Moving-frame poses ``local`` = (x, y, theta, ...) of ``pose``'s frame, in world coordinates.
+
+    One pose (3,) for a row, (n, 3) for n rows (the frame's cosine and sine taken once).
+    """
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(th), math.sin(th)
-    lx, ly, lth = (float(v) for v in local[:3])
-    return np.array([x + c * lx - s * ly, y + s * lx + c * ly, th + lth])
+    rows = np.asarray(local, dtype=float)
+    out = np.array(
+        [
+            [x + c * lx - s * ly, y + s * lx + c * ly, th + lth]
+            for lx, ly, lth, *_ in rows.reshape(-1, rows.shape[-1]).tolist()
+        ]
+    )
+    return out[0] if rows.ndim == 1 else out
 
 
 def roll(
@@ -97,16 +106,16 @@ def roll(
     first = len(sent) - 1
     while first > 0 and sent[first][0] > since:
         first -= 1
-    moved = None  # on Python floats (exact_step's arithmetic, without an array a command)
+    x, y, th = (float(v) for v in pose[:3])  # on Python floats: exact_step's arithmetic
+    moved = False
     for i in range(max(first, 0), len(sent)):
         start, cmd = sent[i]
         end = sent[i + 1][0] if i + 1 < len(sent) else now
         a, b = max(start, t), min(end, now)
         if b > a:
-            x, y, th = (float(v) for v in pose[:3]) if moved is None else moved
-            moved = exact_pose(x, y, th, float(cmd[0]), float(cmd[1]), b - a, r, l)
-            t = b
-    return pose if moved is None else np.array(moved)
+            x, y, th = exact_pose(x, y, th, float(cmd[0]), float(cmd[1]), b - a, r, l)
+            moved, t = True, b
+    return np.array([x, y, th]) if moved else pose
 
 
 def predict_leader(
@@ -152,11 +161,7 @@ class Step:
 
     def predicted_poses(self) -> np.ndarray:
         """The predicted poses (x, y [m], theta [rad]) over the horizon, (N, 3), world frame: its plan."""
-        # to_world_frame of each state, the frame's cosine and sine taken once
-        x, y, th = (float(v) for v in self.own_pose[:3])
-        c, s = math.cos(th), math.sin(th)
-        local = np.asarray(self.solution.states, dtype=float)[1:, :3].tolist()
-        return np.array([[x + c * lx - s * ly, y + s * lx + c * ly, th + lth] for lx, ly, lth in local])
+        return to_world_frame(self.own_pose, np.asarray(self.solution.states, dtype=float)[1:])
 
     @property
     def reference_world(self) -> np.ndarray:
@@ -529,13 +534,14 @@ class HybridMPCPolicy:
             extra_gap=extra_gap,
         )
         sol = step.solution
+        planned = step.predicted_poses()  # (its diagnostics' positions, and the plan it sends)
         diag.update(
             feasible=bool(sol.feasible),
             cost=sol.cost if sol.feasible else None,
             modes=list(sol.modes),
             qps=int(sol.qps),
             reference=step.reference_world.tolist(),
-            predicted=step.predicted_world().tolist(),
+            predicted=planned[:, :2].tolist(),
             optimal=sol.optimal,
             solver_ms=sol.solve_time * 1e3,
             own_t=own["t"],
@@ -546,5 +552,5 @@ class HybridMPCPolicy:
         )
         if ctrl.avoid == "all":
             diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
-        plan = step.predicted_poses() if self.sends else None
+        plan = planned if self.sends else None
         return Decision((float(step.omega[0]), float(step.omega[1])), d_des + extra_gap, diag, plan)
