@@ -73,18 +73,23 @@ def problem(decision: Any, horizon: int) -> str | None:
 
 def decide_checked(ctrl: FollowerPolicy, obs: Observation, horizon: int) -> Decision:
     """``ctrl.decide(obs)``, checked: a ControllerError naming the robot, tick and fault, or the decision."""
-    where = f"{obs.robot}'s controller at tick {obs.tick} (t = {obs.t:g} s)"
     try:
         decision = ctrl.decide(obs)
     except Stalled as exc:
-        raise ControllerError(f"{where}: decide did not return within {exc}", obs.robot, obs.tick) from None
+        what = f"{_where(obs)}: decide did not return within {exc}"
+        raise ControllerError(what, obs.robot, obs.tick) from None
     except Exception as exc:  # noqa: BLE001 - a user's code: whatever it raises is its fault
-        what = f"{where}: decide raised {type(exc).__name__}: {exc}"
+        what = f"{_where(obs)}: decide raised {type(exc).__name__}: {exc}"
         raise ControllerError(what, obs.robot, obs.tick) from exc
     wrong = problem(decision, horizon)
     if wrong is not None:
-        raise ControllerError(f"{where}: {wrong}", obs.robot, obs.tick)
+        raise ControllerError(f"{_where(obs)}: {wrong}", obs.robot, obs.tick)
     return decision
+
+
+def _where(obs: Observation) -> str:
+    """Whose decide, when: what a ControllerError's message starts with (only built for one)."""
+    return f"{obs.robot}'s controller at tick {obs.tick} (t = {obs.t:g} s)"
 
 
 def _frame(t: float, x: float, y: float, theta: float) -> dict[str, float]:

@@ -47,6 +47,7 @@ from platoon.problem.trail import Trail
 __all__ = [
     "to_moving_frame",
     "to_world_frame",
+    "world_rows",
     "predict_leader",
     "roll",
     "FollowerController",
@@ -79,16 +80,16 @@ def to_world_frame(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
 
     One pose (3,) for a row, (n, 3) for n rows (the frame's cosine and sine taken once).
     """
+    rows = np.asarray(local, dtype=float)
+    out = np.array(world_rows(pose, rows.reshape(-1, rows.shape[-1]).tolist()))
+    return out[0] if rows.ndim == 1 else out
+
+
+def world_rows(pose: Sequence[float] | np.ndarray, rows: list[list[float]]) -> list[list[float]]:
+    """:func:`to_world_frame` of rows (x, y, theta, ...) as lists, in and out (what a message holds)."""
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = math.cos(th), math.sin(th)
-    rows = np.asarray(local, dtype=float)
-    out = np.array(
-        [
-            [x + c * lx - s * ly, y + s * lx + c * ly, th + lth]
-            for lx, ly, lth, *_ in rows.reshape(-1, rows.shape[-1]).tolist()
-        ]
-    )
-    return out[0] if rows.ndim == 1 else out
+    return [[x + c * lx - s * ly, y + s * lx + c * ly, th + lth] for lx, ly, lth, *_ in rows]
 
 
 def roll(
@@ -106,7 +107,7 @@ def roll(
     first = len(sent) - 1
     while first > 0 and sent[first][0] > since:
         first -= 1
-    x, y, th = (float(v) for v in pose[:3])  # on Python floats: exact_step's arithmetic
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])  # on Python floats: exact_step's arithmetic
     moved = False
     for i in range(max(first, 0), len(sent)):
         start, cmd = sent[i]
@@ -310,8 +311,11 @@ class FollowerController:
             if own_t <= frame_t:
                 z = prior  # no new frame: dead reckoning alone
             else:
-                dth = (z[2] - prior[2] + math.pi) % (2 * math.pi) - math.pi
-                z = prior + self.own_filter * np.array([z[0] - prior[0], z[1] - prior[1], dth])
+                # On Python floats: numpy's elementwise arithmetic, without its overhead at size 3.
+                (zx, zy, zth), (px, py, pth) = z.tolist(), prior.tolist()
+                dth = (zth - pth + math.pi) % (2 * math.pi) - math.pi
+                a = self.own_filter
+                z = np.array([px + a * (zx - px), py + a * (zy - py), pth + a * dth])
         self._estimate = (now, z.copy(), own_t)
         return z
 
@@ -356,12 +360,12 @@ class FollowerController:
             if self.trail is not None:
                 self.trail.push(float(lead_xy[0]), float(lead_xy[1]))
         vel = None
-        if len(self._lead_hist) == 2:
+        if len(self._lead_hist) == 2 and self.prediction != "hold":  # (holding, it needs none)
             (t0, p0), (t1, p1) = self._lead_hist
             vel = (p1 - p0) / (t1 - t0)
         lead_world = predict_leader(self.prediction, p.horizon, p.Ts, lead_xy, vel, now - lead_t)
         lead_local = to_moving_frame(pose, lead_world)
-        state = np.array([0.0, 0.0, 0.0, self.omega_prev[0], self.omega_prev[1]])
+        state = np.array([0.0, 0.0, 0.0, *self.omega_prev.tolist()])
         guards = None
         if self.avoid == "all":
             guards = guard_rows(p, pose, others, self.obstacles, self.body)
@@ -374,11 +378,13 @@ class FollowerController:
         sol = self.mpc.solve(state, lead_local, target, guards)
         omega = clip_wheels(sol.command, p.omega_min, p.omega_max)
         held_back = False
-        if self.back_off in ("safety", "minimal") and omega[0] + omega[1] < 0:
-            mean = float(omega[0] + omega[1]) / 2  # omega.mean(), at a tenth of its cost
+        wl, wr = omega.tolist()
+        if self.back_off in ("safety", "minimal") and wl + wr < 0:
+            mean = (wl + wr) / 2  # omega.mean(), at a tenth of its cost
             # Standing still meets Eq. 13 at k = 0 when the predicted predecessor is
             # d_safe + margin away (the tightened distance, or robots would park inside it).
-            dist = math.hypot(*(lead_world[0] - pose[:2]))
+            (lx0, ly0), (px, py) = lead_world[0].tolist(), pose[:2].tolist()
+            dist = math.hypot(lx0 - px, ly0 - py)
             if dist >= p.safe_distance:
                 omega = omega - mean  # keep the turn, drop the backward part
                 held_back = True
@@ -534,14 +540,16 @@ class HybridMPCPolicy:
             extra_gap=extra_gap,
         )
         sol = step.solution
-        planned = step.predicted_poses()  # (its diagnostics' positions, and the plan it sends)
+        # The first reference and the plan's poses (its diagnostics' positions, and the plan it
+        # sends) in the world frame at once: Step.reference_world, Step.predicted_poses.
+        reference, *planned = world_rows(step.own_pose, [sol.reference[0].tolist(), *sol.states[1:].tolist()])
         diag.update(
             feasible=bool(sol.feasible),
             cost=sol.cost if sol.feasible else None,
             modes=list(sol.modes),
             qps=int(sol.qps),
-            reference=step.reference_world.tolist(),
-            predicted=planned[:, :2].tolist(),
+            reference=reference,
+            predicted=[row[:2] for row in planned],
             optimal=sol.optimal,
             solver_ms=sol.solve_time * 1e3,
             own_t=own["t"],
@@ -552,5 +560,5 @@ class HybridMPCPolicy:
         )
         if ctrl.avoid == "all":
             diag["others"] = {r: f["t"] for r, f in seen.items()}  # the frames guarded against
-        plan = planned if self.sends else None
+        plan = np.array(planned) if self.sends else None
         return Decision((float(step.omega[0]), float(step.omega[1])), d_des + extra_gap, diag, plan)

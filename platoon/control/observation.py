@@ -94,11 +94,18 @@ def smooth_frames(frames: Iterable[Mapping[str, Any]], window: float) -> tuple[n
     frames = list(frames)
     if not frames:
         raise ValueError("smooth_frames needs at least one frame")
-    newest = frames[-1]["t"]
-    used = [f for f in frames if f is frames[-1] or newest - f["t"] < window - 1e-6]
-    n = len(used)
-    xy = np.array([sum(f["x"] for f in used) / n, sum(f["y"] for f in used) / n])
-    return xy, [f["t"] for f in used]
+    last = frames[-1]
+    newest, reach = last["t"], window - 1e-6
+    # One loop, sums from 0 in capture order (what sum() over the frames used adds up).
+    sx = sy = 0
+    times = []
+    for f in frames:
+        if f is last or newest - f["t"] < reach:
+            sx += f["x"]
+            sy += f["y"]
+            times.append(f["t"])
+    n = len(times)
+    return np.array([sx / n, sy / n]), times
 
 
 def observe(
@@ -108,11 +115,13 @@ def observe(
     pred: str,
     buffers: Mapping[str, FrameBuffer],
     sent: Iterable[tuple[float, float, float]],
+    **fields: Any,
 ) -> Observation:
     """What ``robot``'s controller is given at ``tick``.
 
-    The frames ``buffers`` hold (and how many came since the last call) and the commands ``sent``.
+    The frames ``buffers`` hold (and how many came since the last call) and the commands ``sent``;
+    ``fields``: its other fields (:func:`platoon.control.protocol.situation`).
     """
     frames = {r: tuple(b.frames) for r, b in buffers.items()}
     fresh = {r: b.take_fresh() for r, b in buffers.items()}
-    return Observation(t, tick, robot, pred, frames, fresh, tuple(sent))
+    return Observation(t, tick, robot, pred, frames, fresh, tuple(sent), **fields)

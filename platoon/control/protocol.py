@@ -22,7 +22,6 @@ The hybrid MPC (:class:`platoon.control.controller.HybridMPCPolicy`) and the shi
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -31,6 +30,7 @@ import numpy as np
 
 __all__ = [
     "Frame", "Plan", "Observation", "Decision", "FollowerPolicy", "REQUIRED", "missing_methods", "situated",
+    "situation",
 ]  # fmt: skip
 
 #: One camera frame of one robot: ``t`` [s] its capture time, ``x``, ``y`` [m], ``theta`` [rad].
@@ -179,26 +179,39 @@ def situated(
     ``role``, ``park``), ``chain`` the chain in force: one derivation for every shell (the
     controller node, the SDK, replay, the one-process engine, ``check-controller``).
     """
+    return Observation(
+        obs.t, obs.tick, obs.robot, obs.predecessor, obs.frames, obs.delivered, obs.commands,
+        **situation(obs.t, obs.robot, extra, chain, obstacles),
+    )  # fmt: skip
+
+
+def situation(
+    t: float, robot: str, extra: Mapping[str, Any], chain: Sequence[str], obstacles: tuple[Any, ...] = ()
+) -> dict[str, Any]:
+    """The fields :func:`situated` gives an observation of ``robot`` at ``t`` [s], by name.
+
+    For a shell that builds its observation whole (:class:`platoon.io.follower.Follower`): one
+    frozen dataclass built, not one built and then replaced (a tenth of a decision's glue).
+    """
     chain = tuple(chain)
     role = extra.get("role")
-    place = extra.get("place", chain.index(obs.robot) if obs.robot in chain and role is None else 0)
+    place = extra.get("place", chain.index(robot) if robot in chain and role is None else 0)
     park = extra.get("park")
     plans = {
         r: Plan(m["robot"], int(m["tick"]), float(m["t"]), tuple(tuple(map(float, row)) for row in m["plan"]),
-                round(obs.t - float(m["t"]), 9))
+                round(t - float(m["t"]), 9))
         for r, m in (extra.get("plans") or {}).items()
     }  # fmt: skip
-    return dataclasses.replace(
-        obs,
-        extra=extra,
-        plans=plans,
-        chain=chain,
-        place=int(place),
-        role=role,
-        park=(float(park[0]), float(park[1])) if park is not None else None,
-        opening=float(extra.get("opening", 0.0)),
-        obstacles=tuple(obstacles),
-    )
+    return {
+        "extra": extra,
+        "plans": plans,
+        "chain": chain,
+        "place": int(place),
+        "role": role,
+        "park": (float(park[0]), float(park[1])) if park is not None else None,
+        "opening": float(extra.get("opening", 0.0)),
+        "obstacles": tuple(obstacles),
+    }
 
 
 #: The methods a controller class must have.

@@ -22,7 +22,7 @@ import numpy as np
 
 from platoon.config import Config
 from platoon.control.observation import FrameBuffer, observe
-from platoon.control.protocol import Decision, Observation, situated
+from platoon.control.protocol import Decision, Observation, situation
 from platoon.io.messages import Keys, finite, parse
 from platoon.io.transport import Bus, Inbox
 from platoon.problem.chain import predecessor, robot_names
@@ -79,10 +79,11 @@ class Follower:
     def observe(self, t: float, tick: int, chain: Sequence[str] | None = None) -> Observation:
         """What its controller is given at ``tick`` (the frames it holds, taken as fresh)."""
         pred, extra = self.situation(tick, chain)
-        obs = observe(t, tick, self.me, pred, self.frames, self.sent)
         if self.plans is not None:
             extra["plans"] = self.plans.held()
-        return situated(obs, extra, tuple(chain) if chain is not None else self.chain(tick), self.obstacles)
+        chain = tuple(chain) if chain is not None else self.chain(tick)
+        fields = situation(t, self.me, extra, chain, self.obstacles)
+        return observe(t, tick, self.me, pred, self.frames, self.sent, **fields)
 
     def chain(self, tick: int) -> tuple[str, ...]:
         """The chain in force at ``tick`` (the schedule's; the run's order without maneuvers)."""

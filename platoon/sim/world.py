@@ -187,12 +187,12 @@ class World:
             )
         ]
         self.poses[:] = poses
-        for (x, y, th), body in zip(poses, self.bodies):
-            body.position = (x, y)
-            body.angle = th
         touching = set()
         if self._near(poses):
-            for body in self.bodies:
+            # pymunk's bodies are only read by these queries: moved to the poses when asked.
+            for (x, y, th), body in zip(poses, self.bodies):
+                body.position = (x, y)
+                body.angle = th
                 self.space.reindex_shapes_for_body(body)
             for shape in self.shapes:
                 for hit in self.space.shape_query(shape):
