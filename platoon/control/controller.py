@@ -239,7 +239,7 @@ class FollowerController:
         self.mpc = HybridMPC(self.params, backend=backend, time_budget=time_budget)
         self.omega_prev = np.zeros(2)
         # (start time, command) of commands sent, for delay compensation.
-        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
+        self._sent: deque[tuple[float, tuple[float, ...]]] = deque(maxlen=64)
         self._lead_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=2)
         # The predecessor's trail, twice the longest desired distance (at full speed) of it.
         fastest = np.full(2, self.params.omega_max)
@@ -294,7 +294,7 @@ class FollowerController:
         elsewhere, so that delay compensation rolls the own pose forward by it.
         """
         self.omega_prev = np.array(omega, dtype=float)
-        self._sent.append((now, self.omega_prev.copy()))
+        self._sent.append((now, tuple(self.omega_prev.tolist())))
 
     def brake(self, now: float) -> np.ndarray:
         """Record a standstill command sent at ``now`` [s] without solving (stale view, no frames)."""
@@ -400,7 +400,7 @@ class FollowerController:
                         omega = clip_wheels(turn + need, p.omega_min, p.omega_max)
                         held_back = True
         self.omega_prev = omega.copy()
-        self._sent.append((now, omega.copy()))
+        self._sent.append((now, tuple(omega.tolist())))  # (floats: what roll() reads)
         return Step(omega=omega, solution=sol, own_pose=pose, leader_world=lead_world, held_back=held_back)
 
     def _trail_target(self, pose: np.ndarray, lead_xy: np.ndarray) -> np.ndarray | None:

@@ -257,7 +257,7 @@ class HybridMPC:
             cost=raw.cost if raw.feasible else math.inf,
             du=du,
             omega=omega,
-            modes=tuple((j - 1) % p.modes + 1 for j in seq),
+            modes=tuple([(j - 1) % p.modes + 1 for j in seq]),
             sequence=seq,
             states=states,
             reference=data.ref,

@@ -395,7 +395,12 @@ def json_safe(value: Any) -> Any:
 
 def finite(*values: float) -> bool:
     """Whether every value is a finite number."""
-    return all(v - v == 0.0 for v in values)
+    # v - v is 0 for a finite number and NaN for NaN or an infinity, which the sum keeps: a loop,
+    # not all() over a generator (twice as fast for the two or three of a command or pose).
+    total = 0.0
+    for v in values:
+        total += v - v
+    return total == 0.0
 
 
 def encode_frame(frame: dict[str, Any]) -> bytes:
