@@ -266,7 +266,8 @@ class EnumerationSolver:
         phi = float(data.q0[2]) - float(mode_angle(data.j0, p.modes))
         prev = -1
         if previous is not None and not self.exhaustive:
-            shifted = tuple(j - data.j0 for j in previous[1:]) + (previous[-1] - data.j0,)
+            j0 = data.j0
+            shifted = tuple([j - j0 for j in previous[1:]] + [previous[-1] - j0])
             prev = self._index.get(shifted, -1)
         R = len(data.rows_rhs)
         out = self._outputs.get((data.j0 % p.modes, R))
@@ -362,7 +363,7 @@ class EnumerationSolver:
         res.feasible = True
         res.cost = residual_sq(fam.M[best_s], best_w, data.c)
         res.omega = best_w.reshape(N, 2)
-        res.sequence = tuple((data.j0 + fam.offsets[best_s]).tolist())
+        res.sequence = tuple([data.j0 + j for j in fam.offsets[best_s].tolist()])
         return res
 
     def _narrow(self, queue: np.ndarray, st: _Step, res: SequenceResult, best_cost: float) -> np.ndarray:
