@@ -32,6 +32,7 @@ from platoon.io.messages import decode
 from platoon.io.recording import Recorder, Recording
 from platoon.io.scene import SceneBuilder
 from platoon.runtime.paths import RunPaths
+from platoon.runtime.processes import own_code
 
 __all__ = ["WriterProcess", "main", "summarize"]
 
@@ -74,6 +75,7 @@ class WriterProcess:
         self._err = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "agents.writer"],
+            env=own_code(),  # this platoon's writer, whatever folder the run is started from
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             stderr=self._err,

@@ -28,7 +28,7 @@ from platoon.io.messages import Keys, encode
 from platoon.io.recording import recorded_counts
 from platoon.runtime.injector import Injector, group_notes
 from platoon.runtime.paths import RunPaths, new_run_id
-from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, spawn, warm_kernels
+from platoon.runtime.processes import Child, ForkServer, await_compile, end_all, own_code, spawn, warm_kernels
 from platoon.runtime.router import RunRouter
 from platoon.runtime.supervisor import LaunchResult, Supervisor
 from platoon.shipped import resolve_config
@@ -293,10 +293,8 @@ def _server_args(run: str, config_path: Path | None, overrides: list[str], log_l
 
 
 def _node_env(router: RunRouter | None) -> dict[str, str]:
-    """The nodes' environment: this checkout importable, the launcher's PID, the credentials' folder."""
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    """The nodes' environment: this platoon's code (``own_code``), the launcher's PID, the credentials."""
+    env = own_code()
     env["PLATOON_LAUNCHER_PID"] = str(os.getpid())  # a node ends when this process dies
     if router is not None and router.auth is not None:
         env["PLATOON_AUTH"] = str(router.auth.folder)  # the folder's path, never a password

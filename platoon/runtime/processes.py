@@ -31,6 +31,7 @@ __all__ = [
     "cache_folder",
     "end_all",
     "kernels_cached",
+    "own_code",
     "popen",
     "process_state",
     "spawn",
@@ -38,6 +39,29 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: The folder this platoon's packages (``platoon``, ``agents``) are imported from.
+CODE_ROOT = str(Path(__file__).resolve().parents[2])
+
+
+def own_code(env: dict[str, str] | None = None) -> dict[str, str]:
+    """``env`` (default this process's) for a Python child that must run this platoon's code.
+
+    ``python -m`` and ``-c`` put the child's working folder first on its path, before
+    ``PYTHONPATH``: started from a folder that holds another platoon (a checkout, while an
+    installed wheel runs), the child would import that one.  With ``PYTHONSAFEPATH`` the folder
+    is not put first; it follows this code's folder on ``PYTHONPATH``, so a user's module there
+    (a controller ``mymod:Cls``) is still found, as before.
+    """
+    out = dict(os.environ if env is None else env)
+    out["PYTHONSAFEPATH"] = "1"
+    try:
+        here = [os.getcwd()]
+    except OSError:  # a working folder that is gone: nothing there to import
+        here = []
+    given = [p for p in out.get("PYTHONPATH", "").split(os.pathsep) if p]
+    out["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([CODE_ROOT, *here, *given]))
+    return out
 
 
 class Forked:

@@ -38,7 +38,7 @@ from platoon.config import load_config
 from platoon.io.graph import auto_grouping
 from platoon.io.recording import Recording, RecordingError, read_recording
 from platoon.runtime.launcher import launch
-from platoon.runtime.processes import Child
+from platoon.runtime.processes import Child, own_code
 
 __all__ = [
     "RunFigures",
@@ -150,7 +150,8 @@ def in_process_running(
     for item in extra or []:
         cmd += ["--set", item]
     t0 = time.monotonic()
-    done = subprocess.run(cmd, capture_output=True, text=True)
+    # This platoon's run, as the processes engine's column is (own_code), wherever it is started.
+    done = subprocess.run(cmd, capture_output=True, text=True, env=own_code())
     total = time.monotonic() - t0
     if done.returncode != 0 or not out.exists():
         return math.nan, math.nan

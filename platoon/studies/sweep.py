@@ -30,6 +30,7 @@ from typing import Any
 from platoon.config import ConfigError, apply_overrides, config_hash, load_config
 from platoon.control.registry import check_plugins
 from platoon.runtime.paths import RunPaths
+from platoon.runtime.processes import own_code
 from platoon.shipped import platoon_version
 
 __all__ = [
@@ -310,7 +311,7 @@ def execute(
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
-        env=dict(os.environ, COLUMNS="200"),
+        env=dict(own_code(), COLUMNS="200"),  # this platoon's run, whatever folder the sweep is in
     )
     RUNNING.add(proc)
     status: int | None = None

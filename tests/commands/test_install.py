@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from platoon.io.recording import read_recording
+
 #: One worker builds the wheel for both tests (``--dist loadgroup``).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("wheel")]
 
@@ -127,3 +129,27 @@ def test_the_wheel_runs_from_a_read_only_install(installed, tmp_path):
     assert list(home.glob(".cache/numba/**/kernels.screen-*.nbi"))
     first, second = sorted((tmp_path / "recordings").glob("*.logs"))
     assert len(list(first.glob("compile-*.log"))) == 2 and not list(second.glob("compile-*.log"))
+
+
+def test_a_run_started_in_a_folder_holding_another_platoon_runs_the_wheels(installed, tmp_path):
+    """``python -m`` puts its working folder first on the path: a run started in a checkout (any
+    folder with ``platoon/`` and ``agents/``) had its node processes, writer and compilers import
+    that one, not the wheel the launcher runs.  Here the folder's packages refuse to be imported."""
+    for package in ("platoon", "agents"):
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "__init__.py").write_text(f'raise ImportError("the folder\'s {package}")\n')
+    commands = {}
+    for engine in ("processes", "local"):
+        record = tmp_path / f"{engine}.mcap"
+        argv = [installed / "platoon", "run", "-k", "3", "--duration", "2", "--seed", "3"]
+        out = _run([*argv, "--engine", engine, "--record", record], tmp_path, timeout=180)
+        assert out.returncode == 0, out.stdout + out.stderr
+        rec = read_recording(record)
+        commands[engine] = [
+            (topic.rsplit("/", 1)[-1], lt, raw)
+            for topic in sorted(rec.channels)
+            if "/cmd/" in topic
+            for lt, raw in rec.messages.raw(topic)
+        ]
+    assert {robot for robot, _, _ in commands["local"]} == {"leader", "f1", "f2", "f3"}
+    assert commands["processes"] == commands["local"]
