@@ -156,18 +156,29 @@ class Step:
     #: is safe, or, with ``back_off="minimal"``, backs only as fast as Eq. 13 demands
     held_back: bool = False
 
+    def world_poses(self) -> tuple[list[float], list[list[float]]]:
+        """The first reference and the predicted poses over the horizon, world frame, as lists.
+
+        (x [m], y [m], theta [rad]) each, in one pass: what a decision's diagnostics and plan hold.
+        """
+        sol = self.solution
+        first = np.asarray(sol.reference, dtype=float)[0].tolist()
+        states = np.asarray(sol.states, dtype=float)[1:].tolist()
+        reference, *planned = world_rows(self.own_pose, [first, *states])
+        return reference, planned
+
     def predicted_world(self) -> np.ndarray:
         """The predicted positions (x, y) [m] over the horizon, (N, 2), in the world frame."""
         return self.predicted_poses()[:, :2]
 
     def predicted_poses(self) -> np.ndarray:
         """The predicted poses (x, y [m], theta [rad]) over the horizon, (N, 3), world frame: its plan."""
-        return to_world_frame(self.own_pose, np.asarray(self.solution.states, dtype=float)[1:])
+        return np.array(self.world_poses()[1])
 
     @property
     def reference_world(self) -> np.ndarray:
         """The first reference q_e(1|t) = (x [m], y [m], theta [rad]) in the world frame."""
-        return to_world_frame(self.own_pose, self.solution.reference[0])
+        return np.array(self.world_poses()[0])
 
 
 class FollowerController:
@@ -540,9 +551,7 @@ class HybridMPCPolicy:
             extra_gap=extra_gap,
         )
         sol = step.solution
-        # The first reference and the plan's poses (its diagnostics' positions, and the plan it
-        # sends) in the world frame at once: Step.reference_world, Step.predicted_poses.
-        reference, *planned = world_rows(step.own_pose, [sol.reference[0].tolist(), *sol.states[1:].tolist()])
+        reference, planned = step.world_poses()  # (its diagnostics' positions, and the plan it sends)
         diag.update(
             feasible=bool(sol.feasible),
             cost=sol.cost if sol.feasible else None,
