@@ -330,11 +330,18 @@ def _interrupted(router: RunRouter | None, keys: Keys, procs: dict[str, Child], 
     The world brakes every robot and ends the run, the recorder finishes the file, the rest are
     ended; the caller exits 130.  A second signal must not cut this short.
     """
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    while True:
         try:
-            signal.signal(sig, signal.SIG_IGN)
-        except ValueError:  # not the main thread: nothing to protect
-            pass
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    signal.signal(sig, signal.SIG_IGN)
+                except ValueError:  # not the main thread: nothing to protect
+                    pass
+            break
+        except KeyboardInterrupt:
+            # A second signal before the first one's were ignored (SIGTERM to every process of
+            # the run reaches this one twice): the same stop, not cut short.
+            continue
     result.interrupted = True
     if router is not None and router.session is not None:
         router.session.put(keys.stop, encode({"reason": "interrupted"}))
